@@ -1,0 +1,2 @@
+//! The `stu-hil` command line.
+fn main() {}
