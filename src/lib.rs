@@ -1,1 +1,27 @@
-//! stu-hil: learns and corrects star tracker focal-plane distortion with a GRNN.
+//! stu-hil: a hardware-in-the-loop daemon that learns a star tracker's focal-plane distortion
+//! in flight with a General Regression Neural Network (Bayard, "Adaptive neural star tracker
+//! calibration"; Specht 1991) and corrects every centroid live.
+//!
+//! # Layout
+//! - [`geometry`]: frames, rotations, the measurement model of paper section 2 (eq 1-11).
+//! - [`detector`]: pixel frame <-> unit-focal-length coordinates.
+//! - [`distortion`]: truth distortion fields `F(x, y, p)` (eq 12-13) and the distortion grid file.
+//! - [`catalog`]: the shipped Hipparcos catalog, proper motion, field-of-view queries.
+//! - [`grnn`]: the GRNN (eq 14-28): exact, bounded online, local-linear, sigma selection.
+//! - [`legendre`]: the parametric baseline, a 2-D Legendre least-squares fit.
+//! - [`attitude`]: Wahba's problem with covariance and outlier gating.
+//! - [`scoring`]: residual distortion after correction on a dense grid (worst case, RMS).
+//! - [`reproduce`]: the paper's section 5 numerical example.
+//! - [`calibrate`]: offline calibration from a samples CSV.
+//! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
+//! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
+
+pub mod atomic_file;
+pub mod catalog;
+pub mod csvio;
+pub mod detector;
+pub mod distortion;
+pub mod geometry;
+pub mod grnn;
+pub mod legendre;
+pub mod rng;

@@ -1,0 +1,430 @@
+//! Truth distortion fields `F(x, y, p)` of eq 12-13, the covariate vector `p` (eq 22), and the
+//! distortion grid file of DESIGN.md.
+//!
+//! All lengths are pixels in the DESIGN.md pixel frame. A field returns `d = (F1, F2)`, what the
+//! tracker adds at a true position: `measured = true + d + noise`.
+
+use crate::csvio::{CsvError, CsvTable, CsvWriter};
+use crate::detector::Detector;
+use crate::rng::SimRng;
+use std::f64::consts::PI;
+use std::path::Path;
+
+/// The covariates `p = [star colour, CCD temperature, optics temperature]` of eq 12-13 and 22.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Covariates {
+    /// Star colour, Johnson B-V (mag): the paper's `p1` ("temperature or colour of the star").
+    pub b_v: f64,
+    /// CCD temperature at the exposure (deg C): `p2`.
+    pub ccd_temp_c: f64,
+    /// Optics temperature at the exposure (deg C): `p3`.
+    pub optics_temp_c: f64,
+}
+
+impl Covariates {
+    /// The covariates as the array `[p1, p2, p3]`.
+    pub fn as_array(&self) -> [f64; 3] {
+        [self.b_v, self.ccd_temp_c, self.optics_temp_c]
+    }
+
+    /// Whether every covariate is a finite number.
+    pub fn is_finite(&self) -> bool {
+        self.as_array().iter().all(|v| v.is_finite())
+    }
+}
+
+/// A distortion field over the detector.
+pub trait DistortionField {
+    /// `(F1, F2)` in pixels at the true position `(x_px, y_px)` with covariates `p`.
+    fn offset_px(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 2];
+}
+
+/// Built-in smooth distortion shapes (no covariate dependence), each scaled so that the largest
+/// `max(|F1|, |F2|)` over the detector is `amplitude_px`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Shape {
+    /// The pinned reproduction pattern (issue 2): `F1 = A sin(pi u) cos(pi v / 2)`,
+    /// `F2 = A sin(pi v) cos(pi u / 2)`, `u = x_px / half`, `v = y_px / half`.
+    Paper,
+    /// An oscillating radial polynomial, `dr = c (r^3 - 1.6 r^5 + 0.55 r^7)` along the radius
+    /// with `r` the radius over the half side: barrel near the centre, pincushion at the edge.
+    Radial,
+    /// Random low-order 2-D Legendre terms (total degree 1..=4) with the given seed.
+    Legendre(u64),
+}
+
+impl Shape {
+    /// Parse `paper`, `radial` or `legendre[:SEED]`.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "paper" => Some(Self::Paper),
+            "radial" => Some(Self::Radial),
+            "legendre" => Some(Self::Legendre(1)),
+            _ => text
+                .strip_prefix("legendre:")
+                .and_then(|s| s.parse().ok())
+                .map(Self::Legendre),
+        }
+    }
+
+    /// The name `parse` accepts.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Paper => "paper".into(),
+            Self::Radial => "radial".into(),
+            Self::Legendre(seed) => format!("legendre:{seed}"),
+        }
+    }
+}
+
+/// A built-in shape on a given detector with a given worst-case amplitude.
+#[derive(Debug, Clone)]
+pub struct ShapeField {
+    shape: Shape,
+    half_px: f64,
+    scale: f64,
+    legendre_coefficients: Vec<(usize, usize, f64, f64)>,
+}
+
+impl ShapeField {
+    /// The field of `shape` on `detector`, scaled to a worst case of `amplitude_px`.
+    pub fn new(shape: Shape, detector: &Detector, amplitude_px: f64) -> Self {
+        let legendre_coefficients = match shape {
+            Shape::Legendre(seed) => {
+                let mut rng = SimRng::substream(seed, 0x1E6E);
+                let mut terms = Vec::new();
+                for degree in 1..=4 {
+                    for i in 0..=degree {
+                        let j = degree - i;
+                        terms.push((i, j, rng.normal(), rng.normal()));
+                    }
+                }
+                terms
+            }
+            _ => Vec::new(),
+        };
+        let mut field = Self {
+            shape,
+            half_px: detector.half_extent_px(),
+            scale: 1.0,
+            legendre_coefficients,
+        };
+        // Normalise on a fine grid (201 x 201) so the worst case is the stated amplitude.
+        let mut worst: f64 = 0.0;
+        let steps = 200;
+        for iy in 0..=steps {
+            for ix in 0..=steps {
+                let u = -1.0 + 2.0 * ix as f64 / steps as f64;
+                let v = -1.0 + 2.0 * iy as f64 / steps as f64;
+                let [a, b] = field.unit_shape(u, v);
+                worst = worst.max(a.abs()).max(b.abs());
+            }
+        }
+        field.scale = if worst > 0.0 {
+            amplitude_px / worst
+        } else {
+            0.0
+        };
+        field
+    }
+
+    /// The shape this field was built from.
+    pub fn shape(&self) -> &Shape {
+        &self.shape
+    }
+
+    fn unit_shape(&self, u: f64, v: f64) -> [f64; 2] {
+        match self.shape {
+            Shape::Paper => [
+                (PI * u).sin() * (PI * v / 2.0).cos(),
+                (PI * v).sin() * (PI * u / 2.0).cos(),
+            ],
+            Shape::Radial => {
+                let r2 = u * u + v * v;
+                // dr / r as a polynomial in r^2, so the field is smooth at the centre.
+                let k = r2 - 1.6 * r2 * r2 + 0.55 * r2 * r2 * r2;
+                [k * u, k * v]
+            }
+            Shape::Legendre(_) => {
+                let (mut f1, mut f2) = (0.0, 0.0);
+                for &(i, j, c1, c2) in &self.legendre_coefficients {
+                    let basis = crate::legendre::legendre(i, u) * crate::legendre::legendre(j, v);
+                    f1 += c1 * basis;
+                    f2 += c2 * basis;
+                }
+                [f1, f2]
+            }
+        }
+    }
+}
+
+impl DistortionField for ShapeField {
+    fn offset_px(&self, x_px: f64, y_px: f64, _p: &Covariates) -> [f64; 2] {
+        let [a, b] = self.unit_shape(x_px / self.half_px, y_px / self.half_px);
+        [self.scale * a, self.scale * b]
+    }
+}
+
+/// A distortion map on a regular grid (`x_px,y_px,dx_px,dy_px`), interpolated bicubically
+/// (Catmull-Rom) between nodes and held at the edge value outside the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DistortionGrid {
+    x0: f64,
+    y0: f64,
+    step: f64,
+    nx: usize,
+    ny: usize,
+    /// Row-major (`iy * nx + ix`) offsets.
+    values: Vec<[f64; 2]>,
+}
+
+impl DistortionGrid {
+    /// A grid with nodes at `x0 + ix * step`, `y0 + iy * step`; `values` row-major.
+    pub fn new(x0: f64, y0: f64, step: f64, nx: usize, ny: usize, values: Vec<[f64; 2]>) -> Self {
+        Self {
+            x0,
+            y0,
+            step,
+            nx,
+            ny,
+            values,
+        }
+    }
+
+    /// Sample a field at the nodes of a grid covering the whole detector with a step of at most
+    /// `max_step_px` (nodes at both edges).
+    pub fn sample(
+        detector: &Detector,
+        max_step_px: f64,
+        mut f: impl FnMut(f64, f64) -> [f64; 2],
+    ) -> Self {
+        let half = detector.half_extent_px();
+        let intervals = ((2.0 * half) / max_step_px).ceil().max(1.0) as usize;
+        let step = 2.0 * half / intervals as f64;
+        let n = intervals + 1;
+        let mut values = Vec::with_capacity(n * n);
+        for iy in 0..n {
+            for ix in 0..n {
+                values.push(f(-half + ix as f64 * step, -half + iy as f64 * step));
+            }
+        }
+        Self::new(-half, -half, step, n, n, values)
+    }
+
+    /// Grid spacing in pixels.
+    pub fn step_px(&self) -> f64 {
+        self.step
+    }
+
+    /// Nodes along x and y.
+    pub fn dimensions(&self) -> (usize, usize) {
+        (self.nx, self.ny)
+    }
+
+    /// Node positions and values, row-major.
+    pub fn nodes(&self) -> impl Iterator<Item = (f64, f64, [f64; 2])> + '_ {
+        self.values.iter().enumerate().map(|(k, v)| {
+            let (ix, iy) = (k % self.nx, k / self.nx);
+            (
+                self.x0 + ix as f64 * self.step,
+                self.y0 + iy as f64 * self.step,
+                *v,
+            )
+        })
+    }
+
+    fn node(&self, ix: isize, iy: isize) -> [f64; 2] {
+        let ix = ix.clamp(0, self.nx as isize - 1) as usize;
+        let iy = iy.clamp(0, self.ny as isize - 1) as usize;
+        self.values[iy * self.nx + ix]
+    }
+
+    /// Interpolated offset at `(x_px, y_px)`.
+    pub fn interpolate(&self, x_px: f64, y_px: f64) -> [f64; 2] {
+        let max_x = (self.nx - 1) as f64;
+        let max_y = (self.ny - 1) as f64;
+        let gx = ((x_px - self.x0) / self.step).clamp(0.0, max_x);
+        let gy = ((y_px - self.y0) / self.step).clamp(0.0, max_y);
+        let (fx, fy) = (
+            gx.floor().min(max_x - 1.0).max(0.0),
+            gy.floor().min(max_y - 1.0).max(0.0),
+        );
+        let (tx, ty) = (gx - fx, gy - fy);
+        let (ix, iy) = (fx as isize, fy as isize);
+        let wx = catmull_rom_weights(tx);
+        let wy = catmull_rom_weights(ty);
+        let mut out = [0.0; 2];
+        for (j, wyj) in wy.iter().enumerate() {
+            for (i, wxi) in wx.iter().enumerate() {
+                let v = self.node(ix + i as isize - 1, iy + j as isize - 1);
+                out[0] += wyj * wxi * v[0];
+                out[1] += wyj * wxi * v[1];
+            }
+        }
+        out
+    }
+
+    /// Read a grid CSV (DESIGN.md format); the nodes must form a complete regular grid.
+    pub fn read_csv(path: &Path) -> Result<Self, CsvError> {
+        let table = CsvTable::read(path)?;
+        Self::from_table(&table)
+    }
+
+    /// Build a grid from a parsed CSV table.
+    pub fn from_table(table: &CsvTable) -> Result<Self, CsvError> {
+        table.require_rows()?;
+        let cols = ["x_px", "y_px", "dx_px", "dy_px"].map(|c| table.require_column(c));
+        let [cx, cy, cdx, cdy] =
+            [&cols[0], &cols[1], &cols[2], &cols[3]].map(|c| c.as_ref().ok().copied());
+        let (Some(cx), Some(cy), Some(cdx), Some(cdy)) = (cx, cy, cdx, cdy) else {
+            for c in cols {
+                c?;
+            }
+            return Err(table.invalid(0, "missing columns"));
+        };
+        let mut points = Vec::with_capacity(table.len());
+        for row in 0..table.len() {
+            points.push((
+                table.number(row, cx)?,
+                table.number(row, cy)?,
+                [table.number(row, cdx)?, table.number(row, cdy)?],
+                row,
+            ));
+        }
+        let mut xs: Vec<f64> = points.iter().map(|p| p.0).collect();
+        let mut ys: Vec<f64> = points.iter().map(|p| p.1).collect();
+        for v in [&mut xs, &mut ys] {
+            v.sort_by(f64::total_cmp);
+            v.dedup_by(|a, b| (*a - *b).abs() < 1e-9);
+        }
+        let (nx, ny) = (xs.len(), ys.len());
+        if nx < 2 || ny < 2 {
+            return Err(table.invalid(
+                0,
+                "a distortion grid needs at least 2 distinct x and 2 distinct y values",
+            ));
+        }
+        let step = xs[1] - xs[0];
+        let regular = |v: &[f64]| {
+            v.windows(2)
+                .all(|w| ((w[1] - w[0]) - step).abs() < 1e-6 * step.max(1.0))
+        };
+        if !regular(&xs) || !regular(&ys) {
+            return Err(table.invalid(
+                0,
+                format!("grid nodes are not evenly spaced with one step (first x step {step} px)"),
+            ));
+        }
+        if points.len() != nx * ny {
+            return Err(table.invalid(
+                0,
+                format!(
+                    "{} rows but a complete {nx} x {ny} grid has {}",
+                    points.len(),
+                    nx * ny
+                ),
+            ));
+        }
+        let mut values = vec![[f64::NAN; 2]; nx * ny];
+        for (x, y, d, row) in points {
+            let ix = ((x - xs[0]) / step).round() as usize;
+            let iy = ((y - ys[0]) / step).round() as usize;
+            let slot = &mut values[iy * nx + ix];
+            if !slot[0].is_nan() {
+                return Err(table.invalid(row, format!("node ({x}, {y}) appears twice")));
+            }
+            *slot = d;
+        }
+        Ok(Self::new(xs[0], ys[0], step, nx, ny, values))
+    }
+
+    /// The grid as CSV text.
+    pub fn to_csv(&self) -> String {
+        let mut w = CsvWriter::with_header(&["x_px", "y_px", "dx_px", "dy_px"]);
+        for (x, y, d) in self.nodes() {
+            w.row(&[x, y, d[0], d[1]], 6);
+        }
+        w.finish()
+    }
+}
+
+/// Catmull-Rom weights for the four nodes around a fraction `t` in [0, 1].
+fn catmull_rom_weights(t: f64) -> [f64; 4] {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    [
+        0.5 * (-t3 + 2.0 * t2 - t),
+        0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+        0.5 * (-3.0 * t3 + 4.0 * t2 + t),
+        0.5 * (t3 - t2),
+    ]
+}
+
+impl DistortionField for DistortionGrid {
+    fn offset_px(&self, x_px: f64, y_px: f64, _p: &Covariates) -> [f64; 2] {
+        self.interpolate(x_px, y_px)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_shape_matches_the_pinned_formula() {
+        let d = Detector::default();
+        let f = ShapeField::new(Shape::Paper, &d, 0.1);
+        let p = Covariates::default();
+        for (x, y) in [(128.0, 0.0), (-200.0, 50.0), (13.0, -77.0)] {
+            let (u, v) = (x / 256.0, y / 256.0);
+            let want = [
+                0.1 * (PI * u).sin() * (PI * v / 2.0).cos(),
+                0.1 * (PI * v).sin() * (PI * u / 2.0).cos(),
+            ];
+            let got = f.offset_px(x, y, &p);
+            assert!((got[0] - want[0]).abs() < 1e-15 && (got[1] - want[1]).abs() < 1e-15);
+        }
+        for shape in [Shape::Radial, Shape::Legendre(3)] {
+            let f = ShapeField::new(shape, &d, 0.1);
+            let mut worst: f64 = 0.0;
+            for i in 0..=100 {
+                for j in 0..=100 {
+                    let o = f.offset_px(-256.0 + 5.12 * i as f64, -256.0 + 5.12 * j as f64, &p);
+                    worst = worst.max(o[0].abs()).max(o[1].abs());
+                }
+            }
+            assert!((worst - 0.1).abs() < 0.002, "{worst}");
+        }
+        assert_eq!(Shape::parse("legendre:9"), Some(Shape::Legendre(9)));
+        assert_eq!(Shape::parse("nope"), None);
+    }
+
+    #[test]
+    fn grid_reproduces_smooth_fields_and_round_trips_through_csv() {
+        let d = Detector::default();
+        // Catmull-Rom reproduces polynomials of degree 2 in each variable exactly.
+        let cubic = |x: f64, y: f64| {
+            [
+                1e-7 * x * x * y - 1e-4 * x,
+                3e-6 * y * y + 1e-9 * x * x * y * y,
+            ]
+        };
+        let grid = DistortionGrid::sample(&d, 8.0, cubic);
+        assert_eq!(grid.dimensions(), (65, 65));
+        for (x, y) in [(3.3, -7.1), (100.25, 60.5), (-200.0, 199.9)] {
+            let got = grid.interpolate(x, y);
+            let want = cubic(x, y);
+            assert!(
+                (got[0] - want[0]).abs() < 1e-9 && (got[1] - want[1]).abs() < 1e-9,
+                "{got:?} {want:?}"
+            );
+        }
+        let table = CsvTable::parse(Path::new("g.csv"), &grid.to_csv()).unwrap();
+        let back = DistortionGrid::from_table(&table).unwrap();
+        assert_eq!(back.dimensions(), grid.dimensions());
+        assert!((back.interpolate(10.0, 10.0)[0] - grid.interpolate(10.0, 10.0)[0]).abs() < 1e-6);
+        let holey = "x_px,y_px,dx_px,dy_px\n0,0,0,0\n1,0,0,0\n0,1,0,0\n";
+        let e = DistortionGrid::from_table(&CsvTable::parse(Path::new("h.csv"), holey).unwrap());
+        assert!(e.unwrap_err().to_string().contains("complete 2 x 2 grid"));
+    }
+}

@@ -1,0 +1,357 @@
+//! The smoothing parameter sigma (pixels): fixed, the schedule of eq 17-19, or chosen by
+//! leave-one-out cross-validation.
+//!
+//! Leave-one-out is cheap for a kernel estimator: the prediction at sample `i` without sample
+//! `i` is eq 20-21 with the `j = i` term left out of both sums, so no refit is needed. One pass
+//! over all pairs serves every sigma of the grid at once: the sigmas are
+//! `sigma_k = sigma_max / sqrt(m_k)` with `m = 1, 2, 3, 4, 6, 8, 12, ...`, so each kernel value is
+//! a power of `e = exp(-d^2 / 2 sigma_max^2)`: `e^(m_k) = (e^(m_(k-2)))^2`. A pair costs one `exp`
+//! and one multiply per sigma.
+
+use super::exact::{Columns, ExactGrnn};
+use super::fastexp::exp_nonpositive;
+
+/// How the model's sigma is set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SigmaRule {
+    /// A fixed sigma in pixels.
+    Fixed(f64),
+    /// Eq 17-19 in the form `sigma_n = sigma_0 (n / n_0)^(-1 / (d + q))`, with `d` the input
+    /// dimension: shrinks as samples accumulate so the estimate stays consistent (eq 17-18).
+    Schedule { sigma0_px: f64, n0: f64, q: f64 },
+    /// Chosen from the data by leave-one-out cross-validation over a sigma grid.
+    CrossValidated { min_px: f64, max_px: f64 },
+}
+
+impl SigmaRule {
+    /// The default search range of `--sigma auto`: 4 px to 200 px.
+    pub const AUTO: Self = Self::CrossValidated {
+        min_px: 4.0,
+        max_px: 200.0,
+    };
+}
+
+/// Eq 19 as a schedule: `sigma_0 (n / n_0)^(-1/(d+q))`; `sigma_0` below `n_0` samples.
+pub fn scheduled_sigma(sigma0_px: f64, n0: f64, q: f64, dimension: usize, n: u64) -> f64 {
+    let n = n as f64;
+    if n <= n0 || n0 <= 0.0 {
+        return sigma0_px;
+    }
+    sigma0_px * (n / n0).powf(-1.0 / (dimension as f64 + q))
+}
+
+/// Most sigma values one cross-validation pass evaluates.
+pub const MAX_GRID: usize = 40;
+
+/// The sigma grid `sigma_max / sqrt(m)`, `m = 1, 2, 3, 4, 6, 8, ...`, from `max_px` down to the
+/// first value at or below `min_px` (so the grid spans the whole range), largest first.
+pub fn cv_grid(min_px: f64, max_px: f64) -> Vec<f64> {
+    let mut grid = Vec::new();
+    let mut multipliers: Vec<f64> = vec![1.0, 2.0, 3.0];
+    while grid.len() < MAX_GRID {
+        let k = grid.len();
+        if k >= multipliers.len() {
+            let m = 2.0 * multipliers[k - 2];
+            multipliers.push(m);
+        }
+        let sigma = max_px / multipliers[k].sqrt();
+        grid.push(sigma);
+        if sigma <= min_px {
+            break;
+        }
+    }
+    grid
+}
+
+/// Leave-one-out score of one sigma.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CvPoint {
+    pub sigma_px: f64,
+    /// RMS over samples and both axes of `Y_i - Y_hat_(-i)(X_i)`, pixels.
+    pub loo_rms_px: f64,
+}
+
+/// The outcome of a cross-validated sigma search.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CvResult {
+    /// Every sigma tried, largest first, with its score.
+    pub curve: Vec<CvPoint>,
+    /// The sigma with the lowest leave-one-out error.
+    pub best: CvPoint,
+}
+
+/// Leave-one-out cross-validation of the exact GRNN over `cv_grid(min_px, max_px)`.
+/// Returns `None` with fewer than 2 samples. Runs on all available cores.
+pub fn cross_validate(model: &ExactGrnn, min_px: f64, max_px: f64) -> Option<CvResult> {
+    let cols = model.columns();
+    let n = cols.len();
+    if n < 2 || !(min_px > 0.0 && max_px >= min_px) {
+        return None;
+    }
+    let grid = cv_grid(min_px, max_px);
+    let dims = if model.scale().uses_covariates() {
+        5
+    } else {
+        2
+    };
+    let inv_two_sigma_max_sq = 1.0 / (2.0 * max_px * max_px);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .min(n);
+    let chunk = n.div_ceil(threads);
+    let partial_sums: Vec<Vec<f64>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let rows = (t * chunk)..((t + 1) * chunk).min(n);
+                let k = grid.len();
+                scope.spawn(move || loo_squared_errors(cols, dims, inv_two_sigma_max_sq, k, rows))
+            })
+            .collect();
+        handles.into_iter().filter_map(|h| h.join().ok()).collect()
+    });
+    if partial_sums.len() != threads {
+        return None;
+    }
+    let curve: Vec<CvPoint> = grid
+        .iter()
+        .enumerate()
+        .map(|(k, &sigma_px)| {
+            let total: f64 = partial_sums.iter().map(|p| p[k]).sum();
+            CvPoint {
+                sigma_px,
+                loo_rms_px: (total / (2 * n) as f64).sqrt(),
+            }
+        })
+        .collect();
+    let best = *curve
+        .iter()
+        .min_by(|a, b| a.loo_rms_px.total_cmp(&b.loo_rms_px))?;
+    Some(CvResult { curve, best })
+}
+
+const LANES: usize = 8;
+/// Powers below this are set to 0 before squaring, so no product is ever subnormal (slow).
+const POWER_FLOOR: f64 = 1e-150;
+
+/// Sum over `rows` of the squared leave-one-out errors (both axes) for each of the `k` sigmas.
+fn loo_squared_errors(
+    cols: &Columns,
+    dims: usize,
+    inv_two_sigma_max_sq: f64,
+    k: usize,
+    rows: std::ops::Range<usize>,
+) -> Vec<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { loo_avx2(cols, dims, inv_two_sigma_max_sq, k, rows) };
+        }
+    }
+    loo_portable(cols, dims, inv_two_sigma_max_sq, k, rows)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn loo_avx2(
+    cols: &Columns,
+    dims: usize,
+    inv_two_sigma_max_sq: f64,
+    k: usize,
+    rows: std::ops::Range<usize>,
+) -> Vec<f64> {
+    loo_portable(cols, dims, inv_two_sigma_max_sq, k, rows)
+}
+
+#[inline(always)]
+fn loo_portable(
+    cols: &Columns,
+    dims: usize,
+    inv_two_sigma_max_sq: f64,
+    k: usize,
+    rows: std::ops::Range<usize>,
+) -> Vec<f64> {
+    let n = cols.len();
+    let padded = n.div_ceil(LANES) * LANES;
+    // Padded copies so the inner loop has no remainder; padding samples sit infinitely far.
+    let pad = |v: &Vec<f64>, fill: f64| {
+        let mut p = v.clone();
+        p.resize(padded, fill);
+        p
+    };
+    let inputs: Vec<Vec<f64>> = (0..dims)
+        .map(|d| pad(&cols.inputs[d], f64::INFINITY))
+        .collect();
+    let y1 = pad(&cols.outputs[0], 0.0);
+    let y2 = pad(&cols.outputs[1], 0.0);
+    let mut squared_errors = vec![0.0; k];
+    let mut den = [[0.0; LANES]; MAX_GRID];
+    let mut num1 = [[0.0; LANES]; MAX_GRID];
+    let mut num2 = [[0.0; LANES]; MAX_GRID];
+    for i in rows {
+        let query: Vec<f64> = (0..dims).map(|d| inputs[d][i]).collect();
+        for a in [&mut den, &mut num1, &mut num2] {
+            a.iter_mut().take(k).for_each(|l| *l = [0.0; LANES]);
+        }
+        let mut nearest_d2 = [f64::INFINITY; LANES];
+        let mut nearest_y = [[0.0; 2]; LANES];
+        for base in (0..padded).step_by(LANES) {
+            let mut d2 = [0.0; LANES];
+            for (d, column) in inputs.iter().enumerate() {
+                for lane in 0..LANES {
+                    let diff = query[d] - column[base + lane];
+                    d2[lane] += diff * diff;
+                }
+            }
+            if (base..base + LANES).contains(&i) {
+                d2[i - base] = f64::INFINITY; // leave sample i out
+            }
+            let mut e = [0.0; LANES];
+            for lane in 0..LANES {
+                e[lane] = exp_nonpositive(-d2[lane] * inv_two_sigma_max_sq);
+                let closer = d2[lane] < nearest_d2[lane];
+                nearest_d2[lane] = if closer { d2[lane] } else { nearest_d2[lane] };
+                nearest_y[lane] = if closer {
+                    [y1[base + lane], y2[base + lane]]
+                } else {
+                    nearest_y[lane]
+                };
+            }
+            // Powers e^(m_k): m = 1, 2, 3, then m_k = 2 m_(k-2).
+            let mut older = e; // e^(m_(k-2))
+            let mut newer = e; // e^(m_(k-1))
+            for s in 0..k {
+                let mut power = [0.0; LANES];
+                for lane in 0..LANES {
+                    power[lane] = match s {
+                        0 => e[lane],
+                        1 => e[lane] * e[lane],
+                        2 => newer[lane] * e[lane],
+                        _ => {
+                            let b = if older[lane] < POWER_FLOOR {
+                                0.0
+                            } else {
+                                older[lane]
+                            };
+                            b * b
+                        }
+                    };
+                }
+                for lane in 0..LANES {
+                    den[s][lane] += power[lane];
+                    num1[s][lane] += power[lane] * y1[base + lane];
+                    num2[s][lane] += power[lane] * y2[base + lane];
+                }
+                if s >= 1 {
+                    older = newer;
+                }
+                newer = power;
+            }
+        }
+        let (best_lane, _) =
+            nearest_d2
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, f64::INFINITY),
+                    |(bl, bd), (l, d)| if *d < bd { (l, *d) } else { (bl, bd) },
+                );
+        let fallback = nearest_y[best_lane];
+        for s in 0..k {
+            let d: f64 = den[s].iter().sum();
+            let prediction = if d > 0.0 {
+                [
+                    num1[s].iter().sum::<f64>() / d,
+                    num2[s].iter().sum::<f64>() / d,
+                ]
+            } else {
+                // Every other weight underflowed: the sigma -> 0 limit, the nearest sample.
+                fallback
+            };
+            squared_errors[s] += (y1[i] - prediction[0]).powi(2) + (y2[i] - prediction[1]).powi(2);
+        }
+    }
+    squared_errors
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::distortion::Covariates;
+    use crate::grnn::{InputScale, Sample};
+    use crate::rng::SimRng;
+
+    #[test]
+    fn grid_spans_the_range_with_enough_values() {
+        let g = cv_grid(4.0, 200.0);
+        assert!(g.len() >= 20, "{}", g.len());
+        assert_eq!(g[0], 200.0);
+        assert!(*g.last().unwrap() <= 4.0 && g[g.len() - 2] > 4.0);
+        assert!(
+            (g[1] - 200.0 / 2f64.sqrt()).abs() < 1e-12
+                && (g[2] - 200.0 / 3f64.sqrt()).abs() < 1e-12
+        );
+        assert!(g.windows(2).all(|w| w[1] < w[0]));
+    }
+
+    #[test]
+    fn schedule_follows_eq_19() {
+        assert_eq!(scheduled_sigma(50.0, 1000.0, 1.0, 2, 500), 50.0);
+        let s = scheduled_sigma(50.0, 1000.0, 1.0, 2, 8000);
+        assert!((s - 50.0 * 8f64.powf(-1.0 / 3.0)).abs() < 1e-12, "{s}");
+    }
+
+    #[test]
+    fn loo_matches_brute_force_leave_one_out() {
+        let mut rng = SimRng::new(21);
+        let samples: Vec<Sample> = (0..157)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: [
+                        0.1 * (x / 80.0).sin() + 0.02 * rng.normal(),
+                        0.02 * rng.normal(),
+                    ],
+                }
+            })
+            .collect();
+        let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
+        let result = cross_validate(&model, 4.0, 200.0).unwrap();
+        for point in &result.curve {
+            // Brute force: refit without sample i and predict at X_i, eq 20-21 directly.
+            let mut total = 0.0;
+            for i in 0..samples.len() {
+                let mut others = samples.clone();
+                let left_out = others.remove(i);
+                let m = ExactGrnn::from_samples(&others, InputScale::POSITION_ONLY, point.sigma_px);
+                let y = m
+                    .estimate_with_sigma(
+                        left_out.x_meas_px,
+                        left_out.y_meas_px,
+                        &left_out.covariates,
+                        point.sigma_px,
+                    )
+                    .unwrap();
+                total +=
+                    (left_out.error_px[0] - y[0]).powi(2) + (left_out.error_px[1] - y[1]).powi(2);
+            }
+            let want = (total / (2 * samples.len()) as f64).sqrt();
+            assert!(
+                (point.loo_rms_px - want).abs() < 1e-9 * want,
+                "sigma {}: {} vs {want}",
+                point.sigma_px,
+                point.loo_rms_px
+            );
+        }
+        let min = result
+            .curve
+            .iter()
+            .map(|p| p.loo_rms_px)
+            .fold(f64::MAX, f64::min);
+        assert_eq!(result.best.loo_rms_px, min);
+    }
+}
