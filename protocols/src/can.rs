@@ -531,6 +531,9 @@ mod tests {
         assert!(CanFrame::new_extended(0x2000_0000, &[]).is_err());
         assert!(CanFrame::new_standard(0x800, &[]).is_err());
         assert!(CanFrame::new_standard(0x7FF, &[0; 9]).is_err());
-        assert_eq!(CanFrame::new_remote(1, false, 4).map(|f| f.data().len()), Ok(0));
+        assert_eq!(
+            CanFrame::new_remote(1, false, 4).map(|f| f.data().len()),
+            Ok(0)
+        );
     }
 }

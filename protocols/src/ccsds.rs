@@ -284,7 +284,11 @@ fn user_data(p: &Packet, out: &mut Vec<u8>) -> Result<(), EncodeError> {
 
 /// Encode `packet` with sequence count `seq_count` (taken modulo 2^14) into `out`, which is
 /// cleared first; one call, one datagram (ICD-OUT §2).
-pub fn encode_packet(packet: &Packet, seq_count: u16, out: &mut Vec<u8>) -> Result<(), EncodeError> {
+pub fn encode_packet(
+    packet: &Packet,
+    seq_count: u16,
+    out: &mut Vec<u8>,
+) -> Result<(), EncodeError> {
     out.clear();
     let (coarse, fine) = cuc_from_us(packet.time_us())?;
     out.resize(PRIMARY_HEADER_LEN, 0);

@@ -28,5 +28,7 @@ pub mod slcan;
 pub mod telemetry;
 pub mod uart;
 
-pub use decoder::{BadFrame, BadFrameReason, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent};
+pub use decoder::{
+    BadFrame, BadFrameReason, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent,
+};
 pub use telemetry::{EncodeError, Exposure, Star, TrackerAttitude};

@@ -297,9 +297,10 @@ pub fn parse_host_line(line: &[u8]) -> Result<HostEvent, SlcanError> {
         Some((b'z' | b'Z', [])) => Ok(HostEvent::TransmitOk),
         Some((b'V' | b'v', rest)) => four(rest).map(HostEvent::Version),
         Some((b'N', rest)) => four(rest).map(HostEvent::SerialNumber),
-        Some(_) => {
-            parse_frame(line).map(|(frame, timestamp_ms)| HostEvent::Frame { frame, timestamp_ms })
-        }
+        Some(_) => parse_frame(line).map(|(frame, timestamp_ms)| HostEvent::Frame {
+            frame,
+            timestamp_ms,
+        }),
     }
 }
 

@@ -1,0 +1,101 @@
+//! Golden vectors of ICD-OUT (`protocols/vectors/ccsds.json`): decode every packet to its JSON,
+//! reject every malformed one with the listed error, re-encode every good one byte for byte.
+
+mod common;
+
+use common::{f, hex, load, quat, u};
+use serde_json::Value;
+use stu_protocols::ccsds::{
+    decode_packet, encode_packet, AttitudePacket, CcsdsError, CentroidsPacket, CorrectedStar,
+    LearningMode, Packet, ReferenceAttitudePacket,
+};
+
+fn mode(s: &str) -> LearningMode {
+    match s {
+        "off" => LearningMode::Off,
+        "external" => LearningMode::External,
+        "self_solution" => LearningMode::SelfSolution,
+        "bootstrap" => LearningMode::Bootstrap,
+        other => panic!("mode {other}"),
+    }
+}
+
+fn packet(v: &Value) -> Packet {
+    let b = |k: &str| v[k].as_bool().expect("bool");
+    match v["type"].as_str().expect("type") {
+        "attitude" => Packet::Attitude(AttitudePacket {
+            counter: u(&v["counter"]) as u32,
+            time_us: u(&v["time_us"]),
+            valid: b("valid"),
+            stars_used: u(&v["stars_used"]) as u16,
+            q_stu_icrs: quat(&v["q_stu_icrs"]),
+            q_body_icrs: quat(&v["q_body_icrs"]),
+            residual_rms_arcsec: f(&v["residual_rms_arcsec"]),
+            samples_learned: u(&v["samples_learned"]),
+            frozen: b("frozen"),
+            mode: mode(v["mode"].as_str().expect("mode")),
+        }),
+        "centroids" => Packet::Centroids(CentroidsPacket {
+            counter: u(&v["counter"]) as u32,
+            time_us: u(&v["time_us"]),
+            stars: v["stars"]
+                .as_array()
+                .expect("stars")
+                .iter()
+                .map(|s| CorrectedStar {
+                    hip: u(&s["hip"]) as u32,
+                    x_meas_px: f(&s["x_meas_px"]),
+                    y_meas_px: f(&s["y_meas_px"]),
+                    x_corr_px: f(&s["x_corr_px"]),
+                    y_corr_px: f(&s["y_corr_px"]),
+                })
+                .collect(),
+        }),
+        "reference" => Packet::Reference(ReferenceAttitudePacket {
+            counter: u(&v["counter"]) as u32,
+            time_us: u(&v["time_us"]),
+            valid: b("valid"),
+            q_stu_icrs: quat(&v["q_stu_icrs"]),
+        }),
+        other => panic!("type {other}"),
+    }
+}
+
+fn error_name(e: &CcsdsError) -> &'static str {
+    match e {
+        CcsdsError::TooShort { .. } => "too_short",
+        CcsdsError::TrailingBytes { .. } => "trailing_bytes",
+        CcsdsError::BadPrimaryHeader(_) => "bad_primary_header",
+        CcsdsError::BadCrc { .. } => "bad_crc",
+        CcsdsError::BadTimeCode(_) => "bad_time_code",
+        CcsdsError::UnknownApid(_) => "unknown_apid",
+        CcsdsError::LengthMismatch { .. } => "length_mismatch",
+        CcsdsError::InvalidField(_) => "invalid_field",
+    }
+}
+
+#[test]
+fn every_ccsds_vector() {
+    let v = load("ccsds.json");
+    let cases = v["cases"].as_array().expect("cases");
+    assert!(cases.len() >= 15);
+    for case in cases {
+        let name = case["name"].as_str().unwrap_or("?");
+        let bytes = hex(&case["hex"]);
+        match decode_packet(&bytes) {
+            Ok((p, info)) => {
+                assert!(case.get("error").is_none(), "{name} decoded: {p:?}");
+                assert_eq!(u64::from(info.apid), u(&case["apid"]), "{name}");
+                assert_eq!(u64::from(info.seq_count), u(&case["seq_count"]), "{name}");
+                assert_eq!(info.len, bytes.len());
+                assert_eq!(p, packet(&case["packet"]), "{name}");
+                let mut out = Vec::new();
+                encode_packet(&p, info.seq_count, &mut out).expect("encodable");
+                assert_eq!(out, bytes, "{name} re-encoded");
+            }
+            Err(e) => {
+                assert_eq!(Some(error_name(&e)), case["error"].as_str(), "{name}: {e}");
+            }
+        }
+    }
+}
