@@ -532,6 +532,7 @@ def can_vectors():
     c = Case()
     hdr = list(can_frames(a)[0])
     hdr[1] = bytes([0x77]) + hdr[1][1:]
+    hdr[3] = dict(hdr[3], ExpCtr8=0x77)
     c.frames([tuple(hdr)] + can_frames(b))
     add("header_counter_mismatch", "HEADER whose counter byte disagrees with its full "
         "counter.", c, [bad("invalid_field", 1, a["counter"]), exp(b)])
