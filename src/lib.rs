@@ -17,11 +17,15 @@
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
 pub mod atomic_file;
+pub mod attitude;
 pub mod catalog;
 pub mod csvio;
 pub mod detector;
 pub mod distortion;
+pub mod figures;
 pub mod geometry;
 pub mod grnn;
 pub mod legendre;
+pub mod reproduce;
 pub mod rng;
+pub mod scoring;

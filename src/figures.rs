@@ -1,0 +1,264 @@
+//! Maps of distortion, estimate and residual as image files: a PNG heat map (for any viewer)
+//! and an SVG that wraps the same pixels with a title, axes and a colour bar.
+//!
+//! Orientation follows the pixel frame: image columns are `x_px` (growing rightwards) and image
+//! rows are `y_px` (growing downwards, as detector rows are read out). Colours are a diverging
+//! blue-white-red scale symmetric about zero, so maps drawn with one limit compare directly.
+
+use std::fmt::Write as _;
+use std::path::Path;
+use thiserror::Error;
+
+/// A figure that could not be written.
+#[derive(Debug, Error)]
+pub enum FigureError {
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("PNG encoding failed: {0}")]
+    Png(String),
+    #[error("map has {found} values, expected {expected}")]
+    Shape { found: usize, expected: usize },
+}
+
+/// A scalar map over the detector.
+#[derive(Debug, Clone)]
+pub struct Map {
+    pub title: String,
+    /// Row-major, `y` outer (increasing `y_px`), `x` inner (increasing `x_px`).
+    pub values: Vec<f64>,
+    pub side: usize,
+    /// The map spans `[-half_extent_px, half_extent_px]` on both axes.
+    pub half_extent_px: f64,
+    /// Colour scale limit: `-limit` is full blue, `+limit` full red.
+    pub limit: f64,
+    pub unit: String,
+}
+
+const UPSCALE: usize = 4;
+
+fn colour(value: f64, limit: f64) -> [u8; 3] {
+    let t = if limit > 0.0 {
+        (value / limit).clamp(-1.0, 1.0)
+    } else {
+        0.0
+    };
+    let (end, s) = if t < 0.0 {
+        ([59.0, 76.0, 192.0], -t)
+    } else {
+        ([180.0, 4.0, 38.0], t)
+    };
+    let mix = |k: usize| (255.0 + (end[k] - 255.0) * s).round() as u8;
+    [mix(0), mix(1), mix(2)]
+}
+
+fn encode_png(width: usize, height: usize, rgb: &[u8]) -> Result<Vec<u8>, FigureError> {
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut bytes, width as u32, height as u32);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder
+            .write_header()
+            .map_err(|e| FigureError::Png(e.to_string()))?;
+        writer
+            .write_image_data(rgb)
+            .map_err(|e| FigureError::Png(e.to_string()))?;
+    }
+    Ok(bytes)
+}
+
+fn base64(data: &[u8]) -> String {
+    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(data.len().div_ceil(3) * 4);
+    for chunk in data.chunks(3) {
+        let b = [
+            chunk[0],
+            *chunk.get(1).unwrap_or(&0),
+            *chunk.get(2).unwrap_or(&0),
+        ];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= chunk.len() {
+                out.push(char::from(ALPHABET[((n >> (18 - 6 * k)) & 63) as usize]));
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
+}
+
+impl Map {
+    fn heat_png(&self) -> Result<Vec<u8>, FigureError> {
+        let expected = self.side * self.side;
+        if self.values.len() != expected {
+            return Err(FigureError::Shape {
+                found: self.values.len(),
+                expected,
+            });
+        }
+        let w = self.side * UPSCALE;
+        let mut rgb = Vec::with_capacity(w * w * 3);
+        for row in 0..w {
+            for col in 0..w {
+                rgb.extend(colour(
+                    self.values[(row / UPSCALE) * self.side + col / UPSCALE],
+                    self.limit,
+                ));
+            }
+        }
+        encode_png(w, w, &rgb)
+    }
+
+    /// The labelled SVG document.
+    pub fn to_svg(&self) -> Result<String, FigureError> {
+        let png = self.heat_png()?;
+        let size = self.side * UPSCALE;
+        let (left, top) = (70, 50);
+        let bar_x = left + size + 30;
+        let mut s = String::new();
+        let _ = write!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{}" height="{}" font-family="sans-serif" font-size="13">"#,
+            bar_x + 110,
+            top + size + 60
+        );
+        let _ = write!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        let _ = write!(
+            s,
+            r#"<text x="{left}" y="28" font-size="16">{}</text>"#,
+            escape(&self.title)
+        );
+        let _ = write!(
+            s,
+            r#"<image x="{left}" y="{top}" width="{size}" height="{size}" style="image-rendering:pixelated" href="data:image/png;base64,{}"/>"#,
+            base64(&png)
+        );
+        let _ = write!(
+            s,
+            r#"<rect x="{left}" y="{top}" width="{size}" height="{size}" fill="none" stroke="black"/>"#
+        );
+        let h = self.half_extent_px;
+        for (i, v) in [-h, 0.0, h].iter().enumerate() {
+            let offset = i * size / 2;
+            let _ = write!(
+                s,
+                r#"<text x="{}" y="{}" text-anchor="middle">{v:.0}</text>"#,
+                left + offset,
+                top + size + 18
+            );
+            let _ = write!(
+                s,
+                r#"<text x="{}" y="{}" text-anchor="end">{v:.0}</text>"#,
+                left - 6,
+                top + offset + 4
+            );
+        }
+        let _ = write!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">x_px (columns)</text>"#,
+            left + size / 2,
+            top + size + 40
+        );
+        let _ = write!(
+            s,
+            r#"<text transform="translate({},{}) rotate(-90)" text-anchor="middle">y_px (rows, downwards)</text>"#,
+            left - 45,
+            top + size / 2
+        );
+        let steps = 40;
+        for k in 0..steps {
+            let v = self.limit * (1.0 - 2.0 * k as f64 / (steps - 1) as f64);
+            let [r, g, b] = colour(v, self.limit);
+            let _ = write!(
+                s,
+                r#"<rect x="{bar_x}" y="{}" width="20" height="{}" fill="rgb({r},{g},{b})"/>"#,
+                top + k * size / steps,
+                size / steps + 1
+            );
+        }
+        for (frac, v) in [(0.0, self.limit), (0.5, 0.0), (1.0, -self.limit)] {
+            let _ = write!(
+                s,
+                r#"<text x="{}" y="{}">{v:+.3} {}</text>"#,
+                bar_x + 26,
+                top as f64 + frac * size as f64 + 4.0,
+                escape(&self.unit)
+            );
+        }
+        s.push_str("</svg>\n");
+        Ok(s)
+    }
+
+    /// Write `<stem>.svg` and `<stem>.png` into `dir`.
+    pub fn write(&self, dir: &Path, stem: &str) -> Result<(), FigureError> {
+        let io = |path: &Path| {
+            let path = path.display().to_string();
+            move |source| FigureError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let svg_path = dir.join(format!("{stem}.svg"));
+        crate::atomic_file::write_atomic(&svg_path, self.to_svg()?.as_bytes())
+            .map_err(io(&svg_path))?;
+        let png_path = dir.join(format!("{stem}.png"));
+        crate::atomic_file::write_atomic(&png_path, &self.heat_png()?).map_err(io(&png_path))?;
+        Ok(())
+    }
+}
+
+fn escape(text: &str) -> String {
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_matches_rfc4648_vectors() {
+        for (input, want) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(base64(input.as_bytes()), want);
+        }
+    }
+
+    #[test]
+    fn svg_embeds_a_png_of_the_right_size() {
+        let map = Map {
+            title: "test <map>".into(),
+            values: (0..9).map(|v| v as f64 - 4.0).collect(),
+            side: 3,
+            half_extent_px: 256.0,
+            limit: 4.0,
+            unit: "px".into(),
+        };
+        let svg = map.to_svg().unwrap();
+        assert!(
+            svg.contains("data:image/png;base64,iVBORw0KGgo") && svg.contains("test &lt;map&gt;")
+        );
+        assert_eq!(colour(-4.0, 4.0), [59, 76, 192]);
+        assert_eq!(colour(0.0, 4.0), [255, 255, 255]);
+        let bad = Map {
+            values: vec![0.0; 4],
+            ..map
+        };
+        assert!(matches!(
+            bad.to_svg(),
+            Err(FigureError::Shape {
+                found: 4,
+                expected: 9
+            })
+        ));
+    }
+}
