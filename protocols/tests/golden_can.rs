@@ -50,7 +50,12 @@ fn encoder_reproduces_clean_exposure_vectors() {
         }
         let e = common::exposure(&events[0]["exposure"]);
         let want: Vec<CanFrame> = steps.iter().map(frame_of).collect();
-        assert_eq!(encode_exposure(&e).expect("encodable"), want, "{}", case["name"]);
+        assert_eq!(
+            encode_exposure(&e).expect("encodable"),
+            want,
+            "{}",
+            case["name"]
+        );
         checked += 1;
     }
     assert_eq!(checked, 4);

@@ -4,8 +4,8 @@ mod common;
 
 use common::{expected_events, hex, load, u};
 use stu_protocols::slcan::{
-    encode_frame, parse_command, parse_host_line, Command, HostDecoder, HostEvent,
-    SlcanAdapter, SlcanCanDecoder,
+    encode_frame, parse_command, parse_host_line, Command, HostDecoder, HostEvent, SlcanAdapter,
+    SlcanCanDecoder,
 };
 use stu_protocols::TelemetryDecoder;
 
@@ -21,12 +21,18 @@ fn frame_lines_parse_and_encode() {
         let (frame, ts) = stu_protocols::slcan::parse_frame(strip_cr(line)).expect(line);
         let want = &case["frame"];
         assert_eq!(u64::from(frame.id()), u(&want["id"]), "{line}");
-        assert_eq!(frame.is_extended(), want["extended"].as_bool().expect("ext"));
+        assert_eq!(
+            frame.is_extended(),
+            want["extended"].as_bool().expect("ext")
+        );
         assert_eq!(frame.is_remote(), want["remote"].as_bool().expect("rtr"));
         assert_eq!(u64::from(frame.len()), u(&want["len"]));
         assert_eq!(frame.data(), hex(&want["data"]).as_slice());
         assert_eq!(ts.map(u64::from), case["timestamp_ms"].as_u64());
-        let canonical = ts.is_none() && !line.bytes().any(|b| b.is_ascii_lowercase() && b > b'a' && b != b't' && b != b'r');
+        let canonical = ts.is_none()
+            && !line
+                .bytes()
+                .any(|b| b.is_ascii_lowercase() && b > b'a' && b != b't' && b != b'r');
         if canonical && line.bytes().skip(1).all(|b| !b.is_ascii_lowercase()) {
             let mut out = Vec::new();
             encode_frame(&frame, &mut out);

@@ -28,7 +28,11 @@ fn every_uart_vector_decodes_to_its_json() {
         let bytes = hex(&case["hex"]);
         let want = expected_events(&case["events"]);
         for chunk in [bytes.len().max(1), 1, 7, 64] {
-            assert_eq!(decode_all(&bytes, chunk), want, "case {name}, chunk {chunk}");
+            assert_eq!(
+                decode_all(&bytes, chunk),
+                want,
+                "case {name}, chunk {chunk}"
+            );
         }
     }
 }

@@ -15,7 +15,12 @@ const Q: f64 = 67_108_864.0;
 
 /// Exposures whose values lie on the wire grid, so a round trip is exact.
 fn on_grid_exposure() -> impl Strategy<Value = Exposure> {
-    let star = (any::<u32>(), -(1i32 << 23)..(1 << 23), -(1i32 << 23)..(1 << 23), any::<i16>())
+    let star = (
+        any::<u32>(),
+        -(1i32 << 23)..(1 << 23),
+        -(1i32 << 23)..(1 << 23),
+        any::<i16>(),
+    )
         .prop_map(|(hip, x, y, m)| Star {
             hip,
             x_px: f64::from(x) / 8192.0,
@@ -70,16 +75,19 @@ fn arb_frame() -> impl Strategy<Value = CanFrame> {
         Just(can::ID_STAR_B),
         0u32..=can::MAX_EXTENDED_ID,
     ];
-    (ids, proptest::collection::vec(any::<u8>(), 0..=8), any::<bool>()).prop_map(
-        |(id, data, ext)| {
+    (
+        ids,
+        proptest::collection::vec(any::<u8>(), 0..=8),
+        any::<bool>(),
+    )
+        .prop_map(|(id, data, ext)| {
             let f = if ext {
                 CanFrame::new_extended(id, &data)
             } else {
                 CanFrame::new_standard(id & 0x7FF, &data)
             };
             f.unwrap_or_else(|_| unreachable!("valid by construction"))
-        },
-    )
+        })
 }
 
 proptest! {

@@ -25,7 +25,8 @@ pub fn f(v: &Value) -> f64 {
 }
 
 pub fn u(v: &Value) -> u64 {
-    v.as_u64().unwrap_or_else(|| panic!("not an unsigned integer: {v}"))
+    v.as_u64()
+        .unwrap_or_else(|| panic!("not an unsigned integer: {v}"))
 }
 
 pub fn quat(v: &Value) -> [f64; 4] {
