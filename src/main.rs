@@ -4,8 +4,12 @@
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
+use stu_hil::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
+use stu_hil::csvio::CsvWriter;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Shape;
+use stu_hil::distortion::ShapeField;
+use stu_hil::grnn::InputScale;
 use stu_hil::reproduce::{self, ReproduceConfig};
 
 #[derive(Parser)]
@@ -23,6 +27,86 @@ struct Cli {
 enum Command {
     /// Reproduce the paper's section 5 example: a table over seeds and noise levels, and figures.
     Reproduce(ReproduceArgs),
+    /// Fit a GRNN to a samples CSV; export the learned map as a distortion grid; correct queries.
+    Calibrate(CalibrateArgs),
+    /// Write a samples CSV like the paper's example (known attitude) for a chosen distortion.
+    SimulateSamples(SimulateArgs),
+}
+
+/// The detector, shared by several subcommands.
+#[derive(clap::Args, Clone, Copy)]
+struct DetectorArgs {
+    /// Detector pixels per side.
+    #[arg(long, default_value_t = 512)]
+    pixels: u32,
+    /// Full field of view per side, degrees.
+    #[arg(long, default_value_t = 8.0)]
+    fov_deg: f64,
+}
+
+impl DetectorArgs {
+    fn detector(&self) -> Result<Detector, String> {
+        Detector::new(self.pixels, self.fov_deg).map_err(|e| e.to_string())
+    }
+}
+
+#[derive(clap::Args)]
+struct CalibrateArgs {
+    /// Samples CSV: x_meas_px,y_meas_px,x_ref_px,y_ref_px[,b_v,ccd_temp_c,optics_temp_c].
+    #[arg(long)]
+    samples: PathBuf,
+    /// Kernel width in px, or `auto` for leave-one-out cross-validation over 4-200 px.
+    #[arg(long, default_value = "auto")]
+    sigma: String,
+    /// exact (eq 20-21, the reference), online (the daemon's bounded model) or local-linear.
+    #[arg(long, default_value = "exact")]
+    estimator: String,
+    /// Write the learned error profile as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
+    #[arg(long)]
+    export_grid: Option<PathBuf>,
+    /// Largest spacing of the exported grid, px.
+    #[arg(long, default_value_t = 8.0)]
+    grid_step: f64,
+    /// Points to correct: a CSV with x_meas_px,y_meas_px (and the samples' covariates).
+    #[arg(long, requires = "predictions")]
+    query: Option<PathBuf>,
+    /// Where to write the query rows with dx_px,dy_px,x_corr_px,y_corr_px added.
+    #[arg(long, requires = "query")]
+    predictions: Option<PathBuf>,
+    /// Covariate scale: px per magnitude of B-V (eq 16).
+    #[arg(long, default_value_t = InputScale::DEFAULT.b_v_px_per_mag)]
+    b_v_scale: f64,
+    /// Covariate scale: px per degree C of CCD temperature.
+    #[arg(long, default_value_t = InputScale::DEFAULT.ccd_px_per_c)]
+    ccd_scale: f64,
+    /// Covariate scale: px per degree C of optics temperature.
+    #[arg(long, default_value_t = InputScale::DEFAULT.optics_px_per_c)]
+    optics_scale: f64,
+    #[command(flatten)]
+    detector: DetectorArgs,
+}
+
+#[derive(clap::Args)]
+struct SimulateArgs {
+    /// Output samples CSV.
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of samples (the paper: 4500).
+    #[arg(long, default_value_t = 4500)]
+    count: usize,
+    /// Per-axis centroid noise, px.
+    #[arg(long, default_value_t = 0.02)]
+    noise: f64,
+    /// Truth distortion: paper, radial, legendre[:SEED].
+    #[arg(long, default_value = "paper", value_parser = parse_shape)]
+    shape: Shape,
+    /// Worst-case amplitude of the truth distortion, px.
+    #[arg(long, default_value_t = 0.1)]
+    amplitude: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[command(flatten)]
+    detector: DetectorArgs,
 }
 
 #[derive(clap::Args)]
@@ -95,10 +179,119 @@ fn run_reproduce(args: ReproduceArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
+    let sigma = if args.sigma == "auto" {
+        SigmaChoice::Auto {
+            min_px: 4.0,
+            max_px: 200.0,
+        }
+    } else {
+        let value: f64 = args.sigma.parse().map_err(|_| {
+            format!(
+                "--sigma `{}` is neither a number of pixels nor `auto`",
+                args.sigma
+            )
+        })?;
+        SigmaChoice::Fixed(value)
+    };
+    let estimator = EstimatorKind::parse(&args.estimator).ok_or_else(|| {
+        format!(
+            "--estimator `{}`: expected exact, online or local-linear",
+            args.estimator
+        )
+    })?;
+    if !(args.grid_step.is_finite() && args.grid_step >= 0.5) {
+        return Err(format!(
+            "--grid-step {} px must be at least 0.5",
+            args.grid_step
+        ));
+    }
+    let options = CalibrateOptions {
+        samples: args.samples,
+        sigma,
+        estimator,
+        detector: args.detector.detector()?,
+        scale: InputScale {
+            b_v_px_per_mag: args.b_v_scale,
+            ccd_px_per_c: args.ccd_scale,
+            optics_px_per_c: args.optics_scale,
+        },
+        export_grid: args.export_grid.clone(),
+        grid_step_px: args.grid_step,
+        query: args.query,
+        predictions: args.predictions.clone(),
+    };
+    if !options.scale.is_valid() {
+        return Err("covariate scales must be finite and non-negative".into());
+    }
+    let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
+        .map_err(|e| e.to_string())?;
+    eprintln!(
+        "calibrate: n = {}, covariates: {}, sigma = {:.2} px ({:.5} at unit focal length){}",
+        report.samples,
+        if report.covariates_used.is_empty() {
+            "none".to_string()
+        } else {
+            report.covariates_used.join(",")
+        },
+        report.sigma_px,
+        report.sigma_px / options.detector.focal_px(),
+        match &report.cv {
+            Some(cv) => format!(
+                ", chosen by leave-one-out over {} values, LOO RMS {:.4} px",
+                cv.curve.len(),
+                cv.best.loo_rms_px
+            ),
+            None => String::new(),
+        }
+    );
+    if let (Some(nodes), Some(path)) = (report.grid_nodes, &args.export_grid) {
+        eprintln!("calibrate: wrote {nodes} grid nodes to {}", path.display());
+    }
+    if let (Some(rows), Some(path)) = (report.predictions_written, &args.predictions) {
+        eprintln!(
+            "calibrate: wrote {rows} corrected rows to {}",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+fn run_simulate(args: SimulateArgs) -> Result<(), String> {
+    if !(args.noise.is_finite() && args.noise >= 0.0) || args.count == 0 {
+        return Err("--noise must be non-negative and --count positive".into());
+    }
+    let detector = args.detector.detector()?;
+    let field = ShapeField::new(args.shape, &detector, args.amplitude);
+    let samples = reproduce::generate_samples(&field, &detector, args.count, args.noise, args.seed);
+    let mut w = CsvWriter::with_header(&["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"]);
+    for s in &samples {
+        w.row(
+            &[
+                s.x_meas_px,
+                s.y_meas_px,
+                s.x_meas_px - s.error_px[0],
+                s.y_meas_px - s.error_px[1],
+            ],
+            6,
+        );
+    }
+    stu_hil::atomic_file::write_atomic(&args.out, w.finish().as_bytes())
+        .map_err(|e| format!("{}: cannot write: {e}", args.out.display()))?;
+    eprintln!(
+        "simulate-samples: wrote {} samples to {}",
+        samples.len(),
+        args.out.display()
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Reproduce(args) => run_reproduce(args),
+        Command::Calibrate(args) => run_calibrate(args),
+        Command::SimulateSamples(args) => run_simulate(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
