@@ -15,7 +15,11 @@ fuzz_target!(|data: &[u8]| {
         };
         // Bias identifiers towards the protocol's so the reassembly paths are reached.
         let id = (ID_HEADER & !0x3F) | (u32::from_be_bytes([*a, *b, *c, *d]) & 0x3F);
-        let id = if flags & 0x80 != 0 { u32::from_be_bytes([*a, *b, *c, *d]) & 0x1FFF_FFFF } else { id };
+        let id = if flags & 0x80 != 0 {
+            u32::from_be_bytes([*a, *b, *c, *d]) & 0x1FFF_FFFF
+        } else {
+            id
+        };
         let len = usize::from(flags & 0x0F).min(8).min(payload.len());
         now += u64::from(*dt) * 100;
         if let Ok(f) = CanFrame::new_extended(id, &payload[..len]) {

@@ -7,7 +7,9 @@ use stu_protocols::uart::{encode_exposure, UartDecoder};
 use stu_protocols::{Exposure, TelemetryDecoder, TelemetryEvent};
 
 fuzz_target!(|data: &[u8]| {
-    let (split, rest) = data.split_first().map_or((1, data), |(s, r)| (usize::from(*s).max(1), r));
+    let (split, rest) = data
+        .split_first()
+        .map_or((1, data), |(s, r)| (usize::from(*s).max(1), r));
     let mut dec = UartDecoder::new();
     let mut out = Vec::new();
     for c in rest.chunks(split) {
