@@ -5,14 +5,14 @@
 //! Exponents are shifted by the smallest squared distance before `exp`, which leaves eq 21
 //! unchanged but keeps the largest weight at 1: a query far from every sample (or a tiny sigma)
 //! returns the nearest samples' value instead of 0/0. The sums are computed with SIMD on x86_64
-//! CPUs that have AVX2 and FMA, chosen at run time.
+//! CPUs that have AVX-512 or AVX2 with FMA, chosen at run time (portable code elsewhere).
 
 use super::fastexp::exp_nonpositive;
 use super::{ErrorEstimator, InputScale, Sample};
 use crate::distortion::Covariates;
 
 /// Lanes of the hand-unrolled loops; 8 `f64` fill one AVX-512 or two AVX2 registers.
-const LANES: usize = 8;
+pub(crate) const LANES: usize = 8;
 
 /// Sample columns (structure of arrays) in scaled input space.
 #[derive(Debug, Clone, Default)]
@@ -153,6 +153,16 @@ fn weighted_sums<const D: usize>(
 }
 
 #[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn weighted_sums_avx512<const D: usize>(
+    cols: &Columns,
+    query: &[f64; 5],
+    inv_two_sigma_sq: f64,
+) -> [f64; 3] {
+    weighted_sums_portable::<D>(cols, query, inv_two_sigma_sq)
+}
+
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn weighted_sums_avx2<const D: usize>(
     cols: &Columns,
@@ -162,14 +172,33 @@ unsafe fn weighted_sums_avx2<const D: usize>(
     weighted_sums_portable::<D>(cols, query, inv_two_sigma_sq)
 }
 
+/// The `LANES` values of a column starting at `base`, as an array (one bounds check).
 #[inline(always)]
-fn squared_distance<const D: usize>(cols: &Columns, query: &[f64; 5], i: usize) -> f64 {
-    let mut d2 = 0.0;
+pub(crate) fn lanes(column: &[f64], base: usize) -> [f64; LANES] {
+    let mut out = [0.0; LANES];
+    out.copy_from_slice(&column[base..base + LANES]);
+    out
+}
+
+/// Squared distances from `query` to the `LANES` samples starting at `base`.
+#[inline(always)]
+fn block_distances<const D: usize>(cols: &Columns, query: &[f64; 5], base: usize) -> [f64; LANES] {
+    let mut d2 = [0.0; LANES];
     for (dim, q) in query.iter().enumerate().take(D) {
-        let diff = q - cols.inputs[dim][i];
-        d2 += diff * diff;
+        let c = lanes(&cols.inputs[dim], base);
+        for lane in 0..LANES {
+            let diff = q - c[lane];
+            d2[lane] += diff * diff;
+        }
     }
     d2
+}
+
+#[inline(always)]
+fn single_distance<const D: usize>(cols: &Columns, query: &[f64; 5], i: usize) -> f64 {
+    (0..D)
+        .map(|dim| (query[dim] - cols.inputs[dim][i]).powi(2))
+        .sum()
 }
 
 #[inline(always)]
@@ -183,24 +212,28 @@ fn weighted_sums_portable<const D: usize>(
     // Pass 1: the smallest squared distance, for the exponent shift.
     let mut lane_min = [f64::INFINITY; LANES];
     for base in (0..full).step_by(LANES) {
-        for (lane, slot) in lane_min.iter_mut().enumerate() {
-            let d2 = squared_distance::<D>(cols, query, base + lane);
-            *slot = if d2 < *slot { d2 } else { *slot };
+        let d2 = block_distances::<D>(cols, query, base);
+        for lane in 0..LANES {
+            lane_min[lane] = if d2[lane] < lane_min[lane] {
+                d2[lane]
+            } else {
+                lane_min[lane]
+            };
         }
     }
     let mut d2_min = lane_min.iter().copied().fold(f64::INFINITY, f64::min);
     for i in full..n {
-        d2_min = d2_min.min(squared_distance::<D>(cols, query, i));
+        d2_min = d2_min.min(single_distance::<D>(cols, query, i));
     }
     // Pass 2: shifted weights and the weighted sums of eq 20-21.
     let (mut s1, mut s2, mut sw) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
     for base in (0..full).step_by(LANES) {
+        let d2 = block_distances::<D>(cols, query, base);
+        let (y1, y2) = (lanes(&cols.outputs[0], base), lanes(&cols.outputs[1], base));
         for lane in 0..LANES {
-            let i = base + lane;
-            let d2 = squared_distance::<D>(cols, query, i);
-            let w = exp_nonpositive(-(d2 - d2_min) * inv_two_sigma_sq);
-            s1[lane] += w * cols.outputs[0][i];
-            s2[lane] += w * cols.outputs[1][i];
+            let w = exp_nonpositive(-(d2[lane] - d2_min) * inv_two_sigma_sq);
+            s1[lane] += w * y1[lane];
+            s2[lane] += w * y2[lane];
             sw[lane] += w;
         }
     }
@@ -210,8 +243,8 @@ fn weighted_sums_portable<const D: usize>(
         sw.iter().sum::<f64>(),
     ];
     for i in full..n {
-        let d2 = squared_distance::<D>(cols, query, i);
-        let w = exp_nonpositive(-(d2 - d2_min) * inv_two_sigma_sq);
+        let w =
+            exp_nonpositive(-(single_distance::<D>(cols, query, i) - d2_min) * inv_two_sigma_sq);
         out[0] += w * cols.outputs[0][i];
         out[1] += w * cols.outputs[1][i];
         out[2] += w;

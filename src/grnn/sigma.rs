@@ -8,7 +8,7 @@
 //! a power of `e = exp(-d^2 / 2 sigma_max^2)`: `e^(m_k) = (e^(m_(k-2)))^2`. A pair costs one `exp`
 //! and one multiply per sigma.
 
-use super::exact::{Columns, ExactGrnn};
+use super::exact::{lanes, Columns, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
 
 /// How the model's sigma is set.
@@ -129,7 +129,6 @@ pub fn cross_validate(model: &ExactGrnn, min_px: f64, max_px: f64) -> Option<CvR
     Some(CvResult { curve, best })
 }
 
-const LANES: usize = 8;
 /// Powers below this are set to 0 before squaring, so no product is ever subnormal (slow).
 const POWER_FLOOR: f64 = 1e-150;
 
@@ -141,111 +140,187 @@ fn loo_squared_errors(
     k: usize,
     rows: std::ops::Range<usize>,
 ) -> Vec<f64> {
+    let padded = PaddedColumns::new(cols, dims);
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe {
+                if dims == 2 {
+                    loo_avx512::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+                } else {
+                    loo_avx512::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+                }
+            };
+        }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { loo_avx2(cols, dims, inv_two_sigma_max_sq, k, rows) };
+            return unsafe {
+                if dims == 2 {
+                    loo_avx2::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+                } else {
+                    loo_avx2::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+                }
+            };
         }
     }
-    loo_portable(cols, dims, inv_two_sigma_max_sq, k, rows)
+    if dims == 2 {
+        loo_portable::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+    } else {
+        loo_portable::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+    }
+}
+
+/// Columns padded to a whole number of lanes; padding samples sit infinitely far away.
+struct PaddedColumns {
+    inputs: Vec<Vec<f64>>,
+    y1: Vec<f64>,
+    y2: Vec<f64>,
+    padded_len: usize,
+}
+
+impl PaddedColumns {
+    fn new(cols: &Columns, dims: usize) -> Self {
+        let padded_len = cols.len().div_ceil(LANES) * LANES;
+        let pad = |v: &Vec<f64>, fill: f64| {
+            let mut p = v.clone();
+            p.resize(padded_len, fill);
+            p
+        };
+        Self {
+            inputs: (0..dims)
+                .map(|d| pad(&cols.inputs[d], f64::INFINITY))
+                .collect(),
+            y1: pad(&cols.outputs[0], 0.0),
+            y2: pad(&cols.outputs[1], 0.0),
+            padded_len,
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn loo_avx2(
-    cols: &Columns,
-    dims: usize,
+unsafe fn loo_avx2<const D: usize>(
+    cols: &PaddedColumns,
     inv_two_sigma_max_sq: f64,
     k: usize,
     rows: std::ops::Range<usize>,
 ) -> Vec<f64> {
-    loo_portable(cols, dims, inv_two_sigma_max_sq, k, rows)
+    loo_portable::<D>(cols, inv_two_sigma_max_sq, k, rows)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn loo_avx512<const D: usize>(
+    cols: &PaddedColumns,
+    inv_two_sigma_max_sq: f64,
+    k: usize,
+    rows: std::ops::Range<usize>,
+) -> Vec<f64> {
+    loo_portable::<D>(cols, inv_two_sigma_max_sq, k, rows)
+}
+
+/// Kernel-weighted sums for one sigma, lane by lane.
+#[derive(Clone, Copy)]
+struct LaneSums {
+    den: [f64; LANES],
+    num1: [f64; LANES],
+    num2: [f64; LANES],
+}
+
+impl LaneSums {
+    const ZERO: Self = Self {
+        den: [0.0; LANES],
+        num1: [0.0; LANES],
+        num2: [0.0; LANES],
+    };
+
+    #[inline(always)]
+    fn add(&mut self, w: &[f64; LANES], y1: &[f64; LANES], y2: &[f64; LANES]) {
+        for lane in 0..LANES {
+            self.den[lane] += w[lane];
+            self.num1[lane] += w[lane] * y1[lane];
+            self.num2[lane] += w[lane] * y2[lane];
+        }
+    }
 }
 
 #[inline(always)]
-fn loo_portable(
-    cols: &Columns,
-    dims: usize,
+fn square_floored(v: &[f64; LANES]) -> [f64; LANES] {
+    let mut out = [0.0; LANES];
+    for lane in 0..LANES {
+        let b = if v[lane] < POWER_FLOOR { 0.0 } else { v[lane] };
+        out[lane] = b * b;
+    }
+    out
+}
+
+#[inline(always)]
+fn times(a: &[f64; LANES], b: &[f64; LANES]) -> [f64; LANES] {
+    let mut out = [0.0; LANES];
+    for lane in 0..LANES {
+        out[lane] = a[lane] * b[lane];
+    }
+    out
+}
+
+#[inline(always)]
+fn loo_portable<const D: usize>(
+    cols: &PaddedColumns,
     inv_two_sigma_max_sq: f64,
     k: usize,
     rows: std::ops::Range<usize>,
 ) -> Vec<f64> {
-    let n = cols.len();
-    let padded = n.div_ceil(LANES) * LANES;
-    // Padded copies so the inner loop has no remainder; padding samples sit infinitely far.
-    let pad = |v: &Vec<f64>, fill: f64| {
-        let mut p = v.clone();
-        p.resize(padded, fill);
-        p
-    };
-    let inputs: Vec<Vec<f64>> = (0..dims)
-        .map(|d| pad(&cols.inputs[d], f64::INFINITY))
-        .collect();
-    let y1 = pad(&cols.outputs[0], 0.0);
-    let y2 = pad(&cols.outputs[1], 0.0);
     let mut squared_errors = vec![0.0; k];
-    let mut den = [[0.0; LANES]; MAX_GRID];
-    let mut num1 = [[0.0; LANES]; MAX_GRID];
-    let mut num2 = [[0.0; LANES]; MAX_GRID];
+    let mut sums = [LaneSums::ZERO; MAX_GRID];
     for i in rows {
-        let query: Vec<f64> = (0..dims).map(|d| inputs[d][i]).collect();
-        for a in [&mut den, &mut num1, &mut num2] {
-            a.iter_mut().take(k).for_each(|l| *l = [0.0; LANES]);
+        let mut query = [0.0; 5];
+        for (d, q) in query.iter_mut().enumerate().take(D) {
+            *q = cols.inputs[d][i];
         }
+        sums.iter_mut().take(k).for_each(|s| *s = LaneSums::ZERO);
         let mut nearest_d2 = [f64::INFINITY; LANES];
         let mut nearest_y = [[0.0; 2]; LANES];
-        for base in (0..padded).step_by(LANES) {
+        for base in (0..cols.padded_len).step_by(LANES) {
             let mut d2 = [0.0; LANES];
-            for (d, column) in inputs.iter().enumerate() {
+            for (d, q) in query.iter().enumerate().take(D) {
+                let c = lanes(&cols.inputs[d], base);
                 for lane in 0..LANES {
-                    let diff = query[d] - column[base + lane];
+                    let diff = q - c[lane];
                     d2[lane] += diff * diff;
                 }
             }
             if (base..base + LANES).contains(&i) {
                 d2[i - base] = f64::INFINITY; // leave sample i out
             }
+            let (y1, y2) = (lanes(&cols.y1, base), lanes(&cols.y2, base));
             let mut e = [0.0; LANES];
             for lane in 0..LANES {
                 e[lane] = exp_nonpositive(-d2[lane] * inv_two_sigma_max_sq);
                 let closer = d2[lane] < nearest_d2[lane];
                 nearest_d2[lane] = if closer { d2[lane] } else { nearest_d2[lane] };
                 nearest_y[lane] = if closer {
-                    [y1[base + lane], y2[base + lane]]
+                    [y1[lane], y2[lane]]
                 } else {
                     nearest_y[lane]
                 };
             }
-            // Powers e^(m_k): m = 1, 2, 3, then m_k = 2 m_(k-2).
-            let mut older = e; // e^(m_(k-2))
-            let mut newer = e; // e^(m_(k-1))
-            for s in 0..k {
-                let mut power = [0.0; LANES];
-                for lane in 0..LANES {
-                    power[lane] = match s {
-                        0 => e[lane],
-                        1 => e[lane] * e[lane],
-                        2 => newer[lane] * e[lane],
-                        _ => {
-                            let b = if older[lane] < POWER_FLOOR {
-                                0.0
-                            } else {
-                                older[lane]
-                            };
-                            b * b
-                        }
-                    };
-                }
-                for lane in 0..LANES {
-                    den[s][lane] += power[lane];
-                    num1[s][lane] += power[lane] * y1[base + lane];
-                    num2[s][lane] += power[lane] * y2[base + lane];
-                }
-                if s >= 1 {
-                    older = newer;
-                }
+            // Powers e^(m_k) for m = 1, 2, 3, then m_k = 2 m_(k-2) by squaring.
+            let e2 = times(&e, &e);
+            let e3 = times(&e2, &e);
+            sums[0].add(&e, &y1, &y2);
+            if k > 1 {
+                sums[1].add(&e2, &y1, &y2);
+            }
+            if k > 2 {
+                sums[2].add(&e3, &y1, &y2);
+            }
+            let (mut older, mut newer) = (e2, e3);
+            for slot in sums.iter_mut().take(k).skip(3) {
+                let power = square_floored(&older);
+                slot.add(&power, &y1, &y2);
+                older = newer;
                 newer = power;
             }
         }
@@ -258,18 +333,18 @@ fn loo_portable(
                     |(bl, bd), (l, d)| if *d < bd { (l, *d) } else { (bl, bd) },
                 );
         let fallback = nearest_y[best_lane];
-        for s in 0..k {
-            let d: f64 = den[s].iter().sum();
+        for (s, total) in sums.iter().take(k).zip(squared_errors.iter_mut()) {
+            let d: f64 = s.den.iter().sum();
             let prediction = if d > 0.0 {
                 [
-                    num1[s].iter().sum::<f64>() / d,
-                    num2[s].iter().sum::<f64>() / d,
+                    s.num1.iter().sum::<f64>() / d,
+                    s.num2.iter().sum::<f64>() / d,
                 ]
             } else {
                 // Every other weight underflowed: the sigma -> 0 limit, the nearest sample.
                 fallback
             };
-            squared_errors[s] += (y1[i] - prediction[0]).powi(2) + (y2[i] - prediction[1]).powi(2);
+            *total += (cols.y1[i] - prediction[0]).powi(2) + (cols.y2[i] - prediction[1]).powi(2);
         }
     }
     squared_errors

@@ -1,0 +1,100 @@
+//! Calibration-core benchmarks (issue 2): correcting a 15-star exposure and learning a sample
+//! with the exact GRNN (n = 4 500 and 100 000) and the bounded model (after 10^6 samples), the
+//! bounded model's refresh and memory, and leave-one-out sigma selection at n = 4 500.
+//!
+//! Run: `cargo bench --bench calibration` (one core is used except by the CV benchmark, which
+//! uses every core, as `calibrate` does).
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use std::hint::black_box;
+use stu_hil::detector::Detector;
+use stu_hil::distortion::{Covariates, Shape, ShapeField};
+use stu_hil::grnn::exact::ExactGrnn;
+use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::grnn::sigma::cross_validate;
+use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
+use stu_hil::reproduce::generate_samples;
+use stu_hil::rng::SimRng;
+
+/// The reproduction's cross-validated sigma at 0.02 px noise (`stu-hil reproduce`: 14.4 px).
+const CV_SIGMA_PX: f64 = 14.43;
+
+fn samples(n: usize) -> Vec<Sample> {
+    let detector = Detector::default();
+    let field = ShapeField::new(Shape::Paper, &detector, 0.1);
+    generate_samples(&field, &detector, n, 0.02, 1)
+}
+
+fn exposure() -> Vec<(f64, f64)> {
+    let mut rng = SimRng::new(77);
+    (0..15)
+        .map(|_| (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0)))
+        .collect()
+}
+
+fn correct_all(model: &dyn ErrorEstimator, stars: &[(f64, f64)]) -> f64 {
+    let p = Covariates::default();
+    stars.iter().map(|&(x, y)| model.correct(x, y, &p).0).sum()
+}
+
+fn exact(c: &mut Criterion) {
+    let stars = exposure();
+    for n in [4_500, 100_000] {
+        let model = ExactGrnn::from_samples(&samples(n), InputScale::POSITION_ONLY, CV_SIGMA_PX);
+        c.bench_function(
+            &format!("exact GRNN: correct 15-star exposure, n = {n}"),
+            |b| b.iter(|| correct_all(black_box(&model), black_box(&stars))),
+        );
+    }
+    let extra = samples(1)[0];
+    c.bench_function("exact GRNN: learn one sample (n = 4500)", |b| {
+        b.iter_batched_ref(
+            || ExactGrnn::from_samples(&samples(4_500), InputScale::POSITION_ONLY, CV_SIGMA_PX),
+            |m| m.learn(black_box(&extra)),
+            BatchSize::LargeInput,
+        )
+    });
+}
+
+fn bounded(c: &mut Criterion) {
+    let stars = exposure();
+    let mut model = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), CV_SIGMA_PX)
+        .expect("valid layout");
+    let data = samples(1_000_000);
+    for s in &data {
+        model.learn(s);
+    }
+    model.refresh();
+    eprintln!(
+        "bounded model: {} samples learned, grid step {} px, memory {} bytes",
+        model.samples_learned(),
+        model.grid_step_px(),
+        model.memory_bytes()
+    );
+    c.bench_function("bounded GRNN: correct 15-star exposure, 1e6 learned", |b| {
+        b.iter(|| correct_all(black_box(&model), black_box(&stars)))
+    });
+    let mut k = 0usize;
+    c.bench_function("bounded GRNN: learn one sample, 1e6 learned", |b| {
+        b.iter(|| {
+            k = (k + 1) % data.len();
+            model.learn(black_box(&data[k]))
+        })
+    });
+    c.bench_function("bounded GRNN: refresh lattice at CV sigma", |b| {
+        b.iter(|| model.refresh())
+    });
+}
+
+fn sigma_selection(c: &mut Criterion) {
+    let model = ExactGrnn::from_samples(&samples(4_500), InputScale::POSITION_ONLY, 1.0);
+    let mut group = c.benchmark_group("sigma");
+    group.sample_size(10);
+    group.bench_function("LOO-CV over 23 sigmas (4-200 px), n = 4500", |b| {
+        b.iter(|| cross_validate(black_box(&model), 4.0, 200.0))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, exact, bounded, sigma_selection);
+criterion_main!(benches);
