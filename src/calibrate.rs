@@ -147,11 +147,18 @@ fn check_on_detector(
     Ok(())
 }
 
-/// Read a samples CSV; returns the samples, the covariates present and the ignored columns.
-pub fn read_samples(
-    path: &Path,
-    detector: &Detector,
-) -> Result<(Vec<Sample>, [bool; 3], Vec<String>), CsvError> {
+/// A samples file as read.
+#[derive(Debug, Clone)]
+pub struct SamplesFile {
+    pub samples: Vec<Sample>,
+    /// Which of `b_v, ccd_temp_c, optics_temp_c` the file carries.
+    pub covariates_present: [bool; 3],
+    /// Columns the file has that calibration does not use.
+    pub ignored_columns: Vec<String>,
+}
+
+/// Read a samples CSV (columns in `protocols/csv-formats.md`).
+pub fn read_samples(path: &Path, detector: &Detector) -> Result<SamplesFile, CsvError> {
     let table = CsvTable::read(path)?;
     table.require_rows()?;
     let [xm, ym, xr, yr] =
@@ -172,7 +179,11 @@ pub fn read_samples(
             read_covariates(&table, row, &cov)?,
         ));
     }
-    Ok((samples, cov.map(|c| c.is_some()), ignored))
+    Ok(SamplesFile {
+        samples,
+        covariates_present: cov.map(|c| c.is_some()),
+        ignored_columns: ignored,
+    })
 }
 
 /// Run a calibration: fit, then write the requested outputs.
@@ -183,7 +194,11 @@ pub fn run(
     if options.query.is_some() != options.predictions.is_some() {
         return Err(CalibrateError::QueryWithoutPredictions);
     }
-    let (samples, present, ignored_columns) = read_samples(&options.samples, &options.detector)?;
+    let SamplesFile {
+        samples,
+        covariates_present: present,
+        ignored_columns,
+    } = read_samples(&options.samples, &options.detector)?;
     if !ignored_columns.is_empty() {
         warn(&format!(
             "{}: ignoring columns {}",

@@ -335,10 +335,7 @@ mod tests {
                 0 => (0.0, FRAC_PI_2 - 0.01),
                 1 => (0.001, -FRAC_PI_2 + 0.02),
                 2 => (TAU - 0.01, 0.3),
-                _ => (
-                    rng.uniform_in(0.0, TAU),
-                    (rng.uniform_in(-1.0, 1.0) as f64).asin(),
-                ),
+                _ => (rng.uniform_in(0.0, TAU), rng.uniform_in(-1.0, 1.0).asin()),
             };
             let centre = radec_to_unit(ra, dec);
             let radius = rng.uniform_in(0.01, 0.2);
@@ -363,7 +360,7 @@ mod tests {
         for _ in 0..trials {
             let q = attitude_from_boresight(
                 rng.uniform_in(0.0, TAU),
-                (rng.uniform_in(-1.0, 1.0) as f64).asin(),
+                rng.uniform_in(-1.0, 1.0).asin(),
                 rng.uniform_in(0.0, TAU),
             );
             let view = c.stars_in_view(&q, &d, 6.5, 2026.0);

@@ -331,8 +331,8 @@ pub fn format_tables(config: &ReproduceConfig, tables: &[NoiseTable]) -> String 
         let _ = writeln!(out, "\nnoise {:.3} px per axis", table.noise_px);
         let _ = writeln!(
             out,
-            "  {:<30} {:>22} {:>17} {:>17}  {}",
-            "method", "sigma px (rad)", "worst px", "RMS px", "detail"
+            "  {:<30} {:>22} {:>17} {:>17}  detail",
+            "method", "sigma px (rad)", "worst px", "RMS px"
         );
         for m in &table.methods {
             let worst: Vec<f64> = m.scores.iter().map(|s| s.worst_px).collect();

@@ -143,6 +143,10 @@ fn weighted_sums<const D: usize>(
 ) -> [f64; 3] {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { weighted_sums_avx512::<D>(cols, query, inv_two_sigma_sq) };
+        }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU supports the features the function is compiled for.

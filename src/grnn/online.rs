@@ -117,7 +117,11 @@ impl OnlineGrnnConfig {
             .iter()
             .zip(["b_v", "ccd_temp", "optics_temp"])
         {
-            if axis.nodes == 0 || axis.nodes > 64 || (axis.nodes > 1 && !(axis.max > axis.min)) {
+            if axis.nodes == 0
+                || axis.nodes > 64
+                || (axis.nodes > 1
+                    && axis.max.partial_cmp(&axis.min) != Some(std::cmp::Ordering::Greater))
+            {
                 return Err(OnlineConfigError::Axis(name));
             }
         }
