@@ -1,0 +1,349 @@
+//! The emulator loop: per exposure, scene -> truth measurement -> telemetry -> faults -> links,
+//! plus the truth CSV and the reference feed; in between, the links are serviced (slcan
+//! commands answered, peers noticed) until the next exposure is due.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use nalgebra::{UnitQuaternion, Vector3};
+use stu_hil::catalog::Catalog;
+use stu_hil::distortion::Covariates;
+use stu_hil::geometry::quat_to_wxyz;
+use stu_hil::rng::SimRng;
+use stu_protocols::can::{self, CanFrame};
+use stu_protocols::telemetry::{Exposure, Star, TrackerAttitude};
+use stu_protocols::uart;
+
+use crate::cli::{Config, SerialTarget, WireProtocol};
+use crate::error::SimError;
+use crate::faults::{Faults, FrameFaults};
+use crate::reference::ReferenceFeed;
+use crate::scene::Scene;
+use crate::slcan_adapter::{encode_lines, AdapterEmulation};
+use crate::transport::{ByteLink, CanLink, DeviceLink, OutFile, PtyLink};
+use crate::truth::TruthField;
+use crate::truth_csv::{TruthCsv, TruthExposure, TruthRow};
+
+/// Fewest stars for which the tracker flags its own attitude solution valid.
+const MIN_STARS_VALID: usize = 3;
+/// Roll noise of the tracker's solution relative to its cross-boresight noise.
+const ROLL_NOISE_FACTOR: f64 = 8.0;
+/// How long a pty stays open after the last exposure while its reader is still there.
+const END_LINGER: Duration = Duration::from_millis(500);
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Summary {
+    /// Exposures simulated.
+    pub exposures: u64,
+    /// Exposures written to the live link (or the out-file when it is the only one).
+    pub delivered: u64,
+}
+
+/// The serial link and, for slcan, the adapter in front of it.
+struct Serial {
+    link: Box<dyn ByteLink>,
+    pty: bool,
+    adapter: Option<AdapterEmulation>,
+    input: Vec<u8>,
+    reply: Vec<u8>,
+}
+
+impl Serial {
+    fn open(target: &SerialTarget, label: &'static str, config: &Config) -> Result<Self, SimError> {
+        let (link, pty): (Box<dyn ByteLink>, bool) = match target {
+            SerialTarget::Pty => (Box::new(PtyLink::open(label, config.link.clone())?), true),
+            SerialTarget::Device(p) => (
+                Box::new(DeviceLink::open(label, p.clone(), config.baud)?),
+                false,
+            ),
+        };
+        Ok(Self {
+            link,
+            pty,
+            adapter: (label == "slcan").then(AdapterEmulation::new),
+            input: Vec::new(),
+            reply: Vec::new(),
+        })
+    }
+
+    /// Wait up to `timeout` for host bytes and answer slcan commands.
+    fn service(&mut self, timeout: Duration) {
+        self.input.clear();
+        self.link.receive(timeout, &mut self.input);
+        if let Some(a) = &mut self.adapter {
+            if !self.input.is_empty() {
+                self.reply.clear();
+                a.push(&self.input, &mut self.reply);
+                if !self.reply.is_empty() {
+                    self.link.send(&self.reply);
+                }
+            }
+        } else {
+            // A UART tracker ignores what the host sends (no command set is emulated).
+        }
+    }
+}
+
+/// Everything the loop writes to.
+struct Links {
+    serial: Option<Serial>,
+    can: Option<CanLink>,
+    out: Option<OutFile>,
+    reference: Option<ReferenceFeed>,
+    truth: Option<TruthCsv>,
+}
+
+impl Links {
+    fn service_until(&mut self, deadline: Instant, stop: &AtomicBool) {
+        loop {
+            let now = Instant::now();
+            let left = deadline.saturating_duration_since(now);
+            if let Some(s) = &mut self.serial {
+                s.service(left);
+            } else if !left.is_zero() {
+                std::thread::sleep(left.min(Duration::from_millis(20)));
+            }
+            if left.is_zero() || stop.load(Ordering::SeqCst) || Instant::now() >= deadline {
+                return;
+            }
+        }
+    }
+
+    fn close_for_fault(&mut self) {
+        if let Some(s) = &mut self.serial {
+            s.link.close();
+        }
+        if let Some(c) = &mut self.can {
+            c.close();
+        }
+    }
+
+    fn reopen_after_fault(&mut self) -> Result<(), SimError> {
+        if let Some(s) = &mut self.serial {
+            s.link.reopen()?;
+            if s.adapter.is_some() && s.pty {
+                // A new pty is a newly plugged adapter: closed, no bit rate.
+                s.adapter = Some(AdapterEmulation::new());
+            }
+        }
+        if let Some(c) = &mut self.can {
+            c.reopen();
+        }
+        Ok(())
+    }
+}
+
+/// The small random rotation of the tracker's own solution (STU axes).
+fn attitude_error(rng: &mut SimRng, sigma: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_scaled_axis(Vector3::new(
+        sigma * rng.normal(),
+        sigma * rng.normal(),
+        ROLL_NOISE_FACTOR * sigma * rng.normal(),
+    ))
+}
+
+/// Run until the configured number of exposures, or until `stop` is raised.
+pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
+    let catalog = Catalog::hipparcos()?;
+    let detector = config.scene.detector;
+    let mut scene = Scene::new(catalog, config.scene.clone(), config.seed)?;
+    let truth = TruthField::new(&config.truth, &detector)?;
+    let mut faults = Faults::new(config.faults.clone(), config.seed);
+    let mut noise = SimRng::substream(config.seed, 0x401E);
+    let mut att_noise = SimRng::substream(config.seed, 0xA7A7);
+
+    let serial = match (&config.uart, &config.slcan) {
+        (Some(t), _) => Some(Serial::open(t, "uart", &config)?),
+        (None, Some(t)) => Some(Serial::open(t, "slcan", &config)?),
+        (None, None) => None,
+    };
+    let mut links = Links {
+        serial,
+        can: config.can.as_deref().map(CanLink::open).transpose()?,
+        out: config
+            .out_file
+            .as_deref()
+            .map(OutFile::create)
+            .transpose()?,
+        reference: config.ref_udp.map(ReferenceFeed::new).transpose()?,
+        truth: config
+            .truth_csv
+            .as_deref()
+            .map(TruthCsv::create)
+            .transpose()?,
+    };
+    let live = links.serial.is_some() || links.can.is_some();
+
+    let start = Instant::now();
+    let mut last_open = start;
+    let mut reopen_at: Option<Instant> = None;
+    let mut summary = Summary::default();
+    let mut frame = Vec::new();
+    let mut wire = Vec::new();
+    let mut can_wire: Vec<CanFrame> = Vec::new();
+    let mut k: u64 = 0;
+
+    while config.max_exposures.is_none_or(|n| k < n) && !stop.load(Ordering::SeqCst) {
+        if config.wall_period_s > 0.0 {
+            let due = start + Duration::from_secs_f64(k as f64 * config.wall_period_s);
+            links.service_until(due, stop);
+        } else if let Some(s) = &mut links.serial {
+            s.service(Duration::ZERO);
+        }
+        if stop.load(Ordering::SeqCst) {
+            break;
+        }
+        // The port-closed fault.
+        let now = Instant::now();
+        if let Some(at) = reopen_at {
+            if now >= at {
+                links.reopen_after_fault()?;
+                reopen_at = None;
+                last_open = now;
+            }
+        } else if let Some(every) = config.faults.reopen_every_s {
+            if now.duration_since(last_open).as_secs_f64() >= every {
+                links.close_for_fault();
+                reopen_at = Some(now + Duration::from_secs_f64(config.faults.reopen_gap_s));
+            }
+        }
+
+        // Scene and truth.
+        let t_s = k as f64 * config.exposure_interval_s;
+        let counter = k as u32; // the wire counter wraps (ICD-TM §3)
+        let time_us = (t_s * 1e6).round() as u64;
+        let (pointing, in_view) = scene.exposure(t_s);
+        let temps = truth.temperatures(t_s);
+        let mut rows = Vec::with_capacity(in_view.len());
+        let mut stars = Vec::with_capacity(in_view.len());
+        for s in &in_view {
+            let p = Covariates {
+                b_v: s.star.b_v,
+                ccd_temp_c: temps.ccd_c,
+                optics_temp_c: temps.optics_c,
+            };
+            let (dist, meas) = truth.measure(s.x_px, s.y_px, s.star.vmag, &p, &mut noise);
+            let mag = s.star.vmag + truth.mag_noise() * noise.normal();
+            let catalog = scene.catalog();
+            let hip_reported = faults
+                .misidentify(catalog.len())
+                .and_then(|i| catalog.stars().get(i))
+                .map(|c| c.hip)
+                .filter(|&h| h != s.star.hip)
+                .unwrap_or(s.star.hip);
+            stars.push(Star {
+                hip: hip_reported,
+                x_px: meas[0],
+                y_px: meas[1],
+                mag,
+            });
+            rows.push(TruthRow {
+                hip: s.star.hip,
+                hip_reported,
+                vmag: s.star.vmag,
+                b_v: s.star.b_v,
+                true_px: [s.x_px, s.y_px],
+                dist_px: dist,
+                meas_px: meas,
+                mag_reported: mag,
+            });
+        }
+        let attitude = truth.attitude_noise_rad().map(|sigma| TrackerAttitude {
+            q_stu_icrs: quat_to_wxyz(
+                &(attitude_error(&mut att_noise, sigma) * pointing.q_stu_icrs),
+            ),
+            valid: stars.len() >= MIN_STARS_VALID,
+        });
+        let exposure = Exposure {
+            counter,
+            time_us,
+            ccd_temp_c: temps.ccd_c,
+            optics_temp_c: temps.optics_c,
+            attitude,
+            stars,
+        };
+
+        // Encode, apply faults, send.
+        wire.clear();
+        can_wire.clear();
+        let encode_err = |source| SimError::Encode { counter, source };
+        let time_ms = time_us / 1000;
+        let (ff, delivered): (FrameFaults, bool) = if let Some(c) = &mut links.can {
+            let frames = can::encode_exposure(&exposure).map_err(encode_err)?;
+            let ff = faults.apply_can(&frames, &mut can_wire);
+            let sent = c.send(&can_wire);
+            if let Some(o) = &mut links.out {
+                encode_lines(&can_wire, None, &mut wire);
+                o.write(&wire);
+            }
+            (ff, sent && !ff.dropped)
+        } else {
+            frame.clear();
+            let mut adapter_open = true;
+            match config.protocol {
+                WireProtocol::Uart => {
+                    uart::encode_exposure(&exposure, &mut frame).map_err(encode_err)?
+                }
+                WireProtocol::Slcan => {
+                    let frames = can::encode_exposure(&exposure).map_err(encode_err)?;
+                    match links.serial.as_ref().and_then(|s| s.adapter.as_ref()) {
+                        Some(a) => {
+                            adapter_open = a.is_open();
+                            a.encode_frames(&frames, time_ms, &mut frame);
+                        }
+                        None => encode_lines(&frames, None, &mut frame),
+                    }
+                }
+            }
+            let ff = faults.apply_bytes(&frame, &mut wire);
+            let mut sent = false;
+            if let Some(s) = &mut links.serial {
+                sent = adapter_open && !wire.is_empty() && s.link.send(&wire);
+            }
+            if let Some(o) = &mut links.out {
+                let ok = wire.is_empty() || o.write(&wire);
+                if !live {
+                    sent = ok;
+                }
+            }
+            (ff, sent && !ff.dropped)
+        };
+
+        if let Some(r) = &mut links.reference {
+            let q = if config.ref_nominal {
+                pointing.q_stu_nominal
+            } else {
+                pointing.q_stu_icrs
+            };
+            r.send(counter, time_us, quat_to_wxyz(&q));
+        }
+        if let Some(t) = &mut links.truth {
+            let e = TruthExposure {
+                counter,
+                time_us,
+                ccd_temp_c: temps.ccd_c,
+                optics_temp_c: temps.optics_c,
+                q_stu_icrs: quat_to_wxyz(&pointing.q_stu_icrs),
+                q_body_icrs: quat_to_wxyz(&pointing.q_body_icrs),
+                fault: ff.label(),
+                delivered,
+            };
+            t.write(&e, &rows);
+        }
+        summary.exposures += 1;
+        summary.delivered += u64::from(delivered);
+        k += 1;
+    }
+    if let Some(s) = &mut links.serial {
+        // A pty master that closes takes unread bytes with it: give a connected reader a
+        // moment to drain the last frames (it ends early when the reader closes).
+        let until = Instant::now() + END_LINGER;
+        while s.pty && Instant::now() < until && s.link.peer_present() {
+            s.service(Duration::from_millis(20));
+        }
+        s.link.finish();
+    }
+    drop(links);
+    Ok(summary)
+}
