@@ -73,6 +73,8 @@ pub struct PtyLink {
     master: Option<PtyMaster>,
     path: String,
     connected: bool,
+    /// The pair prepared by a close fault, published on reopen.
+    next: Option<(PtyMaster, String)>,
 }
 
 fn open_pty() -> Result<(PtyMaster, String), SimError> {
@@ -106,6 +108,7 @@ impl PtyLink {
             master: None,
             path: String::new(),
             connected: false,
+            next: None,
         };
         me.reopen()?;
         Ok(me)
@@ -209,6 +212,9 @@ impl ByteLink for PtyLink {
     }
 
     fn close(&mut self) {
+        // Create the next pair before dropping this one, so the kernel cannot hand out the
+        // same /dev/pts number again: the reopened port has a visibly new path.
+        self.next = open_pty().ok();
         self.master = None;
         self.note_peer(false);
         eprintln!("stu-sim: {} pty {} closed (fault)", self.label, self.path);
@@ -223,7 +229,10 @@ impl ByteLink for PtyLink {
     }
 
     fn reopen(&mut self) -> Result<(), SimError> {
-        let (master, path) = open_pty()?;
+        let (master, path) = match self.next.take() {
+            Some(next) => next,
+            None => open_pty()?,
+        };
         self.master = Some(master);
         self.path = path;
         self.connected = false;
