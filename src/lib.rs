@@ -19,6 +19,7 @@
 pub mod atomic_file;
 pub mod attitude;
 pub mod calibrate;
+pub mod checkpoint;
 pub mod catalog;
 pub mod csvio;
 pub mod detector;
@@ -27,6 +28,7 @@ pub mod figures;
 pub mod geometry;
 pub mod grnn;
 pub mod legendre;
+pub mod pipeline;
 pub mod reproduce;
 pub mod rng;
 pub mod scoring;
