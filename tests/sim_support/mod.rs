@@ -223,6 +223,14 @@ pub fn attitude_error_arcsec(q: [f64; 4], r: &Row) -> f64 {
         r.f("q_stu_icrs_y"),
         r.f("q_stu_icrs_z"),
     ];
+    // Chord form, stable for tiny angles: angle = 4 asin(|q - t| / 2) for the nearer sign.
     let dot: f64 = q.iter().zip(t.iter()).map(|(a, b)| a * b).sum();
-    2.0 * dot.abs().min(1.0).acos().to_degrees() * 3600.0
+    let sign = if dot < 0.0 { -1.0 } else { 1.0 };
+    let chord = q
+        .iter()
+        .zip(t.iter())
+        .map(|(a, b)| (a - sign * b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    4.0 * (chord / 2.0).min(1.0).asin().to_degrees() * 3600.0
 }
