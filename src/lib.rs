@@ -20,6 +20,7 @@ pub mod atomic_file;
 pub mod attitude;
 pub mod calibrate;
 pub mod checkpoint;
+pub mod config;
 pub mod catalog;
 pub mod csvio;
 pub mod detector;

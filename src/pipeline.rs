@@ -246,11 +246,13 @@ impl Pipeline {
 
     /// Learn from a corrected exposure given the reference `q_stu_icrs` (eq 8: `z_hat = T A v`,
     /// eq 23-24 projection, eq 25-26 errors). Only stars the attitude gate kept are learned.
-    /// Returns the number of samples learned.
+    /// Returns the number of samples learned; each learned sample is also pushed to
+    /// `learned_samples` (the daemon keeps a reservoir of them for sigma selection).
     pub fn learn(
         &mut self,
         exposure: &CorrectedExposure,
         q_ref_stu_icrs: &UnitQuaternion<f64>,
+        learned_samples: &mut Vec<Sample>,
     ) -> usize {
         let f = self.settings.detector.focal_px();
         let mut learned = 0;
@@ -276,6 +278,7 @@ impl Pipeline {
             match self.model.learn(&sample) {
                 LearnOutcome::Learned => {
                     learned += 1;
+                    learned_samples.push(sample);
                     self.counters.samples_learned += 1;
                 }
                 LearnOutcome::Frozen => self.counters.samples_frozen_out += 1,
@@ -289,12 +292,16 @@ impl Pipeline {
     }
 
     /// Learn from the exposure's own corrected solution (the `self` source).
-    pub fn learn_from_own_solution(&mut self, exposure: &CorrectedExposure) -> usize {
+    pub fn learn_from_own_solution(
+        &mut self,
+        exposure: &CorrectedExposure,
+        learned_samples: &mut Vec<Sample>,
+    ) -> usize {
         match &exposure.attitude {
             // Fewer than 4 stars leave the solution too dependent on each star to teach anything.
             Some(a) if a.stars_used() >= 4 => {
                 let q = a.q_stu_icrs;
-                self.learn(exposure, &q)
+                self.learn(exposure, &q, learned_samples)
             }
             _ => 0,
         }
@@ -405,7 +412,7 @@ mod tests {
         for k in 0..1500 {
             let (e, q) = exposure(&catalog, k, &mut rng, &field);
             let out = p.correct(&e);
-            p.learn(&out, &q);
+            p.learn(&out, &q, &mut Vec::new());
         }
         p.model_mut().refresh();
         assert!(p.counters().samples_learned > 10_000, "{:?}", p.counters());
