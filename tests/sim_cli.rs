@@ -137,3 +137,22 @@ fn uart_pty_alone_is_a_10_hz_tracker() {
     assert!((0.6..1.6).contains(&wall), "10 intervals took {wall} s");
     // sim is killed on drop: a tracker without --exposures runs until stopped.
 }
+
+#[test]
+fn sigterm_stops_cleanly_and_removes_the_link() {
+    let dir = scratch("sigterm");
+    let link = dir.join("stu0");
+    let sim = Sim::spawn(&["--uart", "pty", "--link", link.to_str().unwrap()]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    assert!(link.symlink_metadata().is_ok());
+    let pid = sim.child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let done = sim.wait_line("stu-sim: done", Duration::from_secs(10));
+    assert!(done.starts_with("exposures="), "{done}");
+    assert!(sim.wait(Duration::from_secs(10)));
+    assert!(link.symlink_metadata().is_err(), "link removed");
+}

@@ -190,3 +190,32 @@ fn reopen_fault_creates_a_new_pty_and_repoints_the_link() {
     drop(rx);
     assert!(sim.wait(Duration::from_secs(30)));
 }
+
+#[test]
+fn uart_device_path_is_opened_like_a_usb_serial_adapter() {
+    // A pty pair made by the test stands in for a USB-serial adapter: stu-sim opens the slave
+    // path as a DEVICE, the test reads the master.
+    use std::io::Read;
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let path = serialport::SerialPort::name(&slave).expect("slave name");
+    drop(slave);
+    let sim = Sim::spawn(&["--uart", &path, "--rate", "50", "--exposures", "40"]);
+    sim.wait_line("stu-sim: uart device", Duration::from_secs(20));
+    serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(200)).unwrap();
+    let mut d = UartDecoder::new();
+    let mut got = 0;
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let mut buf = [0u8; 4096];
+    while got < 10 && std::time::Instant::now() < deadline {
+        if let Ok(n) = master.read(&mut buf) {
+            let mut ev = Vec::new();
+            d.push_bytes(&buf[..n], &mut ev);
+            got += ev
+                .iter()
+                .filter(|e| matches!(e, TelemetryEvent::Exposure(_)))
+                .count();
+        }
+    }
+    assert!(got >= 10, "{got} exposures through the device path");
+    assert!(sim.wait(Duration::from_secs(30)));
+}
