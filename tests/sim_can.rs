@@ -4,6 +4,7 @@
 
 mod sim_support;
 
+use std::io::Write;
 use std::time::{Duration, Instant};
 
 use sim_support::*;
@@ -18,7 +19,10 @@ fn can_frames_on_vcan_agree_with_truth_or_skip() {
     let bus = match socketcan::CanSocket::open(IFACE) {
         Ok(s) => s,
         Err(e) => {
-            eprintln!(
+            // Written to the process's stderr directly so it shows even under the test
+            // harness's output capture.
+            let _ = writeln!(
+                std::io::stderr(),
                 "SKIP sim_can: cannot open SocketCAN interface {IFACE}: {e} (this kernel has no \
                  SocketCAN/vcan; `ip link add dev vcan0 type vcan && ip link set up vcan0` where \
                  it does)"
