@@ -267,6 +267,48 @@ impl ConfigFile {
         })
     }
 
+    /// Parse TOML text with `section.key = value` overrides applied on top (values in TOML
+    /// syntax; anything that does not parse as TOML is taken as a string).
+    pub fn parse_with_overrides(
+        origin: &std::path::Path,
+        text: &str,
+        overrides: &[(String, String)],
+    ) -> Result<Self, ConfigError> {
+        let parse_error = |message: String| ConfigError::Parse {
+            path: origin.to_path_buf(),
+            message,
+        };
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| parse_error(e.to_string()))?;
+        for (key, value) in overrides {
+            let Some((section, name)) = key.split_once('.') else {
+                return Err(parse_error(format!(
+                    "override `{key}`: expected section.key"
+                )));
+            };
+            let value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.clone()));
+            let entry = table
+                .entry(section.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            match entry {
+                toml::Value::Table(t) => {
+                    t.insert(name.to_string(), value);
+                }
+                _ => {
+                    return Err(parse_error(format!(
+                        "override `{key}`: `{section}` is not a section"
+                    )))
+                }
+            }
+        }
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| parse_error(e.to_string()))
+    }
+
     /// Read and parse a TOML file.
     pub fn read(path: &std::path::Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {

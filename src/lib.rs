@@ -23,6 +23,8 @@ pub mod checkpoint;
 pub mod config;
 pub mod catalog;
 pub mod csvio;
+pub mod daemon;
+pub mod demo;
 pub mod detector;
 pub mod distortion;
 pub mod figures;

@@ -31,6 +31,111 @@ enum Command {
     Calibrate(CalibrateArgs),
     /// Write a samples CSV like the paper's example (known attitude) for a chosen distortion.
     SimulateSamples(SimulateArgs),
+    /// The live daemon: read a tracker, learn and correct its distortion, forward attitude.
+    Run(RunArgs),
+    /// Inspect, export or merge learned models (checkpoint files).
+    #[command(subcommand)]
+    Model(ModelCommand),
+    /// No hardware, no config: the emulator on a real pty and the daemon learning from it,
+    /// then a before/after table and the true and learned maps.
+    Demo(stu_hil::demo::DemoArgs),
+}
+
+/// `stu-hil run`: every config key is also a flag. The named flags below cover the common
+/// ones; `--set section.key=value` reaches any key of the file (see examples/*.toml).
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Configuration file (TOML); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// input.kind: uart, slcan, can or replay.
+    #[arg(long)]
+    input: Option<String>,
+    /// input.device: serial device of the tracker (or an slcan adapter).
+    #[arg(long)]
+    device: Option<String>,
+    /// input.baud.
+    #[arg(long)]
+    baud: Option<u32>,
+    /// input.parity: none, even or odd.
+    #[arg(long)]
+    parity: Option<String>,
+    /// input.stop_bits: 1 or 2.
+    #[arg(long)]
+    stop_bits: Option<u8>,
+    /// input.interface: SocketCAN interface (with --input can).
+    #[arg(long)]
+    can_interface: Option<String>,
+    /// input.file: a recorded raw stream to replay (with --input replay).
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// input.replay_pace: recorded or fast.
+    #[arg(long)]
+    replay_pace: Option<String>,
+    /// learning.mode: external, self or off.
+    #[arg(long)]
+    learning: Option<String>,
+    /// learning.reference_listen: UDP address for reference-attitude packets.
+    #[arg(long)]
+    reference_listen: Option<String>,
+    /// learning.frozen: start with learning frozen (SIGUSR1 freezes, SIGUSR2 unfreezes).
+    #[arg(long)]
+    frozen: bool,
+    /// model.sigma: px, `auto` or `schedule`.
+    #[arg(long)]
+    sigma: Option<String>,
+    /// model.prior_grid: a distortion grid CSV to start from.
+    #[arg(long)]
+    prior_grid: Option<PathBuf>,
+    /// output.udp: CCSDS destination HOST:PORT (repeatable; replaces the file's list).
+    #[arg(long)]
+    udp: Vec<String>,
+    /// output.inline_kind: uart or slcan re-emission on --inline-device.
+    #[arg(long)]
+    inline_kind: Option<String>,
+    /// output.inline_device: second serial port that receives the corrected exposures.
+    #[arg(long)]
+    inline_device: Option<String>,
+    /// output.log_dir: write corrected.csv and corrected_attitude.csv here.
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+    /// checkpoint.path.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// checkpoint.every_s.
+    #[arg(long)]
+    checkpoint_every: Option<f64>,
+    /// status.every_s: seconds between status lines.
+    #[arg(long)]
+    status_every: Option<f64>,
+    /// Any key: `section.key=value` (TOML value syntax), repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum ModelCommand {
+    /// Print a model's layout and learning state.
+    Inspect {
+        /// Checkpoint file.
+        checkpoint: PathBuf,
+    },
+    /// Export a model's map as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
+    ExportGrid {
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Largest grid spacing, px.
+        #[arg(long, default_value_t = 8.0)]
+        grid_step: f64,
+    },
+    /// Merge two models of the same layout (accumulators add) into a new checkpoint.
+    Merge {
+        first: PathBuf,
+        second: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 /// The detector, shared by several subcommands.
@@ -286,12 +391,210 @@ fn run_simulate(args: SimulateArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn toml_string(text: &str) -> String {
+    format!("{:?}", text)
+}
+
+fn run_daemon(args: RunArgs) -> Result<(), String> {
+    let mut overrides: Vec<(String, String)> = Vec::new();
+    let mut put = |key: &str, value: String| overrides.push((key.to_string(), value));
+    if let Some(v) = &args.input {
+        put("input.kind", toml_string(v));
+    }
+    if let Some(v) = &args.device {
+        put("input.device", toml_string(v));
+    }
+    if let Some(v) = args.baud {
+        put("input.baud", v.to_string());
+    }
+    if let Some(v) = &args.parity {
+        put("input.parity", toml_string(v));
+    }
+    if let Some(v) = args.stop_bits {
+        put("input.stop_bits", v.to_string());
+    }
+    if let Some(v) = &args.can_interface {
+        put("input.interface", toml_string(v));
+    }
+    if let Some(v) = &args.replay {
+        put("input.file", toml_string(&v.display().to_string()));
+    }
+    if let Some(v) = &args.replay_pace {
+        put("input.replay_pace", toml_string(v));
+    }
+    if let Some(v) = &args.learning {
+        put("learning.mode", toml_string(v));
+    }
+    if let Some(v) = &args.reference_listen {
+        put("learning.reference_listen", toml_string(v));
+    }
+    if args.frozen {
+        put("learning.frozen", "true".into());
+    }
+    if let Some(v) = &args.sigma {
+        put("model.sigma", toml_string(v));
+    }
+    if let Some(v) = &args.prior_grid {
+        put("model.prior_grid", toml_string(&v.display().to_string()));
+    }
+    if !args.udp.is_empty() {
+        let list: Vec<String> = args.udp.iter().map(|u| toml_string(u)).collect();
+        put("output.udp", format!("[{}]", list.join(",")));
+    }
+    if let Some(v) = &args.inline_kind {
+        put("output.inline_kind", toml_string(v));
+    }
+    if let Some(v) = &args.inline_device {
+        put("output.inline_device", toml_string(v));
+    }
+    if let Some(v) = &args.log_dir {
+        put("output.log_dir", toml_string(&v.display().to_string()));
+    }
+    if let Some(v) = &args.checkpoint {
+        put("checkpoint.path", toml_string(&v.display().to_string()));
+    }
+    if let Some(v) = args.checkpoint_every {
+        put("checkpoint.every_s", v.to_string());
+    }
+    if let Some(v) = args.status_every {
+        put("status.every_s", v.to_string());
+    }
+    for item in &args.set {
+        let (key, value) = item
+            .split_once('=')
+            .ok_or_else(|| format!("--set `{item}`: expected section.key=value"))?;
+        put(key.trim(), value.trim().to_string());
+    }
+    let (origin, text) = match &args.config {
+        Some(path) => (
+            path.clone(),
+            std::fs::read_to_string(path)
+                .map_err(|e| format!("{}: cannot read: {e}", path.display()))?,
+        ),
+        None => (PathBuf::from("(no config file)"), String::new()),
+    };
+    let settings = stu_hil::config::ConfigFile::parse_with_overrides(&origin, &text, &overrides)
+        .and_then(|f| f.validate())
+        .map_err(|e| format!("configuration: {e}"))?;
+    stu_hil::demo::init_logging();
+    let catalog =
+        std::sync::Arc::new(stu_hil::catalog::Catalog::hipparcos().map_err(|e| e.to_string())?);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| format!("cannot start the runtime: {e}"))?;
+    let summary = runtime
+        .block_on(stu_hil::daemon::run(
+            settings,
+            catalog,
+            stu_hil::demo::termination_signal(),
+            None,
+        ))
+        .map_err(|e| e.to_string())?;
+    eprintln!(
+        "stu-hil: stopped after {} exposures, {} samples learned, {} checkpoints",
+        summary.exposures_out,
+        summary.model.samples_learned(),
+        summary.checkpoints_written
+    );
+    Ok(())
+}
+
+fn run_model(command: ModelCommand) -> Result<(), String> {
+    use stu_hil::checkpoint;
+    let read = |path: &PathBuf| -> Result<stu_hil::grnn::online::OnlineGrnn, String> {
+        let bytes =
+            std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        checkpoint::decode(path, &bytes).map_err(|e| e.to_string())
+    };
+    match command {
+        ModelCommand::Inspect { checkpoint: path } => {
+            let m = read(&path)?;
+            let c = m.config();
+            let occupied = m.accumulators().iter().filter(|a| a[2] > 0.0).count();
+            let total_weight: f64 = m.accumulators().iter().map(|a| a[2]).sum();
+            println!("checkpoint       {}", path.display());
+            println!(
+                "detector         {} px, {} deg",
+                c.detector.pixels, c.detector.fov_deg
+            );
+            println!(
+                "grid             step {:.2} px, {} centres, {} with data",
+                m.grid_step_px(),
+                m.accumulators().len(),
+                occupied
+            );
+            println!(
+                "covariate scales b_v {} px/mag, ccd {} px/C, optics {} px/C",
+                c.scale.b_v_px_per_mag, c.scale.ccd_px_per_c, c.scale.optics_px_per_c
+            );
+            println!("sigma            {:.2} px", m.sigma_px());
+            println!(
+                "samples learned  {} (accumulated weight {:.1}, priors included)",
+                m.samples_learned(),
+                total_weight
+            );
+            println!(
+                "learning         {}",
+                if m.is_frozen() { "frozen" } else { "active" }
+            );
+            println!("memory           {} bytes", m.memory_bytes());
+            Ok(())
+        }
+        ModelCommand::ExportGrid {
+            checkpoint: path,
+            out,
+            grid_step,
+        } => {
+            use stu_hil::grnn::ErrorEstimator;
+            let m = read(&path)?;
+            if !(grid_step.is_finite() && grid_step >= 0.5) {
+                return Err(format!("--grid-step {grid_step} px must be at least 0.5"));
+            }
+            let grid = stu_hil::distortion::DistortionGrid::sample(
+                &m.config().detector,
+                grid_step,
+                |x, y| {
+                    m.estimate(x, y, &stu_hil::distortion::Covariates::default())
+                        .unwrap_or([0.0, 0.0])
+                },
+            );
+            stu_hil::atomic_file::write_atomic(&out, grid.to_csv().as_bytes())
+                .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
+            eprintln!(
+                "model: wrote {} nodes to {}",
+                grid.nodes().count(),
+                out.display()
+            );
+            Ok(())
+        }
+        ModelCommand::Merge { first, second, out } => {
+            let mut a = read(&first)?;
+            let b = read(&second)?;
+            a.merge(&b)
+                .map_err(|e| format!("{} + {}: {e}", first.display(), second.display()))?;
+            stu_hil::atomic_file::write_atomic(&out, &checkpoint::encode(&a))
+                .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
+            eprintln!(
+                "model: merged {} samples into {}",
+                a.samples_learned(),
+                out.display()
+            );
+            Ok(())
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Reproduce(args) => run_reproduce(args),
         Command::Calibrate(args) => run_calibrate(args),
         Command::SimulateSamples(args) => run_simulate(args),
+        Command::Run(args) => run_daemon(args),
+        Command::Model(command) => run_model(command),
+        Command::Demo(args) => stu_hil::demo::run_demo(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,570 @@
+//! The live daemon behind `stu-hil run`: input adapter -> decoder -> pipeline -> forwarders,
+//! with learning from a reference attitude, sigma selection, checkpoints and status.
+//!
+//! - [`input`]: serial (UART or slcan), SocketCAN and replay adapters, reopened with backoff.
+//! - [`output`]: CCSDS over UDP, inline re-emission, corrected CSV log.
+//! - this module: the event loop that owns the [`Pipeline`] and the model.
+//!
+//! The loop never waits for a reference before forwarding: an exposure is corrected and sent at
+//! once, then waits (bounded by `learning.reference_wait_ms`) for its reference attitude to be
+//! learned from; one that waits too long is counted unmatched. Learning can be frozen with
+//! SIGUSR1 and unfrozen with SIGUSR2; the state is in every attitude packet.
+
+pub mod input;
+pub mod output;
+
+use crate::catalog::Catalog;
+use crate::checkpoint::{self, CheckpointError};
+use crate::config::{InputSource, Settings, SigmaMode};
+use crate::distortion::{Covariates, DistortionGrid};
+use crate::geometry::quat_from_wxyz;
+use crate::grnn::exact::ExactGrnn;
+use crate::grnn::online::{OnlineConfigError, OnlineGrnn};
+use crate::grnn::sigma::{cross_validate, scheduled_sigma};
+use crate::grnn::Sample;
+use crate::pipeline::{
+    CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
+};
+use crate::rng::SimRng;
+use input::InputEvent;
+use nalgebra::UnitQuaternion;
+use output::{
+    attitude_packet, centroids_packet, corrected_exposure_message, CorrectedLog, LearningState,
+    UdpForwarder,
+};
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use stu_protocols::ccsds::{decode_packet, Packet};
+use thiserror::Error;
+use tokio::sync::{mpsc, watch};
+
+/// Why the daemon could not start (fatal; runtime faults are counted, not returned).
+#[derive(Debug, Error)]
+pub enum DaemonError {
+    #[error("checkpoint: {0}")]
+    Checkpoint(#[from] CheckpointError),
+    #[error("model: {0}")]
+    Model(#[from] OnlineConfigError),
+    #[error("prior map: {0}")]
+    Prior(#[from] crate::csvio::CsvError),
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn io_error(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> DaemonError {
+    let what = what.into();
+    move |source| DaemonError::Io { what, source }
+}
+
+/// Live progress, for the demo's progress bar and for tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub exposures_out: u64,
+    pub samples_learned: u64,
+}
+
+/// What a run did, returned when it stops.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub pipeline: PipelineCounters,
+    pub exposures_out: u64,
+    pub bad_frames: BTreeMap<&'static str, u64>,
+    pub references_received: u64,
+    pub references_bad: u64,
+    pub unmatched_exposures: u64,
+    pub inline_dropped: u64,
+    pub udp_send_errors: u64,
+    pub checkpoints_written: u64,
+    pub checkpoint_failures: u64,
+    pub model: OnlineGrnn,
+}
+
+/// Chooses sigma as samples accumulate: fixed, the eq 19 schedule, or leave-one-out on a
+/// reservoir of learned samples, scaled to the number learned.
+struct SigmaTuner {
+    mode: SigmaMode,
+    reservoir: Vec<Sample>,
+    seen: u64,
+    rng: SimRng,
+    next_search_at: u64,
+    every: u64,
+    search: Option<tokio::task::JoinHandle<Option<f64>>>,
+    floor_px: f64,
+    sigma0_px: f64,
+    n0: f64,
+    q: f64,
+}
+
+const RESERVOIR: usize = 4_000;
+
+impl SigmaTuner {
+    fn new(settings: &Settings, grid_step_px: f64) -> Self {
+        let m = &settings.model_file;
+        Self {
+            mode: settings.sigma,
+            reservoir: Vec::with_capacity(RESERVOIR),
+            seen: 0,
+            rng: SimRng::new(0x5167),
+            next_search_at: m.cv_every_samples.min(1_500),
+            every: m.cv_every_samples,
+            search: None,
+            floor_px: m.sigma_floor_steps * grid_step_px,
+            sigma0_px: m.sigma_initial_px,
+            n0: m.schedule_n0,
+            q: m.schedule_q,
+        }
+    }
+
+    fn initial(&self, samples_learned: u64, dimension: usize) -> f64 {
+        match self.mode {
+            SigmaMode::Fixed(s) => s,
+            SigmaMode::Schedule => {
+                scheduled_sigma(self.sigma0_px, self.n0, self.q, dimension, samples_learned)
+                    .max(self.floor_px)
+            }
+            SigmaMode::Auto => self.sigma0_px,
+        }
+    }
+
+    /// Reservoir sampling (Vitter's algorithm R) of every learned sample.
+    fn observe(&mut self, samples: &[Sample]) {
+        for s in samples {
+            self.seen += 1;
+            if self.reservoir.len() < RESERVOIR {
+                self.reservoir.push(*s);
+            } else {
+                let j = self.rng.below(self.seen) as usize;
+                if let Some(slot) = self.reservoir.get_mut(j) {
+                    *slot = *s;
+                }
+            }
+        }
+    }
+
+    /// The sigma to use now, if it changed.
+    fn update(&mut self, model: &OnlineGrnn) -> Option<f64> {
+        let n = model.samples_learned();
+        let dimension = model.config().scale.dimension();
+        match self.mode {
+            SigmaMode::Fixed(_) => None,
+            SigmaMode::Schedule => {
+                let s = self.initial(n, dimension);
+                ((s - model.sigma_px()).abs() > 1e-9).then_some(s)
+            }
+            SigmaMode::Auto => {
+                if let Some(handle) = &self.search {
+                    if !handle.is_finished() {
+                        return None;
+                    }
+                }
+                if let Some(handle) = self.search.take() {
+                    // Finished: collect it without blocking.
+                    let result = futures_ready(handle);
+                    if let Some(sigma_res) = result {
+                        // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
+                        let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
+                        let s = (sigma_res * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
+                            .max(self.floor_px);
+                        return Some(s);
+                    }
+                }
+                if n >= self.next_search_at && self.reservoir.len() >= 200 {
+                    self.next_search_at = n + self.every;
+                    let samples = self.reservoir.clone();
+                    let scale = model.config().scale;
+                    let floor = self.floor_px.max(2.0);
+                    self.search = Some(tokio::task::spawn_blocking(move || {
+                        let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
+                        cross_validate(&exact, floor, 200.0).map(|r| r.best.sigma_px)
+                    }));
+                }
+                None
+            }
+        }
+    }
+}
+
+/// The output of a finished blocking task (it has finished; this does not wait).
+fn futures_ready(handle: tokio::task::JoinHandle<Option<f64>>) -> Option<f64> {
+    let waker = std::task::Waker::noop();
+    let mut cx = std::task::Context::from_waker(waker);
+    let mut handle = handle;
+    match std::pin::Pin::new(&mut handle).poll(&mut cx) {
+        std::task::Poll::Ready(Ok(v)) => v,
+        _ => None,
+    }
+}
+
+/// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
+fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
+    let dimension = settings.model.scale.dimension();
+    if let Some(path) = &settings.checkpoint {
+        if let Some(loaded) = checkpoint::load(path, &settings.model)? {
+            if let Some(why) = &loaded.skipped {
+                tracing::error!("passed over a checkpoint: {why}");
+            }
+            tracing::info!(
+                "resumed from {} ({} samples learned, sigma {:.1} px)",
+                loaded.from.display(),
+                loaded.model.samples_learned(),
+                loaded.model.sigma_px()
+            );
+            return Ok(loaded.model);
+        }
+    }
+    let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
+    if let Some(prior) = &settings.model_file.prior_grid {
+        let grid = DistortionGrid::read_csv(prior)?;
+        let weight = settings.model_file.prior_weight;
+        for (x, y, d) in grid.nodes() {
+            model.learn_prior(
+                &Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: d,
+                },
+                weight,
+            );
+        }
+        model.refresh();
+        tracing::info!(
+            "seeded the model with the prior map {} ({} nodes)",
+            prior.display(),
+            grid.nodes().count()
+        );
+    }
+    Ok(model)
+}
+
+async fn reference_task(
+    socket: tokio::net::UdpSocket,
+    tx: mpsc::Sender<Option<(u32, UnitQuaternion<f64>)>>,
+) {
+    let mut buf = vec![0u8; 2048];
+    loop {
+        let Ok((n, _)) = socket.recv_from(&mut buf).await else {
+            continue;
+        };
+        let parsed = match decode_packet(&buf[..n]) {
+            Ok((Packet::Reference(r), _))
+                if r.valid && r.q_stu_icrs.iter().all(|v| v.is_finite()) =>
+            {
+                Some((r.counter, quat_from_wxyz(r.q_stu_icrs)))
+            }
+            _ => None,
+        };
+        if tx.send(parsed).await.is_err() {
+            return;
+        }
+    }
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> Duration {
+    if sorted.is_empty() {
+        return Duration::ZERO;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Run the daemon until `shutdown` resolves (or a replay ends). The model is checkpointed
+/// periodically and once more on the way out.
+pub async fn run(
+    settings: Settings,
+    catalog: Arc<Catalog>,
+    shutdown: impl Future<Output = ()>,
+    progress: Option<watch::Sender<Progress>>,
+) -> Result<RunSummary, DaemonError> {
+    let mut tuner = SigmaTuner::new(&settings, 0.0);
+    let mut model = initial_model(&settings, &tuner)?;
+    tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
+    if settings.start_frozen {
+        model.set_frozen(true);
+    }
+    let pipeline_settings = PipelineSettings {
+        detector: settings.detector,
+        q_stu_body: settings.q_stu_body,
+        epoch_jyear: settings.epoch_jyear,
+        centroid_sigma_px: settings.centroid_sigma_px,
+        gate: settings.gate,
+        max_learn_error_px: settings.max_learn_error_px,
+        refresh_every_samples: settings.model_file.refresh_every_samples,
+    };
+    let source = settings.learning;
+    let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source);
+
+    let (input_tx, mut input_rx) = mpsc::channel(1024);
+    let input_task = tokio::spawn(input::run_input(
+        settings.input.clone(),
+        settings.reopen_max_backoff_ms,
+        input_tx,
+    ));
+    let (ref_tx, mut ref_rx) = mpsc::channel(1024);
+    let mut reference_task_handle = None;
+    if let Some(addr) = settings.reference_listen {
+        let socket = tokio::net::UdpSocket::bind(addr)
+            .await
+            .map_err(io_error(format!("learning.reference_listen {addr}")))?;
+        reference_task_handle = Some(tokio::spawn(reference_task(socket, ref_tx)));
+    }
+    let mut udp = UdpForwarder::bind(settings.udp.clone())
+        .await
+        .map_err(io_error("UDP output socket"))?;
+    let inline = settings
+        .inline
+        .clone()
+        .map(|(slcan, serial)| output::spawn_inline(slcan, serial, settings.reopen_max_backoff_ms));
+    let mut log = match &settings.log_dir {
+        Some(dir) => Some(
+            CorrectedLog::create(dir)
+                .map_err(io_error(format!("output.log_dir {}", dir.display())))?,
+        ),
+        None => None,
+    };
+    let mut usr1 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
+        .map_err(io_error("SIGUSR1 handler"))?;
+    let mut usr2 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined2())
+        .map_err(io_error("SIGUSR2 handler"))?;
+
+    let mut summary_bad: BTreeMap<&'static str, u64> = BTreeMap::new();
+    let (
+        mut exposures_out,
+        mut references_received,
+        mut references_bad,
+        mut unmatched,
+        mut inline_dropped,
+    ) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut checkpoints_written, mut checkpoint_failures) = (0u64, 0u64);
+    let wait = Duration::from_millis(settings.reference_wait_ms);
+    let mut pending: VecDeque<(CorrectedExposure, Instant)> = VecDeque::new();
+    let mut early_refs: HashMap<u32, UnitQuaternion<f64>> = HashMap::new();
+    let mut early_order: VecDeque<u32> = VecDeque::new();
+    let mut learned_now: Vec<Sample> = Vec::new();
+    let mut latencies: Vec<Duration> = Vec::new();
+    let mut residuals_arcsec: Vec<f64> = Vec::new();
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut last_status = Instant::now();
+    let mut last_checkpoint = Instant::now();
+    let mut exposures_at_status = 0u64;
+    let mut link_up = false;
+    let is_replay = matches!(settings.input, InputSource::Replay { .. });
+    tokio::pin!(shutdown);
+
+    let learn = |pipeline: &mut Pipeline,
+                 exposure: &CorrectedExposure,
+                 q: Option<&UnitQuaternion<f64>>,
+                 tuner: &mut SigmaTuner,
+                 learned_now: &mut Vec<Sample>| {
+        learned_now.clear();
+        match q {
+            Some(q) => pipeline.learn(exposure, q, learned_now),
+            None => pipeline.learn_from_own_solution(exposure, learned_now),
+        };
+        tuner.observe(learned_now);
+        if let Some(sigma) = tuner.update(pipeline.model()) {
+            let model = pipeline.model_mut();
+            model.set_sigma_px(sigma);
+            model.refresh();
+        }
+    };
+
+    loop {
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => break,
+            Some(event) = input_rx.recv() => match event {
+                InputEvent::Exposure { exposure, received } => {
+                    let corrected = pipeline.correct(&exposure);
+                    let state = LearningState {
+                        samples_learned: pipeline.model().samples_learned(),
+                        frozen: pipeline.model().is_frozen(),
+                        source,
+                    };
+                    let attitude = attitude_packet(&corrected, &state);
+                    udp.send(&Packet::Attitude(attitude.clone())).await;
+                    udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
+                    if let Some(tx) = &inline {
+                        if tx.try_send(corrected_exposure_message(&corrected)).is_err() {
+                            inline_dropped += 1;
+                        }
+                    }
+                    latencies.push(received.elapsed());
+                    if let Some(a) = &corrected.attitude {
+                        residuals_arcsec.push(a.residual_rms_rad.to_degrees() * 3600.0);
+                    }
+                    if let Some(l) = &mut log {
+                        if let Err(e) = l.write(&corrected, &attitude, source) {
+                            tracing::error!("corrected log: write failed: {e}; logging stops");
+                            log = None;
+                        }
+                    }
+                    exposures_out += 1;
+                    match source {
+                        LearningSource::External => {
+                            if let Some(q) = early_refs.remove(&corrected.counter) {
+                                learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now);
+                            } else {
+                                pending.push_back((corrected, Instant::now() + wait));
+                            }
+                        }
+                        LearningSource::SelfSolution => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
+                        LearningSource::Off => {}
+                    }
+                    if let Some(p) = &progress {
+                        let _ = p.send(Progress { exposures_out, samples_learned: pipeline.model().samples_learned() });
+                    }
+                }
+                InputEvent::Bad(reason) => {
+                    *summary_bad.entry(reason.as_str()).or_default() += 1;
+                    tracing::debug!("bad frame: {}", reason.as_str());
+                }
+                InputEvent::Link { up, detail } => {
+                    if up {
+                        tracing::info!("link up: {detail}");
+                    } else if link_up || is_replay {
+                        tracing::warn!("link down: {detail}");
+                    } else {
+                        tracing::debug!("link still down: {detail}");
+                    }
+                    link_up = up;
+                }
+                InputEvent::Ended => break,
+            },
+            Some(reference) = ref_rx.recv() => {
+                let Some((counter, q)) = reference else {
+                    references_bad += 1;
+                    continue;
+                };
+                references_received += 1;
+                if let Some(index) = pending.iter().position(|(e, _)| e.counter == counter) {
+                    if let Some((exposure, _)) = pending.remove(index) {
+                        learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now);
+                    }
+                } else {
+                    // The reference came first: keep it (bounded) until its exposure arrives.
+                    early_refs.insert(counter, q);
+                    early_order.push_back(counter);
+                    while early_order.len() > 1024 {
+                        if let Some(old) = early_order.pop_front() {
+                            early_refs.remove(&old);
+                        }
+                    }
+                }
+            }
+            _ = tick.tick() => {
+                let now = Instant::now();
+                while pending.front().is_some_and(|(_, deadline)| *deadline <= now) {
+                    pending.pop_front();
+                    unmatched += 1;
+                }
+                if let Some(sigma) = tuner.update(pipeline.model()) {
+                    let model = pipeline.model_mut();
+                    tracing::info!("sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)", model.sigma_px(), tuner.reservoir.len());
+                    model.set_sigma_px(sigma);
+                    model.refresh();
+                }
+                if pipeline.model().pending_samples() > 0 && now.duration_since(last_status) >= Duration::from_millis(500) {
+                    pipeline.model_mut().refresh();
+                }
+                if let Some(path) = &settings.checkpoint {
+                    if now.duration_since(last_checkpoint).as_secs_f64() >= settings.checkpoint_every_s {
+                        last_checkpoint = now;
+                        let path = path.clone();
+                        let model = pipeline.model().clone();
+                        match tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)).await {
+                            Ok(Ok(())) => checkpoints_written += 1,
+                            Ok(Err(e)) => {
+                                checkpoint_failures += 1;
+                                tracing::error!("checkpoint failed: {e}");
+                            }
+                            Err(e) => {
+                                checkpoint_failures += 1;
+                                tracing::error!("checkpoint task failed: {e}");
+                            }
+                        }
+                    }
+                }
+                if settings.status_every_s > 0.0 && now.duration_since(last_status).as_secs_f64() >= settings.status_every_s {
+                    let interval = now.duration_since(last_status).as_secs_f64();
+                    last_status = now;
+                    latencies.sort_unstable();
+                    let rms = if residuals_arcsec.is_empty() { 0.0 } else {
+                        (residuals_arcsec.iter().map(|r| r * r).sum::<f64>() / residuals_arcsec.len() as f64).sqrt()
+                    };
+                    let c = pipeline.counters();
+                    let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
+                    tracing::info!(
+                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+                        if link_up { "up" } else { "down" },
+                        c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
+                        bad.join(", "),
+                        c.stars_unknown_id, c.stars_non_finite, c.stars_off_detector, c.stars_gated_out,
+                        pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
+                        pipeline.model().lattice_sigma_px(), references_received, unmatched, rms,
+                        percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
+                    );
+                    exposures_at_status = exposures_out;
+                    latencies.clear();
+                    residuals_arcsec.clear();
+                    if let Some(l) = &mut log {
+                        let _ = l.flush();
+                    }
+                }
+            }
+            Some(_) = usr1.recv() => {
+                pipeline.model_mut().set_frozen(true);
+                tracing::info!("learning frozen (SIGUSR1)");
+            }
+            Some(_) = usr2.recv() => {
+                pipeline.model_mut().set_frozen(false);
+                tracing::info!("learning unfrozen (SIGUSR2)");
+            }
+        }
+    }
+    input_task.abort();
+    if let Some(h) = reference_task_handle {
+        h.abort();
+    }
+    if let Some(l) = &mut log {
+        if let Err(e) = l.flush() {
+            tracing::error!("corrected log: flush failed: {e}");
+        }
+    }
+    pipeline.model_mut().refresh();
+    if let Some(path) = &settings.checkpoint {
+        match checkpoint::save(path, pipeline.model()) {
+            Ok(()) => {
+                checkpoints_written += 1;
+                tracing::info!(
+                    "checkpoint written to {} ({} samples learned)",
+                    path.display(),
+                    pipeline.model().samples_learned()
+                );
+            }
+            Err(e) => {
+                checkpoint_failures += 1;
+                tracing::error!("final checkpoint failed: {e}");
+            }
+        }
+    }
+    Ok(RunSummary {
+        pipeline: *pipeline.counters(),
+        exposures_out,
+        bad_frames: summary_bad,
+        references_received,
+        references_bad,
+        unmatched_exposures: unmatched,
+        inline_dropped,
+        udp_send_errors: udp.send_errors,
+        checkpoints_written,
+        checkpoint_failures,
+        model: pipeline.model().clone(),
+    })
+}
