@@ -481,7 +481,7 @@ fn progress_bar(done: u64, total: u64, learned: u64) {
 pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     let shape =
         Shape::parse(&args.shape).ok_or_else(|| format!("unknown shape `{}`", args.shape))?;
-    if args.exposures < 30 || !(args.rate > 0.0) {
+    if args.exposures < 30 || !args.rate.is_finite() || args.rate <= 0.0 {
         return Err("--exposures must be at least 30 and --rate positive".into());
     }
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;

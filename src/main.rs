@@ -32,7 +32,7 @@ enum Command {
     /// Write a samples CSV like the paper's example (known attitude) for a chosen distortion.
     SimulateSamples(SimulateArgs),
     /// The live daemon: read a tracker, learn and correct its distortion, forward attitude.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Inspect, export or merge learned models (checkpoint files).
     #[command(subcommand)]
     Model(ModelCommand),
@@ -592,7 +592,7 @@ fn main() -> ExitCode {
         Command::Reproduce(args) => run_reproduce(args),
         Command::Calibrate(args) => run_calibrate(args),
         Command::SimulateSamples(args) => run_simulate(args),
-        Command::Run(args) => run_daemon(args),
+        Command::Run(args) => run_daemon(*args),
         Command::Model(command) => run_model(command),
         Command::Demo(args) => stu_hil::demo::run_demo(args),
     };

@@ -270,7 +270,7 @@ impl Pipeline {
             if sample
                 .error_px
                 .iter()
-                .any(|e| !(e.abs() <= self.settings.max_learn_error_px))
+                .any(|e| e.is_nan() || e.abs() > self.settings.max_learn_error_px)
             {
                 self.counters.samples_outlier += 1;
                 continue;

@@ -388,7 +388,7 @@ pub async fn run(
                         source,
                     };
                     let attitude = attitude_packet(&corrected, &state);
-                    udp.send(&Packet::Attitude(attitude.clone())).await;
+                    udp.send(&Packet::Attitude(attitude)).await;
                     udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
                     if let Some(tx) = &inline {
                         if tx.try_send(corrected_exposure_message(&corrected)).is_err() {

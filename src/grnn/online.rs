@@ -358,7 +358,7 @@ impl OnlineGrnn {
     /// Seed the accumulators with a prior sample (for example a node of a ground-calibration
     /// map) of the given weight in equivalent samples. Priors are not counted as learned.
     pub fn learn_prior(&mut self, sample: &Sample, weight: f64) {
-        if !sample.is_finite() || !(weight.is_finite() && weight > 0.0) {
+        if !(sample.is_finite() && weight.is_finite() && weight > 0.0) {
             self.samples_rejected += 1;
             return;
         }
