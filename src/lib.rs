@@ -19,9 +19,9 @@
 pub mod atomic_file;
 pub mod attitude;
 pub mod calibrate;
+pub mod catalog;
 pub mod checkpoint;
 pub mod config;
-pub mod catalog;
 pub mod csvio;
 pub mod daemon;
 pub mod demo;

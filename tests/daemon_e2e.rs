@@ -1,0 +1,505 @@
+//! stu-sim and stu-hil as separate processes, as on the bench: the emulator on a pty (UART
+//! frames, or an slcan adapter), the daemon learning from the reference feed and forwarding
+//! CCSDS packets to a UDP listener on 127.0.0.1. Scored against the emulator's truth CSV.
+
+mod sim_support;
+
+use serialport::SerialPort;
+use sim_support::*;
+use socketcan::Socket;
+use std::collections::HashMap;
+use std::net::UdpSocket;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use stu_hil::attitude::{error_vector, solve_wahba, Observation};
+use stu_hil::catalog::Catalog;
+use stu_hil::geometry::{quat_from_wxyz, unproject};
+use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
+use stu_protocols::{TelemetryDecoder, TelemetryEvent};
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+struct Daemon(Child);
+
+impl Daemon {
+    fn spawn(args: &[String]) -> Daemon {
+        let child = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+            .arg("run")
+            .args(args)
+            .env("STU_HIL_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        Daemon(child)
+    }
+
+    fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(self.0.id() as i32, sig);
+        }
+    }
+
+    fn wait(mut self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if let Ok(Some(status)) = self.0.try_wait() {
+                return status.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Collect CCSDS attitude packets on a 127.0.0.1 listener until `until` says stop (bounded).
+fn collect_attitude(
+    socket: &UdpSocket,
+    timeout: Duration,
+    mut until: impl FnMut(&[AttitudePacket]) -> bool,
+) -> Vec<AttitudePacket> {
+    socket
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let deadline = Instant::now() + timeout;
+    let mut packets = Vec::new();
+    let mut buf = [0u8; 4096];
+    while Instant::now() < deadline && !until(&packets) {
+        if let Ok(n) = socket.recv(&mut buf) {
+            if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
+                packets.push(a);
+            }
+        }
+    }
+    packets
+}
+
+fn common_sim_args<'a>(
+    link: &'a str,
+    truth: &'a str,
+    ref_port: &'a str,
+    exposures: &'a str,
+) -> Vec<&'a str> {
+    vec![
+        "--link",
+        link,
+        "--rate",
+        "150",
+        "--exposure-interval",
+        "0.1",
+        "--exposures",
+        exposures,
+        "--slew-rate",
+        "0.5",
+        "--seed",
+        "5",
+        "--ref-udp",
+        ref_port,
+        "--truth",
+        truth,
+        "--plate-scale-ppm-per-c",
+        "0",
+        "--ccd-shift-px-per-c",
+        "0,0",
+    ]
+}
+
+/// Score the later exposures: residual distortion per star `r = corrected - measured + d`
+/// (d = distorted-before-noise minus true, from the truth CSV) against `d` itself, and the
+/// corrected attitude (from the UDP packets) against an uncorrected Wahba solution.
+fn score(
+    truth: &Path,
+    corrected: &Path,
+    packets: &[AttitudePacket],
+    from_exposure: u64,
+) -> (f64, f64, f64, f64) {
+    let (_, rows) = read_truth(truth);
+    let mut truth_by_key: HashMap<(u64, u64), &Row> = HashMap::new();
+    let mut truth_q: HashMap<u64, &Row> = HashMap::new();
+    for r in &rows {
+        truth_by_key.insert((r.u("exposure"), r.u("hip_reported")), r);
+        truth_q.insert(r.u("exposure"), r);
+    }
+    let (_, corr) = read_truth(corrected);
+    let (mut sum_d, mut sum_r, mut n) = (0.0, 0.0, 0usize);
+    let mut measured: HashMap<u64, Vec<(u32, f64, f64)>> = HashMap::new();
+    for c in corr.iter().filter(|c| c.u("exposure") >= from_exposure) {
+        let Some(t) = truth_by_key.get(&(c.u("exposure"), c.u("hip"))) else {
+            continue;
+        };
+        if t.u("hip") != t.u("hip_reported") {
+            continue;
+        }
+        let d = [
+            t.f("x_dist_px") - t.f("x_true_px"),
+            t.f("y_dist_px") - t.f("y_true_px"),
+        ];
+        let r = [
+            c.f("x_corr_px") - c.f("x_meas_px") + d[0],
+            c.f("y_corr_px") - c.f("y_meas_px") + d[1],
+        ];
+        sum_d += d[0] * d[0] + d[1] * d[1];
+        sum_r += r[0] * r[0] + r[1] * r[1];
+        n += 1;
+        measured.entry(c.u("exposure")).or_default().push((
+            c.u("hip") as u32,
+            c.f("x_meas_px"),
+            c.f("y_meas_px"),
+        ));
+    }
+    assert!(n > 1000, "only {n} stars scored");
+    let catalog = Catalog::hipparcos().unwrap();
+    let f = stu_hil::detector::Detector::default().focal_px();
+    let cross = |q_est: &nalgebra::UnitQuaternion<f64>, t: &Row| {
+        let q_true = quat_from_wxyz([
+            t.f("q_stu_icrs_w"),
+            t.f("q_stu_icrs_x"),
+            t.f("q_stu_icrs_y"),
+            t.f("q_stu_icrs_z"),
+        ]);
+        let e = error_vector(q_est, &q_true);
+        e.x.hypot(e.y).to_degrees() * 3600.0
+    };
+    let (mut unc, mut cor, mut m) = (0.0, 0.0, 0usize);
+    for p in packets
+        .iter()
+        .filter(|p| p.valid && u64::from(p.counter) >= from_exposure)
+    {
+        let (Some(t), Some(stars)) = (
+            truth_q.get(&u64::from(p.counter)),
+            measured.get(&u64::from(p.counter)),
+        ) else {
+            continue;
+        };
+        let epoch = 2026.0 + p.time_us as f64 * 1e-6 / (365.25 * 86_400.0);
+        let obs: Vec<Observation> = stars
+            .iter()
+            .filter_map(|(hip, x, y)| {
+                catalog.get(*hip).map(|s| Observation {
+                    stu: unproject(x / f, y / f),
+                    icrs: s.unit_vector_at(epoch),
+                    sigma_rad: 0.05 / f,
+                })
+            })
+            .collect();
+        let Ok(plain) = solve_wahba(&obs, None) else {
+            continue;
+        };
+        unc += cross(&plain.q_stu_icrs, t).powi(2);
+        cor += cross(&quat_from_wxyz(p.q_stu_icrs), t).powi(2);
+        m += 1;
+    }
+    assert!(m > 50, "only {m} attitudes scored");
+    (
+        (sum_d / n as f64).sqrt(),
+        (sum_r / n as f64).sqrt(),
+        (unc / m as f64).sqrt(),
+        (cor / m as f64).sqrt(),
+    )
+}
+
+fn run_learning_scenario(name: &str, slcan: bool) {
+    let dir = scratch(&format!("daemon-{name}"));
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let exposures = 900u64;
+    let (l, t, e) = (
+        link.to_str().unwrap(),
+        truth.to_str().unwrap(),
+        exposures.to_string(),
+    );
+    let mut args = vec![if slcan { "--slcan" } else { "--uart" }, "pty"];
+    args.extend(common_sim_args(l, t, &ref_port, &e));
+    let sim = Sim::spawn(&args);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let daemon = Daemon::spawn(&[
+        "--input".into(),
+        if slcan { "slcan" } else { "uart" }.into(),
+        "--device".into(),
+        l.into(),
+        "--reference-listen".into(),
+        format!("127.0.0.1:{ref_port}"),
+        "--udp".into(),
+        ground.local_addr().unwrap().to_string(),
+        "--log-dir".into(),
+        dir.display().to_string(),
+        "--checkpoint".into(),
+        dir.join("model.ckpt").display().to_string(),
+    ]);
+    let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
+        p.last()
+            .is_some_and(|a| u64::from(a.counter) + 1 >= exposures)
+    });
+    assert!(sim.wait(Duration::from_secs(30)));
+    daemon.signal(libc::SIGTERM);
+    assert!(
+        daemon.wait(Duration::from_secs(10)),
+        "daemon did not stop cleanly on SIGTERM"
+    );
+    assert!(
+        packets.len() as u64 >= exposures * 9 / 10,
+        "{} attitude packets for {exposures} exposures",
+        packets.len()
+    );
+    let learned = packets.last().map_or(0, |p| p.samples_learned);
+    assert!(learned > 5_000, "{learned} samples learned");
+    let (rms_d, rms_r, att_unc, att_cor) =
+        score(&truth, &dir.join("corrected.csv"), &packets, exposures / 2);
+    eprintln!("{name}: distortion RMS {rms_d:.4} px -> residual {rms_r:.4} px; cross-boresight attitude {att_unc:.3}\" -> {att_cor:.3}\"");
+    assert!(
+        rms_r <= rms_d / 3.0,
+        "{name}: residual {rms_r:.4} px vs distortion {rms_d:.4} px"
+    );
+    assert!(
+        att_cor < att_unc,
+        "{name}: corrected attitude {att_cor:.3}\" vs uncorrected {att_unc:.3}\""
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn uart_pty_learning_removes_the_distortion() {
+    run_learning_scenario("uart", false);
+}
+
+#[test]
+fn slcan_pty_learning_removes_the_distortion() {
+    run_learning_scenario("slcan", true);
+}
+
+#[test]
+fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
+    let dir = scratch("daemon-inline");
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let (l, t) = (link.to_str().unwrap(), truth.to_str().unwrap());
+    let mut args = vec!["--uart", "pty"];
+    args.extend(common_sim_args(l, t, &ref_port, "300"));
+    // The flight computer's side: a pty pair made here; the daemon writes to its slave.
+    let (master, slave) = serialport::TTYPort::pair().unwrap();
+    let slave_path = slave.name().unwrap();
+    let sim = Sim::spawn(&args);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let daemon = Daemon::spawn(&[
+        "--device".into(),
+        l.into(),
+        "--reference-listen".into(),
+        format!("127.0.0.1:{ref_port}"),
+        "--udp".into(),
+        ground.local_addr().unwrap().to_string(),
+        "--inline-kind".into(),
+        "uart".into(),
+        "--inline-device".into(),
+        slave_path,
+        "--log-dir".into(),
+        dir.display().to_string(),
+        "--checkpoint".into(),
+        dir.join("model.ckpt").display().to_string(),
+    ]);
+    let reader = master;
+    let rx = {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            let mut r = reader;
+            r.set_timeout(Duration::from_millis(200)).ok();
+            let deadline = Instant::now() + Duration::from_secs(40);
+            while Instant::now() < deadline {
+                match std::io::Read::read(&mut r, &mut buf) {
+                    Ok(n) if n > 0 => {
+                        if tx.send(buf[..n].to_vec()).is_err() {
+                            break;
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        });
+        rx
+    };
+    let packets = collect_attitude(&ground, Duration::from_secs(40), |p| {
+        p.last().is_some_and(|a| a.counter + 1 >= 300)
+    });
+    assert!(sim.wait(Duration::from_secs(30)));
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(10)));
+    assert!(packets.len() > 250);
+    let mut bytes = Vec::new();
+    while let Ok(chunk) = rx.recv_timeout(Duration::from_millis(500)) {
+        bytes.extend(chunk);
+    }
+    let mut decoder = stu_protocols::uart::UartDecoder::new();
+    let mut events = Vec::new();
+    decoder.push(&bytes, 0, &mut events);
+    let exposures: Vec<_> = events
+        .into_iter()
+        .filter_map(|e| {
+            if let TelemetryEvent::Exposure(x) = e {
+                Some(x)
+            } else {
+                None
+            }
+        })
+        .collect();
+    assert!(
+        exposures.len() > 250,
+        "{} corrected exposures decoded inline",
+        exposures.len()
+    );
+    // The inline centroids are the corrected ones of the log, to wire resolution (2^-13 px).
+    let (_, corr) = read_truth(&dir.join("corrected.csv"));
+    let logged: HashMap<(u64, u64), (f64, f64)> = corr
+        .iter()
+        .map(|c| {
+            (
+                (c.u("exposure"), c.u("hip")),
+                (c.f("x_corr_px"), c.f("y_corr_px")),
+            )
+        })
+        .collect();
+    let mut compared = 0;
+    for e in &exposures {
+        for s in &e.stars {
+            if let Some((x, y)) = logged.get(&(u64::from(e.counter), u64::from(s.hip))) {
+                assert!((s.x_px - x).abs() < 2e-4 && (s.y_px - y).abs() < 2e-4);
+                compared += 1;
+            }
+        }
+        assert!(
+            e.attitude.is_some_and(|a| a.valid),
+            "the corrected attitude travels inline"
+        );
+    }
+    assert!(compared > 2000, "{compared}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn restart_after_sigkill_resumes_from_the_last_checkpoint() {
+    let dir = scratch("daemon-restart");
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let (l, t) = (link.to_str().unwrap(), truth.to_str().unwrap());
+    let mut args = vec!["--uart", "pty", "--rate", "40"];
+    let mut rest = common_sim_args(l, t, &ref_port, "2000");
+    rest.drain(2..4); // the scenario's own --rate above
+    args.extend(rest);
+    let sim = Sim::spawn(&args);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let checkpoint = dir.join("model.ckpt");
+    let daemon_args: Vec<String> = vec![
+        "--device".into(),
+        l.into(),
+        "--reference-listen".into(),
+        format!("127.0.0.1:{ref_port}"),
+        "--udp".into(),
+        ground.local_addr().unwrap().to_string(),
+        "--checkpoint".into(),
+        checkpoint.display().to_string(),
+        "--checkpoint-every".into(),
+        "0.5".into(),
+    ];
+    let first = Daemon::spawn(&daemon_args);
+    // Learn until a few checkpoints are down, then kill without warning.
+    let before = collect_attitude(&ground, Duration::from_secs(30), |p| {
+        p.last().is_some_and(|a| a.samples_learned > 3_000)
+    });
+    assert!(!before.is_empty());
+    std::thread::sleep(Duration::from_millis(700));
+    first.signal(libc::SIGKILL);
+    let _ = first.wait(Duration::from_secs(5));
+    let saved =
+        stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap()).unwrap();
+    assert!(saved.samples_learned() > 0);
+    // Drop what the first daemon sent before it died, so the next packet is the new one's.
+    ground.set_nonblocking(true).unwrap();
+    let mut sink = [0u8; 4096];
+    while ground.recv(&mut sink).is_ok() {}
+    ground.set_nonblocking(false).unwrap();
+    let second = Daemon::spawn(&daemon_args);
+    let after = collect_attitude(&ground, Duration::from_secs(20), |p| !p.is_empty());
+    let resumed = after.first().map(|a| a.samples_learned).unwrap_or(0);
+    eprintln!(
+        "checkpoint before kill: {} samples; first packet after restart: {resumed}",
+        saved.samples_learned()
+    );
+    assert!(
+        resumed >= saved.samples_learned(),
+        "resumed with {resumed} < {}",
+        saved.samples_learned()
+    );
+    second.signal(libc::SIGTERM);
+    assert!(second.wait(Duration::from_secs(10)));
+    drop(sim);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn socketcan_input_runs_where_the_kernel_has_vcan() {
+    match socketcan::CanSocket::open("vcan0") {
+        Err(e) => {
+            // Written straight to stderr so the reason shows even though the test harness
+            // captures print macros.
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIP daemon over SocketCAN: cannot open vcan0 ({e}); this kernel has no SocketCAN/vcan (create one with `ip link add dev vcan0 type vcan && ip link set up vcan0`)"
+            );
+        }
+        Ok(_) => {
+            let dir = scratch("daemon-vcan");
+            let truth = dir.join("truth.csv");
+            let ref_port = free_port().to_string();
+            let sim = Sim::spawn(&[
+                "--can",
+                "vcan0",
+                "--rate",
+                "100",
+                "--exposures",
+                "400",
+                "--ref-udp",
+                &ref_port,
+                "--truth",
+                truth.to_str().unwrap(),
+            ]);
+            sim.wait_line("stu-sim: can", Duration::from_secs(20));
+            let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let daemon = Daemon::spawn(&[
+                "--input".into(),
+                "can".into(),
+                "--can-interface".into(),
+                "vcan0".into(),
+                "--reference-listen".into(),
+                format!("127.0.0.1:{ref_port}"),
+                "--udp".into(),
+                ground.local_addr().unwrap().to_string(),
+                "--checkpoint".into(),
+                dir.join("model.ckpt").display().to_string(),
+            ]);
+            let packets = collect_attitude(&ground, Duration::from_secs(30), |p| p.len() >= 300);
+            assert!(packets.len() >= 300, "{} packets over vcan", packets.len());
+            daemon.signal(libc::SIGTERM);
+            assert!(daemon.wait(Duration::from_secs(10)));
+            assert!(sim.wait(Duration::from_secs(30)));
+        }
+    }
+}
