@@ -324,11 +324,7 @@ fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
             let deadline = Instant::now() + Duration::from_secs(40);
             while Instant::now() < deadline {
                 match std::io::Read::read(&mut r, &mut buf) {
-                    Ok(n) if n > 0 => {
-                        if tx.send(buf[..n].to_vec()).is_err() {
-                            break;
-                        }
-                    }
+                    Ok(n) if n > 0 && tx.send(buf[..n].to_vec()).is_err() => break,
                     _ => {}
                 }
             }
