@@ -137,7 +137,7 @@ impl Default for ModelFile {
             schedule_q: 2.0,
             sigma_floor_steps: 1.5,
             grid_step_px: 8.0,
-            refresh_every_samples: 150,
+            refresh_every_samples: 300,
             cv_every_samples: 3_000,
             prior_grid: None,
             prior_weight: 1.0,
@@ -208,7 +208,7 @@ impl Default for OutputFile {
     }
 }
 
-/// `[checkpoint]`.
+/// `[checkpoint]`. An empty `path` switches checkpoints off.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct CheckpointFile {
@@ -650,7 +650,8 @@ impl ConfigFile {
             udp,
             inline,
             log_dir: o.log_dir.clone(),
-            checkpoint: c.path.clone(),
+            // An empty path switches checkpoints off.
+            checkpoint: c.path.clone().filter(|p| !p.as_os_str().is_empty()),
             checkpoint_every_s: c.every_s,
             status_every_s: self.status.every_s,
             metrics_listen,
@@ -706,5 +707,20 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("c.toml") && err.contains("baudrate"), "{err}");
+    }
+}
+
+#[cfg(test)]
+mod example_tests {
+    use super::*;
+
+    #[test]
+    fn shipped_example_configs_validate() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+        for name in ["uart-tracker.toml", "can-tracker.toml", "emulator.toml"] {
+            let file = ConfigFile::read(&dir.join(name)).unwrap();
+            let settings = file.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(!settings.udp.is_empty(), "{name}");
+        }
     }
 }

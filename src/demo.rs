@@ -30,7 +30,7 @@ pub struct DemoArgs {
     /// Wall-clock exposure rate of the emulator, Hz (faster than real time is fine).
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
-    /// Truth distortion of the emulator: paper, radial, legendre[:SEED].
+    /// Truth distortion of the emulator: `paper`, `radial` or `legendre[:SEED]`.
     #[arg(long, default_value = "paper")]
     pub shape: String,
     /// Worst-case truth distortion, px.
@@ -546,8 +546,7 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     let detector = settings.detector;
     let epoch = settings.epoch_jyear;
     let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+    let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;

@@ -18,6 +18,7 @@
 
 pub mod atomic_file;
 pub mod attitude;
+pub mod bench;
 pub mod calibrate;
 pub mod catalog;
 pub mod checkpoint;

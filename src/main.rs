@@ -39,6 +39,8 @@ enum Command {
     /// No hardware, no config: the emulator on a real pty and the daemon learning from it,
     /// then a before/after table and the true and learned maps.
     Demo(stu_hil::demo::DemoArgs),
+    /// Measure the daemon: latency at 100 Hz over a pty, and replay throughput.
+    Bench(stu_hil::bench::BenchArgs),
 }
 
 /// `stu-hil run`: every config key is also a flag. The named flags below cover the common
@@ -479,8 +481,7 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
     stu_hil::demo::init_logging();
     let catalog =
         std::sync::Arc::new(stu_hil::catalog::Catalog::hipparcos().map_err(|e| e.to_string())?);
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+    let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| format!("cannot start the runtime: {e}"))?;
@@ -595,6 +596,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run_daemon(*args),
         Command::Model(command) => run_model(command),
         Command::Demo(args) => stu_hil::demo::run_demo(args),
+        Command::Bench(args) => stu_hil::bench::run_bench(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

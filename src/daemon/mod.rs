@@ -20,7 +20,7 @@ use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::online::{OnlineConfigError, OnlineGrnn};
-use crate::grnn::sigma::{cross_validate, scheduled_sigma};
+use crate::grnn::sigma::{cross_validate_on, scheduled_sigma};
 use crate::grnn::Sample;
 use crate::pipeline::{
     CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
@@ -94,7 +94,7 @@ struct SigmaTuner {
     rng: SimRng,
     next_search_at: u64,
     every: u64,
-    search: Option<tokio::task::JoinHandle<Option<f64>>>,
+    search: Option<std::thread::JoinHandle<Option<f64>>>,
     floor_px: f64,
     sigma0_px: f64,
     n0: f64,
@@ -164,9 +164,8 @@ impl SigmaTuner {
                     }
                 }
                 if let Some(handle) = self.search.take() {
-                    // Finished: collect it without blocking.
-                    let result = futures_ready(handle);
-                    if let Some(sigma_res) = result {
+                    // Finished: joining does not block.
+                    if let Ok(Some(sigma_res)) = handle.join() {
                         // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
                         let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
                         let s = (sigma_res * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
@@ -179,10 +178,15 @@ impl SigmaTuner {
                     let samples = self.reservoir.clone();
                     let scale = model.config().scale;
                     let floor = self.floor_px.max(2.0);
-                    self.search = Some(tokio::task::spawn_blocking(move || {
+                    let spawned = std::thread::Builder::new().name("sigma-search".into()).spawn(move || {
+                        lower_thread_priority();
                         let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-                        cross_validate(&exact, floor, 200.0).map(|r| r.best.sigma_px)
-                    }));
+                        cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best.sigma_px)
+                    });
+                    match spawned {
+                        Ok(handle) => self.search = Some(handle),
+                        Err(e) => tracing::warn!("sigma search not started: {e}"),
+                    }
                 }
                 None
             }
@@ -190,14 +194,14 @@ impl SigmaTuner {
     }
 }
 
-/// The output of a finished blocking task (it has finished; this does not wait).
-fn futures_ready(handle: tokio::task::JoinHandle<Option<f64>>) -> Option<f64> {
-    let waker = std::task::Waker::noop();
-    let mut cx = std::task::Context::from_waker(waker);
-    let mut handle = handle;
-    match std::pin::Pin::new(&mut handle).poll(&mut cx) {
-        std::task::Poll::Ready(Ok(v)) => v,
-        _ => None,
+/// Give the calling thread the lowest CPU priority (nice 19), so a background sigma search
+/// never delays an exposure on a machine with few cores. Best effort.
+fn lower_thread_priority() {
+    // SAFETY: gettid has no preconditions; setpriority on our own thread id only changes its
+    // nice value (Linux keeps one per thread).
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 19);
     }
 }
 
@@ -352,6 +356,7 @@ pub async fn run(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_status = Instant::now();
     let mut last_checkpoint = Instant::now();
+    let mut last_refresh = Instant::now();
     let mut exposures_at_status = 0u64;
     let mut link_up = false;
     let is_replay = matches!(settings.input, InputSource::Replay { .. });
@@ -470,8 +475,12 @@ pub async fn run(
                     model.set_sigma_px(sigma);
                     model.refresh();
                 }
-                if pipeline.model().pending_samples() > 0 && now.duration_since(last_status) >= Duration::from_millis(500) {
+                // Samples that have waited a second for a refresh are folded in on a quiet link too.
+                if pipeline.model().pending_samples() > 0 && now.duration_since(last_refresh) >= Duration::from_secs(1) {
                     pipeline.model_mut().refresh();
+                }
+                if pipeline.model().pending_samples() == 0 {
+                    last_refresh = now;
                 }
                 if let Some(path) = &settings.checkpoint {
                     if now.duration_since(last_checkpoint).as_secs_f64() >= settings.checkpoint_every_s {

@@ -83,6 +83,13 @@ pub struct CvResult {
 /// Leave-one-out cross-validation of the exact GRNN over `cv_grid(min_px, max_px)`.
 /// Returns `None` with fewer than 2 samples. Runs on all available cores.
 pub fn cross_validate(model: &ExactGrnn, min_px: f64, max_px: f64) -> Option<CvResult> {
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    cross_validate_on(model, min_px, max_px, threads)
+}
+
+/// [`cross_validate`] on at most `threads` threads (the live daemon uses one, so a search
+/// never takes the core its exposures need).
+pub fn cross_validate_on(model: &ExactGrnn, min_px: f64, max_px: f64, threads: usize) -> Option<CvResult> {
     let cols = model.columns();
     let n = cols.len();
     if n < 2 || !(min_px > 0.0 && max_px >= min_px) {
@@ -95,9 +102,7 @@ pub fn cross_validate(model: &ExactGrnn, min_px: f64, max_px: f64) -> Option<CvR
         2
     };
     let inv_two_sigma_max_sq = 1.0 / (2.0 * max_px * max_px);
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |t| t.get())
-        .min(n);
+    let threads = threads.clamp(1, n);
     let chunk = n.div_ceil(threads);
     let partial_sums: Vec<Vec<f64>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads)
