@@ -45,7 +45,11 @@ fn exposures(catalog: &Catalog, count: u32, seed: u64) -> Vec<Exposure> {
     let mut rng = SimRng::new(seed);
     let mut out = Vec::with_capacity(count as usize);
     while out.len() < count as usize {
-        let q = attitude_from_boresight(rng.uniform_in(0.0, std::f64::consts::TAU), rng.uniform_in(-1.0, 1.0).asin(), rng.uniform_in(0.0, 6.28));
+        let q = attitude_from_boresight(
+            rng.uniform_in(0.0, std::f64::consts::TAU),
+            rng.uniform_in(-1.0, 1.0).asin(),
+            rng.uniform_in(0.0, 6.28),
+        );
         let view = catalog.stars_in_view(&q, &detector, 7.0, 2026.0);
         if view.len() < 15 {
             continue;
@@ -77,7 +81,10 @@ fn exposures(catalog: &Catalog, count: u32, seed: u64) -> Vec<Exposure> {
 }
 
 fn settings(overrides: &[(&str, String)]) -> Result<crate::config::Settings, String> {
-    let overrides: Vec<(String, String)> = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let overrides: Vec<(String, String)> = overrides
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
     ConfigFile::parse_with_overrides(Path::new("(bench)"), "", &overrides)
         .and_then(|f| f.validate())
         .map_err(|e| e.to_string())
@@ -99,10 +106,13 @@ fn percentile_us(sorted: &[f64], p: f64) -> f64 {
 
 /// Latency at a fixed exposure rate over a pty pair; returns sorted latencies in microseconds.
 pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f64>, String> {
-    let (mut master, slave) = serialport::TTYPort::pair().map_err(|e| format!("no pty pair: {e}"))?;
+    let (mut master, slave) =
+        serialport::TTYPort::pair().map_err(|e| format!("no pty pair: {e}"))?;
     let slave_path = slave.name().ok_or("pty has no name")?;
     let listener = UdpSocket::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
-    listener.set_read_timeout(Some(Duration::from_millis(200))).map_err(|e| e.to_string())?;
+    listener
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .map_err(|e| e.to_string())?;
     let destination = listener.local_addr().map_err(|e| e.to_string())?;
     let s = settings(&[
         ("input.device", format!("{slave_path:?}")),
@@ -125,9 +135,14 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     // The daemon on its own thread, as its own process would have it.
     let daemon = std::thread::spawn(move || {
-        rt.block_on(daemon::run(s, catalog, async {
-            let _ = stop_rx.await;
-        }, None))
+        rt.block_on(daemon::run(
+            s,
+            catalog,
+            async {
+                let _ = stop_rx.await;
+            },
+            None,
+        ))
     });
     // The receiver: attitude packets by counter.
     let recv_map = received.clone();
@@ -156,8 +171,13 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
         if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
-        master.write_all(frame).map_err(|e| format!("pty write: {e}"))?;
-        written.lock().unwrap_or_else(|p| p.into_inner()).insert(k as u32, Instant::now());
+        master
+            .write_all(frame)
+            .map_err(|e| format!("pty write: {e}"))?;
+        written
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(k as u32, Instant::now());
     }
     let _ = receiver.join();
     let _ = stop_tx.send(());
@@ -167,7 +187,10 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
     let r = received.lock().unwrap_or_else(|p| p.into_inner());
     let mut lat: Vec<f64> = w
         .iter()
-        .filter_map(|(k, t0)| r.get(k).map(|t1| t1.saturating_duration_since(*t0).as_secs_f64() * 1e6))
+        .filter_map(|(k, t0)| {
+            r.get(k)
+                .map(|t1| t1.saturating_duration_since(*t0).as_secs_f64() * 1e6)
+        })
         .collect();
     lat.sort_by(f64::total_cmp);
     Ok(lat)
@@ -189,7 +212,10 @@ pub fn throughput(catalog: Arc<Catalog>, count: u32, learning: &str) -> Result<(
         ("input.file", format!("{:?}", file.display().to_string())),
         ("input.replay_pace", "\"fast\"".into()),
         ("learning.mode", format!("{learning:?}")),
-        ("output.udp", format!("[\"{}\"]", sink.local_addr().map_err(|e| e.to_string())?)),
+        (
+            "output.udp",
+            format!("[\"{}\"]", sink.local_addr().map_err(|e| e.to_string())?),
+        ),
         ("checkpoint.path", "\"\"".into()),
         ("status.every_s", "0".into()),
     ])?;
@@ -205,7 +231,10 @@ pub fn throughput(catalog: Arc<Catalog>, count: u32, learning: &str) -> Result<(
 
 /// Run both measurements and print them.
 pub fn run_bench(args: BenchArgs) -> Result<(), String> {
-    if !(args.rate.is_finite() && args.rate > 0.0) || args.latency_exposures == 0 || args.replay_exposures == 0 {
+    if !(args.rate.is_finite() && args.rate > 0.0)
+        || args.latency_exposures == 0
+        || args.replay_exposures == 0
+    {
         return Err("--rate, --latency-exposures and --replay-exposures must be positive".into());
     }
     let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);

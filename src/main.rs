@@ -107,6 +107,9 @@ struct RunArgs {
     /// checkpoint.every_s.
     #[arg(long)]
     checkpoint_every: Option<f64>,
+    /// No checkpoints (checkpoint.path = ""): nothing learned survives a restart.
+    #[arg(long, conflicts_with = "checkpoint")]
+    no_checkpoint: bool,
     /// status.every_s: seconds between status lines.
     #[arg(long)]
     status_every: Option<f64>,
@@ -454,6 +457,9 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
     }
     if let Some(v) = &args.checkpoint {
         put("checkpoint.path", toml_string(&v.display().to_string()));
+    }
+    if args.no_checkpoint {
+        put("checkpoint.path", "\"\"".into());
     }
     if let Some(v) = args.checkpoint_every {
         put("checkpoint.every_s", v.to_string());

@@ -178,11 +178,13 @@ impl SigmaTuner {
                     let samples = self.reservoir.clone();
                     let scale = model.config().scale;
                     let floor = self.floor_px.max(2.0);
-                    let spawned = std::thread::Builder::new().name("sigma-search".into()).spawn(move || {
-                        lower_thread_priority();
-                        let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-                        cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best.sigma_px)
-                    });
+                    let spawned = std::thread::Builder::new()
+                        .name("sigma-search".into())
+                        .spawn(move || {
+                            lower_thread_priority();
+                            let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
+                            cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best.sigma_px)
+                        });
                     match spawned {
                         Ok(handle) => self.search = Some(handle),
                         Err(e) => tracing::warn!("sigma search not started: {e}"),

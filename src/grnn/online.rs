@@ -180,6 +180,8 @@ pub struct OnlineGrnn {
     lattice: Vec<[f64; 3]>,
     lattice_sigma_px: f64,
     learned_at_refresh: u64,
+    /// Whether the lattice was built from any data (learned samples or a prior).
+    lattice_has_data: bool,
 }
 
 impl OnlineGrnn {
@@ -204,6 +206,7 @@ impl OnlineGrnn {
             lattice: vec![[0.0; 3]; bins * side * side],
             lattice_sigma_px: sigma_px,
             learned_at_refresh: 0,
+            lattice_has_data: false,
         })
     }
 
@@ -449,6 +452,7 @@ impl OnlineGrnn {
         }
         self.lattice_sigma_px = sigma;
         self.learned_at_refresh = self.samples_learned;
+        self.lattice_has_data = self.accumulators.iter().any(|a| a[2] > 0.0);
     }
 
     /// Covariate kernel weight of bin `bin` for a query (Gaussian in scaled covariate space).
@@ -537,7 +541,7 @@ impl OnlineGrnn {
 
 impl ErrorEstimator for OnlineGrnn {
     fn estimate(&self, x_meas_px: f64, y_meas_px: f64, p: &Covariates) -> Option<[f64; 2]> {
-        if self.learned_at_refresh == 0 || !x_meas_px.is_finite() || !y_meas_px.is_finite() {
+        if !self.lattice_has_data || !x_meas_px.is_finite() || !y_meas_px.is_finite() {
             return None;
         }
         let [n1, n2, d] = self.lattice_sums(x_meas_px, y_meas_px, p);

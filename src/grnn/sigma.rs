@@ -89,7 +89,12 @@ pub fn cross_validate(model: &ExactGrnn, min_px: f64, max_px: f64) -> Option<CvR
 
 /// [`cross_validate`] on at most `threads` threads (the live daemon uses one, so a search
 /// never takes the core its exposures need).
-pub fn cross_validate_on(model: &ExactGrnn, min_px: f64, max_px: f64, threads: usize) -> Option<CvResult> {
+pub fn cross_validate_on(
+    model: &ExactGrnn,
+    min_px: f64,
+    max_px: f64,
+    threads: usize,
+) -> Option<CvResult> {
     let cols = model.columns();
     let n = cols.len();
     if n < 2 || !(min_px > 0.0 && max_px >= min_px) {

@@ -1,0 +1,451 @@
+//! The daemon under faults and through its control and model tooling, with stu-sim and stu-hil
+//! as separate processes: corrupted, truncated, dropped and garbage frames, misidentified
+//! stars, a port that vanishes and comes back as a new pty; freeze/unfreeze by signal; replay
+//! of a recorded stream; a prior map; `stu-hil model inspect|export-grid|merge`.
+
+mod sim_support;
+
+use sim_support::*;
+use std::io::Read;
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn stu_hil(args: &[String], log: Option<&Path>) -> Child {
+    let stderr = match log {
+        Some(p) => Stdio::from(std::fs::File::create(p).unwrap()),
+        None => Stdio::inherit(),
+    };
+    Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+        .args(args)
+        .env("STU_HIL_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+fn wait_exit(child: &mut Child, timeout: Duration) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Ok(Some(status)) = child.try_wait() {
+            return status.success();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    false
+}
+
+fn attitude_packets(
+    socket: &UdpSocket,
+    timeout: Duration,
+    mut done: impl FnMut(&[AttitudePacket]) -> bool,
+) -> Vec<AttitudePacket> {
+    socket
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let deadline = Instant::now() + timeout;
+    let mut out = Vec::new();
+    let mut buf = [0u8; 4096];
+    while Instant::now() < deadline && !done(&out) {
+        if let Ok(n) = socket.recv(&mut buf) {
+            if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
+                out.push(a);
+            }
+        }
+    }
+    out
+}
+
+fn s(v: &str) -> String {
+    v.to_string()
+}
+
+fn path(p: &Path) -> String {
+    p.display().to_string()
+}
+
+#[test]
+fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost() {
+    let dir = scratch("robust-faults");
+    let (link, truth, log) = (
+        dir.join("stu0"),
+        dir.join("truth.csv"),
+        dir.join("daemon.log"),
+    );
+    let ref_port = free_port().to_string();
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--rate",
+        "100",
+        "--exposure-interval",
+        "0.1",
+        "--exposures",
+        "700",
+        "--slew-rate",
+        "0.5",
+        "--seed",
+        "9",
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+        "--plate-scale-ppm-per-c",
+        "0",
+        "--ccd-shift-px-per-c",
+        "0,0",
+        "--corrupt-rate",
+        "0.0005",
+        "--garbage-rate",
+        "0.05",
+        "--truncate-rate",
+        "0.02",
+        "--drop-rate",
+        "0.02",
+        "--misid-rate",
+        "0.03",
+        "--reopen-every",
+        "2.5",
+        "--reopen-gap",
+        "0.3",
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let checkpoint = dir.join("model.ckpt");
+    let mut daemon = stu_hil(
+        &[
+            s("run"),
+            s("--device"),
+            path(&link),
+            s("--reference-listen"),
+            format!("127.0.0.1:{ref_port}"),
+            s("--udp"),
+            ground.local_addr().unwrap().to_string(),
+            s("--checkpoint"),
+            path(&checkpoint),
+            s("--checkpoint-every"),
+            s("1"),
+            s("--status-every"),
+            s("1"),
+            s("--log-dir"),
+            path(&dir),
+        ],
+        Some(&log),
+    );
+    let packets = attitude_packets(&ground, Duration::from_secs(60), |p| {
+        p.last().is_some_and(|a| a.counter >= 690)
+    });
+    assert!(sim.wait(Duration::from_secs(30)));
+    signal(&daemon, libc::SIGTERM);
+    assert!(
+        wait_exit(&mut daemon, Duration::from_secs(10)),
+        "daemon did not stop cleanly"
+    );
+    // Packets kept coming across every reopen, and learning never went backwards.
+    let last = packets.last().unwrap();
+    assert!(last.counter >= 600, "last counter {}", last.counter);
+    assert!(packets
+        .windows(2)
+        .all(|w| w[1].samples_learned >= w[0].samples_learned));
+    assert!(last.samples_learned > 4_000, "{}", last.samples_learned);
+    let saved =
+        stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap()).unwrap();
+    assert!(saved.samples_learned() >= last.samples_learned);
+    // Bad frames are counted by reason in the status line; the link going down is logged.
+    let mut text = String::new();
+    std::fs::File::open(&log)
+        .unwrap()
+        .read_to_string(&mut text)
+        .unwrap();
+    let status = text
+        .lines()
+        .rev()
+        .find(|l| l.contains("status:"))
+        .unwrap_or_default();
+    assert!(
+        status.contains("bad frames [") && !status.contains("bad frames []"),
+        "{status}"
+    );
+    assert!(
+        text.contains("link down") && text.contains("link up"),
+        "reopen not seen in the log"
+    );
+    // Misidentified stars were gated out of the solutions.
+    let gated: u64 = status
+        .split("gated ")
+        .nth(1)
+        .and_then(|r| r.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(gated > 50, "gated {gated}: {status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
+    let dir = scratch("robust-freeze");
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--rate",
+        "50",
+        "--exposures",
+        "600",
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut daemon = stu_hil(
+        &[
+            s("run"),
+            s("--device"),
+            path(&link),
+            s("--reference-listen"),
+            format!("127.0.0.1:{ref_port}"),
+            s("--udp"),
+            ground.local_addr().unwrap().to_string(),
+            s("--checkpoint"),
+            path(&dir.join("m.ckpt")),
+        ],
+        None,
+    );
+    let warm = attitude_packets(&ground, Duration::from_secs(20), |p| {
+        p.last().is_some_and(|a| a.samples_learned > 500)
+    });
+    assert!(!warm.last().unwrap().frozen);
+    signal(&daemon, libc::SIGUSR1);
+    let frozen = attitude_packets(&ground, Duration::from_secs(20), |p| {
+        p.iter().filter(|a| a.frozen).count() > 40
+    });
+    let frozen: Vec<_> = frozen.into_iter().filter(|a| a.frozen).collect();
+    assert!(frozen.len() > 40);
+    let first = frozen[0].samples_learned;
+    assert!(
+        frozen.iter().all(|a| a.samples_learned == first),
+        "learning went on while frozen"
+    );
+    signal(&daemon, libc::SIGUSR2);
+    let thawed = attitude_packets(&ground, Duration::from_secs(20), |p| {
+        p.last()
+            .is_some_and(|a| !a.frozen && a.samples_learned > first + 200)
+    });
+    assert!(thawed
+        .last()
+        .is_some_and(|a| !a.frozen && a.samples_learned > first));
+    signal(&daemon, libc::SIGTERM);
+    assert!(wait_exit(&mut daemon, Duration::from_secs(10)));
+    drop(sim);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Replay a recorded stream, then inspect, export and merge the model it left.
+#[test]
+fn replay_then_model_inspect_export_and_merge() {
+    let dir = scratch("robust-replay");
+    let (file, truth) = (dir.join("capture.bin"), dir.join("truth.csv"));
+    let sim = Sim::spawn(&[
+        "--out-file",
+        file.to_str().unwrap(),
+        "--rate",
+        "0",
+        "--exposures",
+        "1500",
+        "--truth",
+        truth.to_str().unwrap(),
+        "--seed",
+        "4",
+    ]);
+    assert!(sim.wait(Duration::from_secs(60)));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let checkpoint = dir.join("replay.ckpt");
+    let mut daemon = stu_hil(
+        &[
+            s("run"),
+            s("--input"),
+            s("replay"),
+            s("--replay"),
+            path(&file),
+            s("--learning"),
+            s("self"),
+            s("--udp"),
+            ground.local_addr().unwrap().to_string(),
+            s("--checkpoint"),
+            path(&checkpoint),
+        ],
+        None,
+    );
+    let packets = attitude_packets(&ground, Duration::from_secs(60), |p| p.len() >= 1500);
+    assert!(
+        wait_exit(&mut daemon, Duration::from_secs(30)),
+        "replay did not end by itself"
+    );
+    assert_eq!(packets.len(), 1500);
+    let inspect = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+        .args(["model", "inspect"])
+        .arg(&checkpoint)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&inspect.stdout).to_string();
+    // The last packet reports what was learned before its own exposure; the checkpoint has all.
+    let learned = stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap())
+        .unwrap()
+        .samples_learned();
+    assert!(learned >= packets.last().unwrap().samples_learned);
+    assert!(
+        inspect.status.success() && text.contains("samples learned"),
+        "{text}"
+    );
+    assert!(
+        learned > 10_000 && text.contains(&learned.to_string()),
+        "{learned}: {text}"
+    );
+    let grid = dir.join("grid.csv");
+    let export = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+        .args(["model", "export-grid"])
+        .arg(&checkpoint)
+        .arg("--out")
+        .arg(&grid)
+        .status()
+        .unwrap();
+    assert!(export.success());
+    let rows = std::fs::read_to_string(&grid).unwrap().lines().count();
+    assert_eq!(rows, 1 + 65 * 65);
+    let merged = dir.join("merged.ckpt");
+    let merge = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+        .args(["model", "merge"])
+        .arg(&checkpoint)
+        .arg(&checkpoint)
+        .arg("--out")
+        .arg(&merged)
+        .status()
+        .unwrap();
+    assert!(merge.success());
+    let m = stu_hil::checkpoint::decode(&merged, &std::fs::read(&merged).unwrap()).unwrap();
+    assert_eq!(m.samples_learned(), 2 * learned);
+    // A corrupt checkpoint is refused with a clear message.
+    let mut bytes = std::fs::read(&checkpoint).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    let bad = dir.join("bad.ckpt");
+    std::fs::write(&bad, bytes).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+        .args(["model", "inspect"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(
+        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("checksum mismatch")
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A prior map (here the emulator's truth sampled on a grid, as a ground calibration would give)
+/// corrects from the first exposure, with learning off.
+#[test]
+fn a_prior_map_corrects_from_the_first_exposure() {
+    use stu_hil::distortion::{Covariates, DistortionField, DistortionGrid, Shape, ShapeField};
+    let dir = scratch("robust-prior");
+    let detector = stu_hil::detector::Detector::default();
+    let field = ShapeField::new(Shape::Paper, &detector, 0.1);
+    let prior = dir.join("prior.csv");
+    let grid = DistortionGrid::sample(&detector, 8.0, |x, y| {
+        field.offset_px(x, y, &Covariates::default())
+    });
+    std::fs::write(&prior, grid.to_csv()).unwrap();
+    let (file, truth) = (dir.join("capture.bin"), dir.join("truth.csv"));
+    let sim = Sim::spawn(&[
+        "--out-file",
+        file.to_str().unwrap(),
+        "--rate",
+        "0",
+        "--exposures",
+        "50",
+        "--truth",
+        truth.to_str().unwrap(),
+        "--plate-scale-ppm-per-c",
+        "0",
+        "--ccd-shift-px-per-c",
+        "0,0",
+    ]);
+    assert!(sim.wait(Duration::from_secs(60)));
+    let mut daemon = stu_hil(
+        &[
+            s("run"),
+            s("--input"),
+            s("replay"),
+            s("--replay"),
+            path(&file),
+            s("--learning"),
+            s("off"),
+            s("--sigma"),
+            s("10"),
+            s("--prior-grid"),
+            path(&prior),
+            s("--log-dir"),
+            path(&dir),
+            s("--no-checkpoint"),
+        ],
+        None,
+    );
+    assert!(wait_exit(&mut daemon, Duration::from_secs(30)));
+    let (_, rows) = read_truth(&truth);
+    let (_, corr) = read_truth(&dir.join("corrected.csv"));
+    let by_key: std::collections::HashMap<(u64, u64), &Row> = rows
+        .iter()
+        .map(|r| ((r.u("exposure"), r.u("hip_reported")), r))
+        .collect();
+    let (mut sum_d, mut sum_r, mut n) = (0.0, 0.0, 0);
+    for c in corr.iter().filter(|c| c.u("exposure") < 10) {
+        let Some(t) = by_key.get(&(c.u("exposure"), c.u("hip"))) else {
+            continue;
+        };
+        let d = [
+            t.f("x_dist_px") - t.f("x_true_px"),
+            t.f("y_dist_px") - t.f("y_true_px"),
+        ];
+        let r = [
+            c.f("x_corr_px") - c.f("x_meas_px") + d[0],
+            c.f("y_corr_px") - c.f("y_meas_px") + d[1],
+        ];
+        sum_d += d[0] * d[0] + d[1] * d[1];
+        sum_r += r[0] * r[0] + r[1] * r[1];
+        n += 1;
+    }
+    assert!(n > 50, "{n}");
+    let (rms_d, rms_r) = ((sum_d / n as f64).sqrt(), (sum_r / n as f64).sqrt());
+    assert!(
+        rms_r < rms_d / 4.0,
+        "prior map: residual {rms_r:.4} vs distortion {rms_d:.4} px"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    let _: PathBuf = dir;
+}
