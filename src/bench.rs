@@ -48,7 +48,7 @@ fn exposures(catalog: &Catalog, count: u32, seed: u64) -> Vec<Exposure> {
         let q = attitude_from_boresight(
             rng.uniform_in(0.0, std::f64::consts::TAU),
             rng.uniform_in(-1.0, 1.0).asin(),
-            rng.uniform_in(0.0, 6.28),
+            rng.uniform_in(0.0, std::f64::consts::TAU),
         );
         let view = catalog.stars_in_view(&q, &detector, 7.0, 2026.0);
         if view.len() < 15 {
