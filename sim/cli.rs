@@ -37,7 +37,7 @@ pub struct Args {
     pub uart: Option<String>,
 
     /// Emulated USB-CAN adapter in slcan (Lawicel) mode on a pty or serial device: answers
-    /// O/L/C/S<n>/s/V/v/N/F/Z/X/M/m/W/Q/t/T/r/R, sends the exposure as CAN frames only while
+    /// `O/L/C/S<n>/s/V/v/N/F/Z/X/M/m/W/Q/t/T/r/R`, sends the exposure as CAN frames only while
     /// the channel is open.
     #[arg(long, value_name = "pty|DEVICE", help_heading = "Transports")]
     pub slcan: Option<String>,
@@ -202,7 +202,7 @@ pub struct Args {
     pub paper_stars: Option<usize>,
 
     // ---------------------------------------------------------------- truth distortion
-    /// Built-in truth distortion: paper, radial, legendre[:SEED] or none.
+    /// Built-in truth distortion: `paper`, `radial`, `legendre[:SEED]` or `none`.
     #[arg(long, default_value = "paper", help_heading = "Distortion and noise")]
     pub distortion: String,
 

@@ -8,7 +8,7 @@
 //! - [`faults`]: corrupted, dropped, truncated frames, garbage, misidentified stars.
 //! - [`transport`]: pty, serial device, SocketCAN, out-file.
 //! - [`slcan_adapter`]: the emulated USB-CAN adapter in slcan mode.
-//! - [`reference`]: the CCSDS reference-attitude feed over UDP.
+//! - [`reference`](mod@reference): the CCSDS reference-attitude feed over UDP.
 //! - [`truth_csv`]: the truth CSV writer.
 //! - [`shutdown`]: SIGINT/SIGTERM/SIGHUP to an orderly stop.
 //! - [`emulator`]: the loop tying them together.
