@@ -95,7 +95,7 @@ pub mod names {
     pub const GRNN_021: &str = "GRNN sigma=0.021";
     pub const GRNN_CV: &str = "GRNN sigma=LOO-CV";
     pub const ONLINE_CV: &str = "bounded GRNN (CV sigma)";
-    pub const LOCAL_LINEAR: &str = "local-linear GRNN (CV sigma)";
+    pub const LOCAL_LINEAR: &str = "local-linear GRNN (own CV)";
     pub const LEGENDRE: &str = "Legendre LSQ (PRESS degree)";
 }
 
@@ -204,8 +204,24 @@ pub fn run(config: &ReproduceConfig) -> Result<Vec<NoiseTable>, FigureError> {
                     format!("grid {:.1} px", model.grid_step_px()),
                 );
             }
-            let local_linear = LocalLinearGrnn::new(exact.clone());
-            record(5, Some(&local_linear), Some(cv_sigma), String::new());
+            // The local-linear variant gets its own leave-one-out sigma (a plane wants a wider kernel).
+            let ll_cv = crate::grnn::local_linear::cross_validate_local_linear(
+                &exact,
+                config.cv_min_px,
+                config.cv_max_px,
+                threads(),
+            );
+            let ll_sigma = ll_cv.as_ref().map_or(cv_sigma, |c| c.best.sigma_px);
+            let mut ll_base = exact.clone();
+            ll_base.set_sigma_px(ll_sigma);
+            let local_linear = LocalLinearGrnn::new(ll_base);
+            let ll_loo = ll_cv.as_ref().map_or(f64::NAN, |c| c.best.loo_rms_px);
+            record(
+                5,
+                Some(&local_linear),
+                Some(ll_sigma),
+                format!("LOO {ll_loo:.4} px"),
+            );
             if let Some(fit) =
                 LegendreFit::fit_best(&samples, &detector, config.legendre_max_degree)
             {
@@ -227,6 +243,10 @@ pub fn run(config: &ReproduceConfig) -> Result<Vec<NoiseTable>, FigureError> {
         tables.push(NoiseTable { noise_px, methods });
     }
     Ok(tables)
+}
+
+fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |t| t.get())
 }
 
 fn map_of(detector: &Detector, title: String, mut value: impl FnMut(f64, f64) -> f64) -> Map {

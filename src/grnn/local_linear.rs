@@ -7,8 +7,9 @@
 //! squares with the same weights `gamma_i` of eq 21, cancels that first-order term; `a` is the
 //! estimate. The weights, the sigma and the input scaling are the GRNN's own.
 
-use super::exact::ExactGrnn;
+use super::exact::{lanes, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
+use super::sigma::{cv_grid, power_chain, square_floored, times, CvPoint, CvResult, PaddedColumns};
 use super::ErrorEstimator;
 use crate::distortion::Covariates;
 use nalgebra::{Matrix3, Vector3};
@@ -127,5 +128,221 @@ mod tests {
         assert!((got[0] - want[0]).abs() < 1e-4, "{got:?} vs {want:?}");
         // The GRNN's edge bias here is about sigma * slope = 0.04 px.
         assert!((grnn[0] - want[0]).abs() > 0.02, "{grnn:?}");
+    }
+
+    #[test]
+    fn leave_one_out_matches_refitting_without_each_sample() {
+        let mut rng = SimRng::new(31);
+        let samples: Vec<Sample> = (0..121)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: [
+                        0.1 * (x / 70.0).sin() + 0.02 * rng.normal(),
+                        1e-4 * y + 0.02 * rng.normal(),
+                    ],
+                }
+            })
+            .collect();
+        let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
+        let result = cross_validate_local_linear(&model, 20.0, 200.0, 2).unwrap();
+        for point in &result.curve {
+            let mut total = 0.0;
+            for i in 0..samples.len() {
+                let mut others = samples.clone();
+                let out = others.remove(i);
+                let ll = LocalLinearGrnn::new(ExactGrnn::from_samples(
+                    &others,
+                    InputScale::POSITION_ONLY,
+                    point.sigma_px,
+                ));
+                let y = ll
+                    .estimate(out.x_meas_px, out.y_meas_px, &out.covariates)
+                    .unwrap();
+                total += (out.error_px[0] - y[0]).powi(2) + (out.error_px[1] - y[1]).powi(2);
+            }
+            let want = (total / (2 * samples.len()) as f64).sqrt();
+            assert!(
+                (point.loo_rms_px - want).abs() < 1e-7 * want,
+                "sigma {}: {} vs {want}",
+                point.sigma_px,
+                point.loo_rms_px
+            );
+        }
+    }
+}
+
+/// Leave-one-out search of the local-linear variant's own sigma, over the same grid as the
+/// GRNN's ([`super::sigma::cv_grid`]) and with the same one-`exp`-per-pair power chain: a plane
+/// needs a wider kernel than a constant, so reusing the GRNN's sigma would not be fair to it.
+/// Runs on up to `threads` threads.
+pub fn cross_validate_local_linear(
+    model: &ExactGrnn,
+    min_px: f64,
+    max_px: f64,
+    threads: usize,
+) -> Option<CvResult> {
+    let cols = model.columns();
+    let n = cols.len();
+    if n < 4 || !(min_px > 0.0 && max_px >= min_px) {
+        return None;
+    }
+    let grid = cv_grid(min_px, max_px);
+    let dims = if model.scale().uses_covariates() {
+        5
+    } else {
+        2
+    };
+    let padded = PaddedColumns::new(cols, dims);
+    let inv = 1.0 / (2.0 * max_px * max_px);
+    let threads = threads.clamp(1, n);
+    let chunk = n.div_ceil(threads);
+    let k = grid.len();
+    let partial: Vec<Vec<f64>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let rows = (t * chunk)..((t + 1) * chunk).min(n);
+                let padded = &padded;
+                let grid = &grid;
+                scope.spawn(move || ll_loo_rows(padded, dims, inv, k, grid, rows))
+            })
+            .collect();
+        handles.into_iter().filter_map(|h| h.join().ok()).collect()
+    });
+    if partial.len() != threads {
+        return None;
+    }
+    let curve: Vec<CvPoint> = grid
+        .iter()
+        .enumerate()
+        .map(|(s, &sigma_px)| CvPoint {
+            sigma_px,
+            loo_rms_px: (partial.iter().map(|p| p[s]).sum::<f64>() / (2 * n) as f64).sqrt(),
+        })
+        .collect();
+    let best = *curve
+        .iter()
+        .min_by(|a, b| a.loo_rms_px.total_cmp(&b.loo_rms_px))?;
+    Some(CvResult { curve, best })
+}
+
+/// Weighted moments of one sigma, lane by lane: `[S0, Sx, Sy, Sxx, Sxy, Syy]` and, per output,
+/// `[T0, Tx, Ty]` (offsets `dx = x_j - x_i`).
+#[derive(Clone, Copy)]
+struct Moments {
+    m: [[f64; LANES]; 12],
+}
+
+fn ll_loo_rows(
+    cols: &PaddedColumns,
+    dims: usize,
+    inv: f64,
+    k: usize,
+    grid: &[f64],
+    rows: std::ops::Range<usize>,
+) -> Vec<f64> {
+    let mut errors = vec![0.0; k];
+    let mut sums = vec![
+        Moments {
+            m: [[0.0; LANES]; 12]
+        };
+        k
+    ];
+    for i in rows {
+        let query: Vec<f64> = (0..dims).map(|d| cols.inputs[d][i]).collect();
+        sums.iter_mut().for_each(|s| {
+            *s = Moments {
+                m: [[0.0; LANES]; 12],
+            }
+        });
+        for base in (0..cols.padded_len).step_by(LANES) {
+            let mut d2 = [0.0; LANES];
+            for (d, q) in query.iter().enumerate() {
+                let c = lanes(&cols.inputs[d], base);
+                for lane in 0..LANES {
+                    let diff = q - c[lane];
+                    d2[lane] += diff * diff;
+                }
+            }
+            if (base..base + LANES).contains(&i) {
+                d2[i - base] = f64::INFINITY;
+            }
+            let (x, y) = (lanes(&cols.inputs[0], base), lanes(&cols.inputs[1], base));
+            let (y1, y2) = (lanes(&cols.y1, base), lanes(&cols.y2, base));
+            let mut terms = [[0.0; LANES]; 12];
+            let mut e = [0.0; LANES];
+            for lane in 0..LANES {
+                // Padding samples sit at infinity: give them zero weight and finite offsets.
+                let finite = d2[lane].is_finite();
+                e[lane] = if finite {
+                    exp_nonpositive(-d2[lane] * inv)
+                } else {
+                    0.0
+                };
+                let dx = if finite { x[lane] - query[0] } else { 0.0 };
+                let dy = if finite { y[lane] - query[1] } else { 0.0 };
+                terms[0][lane] = 1.0;
+                terms[1][lane] = dx;
+                terms[2][lane] = dy;
+                terms[3][lane] = dx * dx;
+                terms[4][lane] = dx * dy;
+                terms[5][lane] = dy * dy;
+                terms[6][lane] = y1[lane];
+                terms[7][lane] = dx * y1[lane];
+                terms[8][lane] = dy * y1[lane];
+                terms[9][lane] = y2[lane];
+                terms[10][lane] = dx * y2[lane];
+                terms[11][lane] = dy * y2[lane];
+            }
+            power_chain!(e, k, |s, power| {
+                let slot = &mut sums[s].m;
+                for t in 0..12 {
+                    for lane in 0..LANES {
+                        slot[t][lane] += power[lane] * terms[t][lane];
+                    }
+                }
+            });
+        }
+        for (s, total) in errors.iter_mut().enumerate() {
+            let m: Vec<f64> = sums[s].m.iter().map(|l| l.iter().sum()).collect();
+            let prediction = solve_plane(&m, grid[s]);
+            let [p1, p2] = prediction.unwrap_or([0.0, 0.0]);
+            *total += (cols.y1[i] - p1).powi(2) + (cols.y2[i] - p2).powi(2);
+        }
+    }
+    errors
+}
+
+/// The intercepts of the weighted planes from the moments, with the estimator's own ridge;
+/// the GRNN value where the plane is undetermined; `None` without weight.
+fn solve_plane(m: &[f64], sigma_px: f64) -> Option<[f64; 2]> {
+    if m[0] <= 0.0 {
+        return None;
+    }
+    let ridge = 1e-9 * m[0] * sigma_px * sigma_px;
+    let a = Matrix3::new(
+        m[0],
+        m[1],
+        m[2],
+        m[1],
+        m[3] + ridge,
+        m[4],
+        m[2],
+        m[4],
+        m[5] + ridge,
+    );
+    let nw = [m[6] / m[0], m[9] / m[0]];
+    let Some(inverse) = a.try_inverse() else {
+        return Some(nw);
+    };
+    let p1 = (inverse * Vector3::new(m[6], m[7], m[8]))[0];
+    let p2 = (inverse * Vector3::new(m[9], m[10], m[11]))[0];
+    if p1.is_finite() && p2.is_finite() {
+        Some([p1, p2])
+    } else {
+        Some(nw)
     }
 }

@@ -183,15 +183,15 @@ fn loo_squared_errors(
 }
 
 /// Columns padded to a whole number of lanes; padding samples sit infinitely far away.
-struct PaddedColumns {
-    inputs: Vec<Vec<f64>>,
-    y1: Vec<f64>,
-    y2: Vec<f64>,
-    padded_len: usize,
+pub(crate) struct PaddedColumns {
+    pub(crate) inputs: Vec<Vec<f64>>,
+    pub(crate) y1: Vec<f64>,
+    pub(crate) y2: Vec<f64>,
+    pub(crate) padded_len: usize,
 }
 
 impl PaddedColumns {
-    fn new(cols: &Columns, dims: usize) -> Self {
+    pub(crate) fn new(cols: &Columns, dims: usize) -> Self {
         let padded_len = cols.len().div_ceil(LANES) * LANES;
         let pad = |v: &Vec<f64>, fill: f64| {
             let mut p = v.clone();
@@ -256,8 +256,38 @@ impl LaneSums {
     }
 }
 
+/// Run `body` with `s` bound to 0..k and `power` to `e^(m_s)` for the sigmas of [`cv_grid`]:
+/// `m = 1, 2, 3`, then `m_s = 2 m_(s-2)`, each power by one squaring of an earlier one. A macro,
+/// not a closure, so the body is compiled inline into the vectorised loop (a closure here cost
+/// a factor of 3 in the leave-one-out benchmark).
+macro_rules! power_chain {
+    ($e:expr, $k:expr, |$s:ident, $power:ident| $body:expr) => {{
+        let e: &[f64; LANES] = &$e;
+        let k: usize = $k;
+        let e2 = times(e, e);
+        let e3 = times(&e2, e);
+        let (mut older, mut newer) = (e2, e3);
+        for $s in 0..k {
+            let current = match $s {
+                0 => *e,
+                1 => e2,
+                2 => e3,
+                _ => {
+                    let p = square_floored(&older);
+                    older = newer;
+                    newer = p;
+                    p
+                }
+            };
+            let $power = &current;
+            $body;
+        }
+    }};
+}
+pub(crate) use power_chain;
+
 #[inline(always)]
-fn square_floored(v: &[f64; LANES]) -> [f64; LANES] {
+pub(crate) fn square_floored(v: &[f64; LANES]) -> [f64; LANES] {
     let mut out = [0.0; LANES];
     for lane in 0..LANES {
         let b = if v[lane] < POWER_FLOOR { 0.0 } else { v[lane] };
@@ -267,7 +297,7 @@ fn square_floored(v: &[f64; LANES]) -> [f64; LANES] {
 }
 
 #[inline(always)]
-fn times(a: &[f64; LANES], b: &[f64; LANES]) -> [f64; LANES] {
+pub(crate) fn times(a: &[f64; LANES], b: &[f64; LANES]) -> [f64; LANES] {
     let mut out = [0.0; LANES];
     for lane in 0..LANES {
         out[lane] = a[lane] * b[lane];
@@ -316,23 +346,7 @@ fn loo_portable<const D: usize>(
                     nearest_y[lane]
                 };
             }
-            // Powers e^(m_k) for m = 1, 2, 3, then m_k = 2 m_(k-2) by squaring.
-            let e2 = times(&e, &e);
-            let e3 = times(&e2, &e);
-            sums[0].add(&e, &y1, &y2);
-            if k > 1 {
-                sums[1].add(&e2, &y1, &y2);
-            }
-            if k > 2 {
-                sums[2].add(&e3, &y1, &y2);
-            }
-            let (mut older, mut newer) = (e2, e3);
-            for slot in sums.iter_mut().take(k).skip(3) {
-                let power = square_floored(&older);
-                slot.add(&power, &y1, &y2);
-                older = newer;
-                newer = power;
-            }
+            power_chain!(e, k, |s, power| sums[s].add(power, &y1, &y2));
         }
         let (best_lane, _) =
             nearest_d2
