@@ -11,6 +11,7 @@
 //! SIGUSR1 and unfrozen with SIGUSR2; the state is in every attitude packet.
 
 pub mod input;
+pub mod metrics;
 pub mod output;
 
 use crate::catalog::Catalog;
@@ -333,6 +334,18 @@ pub async fn run(
         ),
         None => None,
     };
+    let metrics_snapshot: metrics::Snapshot = Default::default();
+    let mut metrics_task = None;
+    if let Some(addr) = settings.metrics_listen {
+        let listener = metrics::bind(addr)
+            .await
+            .map_err(io_error(format!("status.metrics_listen {addr}")))?;
+        tracing::info!("metrics on http://{addr}/metrics");
+        metrics_task = Some(tokio::spawn(metrics::serve(
+            listener,
+            metrics_snapshot.clone(),
+        )));
+    }
     let mut usr1 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
         .map_err(io_error("SIGUSR1 handler"))?;
     let mut usr2 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined2())
@@ -502,6 +515,31 @@ pub async fn run(
                         }
                     }
                 }
+                if metrics_task.is_some() {
+                    let c = pipeline.counters();
+                    let text = metrics::render(&metrics::Metrics {
+                        link_up,
+                        exposures_in: c.exposures,
+                        exposures_out,
+                        bad_frames: summary_bad.iter().map(|(k, v)| (*k, *v)).collect(),
+                        stars_dropped: vec![
+                            ("unknown_id", c.stars_unknown_id),
+                            ("non_finite", c.stars_non_finite),
+                            ("off_detector", c.stars_off_detector),
+                            ("gated", c.stars_gated_out),
+                        ],
+                        samples_learned: pipeline.model().samples_learned(),
+                        frozen: pipeline.model().is_frozen(),
+                        sigma_px: pipeline.model().lattice_sigma_px(),
+                        references: references_received,
+                        unmatched,
+                        checkpoints: checkpoints_written,
+                        checkpoint_failures,
+                    });
+                    if let Ok(mut guard) = metrics_snapshot.lock() {
+                        *guard = text;
+                    }
+                }
                 if settings.status_every_s > 0.0 && now.duration_since(last_status).as_secs_f64() >= settings.status_every_s {
                     let interval = now.duration_since(last_status).as_secs_f64();
                     last_status = now;
@@ -540,6 +578,9 @@ pub async fn run(
         }
     }
     input_task.abort();
+    if let Some(h) = metrics_task {
+        h.abort();
+    }
     if let Some(h) = reference_task_handle {
         h.abort();
     }
