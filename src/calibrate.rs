@@ -76,6 +76,8 @@ pub struct CalibrateReport {
     pub covariates_used: Vec<&'static str>,
     pub ignored_columns: Vec<String>,
     pub grid_nodes: Option<usize>,
+    /// Covariates the exported grid was evaluated at (medians of the samples').
+    pub grid_covariates: Covariates,
     pub predictions_written: Option<usize>,
 }
 
@@ -234,6 +236,9 @@ pub fn run(
         EstimatorKind::Exact => Box::new(exact),
         EstimatorKind::LocalLinear => Box::new(LocalLinearGrnn::new(exact)),
         EstimatorKind::Online => {
+            if !covariates_used.is_empty() {
+                warn("--estimator online builds the bounded model on position only here (its covariate axes are daemon settings); the covariate columns are not used");
+            }
             let mut config = OnlineGrnnConfig::new(options.detector);
             config.max_grid_step_px = options.grid_step_px.min(8.0);
             let mut model = OnlineGrnn::new(config, sigma_px)?;
@@ -245,10 +250,12 @@ pub fn run(
         }
     };
     // Build every output in memory first: nothing is written unless all of it succeeds.
+    // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
+    let grid_covariates = median_covariates(&samples, &present);
     let grid = options.export_grid.as_ref().map(|path| {
         let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
             estimator
-                .estimate(x, y, &Covariates::default())
+                .estimate(x, y, &grid_covariates)
                 .unwrap_or([0.0, 0.0])
         });
         (path, grid)
@@ -273,6 +280,7 @@ pub fn run(
         covariates_used,
         ignored_columns,
         grid_nodes: None,
+        grid_covariates,
         predictions_written: None,
     };
     if let Some((path, grid)) = grid {
@@ -285,6 +293,23 @@ pub fn run(
         report.predictions_written = Some(rows);
     }
     Ok(report)
+}
+
+/// Per-covariate medians over the samples for the covariates present (0 for absent ones).
+fn median_covariates(samples: &[Sample], present: &[bool; 3]) -> Covariates {
+    let median = |k: usize| -> f64 {
+        if !present[k] || samples.is_empty() {
+            return 0.0;
+        }
+        let mut v: Vec<f64> = samples.iter().map(|s| s.covariates.as_array()[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    Covariates {
+        b_v: median(0),
+        ccd_temp_c: median(1),
+        optics_temp_c: median(2),
+    }
 }
 
 /// The query rows with `dx_px,dy_px,x_corr_px,y_corr_px` appended.

@@ -117,6 +117,16 @@ impl Reader<'_> {
     }
 }
 
+/// Whether bytes are a whole checkpoint of this format version (magic, version, checksum),
+/// without building the model.
+pub fn verify(bytes: &[u8]) -> bool {
+    if bytes.len() < 24 || &bytes[..8] != MAGIC || bytes[8..12] != FORMAT_VERSION.to_le_bytes() {
+        return false;
+    }
+    let (body, crc) = bytes.split_at(bytes.len() - 4);
+    CRC32C.checksum(body).to_le_bytes() == crc
+}
+
 /// Parse a checkpoint's bytes into its layout and model, checking magic, version and checksum.
 pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> {
     let path_buf = || path.to_path_buf();
@@ -164,7 +174,10 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> 
         scale,
         covariate_axes: axes,
     };
-    let sigma_px = r.f64().ok_or_else(malformed)?;
+    let sigma_px = r
+        .f64()
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .ok_or_else(malformed)?;
     let samples_learned = r.u64().ok_or_else(malformed)?;
     let frozen = r.take::<1>().ok_or_else(malformed)?[0] != 0;
     let count = r.u64().ok_or_else(malformed)?;
@@ -201,9 +214,10 @@ pub fn save(path: &Path, model: &OnlineGrnn) -> Result<(), CheckpointError> {
         source,
     };
     if path.exists() {
-        // Only a checkpoint that still reads back cleanly is worth keeping as the fallback.
+        // Only a checkpoint that is whole (magic, version, checksum) is worth keeping as the
+        // fallback; a corrupt one is never promoted over a good `.prev`.
         if let Ok(bytes) = std::fs::read(path) {
-            if decode(path, &bytes).is_ok() {
+            if verify(&bytes) {
                 std::fs::rename(path, previous_path(path)).map_err(write_err)?;
             }
         }
@@ -260,6 +274,13 @@ pub fn load(path: &Path, expected: &OnlineGrnnConfig) -> Result<Option<Loaded>, 
                 skipped: None,
             }))
         }
+        // A readable checkpoint of another layout or version holds the newest learned state:
+        // stop, rather than resume from an older file and overwrite it at the next save.
+        Some(Err(
+            e @ (CheckpointError::Incompatible { .. }
+            | CheckpointError::Version { .. }
+            | CheckpointError::Layout { .. }),
+        )) => return Err(e),
         Some(Err(e)) => Some(e),
         None => None,
     };
@@ -354,6 +375,13 @@ mod tests {
         save(&path, &model(5)).unwrap();
         let err = load(&path, &other).unwrap_err().to_string();
         assert!(err.contains("layout differs"), "{err}");
+        // ... even when a compatible `.prev` exists: the newest state is not passed over.
+        save(&path, &model(6)).unwrap();
+        assert!(previous_path(&path).exists());
+        assert!(matches!(
+            load(&path, &other),
+            Err(CheckpointError::Incompatible { .. })
+        ));
         assert!(matches!(
             decode(&path, b"garbage garbage garbage!"),
             Err(CheckpointError::Magic { .. })

@@ -159,7 +159,9 @@ pub struct LearningFile {
     pub frozen: bool,
     /// One-axis centroid noise assumed for attitude weights, px.
     pub centroid_sigma_px: f64,
-    /// Attitude residual gate, in sigmas.
+    /// Attitude residual gate, in sigmas of `centroid_sigma_px`: the default 20 x 0.05 px = 1 px
+    /// keeps stars whose distortion is not yet learned and rejects misidentified ones (which are
+    /// many pixels off).
     pub gate_sigma: f64,
     /// Learning errors beyond this are treated as misidentified stars, px.
     pub max_learn_error_px: f64,
@@ -175,7 +177,7 @@ impl Default for LearningFile {
             reference_wait_ms: 500,
             frozen: false,
             centroid_sigma_px: 0.05,
-            gate_sigma: 6.0,
+            gate_sigma: 20.0,
             max_learn_error_px: 2.0,
             epoch_jyear: 2026.0,
         }
@@ -192,6 +194,11 @@ pub struct OutputFile {
     pub inline_kind: Option<String>,
     pub inline_device: Option<String>,
     pub inline_baud: u32,
+    /// `none`, `even` or `odd`.
+    pub inline_parity: String,
+    pub inline_stop_bits: u8,
+    /// Bit rate an slcan inline adapter is opened at (S0..S8 as bit/s).
+    pub inline_can_bitrate: u32,
     /// Directory for `corrected.csv` and `corrected_attitude.csv`.
     pub log_dir: Option<PathBuf>,
 }
@@ -203,6 +210,9 @@ impl Default for OutputFile {
             inline_kind: None,
             inline_device: None,
             inline_baud: 115_200,
+            inline_parity: "none".into(),
+            inline_stop_bits: 1,
+            inline_can_bitrate: 1_000_000,
             log_dir: None,
         }
     }
@@ -373,7 +383,8 @@ pub struct Settings {
     pub max_learn_error_px: f64,
     pub epoch_jyear: f64,
     pub udp: Vec<SocketAddr>,
-    pub inline: Option<(bool, SerialSettings)>,
+    /// Inline re-emission: the port, and for slcan the bit rate to open the adapter at.
+    pub inline: Option<(Option<stu_protocols::slcan::Bitrate>, SerialSettings)>,
     pub log_dir: Option<PathBuf>,
     pub checkpoint: Option<PathBuf>,
     pub checkpoint_every_s: f64,
@@ -389,8 +400,30 @@ fn positive(key: &'static str, v: f64) -> Result<f64, ConfigError> {
     }
 }
 
+/// The config keys of one serial port's settings, for error messages.
+struct SerialKeys {
+    device: &'static str,
+    baud: &'static str,
+    parity: &'static str,
+    stop_bits: &'static str,
+}
+
+const INPUT_KEYS: SerialKeys = SerialKeys {
+    device: "input.device",
+    baud: "input.baud",
+    parity: "input.parity",
+    stop_bits: "input.stop_bits",
+};
+
+const INLINE_KEYS: SerialKeys = SerialKeys {
+    device: "output.inline_device",
+    baud: "output.inline_baud",
+    parity: "output.inline_parity",
+    stop_bits: "output.inline_stop_bits",
+};
+
 fn serial(
-    key: &'static str,
+    keys: &SerialKeys,
     device: &Option<String>,
     baud: u32,
     parity: &str,
@@ -399,10 +432,10 @@ fn serial(
     let device = device
         .clone()
         .filter(|d| !d.is_empty())
-        .ok_or_else(|| key_error(key, "a serial device path is required"))?;
+        .ok_or_else(|| key_error(keys.device, "a serial device path is required"))?;
     if !(50..=20_000_000).contains(&baud) {
         return Err(key_error(
-            "input.baud",
+            keys.baud,
             format!("{baud} is out of range (50..=20000000)"),
         ));
     }
@@ -412,7 +445,7 @@ fn serial(
         "odd" => tokio_serial::Parity::Odd,
         other => {
             return Err(key_error(
-                "input.parity",
+                keys.parity,
                 format!("`{other}`: expected none, even or odd"),
             ))
         }
@@ -422,7 +455,7 @@ fn serial(
         2 => tokio_serial::StopBits::Two,
         other => {
             return Err(key_error(
-                "input.stop_bits",
+                keys.stop_bits,
                 format!("{other}: expected 1 or 2"),
             ))
         }
@@ -458,7 +491,7 @@ impl ConfigFile {
         let i = &self.input;
         let input = match i.kind.as_str() {
             "uart" => InputSource::Uart(serial(
-                "input.device",
+                &INPUT_KEYS,
                 &i.device,
                 i.baud,
                 &i.parity,
@@ -475,7 +508,7 @@ impl ConfigFile {
                     ));
                 }
                 InputSource::Slcan {
-                    serial: serial("input.device", &i.device, i.baud, &i.parity, i.stop_bits)?,
+                    serial: serial(&INPUT_KEYS, &i.device, i.baud, &i.parity, i.stop_bits)?,
                     bitrate: i.can_bitrate,
                 }
             }
@@ -599,13 +632,25 @@ impl ConfigFile {
         let inline = match o.inline_kind.as_deref() {
             None => None,
             Some(kind @ ("uart" | "slcan")) => Some((
-                kind == "slcan",
+                if kind == "slcan" {
+                    Some(slcan_bitrate(o.inline_can_bitrate).ok_or_else(|| {
+                        key_error(
+                            "output.inline_can_bitrate",
+                            format!(
+                                "{} bit/s is not one of the slcan rates S0..S8",
+                                o.inline_can_bitrate
+                            ),
+                        )
+                    })?)
+                } else {
+                    None
+                },
                 serial(
-                    "output.inline_device",
+                    &INLINE_KEYS,
                     &o.inline_device,
                     o.inline_baud,
-                    "none",
-                    1,
+                    &o.inline_parity,
+                    o.inline_stop_bits,
                 )?,
             )),
             Some(other) => {

@@ -492,6 +492,8 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     for stale in [
         checkpoint.clone(),
         crate::checkpoint::previous_path(&checkpoint),
+        args.out.join("corrected.csv"),
+        args.out.join("corrected_attitude.csv"),
     ] {
         let _ = std::fs::remove_file(stale);
     }

@@ -356,7 +356,19 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         }
     );
     if let (Some(nodes), Some(path)) = (report.grid_nodes, &args.export_grid) {
-        eprintln!("calibrate: wrote {nodes} grid nodes to {}", path.display());
+        let c = report.grid_covariates;
+        let at = if report.covariates_used.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " (at the median covariates: b_v {:.3}, ccd {:.2} C, optics {:.2} C)",
+                c.b_v, c.ccd_temp_c, c.optics_temp_c
+            )
+        };
+        eprintln!(
+            "calibrate: wrote {nodes} grid nodes to {}{at}",
+            path.display()
+        );
     }
     if let (Some(rows), Some(path)) = (report.predictions_written, &args.predictions) {
         eprintln!(

@@ -244,19 +244,32 @@ impl Pipeline {
         }
     }
 
-    /// Learn from a corrected exposure given the reference `q_stu_icrs` (eq 8: `z_hat = T A v`,
-    /// eq 23-24 projection, eq 25-26 errors). Only stars the attitude gate kept are learned.
-    /// Returns the number of samples learned; each learned sample is also pushed to
-    /// `learned_samples` (the daemon keeps a reservoir of them for sigma selection).
+    /// Learn from a corrected exposure given an external reference `q_stu_icrs` (eq 8:
+    /// `z_hat = T A v`, eq 23-24 projection, eq 25-26 errors). Every kept star is learned whose
+    /// error against the reference is within `max_learn_error_px` (a misidentified star is many
+    /// pixels off); the daemon's own attitude gate is not consulted, so stars with large
+    /// distortion, which that gate may reject before learning, are learned too. Returns the
+    /// number of samples learned; each is also pushed to `learned_samples` (the daemon keeps a
+    /// reservoir of them for sigma selection).
     pub fn learn(
         &mut self,
         exposure: &CorrectedExposure,
         q_ref_stu_icrs: &UnitQuaternion<f64>,
         learned_samples: &mut Vec<Sample>,
     ) -> usize {
+        self.learn_stars(exposure, q_ref_stu_icrs, false, learned_samples)
+    }
+
+    fn learn_stars(
+        &mut self,
+        exposure: &CorrectedExposure,
+        q_ref_stu_icrs: &UnitQuaternion<f64>,
+        only_gated_in: bool,
+        learned_samples: &mut Vec<Sample>,
+    ) -> usize {
         let f = self.settings.detector.focal_px();
         let mut learned = 0;
-        for star in exposure.stars.iter().filter(|s| s.used) {
+        for star in exposure.stars.iter().filter(|s| s.used || !only_gated_in) {
             let z_hat = q_ref_stu_icrs * star.icrs;
             let Some((x, y)) = project(&z_hat) else {
                 self.counters.samples_outlier += 1;
@@ -291,7 +304,8 @@ impl Pipeline {
         learned
     }
 
-    /// Learn from the exposure's own corrected solution (the `self` source).
+    /// Learn from the exposure's own corrected solution (the `self` source): only the stars that
+    /// solution kept, since a star it rejected would otherwise teach its own error.
     pub fn learn_from_own_solution(
         &mut self,
         exposure: &CorrectedExposure,
@@ -301,7 +315,7 @@ impl Pipeline {
             // Fewer than 4 stars leave the solution too dependent on each star to teach anything.
             Some(a) if a.stars_used() >= 4 => {
                 let q = a.q_stu_icrs;
-                self.learn(exposure, &q, learned_samples)
+                self.learn_stars(exposure, &q, true, learned_samples)
             }
             _ => 0,
         }

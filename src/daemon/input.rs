@@ -67,6 +67,27 @@ pub async fn run_input(source: InputSource, max_backoff_ms: u64, tx: mpsc::Sende
     }
 }
 
+/// Report a failed open, wait, and double the backoff (up to the maximum); false when the
+/// pipeline has gone away.
+async fn open_failed(
+    tx: &mpsc::Sender<InputEvent>,
+    what: String,
+    backoff_ms: &mut u64,
+    max_backoff_ms: u64,
+) -> bool {
+    let detail = format!("{what}; retrying in {backoff_ms} ms");
+    if tx
+        .send(InputEvent::Link { up: false, detail })
+        .await
+        .is_err()
+    {
+        return false;
+    }
+    tokio::time::sleep(Duration::from_millis(*backoff_ms)).await;
+    *backoff_ms = (*backoff_ms * 2).min(max_backoff_ms);
+    true
+}
+
 fn decoder_for(slcan: bool) -> Box<dyn TelemetryDecoder + Send> {
     if slcan {
         Box::new(SlcanCanDecoder::default())
@@ -95,19 +116,10 @@ async fn serial_loop(
         let mut port = match opened {
             Ok(port) => port,
             Err(e) => {
-                let detail = format!(
-                    "{}: cannot open: {e}; retrying in {backoff_ms} ms",
-                    serial.device
-                );
-                if tx
-                    .send(InputEvent::Link { up: false, detail })
-                    .await
-                    .is_err()
-                {
+                let what = format!("{}: cannot open: {e}", serial.device);
+                if !open_failed(&tx, what, &mut backoff_ms, max_backoff_ms).await {
                     return;
                 }
-                tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
-                backoff_ms = (backoff_ms * 2).min(max_backoff_ms);
                 continue;
             }
         };
@@ -178,17 +190,10 @@ async fn can_loop(interface: String, max_backoff_ms: u64, tx: mpsc::Sender<Input
         let socket = match socketcan::tokio::CanSocket::open(&interface) {
             Ok(s) => s,
             Err(e) => {
-                let detail =
-                    format!("CAN {interface}: cannot open: {e}; retrying in {backoff_ms} ms");
-                if tx
-                    .send(InputEvent::Link { up: false, detail })
-                    .await
-                    .is_err()
-                {
+                let what = format!("CAN {interface}: cannot open: {e}");
+                if !open_failed(&tx, what, &mut backoff_ms, max_backoff_ms).await {
                     return;
                 }
-                tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
-                backoff_ms = (backoff_ms * 2).min(max_backoff_ms);
                 continue;
             }
         };

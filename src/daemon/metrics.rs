@@ -112,6 +112,8 @@ pub fn render(m: &Metrics<'_>) -> String {
 pub async fn serve(listener: tokio::net::TcpListener, snapshot: Snapshot) {
     loop {
         let Ok((mut stream, _)) = listener.accept().await else {
+            // Out of descriptors or similar: wait instead of spinning.
+            tokio::time::sleep(Duration::from_millis(100)).await;
             continue;
         };
         let body = snapshot.lock().map(|s| s.clone()).unwrap_or_default();

@@ -78,6 +78,8 @@ pub struct RunSummary {
     pub bad_frames: BTreeMap<&'static str, u64>,
     pub references_received: u64,
     pub references_bad: u64,
+    /// References whose time tag disagreed with their exposure's (not learned).
+    pub references_mismatched: u64,
     pub unmatched_exposures: u64,
     pub inline_dropped: u64,
     pub udp_send_errors: u64,
@@ -229,7 +231,21 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
         let weight = settings.model_file.prior_weight;
-        for (x, y, d) in grid.nodes() {
+        let limit = settings.detector.half_extent_px() + 1.0;
+        let off = grid
+            .nodes()
+            .filter(|(x, y, _)| x.abs() > limit || y.abs() > limit)
+            .count();
+        if off > 0 {
+            tracing::warn!(
+                "prior map {}: {off} nodes lie off the detector and are left out",
+                prior.display()
+            );
+        }
+        for (x, y, d) in grid
+            .nodes()
+            .filter(|(x, y, _)| x.abs() <= limit && y.abs() <= limit)
+        {
             model.learn_prior(
                 &Sample {
                     x_meas_px: x,
@@ -250,20 +266,22 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
     Ok(model)
 }
 
-async fn reference_task(
-    socket: tokio::net::UdpSocket,
-    tx: mpsc::Sender<Option<(u32, UnitQuaternion<f64>)>>,
-) {
+/// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
+type Reference = (u32, u64, UnitQuaternion<f64>);
+
+async fn reference_task(socket: tokio::net::UdpSocket, tx: mpsc::Sender<Option<Reference>>) {
     let mut buf = vec![0u8; 2048];
     loop {
         let Ok((n, _)) = socket.recv_from(&mut buf).await else {
+            // A socket error (e.g. out of descriptors): wait instead of spinning.
+            tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
         };
         let parsed = match decode_packet(&buf[..n]) {
             Ok((Packet::Reference(r), _))
                 if r.valid && r.q_stu_icrs.iter().all(|v| v.is_finite()) =>
             {
-                Some((r.counter, quat_from_wxyz(r.q_stu_icrs)))
+                Some((r.counter, r.time_us, quat_from_wxyz(r.q_stu_icrs)))
             }
             _ => None,
         };
@@ -271,6 +289,16 @@ async fn reference_task(
             return;
         }
     }
+}
+
+/// Most exposures kept waiting for their reference.
+const MAX_PENDING: usize = 4096;
+/// Most references kept waiting for their exposure.
+const MAX_EARLY_REFERENCES: usize = 1024;
+
+/// Whether a reference's time tag belongs to an exposure's (within 1 ms).
+fn same_time(reference_us: u64, exposure_us: u64) -> bool {
+    reference_us.abs_diff(exposure_us) <= 1_000
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -293,6 +321,21 @@ pub async fn run(
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
     if settings.start_frozen {
         model.set_frozen(true);
+    } else if model.is_frozen() {
+        tracing::info!(
+            "the checkpoint was saved with learning frozen: it stays frozen (SIGUSR2 unfreezes)"
+        );
+    }
+    if let SigmaMode::Fixed(sigma) = settings.sigma {
+        // A fixed sigma in the configuration wins over the one a checkpoint carries.
+        if (model.sigma_px() - sigma).abs() > 1e-12 {
+            tracing::info!(
+                "sigma {:.2} px from the checkpoint -> {sigma:.2} px (model.sigma)",
+                model.sigma_px()
+            );
+            model.set_sigma_px(sigma);
+            model.refresh();
+        }
     }
     let pipeline_settings = PipelineSettings {
         detector: settings.detector,
@@ -362,7 +405,10 @@ pub async fn run(
     let (mut checkpoints_written, mut checkpoint_failures) = (0u64, 0u64);
     let wait = Duration::from_millis(settings.reference_wait_ms);
     let mut pending: VecDeque<(CorrectedExposure, Instant)> = VecDeque::new();
-    let mut early_refs: HashMap<u32, UnitQuaternion<f64>> = HashMap::new();
+    // References that came before their exposure: counter -> (time tag, attitude, arrival).
+    let mut early_refs: HashMap<u32, (u64, UnitQuaternion<f64>, Instant)> = HashMap::new();
+    let mut references_mismatched = 0u64;
+    let mut checkpoint_job: Option<tokio::task::JoinHandle<Result<(), CheckpointError>>> = None;
     let mut early_order: VecDeque<u32> = VecDeque::new();
     let mut learned_now: Vec<Sample> = Vec::new();
     let mut latencies: Vec<Duration> = Vec::new();
@@ -374,6 +420,7 @@ pub async fn run(
     let mut last_refresh = Instant::now();
     let mut exposures_at_status = 0u64;
     let mut link_up = false;
+    let mut down_reported = false;
     let is_replay = matches!(settings.input, InputSource::Replay { .. });
     tokio::pin!(shutdown);
 
@@ -397,7 +444,6 @@ pub async fn run(
 
     loop {
         tokio::select! {
-            biased;
             _ = &mut shutdown => break,
             Some(event) = input_rx.recv() => match event {
                 InputEvent::Exposure { exposure, received } => {
@@ -428,10 +474,19 @@ pub async fn run(
                     exposures_out += 1;
                     match source {
                         LearningSource::External => {
-                            if let Some(q) = early_refs.remove(&corrected.counter) {
-                                learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now);
-                            } else {
-                                pending.push_back((corrected, Instant::now() + wait));
+                            match early_refs.remove(&corrected.counter) {
+                                Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => {
+                                    learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now);
+                                }
+                                Some(_) => references_mismatched += 1,
+                                None => {
+                                    pending.push_back((corrected, Instant::now() + wait));
+                                    // Bounded: a reference feed that stopped must not grow memory.
+                                    while pending.len() > MAX_PENDING {
+                                        pending.pop_front();
+                                        unmatched += 1;
+                                    }
+                                }
                             }
                         }
                         LearningSource::SelfSolution => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
@@ -446,10 +501,13 @@ pub async fn run(
                     tracing::debug!("bad frame: {}", reason.as_str());
                 }
                 InputEvent::Link { up, detail } => {
+                    // One warning per outage (the first failed open included); retries are debug.
                     if up {
                         tracing::info!("link up: {detail}");
-                    } else if link_up || is_replay {
+                        down_reported = false;
+                    } else if !down_reported || is_replay {
                         tracing::warn!("link down: {detail}");
+                        down_reported = true;
                     } else {
                         tracing::debug!("link still down: {detail}");
                     }
@@ -458,20 +516,26 @@ pub async fn run(
                 InputEvent::Ended => break,
             },
             Some(reference) = ref_rx.recv() => {
-                let Some((counter, q)) = reference else {
+                let Some((counter, time_us, q)) = reference else {
                     references_bad += 1;
                     continue;
                 };
                 references_received += 1;
                 if let Some(index) = pending.iter().position(|(e, _)| e.counter == counter) {
                     if let Some((exposure, _)) = pending.remove(index) {
-                        learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now);
+                        // Counter and time tag must both agree (a tracker reboot reuses counters).
+                        if same_time(time_us, exposure.time_us) {
+                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now);
+                        } else {
+                            references_mismatched += 1;
+                        }
                     }
                 } else {
-                    // The reference came first: keep it (bounded) until its exposure arrives.
-                    early_refs.insert(counter, q);
-                    early_order.push_back(counter);
-                    while early_order.len() > 1024 {
+                    // The reference came first: keep it (bounded, aged) until its exposure arrives.
+                    if early_refs.insert(counter, (time_us, q, Instant::now())).is_none() {
+                        early_order.push_back(counter);
+                    }
+                    while early_order.len() > MAX_EARLY_REFERENCES {
                         if let Some(old) = early_order.pop_front() {
                             early_refs.remove(&old);
                         }
@@ -484,6 +548,9 @@ pub async fn run(
                     pending.pop_front();
                     unmatched += 1;
                 }
+                let max_age = wait * 2 + Duration::from_secs(1);
+                early_refs.retain(|_, (_, _, arrived)| now.duration_since(*arrived) <= max_age);
+                early_order.retain(|c| early_refs.contains_key(c));
                 if let Some(sigma) = tuner.update(pipeline.model()) {
                     let model = pipeline.model_mut();
                     tracing::info!("sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)", model.sigma_px(), tuner.reservoir.len());
@@ -497,12 +564,10 @@ pub async fn run(
                 if pipeline.model().pending_samples() == 0 {
                     last_refresh = now;
                 }
-                if let Some(path) = &settings.checkpoint {
-                    if now.duration_since(last_checkpoint).as_secs_f64() >= settings.checkpoint_every_s {
-                        last_checkpoint = now;
-                        let path = path.clone();
-                        let model = pipeline.model().clone();
-                        match tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)).await {
+                // Checkpoints are written off the event loop; the loop only collects the outcome.
+                if checkpoint_job.as_ref().is_some_and(|job| job.is_finished()) {
+                    if let Some(job) = checkpoint_job.take() {
+                        match job.await {
                             Ok(Ok(())) => checkpoints_written += 1,
                             Ok(Err(e)) => {
                                 checkpoint_failures += 1;
@@ -514,6 +579,19 @@ pub async fn run(
                             }
                         }
                     }
+                }
+                if let Some(path) = &settings.checkpoint {
+                    if checkpoint_job.is_none() && now.duration_since(last_checkpoint).as_secs_f64() >= settings.checkpoint_every_s {
+                        last_checkpoint = now;
+                        let path = path.clone();
+                        let model = pipeline.model().clone();
+                        checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)));
+                    }
+                }
+                if settings.status_every_s <= 0.0 || latencies.len() > 100_000 {
+                    // Nobody reads the interval statistics: keep them from growing.
+                    latencies.clear();
+                    residuals_arcsec.clear();
                 }
                 if metrics_task.is_some() {
                     let c = pipeline.counters();
@@ -550,13 +628,13 @@ pub async fn run(
                     let c = pipeline.counters();
                     let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
                     tracing::info!(
-                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
                         if link_up { "up" } else { "down" },
                         c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
                         bad.join(", "),
                         c.stars_unknown_id, c.stars_non_finite, c.stars_off_detector, c.stars_gated_out,
                         pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
-                        pipeline.model().lattice_sigma_px(), references_received, unmatched, rms,
+                        pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
                         percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
                     );
                     exposures_at_status = exposures_out;
@@ -578,6 +656,12 @@ pub async fn run(
         }
     }
     input_task.abort();
+    if let Some(job) = checkpoint_job.take() {
+        // Let an in-flight checkpoint finish before the final one replaces it.
+        if !matches!(job.await, Ok(Ok(()))) {
+            checkpoint_failures += 1;
+        }
+    }
     if let Some(h) = metrics_task {
         h.abort();
     }
@@ -612,6 +696,7 @@ pub async fn run(
         bad_frames: summary_bad,
         references_received,
         references_bad,
+        references_mismatched,
         unmatched_exposures: unmatched,
         inline_dropped,
         udp_send_errors: udp.send_errors,

@@ -155,13 +155,13 @@ pub fn corrected_exposure_message(e: &CorrectedExposure) -> Exposure {
 /// backoff; exposures arriving while it is down are dropped (counted by the caller through
 /// `try_send` failures).
 pub fn spawn_inline(
-    slcan: bool,
+    slcan: Option<stu_protocols::slcan::Bitrate>,
     serial: SerialSettings,
     max_backoff_ms: u64,
 ) -> mpsc::Sender<Exposure> {
     let (tx, mut rx) = mpsc::channel::<Exposure>(64);
     tokio::spawn(async move {
-        let mut encoder: Box<dyn TelemetryEncoder + Send> = if slcan {
+        let mut encoder: Box<dyn TelemetryEncoder + Send> = if slcan.is_some() {
             Box::new(SlcanCanEncoder::new())
         } else {
             Box::new(UartEncoder::new())
@@ -169,8 +169,11 @@ pub fn spawn_inline(
         let mut backoff_ms = 50;
         let mut bytes = Vec::with_capacity(1024);
         'reopen: loop {
-            let mut port = match tokio_serial::new(&serial.device, serial.baud).open_native_async()
-            {
+            let opened = tokio_serial::new(&serial.device, serial.baud)
+                .parity(serial.parity)
+                .stop_bits(serial.stop_bits)
+                .open_native_async();
+            let port = match opened {
                 Ok(p) => p,
                 Err(e) => {
                     tracing::warn!(
@@ -188,24 +191,50 @@ pub fn spawn_inline(
                 }
             };
             backoff_ms = 50;
+            // Whatever the peer sends back (an slcan adapter's replies) is read and dropped, so
+            // its input buffer never fills.
+            let (mut reader, mut port) = tokio::io::split(port);
+            let drain = tokio::spawn(async move {
+                let mut sink = [0u8; 512];
+                while matches!(tokio::io::AsyncReadExt::read(&mut reader, &mut sink).await, Ok(n) if n > 0)
+                {
+                }
+            });
+            if let Some(rate) = slcan {
+                // Bring the adapter up before asking it to transmit (ICD-CAN section 5).
+                let open = stu_protocols::slcan::SlcanCanDecoder::open_sequence(rate);
+                if AsyncWriteExt::write_all(&mut port, &open).await.is_err() {
+                    drain.abort();
+                    tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
+                    continue 'reopen;
+                }
+            }
             while let Some(exposure) = rx.recv().await {
                 bytes.clear();
                 if encoder.encode(&exposure, &mut bytes).is_err() {
                     continue;
                 }
                 if let Err(e) = AsyncWriteExt::write_all(&mut port, &bytes).await {
+                    drain.abort();
                     tracing::warn!(
                         "inline output {}: write failed: {e}; reopening",
                         serial.device
                     );
+                    tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
                     continue 'reopen;
                 }
             }
+            drain.abort();
             return;
         }
     });
     tx
 }
+
+const STAR_HEADER: &str =
+    "exposure,time_us,hip,x_meas_px,y_meas_px,x_corr_px,y_corr_px,dx_px,dy_px";
+const ATTITUDE_HEADER: &str = "exposure,time_us,valid,stars_used,q_stu_icrs_w,q_stu_icrs_x,q_stu_icrs_y,q_stu_icrs_z,\
+q_body_icrs_w,q_body_icrs_x,q_body_icrs_y,q_body_icrs_z,residual_rms_arcsec,samples_learned,frozen,learning_mode";
 
 /// The corrected CSV log: `corrected.csv` (per star) and `corrected_attitude.csv` (per exposure).
 pub struct CorrectedLog {
@@ -214,20 +243,24 @@ pub struct CorrectedLog {
 }
 
 impl CorrectedLog {
-    /// Create both files in `dir` (created if missing), with their headers.
+    /// Open both files in `dir` (created if missing) for appending, so a restart after a crash
+    /// keeps what was logged; a header is written only into a new or empty file.
     pub fn create(dir: &Path) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir)?;
-        let mut stars = BufWriter::new(File::create(dir.join("corrected.csv"))?);
-        writeln!(
-            stars,
-            "exposure,time_us,hip,x_meas_px,y_meas_px,x_corr_px,y_corr_px,dx_px,dy_px"
-        )?;
-        let mut attitude = BufWriter::new(File::create(dir.join("corrected_attitude.csv"))?);
-        writeln!(
-            attitude,
-            "exposure,time_us,valid,stars_used,q_stu_icrs_w,q_stu_icrs_x,q_stu_icrs_y,q_stu_icrs_z,\
-q_body_icrs_w,q_body_icrs_x,q_body_icrs_y,q_body_icrs_z,residual_rms_arcsec,samples_learned,frozen,learning_mode"
-        )?;
+        let open = |name: &str, header: &str| -> std::io::Result<BufWriter<File>> {
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(dir.join(name))?;
+            let empty = file.metadata()?.len() == 0;
+            let mut w = BufWriter::new(file);
+            if empty {
+                writeln!(w, "{header}")?;
+            }
+            Ok(w)
+        };
+        let stars = open("corrected.csv", STAR_HEADER)?;
+        let attitude = open("corrected_attitude.csv", ATTITUDE_HEADER)?;
         Ok(Self { stars, attitude })
     }
 

@@ -123,8 +123,10 @@ impl ExactGrnn {
         } else {
             weighted_sums::<2>(&self.columns, &query, inv_two_sigma_sq)
         };
-        // den >= 1: the nearest sample has weight exp(0).
-        Some([num1 / den, num2 / den])
+        // den >= 1 (the nearest sample has weight exp(0)) unless the query is so far out that
+        // squared distances overflow; such a query has no meaningful estimate.
+        let estimate = [num1 / den, num2 / den];
+        estimate.iter().all(|v| v.is_finite()).then_some(estimate)
     }
 }
 

@@ -9,7 +9,9 @@
 
 use super::exact::{lanes, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
-use super::sigma::{cv_grid, power_chain, square_floored, times, CvPoint, CvResult, PaddedColumns};
+use super::sigma::{
+    cv_grid, loo_search, power_chain, square_floored, times, CvResult, PaddedColumns,
+};
 use super::ErrorEstimator;
 use crate::distortion::Covariates;
 use nalgebra::{Matrix3, Vector3};
@@ -198,35 +200,10 @@ pub fn cross_validate_local_linear(
     };
     let padded = PaddedColumns::new(cols, dims);
     let inv = 1.0 / (2.0 * max_px * max_px);
-    let threads = threads.clamp(1, n);
-    let chunk = n.div_ceil(threads);
     let k = grid.len();
-    let partial: Vec<Vec<f64>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let rows = (t * chunk)..((t + 1) * chunk).min(n);
-                let padded = &padded;
-                let grid = &grid;
-                scope.spawn(move || ll_loo_rows(padded, dims, inv, k, grid, rows))
-            })
-            .collect();
-        handles.into_iter().filter_map(|h| h.join().ok()).collect()
-    });
-    if partial.len() != threads {
-        return None;
-    }
-    let curve: Vec<CvPoint> = grid
-        .iter()
-        .enumerate()
-        .map(|(s, &sigma_px)| CvPoint {
-            sigma_px,
-            loo_rms_px: (partial.iter().map(|p| p[s]).sum::<f64>() / (2 * n) as f64).sqrt(),
-        })
-        .collect();
-    let best = *curve
-        .iter()
-        .min_by(|a, b| a.loo_rms_px.total_cmp(&b.loo_rms_px))?;
-    Some(CvResult { curve, best })
+    loo_search(n, &grid, threads, |rows| {
+        ll_loo_rows(&padded, dims, inv, k, &grid, rows)
+    })
 }
 
 /// Weighted moments of one sigma, lane by lane: `[S0, Sx, Sy, Sxx, Sxy, Syy]` and, per output,

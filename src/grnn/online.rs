@@ -334,6 +334,24 @@ impl OnlineGrnn {
             self.samples_rejected += 1;
             return LearnOutcome::Rejected;
         }
+        self.splat(sample, 1.0);
+        self.samples_learned += 1;
+        LearnOutcome::Learned
+    }
+
+    /// Seed the accumulators with a prior sample (for example a node of a ground-calibration
+    /// map) of the given weight in equivalent samples. Priors are not counted as learned.
+    pub fn learn_prior(&mut self, sample: &Sample, weight: f64) {
+        if !(sample.is_finite() && weight.is_finite() && weight > 0.0) {
+            self.samples_rejected += 1;
+            return;
+        }
+        self.splat(sample, weight);
+    }
+
+    /// Share `weight` of a sample between its neighbouring centres (bilinear in position, linear
+    /// along each enabled covariate axis) and add it to their accumulators.
+    fn splat(&mut self, sample: &Sample, weight: f64) {
         let (ix, tx) = self.spatial_locate(sample.x_meas_px);
         let (iy, ty) = self.spatial_locate(sample.y_meas_px);
         let (corners, count) = self.covariate_corners(&sample.covariates);
@@ -347,40 +365,10 @@ impl OnlineGrnn {
                 (self.side, (1.0 - tx) * ty),
                 (self.side + 1, tx * ty),
             ] {
-                let w = w * wc;
+                let w = w * wc * weight;
                 let acc = &mut self.accumulators[base + offset];
                 acc[0] += w * y1;
                 acc[1] += w * y2;
-                acc[2] += w;
-            }
-        }
-        self.samples_learned += 1;
-        LearnOutcome::Learned
-    }
-
-    /// Seed the accumulators with a prior sample (for example a node of a ground-calibration
-    /// map) of the given weight in equivalent samples. Priors are not counted as learned.
-    pub fn learn_prior(&mut self, sample: &Sample, weight: f64) {
-        if !(sample.is_finite() && weight.is_finite() && weight > 0.0) {
-            self.samples_rejected += 1;
-            return;
-        }
-        let (ix, tx) = self.spatial_locate(sample.x_meas_px);
-        let (iy, ty) = self.spatial_locate(sample.y_meas_px);
-        let (corners, count) = self.covariate_corners(&sample.covariates);
-        let area = self.side * self.side;
-        for &(bin, wc) in &corners[..count] {
-            let base = bin * area + iy * self.side + ix;
-            for (offset, w) in [
-                (0, (1.0 - tx) * (1.0 - ty)),
-                (1, tx * (1.0 - ty)),
-                (self.side, (1.0 - tx) * ty),
-                (self.side + 1, tx * ty),
-            ] {
-                let w = w * wc * weight;
-                let acc = &mut self.accumulators[base + offset];
-                acc[0] += w * sample.error_px[0];
-                acc[1] += w * sample.error_px[1];
                 acc[2] += w;
             }
         }
@@ -396,7 +384,7 @@ impl OnlineGrnn {
                 a[k] += b[k];
             }
         }
-        self.samples_learned += other.samples_learned;
+        self.samples_learned = self.samples_learned.saturating_add(other.samples_learned);
         self.refresh();
         Ok(())
     }
