@@ -416,6 +416,43 @@ mod tests {
     }
 
     #[test]
+    fn body_attitude_goes_through_the_mounting() {
+        // T_bar: the STU boresight along body +x (a 90 deg turn about body y, eq 5).
+        let t_bar = crate::geometry::euler123(&nalgebra::Vector3::new(
+            0.0,
+            std::f64::consts::FRAC_PI_2,
+            0.0,
+        ));
+        let q_stu_body = UnitQuaternion::from_rotation_matrix(
+            &nalgebra::Rotation3::from_matrix_unchecked(t_bar),
+        );
+        let catalog = Arc::new(Catalog::hipparcos().unwrap());
+        let model = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
+        let mut p = Pipeline::new(
+            catalog.clone(),
+            PipelineSettings {
+                q_stu_body,
+                ..settings()
+            },
+            model,
+            LearningSource::Off,
+        );
+        let field = ShapeField::new(Shape::Paper, &Detector::default(), 0.0);
+        let (e, q_stu_icrs) = exposure(&catalog, 3, &mut SimRng::new(3), &field);
+        let out = p.correct(&e);
+        let q_body = out.q_body_icrs.unwrap();
+        // Oracle: a star's ICRS direction taken into the body frame, then by T_bar into the STU
+        // frame, lands where the STU attitude puts it (eq 2: z = T A v).
+        let v = out.stars[0].icrs;
+        let via_body = t_bar * (q_body * v);
+        let direct = q_stu_icrs * v;
+        assert!(
+            (via_body - direct).norm() < 1e-5,
+            "{via_body:?} vs {direct:?}"
+        );
+    }
+
+    #[test]
     fn learning_with_the_true_attitude_removes_most_of_the_distortion() {
         let catalog = Arc::new(Catalog::hipparcos().unwrap());
         let d = Detector::default();

@@ -368,6 +368,53 @@ fn replay_then_model_inspect_export_and_merge() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Replay at the recorded pace follows the exposures' time tags.
+#[test]
+fn replay_at_the_recorded_pace_follows_the_time_tags() {
+    let dir = scratch("robust-paced");
+    let file = dir.join("capture.bin");
+    // 60 exposures 25 ms apart in tracker time: 1.475 s from the first to the last.
+    let sim = Sim::spawn(&[
+        "--out-file",
+        file.to_str().unwrap(),
+        "--rate",
+        "0",
+        "--exposure-interval",
+        "0.025",
+        "--exposures",
+        "60",
+    ]);
+    assert!(sim.wait(Duration::from_secs(60)));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let start = Instant::now();
+    let mut daemon = stu_hil(
+        &[
+            s("run"),
+            s("--input"),
+            s("replay"),
+            s("--replay"),
+            path(&file),
+            s("--replay-pace"),
+            s("recorded"),
+            s("--learning"),
+            s("off"),
+            s("--udp"),
+            ground.local_addr().unwrap().to_string(),
+            s("--no-checkpoint"),
+        ],
+        None,
+    );
+    let packets = attitude_packets(&ground, Duration::from_secs(20), |p| p.len() >= 60);
+    let elapsed = start.elapsed().as_secs_f64();
+    assert!(wait_exit(&mut daemon, Duration::from_secs(10)));
+    assert_eq!(packets.len(), 60);
+    assert!(
+        elapsed >= 1.45,
+        "replayed in {elapsed:.2} s, faster than recorded"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A prior map (here the emulator's truth sampled on a grid, as a ground calibration would give)
 /// corrects from the first exposure, with learning off.
 #[test]
