@@ -126,6 +126,36 @@ pub struct ModelFile {
     pub prior_grid: Option<PathBuf>,
     /// Weight of the prior map in equivalent samples per grid node.
     pub prior_weight: f64,
+    /// Covariate nodes of the bounded model (eq 22): star colour B-V (mag).
+    pub b_v_axis: AxisFile,
+    /// CCD temperature nodes (deg C).
+    pub ccd_temp_axis: AxisFile,
+    /// Optics temperature nodes (deg C).
+    pub optics_temp_axis: AxisFile,
+    /// Covariate scales (eq 16): px per magnitude of B-V and px per deg C.
+    pub b_v_px_per_mag: f64,
+    pub ccd_px_per_c: f64,
+    pub optics_px_per_c: f64,
+}
+
+/// Nodes along one covariate; `nodes = 1` (the default) leaves the covariate out. Keep the node
+/// spacing times the scale at or below sigma, e.g. 2 deg C at 10 px/deg C for sigma 20 px.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AxisFile {
+    pub min: f64,
+    pub max: f64,
+    pub nodes: usize,
+}
+
+impl Default for AxisFile {
+    fn default() -> Self {
+        Self {
+            min: 0.0,
+            max: 0.0,
+            nodes: 1,
+        }
+    }
 }
 
 impl Default for ModelFile {
@@ -141,6 +171,12 @@ impl Default for ModelFile {
             cv_every_samples: 3_000,
             prior_grid: None,
             prior_weight: 1.0,
+            b_v_axis: AxisFile::default(),
+            ccd_temp_axis: AxisFile::default(),
+            optics_temp_axis: AxisFile::default(),
+            b_v_px_per_mag: crate::grnn::InputScale::DEFAULT.b_v_px_per_mag,
+            ccd_px_per_c: crate::grnn::InputScale::DEFAULT.ccd_px_per_c,
+            optics_px_per_c: crate::grnn::InputScale::DEFAULT.optics_px_per_c,
         }
     }
 }
@@ -598,9 +634,51 @@ impl ConfigFile {
         }
         let mut model = OnlineGrnnConfig::new(detector);
         model.max_grid_step_px = m.grid_step_px;
-        model
-            .validate()
-            .map_err(|e| key_error("model.grid_step_px", e.to_string()))?;
+        // A covariate takes part where it has at least two nodes and a positive scale.
+        let axes = [m.b_v_axis, m.ccd_temp_axis, m.optics_temp_axis];
+        let scales = [m.b_v_px_per_mag, m.ccd_px_per_c, m.optics_px_per_c];
+        let names = [
+            "model.b_v_px_per_mag",
+            "model.ccd_px_per_c",
+            "model.optics_px_per_c",
+        ];
+        for (scale, name) in scales.iter().zip(names) {
+            if !(scale.is_finite() && *scale >= 0.0) {
+                return Err(key_error(
+                    name,
+                    format!("{scale} must be a non-negative number"),
+                ));
+            }
+        }
+        let active = |k: usize| axes[k].nodes > 1 && scales[k] > 0.0;
+        model.scale = crate::grnn::InputScale {
+            b_v_px_per_mag: if active(0) { scales[0] } else { 0.0 },
+            ccd_px_per_c: if active(1) { scales[1] } else { 0.0 },
+            optics_px_per_c: if active(2) { scales[2] } else { 0.0 },
+        };
+        for k in 0..3 {
+            let a = axes[k];
+            model.covariate_axes[k] = if active(k) {
+                crate::grnn::online::CovariateAxis {
+                    min: a.min,
+                    max: a.max,
+                    nodes: a.nodes,
+                }
+            } else {
+                crate::grnn::online::CovariateAxis::OFF
+            };
+        }
+        model.validate().map_err(|e| {
+            use crate::grnn::online::OnlineConfigError as E;
+            let key = match &e {
+                E::Axis("b_v") => "model.b_v_axis",
+                E::Axis("ccd_temp") => "model.ccd_temp_axis",
+                E::Axis(_) => "model.optics_temp_axis",
+                E::TooLarge(_) => "model (covariate axes x grid)",
+                _ => "model.grid_step_px",
+            };
+            key_error(key, e.to_string())
+        })?;
         let l = &self.learning;
         let learning = LearningSource::parse(&l.mode).ok_or_else(|| {
             key_error(

@@ -214,22 +214,46 @@ fn score(
     )
 }
 
-fn run_learning_scenario(name: &str, slcan: bool) {
+/// What a learning run measured: distortion and residual RMS (px), uncorrected and corrected
+/// cross-boresight attitude RMS (arcsec).
+struct Learned {
+    rms_d: f64,
+    rms_r: f64,
+    att_unc: f64,
+    att_cor: f64,
+}
+
+/// The emulator on a pty (UART or slcan) and the daemon learning from its reference feed for
+/// `exposures`, scored on the second half. `sim_extra` and `daemon_extra` add options.
+fn learn_over_pty(
+    name: &str,
+    slcan: bool,
+    exposures: u64,
+    sim_extra: &[&str],
+    daemon_extra: &[String],
+) -> Learned {
     let dir = scratch(&format!("daemon-{name}"));
     let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
     let ref_port = free_port().to_string();
-    let exposures = 900u64;
     let (l, t, e) = (
         link.to_str().unwrap(),
         truth.to_str().unwrap(),
         exposures.to_string(),
     );
     let mut args = vec![if slcan { "--slcan" } else { "--uart" }, "pty"];
-    args.extend(common_sim_args(l, t, &ref_port, &e));
+    let mut common = common_sim_args(l, t, &ref_port, &e);
+    // An option given in `sim_extra` replaces the common one (each takes one value).
+    for flag in sim_extra.iter().filter(|a| a.starts_with("--")) {
+        if let Some(i) = common.iter().position(|c| c == flag) {
+            common.drain(i..i + 2);
+        }
+    }
+    args.extend(common);
+    args.extend(sim_extra);
     let sim = Sim::spawn(&args);
     sim.wait_line("stu-sim: link", Duration::from_secs(20));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let daemon = Daemon::spawn(&[
+    let mut daemon_args: Vec<String> = vec![
         "--input".into(),
         if slcan { "slcan" } else { "uart" }.into(),
         "--device".into(),
@@ -242,7 +266,9 @@ fn run_learning_scenario(name: &str, slcan: bool) {
         dir.display().to_string(),
         "--checkpoint".into(),
         dir.join("model.ckpt").display().to_string(),
-    ]);
+    ];
+    daemon_args.extend(daemon_extra.iter().cloned());
+    let daemon = Daemon::spawn(&daemon_args);
     let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
         p.last()
             .is_some_and(|a| u64::from(a.counter) + 1 >= exposures)
@@ -263,15 +289,65 @@ fn run_learning_scenario(name: &str, slcan: bool) {
     let (rms_d, rms_r, att_unc, att_cor) =
         score(&truth, &dir.join("corrected.csv"), &packets, exposures / 2);
     eprintln!("{name}: distortion RMS {rms_d:.4} px -> residual {rms_r:.4} px; cross-boresight attitude {att_unc:.3}\" -> {att_cor:.3}\"");
-    assert!(
-        rms_r <= rms_d / 3.0,
-        "{name}: residual {rms_r:.4} px vs distortion {rms_d:.4} px"
-    );
-    assert!(
-        att_cor < att_unc,
-        "{name}: corrected attitude {att_cor:.3}\" vs uncorrected {att_unc:.3}\""
-    );
     let _ = std::fs::remove_dir_all(&dir);
+    Learned {
+        rms_d,
+        rms_r,
+        att_unc,
+        att_cor,
+    }
+}
+
+fn run_learning_scenario(name: &str, slcan: bool) {
+    let r = learn_over_pty(name, slcan, 900, &[], &[]);
+    assert!(
+        r.rms_r <= r.rms_d / 3.0,
+        "{name}: residual {:.4} px vs distortion {:.4} px",
+        r.rms_r,
+        r.rms_d
+    );
+    assert!(
+        r.att_cor < r.att_unc,
+        "{name}: corrected attitude {:.3}\" vs uncorrected {:.3}\"",
+        r.att_cor,
+        r.att_unc
+    );
+}
+
+/// A focal-plane shift that follows the CCD temperature over a (short) orbit: a position-only
+/// model can only learn its average; with a CCD-temperature covariate axis (eq 22) the daemon
+/// follows it.
+#[test]
+fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
+    let thermal = [
+        "--ccd-shift-px-per-c",
+        "0.02,-0.015",
+        "--ccd-temp-c",
+        "-5",
+        "--ccd-temp-amp-c",
+        "4",
+        "--orbit-period-s",
+        "40",
+        "--distortion",
+        "radial",
+    ];
+    let plain = learn_over_pty("thermal-plain", false, 1200, &thermal, &[]);
+    let with_axis = learn_over_pty(
+        "thermal-covariate",
+        false,
+        1200,
+        &thermal,
+        &[
+            "--set".into(),
+            "model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }".into(),
+        ],
+    );
+    assert!(
+        with_axis.rms_r < 0.7 * plain.rms_r,
+        "with the CCD axis {:.4} px vs position only {:.4} px",
+        with_axis.rms_r,
+        plain.rms_r
+    );
 }
 
 #[test]
