@@ -656,9 +656,8 @@ impl ConfigFile {
             ccd_px_per_c: if active(1) { scales[1] } else { 0.0 },
             optics_px_per_c: if active(2) { scales[2] } else { 0.0 },
         };
-        for k in 0..3 {
-            let a = axes[k];
-            model.covariate_axes[k] = if active(k) {
+        for (k, (slot, a)) in model.covariate_axes.iter_mut().zip(axes).enumerate() {
+            *slot = if active(k) {
                 crate::grnn::online::CovariateAxis {
                     min: a.min,
                     max: a.max,
