@@ -118,7 +118,10 @@ impl Map {
     pub fn to_svg(&self) -> Result<String, FigureError> {
         let png = self.heat_png()?;
         let size = self.side * UPSCALE;
-        let (left, top) = (70, 50);
+        // The title wraps at "; ": the first part large, the details below it.
+        let title_lines: Vec<&str> = self.title.split("; ").collect();
+        let left = 70;
+        let top = 24 + 20 * title_lines.len();
         let bar_x = left + size + 30;
         let mut s = String::new();
         let _ = write!(
@@ -128,11 +131,15 @@ impl Map {
             top + size + 60
         );
         let _ = write!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-        let _ = write!(
-            s,
-            r#"<text x="{left}" y="28" font-size="16">{}</text>"#,
-            escape(&self.title)
-        );
+        for (i, line) in title_lines.iter().enumerate() {
+            let size_px = if i == 0 { 16 } else { 13 };
+            let _ = write!(
+                s,
+                r#"<text x="{left}" y="{}" font-size="{size_px}">{}</text>"#,
+                24 + 20 * i,
+                escape(line)
+            );
+        }
         let _ = write!(
             s,
             r#"<image x="{left}" y="{top}" width="{size}" height="{size}" style="image-rendering:pixelated" href="data:image/png;base64,{}"/>"#,
