@@ -2,7 +2,10 @@
 //! frames, or an slcan adapter), the daemon learning from the reference feed and forwarding
 //! CCSDS packets to a UDP listener on 127.0.0.1. Scored against the emulator's truth CSV.
 
+mod daemon_support;
 mod sim_support;
+
+use daemon_support::{collect_attitude, free_port, Daemon};
 
 use serialport::SerialPort;
 use sim_support::*;
@@ -10,85 +13,13 @@ use socketcan::Socket;
 use std::collections::HashMap;
 use std::net::UdpSocket;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+
 use std::time::{Duration, Instant};
 use stu_hil::attitude::{error_vector, solve_wahba, Observation};
 use stu_hil::catalog::Catalog;
 use stu_hil::geometry::{quat_from_wxyz, unproject};
-use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
+use stu_protocols::ccsds::AttitudePacket;
 use stu_protocols::{TelemetryDecoder, TelemetryEvent};
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-struct Daemon(Child);
-
-impl Daemon {
-    fn spawn(args: &[String]) -> Daemon {
-        let child = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-            .arg("run")
-            .args(args)
-            .env("STU_HIL_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .unwrap();
-        Daemon(child)
-    }
-
-    fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own child's pid.
-        unsafe {
-            libc::kill(self.0.id() as i32, sig);
-        }
-    }
-
-    fn wait(mut self, timeout: Duration) -> bool {
-        let deadline = Instant::now() + timeout;
-        while Instant::now() < deadline {
-            if let Ok(Some(status)) = self.0.try_wait() {
-                return status.success();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        false
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Collect CCSDS attitude packets on a 127.0.0.1 listener until `until` says stop (bounded).
-fn collect_attitude(
-    socket: &UdpSocket,
-    timeout: Duration,
-    mut until: impl FnMut(&[AttitudePacket]) -> bool,
-) -> Vec<AttitudePacket> {
-    socket
-        .set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    let deadline = Instant::now() + timeout;
-    let mut packets = Vec::new();
-    let mut buf = [0u8; 4096];
-    while Instant::now() < deadline && !until(&packets) {
-        if let Ok(n) = socket.recv(&mut buf) {
-            if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
-                packets.push(a);
-            }
-        }
-    }
-    packets
-}
 
 fn common_sim_args<'a>(
     link: &'a str,
@@ -268,7 +199,7 @@ fn learn_over_pty(
         dir.join("model.ckpt").display().to_string(),
     ];
     daemon_args.extend(daemon_extra.iter().cloned());
-    let daemon = Daemon::spawn(&daemon_args);
+    let mut daemon = Daemon::run(&daemon_args, None);
     let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
         p.last()
             .is_some_and(|a| u64::from(a.counter) + 1 >= exposures)
@@ -374,22 +305,25 @@ fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
     let sim = Sim::spawn(&args);
     sim.wait_line("stu-sim: link", Duration::from_secs(20));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let daemon = Daemon::spawn(&[
-        "--device".into(),
-        l.into(),
-        "--reference-listen".into(),
-        format!("127.0.0.1:{ref_port}"),
-        "--udp".into(),
-        ground.local_addr().unwrap().to_string(),
-        "--inline-kind".into(),
-        "uart".into(),
-        "--inline-device".into(),
-        slave_path,
-        "--log-dir".into(),
-        dir.display().to_string(),
-        "--checkpoint".into(),
-        dir.join("model.ckpt").display().to_string(),
-    ]);
+    let mut daemon = Daemon::run(
+        &[
+            "--device".into(),
+            l.into(),
+            "--reference-listen".into(),
+            format!("127.0.0.1:{ref_port}"),
+            "--udp".into(),
+            ground.local_addr().unwrap().to_string(),
+            "--inline-kind".into(),
+            "uart".into(),
+            "--inline-device".into(),
+            slave_path,
+            "--log-dir".into(),
+            dir.display().to_string(),
+            "--checkpoint".into(),
+            dir.join("model.ckpt").display().to_string(),
+        ],
+        None,
+    );
     let reader = master;
     let rx = {
         let (tx, rx) = std::sync::mpsc::channel();
@@ -490,7 +424,7 @@ fn restart_after_sigkill_resumes_from_the_last_checkpoint() {
         "--checkpoint-every".into(),
         "0.5".into(),
     ];
-    let first = Daemon::spawn(&daemon_args);
+    let mut first = Daemon::run(&daemon_args, None);
     // Learn until a few checkpoints are down, then kill without warning.
     let before = collect_attitude(&ground, Duration::from_secs(30), |p| {
         p.last().is_some_and(|a| a.samples_learned > 3_000)
@@ -507,7 +441,7 @@ fn restart_after_sigkill_resumes_from_the_last_checkpoint() {
     let mut sink = [0u8; 4096];
     while ground.recv(&mut sink).is_ok() {}
     ground.set_nonblocking(false).unwrap();
-    let second = Daemon::spawn(&daemon_args);
+    let mut second = Daemon::run(&daemon_args, None);
     let after = collect_attitude(&ground, Duration::from_secs(20), |p| !p.is_empty());
     let resumed = after.first().map(|a| a.samples_learned).unwrap_or(0);
     eprintln!(
@@ -555,18 +489,21 @@ fn socketcan_input_runs_where_the_kernel_has_vcan() {
             ]);
             sim.wait_line("stu-sim: can", Duration::from_secs(20));
             let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-            let daemon = Daemon::spawn(&[
-                "--input".into(),
-                "can".into(),
-                "--can-interface".into(),
-                "vcan0".into(),
-                "--reference-listen".into(),
-                format!("127.0.0.1:{ref_port}"),
-                "--udp".into(),
-                ground.local_addr().unwrap().to_string(),
-                "--checkpoint".into(),
-                dir.join("model.ckpt").display().to_string(),
-            ]);
+            let mut daemon = Daemon::run(
+                &[
+                    "--input".into(),
+                    "can".into(),
+                    "--can-interface".into(),
+                    "vcan0".into(),
+                    "--reference-listen".into(),
+                    format!("127.0.0.1:{ref_port}"),
+                    "--udp".into(),
+                    ground.local_addr().unwrap().to_string(),
+                    "--checkpoint".into(),
+                    dir.join("model.ckpt").display().to_string(),
+                ],
+                None,
+            );
             let packets = collect_attitude(&ground, Duration::from_secs(30), |p| p.len() >= 300);
             assert!(packets.len() >= 300, "{} packets over vcan", packets.len());
             daemon.signal(libc::SIGTERM);

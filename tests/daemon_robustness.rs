@@ -3,78 +3,17 @@
 //! stars, a port that vanishes and comes back as a new pty; freeze/unfreeze by signal; replay
 //! of a recorded stream; a prior map; `stu-hil model inspect|export-grid|merge`.
 
+mod daemon_support;
 mod sim_support;
+
+use daemon_support::{collect_attitude, free_port, Daemon};
 
 use sim_support::*;
 use std::io::Read;
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
-use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn stu_hil(args: &[String], log: Option<&Path>) -> Child {
-    let stderr = match log {
-        Some(p) => Stdio::from(std::fs::File::create(p).unwrap()),
-        None => Stdio::inherit(),
-    };
-    Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-        .args(args)
-        .env("STU_HIL_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(stderr)
-        .spawn()
-        .unwrap()
-}
-
-fn signal(child: &Child, sig: i32) {
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe {
-        libc::kill(child.id() as i32, sig);
-    }
-}
-
-fn wait_exit(child: &mut Child, timeout: Duration) -> bool {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Ok(Some(status)) = child.try_wait() {
-            return status.success();
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let _ = child.kill();
-    false
-}
-
-fn attitude_packets(
-    socket: &UdpSocket,
-    timeout: Duration,
-    mut done: impl FnMut(&[AttitudePacket]) -> bool,
-) -> Vec<AttitudePacket> {
-    socket
-        .set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    let deadline = Instant::now() + timeout;
-    let mut out = Vec::new();
-    let mut buf = [0u8; 4096];
-    while Instant::now() < deadline && !done(&out) {
-        if let Ok(n) = socket.recv(&mut buf) {
-            if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
-                out.push(a);
-            }
-        }
-    }
-    out
-}
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -134,9 +73,8 @@ fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost(
     sim.wait_line("stu-sim: link", Duration::from_secs(20));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let checkpoint = dir.join("model.ckpt");
-    let mut daemon = stu_hil(
+    let mut daemon = Daemon::run(
         &[
-            s("run"),
             s("--device"),
             path(&link),
             s("--reference-listen"),
@@ -154,13 +92,13 @@ fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost(
         ],
         Some(&log),
     );
-    let packets = attitude_packets(&ground, Duration::from_secs(60), |p| {
+    let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
         p.last().is_some_and(|a| a.counter >= 690)
     });
     assert!(sim.wait(Duration::from_secs(30)));
-    signal(&daemon, libc::SIGTERM);
+    daemon.signal(libc::SIGTERM);
     assert!(
-        wait_exit(&mut daemon, Duration::from_secs(10)),
+        daemon.wait(Duration::from_secs(10)),
         "daemon did not stop cleanly"
     );
     // Packets kept coming across every reopen, and learning never went backwards.
@@ -224,9 +162,8 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
     ]);
     sim.wait_line("stu-sim: link", Duration::from_secs(20));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let mut daemon = stu_hil(
+    let mut daemon = Daemon::run(
         &[
-            s("run"),
             s("--device"),
             path(&link),
             s("--reference-listen"),
@@ -238,12 +175,12 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
         ],
         None,
     );
-    let warm = attitude_packets(&ground, Duration::from_secs(20), |p| {
+    let warm = collect_attitude(&ground, Duration::from_secs(20), |p| {
         p.last().is_some_and(|a| a.samples_learned > 500)
     });
     assert!(!warm.last().unwrap().frozen);
-    signal(&daemon, libc::SIGUSR1);
-    let frozen = attitude_packets(&ground, Duration::from_secs(20), |p| {
+    daemon.signal(libc::SIGUSR1);
+    let frozen = collect_attitude(&ground, Duration::from_secs(20), |p| {
         p.iter().filter(|a| a.frozen).count() > 40
     });
     let frozen: Vec<_> = frozen.into_iter().filter(|a| a.frozen).collect();
@@ -253,16 +190,16 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
         frozen.iter().all(|a| a.samples_learned == first),
         "learning went on while frozen"
     );
-    signal(&daemon, libc::SIGUSR2);
-    let thawed = attitude_packets(&ground, Duration::from_secs(20), |p| {
+    daemon.signal(libc::SIGUSR2);
+    let thawed = collect_attitude(&ground, Duration::from_secs(20), |p| {
         p.last()
             .is_some_and(|a| !a.frozen && a.samples_learned > first + 200)
     });
     assert!(thawed
         .last()
         .is_some_and(|a| !a.frozen && a.samples_learned > first));
-    signal(&daemon, libc::SIGTERM);
-    assert!(wait_exit(&mut daemon, Duration::from_secs(10)));
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(10)));
     drop(sim);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -287,9 +224,8 @@ fn replay_then_model_inspect_export_and_merge() {
     assert!(sim.wait(Duration::from_secs(60)));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let checkpoint = dir.join("replay.ckpt");
-    let mut daemon = stu_hil(
+    let mut daemon = Daemon::run(
         &[
-            s("run"),
             s("--input"),
             s("replay"),
             s("--replay"),
@@ -300,15 +236,23 @@ fn replay_then_model_inspect_export_and_merge() {
             ground.local_addr().unwrap().to_string(),
             s("--checkpoint"),
             path(&checkpoint),
+            s("--log-dir"),
+            path(&dir),
         ],
         None,
     );
-    let packets = attitude_packets(&ground, Duration::from_secs(60), |p| p.len() >= 1500);
+    // As fast as possible, 3 000 datagrams can outrun a loaded test thread's socket buffer:
+    // the lossless count is the log's; UDP only has to be flowing.
+    let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
+        p.len() >= 1500 || p.last().is_some_and(|a| a.counter >= 1499)
+    });
     assert!(
-        wait_exit(&mut daemon, Duration::from_secs(30)),
+        daemon.wait(Duration::from_secs(30)),
         "replay did not end by itself"
     );
-    assert_eq!(packets.len(), 1500);
+    assert!(!packets.is_empty());
+    let (_, attitude_rows) = read_truth(&dir.join("corrected_attitude.csv"));
+    assert_eq!(attitude_rows.len(), 1500);
     let inspect = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
         .args(["model", "inspect"])
         .arg(&checkpoint)
@@ -387,9 +331,8 @@ fn replay_at_the_recorded_pace_follows_the_time_tags() {
     assert!(sim.wait(Duration::from_secs(60)));
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let start = Instant::now();
-    let mut daemon = stu_hil(
+    let mut daemon = Daemon::run(
         &[
-            s("run"),
             s("--input"),
             s("replay"),
             s("--replay"),
@@ -404,9 +347,9 @@ fn replay_at_the_recorded_pace_follows_the_time_tags() {
         ],
         None,
     );
-    let packets = attitude_packets(&ground, Duration::from_secs(20), |p| p.len() >= 60);
+    let packets = collect_attitude(&ground, Duration::from_secs(20), |p| p.len() >= 60);
     let elapsed = start.elapsed().as_secs_f64();
-    assert!(wait_exit(&mut daemon, Duration::from_secs(10)));
+    assert!(daemon.wait(Duration::from_secs(10)));
     assert_eq!(packets.len(), 60);
     assert!(
         elapsed >= 1.45,
@@ -444,9 +387,8 @@ fn a_prior_map_corrects_from_the_first_exposure() {
         "0,0",
     ]);
     assert!(sim.wait(Duration::from_secs(60)));
-    let mut daemon = stu_hil(
+    let mut daemon = Daemon::run(
         &[
-            s("run"),
             s("--input"),
             s("replay"),
             s("--replay"),
@@ -463,7 +405,7 @@ fn a_prior_map_corrects_from_the_first_exposure() {
         ],
         None,
     );
-    assert!(wait_exit(&mut daemon, Duration::from_secs(30)));
+    assert!(daemon.wait(Duration::from_secs(30)));
     let (_, rows) = read_truth(&truth);
     let (_, corr) = read_truth(&dir.join("corrected.csv"));
     let by_key: std::collections::HashMap<(u64, u64), &Row> = rows
