@@ -226,9 +226,11 @@ impl Default for LearningFile {
 pub struct OutputFile {
     /// CCSDS packet destinations, `HOST:PORT`.
     pub udp: Vec<String>,
-    /// Inline re-emission: `uart` or `slcan` on `inline_device`.
+    /// Inline re-emission: `uart` or `slcan` on `inline_device`, or `can` on `inline_interface`.
     pub inline_kind: Option<String>,
     pub inline_device: Option<String>,
+    /// SocketCAN interface for `inline_kind = "can"`.
+    pub inline_interface: Option<String>,
     pub inline_baud: u32,
     /// `none`, `even` or `odd`.
     pub inline_parity: String,
@@ -245,6 +247,7 @@ impl Default for OutputFile {
             udp: vec!["127.0.0.1:10015".into()],
             inline_kind: None,
             inline_device: None,
+            inline_interface: None,
             inline_baud: 115_200,
             inline_parity: "none".into(),
             inline_stop_bits: 1,
@@ -383,6 +386,18 @@ pub enum InputSource {
     },
 }
 
+/// Where corrected exposures are re-emitted for the flight computer under test.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InlineOutput {
+    /// A second serial port: UART frames, or slcan (the adapter is opened at `slcan`'s rate).
+    Serial {
+        slcan: Option<stu_protocols::slcan::Bitrate>,
+        serial: SerialSettings,
+    },
+    /// A SocketCAN interface: ICD-CAN frames.
+    Can { interface: String },
+}
+
 /// A serial port's line settings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SerialSettings {
@@ -419,8 +434,8 @@ pub struct Settings {
     pub max_learn_error_px: f64,
     pub epoch_jyear: f64,
     pub udp: Vec<SocketAddr>,
-    /// Inline re-emission: the port, and for slcan the bit rate to open the adapter at.
-    pub inline: Option<(Option<stu_protocols::slcan::Bitrate>, SerialSettings)>,
+    /// Inline re-emission of corrected exposures in the input protocol.
+    pub inline: Option<InlineOutput>,
     pub log_dir: Option<PathBuf>,
     pub checkpoint: Option<PathBuf>,
     pub checkpoint_every_s: f64,
@@ -708,8 +723,20 @@ impl ConfigFile {
             .collect::<Result<Vec<_>, _>>()?;
         let inline = match o.inline_kind.as_deref() {
             None => None,
-            Some(kind @ ("uart" | "slcan")) => Some((
-                if kind == "slcan" {
+            Some("can") => Some(InlineOutput::Can {
+                interface: o
+                    .inline_interface
+                    .clone()
+                    .filter(|i| !i.is_empty())
+                    .ok_or_else(|| {
+                        key_error(
+                            "output.inline_interface",
+                            "a CAN interface name is required (e.g. can1)",
+                        )
+                    })?,
+            }),
+            Some(kind @ ("uart" | "slcan")) => Some(InlineOutput::Serial {
+                slcan: if kind == "slcan" {
                     Some(slcan_bitrate(o.inline_can_bitrate).ok_or_else(|| {
                         key_error(
                             "output.inline_can_bitrate",
@@ -722,18 +749,18 @@ impl ConfigFile {
                 } else {
                     None
                 },
-                serial(
+                serial: serial(
                     &INLINE_KEYS,
                     &o.inline_device,
                     o.inline_baud,
                     &o.inline_parity,
                     o.inline_stop_bits,
                 )?,
-            )),
+            }),
             Some(other) => {
                 return Err(key_error(
                     "output.inline_kind",
-                    format!("`{other}`: expected uart or slcan"),
+                    format!("`{other}`: expected uart, slcan or can"),
                 ))
             }
         };
@@ -816,6 +843,14 @@ mod tests {
             (
                 "[input]\ndevice = \"x\"\n[model]\ngrid_step_px = 0.1\n",
                 "model.grid_step_px",
+            ),
+            (
+                "[input]\ndevice = \"x\"\n[output]\ninline_kind = \"can\"\n",
+                "output.inline_interface",
+            ),
+            (
+                "[input]\ndevice = \"x\"\n[output]\ninline_kind = \"uart\"\ninline_device = \"y\"\ninline_parity = \"mark\"\n",
+                "output.inline_parity",
             ),
         ] {
             let err = ConfigFile::parse(Path::new("c.toml"), text)

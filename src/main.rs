@@ -92,7 +92,8 @@ struct RunArgs {
     /// output.udp: CCSDS destination HOST:PORT (repeatable; replaces the file's list).
     #[arg(long)]
     udp: Vec<String>,
-    /// output.inline_kind: uart or slcan re-emission on --inline-device.
+    /// output.inline_kind: uart or slcan re-emission on --inline-device, or can on
+    /// `--set output.inline_interface="can1"`.
     #[arg(long)]
     inline_kind: Option<String>,
     /// output.inline_device: second serial port that receives the corrected exposures.

@@ -16,7 +16,7 @@ pub mod output;
 
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
-use crate::config::{InputSource, Settings, SigmaMode};
+use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
@@ -366,10 +366,14 @@ pub async fn run(
     let mut udp = UdpForwarder::bind(settings.udp.clone())
         .await
         .map_err(io_error("UDP output socket"))?;
-    let inline = settings
-        .inline
-        .clone()
-        .map(|(slcan, serial)| output::spawn_inline(slcan, serial, settings.reopen_max_backoff_ms));
+    let inline = settings.inline.clone().map(|inline| match inline {
+        InlineOutput::Serial { slcan, serial } => {
+            output::spawn_inline(slcan, serial, settings.reopen_max_backoff_ms)
+        }
+        InlineOutput::Can { interface } => {
+            output::spawn_inline_can(interface, settings.reopen_max_backoff_ms)
+        }
+    });
     let mut log = match &settings.log_dir {
         Some(dir) => Some(
             CorrectedLog::create(dir)

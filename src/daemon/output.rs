@@ -231,6 +231,58 @@ pub fn spawn_inline(
     tx
 }
 
+/// Spawn the inline writer for a SocketCAN interface: each corrected exposure goes out as its
+/// ICD-CAN frames (29-bit identifiers). The socket is reopened with backoff; exposures arriving
+/// while it is down are dropped.
+pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<Exposure> {
+    use socketcan::EmbeddedFrame;
+    let (tx, mut rx) = mpsc::channel::<Exposure>(64);
+    tokio::spawn(async move {
+        let mut backoff_ms = 50;
+        'reopen: loop {
+            let socket = match socketcan::tokio::CanSocket::open(&interface) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!("inline output CAN {interface}: cannot open: {e}; retrying in {backoff_ms} ms");
+                    while rx.try_recv().is_ok() {}
+                    if rx.is_closed() {
+                        return;
+                    }
+                    tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
+                    backoff_ms = (backoff_ms * 2).min(max_backoff_ms);
+                    continue;
+                }
+            };
+            backoff_ms = 50;
+            while let Some(exposure) = rx.recv().await {
+                let Ok(frames) = stu_protocols::can::encode_exposure(&exposure) else {
+                    continue;
+                };
+                for f in &frames {
+                    let id = if f.is_extended() {
+                        socketcan::ExtendedId::new(f.id()).map(socketcan::Id::Extended)
+                    } else {
+                        socketcan::StandardId::new(f.id() as u16).map(socketcan::Id::Standard)
+                    };
+                    let Some(frame) = id.and_then(|id| socketcan::CanFrame::new(id, f.data()))
+                    else {
+                        continue;
+                    };
+                    if let Err(e) = socket.write_frame(frame).await {
+                        tracing::warn!(
+                            "inline output CAN {interface}: write failed: {e}; reopening"
+                        );
+                        tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
+                        continue 'reopen;
+                    }
+                }
+            }
+            return;
+        }
+    });
+    tx
+}
+
 const STAR_HEADER: &str =
     "exposure,time_us,hip,x_meas_px,y_meas_px,x_corr_px,y_corr_px,dx_px,dy_px";
 const ATTITUDE_HEADER: &str = "exposure,time_us,valid,stars_used,q_stu_icrs_w,q_stu_icrs_x,q_stu_icrs_y,q_stu_icrs_z,\
