@@ -10,7 +10,7 @@
 use super::exact::{lanes, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
 use super::sigma::{
-    cv_grid, loo_search, power_chain, square_floored, times, CvResult, PaddedColumns,
+    loo_search, power_chain, square_floored, times, CvResult, LooSetup, PaddedColumns,
 };
 use super::ErrorEstimator;
 use crate::distortion::Covariates;
@@ -187,17 +187,13 @@ pub fn cross_validate_local_linear(
     max_px: f64,
     threads: usize,
 ) -> Option<CvResult> {
-    let cols = model.columns();
-    let n = cols.len();
-    if n < 4 || !(min_px > 0.0 && max_px >= min_px) {
-        return None;
-    }
-    let grid = cv_grid(min_px, max_px);
-    let dims = if model.scale().uses_covariates() {
-        5
-    } else {
-        2
-    };
+    // A plane needs at least 3 other samples.
+    let LooSetup {
+        cols,
+        n,
+        grid,
+        dims,
+    } = LooSetup::new(model, min_px, max_px, 4)?;
     let padded = PaddedColumns::new(cols, dims);
     let inv = 1.0 / (2.0 * max_px * max_px);
     let k = grid.len();

@@ -95,22 +95,53 @@ pub fn cross_validate_on(
     max_px: f64,
     threads: usize,
 ) -> Option<CvResult> {
-    let cols = model.columns();
-    let n = cols.len();
-    if n < 2 || !(min_px > 0.0 && max_px >= min_px) {
-        return None;
-    }
-    let grid = cv_grid(min_px, max_px);
-    let dims = if model.scale().uses_covariates() {
-        5
-    } else {
-        2
-    };
+    let LooSetup {
+        cols,
+        n,
+        grid,
+        dims,
+    } = LooSetup::new(model, min_px, max_px, 2)?;
     let inv_two_sigma_max_sq = 1.0 / (2.0 * max_px * max_px);
     let k = grid.len();
     loo_search(n, &grid, threads, |rows| {
         loo_squared_errors(cols, dims, inv_two_sigma_max_sq, k, rows)
     })
+}
+
+/// What every leave-one-out search starts from: the samples, the sigma grid and the input
+/// dimension (2, or 5 with covariates).
+pub(crate) struct LooSetup<'a> {
+    pub(crate) cols: &'a Columns,
+    pub(crate) n: usize,
+    pub(crate) grid: Vec<f64>,
+    pub(crate) dims: usize,
+}
+
+impl<'a> LooSetup<'a> {
+    /// `None` with fewer than `min_samples` samples or a range that is not `0 < min <= max`.
+    pub(crate) fn new(
+        model: &'a ExactGrnn,
+        min_px: f64,
+        max_px: f64,
+        min_samples: usize,
+    ) -> Option<Self> {
+        let cols = model.columns();
+        let n = cols.len();
+        if n < min_samples || !(min_px > 0.0 && max_px >= min_px) {
+            return None;
+        }
+        let dims = if model.scale().uses_covariates() {
+            5
+        } else {
+            2
+        };
+        Some(Self {
+            cols,
+            n,
+            grid: cv_grid(min_px, max_px),
+            dims,
+        })
+    }
 }
 
 /// Run a leave-one-out kernel (`rows -> summed squared errors per sigma`) over all `n` rows split
