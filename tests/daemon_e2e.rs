@@ -5,7 +5,7 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{collect_attitude, free_port, Daemon};
+use daemon_support::{collect_attitude, free_port, rms, star_residuals, Daemon};
 
 use serialport::SerialPort;
 use sim_support::*;
@@ -61,38 +61,15 @@ fn score(
     from_exposure: u64,
 ) -> (f64, f64, f64, f64) {
     let (_, rows) = read_truth(truth);
-    let mut truth_by_key: HashMap<(u64, u64), &Row> = HashMap::new();
-    let mut truth_q: HashMap<u64, &Row> = HashMap::new();
-    for r in &rows {
-        truth_by_key.insert((r.u("exposure"), r.u("hip_reported")), r);
-        truth_q.insert(r.u("exposure"), r);
-    }
-    let (_, corr) = read_truth(corrected);
-    let (mut sum_d, mut sum_r, mut n) = (0.0, 0.0, 0usize);
+    let truth_q: HashMap<u64, &Row> = rows.iter().map(|r| (r.u("exposure"), r)).collect();
+    let stars = star_residuals(&rows, corrected, |e| e >= from_exposure);
+    let n = stars.len();
     let mut measured: HashMap<u64, Vec<(u32, f64, f64)>> = HashMap::new();
-    for c in corr.iter().filter(|c| c.u("exposure") >= from_exposure) {
-        let Some(t) = truth_by_key.get(&(c.u("exposure"), c.u("hip"))) else {
-            continue;
-        };
-        if t.u("hip") != t.u("hip_reported") {
-            continue;
-        }
-        let d = [
-            t.f("x_dist_px") - t.f("x_true_px"),
-            t.f("y_dist_px") - t.f("y_true_px"),
-        ];
-        let r = [
-            c.f("x_corr_px") - c.f("x_meas_px") + d[0],
-            c.f("y_corr_px") - c.f("y_meas_px") + d[1],
-        ];
-        sum_d += d[0] * d[0] + d[1] * d[1];
-        sum_r += r[0] * r[0] + r[1] * r[1];
-        n += 1;
-        measured.entry(c.u("exposure")).or_default().push((
-            c.u("hip") as u32,
-            c.f("x_meas_px"),
-            c.f("y_meas_px"),
-        ));
+    for s in &stars {
+        measured
+            .entry(s.exposure)
+            .or_default()
+            .push((s.hip, s.x_meas_px, s.y_meas_px));
     }
     assert!(n > 1000, "only {n} stars scored");
     let catalog = Catalog::hipparcos().unwrap();
@@ -138,8 +115,8 @@ fn score(
     }
     assert!(m > 50, "only {m} attitudes scored");
     (
-        (sum_d / n as f64).sqrt(),
-        (sum_r / n as f64).sqrt(),
+        rms(stars.iter().map(|s| s.d)),
+        rms(stars.iter().map(|s| s.r)),
         (unc / m as f64).sqrt(),
         (cor / m as f64).sqrt(),
     )

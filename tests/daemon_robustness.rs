@@ -6,12 +6,12 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{collect_attitude, free_port, Daemon};
+use daemon_support::{collect_attitude, free_port, rms, star_residuals, Daemon};
 
 use sim_support::*;
 use std::io::Read;
 use std::net::UdpSocket;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -407,34 +407,16 @@ fn a_prior_map_corrects_from_the_first_exposure() {
     );
     assert!(daemon.wait(Duration::from_secs(30)));
     let (_, rows) = read_truth(&truth);
-    let (_, corr) = read_truth(&dir.join("corrected.csv"));
-    let by_key: std::collections::HashMap<(u64, u64), &Row> = rows
-        .iter()
-        .map(|r| ((r.u("exposure"), r.u("hip_reported")), r))
-        .collect();
-    let (mut sum_d, mut sum_r, mut n) = (0.0, 0.0, 0);
-    for c in corr.iter().filter(|c| c.u("exposure") < 10) {
-        let Some(t) = by_key.get(&(c.u("exposure"), c.u("hip"))) else {
-            continue;
-        };
-        let d = [
-            t.f("x_dist_px") - t.f("x_true_px"),
-            t.f("y_dist_px") - t.f("y_true_px"),
-        ];
-        let r = [
-            c.f("x_corr_px") - c.f("x_meas_px") + d[0],
-            c.f("y_corr_px") - c.f("y_meas_px") + d[1],
-        ];
-        sum_d += d[0] * d[0] + d[1] * d[1];
-        sum_r += r[0] * r[0] + r[1] * r[1];
-        n += 1;
-    }
+    let stars = star_residuals(&rows, &dir.join("corrected.csv"), |e| e < 10);
+    let n = stars.len();
     assert!(n > 50, "{n}");
-    let (rms_d, rms_r) = ((sum_d / n as f64).sqrt(), (sum_r / n as f64).sqrt());
+    let (rms_d, rms_r) = (
+        rms(stars.iter().map(|s| s.d)),
+        rms(stars.iter().map(|s| s.r)),
+    );
     assert!(
         rms_r < rms_d / 4.0,
         "prior map: residual {rms_r:.4} vs distortion {rms_d:.4} px"
     );
     let _ = std::fs::remove_dir_all(&dir);
-    let _: PathBuf = dir;
 }

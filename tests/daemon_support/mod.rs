@@ -88,3 +88,60 @@ pub fn collect_attitude(
     }
     packets
 }
+
+/// One star of the daemon's corrected log joined to its truth row: the distortion `d` (distorted
+/// before noise minus true) and the residual distortion `r = corrected - measured + d`.
+pub struct StarResidual {
+    pub exposure: u64,
+    pub hip: u32,
+    pub x_meas_px: f64,
+    pub y_meas_px: f64,
+    pub d: [f64; 2],
+    pub r: [f64; 2],
+}
+
+/// Every correctly identified star of `corrected` (a `corrected.csv`) in an exposure `keep`
+/// accepts, joined to the emulator's truth rows by exposure and reported HIP id.
+pub fn star_residuals(
+    truth: &[crate::sim_support::Row],
+    corrected: &Path,
+    keep: impl Fn(u64) -> bool,
+) -> Vec<StarResidual> {
+    let by_key: std::collections::HashMap<(u64, u64), &crate::sim_support::Row> = truth
+        .iter()
+        .map(|r| ((r.u("exposure"), r.u("hip_reported")), r))
+        .collect();
+    let (_, corr) = crate::sim_support::read_truth(corrected);
+    corr.iter()
+        .filter(|c| keep(c.u("exposure")))
+        .filter_map(|c| {
+            let t = by_key.get(&(c.u("exposure"), c.u("hip")))?;
+            if t.u("hip") != t.u("hip_reported") {
+                return None; // a misidentified star has no distortion to score
+            }
+            let d = [
+                t.f("x_dist_px") - t.f("x_true_px"),
+                t.f("y_dist_px") - t.f("y_true_px"),
+            ];
+            Some(StarResidual {
+                exposure: c.u("exposure"),
+                hip: c.u("hip") as u32,
+                x_meas_px: c.f("x_meas_px"),
+                y_meas_px: c.f("y_meas_px"),
+                d,
+                r: [
+                    c.f("x_corr_px") - c.f("x_meas_px") + d[0],
+                    c.f("y_corr_px") - c.f("y_meas_px") + d[1],
+                ],
+            })
+        })
+        .collect()
+}
+
+/// Per-star RMS of 2-vectors (over stars, both axes summed).
+pub fn rms(values: impl Iterator<Item = [f64; 2]>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| {
+        (s + v[0] * v[0] + v[1] * v[1], n + 1)
+    });
+    (sum / n.max(1) as f64).sqrt()
+}
