@@ -150,6 +150,25 @@ impl SigmaTuner {
         }
     }
 
+    /// Move the model to the sigma the rule wants now, if it changed, and rebuild its estimate.
+    fn apply(&mut self, model: &mut OnlineGrnn) {
+        if let Some(sigma) = self.update(model) {
+            match self.mode {
+                SigmaMode::Auto => tracing::info!(
+                    "sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)",
+                    model.sigma_px(),
+                    self.reservoir.len()
+                ),
+                _ => tracing::debug!(
+                    "sigma {:.2} -> {sigma:.2} px (eq 19 schedule)",
+                    model.sigma_px()
+                ),
+            }
+            model.set_sigma_px(sigma);
+            model.refresh();
+        }
+    }
+
     /// The sigma to use now, if it changed.
     fn update(&mut self, model: &OnlineGrnn) -> Option<f64> {
         let n = model.samples_learned();
@@ -439,11 +458,7 @@ pub async fn run(
             None => pipeline.learn_from_own_solution(exposure, learned_now),
         };
         tuner.observe(learned_now);
-        if let Some(sigma) = tuner.update(pipeline.model()) {
-            let model = pipeline.model_mut();
-            model.set_sigma_px(sigma);
-            model.refresh();
-        }
+        tuner.apply(pipeline.model_mut());
     };
 
     loop {
@@ -555,12 +570,7 @@ pub async fn run(
                 let max_age = wait * 2 + Duration::from_secs(1);
                 early_refs.retain(|_, (_, _, arrived)| now.duration_since(*arrived) <= max_age);
                 early_order.retain(|c| early_refs.contains_key(c));
-                if let Some(sigma) = tuner.update(pipeline.model()) {
-                    let model = pipeline.model_mut();
-                    tracing::info!("sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)", model.sigma_px(), tuner.reservoir.len());
-                    model.set_sigma_px(sigma);
-                    model.refresh();
-                }
+                tuner.apply(pipeline.model_mut());
                 // Samples that have waited a second for a refresh are folded in on a quiet link too.
                 if pipeline.model().pending_samples() > 0 && now.duration_since(last_refresh) >= Duration::from_secs(1) {
                     pipeline.model_mut().refresh();
