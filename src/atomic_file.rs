@@ -1,23 +1,37 @@
 //! Atomic file replacement: write a temporary file beside the target, fsync it, rename it over
 //! the target and fsync the directory, so a reader (or a restart after a crash) sees either the
 //! old file or the new one whole, never a half-written one.
+//!
+//! The temporary file is named after the target and the writer's pid (`NAME.PID.tmp`), so one
+//! left by a process that was killed can be told from one being written now and removed
+//! ([`remove_stale_temps`]).
 
 use std::fs::{self, File};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
-/// Replace `path` with `contents` atomically.
-pub fn write_atomic(path: &Path, contents: &[u8]) -> io::Result<()> {
-    let dir = match path.parent() {
+/// The directory holding `path` (`.` for a bare file name).
+fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
-    };
+    }
+}
+
+/// The temporary file this process writes `path` through: `NAME.PID.tmp` beside it.
+pub fn temp_path(path: &Path) -> io::Result<PathBuf> {
     let name = path
         .file_name()
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"))?;
     let mut tmp_name = name.to_os_string();
     tmp_name.push(format!(".{}.tmp", std::process::id()));
-    let tmp_path = dir.join(tmp_name);
+    Ok(parent_dir(path).join(tmp_name))
+}
+
+/// Replace `path` with `contents` atomically.
+pub fn write_atomic(path: &Path, contents: &[u8]) -> io::Result<()> {
+    let dir = parent_dir(path);
+    let tmp_path = temp_path(path)?;
     let result = (|| {
         let mut file = File::create(&tmp_path)?;
         file.write_all(contents)?;
@@ -30,6 +44,43 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> io::Result<()> {
         let _ = fs::remove_file(&tmp_path);
     }
     result
+}
+
+/// Whether a process with this pid exists (`kill(pid, 0)`; EPERM means it exists).
+fn process_exists(pid: i32) -> bool {
+    use nix::errno::Errno;
+    use nix::sys::signal::kill;
+    use nix::unistd::Pid;
+    pid > 0 && !matches!(kill(Pid::from_raw(pid), None), Err(Errno::ESRCH))
+}
+
+/// Remove the temporary files of `path` ([`temp_path`]) left by processes that no longer run
+/// (killed while writing), and ones named with this process's own pid (left by an earlier
+/// process that had the same pid). Returns the files removed.
+pub fn remove_stale_temps(path: &Path) -> io::Result<Vec<PathBuf>> {
+    let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+        return Ok(Vec::new());
+    };
+    let prefix = format!("{name}.");
+    let own = std::process::id() as i32;
+    let mut removed = Vec::new();
+    for entry in fs::read_dir(parent_dir(path))? {
+        let entry = entry?;
+        let file_name = entry.file_name();
+        let Some(pid) = file_name
+            .to_str()
+            .and_then(|n| n.strip_prefix(&prefix))
+            .and_then(|n| n.strip_suffix(".tmp"))
+            .and_then(|n| n.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        if pid == own || !process_exists(pid) {
+            fs::remove_file(entry.path())?;
+            removed.push(entry.path());
+        }
+    }
+    Ok(removed)
 }
 
 #[cfg(test)]
@@ -51,6 +102,43 @@ mod tests {
             .collect();
         assert!(leftovers.is_empty());
         assert!(write_atomic(&dir.join("missing-dir/x"), b"x").is_err());
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn stale_temporaries_of_dead_processes_are_removed_live_ones_kept() {
+        let dir = std::env::temp_dir().join(format!("stu-atomic-stale-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let target = dir.join("model.ckpt");
+        // A child that has exited and been reaped: its pid names no process (until reused,
+        // which a just-reaped pid is not within this test).
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        let parent = std::os::unix::process::parent_id(); // alive: the test runner's parent
+        let files = [
+            (format!("model.ckpt.{dead}.tmp"), true),
+            (format!("model.ckpt.{}.tmp", std::process::id()), true),
+            (format!("model.ckpt.{parent}.tmp"), false),
+            ("model.ckpt.notapid.tmp".to_string(), false),
+            (format!("other.ckpt.{dead}.tmp"), false),
+            ("model.ckpt".to_string(), false),
+        ];
+        for (name, _) in &files {
+            fs::write(dir.join(name), b"x").unwrap();
+        }
+        let mut removed = remove_stale_temps(&target).unwrap();
+        removed.sort();
+        let mut expected: Vec<PathBuf> = files
+            .iter()
+            .filter(|(_, stale)| *stale)
+            .map(|(n, _)| dir.join(n))
+            .collect();
+        expected.sort();
+        assert_eq!(removed, expected);
+        for (name, stale) in &files {
+            assert_eq!(dir.join(name).exists(), !stale, "{name}");
+        }
         fs::remove_dir_all(&dir).unwrap();
     }
 }

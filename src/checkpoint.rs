@@ -1,18 +1,31 @@
-//! Checkpoints of the bounded model: versioned, checksummed, written atomically, with the
-//! previous good one kept beside the current one.
+//! Checkpoints of the bounded model: versioned, checksummed, crash-safe, with the previous good
+//! one kept beside the current one and the path locked against a second daemon.
 //!
 //! File layout (little-endian throughout):
 //! ```text
 //! magic "STUHILCK" | format version u32 | payload length u64 | payload | CRC-32C (u32) of all before
-//! payload: pixels u32, fov_deg f64, max_grid_step_px f64, scales 3 x f64,
+//! payload, version 1: pixels u32, fov_deg f64, max_grid_step_px f64, scales 3 x f64,
 //!          axes 3 x (min f64, max f64, nodes u32), sigma_px f64, samples_learned u64,
 //!          frozen u8, accumulator count u64, accumulators count x 3 x f64
 //! ```
 //! The CRC is the `crc` crate's `CRC_32_ISCSI` (CRC-32C, check value 0xE3069283).
-//! [`save`] writes `PATH` through a temporary file (fsync, rename) after moving the last good
-//! file to `PATH.prev`; [`load`] tries `PATH`, then `PATH.prev`, and says why it passed over one.
+//!
+//! Versions: [`FORMAT_VERSION`] is written; every version from 1 up to it is read, each by its
+//! own payload parser ([`decode`]), so a checkpoint written by an older build always loads. A
+//! change to the payload adds a version and a parser for it, never edits an old one;
+//! `tests/fixtures/checkpoint-v1/` holds a version-1 file written by the build that defined it.
+//!
+//! Crash safety ([`save`]): the newest good checkpoint exists under its own name at every
+//! instant. The current file is hard-linked (copied where links are not supported) to
+//! `PATH.prev`, the new one is written to `PATH.PID.tmp`, fsynced and renamed over `PATH`, then
+//! the directory is fsynced. A kill at any point leaves `PATH` either the old or the new file,
+//! whole; [`remove_stale_temps`] clears the temporary files of killed writers at the next start.
+//! [`load`] tries `PATH`, then `PATH.prev`, and says why it passed over one.
+//!
+//! Ownership ([`CheckpointLock`]): a daemon holds an exclusive `flock` on `PATH.lock` (never
+//! renamed, holding its pid) for as long as it runs, so two daemons never share a path.
 
-use crate::atomic_file::write_atomic;
+use crate::atomic_file::{self, write_atomic};
 use crate::detector::Detector;
 use crate::grnn::online::{CovariateAxis, OnlineConfigError, OnlineGrnn, OnlineGrnnConfig};
 use crate::grnn::InputScale;
@@ -21,7 +34,7 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"STUHILCK";
-/// Format version written by this build.
+/// Format version written by this build; every version from 1 up to it is read.
 pub const FORMAT_VERSION: u32 = 1;
 const CRC32C: Crc<u32> = Crc::<u32>::new(&CRC_32_ISCSI);
 /// Largest checkpoint accepted (bounded by the model size limit plus headers).
@@ -45,9 +58,27 @@ pub enum CheckpointError {
     #[error("{path}: not a stu-hil checkpoint (bad magic)")]
     Magic { path: PathBuf },
     #[error(
-        "{path}: checkpoint format version {found}, this build reads version {FORMAT_VERSION}"
+        "{path}: checkpoint format version {found}; this build reads versions 1 to {FORMAT_VERSION} (a higher one is from a newer stu-hil)"
     )]
     Version { path: PathBuf, found: u32 },
+    #[error("{path}: cannot create the checkpoint directory: {source}")]
+    Directory {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{lock}: cannot lock: {source}")]
+    Lock {
+        lock: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} is in use by another stu-hil (pid {holder}, holding {lock}); stop it or configure another checkpoint.path")]
+    Locked {
+        path: PathBuf,
+        lock: PathBuf,
+        holder: String,
+    },
     #[error("{path}: checksum mismatch (file is corrupt or truncated)")]
     Checksum { path: PathBuf },
     #[error("{path}: truncated or malformed payload")]
@@ -117,30 +148,43 @@ impl Reader<'_> {
     }
 }
 
-/// Whether bytes are a whole checkpoint of this format version (magic, version, checksum),
-/// without building the model.
+/// The format version in a checkpoint's header, if the bytes start like a checkpoint.
+fn header_version(bytes: &[u8]) -> Option<u32> {
+    if bytes.len() < 24 || &bytes[..8] != MAGIC {
+        return None;
+    }
+    Some(u32::from_le_bytes([
+        bytes[8], bytes[9], bytes[10], bytes[11],
+    ]))
+}
+
+fn readable_version(version: u32) -> bool {
+    (1..=FORMAT_VERSION).contains(&version)
+}
+
+/// Whether bytes are a whole checkpoint of a version this build reads (magic, version,
+/// checksum), without building the model.
 pub fn verify(bytes: &[u8]) -> bool {
-    if bytes.len() < 24 || &bytes[..8] != MAGIC || bytes[8..12] != FORMAT_VERSION.to_le_bytes() {
+    if !header_version(bytes).is_some_and(readable_version) {
         return false;
     }
     let (body, crc) = bytes.split_at(bytes.len() - 4);
     CRC32C.checksum(body).to_le_bytes() == crc
 }
 
-/// Parse a checkpoint's bytes into its layout and model, checking magic, version and checksum.
+/// Parse a checkpoint's bytes into its layout and model, checking magic, version and checksum,
+/// with the payload parser of the file's own format version.
 pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> {
     let path_buf = || path.to_path_buf();
-    if bytes.len() < 24 || &bytes[..8] != MAGIC {
-        return Err(CheckpointError::Magic { path: path_buf() });
-    }
-    let (body, crc_bytes) = bytes.split_at(bytes.len() - 4);
-    let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    if version != FORMAT_VERSION {
+    let version =
+        header_version(bytes).ok_or_else(|| CheckpointError::Magic { path: path_buf() })?;
+    if !readable_version(version) {
         return Err(CheckpointError::Version {
             path: path_buf(),
             found: version,
         });
     }
+    let (body, crc_bytes) = bytes.split_at(bytes.len() - 4);
     let stored = u32::from_le_bytes([crc_bytes[0], crc_bytes[1], crc_bytes[2], crc_bytes[3]]);
     if CRC32C.checksum(body) != stored {
         return Err(CheckpointError::Checksum { path: path_buf() });
@@ -151,21 +195,53 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> 
     if payload_len != r.bytes.len() as u64 {
         return Err(malformed());
     }
-    let pixels = r.u32().ok_or_else(malformed)?;
-    let fov_deg = r.f64().ok_or_else(malformed)?;
-    let detector = Detector::new(pixels, fov_deg).map_err(|_| malformed())?;
-    let max_grid_step_px = r.f64().ok_or_else(malformed)?;
+    let parts = match version {
+        1 => payload_v1(&mut r),
+        // `readable_version` admits only the versions matched above.
+        _ => None,
+    }
+    .ok_or_else(malformed)?;
+    OnlineGrnn::from_parts(
+        parts.config,
+        parts.sigma_px,
+        parts.accumulators,
+        parts.samples_learned,
+        parts.frozen,
+    )
+    .map_err(|source| CheckpointError::Layout {
+        path: path_buf(),
+        source,
+    })?
+    .ok_or_else(malformed)
+}
+
+/// What a payload holds, whatever its version.
+struct Parts {
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+    accumulators: Vec<[f64; 3]>,
+}
+
+/// The version-1 payload (module docs). `None` when it is truncated, malformed or has bytes
+/// left over.
+fn payload_v1(r: &mut Reader) -> Option<Parts> {
+    let pixels = r.u32()?;
+    let fov_deg = r.f64()?;
+    let detector = Detector::new(pixels, fov_deg).ok()?;
+    let max_grid_step_px = r.f64()?;
     let scale = InputScale {
-        b_v_px_per_mag: r.f64().ok_or_else(malformed)?,
-        ccd_px_per_c: r.f64().ok_or_else(malformed)?,
-        optics_px_per_c: r.f64().ok_or_else(malformed)?,
+        b_v_px_per_mag: r.f64()?,
+        ccd_px_per_c: r.f64()?,
+        optics_px_per_c: r.f64()?,
     };
     let mut axes = [CovariateAxis::OFF; 3];
     for axis in &mut axes {
         *axis = CovariateAxis {
-            min: r.f64().ok_or_else(malformed)?,
-            max: r.f64().ok_or_else(malformed)?,
-            nodes: r.u32().ok_or_else(malformed)? as usize,
+            min: r.f64()?,
+            max: r.f64()?,
+            nodes: r.u32()? as usize,
         };
     }
     let config = OnlineGrnnConfig {
@@ -174,30 +250,24 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> 
         scale,
         covariate_axes: axes,
     };
-    let sigma_px = r
-        .f64()
-        .filter(|s| s.is_finite() && *s > 0.0)
-        .ok_or_else(malformed)?;
-    let samples_learned = r.u64().ok_or_else(malformed)?;
-    let frozen = r.take::<1>().ok_or_else(malformed)?[0] != 0;
-    let count = r.u64().ok_or_else(malformed)?;
+    let sigma_px = r.f64().filter(|s| s.is_finite() && *s > 0.0)?;
+    let samples_learned = r.u64()?;
+    let frozen = r.take::<1>()?[0] != 0;
+    let count = r.u64()?;
     if count.checked_mul(24) != Some(r.bytes.len() as u64) {
-        return Err(malformed());
+        return None;
     }
     let mut accumulators = Vec::with_capacity(count as usize);
     for _ in 0..count {
-        accumulators.push([
-            r.f64().ok_or_else(malformed)?,
-            r.f64().ok_or_else(malformed)?,
-            r.f64().ok_or_else(malformed)?,
-        ]);
+        accumulators.push([r.f64()?, r.f64()?, r.f64()?]);
     }
-    OnlineGrnn::from_parts(config, sigma_px, accumulators, samples_learned, frozen)
-        .map_err(|source| CheckpointError::Layout {
-            path: path_buf(),
-            source,
-        })?
-        .ok_or_else(malformed)
+    Some(Parts {
+        config,
+        sigma_px,
+        samples_learned,
+        frozen,
+        accumulators,
+    })
 }
 
 /// The path of the previous good checkpoint beside `path`.
@@ -207,22 +277,117 @@ pub fn previous_path(path: &Path) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// Write a checkpoint atomically, keeping the last good one as `PATH.prev`.
+/// Write a checkpoint crash-safely (module docs), keeping the last good one as `PATH.prev`.
 pub fn save(path: &Path, model: &OnlineGrnn) -> Result<(), CheckpointError> {
     let write_err = |source| CheckpointError::Write {
         path: path.to_path_buf(),
         source,
     };
-    if path.exists() {
-        // Only a checkpoint that is whole (magic, version, checksum) is worth keeping as the
-        // fallback; a corrupt one is never promoted over a good `.prev`.
-        if let Ok(bytes) = std::fs::read(path) {
-            if verify(&bytes) {
-                std::fs::rename(path, previous_path(path)).map_err(write_err)?;
-            }
-        }
-    }
+    keep_as_previous(path).map_err(write_err)?;
     write_atomic(path, &encode(model)).map_err(write_err)
+}
+
+/// Make `PATH.prev` the current `PATH` without touching `PATH`: a hard link put in place by
+/// rename (a copy where the filesystem has no hard links). Only a checkpoint that is whole
+/// (magic, version, checksum) is kept; a corrupt one is never promoted over a good `.prev`.
+fn keep_as_previous(path: &Path) -> std::io::Result<()> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    if !verify(&bytes) {
+        return Ok(());
+    }
+    let prev = previous_path(path);
+    let link = atomic_file::temp_path(&prev)?;
+    let _ = std::fs::remove_file(&link);
+    if std::fs::hard_link(path, &link).is_err() {
+        // The directory fsync that makes this durable is the one after the new file's rename.
+        return write_atomic(&prev, &bytes);
+    }
+    std::fs::rename(&link, &prev).inspect_err(|_| {
+        let _ = std::fs::remove_file(&link);
+    })
+}
+
+/// Remove the temporary files of `path` and of `PATH.prev` left by writers that were killed
+/// (see [`atomic_file::remove_stale_temps`]). Call it holding the [`CheckpointLock`].
+pub fn remove_stale_temps(path: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let write_err = |source| CheckpointError::Write {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut removed = atomic_file::remove_stale_temps(path).map_err(write_err)?;
+    removed.extend(atomic_file::remove_stale_temps(&previous_path(path)).map_err(write_err)?);
+    Ok(removed)
+}
+
+/// The lock file beside a checkpoint: `PATH.lock`.
+pub fn lock_path(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_os_string();
+    name.push(".lock");
+    PathBuf::from(name)
+}
+
+/// An exclusive claim on a checkpoint path, held until dropped (or the process ends, however it
+/// ends: the kernel releases a `flock` with the last descriptor). The lock file holds the pid.
+#[derive(Debug)]
+pub struct CheckpointLock {
+    _file: nix::fcntl::Flock<std::fs::File>,
+}
+
+impl CheckpointLock {
+    /// Create the checkpoint's directory if needed and lock `PATH.lock`; an error naming the
+    /// holder's pid when another process holds it.
+    pub fn acquire(path: &Path) -> Result<Self, CheckpointError> {
+        use nix::fcntl::{Flock, FlockArg};
+        use std::io::{Read, Seek, Write};
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| CheckpointError::Directory {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        }
+        let lock = lock_path(path);
+        let lock_err = |source| CheckpointError::Lock {
+            lock: lock.clone(),
+            source,
+        };
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&lock)
+            .map_err(lock_err)?;
+        let mut file = match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            Ok(locked) => locked,
+            Err((mut file, nix::errno::Errno::EWOULDBLOCK)) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                return Err(CheckpointError::Locked {
+                    path: path.to_path_buf(),
+                    lock,
+                    holder: if holder.is_empty() {
+                        "not yet written".into()
+                    } else {
+                        holder.to_string()
+                    },
+                });
+            }
+            Err((_, errno)) => return Err(lock_err(errno.into())),
+        };
+        (|| {
+            file.set_len(0)?;
+            file.rewind()?;
+            writeln!(file, "{}", std::process::id())?;
+            file.flush()
+        })()
+        .map_err(lock_err)?;
+        Ok(Self { _file: file })
+    }
 }
 
 fn load_one(path: &Path) -> Result<OnlineGrnn, CheckpointError> {
@@ -386,6 +551,111 @@ mod tests {
             decode(&path, b"garbage garbage garbage!"),
             Err(CheckpointError::Magic { .. })
         ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A file with the given format version in its header and a valid checksum.
+    fn with_version(bytes: &[u8], version: u32) -> Vec<u8> {
+        let mut out = bytes[..bytes.len() - 4].to_vec();
+        out[8..12].copy_from_slice(&version.to_le_bytes());
+        let crc = CRC32C.checksum(&out);
+        out.extend(crc.to_le_bytes());
+        out
+    }
+
+    #[test]
+    fn only_versions_this_build_knows_are_read() {
+        let path = Path::new("v.ckpt");
+        let bytes = encode(&model(50));
+        assert_eq!(header_version(&bytes), Some(FORMAT_VERSION));
+        assert_eq!(decode(path, &bytes).unwrap().samples_learned(), 50);
+        for version in [0, FORMAT_VERSION + 1, u32::MAX] {
+            let other = with_version(&bytes, version);
+            assert!(!verify(&other), "{version}");
+            let err = decode(path, &other).unwrap_err();
+            assert!(
+                matches!(err, CheckpointError::Version { found, .. } if found == version),
+                "{err}"
+            );
+            assert!(err.to_string().contains("reads versions 1 to"), "{err}");
+        }
+        // Version 1 with bytes left over after its payload is malformed, not silently cut.
+        let mut long = bytes[..bytes.len() - 4].to_vec();
+        long.push(0);
+        let len = u64::from_le_bytes(long[12..20].try_into().unwrap()) + 1;
+        long[12..20].copy_from_slice(&len.to_le_bytes());
+        let crc = CRC32C.checksum(&long);
+        long.extend(crc.to_le_bytes());
+        assert!(matches!(
+            decode(path, &long),
+            Err(CheckpointError::Malformed { .. })
+        ));
+    }
+
+    #[test]
+    fn the_path_is_locked_for_one_holder_whose_pid_is_named() {
+        let dir = std::env::temp_dir().join(format!("stu-ckpt-lock-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        // The directory (two levels) is created.
+        let path = dir.join("state/deeper/model.ckpt");
+        let held = CheckpointLock::acquire(&path).unwrap();
+        let pid = std::process::id().to_string();
+        assert_eq!(
+            std::fs::read_to_string(lock_path(&path)).unwrap().trim(),
+            pid
+        );
+        // A second claim (another open file, as another process's would be) is refused.
+        match CheckpointLock::acquire(&path) {
+            Err(CheckpointError::Locked { holder, .. }) => assert_eq!(holder, pid),
+            other => panic!("{other:?}"),
+        }
+        drop(held);
+        let again = CheckpointLock::acquire(&path).unwrap();
+        drop(again);
+        // A directory that cannot be created is a clear error.
+        std::fs::write(dir.join("file"), b"x").unwrap();
+        assert!(matches!(
+            CheckpointLock::acquire(&dir.join("file/model.ckpt")),
+            Err(CheckpointError::Directory { .. })
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn save_keeps_the_previous_file_and_clears_stale_temporaries() {
+        let dir = std::env::temp_dir().join(format!("stu-ckpt-prev-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("model.ckpt");
+        save(&path, &model(10)).unwrap();
+        assert!(!previous_path(&path).exists());
+        save(&path, &model(20)).unwrap();
+        save(&path, &model(30)).unwrap();
+        let read = |p: &Path| {
+            decode(p, &std::fs::read(p).unwrap())
+                .unwrap()
+                .samples_learned()
+        };
+        assert_eq!((read(&path), read(&previous_path(&path))), (30, 20));
+        // Temporaries of a writer that no longer runs, for both names, are removed.
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        let stale = [
+            dir.join(format!("model.ckpt.{dead}.tmp")),
+            dir.join(format!("model.ckpt.prev.{dead}.tmp")),
+        ];
+        for f in &stale {
+            std::fs::write(f, b"half").unwrap();
+        }
+        let mut removed = remove_stale_temps(&path).unwrap();
+        removed.sort();
+        assert_eq!(removed, stale.to_vec());
+        let left: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        assert_eq!(left.len(), 2, "{left:?}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

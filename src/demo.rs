@@ -56,23 +56,6 @@ pub fn init_logging() {
         .try_init();
 }
 
-/// Resolves on SIGINT or SIGTERM.
-pub async fn termination_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-    let term_future = async {
-        match term.as_mut() {
-            Some(t) => {
-                t.recv().await;
-            }
-            None => std::future::pending::<()>().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term_future => {}
-    }
-}
-
 /// The `stu-sim` binary beside this one; built with cargo first when running under `cargo run`
 /// (which builds only the binary it runs).
 fn emulator_binary() -> Result<PathBuf, String> {

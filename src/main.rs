@@ -505,20 +505,36 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
         .build()
         .map_err(|e| format!("cannot start the runtime: {e}"))?;
     let summary = runtime
-        .block_on(stu_hil::daemon::run(
-            settings,
-            catalog,
-            stu_hil::demo::termination_signal(),
-            None,
-        ))
+        .block_on(async {
+            let signals = stu_hil::daemon::signals::Events::take().map_err(|e| {
+                stu_hil::daemon::DaemonError::Io {
+                    what: "signal handlers".into(),
+                    source: e,
+                }
+            })?;
+            stu_hil::daemon::run_with_signals(
+                settings,
+                catalog,
+                std::future::pending::<()>(),
+                Some(signals),
+                None,
+            )
+            .await
+        })
         .map_err(|e| e.to_string())?;
     eprintln!(
-        "stu-hil: stopped after {} exposures, {} samples learned, {} checkpoints",
+        "stu-hil: stopped after {} exposures, {} samples learned, {} checkpoints ({} failed)",
         summary.exposures_out,
         summary.model.samples_learned(),
-        summary.checkpoints_written
+        summary.checkpoints_written,
+        summary.checkpoint_failures
     );
-    Ok(())
+    match summary.final_checkpoint_error {
+        Some(e) => Err(format!(
+            "the final checkpoint failed, what was learned since the last good one is lost: {e}"
+        )),
+        None => Ok(()),
+    }
 }
 
 fn run_model(command: ModelCommand) -> Result<(), String> {
@@ -607,6 +623,14 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
+    // The daemon's signal handlers go in before anything else, argument parsing included, so a
+    // signal sent while it starts is acted on once it runs instead of killing it.
+    if std::env::args_os().nth(1).is_some_and(|a| a == "run") {
+        if let Err(e) = stu_hil::daemon::signals::install() {
+            eprintln!("stu-hil: cannot install the signal handlers: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Reproduce(args) => run_reproduce(args),

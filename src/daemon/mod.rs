@@ -8,11 +8,17 @@
 //! The loop never waits for a reference before forwarding: an exposure is corrected and sent at
 //! once, then waits (bounded by `learning.reference_wait_ms`) for its reference attitude to be
 //! learned from; one that waits too long is counted unmatched. Learning can be frozen with
-//! SIGUSR1 and unfrozen with SIGUSR2; the state is in every attitude packet.
+//! SIGUSR1 and unfrozen with SIGUSR2; the state is in every attitude packet ([`signals`]).
+//!
+//! Checkpoints: the path is locked and its directory created before the model is loaded; a save
+//! starts `checkpoint.every_s` after the previous one started, or when it finished if that is
+//! later, off the event loop; every failure is logged and counted (status line, metrics), and a
+//! failed final checkpoint is reported in the [`RunSummary`] for a non-zero exit.
 
 pub mod input;
 pub mod metrics;
 pub mod output;
+pub mod signals;
 
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
@@ -85,6 +91,9 @@ pub struct RunSummary {
     pub udp_send_errors: u64,
     pub checkpoints_written: u64,
     pub checkpoint_failures: u64,
+    /// Why the checkpoint on the way out failed, if it did (the learned state since the last
+    /// good checkpoint is lost: the caller exits non-zero).
+    pub final_checkpoint_error: Option<String>,
     pub model: OnlineGrnn,
 }
 
@@ -229,6 +238,40 @@ fn lower_thread_priority() {
     }
 }
 
+/// Claim the checkpoint path (directory created, `PATH.lock` held) and clear the temporary
+/// files a killed writer left.
+fn claim_checkpoint(path: &std::path::Path) -> Result<checkpoint::CheckpointLock, DaemonError> {
+    let lock = checkpoint::CheckpointLock::acquire(path)?;
+    for stale in checkpoint::remove_stale_temps(path)? {
+        tracing::warn!(
+            "removed {}, left by a checkpoint writer that was killed",
+            stale.display()
+        );
+    }
+    Ok(lock)
+}
+
+/// The next signal, or never without a signal stream.
+async fn next_signal(events: &mut Option<signals::Events>) -> signals::Signal {
+    match events {
+        Some(events) => events.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+type CheckpointJob = tokio::task::JoinHandle<Result<(), CheckpointError>>;
+
+/// The outcome of the checkpoint being written, or never when none is.
+async fn checkpoint_done(job: &mut Option<CheckpointJob>) -> Result<(), String> {
+    match job {
+        Some(job) => match job.await {
+            Ok(result) => result.map_err(|e| e.to_string()),
+            Err(e) => Err(format!("checkpoint task failed: {e}")),
+        },
+        None => std::future::pending().await,
+    }
+}
+
 /// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
 fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
     let dimension = settings.model.scale.dimension();
@@ -327,14 +370,32 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Run the daemon until `shutdown` resolves (or a replay ends). The model is checkpointed
-/// periodically and once more on the way out.
+/// Run the daemon until `shutdown` resolves (or a replay ends), with no signal handling: for
+/// callers inside another program (the demo, benchmarks). See [`run_with_signals`].
 pub async fn run(
     settings: Settings,
     catalog: Arc<Catalog>,
     shutdown: impl Future<Output = ()>,
     progress: Option<watch::Sender<Progress>>,
 ) -> Result<RunSummary, DaemonError> {
+    run_with_signals(settings, catalog, shutdown, None, progress).await
+}
+
+/// Run the daemon until `shutdown` resolves, a stop signal comes through `signals` (which also
+/// freezes and unfreezes learning), or a replay ends. The model is checkpointed periodically and
+/// once more on the way out.
+pub async fn run_with_signals(
+    settings: Settings,
+    catalog: Arc<Catalog>,
+    shutdown: impl Future<Output = ()>,
+    mut signals: Option<signals::Events>,
+    progress: Option<watch::Sender<Progress>>,
+) -> Result<RunSummary, DaemonError> {
+    // Held until the final checkpoint is written: no second daemon shares the path.
+    let _checkpoint_lock = match &settings.checkpoint {
+        Some(path) => Some(claim_checkpoint(path)?),
+        None => None,
+    };
     let mut tuner = SigmaTuner::new(&settings, 0.0);
     let mut model = initial_model(&settings, &tuner)?;
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
@@ -412,10 +473,6 @@ pub async fn run(
             metrics_snapshot.clone(),
         )));
     }
-    let mut usr1 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
-        .map_err(io_error("SIGUSR1 handler"))?;
-    let mut usr2 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined2())
-        .map_err(io_error("SIGUSR2 handler"))?;
 
     let mut summary_bad: BTreeMap<&'static str, u64> = BTreeMap::new();
     let (
@@ -431,7 +488,11 @@ pub async fn run(
     // References that came before their exposure: counter -> (time tag, attitude, arrival).
     let mut early_refs: HashMap<u32, (u64, UnitQuaternion<f64>, Instant)> = HashMap::new();
     let mut references_mismatched = 0u64;
-    let mut checkpoint_job: Option<tokio::task::JoinHandle<Result<(), CheckpointError>>> = None;
+    let mut checkpoint_job: Option<CheckpointJob> = None;
+    // Samples learned in the model the running checkpoint job writes.
+    let mut checkpoint_job_samples = 0u64;
+    let checkpoint_every = Duration::from_secs_f64(settings.checkpoint_every_s);
+    let mut next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
     let mut early_order: VecDeque<u32> = VecDeque::new();
     let mut learned_now: Vec<Sample> = Vec::new();
     let mut latencies: Vec<Duration> = Vec::new();
@@ -439,7 +500,6 @@ pub async fn run(
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_status = Instant::now();
-    let mut last_checkpoint = Instant::now();
     let mut last_refresh = Instant::now();
     let mut exposures_at_status = 0u64;
     let mut link_up = false;
@@ -578,30 +638,6 @@ pub async fn run(
                 if pipeline.model().pending_samples() == 0 {
                     last_refresh = now;
                 }
-                // Checkpoints are written off the event loop; the loop only collects the outcome.
-                if checkpoint_job.as_ref().is_some_and(|job| job.is_finished()) {
-                    if let Some(job) = checkpoint_job.take() {
-                        match job.await {
-                            Ok(Ok(())) => checkpoints_written += 1,
-                            Ok(Err(e)) => {
-                                checkpoint_failures += 1;
-                                tracing::error!("checkpoint failed: {e}");
-                            }
-                            Err(e) => {
-                                checkpoint_failures += 1;
-                                tracing::error!("checkpoint task failed: {e}");
-                            }
-                        }
-                    }
-                }
-                if let Some(path) = &settings.checkpoint {
-                    if checkpoint_job.is_none() && now.duration_since(last_checkpoint).as_secs_f64() >= settings.checkpoint_every_s {
-                        last_checkpoint = now;
-                        let path = path.clone();
-                        let model = pipeline.model().clone();
-                        checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)));
-                    }
-                }
                 if settings.status_every_s <= 0.0 || latencies.len() > 100_000 {
                     // Nobody reads the interval statistics: keep them from growing.
                     latencies.clear();
@@ -642,7 +678,7 @@ pub async fn run(
                     let c = pipeline.counters();
                     let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
                     tracing::info!(
-                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us | checkpoints {} failed {}",
                         if link_up { "up" } else { "down" },
                         c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
                         bad.join(", "),
@@ -650,6 +686,7 @@ pub async fn run(
                         pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
                         pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
                         percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
+                        checkpoints_written, checkpoint_failures,
                     );
                     exposures_at_status = exposures_out;
                     latencies.clear();
@@ -659,21 +696,55 @@ pub async fn run(
                     }
                 }
             }
-            Some(_) = usr1.recv() => {
-                pipeline.model_mut().set_frozen(true);
-                tracing::info!("learning frozen (SIGUSR1)");
+            // Checkpoints are written off the event loop; the loop only starts them and
+            // collects the outcome.
+            _ = tokio::time::sleep_until(next_checkpoint), if checkpoint_job.is_none() && settings.checkpoint.is_some() => {
+                if let Some(path) = &settings.checkpoint {
+                    next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
+                    let path = path.clone();
+                    let model = pipeline.model().clone();
+                    checkpoint_job_samples = model.samples_learned();
+                    checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)));
+                }
             }
-            Some(_) = usr2.recv() => {
-                pipeline.model_mut().set_frozen(false);
-                tracing::info!("learning unfrozen (SIGUSR2)");
+            outcome = checkpoint_done(&mut checkpoint_job) => {
+                checkpoint_job = None;
+                match outcome {
+                    Ok(()) => {
+                        checkpoints_written += 1;
+                        tracing::debug!("checkpoint {checkpoints_written} written ({checkpoint_job_samples} samples learned)");
+                    }
+                    Err(e) => {
+                        checkpoint_failures += 1;
+                        tracing::error!("checkpoint failed ({checkpoint_failures} so far): {e}");
+                    }
+                }
             }
+            signal = next_signal(&mut signals) => match signal {
+                signals::Signal::Stop(name) => {
+                    tracing::info!("{name}: stopping (final checkpoint)");
+                    break;
+                }
+                signals::Signal::Freeze => {
+                    pipeline.model_mut().set_frozen(true);
+                    tracing::info!("learning frozen (SIGUSR1)");
+                }
+                signals::Signal::Unfreeze => {
+                    pipeline.model_mut().set_frozen(false);
+                    tracing::info!("learning unfrozen (SIGUSR2)");
+                }
+            },
         }
     }
     input_task.abort();
-    if let Some(job) = checkpoint_job.take() {
+    if checkpoint_job.is_some() {
         // Let an in-flight checkpoint finish before the final one replaces it.
-        if !matches!(job.await, Ok(Ok(()))) {
-            checkpoint_failures += 1;
+        match checkpoint_done(&mut checkpoint_job).await {
+            Ok(()) => checkpoints_written += 1,
+            Err(e) => {
+                checkpoint_failures += 1;
+                tracing::error!("checkpoint failed: {e}");
+            }
         }
     }
     if let Some(h) = metrics_task {
@@ -688,6 +759,7 @@ pub async fn run(
         }
     }
     pipeline.model_mut().refresh();
+    let mut final_checkpoint_error = None;
     if let Some(path) = &settings.checkpoint {
         match checkpoint::save(path, pipeline.model()) {
             Ok(()) => {
@@ -701,6 +773,7 @@ pub async fn run(
             Err(e) => {
                 checkpoint_failures += 1;
                 tracing::error!("final checkpoint failed: {e}");
+                final_checkpoint_error = Some(e.to_string());
             }
         }
     }
@@ -716,6 +789,7 @@ pub async fn run(
         udp_send_errors: udp.send_errors,
         checkpoints_written,
         checkpoint_failures,
+        final_checkpoint_error,
         model: pipeline.model().clone(),
     })
 }
