@@ -78,7 +78,8 @@ extern "C" fn on_signal(sig: libc::c_int) {
     unsafe { *libc::__errno_location() = errno };
 }
 
-/// Install the handler for every signal in [`HANDLED`] (once; later calls do nothing).
+/// Install the handler for SIGTERM, SIGINT, SIGHUP, SIGUSR1 and SIGUSR2 and unblock them (once;
+/// later calls do nothing).
 pub fn install() -> io::Result<()> {
     let mut read_end = READ_END.lock().unwrap_or_else(|e| e.into_inner());
     if WRITE_FD.load(Ordering::SeqCst) >= 0 {
