@@ -491,7 +491,10 @@ pub async fn run_with_signals(
     let mut checkpoint_job: Option<CheckpointJob> = None;
     // Samples learned in the model the running checkpoint job writes.
     let mut checkpoint_job_samples = 0u64;
-    let checkpoint_every = Duration::from_secs_f64(settings.checkpoint_every_s);
+    // (A period beyond ten years means never again in this run; capped so no deadline overflows.)
+    let checkpoint_every = Duration::try_from_secs_f64(settings.checkpoint_every_s)
+        .unwrap_or(Duration::MAX)
+        .min(Duration::from_secs(10 * 365 * 86_400));
     let mut next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
     let mut early_order: VecDeque<u32> = VecDeque::new();
     let mut learned_now: Vec<Sample> = Vec::new();
