@@ -484,7 +484,7 @@ fn kill_9_while_saving_never_loses_the_checkpoint() {
         (state >> 33) % 150_000
     };
     let mut failures: Vec<String> = Vec::new();
-    let (mut resumed, mut before_first_save, mut with_temporary) = (0usize, 0usize, 0usize);
+    let (mut resumed, mut with_temporary) = (0usize, 0usize);
     // Samples of the last save logged complete before the latest kill.
     let mut last_completed: Option<u64> = None;
     let mut had_temporaries = false;
@@ -495,7 +495,7 @@ fn kill_9_while_saving_never_loses_the_checkpoint() {
         let resume = text.lines().find(|l| l.contains("resumed from"));
         match (kill, last_completed, resume) {
             (0, _, _) => {}
-            (_, None, _) => before_first_save += 1,
+            (_, None, _) => failures.push(format!("kill {}: no save logged", kill - 1)),
             (_, Some(expected), Some(line)) => {
                 let samples = number_after(line, " (").unwrap_or(0);
                 if !line.contains(&format!("resumed from {} (", checkpoint.display())) {
@@ -515,6 +515,11 @@ fn kill_9_while_saving_never_loses_the_checkpoint() {
             daemon.signal(libc::SIGTERM);
             assert!(daemon.wait(Duration::from_secs(10)), "{}", log_text(&log));
             break;
+        }
+        if kill == 0 {
+            // The first run saves once before it is killed, so every restart has a checkpoint
+            // to resume from.
+            wait_for_log(&log, "checkpoint 1 written", Duration::from_secs(10));
         }
         std::thread::sleep(Duration::from_micros(delay_us()));
         let completed = log_text(&log)
@@ -540,13 +545,11 @@ fn kill_9_while_saving_never_loses_the_checkpoint() {
     }
     eprintln!(
         "{KILLS} kill -9: {resumed} resumed with at least the last completed checkpoint, {} \
-         failures, {before_first_save} before the first save, {with_temporary} with a save's \
-         temporary file on disk",
+         failures, {with_temporary} with a save's temporary file on disk",
         failures.len()
     );
     assert!(failures.is_empty(), "{failures:#?}");
-    assert_eq!(resumed + before_first_save, KILLS);
-    assert!(before_first_save <= 5, "{before_first_save}");
+    assert_eq!(resumed, KILLS);
     // The kills land inside saves, not only between them.
     assert!(with_temporary >= 5, "{with_temporary}");
     let _ = std::fs::remove_dir_all(&dir);
