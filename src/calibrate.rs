@@ -215,6 +215,11 @@ pub fn run(
         ccd_px_per_c: if present[1] { full[1] } else { 0.0 },
         optics_px_per_c: if present[2] { full[2] } else { 0.0 },
     };
+    // Every input is checked before the fit: a bad query file fails in seconds, not after it.
+    let query = match &options.query {
+        Some(path) => Some(read_query(path, &options.detector, &present)?),
+        None => None,
+    };
     let covariates_used: Vec<&'static str> = COVARIATE_COLUMNS
         .iter()
         .zip(present)
@@ -260,11 +265,8 @@ pub fn run(
         });
         (path, grid)
     });
-    let predictions = match (&options.query, &options.predictions) {
-        (Some(query), Some(out)) => Some((
-            out,
-            predict_query(query, estimator.as_ref(), &options.detector, &present)?,
-        )),
+    let predictions = match (&query, &options.predictions) {
+        (Some(query), Some(out)) => Some((out, predict_query(query, estimator.as_ref()))),
         _ => None,
     };
     let write = |path: &Path, text: &str| {
@@ -312,13 +314,19 @@ fn median_covariates(samples: &[Sample], present: &[bool; 3]) -> Covariates {
     }
 }
 
-/// The query rows with `dx_px,dy_px,x_corr_px,y_corr_px` appended.
-fn predict_query(
+/// A query file, read and checked: its table and each row's position and covariates.
+struct Query {
+    table: CsvTable,
+    points: Vec<(f64, f64, Covariates)>,
+}
+
+/// Read and check a query CSV (`protocols/csv-formats.md`): `x_meas_px,y_meas_px` on the
+/// detector, and the covariates the model uses.
+fn read_query(
     path: &Path,
-    estimator: &dyn ErrorEstimator,
     detector: &Detector,
     covariates_in_model: &[bool; 3],
-) -> Result<(String, usize), CsvError> {
+) -> Result<Query, CsvError> {
     let table = CsvTable::read(path)?;
     let (xm, ym) = (
         table.require_column("x_meas_px")?,
@@ -330,13 +338,22 @@ fn predict_query(
             table.require_column(COVARIATE_COLUMNS[k])?;
         }
     }
-    let mut text = table.header().join(",");
-    text.push_str(",dx_px,dy_px,x_corr_px,y_corr_px\n");
+    let mut points = Vec::with_capacity(table.len());
     for row in 0..table.len() {
         let (x, y) = (table.number(row, xm)?, table.number(row, ym)?);
         check_on_detector(&table, row, detector, x, y)?;
-        let p = read_covariates(&table, row, &cov)?;
-        let d = estimator.estimate(x, y, &p).unwrap_or([0.0, 0.0]);
+        points.push((x, y, read_covariates(&table, row, &cov)?));
+    }
+    Ok(Query { table, points })
+}
+
+/// The query rows with `dx_px,dy_px,x_corr_px,y_corr_px` appended.
+fn predict_query(query: &Query, estimator: &dyn ErrorEstimator) -> (String, usize) {
+    let table = &query.table;
+    let mut text = table.header().join(",");
+    text.push_str(",dx_px,dy_px,x_corr_px,y_corr_px\n");
+    for (row, (x, y, p)) in query.points.iter().enumerate() {
+        let d = estimator.estimate(*x, *y, p).unwrap_or([0.0, 0.0]);
         let fields: Vec<&str> = (0..table.header().len())
             .map(|c| table.text(row, c))
             .collect();
@@ -349,5 +366,5 @@ fn predict_query(
             y - d[1]
         ));
     }
-    Ok((text, table.len()))
+    (text, table.len())
 }

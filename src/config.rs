@@ -43,6 +43,7 @@ pub struct InputFile {
     pub kind: String,
     /// Serial device (uart, slcan), e.g. `/dev/ttyUSB0` or the emulator's `./stu0`.
     pub device: Option<String>,
+    /// Line rate, bit/s (default 115 200, ICD-UART section 1).
     pub baud: u32,
     /// `none`, `even` or `odd`.
     pub parity: String,
@@ -55,6 +56,9 @@ pub struct InputFile {
     pub replay_protocol: String,
     /// `recorded` (paced by the exposures' time tags) or `fast`.
     pub replay_pace: String,
+    /// `recorded` pace: a time-tag step larger than this (or backwards) re-anchors the pace
+    /// clock at that exposure instead of sleeping for it, s.
+    pub replay_max_gap_s: f64,
     /// slcan bit rate setting `S0`..`S8` as bit/s (10000 .. 1000000).
     pub can_bitrate: u32,
     /// Longest wait between reopen attempts of a vanished device, ms.
@@ -73,6 +77,7 @@ impl Default for InputFile {
             file: None,
             replay_protocol: "uart".into(),
             replay_pace: "fast".into(),
+            replay_max_gap_s: 10.0,
             can_bitrate: 1_000_000,
             reopen_max_backoff_ms: 2_000,
         }
@@ -108,8 +113,8 @@ pub struct MountingFile {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelFile {
     /// A number of pixels, `schedule` (eq 19) or `auto` (leave-one-out on a reservoir of recent
-    /// samples, scaled to the samples learned).
-    pub sigma: String,
+    /// samples, scaled to the samples learned). TOML takes `sigma = 20.0` or `sigma = "20"`.
+    pub sigma: SigmaValue,
     /// Sigma before enough samples for `auto`, and `sigma_0` of `schedule`, px.
     pub sigma_initial_px: f64,
     /// `n_0` of the eq 19 schedule.
@@ -138,6 +143,33 @@ pub struct ModelFile {
     pub optics_px_per_c: f64,
 }
 
+/// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
+/// `--sigma` passes it).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum SigmaValue {
+    Px(f64),
+    Text(String),
+}
+
+/// The kernel widths (px) any sigma setting may take: below 0.1 px the kernel resolves nothing a
+/// centroid can, above 10 000 px (20 detector widths at 512 px) it is one global mean, and far
+/// outside both the kernel arithmetic under- or overflows.
+pub const SIGMA_RANGE_PX: std::ops::RangeInclusive<f64> = 0.1..=10_000.0;
+
+/// Check a sigma against [`SIGMA_RANGE_PX`]; callers put the key or flag in front of the message.
+pub fn check_sigma_px(sigma_px: f64) -> Result<f64, String> {
+    if SIGMA_RANGE_PX.contains(&sigma_px) {
+        Ok(sigma_px)
+    } else {
+        Err(format!(
+            "{sigma_px} px is outside the allowed range {} ..= {} px",
+            SIGMA_RANGE_PX.start(),
+            SIGMA_RANGE_PX.end()
+        ))
+    }
+}
+
 /// Nodes along one covariate; `nodes = 1` (the default) leaves the covariate out. Keep the node
 /// spacing times the scale at or below sigma, e.g. 2 deg C at 10 px/deg C for sigma 20 px.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
@@ -161,7 +193,7 @@ impl Default for AxisFile {
 impl Default for ModelFile {
     fn default() -> Self {
         Self {
-            sigma: "auto".into(),
+            sigma: SigmaValue::Text("auto".into()),
             sigma_initial_px: 40.0,
             schedule_n0: 1_000.0,
             schedule_q: 2.0,
@@ -224,8 +256,11 @@ impl Default for LearningFile {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct OutputFile {
-    /// CCSDS packet destinations, `HOST:PORT`.
+    /// CCSDS packet destinations, `IP:PORT` (IPv4 or IPv6, e.g. `[::1]:10015`).
     pub udp: Vec<String>,
+    /// Allow broadcast destinations in `udp` (e.g. `255.255.255.255:10015`); without it a
+    /// broadcast destination stops the start.
+    pub udp_broadcast: bool,
     /// Inline re-emission: `uart` or `slcan` on `inline_device`, or `can` on `inline_interface`.
     pub inline_kind: Option<String>,
     pub inline_device: Option<String>,
@@ -245,6 +280,7 @@ impl Default for OutputFile {
     fn default() -> Self {
         Self {
             udp: vec!["127.0.0.1:10015".into()],
+            udp_broadcast: false,
             inline_kind: None,
             inline_device: None,
             inline_interface: None,
@@ -383,6 +419,9 @@ pub enum InputSource {
         file: PathBuf,
         slcan: bool,
         paced: bool,
+        /// `recorded` pace: the largest time-tag step slept for; beyond it (or backwards) the
+        /// pace clock is re-anchored, µs.
+        max_gap_us: u64,
     },
 }
 
@@ -434,6 +473,8 @@ pub struct Settings {
     pub max_learn_error_px: f64,
     pub epoch_jyear: f64,
     pub udp: Vec<SocketAddr>,
+    /// Broadcast destinations allowed (`output.udp_broadcast`).
+    pub udp_broadcast: bool,
     /// Inline re-emission of corrected exposures in the input protocol.
     pub inline: Option<InlineOutput>,
     pub log_dir: Option<PathBuf>,
@@ -526,6 +567,35 @@ pub fn slcan_bitrate(bits_per_second: u32) -> Option<stu_protocols::slcan::Bitra
         .find(|b| b.bits_per_second() == bits_per_second)
 }
 
+/// The inline kind: as configured, or inferred when only the device or interface is given (the
+/// input's own protocol on a serial device, `can` on an interface). A device with a SocketCAN
+/// input cannot be inferred and is refused rather than ignored.
+fn inline_kind<'a>(o: &'a OutputFile, input: &InputSource) -> Result<Option<&'a str>, ConfigError> {
+    let device = o.inline_device.as_deref().is_some_and(|d| !d.is_empty());
+    let interface = o.inline_interface.as_deref().is_some_and(|d| !d.is_empty());
+    if let Some(kind) = o.inline_kind.as_deref() {
+        return Ok(Some(kind));
+    }
+    match (device, interface) {
+        (false, false) => Ok(None),
+        (true, true) => Err(key_error(
+            "output.inline_kind",
+            "both output.inline_device and output.inline_interface are set: name the kind (uart, slcan or can)",
+        )),
+        (false, true) => Ok(Some("can")),
+        (true, false) => match input {
+            InputSource::Uart(_) | InputSource::Replay { slcan: false, .. } => Ok(Some("uart")),
+            InputSource::Slcan { .. } | InputSource::Replay { slcan: true, .. } => {
+                Ok(Some("slcan"))
+            }
+            InputSource::Can { .. } => Err(key_error(
+                "output.inline_kind",
+                "output.inline_device is set but the input is SocketCAN, so the serial protocol cannot be inferred: set --inline-kind uart or slcan",
+            )),
+        },
+    }
+}
+
 /// Parse an address that must be given as `HOST:PORT` with a numeric host.
 fn address(key: &'static str, text: &str) -> Result<SocketAddr, ConfigError> {
     text.parse().map_err(|_| {
@@ -600,6 +670,8 @@ impl ConfigFile {
                         ))
                     }
                 },
+                max_gap_us: (positive("input.replay_max_gap_s", i.replay_max_gap_s)?.min(1e9) * 1e6)
+                    as u64,
             },
             other => {
                 return Err(key_error(
@@ -618,12 +690,14 @@ impl ConfigFile {
         let q_stu_body =
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(t_bar));
         let m = &self.model;
-        let sigma = match m.sigma.as_str() {
-            "auto" => SigmaMode::Auto,
-            "schedule" => SigmaMode::Schedule,
-            text => SigmaMode::Fixed(positive(
+        let sigma_px = |key: &'static str, v: f64| check_sigma_px(v).map_err(|m| key_error(key, m));
+        let sigma = match &m.sigma {
+            SigmaValue::Text(t) if t == "auto" => SigmaMode::Auto,
+            SigmaValue::Text(t) if t == "schedule" => SigmaMode::Schedule,
+            SigmaValue::Px(v) => SigmaMode::Fixed(sigma_px("model.sigma", *v)?),
+            SigmaValue::Text(text) => SigmaMode::Fixed(sigma_px(
                 "model.sigma",
-                text.parse().map_err(|_| {
+                text.trim().parse().map_err(|_| {
                     key_error(
                         "model.sigma",
                         format!("`{text}`: expected a number of px, `auto` or `schedule`"),
@@ -631,7 +705,7 @@ impl ConfigFile {
                 })?,
             )?),
         };
-        positive("model.sigma_initial_px", m.sigma_initial_px)?;
+        sigma_px("model.sigma_initial_px", m.sigma_initial_px)?;
         positive("model.schedule_n0", m.schedule_n0)?;
         positive("model.schedule_q", m.schedule_q)?;
         positive("model.prior_weight", m.prior_weight)?;
@@ -721,7 +795,8 @@ impl ConfigFile {
             .iter()
             .map(|a| address("output.udp", a))
             .collect::<Result<Vec<_>, _>>()?;
-        let inline = match o.inline_kind.as_deref() {
+        let inline_kind = inline_kind(o, &input)?;
+        let inline = match inline_kind {
             None => None,
             Some("can") => Some(InlineOutput::Can {
                 interface: o
@@ -797,6 +872,7 @@ impl ConfigFile {
             max_learn_error_px: l.max_learn_error_px,
             epoch_jyear: l.epoch_jyear,
             udp,
+            udp_broadcast: o.udp_broadcast,
             inline,
             log_dir: o.log_dir.clone(),
             // An empty path switches checkpoints off.

@@ -43,15 +43,20 @@ pub struct DemoArgs {
     pub out: PathBuf,
 }
 
-/// Set up `tracing` output on stderr at the level given by `STU_HIL_LOG` (default `info`).
+/// Set up `tracing` output on stderr at the level given by `STU_HIL_LOG` (default `info`),
+/// coloured only when stderr (where the log goes) is a terminal and `NO_COLOR` is not set, so
+/// a log redirected to a file or a pipe carries no escape codes.
 pub fn init_logging() {
+    use std::io::IsTerminal;
     let level = std::env::var("STU_HIL_LOG")
         .ok()
         .and_then(|l| l.parse::<tracing::Level>().ok())
         .unwrap_or(tracing::Level::INFO);
+    let colour = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     let _ = tracing_subscriber::fmt()
         .with_max_level(level)
         .with_writer(std::io::stderr)
+        .with_ansi(colour)
         .with_target(false)
         .try_init();
 }
@@ -161,10 +166,11 @@ fn start_emulator(
         .args(["--ref-udp", &ref_port.to_string(), "--truth"])
         .arg(truth)
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()
         .map_err(|e| format!("cannot start stu-sim: {e}"))?;
     let stdout = child.stdout.take().ok_or("stu-sim has no stdout")?;
+    let stderr = child.stderr.take().ok_or("stu-sim has no stderr")?;
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
@@ -173,10 +179,48 @@ fn start_emulator(
             }
         }
     });
-    let emulator = Emulator { child };
-    rx.recv_timeout(Duration::from_secs(20))
-        .map_err(|_| "stu-sim did not report its pty link within 20 s".to_string())?;
-    Ok(emulator)
+    // The emulator's own messages (an argument it refuses, a warning) are the user's to read:
+    // kept for the error below and passed through to our stderr.
+    let said = Arc::new(std::sync::Mutex::new(String::new()));
+    {
+        let said = said.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("{line}");
+                if let Ok(mut s) = said.lock() {
+                    s.push_str(&line);
+                    s.push('\n');
+                }
+            }
+        });
+    }
+    let mut emulator = Emulator { child };
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if rx.recv_timeout(Duration::from_millis(50)).is_ok() {
+            return Ok(emulator);
+        }
+        let exited = emulator.child.try_wait().ok().flatten();
+        if exited.is_some() || Instant::now() >= deadline {
+            // Let the stderr reader catch the last lines.
+            std::thread::sleep(Duration::from_millis(100));
+            let text = said
+                .lock()
+                .map(|s| s.trim().to_string())
+                .unwrap_or_default();
+            let why = if text.is_empty() {
+                "it printed nothing on stderr".to_string()
+            } else {
+                text
+            };
+            return Err(match exited {
+                Some(status) => {
+                    format!("stu-sim exited ({status}) before its pty link was up: {why}")
+                }
+                None => format!("stu-sim did not report its pty link within 20 s: {why}"),
+            });
+        }
+    }
 }
 
 /// Centroid-error statistics (px) pooled over both axes.

@@ -56,7 +56,7 @@ struct RunArgs {
     /// input.device: serial device of the tracker (or an slcan adapter).
     #[arg(long)]
     device: Option<String>,
-    /// input.baud.
+    /// input.baud: line rate, bit/s [default: 115200] (ICD-UART section 1).
     #[arg(long)]
     baud: Option<u32>,
     /// input.parity: none, even or odd.
@@ -68,10 +68,12 @@ struct RunArgs {
     /// input.interface: SocketCAN interface (with --input can).
     #[arg(long)]
     can_interface: Option<String>,
-    /// input.file: a recorded raw stream to replay (with --input replay).
+    /// input.file: a recorded raw stream to replay (with --input replay); streamed, so a FIFO
+    /// or device works too. A missing or unreadable file stops the start.
     #[arg(long)]
     replay: Option<PathBuf>,
-    /// input.replay_pace: recorded or fast.
+    /// input.replay_pace: recorded or fast [default: fast]. At recorded pace a time-tag step
+    /// above input.replay_max_gap_s (default 10 s) re-anchors the pace clock (logged).
     #[arg(long)]
     replay_pace: Option<String>,
     /// learning.mode: external, self or off.
@@ -83,26 +85,30 @@ struct RunArgs {
     /// learning.frozen: start with learning frozen (SIGUSR1 freezes, SIGUSR2 unfreezes).
     #[arg(long)]
     frozen: bool,
-    /// model.sigma: px, `auto` or `schedule`.
+    /// model.sigma: px (0.1 to 10000), `auto` or `schedule` [default: auto].
     #[arg(long)]
     sigma: Option<String>,
     /// model.prior_grid: a distortion grid CSV to start from.
     #[arg(long)]
     prior_grid: Option<PathBuf>,
-    /// output.udp: CCSDS destination HOST:PORT (repeatable; replaces the file's list).
+    /// output.udp: CCSDS destination IP:PORT, IPv4 or IPv6 such as [::1]:10015 (repeatable;
+    /// replaces the file's list) [default: 127.0.0.1:10015]. Checked at start; a broadcast
+    /// address needs `--set output.udp_broadcast=true`.
     #[arg(long)]
     udp: Vec<String>,
     /// output.inline_kind: uart or slcan re-emission on --inline-device, or can on
     /// `--set output.inline_interface="can1"`.
     #[arg(long)]
     inline_kind: Option<String>,
-    /// output.inline_device: second serial port that receives the corrected exposures.
+    /// output.inline_device: second serial port that receives the corrected exposures. Without
+    /// --inline-kind the kind is the input's (uart or slcan); with a SocketCAN input it must be
+    /// given.
     #[arg(long)]
     inline_device: Option<String>,
     /// output.log_dir: write corrected.csv and corrected_attitude.csv here.
     #[arg(long)]
     log_dir: Option<PathBuf>,
-    /// checkpoint.path.
+    /// checkpoint.path [default: stu-hil-model.ckpt, in the working directory].
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// checkpoint.every_s.
@@ -166,7 +172,8 @@ struct CalibrateArgs {
     /// Samples CSV: x_meas_px,y_meas_px,x_ref_px,y_ref_px[,b_v,ccd_temp_c,optics_temp_c].
     #[arg(long)]
     samples: PathBuf,
-    /// Kernel width in px, or `auto` for leave-one-out cross-validation over 4-200 px.
+    /// Kernel width in px (0.1 to 10000), or `auto`: leave-one-out over 23 values from 200 px
+    /// down to 3.6 px.
     #[arg(long, default_value = "auto")]
     sigma: String,
     /// exact (eq 20-21, the reference), online (the daemon's bounded model) or local-linear.
@@ -178,7 +185,9 @@ struct CalibrateArgs {
     /// Largest spacing of the exported grid, px.
     #[arg(long, default_value_t = 8.0)]
     grid_step: f64,
-    /// Points to correct: a CSV with x_meas_px,y_meas_px (and the samples' covariates).
+    /// Points to correct: a CSV with a header row and columns x_meas_px,y_meas_px (measured
+    /// centroids, px, on the detector), plus b_v,ccd_temp_c,optics_temp_c when the samples
+    /// carry them; other columns are copied through (protocols/csv-formats.md).
     #[arg(long, requires = "predictions")]
     query: Option<PathBuf>,
     /// Where to write the query rows with dx_px,dy_px,x_corr_px,y_corr_px added.
@@ -290,21 +299,83 @@ fn run_reproduce(args: ReproduceArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// The leave-one-out range of `calibrate --sigma auto` (the grid runs from the top down to the
+/// first value at or below the bottom: 200 px down to 3.6 px).
+const CALIBRATE_SIGMA_AUTO_PX: (f64, f64) = (4.0, 200.0);
+
+/// A path as the file system resolves it, for comparing an output with an input: the
+/// canonical parent directory and the file name (the output need not exist yet).
+fn resolved(path: &std::path::Path) -> Option<PathBuf> {
+    if let Ok(p) = path.canonicalize() {
+        return Some(p);
+    }
+    let name = path.file_name()?;
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.canonicalize().ok()?,
+        _ => std::env::current_dir().ok()?,
+    };
+    Some(parent.join(name))
+}
+
+/// Refuse an output that would overwrite one of the inputs.
+fn check_outputs_are_not_inputs(
+    inputs: &[(&str, &std::path::Path)],
+    outputs: &[(&str, Option<&std::path::Path>)],
+) -> Result<(), String> {
+    for (out_flag, out) in outputs {
+        let Some(out) = out else { continue };
+        let Some(out_resolved) = resolved(out) else {
+            continue;
+        };
+        for (in_flag, input) in inputs {
+            if resolved(input).as_ref() == Some(&out_resolved) {
+                return Err(format!(
+                    "{out_flag} {} is the same file as {in_flag} {}: it would overwrite the input; choose another path",
+                    out.display(),
+                    input.display()
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     let sigma = if args.sigma == "auto" {
         SigmaChoice::Auto {
-            min_px: 4.0,
-            max_px: 200.0,
+            min_px: CALIBRATE_SIGMA_AUTO_PX.0,
+            max_px: CALIBRATE_SIGMA_AUTO_PX.1,
         }
     } else {
-        let value: f64 = args.sigma.parse().map_err(|_| {
+        let value: f64 = args.sigma.trim().parse().map_err(|_| {
             format!(
                 "--sigma `{}` is neither a number of pixels nor `auto`",
                 args.sigma
             )
         })?;
-        SigmaChoice::Fixed(value)
+        SigmaChoice::Fixed(
+            stu_hil::config::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
+        )
     };
+    let mut inputs = vec![("--samples", args.samples.as_path())];
+    if let Some(q) = &args.query {
+        inputs.push(("--query", q.as_path()));
+    }
+    check_outputs_are_not_inputs(
+        &inputs,
+        &[
+            ("--export-grid", args.export_grid.as_deref()),
+            ("--predictions", args.predictions.as_deref()),
+        ],
+    )?;
+    if let (Some(grid), Some(predictions)) = (&args.export_grid, &args.predictions) {
+        if resolved(grid).is_some() && resolved(grid) == resolved(predictions) {
+            return Err(format!(
+                "--export-grid and --predictions are the same file {}",
+                grid.display()
+            ));
+        }
+    }
     let estimator = EstimatorKind::parse(&args.estimator).ok_or_else(|| {
         format!(
             "--estimator `{}`: expected exact, online or local-linear",
@@ -513,12 +584,19 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
         ))
         .map_err(|e| e.to_string())?;
     eprintln!(
-        "stu-hil: stopped after {} exposures, {} samples learned, {} checkpoints",
+        "stu-hil: stopped after {} exposures in, {} out ({} not CCSDS-encodable, {} UDP send errors, {} inline dropped), {} samples learned, {} checkpoints",
+        summary.pipeline.exposures,
         summary.exposures_out,
+        summary.encode_failures,
+        summary.udp_send_errors,
+        summary.inline_dropped,
         summary.model.samples_learned(),
         summary.checkpoints_written
     );
-    Ok(())
+    match summary.input_error {
+        Some(e) => Err(format!("input failed: {e}")),
+        None => Ok(()),
+    }
 }
 
 fn run_model(command: ModelCommand) -> Result<(), String> {

@@ -4,6 +4,14 @@
 //! `TelemetryDecoder` trait) and sends [`InputEvent`]s to the pipeline. A device that vanishes
 //! or errors is reopened with exponential backoff; the pipeline and its learned state carry on
 //! meanwhile, and the link state is reported as an event.
+//!
+//! On a UART link the adapter also carries the inline relay's other direction: host commands
+//! from the flight computer (ICD-TM section 1, msg_id 0x80-0xFF) are framed (ICD-UART section 2)
+//! and written to the tracker unchanged (ICD-UART section 5).
+//!
+//! A replay streams its file in fixed chunks (memory stays bounded whatever the file, even an
+//! endless one such as `/dev/zero`); at `recorded` pace a time-tag jump re-anchors the pace clock
+//! instead of sleeping for it.
 
 use crate::config::{slcan_bitrate, InputSource, SerialSettings};
 use std::time::{Duration, Instant};
@@ -11,7 +19,7 @@ use stu_protocols::decoder::BadFrameReason;
 use stu_protocols::slcan::SlcanCanDecoder;
 use stu_protocols::uart::UartDecoder;
 use stu_protocols::{Exposure, TelemetryDecoder, TelemetryEvent};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_serial::SerialPortBuilderExt;
 
@@ -23,12 +31,20 @@ pub enum InputEvent {
         exposure: Exposure,
         received: Instant,
     },
+    /// A well-framed message from the tracker that is not an exposure (ICD-TM section 2): its
+    /// whole body, msg_id first, CRC excluded, for the inline relay.
+    Message(Vec<u8>),
     /// A frame the decoder rejected.
     Bad(BadFrameReason),
     /// The link came up or went down (with the reason).
     Link { up: bool, detail: String },
-    /// A replayed file has been read to its end.
-    Ended,
+    /// A host command for the tracker was written to its link (true) or dropped because the
+    /// link was down (false).
+    CommandRelayed(bool),
+    /// Bytes of the replayed file read so far (sent every MiB and at the end).
+    ReplayRead(u64),
+    /// The replayed file has ended: at its end (`None`) or because it could not be read.
+    Ended { error: Option<String> },
 }
 
 /// Microseconds since `start`, the decoders' clock.
@@ -45,8 +61,8 @@ async fn forward(events: &mut Vec<TelemetryEvent>, tx: &mpsc::Sender<InputEvent>
                 received: Instant::now(),
             },
             TelemetryEvent::BadFrame(bad) => InputEvent::Bad(bad.reason),
-            // Host-to-tracker or unknown messages with a good CRC: nothing to correct.
-            TelemetryEvent::Message { .. } => continue,
+            // Another message with a good CRC: nothing to correct, relayed by the inline output.
+            TelemetryEvent::Message { body, .. } => InputEvent::Message(body),
         };
         if tx.send(out).await.is_err() {
             return false;
@@ -56,15 +72,39 @@ async fn forward(events: &mut Vec<TelemetryEvent>, tx: &mpsc::Sender<InputEvent>
 }
 
 /// Run the adapter for `source` until the pipeline closes the channel (or a replay ends).
-pub async fn run_input(source: InputSource, max_backoff_ms: u64, tx: mpsc::Sender<InputEvent>) {
+/// `commands` carries host-command bodies for the tracker; only a UART link writes them (the
+/// daemon sends none to the others).
+pub async fn run_input(
+    source: InputSource,
+    max_backoff_ms: u64,
+    tx: mpsc::Sender<InputEvent>,
+    commands: mpsc::Receiver<Vec<u8>>,
+) {
     match source {
-        InputSource::Uart(serial) => serial_loop(serial, None, max_backoff_ms, tx).await,
+        InputSource::Uart(serial) => serial_loop(serial, None, max_backoff_ms, tx, commands).await,
         InputSource::Slcan { serial, bitrate } => {
-            serial_loop(serial, Some(bitrate), max_backoff_ms, tx).await
+            serial_loop(serial, Some(bitrate), max_backoff_ms, tx, commands).await
         }
         InputSource::Can { interface } => can_loop(interface, max_backoff_ms, tx).await,
-        InputSource::Replay { file, slcan, paced } => replay(file, slcan, paced, tx).await,
+        InputSource::Replay {
+            file,
+            slcan,
+            paced,
+            max_gap_us,
+        } => replay(&file, slcan, paced.then_some(max_gap_us), tx).await,
     }
+}
+
+/// Check at start that a replay file can be read: a missing file, a directory or an unreadable
+/// one stops the start instead of ending the run at once.
+pub fn check_replay_file(file: &std::path::Path) -> std::io::Result<()> {
+    let f = std::fs::File::open(file)?;
+    if f.metadata()?.is_dir() {
+        return Err(std::io::Error::other(
+            "is a directory, not a recorded stream",
+        ));
+    }
+    Ok(())
 }
 
 /// Report a failed open, wait, and double the backoff (up to the maximum); false when the
@@ -101,6 +141,7 @@ async fn serial_loop(
     slcan_rate: Option<u32>,
     max_backoff_ms: u64,
     tx: mpsc::Sender<InputEvent>,
+    mut commands: mpsc::Receiver<Vec<u8>>,
 ) {
     let start = Instant::now();
     let mut backoff_ms = 50;
@@ -117,12 +158,19 @@ async fn serial_loop(
             Ok(port) => port,
             Err(e) => {
                 let what = format!("{}: cannot open: {e}", serial.device);
-                if !open_failed(&tx, what, &mut backoff_ms, max_backoff_ms).await {
+                if !drop_queued_commands(&mut commands, &tx).await
+                    || !open_failed(&tx, what, &mut backoff_ms, max_backoff_ms).await
+                {
                     return;
                 }
                 continue;
             }
         };
+        // Commands queued while the link was down are stale: the flight computer has had no
+        // answer to them. They are dropped (and counted), not sent late.
+        if !drop_queued_commands(&mut commands, &tx).await {
+            return;
+        }
         let mut decoder = decoder_for(slcan_rate.is_some());
         if let Some(rate) = slcan_rate.and_then(slcan_bitrate) {
             // Bring the adapter up: close, set the bit rate, open (ICD-CAN section 5).
@@ -144,14 +192,35 @@ async fn serial_loop(
             return;
         }
         backoff_ms = 50;
+        let mut framed = Vec::with_capacity(2 * stu_protocols::uart::MAX_FRAME_LEN + 2);
         loop {
             // A read timeout lets CAN reassembly time out incomplete exposures on a quiet link.
-            match tokio::time::timeout(
-                Duration::from_millis(100),
-                AsyncReadExt::read(&mut port, &mut buf),
-            )
-            .await
-            {
+            let read = tokio::select! {
+                read = tokio::time::timeout(
+                    Duration::from_millis(100),
+                    AsyncReadExt::read(&mut port, &mut buf),
+                ) => read,
+                Some(body) = commands.recv() => {
+                    // Only a UART link is sent commands (ICD-UART section 5).
+                    framed.clear();
+                    stu_protocols::uart::encode_frame(&body, &mut framed);
+                    let written = AsyncWriteExt::write_all(&mut port, &framed).await;
+                    if tx.send(InputEvent::CommandRelayed(written.is_ok())).await.is_err() {
+                        return;
+                    }
+                    if let Err(e) = written {
+                        let _ = tx
+                            .send(InputEvent::Link {
+                                up: false,
+                                detail: format!("{}: write failed: {e}", serial.device),
+                            })
+                            .await;
+                        break;
+                    }
+                    continue;
+                }
+            };
+            match read {
                 Ok(Ok(0)) => {
                     let _ = tx
                         .send(InputEvent::Link {
@@ -247,50 +316,187 @@ async fn can_loop(interface: String, max_backoff_ms: u64, tx: mpsc::Sender<Input
     }
 }
 
-async fn replay(file: std::path::PathBuf, slcan: bool, paced: bool, tx: mpsc::Sender<InputEvent>) {
-    let bytes = match tokio::fs::read(&file).await {
-        Ok(b) => b,
-        Err(e) => {
+/// Release times of replayed exposures at their recorded pace (`input.replay_pace = recorded`).
+///
+/// Each exposure is due at its time tag's offset from the anchor exposure. A step between
+/// consecutive time tags beyond `max_gap_us`, or backwards (a tracker reboot in the recording),
+/// re-anchors the clock at that exposure, which is then due at once.
+#[derive(Debug, Clone)]
+pub struct PaceClock {
+    max_gap_us: u64,
+    anchor: Option<(u64, Instant)>,
+    last_us: u64,
+}
+
+/// What [`PaceClock::due`] decided for one exposure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pace {
+    /// Release at this instant.
+    At(Instant),
+    /// The time tag jumped from `from_us` to `to_us`: re-anchored, release now.
+    Reanchored { from_us: u64, to_us: u64 },
+    /// The first exposure: release now.
+    First,
+}
+
+impl PaceClock {
+    /// A clock that sleeps for steps of at most `max_gap_us`.
+    pub fn new(max_gap_us: u64) -> Self {
+        Self {
+            max_gap_us,
+            anchor: None,
+            last_us: 0,
+        }
+    }
+
+    /// When the exposure with `time_us` is due, seen at `now`.
+    pub fn due(&mut self, time_us: u64, now: Instant) -> Pace {
+        let last = std::mem::replace(&mut self.last_us, time_us);
+        match self.anchor {
+            None => {
+                self.anchor = Some((time_us, now));
+                Pace::First
+            }
+            Some(_) if time_us < last || time_us - last > self.max_gap_us => {
+                self.anchor = Some((time_us, now));
+                Pace::Reanchored {
+                    from_us: last,
+                    to_us: time_us,
+                }
+            }
+            Some((t0, at)) => Pace::At(at + Duration::from_micros(time_us - t0)),
+        }
+    }
+}
+
+/// Read chunk of a replay: the only buffer a replay holds besides the decoder's own.
+const REPLAY_CHUNK: usize = 64 * 1024;
+
+/// Replay `file` (streamed; `pace_gap_us` is `Some(max gap)` at recorded pace, `None` fast).
+async fn replay(
+    file: &std::path::Path,
+    slcan: bool,
+    pace_gap_us: Option<u64>,
+    tx: mpsc::Sender<InputEvent>,
+) {
+    let opened = tokio::fs::File::open(file).await;
+    let error = match opened {
+        Ok(f) => {
             let _ = tx
                 .send(InputEvent::Link {
-                    up: false,
-                    detail: format!("{}: cannot read: {e}", file.display()),
+                    up: true,
+                    detail: format!("replaying {}", file.display()),
                 })
                 .await;
-            let _ = tx.send(InputEvent::Ended).await;
-            return;
+            replay_stream(f, slcan, pace_gap_us, &tx)
+                .await
+                .map(|e| format!("{}: {e}", file.display()))
         }
+        Err(e) => Some(format!("{}: cannot read: {e}", file.display())),
     };
-    let _ = tx
-        .send(InputEvent::Link {
-            up: true,
-            detail: format!("replaying {} ({} bytes)", file.display(), bytes.len()),
-        })
-        .await;
+    let _ = tx.send(InputEvent::Ended { error }).await;
+}
+
+/// Decode a byte stream to its end; the read error that stopped it, if any. Returns early
+/// (as if ended) when the pipeline has gone away.
+async fn replay_stream(
+    mut reader: impl AsyncRead + Unpin,
+    slcan: bool,
+    pace_gap_us: Option<u64>,
+    tx: &mpsc::Sender<InputEvent>,
+) -> Option<String> {
     let start = Instant::now();
     let mut decoder = decoder_for(slcan);
     let mut events = Vec::new();
-    let mut first_time_us: Option<u64> = None;
-    for chunk in bytes.chunks(4096) {
-        decoder.push(chunk, micros_since(start), &mut events);
-        if paced {
-            // Release each exposure at its recorded offset from the first one.
+    let mut clock = pace_gap_us.map(PaceClock::new);
+    let mut buf = vec![0u8; REPLAY_CHUNK];
+    let (mut total, mut reported) = (0u64, 0u64);
+    loop {
+        let n = match reader.read(&mut buf).await {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) => return Some(format!("read failed after {total} bytes: {e}")),
+        };
+        total += n as u64;
+        decoder.push(&buf[..n], micros_since(start), &mut events);
+        if let Some(clock) = &mut clock {
             for event in events.drain(..) {
                 if let TelemetryEvent::Exposure(e) = &event {
-                    let t0 = *first_time_us.get_or_insert(e.time_us);
-                    let due = start + Duration::from_micros(e.time_us.saturating_sub(t0));
-                    tokio::time::sleep_until(due.into()).await;
+                    match clock.due(e.time_us, Instant::now()) {
+                        Pace::At(due) => tokio::time::sleep_until(due.into()).await,
+                        Pace::Reanchored { from_us, to_us } => tracing::warn!(
+                            "replay: time tag jumped from {from_us} us to {to_us} us (exposure {}); recorded pace re-anchored there",
+                            e.counter
+                        ),
+                        Pace::First => {}
+                    }
                 }
                 let mut one = vec![event];
-                if !forward(&mut one, &tx).await {
-                    return;
+                if !forward(&mut one, tx).await {
+                    return None;
                 }
             }
-        } else if !forward(&mut events, &tx).await {
-            return;
+        } else if !forward(&mut events, tx).await {
+            return None;
+        }
+        if total - reported >= 1 << 20 {
+            reported = total;
+            if tx.send(InputEvent::ReplayRead(total)).await.is_err() {
+                return None;
+            }
         }
     }
     decoder.poll_timeouts(u64::MAX, &mut events);
-    let _ = forward(&mut events, &tx).await;
-    let _ = tx.send(InputEvent::Ended).await;
+    let _ = forward(&mut events, tx).await;
+    let _ = tx.send(InputEvent::ReplayRead(total)).await;
+    None
+}
+
+/// Drop (and count) host commands queued for the tracker; false when the pipeline has gone away.
+async fn drop_queued_commands(
+    commands: &mut mpsc::Receiver<Vec<u8>>,
+    tx: &mpsc::Sender<InputEvent>,
+) -> bool {
+    while commands.try_recv().is_ok() {
+        if tx.send(InputEvent::CommandRelayed(false)).await.is_err() {
+            return false;
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pace_clock_sleeps_for_small_steps_and_reanchors_on_jumps() {
+        let t = Instant::now();
+        let mut clock = PaceClock::new(10_000_000);
+        assert_eq!(clock.due(5_000, t), Pace::First);
+        assert_eq!(
+            clock.due(105_000, t),
+            Pace::At(t + Duration::from_millis(100))
+        );
+        // 10^12 us (11.6 days) later: re-anchored, not slept for.
+        let later = t + Duration::from_millis(1);
+        assert_eq!(
+            clock.due(1_000_000_105_000, later),
+            Pace::Reanchored {
+                from_us: 105_000,
+                to_us: 1_000_000_105_000
+            }
+        );
+        assert_eq!(
+            clock.due(1_000_000_205_000, later),
+            Pace::At(later + Duration::from_millis(100))
+        );
+        // Backwards (a reboot in the recording): re-anchored too.
+        assert!(matches!(clock.due(7, later), Pace::Reanchored { .. }));
+        // A step of exactly the bound is still slept for.
+        assert_eq!(
+            clock.due(10_000_007, later),
+            Pace::At(later + Duration::from_secs(10))
+        );
+    }
 }

@@ -1,6 +1,7 @@
-//! A Prometheus text-format status endpoint (`status.metrics_listen`, loopback by default
-//! nowhere: off unless configured). The event loop renders a snapshot every tick; this task
-//! only serves it, so a slow or broken scraper never touches the pipeline.
+//! The daemon's counters as the status line and as a Prometheus text-format endpoint
+//! (`status.metrics_listen`, off unless configured). Both render the same [`Metrics`], so every
+//! failure the status line shows is also a metric. The event loop renders a snapshot every
+//! tick; the server task only serves it, so a slow or broken scraper never touches the pipeline.
 
 use std::fmt::Write as _;
 use std::net::SocketAddr;
@@ -11,21 +12,112 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 /// The latest rendered metrics, shared with the server task.
 pub type Snapshot = Arc<Mutex<String>>;
 
+/// The inline relay's counters (ICD-UART section 5).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Relay {
+    /// Non-exposure messages from the tracker, and those not relayed (no UART inline link,
+    /// or its queue full).
+    pub messages_in: u64,
+    pub messages_dropped: u64,
+    /// Tracker messages written to the flight computer.
+    pub to_fc_written: u64,
+    /// Host commands read from the flight computer, written to the tracker, and dropped.
+    pub commands_from_fc: u64,
+    pub commands_to_tracker: u64,
+    pub commands_dropped: u64,
+    /// Bad frames and exposures from the flight computer (never relayed).
+    pub from_fc_rejected: u64,
+    /// Error replies of an slcan inline adapter.
+    pub adapter_errors: u64,
+}
+
 /// Counters to render.
 #[derive(Debug, Clone, Default)]
 pub struct Metrics<'a> {
     pub link_up: bool,
     pub exposures_in: u64,
+    /// Exposures delivered to at least one output (a UDP destination or the inline port).
     pub exposures_out: u64,
+    /// Over the last status interval (status line only).
+    pub exposures_out_per_s: f64,
+    /// Exposures whose CCSDS packets could not be encoded (sent nowhere over UDP).
+    pub encode_failures: u64,
+    pub udp_send_errors: u64,
+    /// Exposures the inline port could not take.
+    pub inline_dropped: u64,
     pub bad_frames: Vec<(&'a str, u64)>,
     pub stars_dropped: Vec<(&'static str, u64)>,
     pub samples_learned: u64,
+    /// Samples not learned, by reason (the learning gate, learning frozen).
+    pub samples_rejected: Vec<(&'static str, u64)>,
     pub frozen: bool,
     pub sigma_px: f64,
     pub references: u64,
+    pub references_rejected: Vec<(&'static str, u64)>,
     pub unmatched: u64,
+    pub relay: Relay,
+    /// Bytes of a replay read so far.
+    pub replay_bytes: Option<u64>,
     pub checkpoints: u64,
     pub checkpoint_failures: u64,
+    /// Over the last status interval (status line only).
+    pub residual_rms_arcsec: f64,
+    pub latency_p50_us: u64,
+    pub latency_p99_us: u64,
+}
+
+fn reasons(list: &[(&str, u64)]) -> String {
+    let items: Vec<String> = list.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    items.join(", ")
+}
+
+/// The status line (without its `status: ` prefix): every counter, failures included.
+pub fn status_line(m: &Metrics<'_>) -> String {
+    let r = &m.relay;
+    let replay = match m.replay_bytes {
+        Some(b) => format!(" | replay {:.1} MiB read", b as f64 / 1048576.0),
+        None => String::new(),
+    };
+    format!(
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+        if m.link_up { "up" } else { "down" },
+        m.exposures_in,
+        m.exposures_out,
+        m.exposures_out_per_s,
+        m.encode_failures,
+        m.udp_send_errors,
+        m.inline_dropped,
+        reasons(&m.bad_frames),
+        value(&m.stars_dropped, "unknown_id"),
+        value(&m.stars_dropped, "non_finite"),
+        value(&m.stars_dropped, "off_detector"),
+        value(&m.stars_dropped, "gated"),
+        m.samples_learned,
+        if m.frozen { " (frozen)" } else { "" },
+        reasons(&m.samples_rejected),
+        m.sigma_px,
+        m.references,
+        reasons(&m.references_rejected),
+        m.unmatched,
+        r.messages_in,
+        r.to_fc_written,
+        r.messages_dropped,
+        r.commands_from_fc,
+        r.commands_to_tracker,
+        r.commands_dropped,
+        r.from_fc_rejected,
+        r.adapter_errors,
+        m.checkpoints,
+        m.checkpoint_failures,
+        replay,
+        m.residual_rms_arcsec,
+        m.latency_p50_us,
+        m.latency_p99_us,
+    )
+}
+
+fn value(list: &[(&str, u64)], key: &str) -> u64 {
+    list.iter().find(|(k, _)| *k == key).map_or(0, |(_, v)| *v)
 }
 
 /// Render in the Prometheus text exposition format.
@@ -51,10 +143,81 @@ pub fn render(m: &Metrics<'_>) -> String {
     );
     gauge(
         "exposures_out_total",
-        "exposures corrected and forwarded",
+        "exposures delivered to at least one output",
         "counter",
         m.exposures_out.to_string(),
     );
+    gauge(
+        "encode_failures_total",
+        "exposures whose CCSDS packets could not be encoded (sent nowhere over UDP)",
+        "counter",
+        m.encode_failures.to_string(),
+    );
+    gauge(
+        "udp_send_errors_total",
+        "datagrams a UDP destination refused",
+        "counter",
+        m.udp_send_errors.to_string(),
+    );
+    gauge(
+        "inline_dropped_total",
+        "exposures the inline port could not take",
+        "counter",
+        m.inline_dropped.to_string(),
+    );
+    let r = &m.relay;
+    for (name, help, v) in [
+        (
+            "relay_tracker_messages_total",
+            "non-exposure messages from the tracker",
+            r.messages_in,
+        ),
+        (
+            "relay_to_fc_total",
+            "tracker messages written to the flight computer",
+            r.to_fc_written,
+        ),
+        (
+            "relay_tracker_messages_dropped_total",
+            "tracker messages not relayed",
+            r.messages_dropped,
+        ),
+        (
+            "relay_fc_commands_total",
+            "host commands read from the flight computer",
+            r.commands_from_fc,
+        ),
+        (
+            "relay_to_tracker_total",
+            "host commands written to the tracker",
+            r.commands_to_tracker,
+        ),
+        (
+            "relay_fc_commands_dropped_total",
+            "host commands not relayed",
+            r.commands_dropped,
+        ),
+        (
+            "relay_fc_rejected_total",
+            "bad frames and exposures from the flight computer",
+            r.from_fc_rejected,
+        ),
+        (
+            "inline_adapter_errors_total",
+            "error replies of an slcan inline adapter",
+            r.adapter_errors,
+        ),
+    ] {
+        gauge(name, help, "counter", v.to_string());
+    }
+    if let Some(b) = m.replay_bytes {
+        gauge(
+            "replay_bytes_total",
+            "bytes of the replayed file read",
+            "counter",
+            b.to_string(),
+        );
+    }
     gauge(
         "samples_learned",
         "samples learned by the model",
@@ -100,6 +263,20 @@ pub fn render(m: &Metrics<'_>) -> String {
     let _ = writeln!(s, "# HELP stu_hil_bad_frames_total frames rejected by the decoder, by reason\n# TYPE stu_hil_bad_frames_total counter");
     for (reason, n) in &m.bad_frames {
         let _ = writeln!(s, "stu_hil_bad_frames_total{{reason=\"{reason}\"}} {n}");
+    }
+    let _ = writeln!(s, "# HELP stu_hil_references_rejected_total reference datagrams not used, by reason\n# TYPE stu_hil_references_rejected_total counter");
+    for (reason, n) in &m.references_rejected {
+        let _ = writeln!(
+            s,
+            "stu_hil_references_rejected_total{{reason=\"{reason}\"}} {n}"
+        );
+    }
+    let _ = writeln!(s, "# HELP stu_hil_samples_rejected_total samples not learned, by reason\n# TYPE stu_hil_samples_rejected_total counter");
+    for (reason, n) in &m.samples_rejected {
+        let _ = writeln!(
+            s,
+            "stu_hil_samples_rejected_total{{reason=\"{reason}\"}} {n}"
+        );
     }
     let _ = writeln!(s, "# HELP stu_hil_stars_dropped_total stars dropped from exposures, by reason\n# TYPE stu_hil_stars_dropped_total counter");
     for (reason, n) in &m.stars_dropped {

@@ -30,8 +30,8 @@ use crate::rng::SimRng;
 use input::InputEvent;
 use nalgebra::UnitQuaternion;
 use output::{
-    attitude_packet, centroids_packet, corrected_exposure_message, CorrectedLog, LearningState,
-    UdpForwarder,
+    attitude_packet, centroids_packet, corrected_exposure_message, CorrectedLog, InlineItem,
+    LearningState, RelayCounters, UdpForwarder,
 };
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
@@ -77,12 +77,22 @@ pub struct RunSummary {
     pub exposures_out: u64,
     pub bad_frames: BTreeMap<&'static str, u64>,
     pub references_received: u64,
-    pub references_bad: u64,
-    /// References whose time tag disagreed with their exposure's (not learned).
-    pub references_mismatched: u64,
+    /// Reference datagrams that were not usable references, by reason (`undecodable`,
+    /// `not_reference`, `flagged_invalid`, `bad_quaternion`, `time_mismatch`, `expired`).
+    pub references_rejected: BTreeMap<&'static str, u64>,
     pub unmatched_exposures: u64,
     pub inline_dropped: u64,
     pub udp_send_errors: u64,
+    /// Exposures whose CCSDS packets could not be encoded (sent nowhere over UDP).
+    pub encode_failures: u64,
+    /// Non-exposure messages from the tracker (relayed inline on a UART link).
+    pub messages_in: u64,
+    /// Host commands written to the tracker / dropped (link down, or no UART tracker).
+    pub commands_to_tracker: u64,
+    pub commands_dropped: u64,
+    /// Why the input stopped, when it failed (a replay that could not be read): the run is a
+    /// failure.
+    pub input_error: Option<String>,
     pub checkpoints_written: u64,
     pub checkpoint_failures: u64,
     pub model: OnlineGrnn,
@@ -288,7 +298,32 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
 /// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
 type Reference = (u32, u64, UnitQuaternion<f64>);
 
-async fn reference_task(socket: tokio::net::UdpSocket, tx: mpsc::Sender<Option<Reference>>) {
+/// How far a reference quaternion's norm may be from 1 and still be normalised and used: a
+/// zero or garbage quaternion is rejected, not turned into some attitude.
+const REFERENCE_NORM_TOLERANCE: f64 = 1e-3;
+
+/// A reference datagram as usable, or why it is not (the reason names the status counter).
+fn parse_reference(datagram: &[u8]) -> Result<Reference, &'static str> {
+    match decode_packet(datagram) {
+        Ok((Packet::Reference(r), _)) => {
+            if !r.valid {
+                return Err("flagged_invalid");
+            }
+            let norm = r.q_stu_icrs.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if !(norm.is_finite() && (norm - 1.0).abs() <= REFERENCE_NORM_TOLERANCE) {
+                return Err("bad_quaternion");
+            }
+            Ok((r.counter, r.time_us, quat_from_wxyz(r.q_stu_icrs)))
+        }
+        Ok(_) => Err("not_reference"),
+        Err(_) => Err("undecodable"),
+    }
+}
+
+async fn reference_task(
+    socket: tokio::net::UdpSocket,
+    tx: mpsc::Sender<Result<Reference, &'static str>>,
+) {
     let mut buf = vec![0u8; 2048];
     loop {
         let Ok((n, _)) = socket.recv_from(&mut buf).await else {
@@ -296,15 +331,7 @@ async fn reference_task(socket: tokio::net::UdpSocket, tx: mpsc::Sender<Option<R
             tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
         };
-        let parsed = match decode_packet(&buf[..n]) {
-            Ok((Packet::Reference(r), _))
-                if r.valid && r.q_stu_icrs.iter().all(|v| v.is_finite()) =>
-            {
-                Some((r.counter, r.time_us, quat_from_wxyz(r.q_stu_icrs)))
-            }
-            _ => None,
-        };
-        if tx.send(parsed).await.is_err() {
+        if tx.send(parse_reference(&buf[..n])).await.is_err() {
             return;
         }
     }
@@ -368,11 +395,18 @@ pub async fn run(
     let source = settings.learning;
     let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source);
 
+    if let InputSource::Replay { file, .. } = &settings.input {
+        input::check_replay_file(file)
+            .map_err(io_error(format!("input.file {}", file.display())))?;
+    }
     let (input_tx, mut input_rx) = mpsc::channel(1024);
+    // Host commands the flight computer sends on the inline port, for a UART tracker.
+    let (command_tx, command_rx) = mpsc::channel(64);
     let input_task = tokio::spawn(input::run_input(
         settings.input.clone(),
         settings.reopen_max_backoff_ms,
         input_tx,
+        command_rx,
     ));
     let (ref_tx, mut ref_rx) = mpsc::channel(1024);
     let mut reference_task_handle = None;
@@ -382,17 +416,36 @@ pub async fn run(
             .map_err(io_error(format!("learning.reference_listen {addr}")))?;
         reference_task_handle = Some(tokio::spawn(reference_task(socket, ref_tx)));
     }
-    let mut udp = UdpForwarder::bind(settings.udp.clone())
+    let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
         .await
-        .map_err(io_error("UDP output socket"))?;
+        .map_err(|e| DaemonError::Io {
+            what: e.what,
+            source: e.source,
+        })?;
+    let relay = Arc::new(RelayCounters::default());
+    // Messages are relayed unchanged only between two UART links (ICD-UART section 5).
+    let uart_input = matches!(settings.input, InputSource::Uart(_));
+    let mut relays_messages = false;
     let inline = settings.inline.clone().map(|inline| match inline {
         InlineOutput::Serial { slcan, serial } => {
-            output::spawn_inline(slcan, serial, settings.reopen_max_backoff_ms)
+            relays_messages = slcan.is_none()
+                && matches!(
+                    settings.input,
+                    InputSource::Uart(_) | InputSource::Replay { slcan: false, .. }
+                );
+            output::spawn_inline(
+                slcan,
+                serial,
+                settings.reopen_max_backoff_ms,
+                (uart_input && slcan.is_none()).then(|| command_tx.clone()),
+                relay.clone(),
+            )
         }
         InlineOutput::Can { interface } => {
             output::spawn_inline_can(interface, settings.reopen_max_backoff_ms)
         }
     });
+    drop(command_tx);
     let mut log = match &settings.log_dir {
         Some(dir) => Some(
             CorrectedLog::create(dir)
@@ -418,19 +471,18 @@ pub async fn run(
         .map_err(io_error("SIGUSR2 handler"))?;
 
     let mut summary_bad: BTreeMap<&'static str, u64> = BTreeMap::new();
-    let (
-        mut exposures_out,
-        mut references_received,
-        mut references_bad,
-        mut unmatched,
-        mut inline_dropped,
-    ) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut exposures_out, mut references_received, mut unmatched, mut inline_dropped) =
+        (0u64, 0u64, 0u64, 0u64);
+    let mut references_rejected: BTreeMap<&'static str, u64> = BTreeMap::new();
+    let (mut messages_in, mut messages_dropped) = (0u64, 0u64);
+    let (mut commands_to_tracker, mut commands_dropped) = (0u64, 0u64);
+    let mut replay_bytes: Option<u64> = None;
+    let mut input_error: Option<String> = None;
     let (mut checkpoints_written, mut checkpoint_failures) = (0u64, 0u64);
     let wait = Duration::from_millis(settings.reference_wait_ms);
     let mut pending: VecDeque<(CorrectedExposure, Instant)> = VecDeque::new();
     // References that came before their exposure: counter -> (time tag, attitude, arrival).
     let mut early_refs: HashMap<u32, (u64, UnitQuaternion<f64>, Instant)> = HashMap::new();
-    let mut references_mismatched = 0u64;
     let mut checkpoint_job: Option<tokio::task::JoinHandle<Result<(), CheckpointError>>> = None;
     let mut early_order: VecDeque<u32> = VecDeque::new();
     let mut learned_now: Vec<Sample> = Vec::new();
@@ -473,10 +525,16 @@ pub async fn run(
                         source,
                     };
                     let attitude = attitude_packet(&corrected, &state);
-                    udp.send(&Packet::Attitude(attitude)).await;
-                    udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
+                    // Out means delivered: to a UDP destination, or queued for the inline port.
+                    let mut delivered = false;
+                    if let Some(reached) = udp.send(&Packet::Attitude(attitude)).await {
+                        delivered = reached > 0;
+                        udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
+                    }
                     if let Some(tx) = &inline {
-                        if tx.try_send(corrected_exposure_message(&corrected)).is_err() {
+                        if tx.try_send(InlineItem::Exposure(corrected_exposure_message(&corrected))).is_ok() {
+                            delivered = true;
+                        } else {
                             inline_dropped += 1;
                         }
                     }
@@ -490,14 +548,14 @@ pub async fn run(
                             log = None;
                         }
                     }
-                    exposures_out += 1;
+                    exposures_out += u64::from(delivered);
                     match source {
                         LearningSource::External => {
                             match early_refs.remove(&corrected.counter) {
                                 Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => {
                                     learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now);
                                 }
-                                Some(_) => references_mismatched += 1,
+                                Some(_) => *references_rejected.entry("time_mismatch").or_default() += 1,
                                 None => {
                                     pending.push_back((corrected, Instant::now() + wait));
                                     // Bounded: a reference feed that stopped must not grow memory.
@@ -515,6 +573,18 @@ pub async fn run(
                         let _ = p.send(Progress { exposures_out, samples_learned: pipeline.model().samples_learned() });
                     }
                 }
+                InputEvent::Message(body) => {
+                    messages_in += 1;
+                    let relayed = relays_messages
+                        && inline.as_ref().is_some_and(|tx| tx.try_send(InlineItem::Message(body)).is_ok());
+                    if !relayed {
+                        messages_dropped += 1;
+                    }
+                }
+                InputEvent::CommandRelayed(written) => {
+                    if written { commands_to_tracker += 1 } else { commands_dropped += 1 }
+                }
+                InputEvent::ReplayRead(bytes) => replay_bytes = Some(bytes),
                 InputEvent::Bad(reason) => {
                     *summary_bad.entry(reason.as_str()).or_default() += 1;
                     tracing::debug!("bad frame: {}", reason.as_str());
@@ -532,12 +602,21 @@ pub async fn run(
                     }
                     link_up = up;
                 }
-                InputEvent::Ended => break,
+                InputEvent::Ended { error } => {
+                    if let Some(e) = &error {
+                        tracing::error!("input failed: {e}");
+                    }
+                    input_error = error;
+                    break;
+                }
             },
             Some(reference) = ref_rx.recv() => {
-                let Some((counter, time_us, q)) = reference else {
-                    references_bad += 1;
-                    continue;
+                let (counter, time_us, q) = match reference {
+                    Ok(r) => r,
+                    Err(reason) => {
+                        *references_rejected.entry(reason).or_default() += 1;
+                        continue;
+                    }
                 };
                 references_received += 1;
                 if let Some(index) = pending.iter().position(|(e, _)| e.counter == counter) {
@@ -546,7 +625,7 @@ pub async fn run(
                         if same_time(time_us, exposure.time_us) {
                             learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now);
                         } else {
-                            references_mismatched += 1;
+                            *references_rejected.entry("time_mismatch").or_default() += 1;
                         }
                     }
                 } else {
@@ -556,7 +635,9 @@ pub async fn run(
                     }
                     while early_order.len() > MAX_EARLY_REFERENCES {
                         if let Some(old) = early_order.pop_front() {
-                            early_refs.remove(&old);
+                            if early_refs.remove(&old).is_some() {
+                                *references_rejected.entry("expired").or_default() += 1;
+                            }
                         }
                     }
                 }
@@ -568,7 +649,12 @@ pub async fn run(
                     unmatched += 1;
                 }
                 let max_age = wait * 2 + Duration::from_secs(1);
+                let before = early_refs.len();
                 early_refs.retain(|_, (_, _, arrived)| now.duration_since(*arrived) <= max_age);
+                if early_refs.len() < before {
+                    // A reference whose exposure never came (or came and was given up on).
+                    *references_rejected.entry("expired").or_default() += (before - early_refs.len()) as u64;
+                }
                 early_order.retain(|c| early_refs.contains_key(c));
                 tuner.apply(pipeline.model_mut());
                 // Samples that have waited a second for a refresh are folded in on a quiet link too.
@@ -607,12 +693,24 @@ pub async fn run(
                     latencies.clear();
                     residuals_arcsec.clear();
                 }
-                if metrics_task.is_some() {
+                let status_due = settings.status_every_s > 0.0
+                    && now.duration_since(last_status).as_secs_f64() >= settings.status_every_s;
+                if metrics_task.is_some() || status_due {
                     let c = pipeline.counters();
-                    let text = metrics::render(&metrics::Metrics {
+                    let interval = now.duration_since(last_status).as_secs_f64();
+                    latencies.sort_unstable();
+                    let rms = if residuals_arcsec.is_empty() { 0.0 } else {
+                        (residuals_arcsec.iter().map(|r| r * r).sum::<f64>() / residuals_arcsec.len() as f64).sqrt()
+                    };
+                    let load = |counter: &std::sync::atomic::AtomicU64| counter.load(std::sync::atomic::Ordering::Relaxed);
+                    let view = metrics::Metrics {
                         link_up,
                         exposures_in: c.exposures,
                         exposures_out,
+                        exposures_out_per_s: (exposures_out - exposures_at_status) as f64 / interval.max(1e-9),
+                        encode_failures: udp.encode_failures,
+                        udp_send_errors: udp.send_errors,
+                        inline_dropped,
                         bad_frames: summary_bad.iter().map(|(k, v)| (*k, *v)).collect(),
                         stars_dropped: vec![
                             ("unknown_id", c.stars_unknown_id),
@@ -621,36 +719,43 @@ pub async fn run(
                             ("gated", c.stars_gated_out),
                         ],
                         samples_learned: pipeline.model().samples_learned(),
+                        samples_rejected: vec![
+                            ("learning_gate", c.samples_outlier),
+                            ("frozen", c.samples_frozen_out),
+                        ],
                         frozen: pipeline.model().is_frozen(),
                         sigma_px: pipeline.model().lattice_sigma_px(),
                         references: references_received,
+                        references_rejected: references_rejected.iter().map(|(k, v)| (*k, *v)).collect(),
                         unmatched,
+                        relay: metrics::Relay {
+                            messages_in,
+                            messages_dropped,
+                            to_fc_written: load(&relay.to_fc_written),
+                            commands_from_fc: load(&relay.from_fc_commands),
+                            commands_to_tracker,
+                            commands_dropped: commands_dropped + load(&relay.from_fc_dropped),
+                            from_fc_rejected: load(&relay.from_fc_rejected),
+                            adapter_errors: load(&relay.adapter_errors),
+                        },
+                        replay_bytes,
                         checkpoints: checkpoints_written,
                         checkpoint_failures,
-                    });
-                    if let Ok(mut guard) = metrics_snapshot.lock() {
-                        *guard = text;
+                        residual_rms_arcsec: rms,
+                        latency_p50_us: percentile(&latencies, 0.5).as_micros() as u64,
+                        latency_p99_us: percentile(&latencies, 0.99).as_micros() as u64,
+                    };
+                    if metrics_task.is_some() {
+                        if let Ok(mut guard) = metrics_snapshot.lock() {
+                            *guard = metrics::render(&view);
+                        }
+                    }
+                    if status_due {
+                        tracing::info!("status: {}", metrics::status_line(&view));
                     }
                 }
-                if settings.status_every_s > 0.0 && now.duration_since(last_status).as_secs_f64() >= settings.status_every_s {
-                    let interval = now.duration_since(last_status).as_secs_f64();
+                if status_due {
                     last_status = now;
-                    latencies.sort_unstable();
-                    let rms = if residuals_arcsec.is_empty() { 0.0 } else {
-                        (residuals_arcsec.iter().map(|r| r * r).sum::<f64>() / residuals_arcsec.len() as f64).sqrt()
-                    };
-                    let c = pipeline.counters();
-                    let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
-                    tracing::info!(
-                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
-                        if link_up { "up" } else { "down" },
-                        c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
-                        bad.join(", "),
-                        c.stars_unknown_id, c.stars_non_finite, c.stars_off_detector, c.stars_gated_out,
-                        pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
-                        pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
-                        percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
-                    );
                     exposures_at_status = exposures_out;
                     latencies.clear();
                     residuals_arcsec.clear();
@@ -709,11 +814,18 @@ pub async fn run(
         exposures_out,
         bad_frames: summary_bad,
         references_received,
-        references_bad,
-        references_mismatched,
+        references_rejected,
         unmatched_exposures: unmatched,
         inline_dropped,
         udp_send_errors: udp.send_errors,
+        encode_failures: udp.encode_failures,
+        messages_in,
+        commands_to_tracker,
+        commands_dropped: commands_dropped
+            + relay
+                .from_fc_dropped
+                .load(std::sync::atomic::Ordering::Relaxed),
+        input_error,
         checkpoints_written,
         checkpoint_failures,
         model: pipeline.model().clone(),

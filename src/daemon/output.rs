@@ -1,14 +1,21 @@
 //! Forwarders: CCSDS Space Packets over UDP (ICD-OUT), inline re-emission of corrected
 //! exposures in the tracker's own protocol on a second serial port, and the corrected CSV log
 //! (`protocols/csv-formats.md` section 6).
+//!
+//! Every UDP destination is checked when the daemon starts (address family, broadcast only
+//! with `output.udp_broadcast`, reachable from the bound socket), and every later send error is
+//! counted. The inline UART output relays non-exposure messages in both directions unchanged
+//! (ICD-UART section 5, ICD-TM section 1).
 
 use crate::config::SerialSettings;
 use crate::geometry::quat_to_wxyz;
 use crate::pipeline::{CorrectedExposure, LearningSource};
 use std::fs::File;
 use std::io::{BufWriter, Write};
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use stu_protocols::ccsds::{
     self, AttitudePacket, CcsdsEncoder, CentroidsPacket, LearningMode, Packet,
@@ -82,45 +89,197 @@ pub fn centroids_packet(e: &CorrectedExposure) -> CentroidsPacket {
     }
 }
 
-/// Sends the packets of each exposure to every destination, one packet per datagram.
+/// A UDP destination that cannot be used, found at start.
+#[derive(Debug)]
+pub struct DestinationError {
+    /// The key and destination, e.g. `output.udp 255.255.255.255:10015`.
+    pub what: String,
+    pub source: std::io::Error,
+}
+
+/// One destination and whether its last send failed (so a run of failures is logged once).
+struct Destination {
+    addr: SocketAddr,
+    failing: bool,
+}
+
+/// Sends the packets of each exposure to every destination, one packet per datagram, from one
+/// socket per address family in use.
 pub struct UdpForwarder {
-    socket: tokio::net::UdpSocket,
-    destinations: Vec<SocketAddr>,
+    v4: Option<tokio::net::UdpSocket>,
+    v6: Option<tokio::net::UdpSocket>,
+    destinations: Vec<Destination>,
     encoder: CcsdsEncoder,
     buffer: Vec<u8>,
-    /// Datagrams that could not be sent.
+    /// Datagrams the socket refused.
     pub send_errors: u64,
+    /// Packets that could not be encoded (e.g. a time tag beyond the CUC range, ICD-OUT
+    /// section 2.2) and so were sent nowhere.
+    pub encode_failures: u64,
+}
+
+/// The address a sending socket of `v6`'s family binds: loopback when every destination of that
+/// family is local, so nothing listens on a public address unless a public destination is
+/// configured.
+fn bind_address(destinations: &[SocketAddr], v6: bool) -> SocketAddr {
+    let local = destinations
+        .iter()
+        .filter(|d| d.is_ipv6() == v6)
+        .all(|d| d.ip().is_loopback());
+    let ip: IpAddr = match (v6, local) {
+        (false, true) => std::net::Ipv4Addr::LOCALHOST.into(),
+        (false, false) => std::net::Ipv4Addr::UNSPECIFIED.into(),
+        (true, true) => std::net::Ipv6Addr::LOCALHOST.into(),
+        (true, false) => std::net::Ipv6Addr::UNSPECIFIED.into(),
+    };
+    SocketAddr::new(ip, 0)
+}
+
+/// Check one destination: a usable address, broadcast only when allowed, and reachable from a
+/// socket bound as the forwarder's is (a UDP connect checks the route and the broadcast
+/// permission without sending anything).
+fn check_destination(
+    d: SocketAddr,
+    bind: SocketAddr,
+    broadcast: bool,
+) -> Result<(), DestinationError> {
+    let fail = |source: std::io::Error| DestinationError {
+        what: format!("output.udp {d}"),
+        source,
+    };
+    if d.port() == 0 {
+        return Err(fail(std::io::Error::other("port 0 is not a destination")));
+    }
+    if d.ip().is_unspecified() {
+        return Err(fail(std::io::Error::other(
+            "the unspecified address is not a destination (use 127.0.0.1 or a host's address)",
+        )));
+    }
+    if let IpAddr::V4(ip) = d.ip() {
+        if ip.is_broadcast() && !broadcast {
+            return Err(fail(std::io::Error::other(
+                "a broadcast address: set output.udp_broadcast = true to send to it",
+            )));
+        }
+    }
+    let probe = std::net::UdpSocket::bind(bind).map_err(|e| {
+        fail(std::io::Error::new(
+            e.kind(),
+            format!("cannot bind a sending socket on {bind}: {e}"),
+        ))
+    })?;
+    if d.is_ipv4() {
+        probe.set_broadcast(broadcast).map_err(fail)?;
+    }
+    probe.connect(d).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::PermissionDenied && !broadcast {
+            " (a broadcast address? set output.udp_broadcast = true)"
+        } else {
+            ""
+        };
+        fail(std::io::Error::new(
+            e.kind(),
+            format!("not reachable from {bind}: {e}{hint}"),
+        ))
+    })
 }
 
 impl UdpForwarder {
-    /// Bind a sending socket: on loopback when every destination is local, so nothing listens
-    /// on a public address unless a public destination is configured.
-    pub async fn bind(destinations: Vec<SocketAddr>) -> std::io::Result<Self> {
-        let local = destinations.iter().all(|d| d.ip().is_loopback());
-        let bind: SocketAddr = if local { "127.0.0.1:0" } else { "0.0.0.0:0" }
-            .parse()
-            .map_err(|_| std::io::Error::other("bad bind address"))?;
+    /// Check every destination and bind the sending sockets; a destination that cannot be used
+    /// is a start error naming it.
+    pub async fn bind(
+        destinations: Vec<SocketAddr>,
+        broadcast: bool,
+    ) -> Result<Self, DestinationError> {
+        let mut sockets = [None, None];
+        for (slot, v6) in sockets.iter_mut().zip([false, true]) {
+            if !destinations.iter().any(|d| d.is_ipv6() == v6) {
+                continue;
+            }
+            let bind = bind_address(&destinations, v6);
+            for d in destinations.iter().filter(|d| d.is_ipv6() == v6) {
+                check_destination(*d, bind, broadcast)?;
+            }
+            let what = format!("output.udp: sending socket on {bind}");
+            let socket =
+                tokio::net::UdpSocket::bind(bind)
+                    .await
+                    .map_err(|source| DestinationError {
+                        what: what.clone(),
+                        source,
+                    })?;
+            if !v6 {
+                socket
+                    .set_broadcast(broadcast)
+                    .map_err(|source| DestinationError { what, source })?;
+            }
+            *slot = Some(socket);
+        }
+        let [v4, v6] = sockets;
         Ok(Self {
-            socket: tokio::net::UdpSocket::bind(bind).await?,
-            destinations,
+            v4,
+            v6,
+            destinations: destinations
+                .into_iter()
+                .map(|addr| Destination {
+                    addr,
+                    failing: false,
+                })
+                .collect(),
             encoder: CcsdsEncoder::new(),
             buffer: Vec::with_capacity(2048),
             send_errors: 0,
+            encode_failures: 0,
         })
     }
 
-    /// Send one packet to every destination.
-    pub async fn send(&mut self, packet: &Packet) {
+    /// Send one packet to every destination: how many took it, or `None` when it could not be
+    /// encoded (counted in `encode_failures`, sent nowhere).
+    pub async fn send(&mut self, packet: &Packet) -> Option<usize> {
         self.buffer.clear();
-        if self.encoder.encode(packet, &mut self.buffer).is_err() {
-            self.send_errors += 1;
-            return;
+        if let Err(e) = self.encoder.encode(packet, &mut self.buffer) {
+            self.encode_failures += 1;
+            if self.encode_failures == 1 {
+                tracing::warn!(
+                    "CCSDS packet (APID {:#05x}) not encodable: {e}; not sent (further ones counted in the status line)",
+                    packet.apid()
+                );
+            }
+            return None;
         }
-        for d in &self.destinations {
-            if self.socket.send_to(&self.buffer, d).await.is_err() {
-                self.send_errors += 1;
+        let mut sent = 0;
+        for d in &mut self.destinations {
+            let socket = if d.addr.is_ipv6() { &self.v6 } else { &self.v4 };
+            let result = match socket {
+                Some(s) => s.send_to(&self.buffer, d.addr).await.map(|_| ()),
+                None => Err(std::io::Error::other("no socket of this address family")),
+            };
+            match result {
+                Ok(()) => {
+                    if d.failing {
+                        tracing::info!("UDP to {}: sending again", d.addr);
+                    }
+                    d.failing = false;
+                    sent += 1;
+                }
+                Err(e) => {
+                    self.send_errors += 1;
+                    if !d.failing {
+                        tracing::warn!(
+                            "UDP to {}: send failed: {e} (counted in the status line until it recovers)",
+                            d.addr
+                        );
+                    }
+                    d.failing = true;
+                }
             }
         }
+        Some(sent)
+    }
+
+    /// Whether any destination is configured.
+    pub fn has_destinations(&self) -> bool {
+        !self.destinations.is_empty()
     }
 }
 
@@ -150,16 +309,100 @@ pub fn corrected_exposure_message(e: &CorrectedExposure) -> Exposure {
     }
 }
 
-/// Spawn the inline writer: exposures sent to the returned channel are encoded in the input
-/// protocol and written to the second port as soon as they arrive. The port is reopened with
-/// backoff; exposures arriving while it is down are dropped (counted by the caller through
-/// `try_send` failures).
+/// What the daemon hands the inline writer.
+#[derive(Debug, Clone)]
+pub enum InlineItem {
+    /// A corrected exposure, encoded in the inline protocol.
+    Exposure(Exposure),
+    /// A tracker message that is not an exposure (body, msg_id first, CRC excluded), relayed
+    /// unchanged on a UART inline link (ICD-UART section 5).
+    Message(Vec<u8>),
+}
+
+/// Counters of the inline relay, shared with the writer task.
+#[derive(Debug, Default)]
+pub struct RelayCounters {
+    /// Tracker messages written to the flight computer.
+    pub to_fc_written: AtomicU64,
+    /// Host commands from the flight computer handed to the tracker link.
+    pub from_fc_commands: AtomicU64,
+    /// Host commands that could not be relayed: the input is not a UART tracker (replay, slcan,
+    /// CAN) or its queue was full.
+    pub from_fc_dropped: AtomicU64,
+    /// Frames from the flight computer that were bad, or exposures (never relayed back).
+    pub from_fc_rejected: AtomicU64,
+    /// Error replies (BEL) of an slcan inline adapter.
+    pub adapter_errors: AtomicU64,
+}
+
+impl RelayCounters {
+    fn add(counter: &AtomicU64) {
+        counter.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Read what the flight computer side sends on the inline port until it closes. On a UART link
+/// every good non-exposure frame goes to the tracker (`to_tracker`, `None` when the input
+/// cannot take it); on an slcan link the adapter's replies are consumed here.
+async fn inline_reader(
+    mut reader: impl tokio::io::AsyncRead + Unpin,
+    slcan: bool,
+    to_tracker: Option<mpsc::Sender<Vec<u8>>>,
+    counters: Arc<RelayCounters>,
+) {
+    use stu_protocols::TelemetryDecoder;
+    use stu_protocols::TelemetryEvent;
+    let mut buf = [0u8; 512];
+    let mut uart = stu_protocols::uart::UartDecoder::new();
+    let mut adapter = stu_protocols::slcan::HostDecoder::new();
+    let mut events = Vec::new();
+    loop {
+        let n = match tokio::io::AsyncReadExt::read(&mut reader, &mut buf).await {
+            Ok(n) if n > 0 => n,
+            _ => return,
+        };
+        if slcan {
+            adapter.push(&buf[..n], |reply| {
+                if matches!(reply, Ok(stu_protocols::slcan::HostEvent::Error) | Err(_)) {
+                    RelayCounters::add(&counters.adapter_errors);
+                }
+            });
+            continue;
+        }
+        uart.push(&buf[..n], 0, &mut events);
+        for event in events.drain(..) {
+            match event {
+                TelemetryEvent::Message { body, .. } => {
+                    let queued = to_tracker
+                        .as_ref()
+                        .is_some_and(|t| t.try_send(body).is_ok());
+                    RelayCounters::add(if queued {
+                        &counters.from_fc_commands
+                    } else {
+                        &counters.from_fc_dropped
+                    });
+                }
+                TelemetryEvent::Exposure(_) | TelemetryEvent::BadFrame(_) => {
+                    RelayCounters::add(&counters.from_fc_rejected)
+                }
+            }
+        }
+    }
+}
+
+/// Spawn the inline writer: items sent to the returned channel are written to the second port
+/// as soon as they arrive, exposures encoded in the inline protocol, tracker messages framed
+/// unchanged. The port is reopened with backoff; items arriving while it is down are dropped
+/// (counted by the caller through `try_send` failures). Host commands the flight computer sends
+/// back go to `to_tracker`.
 pub fn spawn_inline(
     slcan: Option<stu_protocols::slcan::Bitrate>,
     serial: SerialSettings,
     max_backoff_ms: u64,
-) -> mpsc::Sender<Exposure> {
-    let (tx, mut rx) = mpsc::channel::<Exposure>(64);
+    to_tracker: Option<mpsc::Sender<Vec<u8>>>,
+    counters: Arc<RelayCounters>,
+) -> mpsc::Sender<InlineItem> {
+    let (tx, mut rx) = mpsc::channel::<InlineItem>(64);
     tokio::spawn(async move {
         let mut encoder: Box<dyn TelemetryEncoder + Send> = if slcan.is_some() {
             Box::new(SlcanCanEncoder::new())
@@ -168,6 +411,7 @@ pub fn spawn_inline(
         };
         let mut backoff_ms = 50;
         let mut bytes = Vec::with_capacity(1024);
+        let mut reported_down = false;
         'reopen: loop {
             let opened = tokio_serial::new(&serial.device, serial.baud)
                 .parity(serial.parity)
@@ -176,10 +420,13 @@ pub fn spawn_inline(
             let port = match opened {
                 Ok(p) => p,
                 Err(e) => {
-                    tracing::warn!(
-                        "inline output {}: cannot open: {e}; retrying in {backoff_ms} ms",
-                        serial.device
-                    );
+                    if !reported_down {
+                        tracing::warn!(
+                            "inline output {}: cannot open: {e}; retrying with backoff up to {max_backoff_ms} ms",
+                            serial.device
+                        );
+                        reported_down = true;
+                    }
                     // Drain what queued meanwhile so the flight computer never gets stale data.
                     while rx.try_recv().is_ok() {}
                     if rx.is_closed() {
@@ -190,32 +437,41 @@ pub fn spawn_inline(
                     continue;
                 }
             };
+            tracing::info!("inline output {} open", serial.device);
+            reported_down = false;
             backoff_ms = 50;
-            // Whatever the peer sends back (an slcan adapter's replies) is read and dropped, so
-            // its input buffer never fills.
-            let (mut reader, mut port) = tokio::io::split(port);
-            let drain = tokio::spawn(async move {
-                let mut sink = [0u8; 512];
-                while matches!(tokio::io::AsyncReadExt::read(&mut reader, &mut sink).await, Ok(n) if n > 0)
-                {
-                }
-            });
+            let (reader, mut port) = tokio::io::split(port);
+            let reader_task = tokio::spawn(inline_reader(
+                reader,
+                slcan.is_some(),
+                to_tracker.clone(),
+                counters.clone(),
+            ));
             if let Some(rate) = slcan {
                 // Bring the adapter up before asking it to transmit (ICD-CAN section 5).
                 let open = stu_protocols::slcan::SlcanCanDecoder::open_sequence(rate);
                 if AsyncWriteExt::write_all(&mut port, &open).await.is_err() {
-                    drain.abort();
+                    reader_task.abort();
                     tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
                     continue 'reopen;
                 }
             }
-            while let Some(exposure) = rx.recv().await {
+            while let Some(item) = rx.recv().await {
                 bytes.clear();
-                if encoder.encode(&exposure, &mut bytes).is_err() {
-                    continue;
-                }
+                let message = match &item {
+                    InlineItem::Exposure(exposure) => {
+                        if encoder.encode(exposure, &mut bytes).is_err() {
+                            continue;
+                        }
+                        false
+                    }
+                    InlineItem::Message(body) => {
+                        stu_protocols::uart::encode_frame(body, &mut bytes);
+                        true
+                    }
+                };
                 if let Err(e) = AsyncWriteExt::write_all(&mut port, &bytes).await {
-                    drain.abort();
+                    reader_task.abort();
                     tracing::warn!(
                         "inline output {}: write failed: {e}; reopening",
                         serial.device
@@ -223,8 +479,11 @@ pub fn spawn_inline(
                     tokio::time::sleep(Duration::from_millis(backoff_ms)).await;
                     continue 'reopen;
                 }
+                if message {
+                    RelayCounters::add(&counters.to_fc_written);
+                }
             }
-            drain.abort();
+            reader_task.abort();
             return;
         }
     });
@@ -234,9 +493,9 @@ pub fn spawn_inline(
 /// Spawn the inline writer for a SocketCAN interface: each corrected exposure goes out as its
 /// ICD-CAN frames (29-bit identifiers). The socket is reopened with backoff; exposures arriving
 /// while it is down are dropped.
-pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<Exposure> {
+pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<InlineItem> {
     use socketcan::EmbeddedFrame;
-    let (tx, mut rx) = mpsc::channel::<Exposure>(64);
+    let (tx, mut rx) = mpsc::channel::<InlineItem>(64);
     tokio::spawn(async move {
         let mut backoff_ms = 50;
         'reopen: loop {
@@ -254,7 +513,12 @@ pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<
                 }
             };
             backoff_ms = 50;
-            while let Some(exposure) = rx.recv().await {
+            while let Some(item) = rx.recv().await {
+                // Only exposures: the daemon relays no other message onto CAN (ICD-UART
+                // section 5).
+                let InlineItem::Exposure(exposure) = item else {
+                    continue;
+                };
                 let Ok(frames) = stu_protocols::can::encode_exposure(&exposure) else {
                     continue;
                 };
