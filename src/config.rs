@@ -944,6 +944,132 @@ mod tests {
 }
 
 #[cfg(test)]
+mod silent_failure_tests {
+    //! Values that used to be ignored or misread and are now taken or refused by name.
+    use super::*;
+    use std::path::Path;
+
+    fn settings(text: &str) -> Result<Settings, String> {
+        ConfigFile::parse(Path::new("c.toml"), text)
+            .map_err(|e| e.to_string())?
+            .validate()
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn sigma_is_a_number_or_auto_or_schedule_in_toml() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        for (value, expected) in [
+            ("20.0", SigmaMode::Fixed(20.0)),
+            ("20", SigmaMode::Fixed(20.0)),
+            ("\"12.5\"", SigmaMode::Fixed(12.5)),
+            ("\"auto\"", SigmaMode::Auto),
+            ("\"schedule\"", SigmaMode::Schedule),
+        ] {
+            let s = settings(&format!("{base}sigma = {value}\n")).unwrap();
+            assert_eq!(s.sigma, expected, "sigma = {value}");
+        }
+    }
+
+    #[test]
+    fn absurd_sigmas_are_refused_naming_the_key_and_the_range() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        for value in [
+            "1e300",
+            "1e-300",
+            "nan",
+            "-3.0",
+            "0.0",
+            "inf",
+            "\"1e300\"",
+            "\"NaN\"",
+        ] {
+            let err = settings(&format!("{base}sigma = {value}\n")).unwrap_err();
+            assert!(
+                err.starts_with("model.sigma:") && err.contains("0.1 ..= 10000 px"),
+                "sigma = {value}: {err}"
+            );
+        }
+        let err = settings(&format!("{base}sigma_initial_px = 1e300\n")).unwrap_err();
+        assert!(err.starts_with("model.sigma_initial_px:"), "{err}");
+        // The ends of the range are allowed.
+        assert!(settings(&format!("{base}sigma = 0.1\n")).is_ok());
+        assert!(settings(&format!("{base}sigma = 10000\n")).is_ok());
+    }
+
+    #[test]
+    fn inline_device_without_kind_takes_the_input_kind_or_is_refused() {
+        let uart = settings("[input]\ndevice = \"a\"\n[output]\ninline_device = \"b\"\n").unwrap();
+        assert!(
+            matches!(&uart.inline, Some(InlineOutput::Serial { slcan: None, serial }) if serial.device == "b"),
+            "{:?}",
+            uart.inline
+        );
+        let slcan = settings(
+            "[input]\nkind = \"slcan\"\ndevice = \"a\"\n[output]\ninline_device = \"b\"\n",
+        )
+        .unwrap();
+        assert!(matches!(
+            slcan.inline,
+            Some(InlineOutput::Serial { slcan: Some(_), .. })
+        ));
+        let replay = settings(
+            "[input]\nkind = \"replay\"\nfile = \"r.bin\"\nreplay_protocol = \"slcan\"\n[output]\ninline_device = \"b\"\n",
+        )
+        .unwrap();
+        assert!(matches!(
+            replay.inline,
+            Some(InlineOutput::Serial { slcan: Some(_), .. })
+        ));
+        let can_iface =
+            settings("[input]\ndevice = \"a\"\n[output]\ninline_interface = \"can1\"\n").unwrap();
+        assert_eq!(
+            can_iface.inline,
+            Some(InlineOutput::Can {
+                interface: "can1".into()
+            })
+        );
+        let err = settings(
+            "[input]\nkind = \"can\"\ninterface = \"can0\"\n[output]\ninline_device = \"b\"\n",
+        )
+        .unwrap_err();
+        assert!(err.starts_with("output.inline_kind:"), "{err}");
+        // Nothing configured: no inline output.
+        assert!(settings("[input]\ndevice = \"a\"\n")
+            .unwrap()
+            .inline
+            .is_none());
+    }
+
+    #[test]
+    fn replay_gap_and_udp_broadcast_keys() {
+        let s = settings("[input]\nkind = \"replay\"\nfile = \"r\"\nreplay_pace = \"recorded\"\nreplay_max_gap_s = 2.5\n[output]\nudp_broadcast = true\n").unwrap();
+        assert!(matches!(
+            s.input,
+            InputSource::Replay {
+                paced: true,
+                max_gap_us: 2_500_000,
+                ..
+            }
+        ));
+        assert!(s.udp_broadcast);
+        let err = settings("[input]\nkind = \"replay\"\nfile = \"r\"\nreplay_max_gap_s = -1\n")
+            .unwrap_err();
+        assert!(err.starts_with("input.replay_max_gap_s:"), "{err}");
+        // The default is 10 s; broadcast is off.
+        let d = settings("[input]\nkind = \"replay\"\nfile = \"r\"\n").unwrap();
+        assert!(matches!(
+            d.input,
+            InputSource::Replay {
+                max_gap_us: 10_000_000,
+                ..
+            }
+        ));
+        assert!(!d.udp_broadcast);
+    }
+}
+
+#[cfg(test)]
 mod example_tests {
     use super::*;
 

@@ -142,20 +142,13 @@ fn start_emulator(
     let mut child = Command::new(emulator_binary()?)
         .args(["--uart", "pty", "--link"])
         .arg(link)
-        .args([
-            "--rate",
-            &args.rate.to_string(),
-            "--exposure-interval",
-            "0.1",
-        ])
-        .args(["--exposures", &args.exposures.to_string()])
-        .args([
-            "--seed",
-            &args.seed.to_string(),
-            "--distortion",
-            &args.shape,
-        ])
-        .args(["--amplitude-px", &args.amplitude.to_string()])
+        // `--flag=value`, so a negative number reaches stu-sim's own check as a value.
+        .arg(format!("--rate={}", args.rate))
+        .arg("--exposure-interval=0.1")
+        .arg(format!("--exposures={}", args.exposures))
+        .arg(format!("--seed={}", args.seed))
+        .arg(format!("--distortion={}", args.shape))
+        .arg(format!("--amplitude-px={}", args.amplitude))
         // The demo's model has no covariates: keep the truth free of thermal terms.
         .args([
             "--plate-scale-ppm-per-c",

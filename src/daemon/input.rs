@@ -43,8 +43,54 @@ pub enum InputEvent {
     CommandRelayed(bool),
     /// Bytes of the replayed file read so far (sent every MiB and at the end).
     ReplayRead(u64),
+    /// More bytes that belong to no frame: a run longer than any frame can be with no frame
+    /// decoded, no bad frame reported (e.g. a line stuck at zero, or `/dev/zero`: the UART
+    /// decoder reports an oversize frame only at the next delimiter, which never comes).
+    Garbage(u64),
     /// The replayed file has ended: at its end (`None`) or because it could not be read.
     Ended { error: Option<String> },
+}
+
+/// Counts bytes that belong to no frame: a run of bytes with no decoder event that is longer
+/// than the longest frame on the wire. The decoder reports a frame only at its end; without
+/// this an endless undelimited stream would be rejected without a trace.
+#[derive(Debug, Clone)]
+pub struct GarbageMeter {
+    longest_frame: u64,
+    run: u64,
+    reported: u64,
+}
+
+impl GarbageMeter {
+    /// A meter for a link whose frames are at most `longest_frame` bytes on the wire.
+    pub fn new(longest_frame: u64) -> Self {
+        Self {
+            longest_frame,
+            run: 0,
+            reported: 0,
+        }
+    }
+
+    /// Account for `n` bytes after which the decoder had produced `events` events; the bytes
+    /// newly known to be garbage.
+    pub fn push(&mut self, n: usize, events: usize) -> u64 {
+        if events > 0 {
+            self.run = 0;
+            self.reported = 0;
+            return 0;
+        }
+        self.run += n as u64;
+        let garbage = self.run.saturating_sub(self.longest_frame);
+        let new = garbage - self.reported.min(garbage);
+        self.reported = garbage;
+        new
+    }
+}
+
+/// The longest frame a decoder can see on the wire: stuffing at most doubles a UART frame,
+/// plus its two delimiters.
+fn longest_wire_frame(decoder: &dyn TelemetryDecoder) -> u64 {
+    2 * decoder.max_buffered() as u64 + 2
 }
 
 /// Microseconds since `start`, the decoders' clock.
@@ -172,6 +218,7 @@ async fn serial_loop(
             return;
         }
         let mut decoder = decoder_for(slcan_rate.is_some());
+        let mut garbage = GarbageMeter::new(longest_wire_frame(decoder.as_ref()));
         if let Some(rate) = slcan_rate.and_then(slcan_bitrate) {
             // Bring the adapter up: close, set the bit rate, open (ICD-CAN section 5).
             if let Err(e) =
@@ -230,7 +277,13 @@ async fn serial_loop(
                         .await;
                     break;
                 }
-                Ok(Ok(n)) => decoder.push(&buf[..n], micros_since(start), &mut events),
+                Ok(Ok(n)) => {
+                    decoder.push(&buf[..n], micros_since(start), &mut events);
+                    let bytes = garbage.push(n, events.len());
+                    if bytes > 0 && tx.send(InputEvent::Garbage(bytes)).await.is_err() {
+                        return;
+                    }
+                }
                 Ok(Err(e)) => {
                     let _ = tx
                         .send(InputEvent::Link {
@@ -407,6 +460,7 @@ async fn replay_stream(
 ) -> Option<String> {
     let start = Instant::now();
     let mut decoder = decoder_for(slcan);
+    let mut garbage = GarbageMeter::new(longest_wire_frame(decoder.as_ref()));
     let mut events = Vec::new();
     let mut clock = pace_gap_us.map(PaceClock::new);
     let mut buf = vec![0u8; REPLAY_CHUNK];
@@ -419,6 +473,10 @@ async fn replay_stream(
         };
         total += n as u64;
         decoder.push(&buf[..n], micros_since(start), &mut events);
+        let bytes = garbage.push(n, events.len());
+        if bytes > 0 && tx.send(InputEvent::Garbage(bytes)).await.is_err() {
+            return None;
+        }
         if let Some(clock) = &mut clock {
             for event in events.drain(..) {
                 if let TelemetryEvent::Exposure(e) = &event {
@@ -468,6 +526,18 @@ async fn drop_queued_commands(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn garbage_is_counted_only_beyond_the_longest_frame_and_reset_by_a_frame() {
+        let mut m = GarbageMeter::new(2050);
+        assert_eq!(m.push(2000, 0), 0);
+        assert_eq!(m.push(100, 0), 50);
+        assert_eq!(m.push(4096, 0), 4096);
+        // A decoded frame (or a bad-frame report) ends the run.
+        assert_eq!(m.push(10, 1), 0);
+        assert_eq!(m.push(2050, 0), 0);
+        assert_eq!(m.push(1, 0), 1);
+    }
 
     #[test]
     fn pace_clock_sleeps_for_small_steps_and_reanchors_on_jumps() {

@@ -46,6 +46,8 @@ pub struct Metrics<'a> {
     /// Exposures the inline port could not take.
     pub inline_dropped: u64,
     pub bad_frames: Vec<(&'a str, u64)>,
+    /// Bytes in runs longer than any frame with no frame in them.
+    pub garbage_bytes: u64,
     pub stars_dropped: Vec<(&'static str, u64)>,
     pub samples_learned: u64,
     /// Samples not learned, by reason (the learning gate, learning frozen).
@@ -79,7 +81,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -88,6 +90,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.udp_send_errors,
         m.inline_dropped,
         reasons(&m.bad_frames),
+        m.garbage_bytes,
         value(&m.stars_dropped, "unknown_id"),
         value(&m.stars_dropped, "non_finite"),
         value(&m.stars_dropped, "off_detector"),
@@ -164,6 +167,12 @@ pub fn render(m: &Metrics<'_>) -> String {
         "exposures the inline port could not take",
         "counter",
         m.inline_dropped.to_string(),
+    );
+    gauge(
+        "garbage_bytes_total",
+        "bytes in runs longer than any frame with no frame in them",
+        "counter",
+        m.garbage_bytes.to_string(),
     );
     let r = &m.relay;
     for (name, help, v) in [

@@ -477,6 +477,7 @@ pub async fn run(
     let (mut messages_in, mut messages_dropped) = (0u64, 0u64);
     let (mut commands_to_tracker, mut commands_dropped) = (0u64, 0u64);
     let mut replay_bytes: Option<u64> = None;
+    let mut garbage_bytes = 0u64;
     let mut input_error: Option<String> = None;
     let (mut checkpoints_written, mut checkpoint_failures) = (0u64, 0u64);
     let wait = Duration::from_millis(settings.reference_wait_ms);
@@ -585,6 +586,12 @@ pub async fn run(
                     if written { commands_to_tracker += 1 } else { commands_dropped += 1 }
                 }
                 InputEvent::ReplayRead(bytes) => replay_bytes = Some(bytes),
+                InputEvent::Garbage(bytes) => {
+                    if garbage_bytes == 0 {
+                        tracing::warn!("input: more bytes than any frame with no frame in them: counting them as garbage");
+                    }
+                    garbage_bytes += bytes;
+                }
                 InputEvent::Bad(reason) => {
                     *summary_bad.entry(reason.as_str()).or_default() += 1;
                     tracing::debug!("bad frame: {}", reason.as_str());
@@ -712,6 +719,7 @@ pub async fn run(
                         udp_send_errors: udp.send_errors,
                         inline_dropped,
                         bad_frames: summary_bad.iter().map(|(k, v)| (*k, *v)).collect(),
+                        garbage_bytes,
                         stars_dropped: vec![
                             ("unknown_id", c.stars_unknown_id),
                             ("non_finite", c.stars_non_finite),
