@@ -800,3 +800,100 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
         "csv-formats.md does not describe the query file"
     );
 }
+
+/// The count after `label ` in a status line.
+fn count_after(status: &str, label: &str) -> u64 {
+    status
+        .split(label)
+        .nth(1)
+        .and_then(|r| r.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(u64::MAX)
+}
+
+#[test]
+fn samples_the_learning_gate_rejects_are_shown_and_match_the_misidentified_stars() {
+    let dir = scratch("silent-gate");
+    let (link, truth, log) = (
+        dir.join("stu0"),
+        dir.join("truth.csv"),
+        dir.join("daemon.log"),
+    );
+    let ref_port = free_port().to_string();
+    let sim = sim_support::Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--rate",
+        "100",
+        "--exposure-interval",
+        "0.1",
+        "--exposures",
+        "200",
+        "--seed",
+        "5",
+        "--misid-rate",
+        "0.1",
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut daemon = Daemon::run(
+        &[
+            s("--device"),
+            path(&link),
+            s("--reference-listen"),
+            format!("127.0.0.1:{ref_port}"),
+            s("--udp"),
+            ground.local_addr().unwrap().to_string(),
+            s("--no-checkpoint"),
+            s("--status-every"),
+            s("0.2"),
+        ],
+        Some(&log),
+    );
+    let packets = daemon_support::collect_attitude(&ground, Duration::from_secs(60), |p| {
+        p.last().is_some_and(|a| a.counter >= 199)
+    });
+    assert!(sim.wait(Duration::from_secs(30)));
+    // Let the last references arrive and a status line report them.
+    std::thread::sleep(Duration::from_millis(1_200));
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(10)));
+    assert!(packets.len() > 150, "{} attitude packets", packets.len());
+    // Truth: the misidentified stars (reported under another catalogue star's id) each teach an
+    // error of many pixels, which the learning gate must reject; the correctly identified ones
+    // (0.1 px distortion) pass it.
+    let (_, rows) = sim_support::read_truth(&truth);
+    let misidentified = rows
+        .iter()
+        .filter(|r| r.u("hip") != r.u("hip_reported"))
+        .count() as u64;
+    let correct = rows.len() as u64 - misidentified;
+    let status = last_status(&log);
+    let (rejected, learned, unmatched) = (
+        count_after(&status, "samples rejected [learning_gate "),
+        count_after(&status, "| learned "),
+        count_after(&status, "unmatched "),
+    );
+    assert!(
+        misidentified > 100,
+        "only {misidentified} misidentified stars"
+    );
+    // Every exposure but a few unmatched ones was learned from.
+    assert!(unmatched <= 20, "{status}");
+    assert!(
+        rejected <= misidentified && rejected * 100 >= misidentified * 90,
+        "gate rejected {rejected}, truth has {misidentified} misidentified: {status}"
+    );
+    assert!(
+        learned <= correct && learned * 100 >= correct * 90,
+        "learned {learned}, truth has {correct} correct: {status}"
+    );
+    eprintln!("learning gate: {rejected} rejected of {misidentified} misidentified; {learned} learned of {correct} correct");
+    let _ = std::fs::remove_dir_all(&dir);
+}
