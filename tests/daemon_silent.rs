@@ -897,3 +897,48 @@ fn samples_the_learning_gate_rejects_are_shown_and_match_the_misidentified_stars
     eprintln!("learning gate: {rejected} rejected of {misidentified} misidentified; {learned} learned of {correct} correct");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_inline_device_without_a_kind_is_used_and_its_losses_are_counted() {
+    let dir = scratch("silent-inline-kind");
+    let file = dir.join("r.bin");
+    let missing = dir.join("no-such-fc-tty");
+    // 40 exposures 20 ms apart, at the recorded pace (0.8 s).
+    let exposures: Vec<Exposure> = (0..40).map(|k| exposure(k, 20_000 * k as u64)).collect();
+    write_replay(&file, &exposures);
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut args = replay_args(&file, &ground.local_addr().unwrap().to_string());
+    args.extend([
+        s("--replay-pace"),
+        s("recorded"),
+        s("--inline-device"),
+        path(&missing),
+    ]);
+    let out = stu_hil(&args);
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    // The inline output was set up (its kind taken from the input) and its failure is loud.
+    assert!(
+        err.contains(&format!("inline output {}: cannot open", missing.display())),
+        "{err}"
+    );
+    // Every exposure went out over UDP; those the inline port lost are counted.
+    assert_eq!(
+        drain_attitude(&ground, Duration::from_millis(500)).len(),
+        40
+    );
+    let summary = err
+        .lines()
+        .find(|l| l.contains("stopped after"))
+        .unwrap_or_default();
+    let inline_dropped = summary
+        .split(" inline dropped")
+        .next()
+        .and_then(|head| head.rsplit(' ').next())
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(0);
+    assert!(inline_dropped > 0, "{summary}");
+    eprintln!("{summary}");
+    assert!(summary.contains("40 exposures in, 40 out"), "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

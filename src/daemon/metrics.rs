@@ -43,7 +43,7 @@ pub struct Metrics<'a> {
     /// Exposures whose CCSDS packets could not be encoded (sent nowhere over UDP).
     pub encode_failures: u64,
     pub udp_send_errors: u64,
-    /// Exposures the inline port could not take.
+    /// Exposures and messages the inline port could not take or lost (port down, write failed).
     pub inline_dropped: u64,
     pub bad_frames: Vec<(&'a str, u64)>,
     /// Bytes in runs longer than any frame with no frame in them.
@@ -164,7 +164,7 @@ pub fn render(m: &Metrics<'_>) -> String {
     );
     gauge(
         "inline_dropped_total",
-        "exposures the inline port could not take",
+        "exposures and messages the inline port could not take or lost",
         "counter",
         m.inline_dropped.to_string(),
     );

@@ -442,7 +442,7 @@ pub async fn run(
             )
         }
         InlineOutput::Can { interface } => {
-            output::spawn_inline_can(interface, settings.reopen_max_backoff_ms)
+            output::spawn_inline_can(interface, settings.reopen_max_backoff_ms, relay.clone())
         }
     });
     drop(command_tx);
@@ -717,7 +717,7 @@ pub async fn run(
                         exposures_out_per_s: (exposures_out - exposures_at_status) as f64 / interval.max(1e-9),
                         encode_failures: udp.encode_failures,
                         udp_send_errors: udp.send_errors,
-                        inline_dropped,
+                        inline_dropped: inline_dropped + load(&relay.lost),
                         bad_frames: summary_bad.iter().map(|(k, v)| (*k, *v)).collect(),
                         garbage_bytes,
                         stars_dropped: vec![
@@ -824,7 +824,7 @@ pub async fn run(
         references_received,
         references_rejected,
         unmatched_exposures: unmatched,
-        inline_dropped,
+        inline_dropped: inline_dropped + relay.lost.load(std::sync::atomic::Ordering::Relaxed),
         udp_send_errors: udp.send_errors,
         encode_failures: udp.encode_failures,
         messages_in,

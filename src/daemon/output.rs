@@ -333,11 +333,21 @@ pub struct RelayCounters {
     pub from_fc_rejected: AtomicU64,
     /// Error replies (BEL) of an slcan inline adapter.
     pub adapter_errors: AtomicU64,
+    /// Items the writer lost: queued while the port was down (drained so the flight computer
+    /// never gets stale data), or in a write that failed.
+    pub lost: AtomicU64,
 }
 
 impl RelayCounters {
     fn add(counter: &AtomicU64) {
         counter.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Drop (and count as lost) everything queued for a port that is down.
+    fn drain(&self, rx: &mut mpsc::Receiver<InlineItem>) {
+        while rx.try_recv().is_ok() {
+            Self::add(&self.lost);
+        }
     }
 }
 
@@ -428,7 +438,7 @@ pub fn spawn_inline(
                         reported_down = true;
                     }
                     // Drain what queued meanwhile so the flight computer never gets stale data.
-                    while rx.try_recv().is_ok() {}
+                    counters.drain(&mut rx);
                     if rx.is_closed() {
                         return;
                     }
@@ -471,6 +481,7 @@ pub fn spawn_inline(
                     }
                 };
                 if let Err(e) = AsyncWriteExt::write_all(&mut port, &bytes).await {
+                    RelayCounters::add(&counters.lost);
                     reader_task.abort();
                     tracing::warn!(
                         "inline output {}: write failed: {e}; reopening",
@@ -493,7 +504,11 @@ pub fn spawn_inline(
 /// Spawn the inline writer for a SocketCAN interface: each corrected exposure goes out as its
 /// ICD-CAN frames (29-bit identifiers). The socket is reopened with backoff; exposures arriving
 /// while it is down are dropped.
-pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<InlineItem> {
+pub fn spawn_inline_can(
+    interface: String,
+    max_backoff_ms: u64,
+    counters: Arc<RelayCounters>,
+) -> mpsc::Sender<InlineItem> {
     use socketcan::EmbeddedFrame;
     let (tx, mut rx) = mpsc::channel::<InlineItem>(64);
     tokio::spawn(async move {
@@ -503,7 +518,7 @@ pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<
                 Ok(s) => s,
                 Err(e) => {
                     tracing::warn!("inline output CAN {interface}: cannot open: {e}; retrying in {backoff_ms} ms");
-                    while rx.try_recv().is_ok() {}
+                    counters.drain(&mut rx);
                     if rx.is_closed() {
                         return;
                     }
@@ -533,6 +548,7 @@ pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<
                         continue;
                     };
                     if let Err(e) = socket.write_frame(frame).await {
+                        RelayCounters::add(&counters.lost);
                         tracing::warn!(
                             "inline output CAN {interface}: write failed: {e}; reopening"
                         );
