@@ -395,6 +395,13 @@ pub async fn run(
     let source = settings.learning;
     let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source);
 
+    // Every output destination and the input file are checked before any link is opened.
+    let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
+        .await
+        .map_err(|e| DaemonError::Io {
+            what: e.what,
+            source: e.source,
+        })?;
     if let InputSource::Replay { file, .. } = &settings.input {
         input::check_replay_file(file)
             .map_err(io_error(format!("input.file {}", file.display())))?;
@@ -416,12 +423,6 @@ pub async fn run(
             .map_err(io_error(format!("learning.reference_listen {addr}")))?;
         reference_task_handle = Some(tokio::spawn(reference_task(socket, ref_tx)));
     }
-    let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
-        .await
-        .map_err(|e| DaemonError::Io {
-            what: e.what,
-            source: e.source,
-        })?;
     let relay = Arc::new(RelayCounters::default());
     // Messages are relayed unchanged only between two UART links (ICD-UART section 5).
     let uart_input = matches!(settings.input, InputSource::Uart(_));
