@@ -581,14 +581,13 @@ fn ccsds_decoder_survives_a_million_mutated_datagrams() {
             spliced += 1;
             let (bytes, want, seq) = if rng.one_in(4) {
                 let (b, w, s) = &golden_refs[rng.below(golden_refs.len())];
-                (b.clone(), w.clone(), *s)
+                (b.clone(), *w, *s)
             } else {
                 let want = random_reference(&mut rng, counter);
                 counter = counter.wrapping_add(1);
                 let seq = rng.below(ccsds::SEQ_COUNT_MODULO as usize) as u16;
                 let mut b = Vec::new();
-                ccsds::encode_packet(&Packet::Reference(want.clone()), seq, &mut b)
-                    .expect("encodable");
+                ccsds::encode_packet(&Packet::Reference(want), seq, &mut b).expect("encodable");
                 (b, want, seq)
             };
             match ccsds::decode_packet(&bytes) {
