@@ -208,17 +208,28 @@ fn learn_over_pty(
 
 fn run_learning_scenario(name: &str, slcan: bool) {
     let r = learn_over_pty(name, slcan, 900, &[], &[]);
+    // Measured here: 0.0712 px of distortion, 0.0087-0.0088 px left (8x).
     assert!(
-        r.rms_r <= r.rms_d / 3.0,
+        r.rms_r <= r.rms_d / 5.0,
         "{name}: residual {:.4} px vs distortion {:.4} px",
         r.rms_r,
         r.rms_d
     );
+    // Measured here: 2.133" uncorrected, 1.812-1.816" corrected (15% lower); held to 8%.
     assert!(
-        r.att_cor < r.att_unc,
+        r.att_cor <= 0.92 * r.att_unc,
         "{name}: corrected attitude {:.3}\" vs uncorrected {:.3}\"",
         r.att_cor,
         r.att_unc
+    );
+}
+
+/// `value` within `margin` (a fraction) of the README's `stated` figure.
+fn assert_near_stated(what: &str, value: f64, stated: f64, margin: f64) {
+    assert!(
+        (value - stated).abs() <= margin * stated,
+        "{what}: {value:.4} measured, the README states {stated} (+-{:.0}%)",
+        margin * 100.0
     );
 }
 
@@ -250,11 +261,52 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
             "model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }".into(),
         ],
     );
+    // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded,
+    // so what varies between runs is only which frames the pty timing lets through (measured
+    // spread: 0.0265-0.0269 px, 2.151-2.159", 4.536-4.576").
+    assert_near_stated("distortion RMS, px", plain.rms_d, 0.0827, 0.02);
+    assert_near_stated(
+        "distortion RMS (covariate run), px",
+        with_axis.rms_d,
+        0.0827,
+        0.02,
+    );
+    assert_near_stated(
+        "left by a position-only model, px",
+        plain.rms_r,
+        0.0762,
+        0.10,
+    );
+    assert_near_stated(
+        "left with a CCD-temperature axis, px",
+        with_axis.rms_r,
+        0.0268,
+        0.10,
+    );
+    assert_near_stated(
+        "cross-boresight, position only, arcsec",
+        plain.att_cor,
+        4.55,
+        0.10,
+    );
+    assert_near_stated(
+        "cross-boresight, CCD axis, arcsec",
+        with_axis.att_cor,
+        2.17,
+        0.10,
+    );
     assert!(
-        with_axis.rms_r < 0.7 * plain.rms_r,
+        with_axis.rms_r <= 0.5 * plain.rms_r,
         "with the CCD axis {:.4} px vs position only {:.4} px",
         with_axis.rms_r,
         plain.rms_r
+    );
+    // Against the same exposures solved without correction (4.42" here): at least 40% lower.
+    assert!(
+        with_axis.att_cor <= 0.6 * with_axis.att_unc,
+        "corrected attitude {:.3}\" vs uncorrected {:.3}\"",
+        with_axis.att_cor,
+        with_axis.att_unc
     );
 }
 

@@ -236,10 +236,17 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
         assert!((norm - 1.0).abs() < 1e-9, "quaternion {q:?} in {line}");
         valid += usize::from(f[column(header, "valid")] == "1");
     }
-    assert!(logged == oracle, "the log is not the list of spliced exposures");
+    assert!(
+        logged == oracle,
+        "the log is not the list of spliced exposures"
+    );
     let distinct: HashSet<u32> = logged.iter().copied().collect();
     assert!(distinct.len() > 300);
     // Clean 5-15 star fields solve: all but a few are valid.
-    assert!(valid * 100 >= logged.len() * 95, "{valid} of {} valid", logged.len());
+    assert!(
+        valid * 100 >= logged.len() * 95,
+        "{valid} of {} valid",
+        logged.len()
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
