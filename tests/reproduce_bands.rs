@@ -34,6 +34,22 @@ fn reproduction_falls_inside_the_readme_bands() {
     };
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
     eprintln!("{}", reproduce::format_tables(&config, &tables));
+    // One score per seed for every method compared below: a model that failed to build must
+    // not leave an empty list that the comparisons then pass over.
+    for name in [
+        names::NONE,
+        names::GRNN_042,
+        names::GRNN_021,
+        names::GRNN_CV,
+        names::ONLINE_CV,
+    ] {
+        assert_eq!(
+            worst(name).len(),
+            config.seeds.len(),
+            "{name}: worst-case scores"
+        );
+        assert_eq!(rms(name).len(), config.seeds.len(), "{name}: RMS scores");
+    }
     // README band: no correction is the 0.1 px pattern itself.
     assert!((mean(worst(names::NONE)) - 0.1).abs() < 1e-9);
     // README bands for the paper's sigmas with the pinned pattern.
@@ -46,12 +62,20 @@ fn reproduction_falls_inside_the_readme_bands() {
         assert!(w < 0.034, "CV worst {w}");
     }
     // The bounded model is within 10% of the exact GRNN at the same sigma, on every seed.
+    let mut compared = 0;
     for (a, b) in worst(names::ONLINE_CV).iter().zip(worst(names::GRNN_CV)) {
         assert!((a - b).abs() <= 0.1 * b, "bounded worst {a} vs exact {b}");
+        compared += 1;
     }
     for (a, b) in rms(names::ONLINE_CV).iter().zip(rms(names::GRNN_CV)) {
         assert!((a - b).abs() <= 0.1 * b, "bounded RMS {a} vs exact {b}");
+        compared += 1;
     }
+    assert_eq!(
+        compared,
+        2 * config.seeds.len(),
+        "bounded-model scores compared"
+    );
 }
 
 /// "Heavy smoothing bias that more data does not remove": at sigma = 0.042 the worst case with

@@ -84,9 +84,24 @@ fn can_frames_on_vcan_agree_with_truth_or_skip() {
     );
     let (_, rows) = read_truth(&truth);
     let truth = by_exposure(&rows);
+    // Every decoded exposure is compared, except one with no star on the detector, which has
+    // no truth rows (sim/README.md, truth CSV).
+    let mut compared = 0;
     for e in &exposures {
         if let Some(rows) = truth.get(&u64::from(e.counter)) {
             assert_matches_truth(e, rows);
+            compared += 1;
+        } else {
+            assert!(
+                e.stars.is_empty(),
+                "exposure {} has no truth rows",
+                e.counter
+            );
         }
     }
+    assert!(
+        compared >= 20,
+        "{compared} of {} exposures compared",
+        exposures.len()
+    );
 }

@@ -1,6 +1,6 @@
 //! Stars per exposure against the catalogue density figures of /work/shared/data/README.md
-//! (square 8x8 deg field, V <= 6.5: mean 13.7 over random boresights), the scene against an
-//! independent evaluation of the catalogue at the truth attitude, and the paper's mode.
+//! (square 8x8 deg field, V <= 6.5: mean 13.7 over random boresights), the scene against a
+//! brute-force scan of the whole catalogue at the truth attitude, and the paper's mode.
 
 mod sim_support;
 
@@ -8,8 +8,54 @@ use std::time::Duration;
 
 use sim_support::*;
 use stu_hil::catalog::Catalog;
-use stu_hil::detector::Detector;
 use stu_hil::geometry::quat_from_wxyz;
+
+/// Catalogue epoch of the positions, Julian year (/work/shared/data/README.md).
+const CATALOG_EPOCH: f64 = 1991.25;
+
+/// Every catalogue star with `V <= max_vmag` that lands on the 512 x 512 px detector at
+/// attitude `q_stu_icrs` and epoch `epoch`, found by testing each star in turn (no index): its
+/// position carried linearly by its proper motion (pmRA is pmRA cos dec, as the data README
+/// states), its angular separation from the boresight within the field's corner radius, then the
+/// pinhole projection `x = f X / Z` with `f = 256 / tan 4 deg` (README conventions).
+/// Returns (hip, x_px, y_px, shift of the position by proper motion in px).
+fn brute_force_view(
+    catalog: &Catalog,
+    q_stu_icrs: &nalgebra::UnitQuaternion<f64>,
+    max_vmag: f64,
+    epoch: f64,
+) -> Vec<(u32, f64, f64, f64)> {
+    let f = 256.0 / 4f64.to_radians().tan();
+    let boresight = q_stu_icrs.inverse() * nalgebra::Vector3::z();
+    let corner = (256f64.hypot(256.0) / f).atan();
+    let mas = std::f64::consts::PI / (180.0 * 3600.0 * 1000.0);
+    let unit = |ra: f64, dec: f64| {
+        nalgebra::Vector3::new(dec.cos() * ra.cos(), dec.cos() * ra.sin(), dec.sin())
+    };
+    let mut out = Vec::new();
+    for s in catalog.stars() {
+        if s.vmag > max_vmag {
+            continue;
+        }
+        let dt = epoch - CATALOG_EPOCH;
+        let dec = s.dec_rad + s.pmdec_mas_yr * mas * dt;
+        let ra = s.ra_rad + s.pmra_mas_yr * mas * dt / s.dec_rad.cos();
+        let v = unit(ra, dec);
+        if v.dot(&boresight).clamp(-1.0, 1.0).acos() > corner {
+            continue;
+        }
+        let z = q_stu_icrs * v;
+        let (x, y) = (f * z.x / z.z, f * z.y / z.z);
+        if x.abs() > 256.0 || y.abs() > 256.0 {
+            continue;
+        }
+        let z0 = q_stu_icrs * unit(s.ra_rad, s.dec_rad);
+        let shift = (f * z0.x / z0.z - x).hypot(f * z0.y / z0.z - y);
+        out.push((s.hip, x, y, shift));
+    }
+    out.sort_by_key(|s| s.0);
+    out
+}
 
 fn run(dir: &std::path::Path, extra: &[&str]) -> Vec<Row> {
     let truth = dir.join("truth.csv");
@@ -57,7 +103,7 @@ fn scene_agrees_with_the_catalogue_at_the_truth_attitude() {
         ],
     );
     let catalog = Catalog::hipparcos().unwrap();
-    let det = Detector::default();
+    let (mut compared, mut moved) = (0usize, 0usize);
     for (k, rows) in by_exposure(&rows) {
         let r = &rows[0];
         let q = quat_from_wxyz([
@@ -67,21 +113,34 @@ fn scene_agrees_with_the_catalogue_at_the_truth_attitude() {
             r.f("q_stu_icrs_z"),
         ]);
         let epoch = 2026.0 + r.f("time_us") * 1e-6 / (365.25 * 86400.0);
-        let mut view = catalog.stars_in_view(&q, &det, 6.5, epoch);
-        view.sort_by_key(|s| s.star.hip);
+        let view = brute_force_view(&catalog, &q, 6.5, epoch);
         let mut got: Vec<&Row> = rows.iter().collect();
         got.sort_by_key(|r| r.u("hip"));
-        assert_eq!(view.len(), got.len(), "exposure {k}");
-        for (s, r) in view.iter().zip(got) {
-            assert_eq!(u64::from(s.star.hip), r.u("hip"));
+        let want: Vec<u32> = view.iter().map(|s| s.0).collect();
+        let have: Vec<u32> = got.iter().map(|r| r.u("hip") as u32).collect();
+        assert_eq!(want, have, "exposure {k}: stars on the detector");
+        for (&(hip, x, y, shift), r) in view.iter().zip(got) {
+            // Linear propagation in (ra, dec) and along the tangent plane differ by well under
+            // a thousandth of a pixel over 35 years at these proper motions.
             assert!(
-                (s.x_px - r.f("x_true_px")).abs() < 1e-4
-                    && (s.y_px - r.f("y_true_px")).abs() < 1e-4
+                (x - r.f("x_true_px")).abs() < 2e-3 && (y - r.f("y_true_px")).abs() < 2e-3,
+                "exposure {k}, HIP {hip}: ({x:.4}, {y:.4}) vs ({}, {})",
+                r.f("x_true_px"),
+                r.f("y_true_px")
             );
             // No noise: measured = distorted.
             assert!((r.f("x_meas_px") - r.f("x_dist_px")).abs() < 1e-9);
+            compared += 1;
+            moved += usize::from(shift > 0.01);
         }
     }
+    println!("{compared} stars compared, {moved} moved by proper motion more than 0.01 px");
+    assert!(compared > 100, "{compared} stars compared");
+    // Proper motion is part of what is checked: some stars moved by more than the tolerance.
+    assert!(
+        moved > 0,
+        "no star moved by proper motion more than 0.01 px"
+    );
 }
 
 #[test]

@@ -133,12 +133,27 @@ fn slcan_pty_handshake_frames_only_while_open_and_truth_agreement() {
     assert!(exps.len() >= 8, "{} exposures", exps.len());
     let (_, rows) = read_truth(&truth);
     let truth = by_exposure(&rows);
+    // Every decoded exposure is compared, except one with no star on the detector, which has
+    // no truth rows (sim/README.md, truth CSV).
+    let mut compared = 0;
     for e in &exps {
         if let Some(rows) = truth.get(&u64::from(e.counter)) {
             assert_eq!(rows[0].s("delivered"), "1");
             assert_matches_truth(e, rows);
+            compared += 1;
+        } else {
+            assert!(
+                e.stars.is_empty(),
+                "exposure {} has no truth rows",
+                e.counter
+            );
         }
     }
+    assert!(
+        compared >= 8,
+        "{compared} of {} exposures compared",
+        exps.len()
+    );
     // Exposures before the open were not delivered (the adapter was closed).
     let first = u64::from(exps[0].counter);
     assert!(first > 0);
