@@ -129,12 +129,14 @@ fn uart_pty_alone_is_a_10_hz_tracker() {
             }
         }
     }
-    // Tracker clock: 100 ms per exposure; wall clock: 11 intervals of 100 ms (loosely).
+    // Tracker clock: 100 ms per exposure. On the wall clock the emulator is paced, never ahead
+    // of its rate: 10 intervals take at least 0.8 s (a bound below only; a loaded machine may
+    // deliver later, which is not the emulator's to promise).
     for w in times.windows(2) {
         assert_eq!(w[1].1 - w[0].1, 100_000);
     }
     let wall = times[11].0.duration_since(times[1].0).as_secs_f64();
-    assert!((0.6..1.6).contains(&wall), "10 intervals took {wall} s");
+    assert!(wall >= 0.8, "10 intervals took only {wall} s: faster than 10 Hz");
     // sim is killed on drop: a tracker without --exposures runs until stopped.
 }
 
