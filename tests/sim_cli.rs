@@ -136,7 +136,10 @@ fn uart_pty_alone_is_a_10_hz_tracker() {
         assert_eq!(w[1].1 - w[0].1, 100_000);
     }
     let wall = times[11].0.duration_since(times[1].0).as_secs_f64();
-    assert!(wall >= 0.8, "10 intervals took only {wall} s: faster than 10 Hz");
+    assert!(
+        wall >= 0.8,
+        "10 intervals took only {wall} s: faster than 10 Hz"
+    );
     // sim is killed on drop: a tracker without --exposures runs until stopped.
 }
 
