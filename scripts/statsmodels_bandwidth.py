@@ -5,7 +5,8 @@ Times statsmodels' KernelReg(reg_type="lc", bw="cv_ls") -- a Nadaraya-Watson (GR
 whose per-axis bandwidths are chosen by least-squares cross-validation, searched by Nelder-Mead --
 on the paper's section 5 samples: `stu-hil simulate-samples --count N --noise 0.02 --seed 1`
 (uniform positions on the 512 x 512 px detector, the pinned 0.1 px pattern), regressing the x
-offset on the measured position. Prints the bandwidths found and the wall-clock time of the fit.
+offset on the measured position. Prints the bandwidths found and the time of the fit: wall clock,
+and the process's CPU time (which a machine shared with other work inflates less).
 
 Needs statsmodels 0.14 (the version the README quotes) and its numpy/scipy:
     python3 -m pip install statsmodels==0.14.6
@@ -53,13 +54,13 @@ def main():
         print(f"note: statsmodels {statsmodels.__version__}; the README quotes 0.14", file=sys.stderr)
     for n in args.n:
         xy, dx = samples(args.stu_hil, n)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         fit = KernelReg(endog=np.array(dx), exog=np.array(xy), var_type="cc",
                         reg_type="lc", bw="cv_ls")
-        seconds = time.perf_counter() - start
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         bw = ", ".join(f"{b:.1f}" for b in fit.bw)
         print(f"statsmodels {statsmodels.__version__} KernelReg lc cv_ls, n = {n}: "
-              f"{seconds:.1f} s, bandwidths {bw} px")
+              f"{seconds:.1f} s wall, {cpu:.1f} s CPU, bandwidths {bw} px", flush=True)
 
 
 if __name__ == "__main__":
