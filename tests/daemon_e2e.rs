@@ -250,20 +250,26 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
         "--distortion",
         "radial",
     ];
-    let plain = learn_over_pty("thermal-plain", false, 1200, &thermal, &[]);
+    // A fixed sigma (the 12 px floor that `auto` reaches on this run when the machine is idle):
+    // with `auto` the figures depend on when the background search finishes, i.e. on load.
+    let sigma = ["--sigma".to_string(), "12".to_string()];
+    let plain = learn_over_pty("thermal-plain", false, 1200, &thermal, &sigma);
     let with_axis = learn_over_pty(
         "thermal-covariate",
         false,
         1200,
         &thermal,
         &[
+            sigma[0].clone(),
+            sigma[1].clone(),
             "--set".into(),
             "model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }".into(),
         ],
     );
-    // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded,
-    // so what varies between runs is only which frames the pty timing lets through (measured
-    // spread: 0.0265-0.0269 px, 2.151-2.159", 4.536-4.576").
+    // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded
+    // and sigma fixed, so what varies between runs is only which frames and references the pty
+    // and UDP timing let through (measured spread, idle and at load 15 on 2 cores:
+    // 0.0762-0.0765 px, 0.0273-0.0277 px, 4.534-4.544", 2.065-2.075").
     assert_near_stated("distortion RMS, px", plain.rms_d, 0.0827, 0.02);
     assert_near_stated(
         "distortion RMS (covariate run), px",
@@ -280,19 +286,19 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     assert_near_stated(
         "left with a CCD-temperature axis, px",
         with_axis.rms_r,
-        0.0268,
+        0.0273,
         0.10,
     );
     assert_near_stated(
         "cross-boresight, position only, arcsec",
         plain.att_cor,
-        4.55,
+        4.54,
         0.10,
     );
     assert_near_stated(
         "cross-boresight, CCD axis, arcsec",
         with_axis.att_cor,
-        2.17,
+        2.07,
         0.10,
     );
     assert!(
