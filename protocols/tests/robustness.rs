@@ -155,8 +155,9 @@ fn mutate<T: Clone + PartialEq>(
     }
 }
 
-/// Match the decoded values against the oracle in order; returns how many decoded values were
-/// not in the oracle (values a mutation happened to leave valid). Panics on a missing one.
+/// Match the decoded values against the oracle in order, popping each one found; returns how
+/// many decoded values were not the oracle's next (values a mutation happened to leave valid).
+/// A lost value stays at the oracle's front, which the caller finds non-empty at the end.
 fn check_recovered<T: PartialEq>(
     decoded: impl IntoIterator<Item = T>,
     oracle: &mut VecDeque<T>,
