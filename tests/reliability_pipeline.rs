@@ -171,13 +171,19 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
     assert!(oracle.len() > 90_000 && unknown > 5_000 && off > 5_000);
 
     let log_dir = dir.join("log");
+    // A loopback sink that never reads: datagrams beyond its buffer are dropped by the kernel,
+    // after the daemon has sent them.
+    let sink = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let q = |p: &Path| format!("{:?}", p.display().to_string());
     let overrides: Vec<(String, String)> = [
         ("input.kind", "\"replay\"".to_string()),
         ("input.file", q(&file)),
         ("input.replay_pace", "\"fast\"".into()),
         ("learning.mode", "\"self\"".into()),
-        ("output.udp", "[]".into()),
+        (
+            "output.udp",
+            format!("[\"{}\"]", sink.local_addr().unwrap()),
+        ),
         ("output.log_dir", q(&log_dir)),
         ("checkpoint.path", "\"\"".into()),
         ("status.every_s", "0".into()),

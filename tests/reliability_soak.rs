@@ -57,10 +57,10 @@ fn free_tcp_port() -> u16 {
         .port()
 }
 
-/// A reading: exposures out (from the metrics), samples learned, sigma, and RSS in kB.
+/// A reading: exposures decoded (from the metrics), samples learned, sigma, and RSS in kB.
 #[derive(Debug, Clone, Copy)]
 struct Reading {
-    exposures_out: u64,
+    exposures: u64,
     samples: u64,
     sigma_px: f64,
     rss_kb: u64,
@@ -92,6 +92,8 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
     let file_kb = std::fs::metadata(&file).unwrap().len() / 1024;
 
     let port = free_tcp_port();
+    // A loopback sink for the CCSDS output that never reads (the kernel drops what overflows).
+    let sink = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let log = dir.join("daemon.log");
     let args: Vec<String> = [
         "--input",
@@ -106,12 +108,14 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         "--status-every",
         "5",
         "--set",
-        "output.udp=[]",
-        "--set",
     ]
     .iter()
     .map(|s| s.to_string())
-    .chain([format!("status.metrics_listen=\"127.0.0.1:{port}\"")])
+    .chain([
+        format!("status.metrics_listen=\"127.0.0.1:{port}\""),
+        "--udp".to_string(),
+        sink.local_addr().unwrap().to_string(),
+    ])
     .collect();
     let mut daemon = Daemon::run(&args, Some(&log));
     let pid = daemon.0.id();
@@ -131,7 +135,7 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         if let (Some(a), Some(m), Some(b)) = (rss_before, metrics, rss_after) {
             let get = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);
             readings.push(Reading {
-                exposures_out: get("stu_hil_exposures_out_total") as u64,
+                exposures: get("stu_hil_exposures_in_total") as u64,
                 samples: get("stu_hil_samples_learned") as u64,
                 sigma_px: get("stu_hil_sigma_px"),
                 rss_kb: a.max(b),
@@ -146,37 +150,37 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
     let stopped = format!("stopped after {EXPOSURES} exposures");
     assert!(
         log_text.contains(&stopped),
-        "not all exposures out:\n{log_text}"
+        "not every exposure decoded:\n{log_text}"
     );
 
     let first_hour = readings
         .iter()
-        .find(|r| r.exposures_out >= FIRST_HOUR)
+        .find(|r| r.exposures >= FIRST_HOUR)
         .copied()
         .expect("a reading after the first simulated hour");
     let end = readings
         .iter()
         .rev()
-        .find(|r| r.exposures_out > 0)
+        .find(|r| r.exposures > 0)
         .copied()
         .expect("a reading");
     assert!(
-        first_hour.exposures_out < 2 * FIRST_HOUR,
+        first_hour.exposures < 2 * FIRST_HOUR,
         "the first-hour reading came late: {first_hour:?}"
     );
     assert!(
-        end.exposures_out * 100 >= EXPOSURES * 98,
+        end.exposures * 100 >= EXPOSURES * 98,
         "the last reading came early: {end:?}"
     );
     let ratio = end.rss_kb as f64 / first_hour.rss_kb as f64;
     println!(
         "24 h at 10 Hz ({EXPOSURES} exposures, {file_kb} kB recording), {} readings: RSS after \
-         hour 1 ({} exposures out) {} kB, at the end ({} out) {} kB, ratio {ratio:.3}; RSS / \
+         hour 1 ({} exposures in) {} kB, at the end ({} in) {} kB, ratio {ratio:.3}; RSS / \
          file size {:.2} then {:.2}, peak (VmHWM) {:.2}; samples learned {}, sigma {:.1} px",
         readings.len(),
-        first_hour.exposures_out,
+        first_hour.exposures,
         first_hour.rss_kb,
-        end.exposures_out,
+        end.exposures,
         end.rss_kb,
         first_hour.rss_kb as f64 / file_kb as f64,
         end.rss_kb as f64 / file_kb as f64,
@@ -195,14 +199,14 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
     // Samples: the emulator's default field holds about 12 stars at V <= 6.5; learning from the
     // daemon's own solution keeps most of them, never more than the wire's 64 a frame.
     assert!(
-        end.samples >= 5 * end.exposures_out && end.samples <= 64 * end.exposures_out,
+        end.samples >= 5 * end.exposures && end.samples <= 64 * end.exposures,
         "samples learned {} after {} exposures",
         end.samples,
-        end.exposures_out
+        end.exposures
     );
     let monotonic = readings
         .windows(2)
-        .all(|w| w[1].samples >= w[0].samples && w[1].exposures_out >= w[0].exposures_out);
+        .all(|w| w[1].samples >= w[0].samples && w[1].exposures >= w[0].exposures);
     assert!(monotonic, "counters went backwards");
     // Sigma: finite, never below the floor of 1.5 grid steps (8 px grid), never above the
     // initial 200 px.
