@@ -105,8 +105,11 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         "--learning",
         "self",
         "--no-checkpoint",
+        // A status line every 100 ms tick: the per-interval latency and residual lists then
+        // hold what one interval of a real-time run holds (a 10 s interval at 10 Hz is 100
+        // exposures), not the 10^5 a 5 s interval of a replay 4 000 times faster would.
         "--status-every",
-        "5",
+        "0.1",
         "--set",
     ]
     .iter()
@@ -188,6 +191,17 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         end.samples,
         end.sigma_px,
     );
+    // The path over the day, every two simulated hours, for the report.
+    let path: Vec<String> = (1..=12)
+        .filter_map(|h| {
+            let at = h * 2 * FIRST_HOUR;
+            readings
+                .iter()
+                .find(|r| r.exposures >= at)
+                .map(|r| format!("{}h {} kB", 2 * h, r.rss_kb))
+        })
+        .collect();
+    println!("RSS over the day: {}", path.join(", "));
     // Growth is what a leak shows. A fall is not one: a replay that reads its whole file frees
     // it when the read ends, before the last exposures leave the channel.
     assert!(
