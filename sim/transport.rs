@@ -217,6 +217,9 @@ impl ByteLink for PtyLink {
         self.next = open_pty().ok();
         self.master = None;
         self.note_peer(false);
+        // The freed /dev/pts number may go to another process during the gap: a --link left
+        // pointing at it would lead a daemon into someone else's pty. Absent until reopen.
+        self.finish();
         eprintln!("stu-sim: {} pty {} closed (fault)", self.label, self.path);
     }
 

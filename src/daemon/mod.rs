@@ -408,6 +408,10 @@ pub async fn run(
     run_with_signals(settings, catalog, shutdown, None, progress).await
 }
 
+/// Latencies and residuals kept for one status interval at the most (a real-time link at 10 Hz
+/// fills 100 per 10 s status line; a fast replay would fill megabytes).
+const INTERVAL_STATS_CAP: usize = 10_000;
+
 /// Run the daemon until `shutdown` resolves, a stop signal comes through `signals` (which also
 /// freezes and unfreezes learning), or a replay ends. The model is checkpointed periodically and
 /// once more on the way out.
@@ -735,8 +739,9 @@ pub async fn run_with_signals(
                 if pipeline.model().pending_samples() == 0 {
                     last_refresh = now;
                 }
-                if settings.status_every_s <= 0.0 || latencies.len() > 100_000 {
-                    // Nobody reads the interval statistics: keep them from growing.
+                if settings.status_every_s <= 0.0 || latencies.len() > INTERVAL_STATS_CAP {
+                    // Nobody reads the interval statistics, or a fast replay fills them between two
+                    // status lines: keep them small so memory stays flat in every mode.
                     latencies.clear();
                     residuals_arcsec.clear();
                 }
