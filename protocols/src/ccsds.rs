@@ -289,20 +289,34 @@ pub fn encode_packet(
     seq_count: u16,
     out: &mut Vec<u8>,
 ) -> Result<(), EncodeError> {
+    encode_tm(packet.apid(), packet.time_us(), seq_count, out, |out| {
+        user_data(packet, out)
+    })
+}
+
+/// Frame the user data that `body` appends as a telemetry packet of `apid` (ICD-OUT §2): primary
+/// header, CUC time of `time_us`, the user data, PEC. `out` is cleared first.
+pub(crate) fn encode_tm(
+    apid: u16,
+    time_us: u64,
+    seq_count: u16,
+    out: &mut Vec<u8>,
+    body: impl FnOnce(&mut Vec<u8>) -> Result<(), EncodeError>,
+) -> Result<(), EncodeError> {
     out.clear();
-    let (coarse, fine) = cuc_from_us(packet.time_us())?;
+    let (coarse, fine) = cuc_from_us(time_us)?;
     out.resize(PRIMARY_HEADER_LEN, 0);
     out.push(CUC_PFIELD);
     out.extend_from_slice(&coarse.to_be_bytes());
     out.extend_from_slice(fine.to_be_bytes().get(1..).unwrap_or(&[0; 3]));
-    user_data(packet, out)?;
+    body(out)?;
     // Data length field: octets in the packet data field minus one (CCSDS 133.0-B-2 §4.1.3.5).
     let data_field_len = out.len() - PRIMARY_HEADER_LEN + PEC_LEN;
     let data_len = u16::try_from(data_field_len - 1).map_err(|_| EncodeError::TooManyStars {
         count: data_field_len,
         max: usize::from(u16::MAX),
     })?;
-    let id = PacketId::from(0x0800 | (packet.apid() & 0x7FF)); // TM, secondary header present
+    let id = PacketId::from(0x0800 | (apid & 0x7FF)); // TM, secondary header present
     let psc = PacketSequenceControl::from(0xC000 | (seq_count % SEQ_COUNT_MODULO)); // unsegmented
     let header = SpHeader::new(id, psc, data_len);
     if let Some(h) = out.get_mut(..PRIMARY_HEADER_LEN) {
@@ -347,8 +361,17 @@ fn f64x4(r: &mut Reader<'_>) -> Option<[f64; 4]> {
     Some([r.f64()?, r.f64()?, r.f64()?, r.f64()?])
 }
 
-/// Decode one packet occupying all of `bytes` (one UDP datagram), ICD-OUT §2-3.
-pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
+/// A telemetry packet whose framing checked out (ICD-OUT §4 up to the APID): its header
+/// fields, time tag and a reader over its user data.
+pub(crate) struct TmFrame<'a> {
+    pub(crate) info: PacketInfo,
+    pub(crate) time_us: u64,
+    pub(crate) user_data: Reader<'a>,
+}
+
+/// The checks of ICD-OUT §4 that every telemetry packet passes: length, trailing bytes, primary
+/// header, PEC and CUC P-field.
+pub(crate) fn decode_tm_frame(bytes: &[u8]) -> Result<TmFrame<'_>, CcsdsError> {
     let min = PRIMARY_HEADER_LEN + SECONDARY_HEADER_LEN + PEC_LEN;
     let (header, _) = SpHeader::from_be_bytes(bytes).map_err(|_| CcsdsError::TooShort {
         found: bytes.len(),
@@ -400,8 +423,29 @@ pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
     }
     let coarse = r.uint(4).ok_or(short)? as u32;
     let fine = r.uint(3).ok_or(short)? as u32;
-    let time_us = us_from_cuc(coarse, fine);
-    let apid = header.packet_id.raw() & 0x7FF;
+    Ok(TmFrame {
+        info: PacketInfo {
+            apid: header.packet_id.raw() & 0x7FF,
+            seq_count: psc & 0x3FFF,
+            len,
+        },
+        time_us: us_from_cuc(coarse, fine),
+        user_data: r,
+    })
+}
+
+/// Decode one packet occupying all of `bytes` (one UDP datagram), ICD-OUT §2-3.
+pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
+    let TmFrame {
+        info,
+        time_us,
+        user_data: mut r,
+    } = decode_tm_frame(bytes)?;
+    let short = CcsdsError::TooShort {
+        found: bytes.len(),
+        expected: PRIMARY_HEADER_LEN + SECONDARY_HEADER_LEN + PEC_LEN,
+    };
+    let apid = info.apid;
     let n = r.remaining();
     let mismatch = |expected: usize| CcsdsError::LengthMismatch { found: n, expected };
     let packet = match apid {
@@ -480,14 +524,7 @@ pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
         }
         other => return Err(CcsdsError::UnknownApid(other)),
     };
-    Ok((
-        packet,
-        PacketInfo {
-            apid,
-            seq_count: psc & 0x3FFF,
-            len,
-        },
-    ))
+    Ok((packet, info))
 }
 
 #[cfg(test)]

@@ -15,6 +15,7 @@
 //!   [`can::CanReassembler`].
 //! - [`slcan`]: the Lawicel ASCII protocol that carries CAN frames over a serial line (ICD-CAN §5).
 //! - [`ccsds`]: the daemon's output and reference-attitude input as CCSDS Space Packets (ICD-OUT).
+//! - [`telecommand`]: telecommands to the daemon and their acknowledgements (ICD-OUT §5).
 //! - [`decoder`]: the [`decoder::TelemetryDecoder`] / [`decoder::TelemetryEncoder`] traits through
 //!   which the daemon meets any tracker protocol, and the shared bad-frame vocabulary.
 
@@ -25,6 +26,7 @@ pub mod can;
 pub mod ccsds;
 pub mod decoder;
 pub mod slcan;
+pub mod telecommand;
 pub mod telemetry;
 pub mod uart;
 
