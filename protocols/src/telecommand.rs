@@ -1,9 +1,9 @@
 //! Telecommands to the daemon and their acknowledgements as CCSDS Space Packets.
 //!
 //! Implements `protocols/icd-output.md` §5 (ICD-OUT): a telecommand is a CCSDS 133.0-B-2
-//! telecommand packet (type 1, no secondary header) of APID [`APID_TELECOMMAND`] whose user data
-//! starts with a command code (§5.2), closed by the same CRC-16 Packet Error Control as the
-//! telemetry (§2.3). The daemon answers every telecommand it can attribute (one whose primary
+//! telecommand packet (type 1) of APID [`APID_TELECOMMAND`] whose one-byte secondary header is
+//! the command code (§5.2), followed by the command's arguments and closed by the same CRC-16
+//! Packet Error Control as the telemetry (§2.3). The daemon answers every telecommand it can attribute (one whose primary
 //! header it could read) with a telemetry packet of APID [`APID_TC_ACK`] (§5.4), accepted or
 //! rejected with a reason; §5.3 gives the receiver checks in order.
 
@@ -60,7 +60,8 @@ impl Telecommand {
         }
     }
 
-    /// User data length of the command with this code, if the code is defined.
+    /// Length of the packet data field before the PEC (command code and arguments) of the
+    /// command with this code, if the code is defined.
     pub fn user_data_len(code: u8) -> Option<usize> {
         match code {
             1..=3 => Some(1),
@@ -80,7 +81,7 @@ pub enum TcReason {
     /// 2: bytes after the end of the packet.
     #[error("trailing_bytes")]
     TrailingBytes,
-    /// 3: not version 000, type TC, no secondary header, unsegmented.
+    /// 3: not version 000, type TC, secondary header flag 1, unsegmented.
     #[error("bad_primary_header")]
     BadPrimaryHeader,
     /// 4: the PEC does not match.
@@ -214,8 +215,8 @@ pub fn decode_telecommand(bytes: &[u8]) -> Result<(Telecommand, TcHeader), TcRej
     if bytes.len() > len {
         return Err(reject(header, 0, TcReason::TrailingBytes));
     }
-    // Version 000, type TC (1), no secondary header; sequence flags 11 (unsegmented).
-    if first & 0xF800 != 0x1000 || psc & 0xC000 != 0xC000 {
+    // Version 000, type TC (1), secondary header flag 1; sequence flags 11 (unsegmented).
+    if first & 0xF800 != 0x1800 || psc & 0xC000 != 0xC000 {
         return Err(reject(header, 0, TcReason::BadPrimaryHeader));
     }
     let (body, _) = bytes.split_at(len - PEC_LEN);
@@ -277,7 +278,7 @@ pub fn encode_telecommand(command: &Telecommand, seq_count: u16, out: &mut Vec<u
     }
     // Packet data length: user data + PEC - 1 (CCSDS 133.0-B-2 §4.1.3.5); at most 11 here.
     let data_len = (out.len() - PRIMARY_HEADER_LEN + PEC_LEN - 1) as u16;
-    let first = 0x1000 | (APID_TELECOMMAND & 0x7FF); // TC, no secondary header
+    let first = 0x1800 | (APID_TELECOMMAND & 0x7FF); // TC, secondary header (the command code)
     let psc = 0xC000 | (seq_count % SEQ_COUNT_MODULO);
     for (slot, byte) in out
         .iter_mut()

@@ -456,7 +456,7 @@ fn telecommand_arguments_sit_where_the_encoder_puts_them() {
             write_field(&mut built, 0, a, &v);
         }
         // A telecommand assembled from the definition decodes to the same command.
-        let mut tc = vec![0x11, 0x80, 0xC1, 0x55, 0, (len + 1) as u8];
+        let mut tc = vec![0x19, 0x80, 0xC1, 0x55, 0, (len + 1) as u8];
         tc.extend_from_slice(&built);
         let crc = CRC16.checksum(&tc);
         tc.extend_from_slice(&crc.to_be_bytes());
