@@ -293,6 +293,63 @@ impl Default for StatusFile {
     }
 }
 
+/// `[telecommand]`: CCSDS telecommands from the ground (`protocols/icd-output.md` §5).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelecommandFile {
+    /// UDP address to receive telecommands on, `IP:PORT` or a bare port (on 127.0.0.1); off
+    /// when absent.
+    pub listen: Option<String>,
+    /// Source addresses whose telecommands are accepted; others are dropped and counted.
+    pub allow: Vec<String>,
+    /// Most telecommands per second (a burst of this many); more are rejected `rate_limited`.
+    pub max_per_s: f64,
+}
+
+impl Default for TelecommandFile {
+    fn default() -> Self {
+        Self {
+            listen: None,
+            allow: vec!["127.0.0.1".into(), "::1".into()],
+            max_per_s: 5.0,
+        }
+    }
+}
+
+/// A validated `[telecommand]` section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TelecommandSettings {
+    pub listen: SocketAddr,
+    pub allow: Vec<std::net::IpAddr>,
+    pub max_per_s: f64,
+}
+
+impl TelecommandFile {
+    fn validate(&self) -> Result<Option<TelecommandSettings>, ConfigError> {
+        let Some(listen) = &self.listen else {
+            return Ok(None);
+        };
+        let listen = match listen.parse::<u16>() {
+            Ok(port) => SocketAddr::from(([127, 0, 0, 1], port)),
+            Err(_) => address("telecommand.listen", listen)?,
+        };
+        let allow = self
+            .allow
+            .iter()
+            .map(|a| {
+                a.parse().map_err(|_| {
+                    key_error("telecommand.allow", format!("`{a}` is not an IP address"))
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Some(TelecommandSettings {
+            listen,
+            allow,
+            max_per_s: positive("telecommand.max_per_s", self.max_per_s)?,
+        }))
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Deserialize, PartialEq, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -305,6 +362,7 @@ pub struct ConfigFile {
     pub output: OutputFile,
     pub checkpoint: CheckpointFile,
     pub status: StatusFile,
+    pub telecommand: TelecommandFile,
 }
 
 impl ConfigFile {
@@ -441,6 +499,8 @@ pub struct Settings {
     pub checkpoint_every_s: f64,
     pub status_every_s: f64,
     pub metrics_listen: Option<SocketAddr>,
+    /// Telecommands from the ground (off when `None`).
+    pub telecommand: Option<TelecommandSettings>,
 }
 
 fn positive(key: &'static str, v: f64) -> Result<f64, ConfigError> {
@@ -804,6 +864,7 @@ impl ConfigFile {
             checkpoint_every_s: c.every_s,
             status_every_s: self.status.every_s,
             metrics_listen,
+            telecommand: self.telecommand.validate()?,
         })
     }
 }

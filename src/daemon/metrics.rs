@@ -26,6 +26,8 @@ pub struct Metrics<'a> {
     pub unmatched: u64,
     pub checkpoints: u64,
     pub checkpoint_failures: u64,
+    /// Telecommands by outcome: `accepted`, a rejection reason, or a `dropped_*` case.
+    pub telecommands: Vec<(&'a str, u64)>,
 }
 
 /// Render in the Prometheus text exposition format.
@@ -100,6 +102,10 @@ pub fn render(m: &Metrics<'_>) -> String {
     let _ = writeln!(s, "# HELP stu_hil_bad_frames_total frames rejected by the decoder, by reason\n# TYPE stu_hil_bad_frames_total counter");
     for (reason, n) in &m.bad_frames {
         let _ = writeln!(s, "stu_hil_bad_frames_total{{reason=\"{reason}\"}} {n}");
+    }
+    let _ = writeln!(s, "# HELP stu_hil_telecommands_total telecommands received, by outcome (accepted, a rejection reason, dropped_*)\n# TYPE stu_hil_telecommands_total counter");
+    for (outcome, n) in &m.telecommands {
+        let _ = writeln!(s, "stu_hil_telecommands_total{{outcome=\"{outcome}\"}} {n}");
     }
     let _ = writeln!(s, "# HELP stu_hil_stars_dropped_total stars dropped from exposures, by reason\n# TYPE stu_hil_stars_dropped_total counter");
     for (reason, n) in &m.stars_dropped {

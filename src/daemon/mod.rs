@@ -3,6 +3,7 @@
 //!
 //! - [`input`]: serial (UART or slcan), SocketCAN and replay adapters, reopened with backoff.
 //! - [`output`]: CCSDS over UDP, inline re-emission, corrected CSV log.
+//! - `telecommand`: CCSDS telecommands from the ground and their acknowledgements.
 //! - this module: the event loop that owns the [`Pipeline`] and the model.
 //!
 //! The loop never waits for a reference before forwarding: an exposure is corrected and sent at
@@ -13,6 +14,7 @@
 pub mod input;
 pub mod metrics;
 pub mod output;
+mod telecommand;
 
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
@@ -231,7 +233,6 @@ fn lower_thread_priority() {
 
 /// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
 fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
-    let dimension = settings.model.scale.dimension();
     if let Some(path) = &settings.checkpoint {
         if let Some(loaded) = checkpoint::load(path, &settings.model)? {
             if let Some(why) = &loaded.skipped {
@@ -246,6 +247,12 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
             return Ok(loaded.model);
         }
     }
+    fresh_model(settings, tuner)
+}
+
+/// A model that has learned nothing (seeded by the prior map, if one is configured).
+fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
+    let dimension = settings.model.scale.dimension();
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
@@ -412,6 +419,11 @@ pub async fn run(
             metrics_snapshot.clone(),
         )));
     }
+    let mut telecommands = match &settings.telecommand {
+        Some(config) => Some(telecommand::Telecommands::start(config, settings.udp.clone()).await?),
+        None => None,
+    };
+    let mut last_time_us = 0u64;
     let mut usr1 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1())
         .map_err(io_error("SIGUSR1 handler"))?;
     let mut usr2 = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined2())
@@ -467,6 +479,7 @@ pub async fn run(
             Some(event) = input_rx.recv() => match event {
                 InputEvent::Exposure { exposure, received } => {
                     let corrected = pipeline.correct(&exposure);
+                    last_time_us = corrected.time_us;
                     let state = LearningState {
                         samples_learned: pipeline.model().samples_learned(),
                         frozen: pipeline.model().is_frozen(),
@@ -627,6 +640,7 @@ pub async fn run(
                         unmatched,
                         checkpoints: checkpoints_written,
                         checkpoint_failures,
+                        telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
                     });
                     if let Ok(mut guard) = metrics_snapshot.lock() {
                         *guard = text;
@@ -642,7 +656,7 @@ pub async fn run(
                     let c = pipeline.counters();
                     let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
                     tracing::info!(
-                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us{}",
                         if link_up { "up" } else { "down" },
                         c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
                         bad.join(", "),
@@ -650,6 +664,7 @@ pub async fn run(
                         pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
                         pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
                         percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
+                        telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
                     );
                     exposures_at_status = exposures_out;
                     latencies.clear();
@@ -657,6 +672,19 @@ pub async fn run(
                     if let Some(l) = &mut log {
                         let _ = l.flush();
                     }
+                }
+            }
+            Some(received) = telecommand::Telecommands::recv(&mut telecommands) => {
+                if let Some(tc) = &mut telecommands {
+                    tc.handle(received, telecommand::Target {
+                        pipeline: &mut pipeline,
+                        tuner: &mut tuner,
+                        settings: &settings,
+                        checkpoint_job: &mut checkpoint_job,
+                        checkpoints_written: &mut checkpoints_written,
+                        checkpoint_failures: &mut checkpoint_failures,
+                        last_time_us,
+                    }).await;
                 }
             }
             Some(_) = usr1.recv() => {
