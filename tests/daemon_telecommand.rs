@@ -1,0 +1,267 @@
+//! Telecommands to a running daemon (ICD-OUT §5), without Yamcs: the emulator on a pty, the
+//! daemon learning from its reference feed, and the golden telecommands of
+//! `protocols/vectors/tc.json` (from the independent `gen_tc_vectors.py`) sent over UDP from
+//! 127.0.0.1. Each is checked by its acknowledgement on the `output.udp` listener and by its
+//! effect: the frozen flag and samples learned of the attitude packets, the checkpoint files, the
+//! sigma on the metrics endpoint. A source off the allowlist gets no acknowledgement; a burst
+//! above `telecommand.max_per_s` is rejected `rate_limited`; signals keep working.
+
+mod daemon_support;
+mod sim_support;
+
+use daemon_support::{free_port, Daemon};
+use serde_json::Value;
+use sim_support::{scratch, Sim};
+use std::io::{Read, Write};
+use std::net::{TcpStream, UdpSocket};
+use std::path::Path;
+use std::time::{Duration, Instant};
+use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
+use stu_protocols::telecommand::{decode_ack, TcAck, TcReason};
+
+fn vectors() -> Value {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/protocols/vectors/tc.json");
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn golden(v: &Value, name: &str) -> Vec<u8> {
+    let hex = v["telecommands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap_or_else(|| panic!("tc.json has no {name}"))["hex"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+/// What arrives on the ground listener.
+#[derive(Default)]
+struct Ground {
+    attitude: Vec<AttitudePacket>,
+    acks: Vec<TcAck>,
+}
+
+impl Ground {
+    /// Read until `done` (bounded by `timeout`); whether `done` became true.
+    fn until(
+        &mut self,
+        socket: &UdpSocket,
+        timeout: Duration,
+        mut done: impl FnMut(&Ground) -> bool,
+    ) -> bool {
+        socket
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let deadline = Instant::now() + timeout;
+        let mut buf = [0u8; 65_536];
+        while Instant::now() < deadline {
+            if done(self) {
+                return true;
+            }
+            if let Ok(n) = socket.recv(&mut buf) {
+                if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
+                    self.attitude.push(a);
+                } else if let Ok((ack, _)) = decode_ack(&buf[..n]) {
+                    self.acks.push(ack);
+                }
+            }
+        }
+        done(self)
+    }
+
+    fn ack_for(&self, seq: u16) -> Option<&TcAck> {
+        self.acks.iter().find(|a| a.tc.seq_count == seq)
+    }
+
+    fn samples(&self) -> u64 {
+        self.attitude.last().map_or(0, |a| a.samples_learned)
+    }
+}
+
+fn scrape(port: u16) -> String {
+    let mut stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(2)))
+        .unwrap();
+    stream.write_all(b"GET /metrics HTTP/1.0\r\n\r\n").unwrap();
+    let mut text = String::new();
+    let _ = stream.read_to_string(&mut text);
+    text
+}
+
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.trim().parse().ok())
+}
+
+fn samples_in(checkpoint: &Path) -> u64 {
+    let bytes = std::fs::read(checkpoint).unwrap();
+    stu_hil::checkpoint::decode(checkpoint, &bytes)
+        .unwrap()
+        .samples_learned()
+}
+
+#[test]
+fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
+    let v = vectors();
+    let dir = scratch("daemon-telecommand");
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--rate",
+        "50",
+        "--exposures",
+        "4000",
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let (tc_port, metrics_port) = (free_port(), free_port());
+    let checkpoint = dir.join("m.ckpt");
+    let mut daemon = Daemon::run(
+        &[
+            "--device".into(),
+            link.display().to_string(),
+            "--reference-listen".into(),
+            format!("127.0.0.1:{ref_port}"),
+            "--udp".into(),
+            ground.local_addr().unwrap().to_string(),
+            "--checkpoint".into(),
+            checkpoint.display().to_string(),
+            "--checkpoint-every".into(),
+            "3600".into(),
+            "--set".into(),
+            format!("telecommand.listen=\"127.0.0.1:{tc_port}\""),
+            "--set".into(),
+            "telecommand.max_per_s=3".into(),
+            "--set".into(),
+            format!("status.metrics_listen=\"127.0.0.1:{metrics_port}\""),
+        ],
+        None,
+    );
+    let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let send = |name: &str| {
+        ops.send_to(&golden(&v, name), ("127.0.0.1", tc_port))
+            .unwrap();
+    };
+    let mut g = Ground::default();
+    let wait = Duration::from_secs(20);
+    assert!(g.until(&ground, wait, |g| g.samples() > 300), "no learning");
+
+    // FREEZE (seq 0): acknowledged, frozen within 3 attitude packets, samples stop growing.
+    send("freeze");
+    assert!(g.until(&ground, wait, |g| g.ack_for(0).is_some()), "no ack");
+    let ack = *g.ack_for(0).unwrap();
+    assert_eq!((ack.command_code, ack.rejected), (1, None));
+    let at_ack = g.attitude.len();
+    assert!(g.until(&ground, wait, |g| g.attitude.len() > at_ack + 40));
+    let after = &g.attitude[at_ack..];
+    assert!(
+        after[2..].iter().all(|a| a.frozen),
+        "not frozen after 3 packets"
+    );
+    let frozen_at = after[2].samples_learned;
+    assert!(after[2..].iter().all(|a| a.samples_learned == frozen_at));
+
+    // SIGUSR2 still unfreezes; FREEZE's counterpart UNFREEZE (seq 1) is acknowledged too.
+    daemon.signal(libc::SIGUSR2);
+    assert!(g.until(&ground, wait, |g| g.samples() > frozen_at + 100));
+    send("unfreeze");
+    assert!(g.until(&ground, wait, |g| g.ack_for(1).is_some()));
+    assert_eq!(g.ack_for(1).unwrap().rejected, None);
+
+    // CHECKPOINT_NOW (seq 2): acknowledged once written.
+    let before = g.samples();
+    send("checkpoint_now");
+    assert!(g.until(&ground, wait, |g| g.ack_for(2).is_some()));
+    assert_eq!(g.ack_for(2).unwrap().rejected, None);
+    assert!(samples_in(&checkpoint) >= before);
+
+    // SET_SIGMA fixed 12.5 px (seq 4).
+    send("set_sigma_fixed");
+    assert!(g.until(&ground, wait, |g| g.ack_for(4).is_some()));
+    assert_eq!(g.ack_for(4).unwrap().rejected, None);
+    std::thread::sleep(Duration::from_millis(400));
+    let text = scrape(metrics_port);
+    assert_eq!(metric(&text, "stu_hil_sigma_px"), Some(12.5), "{text}");
+
+    // RESET_MODEL (seq 3): the old model survives as a backup, the new one starts from zero.
+    std::thread::sleep(Duration::from_millis(400)); // let the rate limit refill
+    let before = g.samples();
+    send("reset_model");
+    assert!(g.until(&ground, wait, |g| g.ack_for(3).is_some()));
+    assert_eq!(g.ack_for(3).unwrap().rejected, None);
+    let n = g.attitude.len();
+    assert!(g.until(&ground, wait, |g| g.attitude.len() > n + 5));
+    assert!(g.attitude[n + 2].samples_learned < before / 2);
+    let backup = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .find(|e| e.file_name().to_string_lossy().contains(".before-reset-"))
+        .expect("a backup of the reset model")
+        .path();
+    assert!(samples_in(&backup) >= before);
+
+    // A bad PEC (seq 9) is acknowledged as rejected with its reason.
+    std::thread::sleep(Duration::from_millis(700));
+    send("bad_crc");
+    assert!(g.until(&ground, wait, |g| g.ack_for(9).is_some()));
+    assert_eq!(g.ack_for(9).unwrap().rejected, Some(TcReason::BadCrc));
+
+    // A source off the allowlist (loopback 127.0.0.2) gets nothing; it is counted.
+    let stranger = UdpSocket::bind("127.0.0.2:0").unwrap();
+    stranger
+        .send_to(&golden(&v, "freeze_last_seq"), ("127.0.0.1", tc_port))
+        .unwrap();
+    assert!(!g.until(&ground, Duration::from_secs(1), |g| g
+        .ack_for(16383)
+        .is_some()));
+
+    // A burst above 3/s: at least three of eight are rate_limited.
+    std::thread::sleep(Duration::from_millis(1100));
+    for _ in 0..8 {
+        send("set_sigma_auto");
+    }
+    let limited = |g: &Ground| {
+        g.acks
+            .iter()
+            .filter(|a| a.rejected == Some(TcReason::RateLimited))
+            .count()
+    };
+    assert!(g.until(&ground, wait, |g| g.acks.len() >= 12 && limited(g) >= 3));
+    std::thread::sleep(Duration::from_millis(300));
+    let text = scrape(metrics_port);
+    assert_eq!(
+        metric(
+            &text,
+            "stu_hil_telecommands_total{outcome=\"dropped_not_allowed\"}"
+        ),
+        Some(1.0),
+        "{text}"
+    );
+    assert!(
+        metric(
+            &text,
+            "stu_hil_telecommands_total{outcome=\"rate_limited\"}"
+        ) >= Some(3.0)
+    );
+    assert!(metric(&text, "stu_hil_telecommands_total{outcome=\"accepted\"}") >= Some(6.0));
+
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(10)));
+    drop(sim);
+    let _ = std::fs::remove_dir_all(&dir);
+}
