@@ -108,14 +108,11 @@ pub enum TcReason {
     /// 11: the command needs checkpoints and `checkpoint.path` is off.
     #[error("no_checkpoint")]
     NoCheckpoint,
-    /// 12: a checkpoint is being written; try again.
-    #[error("busy")]
-    Busy,
 }
 
 impl TcReason {
     /// Every reason, in code order.
-    pub const ALL: [TcReason; 12] = [
+    pub const ALL: [TcReason; 11] = [
         Self::TooShort,
         Self::TrailingBytes,
         Self::BadPrimaryHeader,
@@ -127,10 +124,9 @@ impl TcReason {
         Self::RateLimited,
         Self::ExecutionFailed,
         Self::NoCheckpoint,
-        Self::Busy,
     ];
 
-    /// Reason code on the wire (1..=12; 0 means accepted).
+    /// Reason code on the wire (1..=11; 0 means accepted).
     pub fn code(self) -> u8 {
         Self::ALL
             .iter()
@@ -157,7 +153,6 @@ impl TcReason {
             Self::RateLimited => "rate_limited",
             Self::ExecutionFailed => "execution_failed",
             Self::NoCheckpoint => "no_checkpoint",
-            Self::Busy => "busy",
         }
     }
 }
@@ -371,6 +366,6 @@ mod tests {
             assert_eq!(r.to_string(), r.as_str());
         }
         assert_eq!(TcReason::from_code(0), None);
-        assert_eq!(TcReason::from_code(13), None);
+        assert_eq!(TcReason::from_code(12), None);
     }
 }

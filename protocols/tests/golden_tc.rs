@@ -116,3 +116,25 @@ fn acknowledgements_encode_and_decode_as_the_vectors_say() {
         assert_eq!(out, bytes, "{name}: re-encoded");
     }
 }
+
+#[test]
+fn a_time_tag_beyond_the_cuc_range_is_not_encoded() {
+    let v = load("tc.json");
+    for c in v["encode_errors"].as_array().expect("encode_errors") {
+        let ack = |time_us| TcAck {
+            time_us,
+            tc: TcHeader {
+                apid: 0x180,
+                seq_count: 0,
+            },
+            command_code: 1,
+            rejected: None,
+        };
+        let mut out = Vec::new();
+        assert!(matches!(
+            encode_ack(&ack(u(&c["time_us"])), 0, &mut out),
+            Err(stu_protocols::EncodeError::TimeOutOfRange { .. })
+        ));
+        encode_ack(&ack(u(&c["largest_time_us"])), 0, &mut out).expect("the largest fits");
+    }
+}

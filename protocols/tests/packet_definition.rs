@@ -360,7 +360,11 @@ fn ack_fields_sit_where_the_encoder_puts_them() {
     let p = telemetry(&def, "tc_ack");
     let fields = flat_fields(&p["fields"], 0);
     let reasons = def["enumerations"]["tc_reason"].as_array().unwrap();
-    for rejected in [None, Some(TcReason::RateLimited), Some(TcReason::Busy)] {
+    for rejected in [
+        None,
+        Some(TcReason::RateLimited),
+        Some(TcReason::NoCheckpoint),
+    ] {
         let ack = TcAck {
             time_us: 77_000_000,
             tc: TcHeader {

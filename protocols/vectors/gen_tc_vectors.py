@@ -24,7 +24,7 @@ ACK_APID = 0x120
 CODES = {"freeze": 1, "unfreeze": 2, "checkpoint_now": 3, "reset_model": 4, "set_sigma": 5}
 REASONS = ["too_short", "trailing_bytes", "bad_primary_header", "bad_crc", "unknown_apid",
            "unknown_command", "length_mismatch", "invalid_argument", "rate_limited",
-           "execution_failed", "no_checkpoint", "busy"]
+           "execution_failed", "no_checkpoint"]
 
 
 def crc16(data: bytes) -> int:
@@ -180,7 +180,7 @@ def acks():
         ("rejected_bad_crc", 9, 0, "bad_crc", 1_000_000, 2),
         ("rejected_rate_limited", 10, 2, "rate_limited", 1_000_001, 3),
         ("rejected_no_checkpoint", 11, 3, "no_checkpoint", 0, 16383),
-        ("rejected_busy", 12, 4, "busy", 5, 4),
+        ("rejected_execution_failed", 12, 4, "execution_failed", 5, 4),
     ]:
         code_r = 0 if reason is None else REASONS.index(reason) + 1
         wire = ack_packet(time_us, seq, TC_APID, tc_seq, code, int(reason is not None), code_r)
@@ -196,7 +196,7 @@ def acks():
         ("result_2", (1, 0, 1, 2, 0), "result other than 0 or 1"),
         ("accepted_with_reason", (1, 0, 1, 0, 4), "reason must be 0 when accepted"),
         ("rejected_without_reason", (1, 0, 1, 1, 0), "reason must be nonzero when rejected"),
-        ("reason_13", (1, 0, 1, 1, 13), "reason codes end at 12"),
+        ("reason_12", (1, 0, 1, 1, 12), "reason codes end at 11"),
         ("reserved_set", (1, 0, 1, 0, 0, 1), "reserved byte nonzero"),
         ("apid_high_bits", (0x8180, 0, 1, 0, 0), "TC APID above 11 bits"),
     ]:
@@ -209,11 +209,19 @@ def acks():
     return cases
 
 
+def encode_errors():
+    # §2.2: the CUC coarse field ends at 2^32 - 1 s; one microsecond more cannot be encoded.
+    largest = (2**32 - 1) * 10**6 + 999_999
+    return [{"name": "ack_time_beyond_cuc", "time_us": largest + 1,
+             "error": "time_out_of_range", "largest_time_us": largest}]
+
+
 def main():
     out = {
         "spec": "protocols/icd-output.md section 5 (telecommands, acknowledgements)",
         "telecommands": telecommands(),
         "acks": acks(),
+        "encode_errors": encode_errors(),
     }
     path = os.path.join(HERE, "tc.json")
     with open(path, "w") as f:

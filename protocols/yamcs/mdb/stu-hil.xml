@@ -1334,7 +1334,6 @@
             <Enumeration value="9" label="RATE_LIMITED"/>
             <Enumeration value="10" label="EXECUTION_FAILED"/>
             <Enumeration value="11" label="NO_CHECKPOINT"/>
-            <Enumeration value="12" label="BUSY"/>
           </EnumerationList>
         </EnumeratedParameterType>
         <EnumeratedParameterType name="tc_result">
