@@ -297,9 +297,9 @@ impl Default for StatusFile {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelecommandFile {
-    /// UDP address to receive telecommands on, `IP:PORT` or a bare port (on 127.0.0.1); off
+    /// UDP address to receive telecommands on, `"IP:PORT"` or a bare port (on 127.0.0.1); off
     /// when absent.
-    pub listen: Option<String>,
+    pub listen: Option<ListenAddress>,
     /// Source addresses whose telecommands are accepted; others are dropped and counted.
     pub allow: Vec<String>,
     /// Most telecommands per second (a burst of this many); more are rejected `rate_limited`.
@@ -316,6 +316,14 @@ impl Default for TelecommandFile {
     }
 }
 
+/// `"IP:PORT"`, or a port number alone (then on 127.0.0.1).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum ListenAddress {
+    Port(u16),
+    Address(String),
+}
+
 /// A validated `[telecommand]` section.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TelecommandSettings {
@@ -329,9 +337,12 @@ impl TelecommandFile {
         let Some(listen) = &self.listen else {
             return Ok(None);
         };
-        let listen = match listen.parse::<u16>() {
-            Ok(port) => SocketAddr::from(([127, 0, 0, 1], port)),
-            Err(_) => address("telecommand.listen", listen)?,
+        let listen = match listen {
+            ListenAddress::Port(port) => SocketAddr::from(([127, 0, 0, 1], *port)),
+            ListenAddress::Address(text) => match text.parse::<u16>() {
+                Ok(port) => SocketAddr::from(([127, 0, 0, 1], port)),
+                Err(_) => address("telecommand.listen", text)?,
+            },
         };
         let allow = self
             .allow
@@ -873,6 +884,40 @@ impl ConfigFile {
 mod tests {
     use super::*;
     use std::path::Path;
+
+    #[test]
+    fn telecommands_are_off_by_default_and_a_bare_port_is_loopback() {
+        let base = "[input]\ndevice = \"x\"\n";
+        let parse = |extra: &str| ConfigFile::parse(Path::new("c.toml"), &format!("{base}{extra}"));
+        assert_eq!(parse("").unwrap().validate().unwrap().telecommand, None);
+        for listen in ["10025", "\"10025\"", "\"127.0.0.1:10025\""] {
+            let s = parse(&format!("[telecommand]\nlisten = {listen}\n"))
+                .unwrap()
+                .validate()
+                .unwrap();
+            let tc = s.telecommand.unwrap();
+            assert_eq!(tc.listen, SocketAddr::from(([127, 0, 0, 1], 10025)));
+            assert_eq!(tc.allow.len(), 2);
+            assert!(tc.allow.iter().all(|a| a.is_loopback()));
+        }
+        for (extra, key) in [
+            (
+                "[telecommand]\nlisten = \"nowhere\"\n",
+                "telecommand.listen",
+            ),
+            (
+                "[telecommand]\nlisten = 1\nallow = [\"x\"]\n",
+                "telecommand.allow",
+            ),
+            (
+                "[telecommand]\nlisten = 1\nmax_per_s = 0\n",
+                "telecommand.max_per_s",
+            ),
+        ] {
+            let e = parse(extra).unwrap().validate().unwrap_err().to_string();
+            assert!(e.contains(key), "{e}");
+        }
+    }
 
     #[test]
     fn defaults_need_only_a_device_and_errors_name_the_key() {
