@@ -93,7 +93,7 @@ mod tests {
     #[test]
     fn default_focal_length_matches_design() {
         let d = Detector::default();
-        // DESIGN.md: f_px = 256 / tan(4 deg) = 3660.9 px; the paper's sigma 0.042 = 153.8 px.
+        // DESIGN.md: f_px = 256 / tan(4 deg) = 3660.97 px; the paper's sigma 0.042 = 153.8 px.
         assert!((d.focal_px() - 3660.97).abs() < 0.01, "{}", d.focal_px());
         assert!((d.length_to_px(0.042) - 153.8).abs() < 0.05);
         let (x, y) = d.to_normalised(256.0, -128.0);
