@@ -8,6 +8,10 @@
 //! attitude), `fault` (`none` or e.g. `garbage+corrupted`) and `delivered` (1 if the frame was
 //! written to the live link). `x_dist = x_true + F(x_true, y_true, p)` (eq 12-13 before noise).
 //! The file is flushed after every exposure, so a reader can follow it while the emulator runs.
+//!
+//! Beside it, [`exposures_path`] (`truth.csv` -> `truth.exposures.csv`) holds one row per
+//! exposure, stars or not: [`EXPOSURE_COLUMNS`], so an exposure with no star on the detector
+//! still has its time, temperatures, attitude, `fault` and `delivered`.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -44,6 +48,31 @@ pub const COLUMNS: [&str; 25] = [
     "delivered",
 ];
 
+/// The per-exposure file's columns.
+pub const EXPOSURE_COLUMNS: [&str; 15] = [
+    "exposure",
+    "time_us",
+    "ccd_temp_c",
+    "optics_temp_c",
+    "q_stu_icrs_w",
+    "q_stu_icrs_x",
+    "q_stu_icrs_y",
+    "q_stu_icrs_z",
+    "q_body_icrs_w",
+    "q_body_icrs_x",
+    "q_body_icrs_y",
+    "q_body_icrs_z",
+    "stars",
+    "fault",
+    "delivered",
+];
+
+/// The per-exposure truth file beside the truth CSV at `path`: its extension (if any) replaced
+/// by `exposures.csv`.
+pub fn exposures_path(path: &Path) -> PathBuf {
+    path.with_extension("exposures.csv")
+}
+
 /// One star of one exposure.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TruthRow {
@@ -74,20 +103,25 @@ pub struct TruthExposure {
 pub struct TruthCsv {
     path: PathBuf,
     out: BufWriter<File>,
+    exposures: BufWriter<File>,
     failed: bool,
 }
 
 impl TruthCsv {
     /// Create the file and write the header.
     pub fn create(path: &Path) -> Result<Self, SimError> {
-        let file = File::create(path).map_err(|e| SimError::io("--truth", path, e))?;
-        let mut out = BufWriter::new(file);
-        writeln!(out, "{}", COLUMNS.join(","))
-            .and_then(|()| out.flush())
-            .map_err(|e| SimError::io("--truth", path, e))?;
+        let open = |path: &Path, columns: &[&str]| -> Result<BufWriter<File>, SimError> {
+            let file = File::create(path).map_err(|e| SimError::io("--truth", path, e))?;
+            let mut out = BufWriter::new(file);
+            writeln!(out, "{}", columns.join(","))
+                .and_then(|()| out.flush())
+                .map_err(|e| SimError::io("--truth", path, e))?;
+            Ok(out)
+        };
         Ok(Self {
             path: path.to_path_buf(),
-            out,
+            out: open(path, &COLUMNS)?,
+            exposures: open(&exposures_path(path), &EXPOSURE_COLUMNS)?,
             failed: false,
         })
     }
@@ -125,10 +159,23 @@ impl TruthCsv {
                 u8::from(e.delivered),
             ));
         }
+        let exposure_row = format!(
+            "{},{},{:.3},{:.3},{sw:.12},{sx:.12},{sy:.12},{sz:.12},\
+             {bw:.12},{bx:.12},{by:.12},{bz:.12},{},{},{}\n",
+            e.counter,
+            e.time_us,
+            e.ccd_temp_c,
+            e.optics_temp_c,
+            rows.len(),
+            e.fault,
+            u8::from(e.delivered),
+        );
         if let Err(err) = self
             .out
             .write_all(text.as_bytes())
             .and_then(|()| self.out.flush())
+            .and_then(|()| self.exposures.write_all(exposure_row.as_bytes()))
+            .and_then(|()| self.exposures.flush())
         {
             eprintln!(
                 "stu-sim: --truth {}: {err}; no longer written",
