@@ -16,7 +16,7 @@ use std::io::{Read, Write};
 use std::net::{TcpStream, UdpSocket};
 use std::path::Path;
 use std::time::{Duration, Instant};
-use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
+use stu_protocols::ccsds::{decode_packet, Packet, CRC16};
 use stu_protocols::telecommand::{decode_ack, TcAck, TcReason};
 
 fn vectors() -> Value {
@@ -40,10 +40,42 @@ fn golden(v: &Value, name: &str) -> Vec<u8> {
         .collect()
 }
 
+/// Frozen flag and samples learned of one attitude packet.
+#[derive(Debug, Clone, Copy)]
+struct Attitude {
+    frozen: bool,
+    samples_learned: u64,
+}
+
+/// An attitude packet of either version: v1 (APID 0x100) through the Rust decoder; v2 (APID
+/// 0x102, where the daemon sends it) shares v1's first 88 user-data bytes (SPEC-attitude-v2.md),
+/// read at those offsets once its length and PEC check.
+fn attitude(bytes: &[u8]) -> Option<Attitude> {
+    if let Ok((Packet::Attitude(a), _)) = decode_packet(bytes) {
+        return Some(Attitude {
+            frozen: a.frozen,
+            samples_learned: a.samples_learned,
+        });
+    }
+    let apid = u16::from_be_bytes([*bytes.first()?, *bytes.get(1)?]) & 0x7FF;
+    if apid != 0x102 || bytes.len() != 14 + 148 + 2 {
+        return None;
+    }
+    let (body, pec) = bytes.split_at(bytes.len() - 2);
+    if CRC16.checksum(body) != u16::from_be_bytes([pec[0], pec[1]]) {
+        return None;
+    }
+    let user = &body[14..];
+    Some(Attitude {
+        frozen: user[4] & 2 != 0,
+        samples_learned: u64::from_be_bytes(user[80..88].try_into().ok()?),
+    })
+}
+
 /// What arrives on the ground listener.
 #[derive(Default)]
 struct Ground {
-    attitude: Vec<AttitudePacket>,
+    attitude: Vec<Attitude>,
     acks: Vec<TcAck>,
 }
 
@@ -65,7 +97,7 @@ impl Ground {
                 return true;
             }
             if let Ok(n) = socket.recv(&mut buf) {
-                if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
+                if let Some(a) = attitude(&buf[..n]) {
                     self.attitude.push(a);
                 } else if let Ok((ack, _)) = decode_ack(&buf[..n]) {
                     self.acks.push(ack);

@@ -251,10 +251,17 @@ fn yamcs_decodes_and_commands_the_daemon() {
     // (b) Every decoded attitude packet equals the daemon's row of its exposure.
     let (_, rows) = read_truth(&dir.join("corrected_attitude.csv"));
     let by_exposure: HashMap<u64, &Row> = rows.iter().map(|r| (r.u("exposure"), r)).collect();
-    let attitude = session["attitude"].as_array().unwrap();
+    // The daemon sends attitude version 1 (APID 0x100), version 2 (0x102) or both
+    // (`output.attitude_packet` where it exists): both carry these fields; v2 is judged when
+    // present.
+    let (v1, v2) = (
+        session["attitude"].as_array().unwrap(),
+        session["attitude_v2"].as_array().unwrap(),
+    );
+    let attitude = if v2.is_empty() { v1 } else { v2 };
     assert!(attitude.len() >= 140, "{} attitude packets", attitude.len());
     assert_eq!(session["acks"].as_array().unwrap().len(), 3);
-    for a in attitude {
+    for a in v1.iter().chain(v2) {
         let e = a["exposure_counter"].as_u64().unwrap();
         assert_same(
             a,
@@ -286,7 +293,8 @@ fn yamcs_decodes_and_commands_the_daemon() {
 
     // (a) The link saw every datagram: two per exposure and one acknowledgement per command.
     let commands = session["commands"].as_array().unwrap();
-    let sent = 2 * by_exposure.len() + commands.len();
+    let kinds = usize::from(!v1.is_empty()) + usize::from(!v2.is_empty());
+    let sent = (1 + kinds) * by_exposure.len() + commands.len();
     assert_eq!(links["extra"]["Invalid datagrams"], "0", "{links}");
     assert_eq!(
         links["extra"]["Valid datagrams"],

@@ -52,7 +52,7 @@ class Recorder:
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.attitude, self.centroids, self.acks = [], [], []
+        self.attitude, self.attitude_v2, self.centroids, self.acks = [], [], [], []
 
     def on_data(self, data):
         header, packets = {}, {}
@@ -67,12 +67,16 @@ class Recorder:
             for packet, fields in packets.items():
                 fields.update(header)
                 fields["received"] = time.time()
-                {"attitude": self.attitude, "centroids": self.centroids,
-                 "tc_ack": self.acks}.get(packet, []).append(fields)
+                {"attitude": self.attitude, "attitude_v2": self.attitude_v2,
+                 "centroids": self.centroids, "tc_ack": self.acks}.get(packet, []).append(fields)
+
+    def packets(self):
+        """The attitude packets: version 2 (APID 0x102) where the daemon sends them, else v1."""
+        return self.attitude_v2 or self.attitude
 
     def count(self):
         with self.lock:
-            return len(self.attitude)
+            return len(self.packets())
 
     def ack(self, seq):
         with self.lock:
@@ -82,7 +86,7 @@ class Recorder:
         """Attitude packets of exposures after the acknowledgement's time."""
         t = (ack["tracker_time_coarse"], ack["tracker_time_fine"])
         with self.lock:
-            return sum(1 for a in self.attitude
+            return sum(1 for a in self.packets()
                        if (a["tracker_time_coarse"], a["tracker_time_fine"]) > t)
 
     def wait(self, condition, timeout=30):
@@ -116,6 +120,7 @@ def session(url, out):
     rec = Recorder()
     names = [f"/stu_hil/{n}" for n in HEADER] + \
         [f"/stu_hil/attitude/{n}" for n in ATTITUDE] + \
+        [f"/stu_hil/attitude_v2/{n}" for n in ATTITUDE] + \
         [f"/stu_hil/centroids/{n}" for n in CENTROIDS] + \
         [f"/stu_hil/tc_ack/{n}" for n in ACK]
     sub = processor.create_parameter_subscription(names, on_data=rec.on_data,
@@ -132,7 +137,8 @@ def session(url, out):
     sub.cancel()
     conn.cancel()
     with rec.lock:
-        result = {"enough_packets": ok, "attitude": rec.attitude, "centroids": rec.centroids,
+        result = {"enough_packets": ok, "attitude": rec.attitude,
+                  "attitude_v2": rec.attitude_v2, "centroids": rec.centroids,
                   "acks": rec.acks, "commands": commands}
     with open(out, "w") as f:
         json.dump(result, f)

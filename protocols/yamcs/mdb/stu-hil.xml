@@ -929,7 +929,7 @@
         </Parameter>
       </ParameterSet>
       <ContainerSet>
-        <SequenceContainer name="attitude_v2" abstract="false" shortDescription="corrected attitude, version 2: v1 plus validity reason and covariance (icd-output.md 3.4 (SPEC-attitude-v2), APID 0x102, daemon -&gt; ground)">
+        <SequenceContainer name="attitude_v2" abstract="false" shortDescription="corrected attitude, version 2: v1 plus validity reason and covariance (icd-output.md, attitude version 2 (SPEC-attitude-v2.md), APID 0x102, daemon -&gt; ground)">
           <DefaultRateInStream minimumValue="0.5" basis="perSecond"/>
           <EntryList>
             <ParameterRefEntry parameterRef="exposure_counter">
