@@ -66,6 +66,10 @@ pub struct Metrics<'a> {
     pub residual_rms_arcsec: f64,
     pub latency_p50_us: u64,
     pub latency_p99_us: u64,
+    /// Telecommands by outcome: `accepted`, a rejection reason, or a `dropped_*` case.
+    pub telecommands: Vec<(&'a str, u64)>,
+    /// The telecommand part of the status line (empty without a telecommand port).
+    pub telecommand_status: String,
 }
 
 fn reasons(list: &[(&str, u64)]) -> String {
@@ -81,7 +85,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -116,6 +120,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.residual_rms_arcsec,
         m.latency_p50_us,
         m.latency_p99_us,
+        m.telecommand_status,
     )
 }
 
@@ -286,6 +291,10 @@ pub fn render(m: &Metrics<'_>) -> String {
             s,
             "stu_hil_samples_rejected_total{{reason=\"{reason}\"}} {n}"
         );
+    }
+    let _ = writeln!(s, "# HELP stu_hil_telecommands_total telecommands received, by outcome (accepted, a rejection reason, dropped_*)\n# TYPE stu_hil_telecommands_total counter");
+    for (outcome, n) in &m.telecommands {
+        let _ = writeln!(s, "stu_hil_telecommands_total{{outcome=\"{outcome}\"}} {n}");
     }
     let _ = writeln!(s, "# HELP stu_hil_stars_dropped_total stars dropped from exposures, by reason\n# TYPE stu_hil_stars_dropped_total counter");
     for (reason, n) in &m.stars_dropped {

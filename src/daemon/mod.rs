@@ -3,6 +3,7 @@
 //!
 //! - [`input`]: serial (UART or slcan), SocketCAN and replay adapters, reopened with backoff.
 //! - [`output`]: CCSDS over UDP, inline re-emission, corrected CSV log.
+//! - `telecommand`: CCSDS telecommands from the ground and their acknowledgements.
 //! - this module: the event loop that owns the [`Pipeline`] and the model.
 //!
 //! The loop never waits for a reference before forwarding: an exposure is corrected and sent at
@@ -19,6 +20,7 @@ pub mod input;
 pub mod metrics;
 pub mod output;
 pub mod signals;
+mod telecommand;
 
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
@@ -284,7 +286,6 @@ async fn checkpoint_done(job: &mut Option<CheckpointJob>) -> Result<(), String> 
 
 /// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
 fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
-    let dimension = settings.model.scale.dimension();
     if let Some(path) = &settings.checkpoint {
         if let Some(loaded) = checkpoint::load(path, &settings.model)? {
             if let Some(why) = &loaded.skipped {
@@ -299,6 +300,12 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
             return Ok(loaded.model);
         }
     }
+    fresh_model(settings, tuner)
+}
+
+/// A model that has learned nothing (seeded by the prior map, if one is configured).
+fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
+    let dimension = settings.model.scale.dimension();
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
@@ -531,6 +538,11 @@ pub async fn run_with_signals(
             metrics_snapshot.clone(),
         )));
     }
+    let mut telecommands = match &settings.telecommand {
+        Some(config) => Some(telecommand::Telecommands::start(config, settings.udp.clone()).await?),
+        None => None,
+    };
+    let mut last_time_us = 0u64;
 
     let mut summary_bad: BTreeMap<&'static str, u64> = BTreeMap::new();
     let (mut exposures_out, mut references_received, mut unmatched, mut inline_dropped) =
@@ -588,6 +600,7 @@ pub async fn run_with_signals(
             Some(event) = input_rx.recv() => match event {
                 InputEvent::Exposure { exposure, received } => {
                     let corrected = pipeline.correct(&exposure);
+                    last_time_us = corrected.time_us;
                     let state = LearningState {
                         samples_learned: pipeline.model().samples_learned(),
                         frozen: pipeline.model().is_frozen(),
@@ -794,6 +807,8 @@ pub async fn run_with_signals(
                         replay_bytes,
                         checkpoints: checkpoints_written,
                         checkpoint_failures,
+                        telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
+                        telecommand_status: telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
                         residual_rms_arcsec: rms,
                         latency_p50_us: percentile(&latencies, 0.5).as_micros() as u64,
                         latency_p99_us: percentile(&latencies, 0.99).as_micros() as u64,
@@ -815,6 +830,19 @@ pub async fn run_with_signals(
                     if let Some(l) = &mut log {
                         let _ = l.flush();
                     }
+                }
+            }
+            Some(received) = telecommand::Telecommands::recv(&mut telecommands) => {
+                if let Some(tc) = &mut telecommands {
+                    tc.handle(received, telecommand::Target {
+                        pipeline: &mut pipeline,
+                        tuner: &mut tuner,
+                        settings: &settings,
+                        checkpoint_job: &mut checkpoint_job,
+                        checkpoints_written: &mut checkpoints_written,
+                        checkpoint_failures: &mut checkpoint_failures,
+                        last_time_us,
+                    }).await;
                 }
             }
             // Checkpoints are written off the event loop; the loop only starts them and
