@@ -6,7 +6,7 @@ use crate::attitude::Gate;
 use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::online::OnlineGrnnConfig;
-use crate::pipeline::LearningSource;
+use crate::pipeline::{LearningSource, NoiseModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 use std::net::SocketAddr;
@@ -193,12 +193,29 @@ pub struct LearningFile {
     pub reference_wait_ms: u64,
     /// Start with learning frozen.
     pub frozen: bool,
-    /// One-axis centroid noise assumed for attitude weights, px.
+    /// One-axis centroid noise of a star of magnitude `centroid_sigma_ref_mag`, px; it grows
+    /// as 10^(0.2 (m - ref)) with the reported magnitude m (icd-output.md section 3.1).
     pub centroid_sigma_px: f64,
-    /// Attitude residual gate, in sigmas of `centroid_sigma_px`: the default 20 x 0.05 px = 1 px
-    /// keeps stars whose distortion is not yet learned and rejects misidentified ones (which are
-    /// many pixels off).
+    /// Magnitude at which the centroid noise is `centroid_sigma_px`.
+    pub centroid_sigma_ref_mag: f64,
+    /// The distortion model's own uncertainty before it has learned anything, px, added in
+    /// quadrature to the noise; it falls as 1 / sqrt(1 + n / model_sigma_samples) with the
+    /// samples n learned.
+    pub model_sigma_px: f64,
+    /// Samples over which the model term falls by sqrt(2).
+    pub model_sigma_samples: f64,
+    /// Outlier gate: a star whose residual exceeds this many of its own sigmas is removed
+    /// (worst first); the inter-star angle check uses the same multiple.
     pub gate_sigma: f64,
+    /// Fewest stars a valid attitude keeps (2 allows roll-ambiguous pairs, checked only by
+    /// `max_sigma_arcsec`).
+    pub min_stars: usize,
+    /// Significance of the residual chi-square test.
+    pub residual_alpha: f64,
+    /// Largest reported 1-sigma attitude error about any axis of a valid attitude, arcsec.
+    pub max_sigma_arcsec: f64,
+    /// Fewest kept stars of a valid attitude, as a fraction of the stars offered.
+    pub min_kept_fraction: f64,
     /// Learning errors beyond this are treated as misidentified stars, px.
     pub max_learn_error_px: f64,
     /// Julian year at tracker time tag 0 (proper motion epoch).
@@ -213,7 +230,14 @@ impl Default for LearningFile {
             reference_wait_ms: 500,
             frozen: false,
             centroid_sigma_px: 0.05,
-            gate_sigma: 20.0,
+            centroid_sigma_ref_mag: 5.0,
+            model_sigma_px: 0.05,
+            model_sigma_samples: 500.0,
+            gate_sigma: 5.0,
+            min_stars: 3,
+            residual_alpha: 1e-3,
+            max_sigma_arcsec: 100.0,
+            min_kept_fraction: 0.25,
             max_learn_error_px: 2.0,
             epoch_jyear: 2026.0,
         }
@@ -239,6 +263,8 @@ pub struct OutputFile {
     pub inline_can_bitrate: u32,
     /// Directory for `corrected.csv` and `corrected_attitude.csv`.
     pub log_dir: Option<PathBuf>,
+    /// Attitude packet version sent: `v2` (APID 0x102), `v1` (APID 0x100) or `both`.
+    pub attitude_packet: String,
 }
 
 impl Default for OutputFile {
@@ -253,6 +279,7 @@ impl Default for OutputFile {
             inline_stop_bits: 1,
             inline_can_bitrate: 1_000_000,
             log_dir: None,
+            attitude_packet: "v2".into(),
         }
     }
 }
@@ -407,6 +434,15 @@ pub struct SerialSettings {
     pub stop_bits: tokio_serial::StopBits,
 }
 
+/// Which attitude packets the daemon sends (`output.attitude_packet`, ICD-OUT section 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AttitudePackets {
+    /// APID 0x100, 88 bytes.
+    pub v1: bool,
+    /// APID 0x102, 148 bytes, with the reason code and covariance.
+    pub v2: bool,
+}
+
 /// How sigma evolves.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SigmaMode {
@@ -429,7 +465,7 @@ pub struct Settings {
     pub reference_listen: Option<SocketAddr>,
     pub reference_wait_ms: u64,
     pub start_frozen: bool,
-    pub centroid_sigma_px: f64,
+    pub noise: NoiseModel,
     pub gate: Gate,
     pub max_learn_error_px: f64,
     pub epoch_jyear: f64,
@@ -437,6 +473,7 @@ pub struct Settings {
     /// Inline re-emission of corrected exposures in the input protocol.
     pub inline: Option<InlineOutput>,
     pub log_dir: Option<PathBuf>,
+    pub attitude_packets: AttitudePackets,
     pub checkpoint: Option<PathBuf>,
     pub checkpoint_every_s: f64,
     pub status_every_s: f64,
@@ -708,6 +745,38 @@ impl ConfigFile {
         };
         positive("learning.centroid_sigma_px", l.centroid_sigma_px)?;
         positive("learning.gate_sigma", l.gate_sigma)?;
+        if !(l.model_sigma_px.is_finite() && l.model_sigma_px >= 0.0) {
+            return Err(key_error(
+                "learning.model_sigma_px",
+                "must be a non-negative number",
+            ));
+        }
+        positive("learning.model_sigma_samples", l.model_sigma_samples)?;
+        if !l.centroid_sigma_ref_mag.is_finite() {
+            return Err(key_error(
+                "learning.centroid_sigma_ref_mag",
+                "must be finite",
+            ));
+        }
+        if l.min_stars < 2 {
+            return Err(key_error(
+                "learning.min_stars",
+                format!("{}: an attitude needs at least 2 stars", l.min_stars),
+            ));
+        }
+        if !(l.residual_alpha > 0.0 && l.residual_alpha < 0.5) {
+            return Err(key_error(
+                "learning.residual_alpha",
+                format!("{} must lie in (0, 0.5)", l.residual_alpha),
+            ));
+        }
+        positive("learning.max_sigma_arcsec", l.max_sigma_arcsec)?;
+        if !(0.0..=1.0).contains(&l.min_kept_fraction) {
+            return Err(key_error(
+                "learning.min_kept_fraction",
+                format!("{} must lie in [0, 1]", l.min_kept_fraction),
+            ));
+        }
         positive("learning.max_learn_error_px", l.max_learn_error_px)?;
         if !l.epoch_jyear.is_finite() || !(1900.0..2200.0).contains(&l.epoch_jyear) {
             return Err(key_error(
@@ -764,6 +833,23 @@ impl ConfigFile {
                 ))
             }
         };
+        let attitude_packets = match o.attitude_packet.as_str() {
+            "v2" => AttitudePackets {
+                v1: false,
+                v2: true,
+            },
+            "v1" => AttitudePackets {
+                v1: true,
+                v2: false,
+            },
+            "both" => AttitudePackets { v1: true, v2: true },
+            other => {
+                return Err(key_error(
+                    "output.attitude_packet",
+                    format!("`{other}`: expected v2, v1 or both"),
+                ))
+            }
+        };
         let c = &self.checkpoint;
         if c.path.is_some() {
             positive("checkpoint.every_s", c.every_s)?;
@@ -789,16 +875,26 @@ impl ConfigFile {
             reference_listen,
             reference_wait_ms: l.reference_wait_ms,
             start_frozen: l.frozen,
-            centroid_sigma_px: l.centroid_sigma_px,
+            noise: NoiseModel {
+                nea_px: l.centroid_sigma_px,
+                ref_mag: l.centroid_sigma_ref_mag,
+                model_px: l.model_sigma_px,
+                model_samples: l.model_sigma_samples,
+                ..NoiseModel::default()
+            },
             gate: Gate {
                 sigma_multiple: l.gate_sigma,
-                min_stars: 3,
+                min_stars: l.min_stars,
+                alpha: l.residual_alpha,
+                max_sigma_rad: (l.max_sigma_arcsec / 3600.0).to_radians(),
+                min_kept_fraction: l.min_kept_fraction,
             },
             max_learn_error_px: l.max_learn_error_px,
             epoch_jyear: l.epoch_jyear,
             udp,
             inline,
             log_dir: o.log_dir.clone(),
+            attitude_packets,
             // An empty path switches checkpoints off.
             checkpoint: c.path.clone().filter(|p| !p.as_os_str().is_empty()),
             checkpoint_every_s: c.every_s,

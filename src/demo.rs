@@ -357,9 +357,9 @@ pub fn score_run(
                 })
             })
             .collect();
-        if let Ok(sol) = crate::attitude::solve_gated(&obs, &crate::attitude::Gate::default())
-            .or_else(|_| solve_wahba(&obs, None))
-        {
+        let gated =
+            crate::attitude::solve_validated(&obs, &crate::attitude::Gate::default()).solution;
+        if let Some(sol) = gated.or_else(|| solve_wahba(&obs, None).ok()) {
             unc_att.push(error_parts(&sol.q_stu_icrs, &quat_from_wxyz(*q)));
         }
     }

@@ -5,7 +5,7 @@
 //! Pure and synchronous: the daemon's tasks feed it decoded exposures and reference attitudes
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.
 
-use crate::attitude::{solve_gated, AttitudeSolution, Gate, Observation};
+use crate::attitude::{solve_validated, AttitudeSolution, Gate, Observation, Reason};
 use crate::catalog::Catalog;
 use crate::detector::Detector;
 use crate::distortion::Covariates;
@@ -56,13 +56,62 @@ pub struct PipelineSettings {
     pub q_stu_body: UnitQuaternion<f64>,
     /// Julian year at tracker time tag 0, for proper motion.
     pub epoch_jyear: f64,
-    /// One-axis centroid noise assumed for attitude weights (px).
-    pub centroid_sigma_px: f64,
+    /// Expected centroid noise: the residual test and the attitude weights.
+    pub noise: NoiseModel,
     pub gate: Gate,
     /// Learning samples whose error exceeds this (px) are outliers (a wrong match), not learned.
     pub max_learn_error_px: f64,
     /// Refresh the model's lattice after this many new samples.
     pub refresh_every_samples: u64,
+}
+
+/// Expected one-axis centroid error of a star (`icd-output.md` section 3.1, "Validity"): the
+/// tracker's noise-equivalent angle, which grows as `10^(0.2 (m - m_ref))` with the reported
+/// magnitude `m` (photon noise), and in quadrature a term for what the distortion model does
+/// not know yet, `model_px / sqrt(1 + n / model_samples)` after `n` samples learned.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseModel {
+    /// Noise at `ref_mag`, px.
+    pub nea_px: f64,
+    /// Magnitude at which the noise is `nea_px`.
+    pub ref_mag: f64,
+    /// The model's own uncertainty before it has learned anything, px.
+    pub model_px: f64,
+    /// Samples learned over which the model term falls by `sqrt(2)`.
+    pub model_samples: f64,
+    /// Ceiling of the magnitude term, px (faint or unreported magnitudes).
+    pub max_nea_px: f64,
+}
+
+impl Default for NoiseModel {
+    /// 0.05 px at magnitude 5; a model term of 0.05 px falling over 500 samples; at most 2 px.
+    fn default() -> Self {
+        Self {
+            nea_px: 0.05,
+            ref_mag: 5.0,
+            model_px: 0.05,
+            model_samples: 500.0,
+            max_nea_px: 2.0,
+        }
+    }
+}
+
+impl NoiseModel {
+    /// The model term after `samples_learned` samples, px.
+    pub fn model_term_px(&self, samples_learned: u64) -> f64 {
+        self.model_px / (1.0 + samples_learned as f64 / self.model_samples).sqrt()
+    }
+
+    /// Expected one-axis error of a star of reported magnitude `mag`, px, with model term
+    /// `model_term_px`.
+    pub fn sigma_px(&self, mag: f64, model_term_px: f64) -> f64 {
+        let nea = if mag.is_finite() {
+            (self.nea_px * 10f64.powf(0.2 * (mag - self.ref_mag))).min(self.max_nea_px)
+        } else {
+            self.max_nea_px
+        };
+        nea.hypot(model_term_px)
+    }
 }
 
 /// Counters of everything the pipeline dropped, by reason.
@@ -75,6 +124,8 @@ pub struct PipelineCounters {
     pub stars_off_detector: u64,
     pub stars_gated_out: u64,
     pub attitude_failures: u64,
+    /// Exposures whose solution failed a validity test, by reason code 1-5 (index = code).
+    pub attitudes_invalid: [u64; 6],
     pub samples_learned: u64,
     pub samples_outlier: u64,
     pub samples_frozen_out: u64,
@@ -105,10 +156,21 @@ pub struct CorrectedExposure {
     pub optics_temp_c: f64,
     /// The stars kept (known id, finite, on the detector), in input order.
     pub stars: Vec<CorrectedStar>,
-    /// The corrected attitude, when at least two stars allowed one.
+    /// The attitude solution, when one could be computed: valid or not (see `reason`).
     pub attitude: Option<AttitudeSolution>,
+    /// [`Reason::Valid`], or why the solution is not valid.
+    pub reason: Reason,
+    /// Stars offered to the solver (known id, finite, on the detector).
+    pub stars_offered: usize,
     /// `q_body_icrs` through the configured mounting.
     pub q_body_icrs: Option<UnitQuaternion<f64>>,
+}
+
+impl CorrectedExposure {
+    /// Whether the attitude is valid: a solution that passed every test of `solve_validated`.
+    pub fn is_valid(&self) -> bool {
+        self.attitude.is_some() && self.reason == Reason::Valid
+    }
 }
 
 /// The pipeline: catalogue, model and counters.
@@ -207,29 +269,36 @@ impl Pipeline {
             });
         }
         let f = self.settings.detector.focal_px();
-        let sigma_rad = self.settings.centroid_sigma_px / f;
+        let model_term_px = self
+            .settings
+            .noise
+            .model_term_px(self.model.samples_learned());
         let observations: Vec<Observation> = stars
             .iter()
             .map(|s| Observation {
                 stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
                 icrs: s.icrs,
-                sigma_rad,
+                sigma_rad: self.settings.noise.sigma_px(s.mag, model_term_px) / f,
             })
             .collect();
-        let attitude = match solve_gated(&observations, &self.settings.gate) {
-            Ok(solution) => {
-                for (star, used) in stars.iter_mut().zip(&solution.used) {
-                    star.used = *used;
-                }
-                self.counters.stars_gated_out +=
-                    solution.used.iter().filter(|u| !**u).count() as u64;
-                Some(solution)
+        let verdict = solve_validated(&observations, &self.settings.gate);
+        if let Some(solution) = &verdict.solution {
+            for (star, used) in stars.iter_mut().zip(&solution.used) {
+                star.used = *used;
             }
-            Err(_) => {
-                self.counters.attitude_failures += 1;
-                None
-            }
-        };
+            self.counters.stars_gated_out += solution.used.iter().filter(|u| !**u).count() as u64;
+        }
+        if verdict.solution.is_none() {
+            self.counters.attitude_failures += 1;
+        }
+        if let Some(slot) = self
+            .counters
+            .attitudes_invalid
+            .get_mut(usize::from(verdict.reason.code()))
+        {
+            *slot += u64::from(verdict.reason != Reason::Valid);
+        }
+        let attitude = verdict.solution;
         let q_body_icrs = attitude
             .as_ref()
             .map(|a| self.settings.q_stu_body.inverse() * a.q_stu_icrs);
@@ -240,6 +309,8 @@ impl Pipeline {
             optics_temp_c: exposure.optics_temp_c,
             stars,
             attitude,
+            reason: verdict.reason,
+            stars_offered: verdict.offered,
             q_body_icrs,
         }
     }
@@ -304,8 +375,9 @@ impl Pipeline {
         learned
     }
 
-    /// Learn from the exposure's own corrected solution (the `self` source): only the stars that
-    /// solution kept, since a star it rejected would otherwise teach its own error.
+    /// Learn from the exposure's own corrected solution (the `self` source): only a valid
+    /// solution, and only the stars it kept, since a star it rejected would otherwise teach its
+    /// own error.
     pub fn learn_from_own_solution(
         &mut self,
         exposure: &CorrectedExposure,
@@ -313,7 +385,7 @@ impl Pipeline {
     ) -> usize {
         match &exposure.attitude {
             // Fewer than 4 stars leave the solution too dependent on each star to teach anything.
-            Some(a) if a.stars_used() >= 4 => {
+            Some(a) if exposure.is_valid() && a.stars_used() >= 4 => {
                 let q = a.q_stu_icrs;
                 self.learn_stars(exposure, &q, true, learned_samples)
             }
@@ -336,7 +408,7 @@ mod tests {
             detector: Detector::default(),
             q_stu_body: UnitQuaternion::identity(),
             epoch_jyear: 2026.0,
-            centroid_sigma_px: 0.05,
+            noise: NoiseModel::default(),
             gate: Gate::default(),
             max_learn_error_px: 2.0,
             refresh_every_samples: 200,
@@ -411,8 +483,14 @@ mod tests {
             (1, 1, 1)
         );
         let a = out.attitude.unwrap();
-        // Distortion up to 0.1 px = 5.6 arcsec on single stars; the solution is within a few arcsec.
-        assert!(a.q_stu_icrs.angle_to(&q).to_degrees() * 3600.0 < 5.0);
+        // Distortion up to 0.1 px = 5.6 arcsec on single stars: the boresight is within a few
+        // arcsec, and the whole error (roll included) within the reported covariance.
+        assert_eq!(out.reason, Reason::Valid);
+        let e = crate::attitude::error_vector(&a.q_stu_icrs, &q);
+        let cross_boresight = e.x.hypot(e.y).to_degrees() * 3600.0;
+        assert!(cross_boresight < 5.0, "{cross_boresight} arcsec");
+        let mahalanobis = (e.transpose() * a.covariance.try_inverse().unwrap() * e)[0];
+        assert!(mahalanobis < 16.3, "{mahalanobis}");
     }
 
     #[test]

@@ -12,6 +12,8 @@ use crate::telemetry::{EncodeError, Reader};
 
 /// APID of the corrected-attitude packet (ICD-OUT §3.1).
 pub const APID_ATTITUDE: u16 = 0x100;
+/// APID of the versioned corrected-attitude packet with validity statistics (ICD-OUT §3.4).
+pub const APID_ATTITUDE_V2: u16 = 0x102;
 /// APID of the corrected-centroids packet (ICD-OUT §3.2).
 pub const APID_CENTROIDS: u16 = 0x101;
 /// APID of the reference-attitude packet, the daemon's input (ICD-OUT §3.3).
@@ -34,6 +36,7 @@ pub const SEQ_COUNT_MODULO: u16 = 1 << 14;
 pub const CRC16: Crc<u16> = Crc::<u16>::new(&CRC_16_IBM_3740);
 
 const ATTITUDE_LEN: usize = 88;
+const ATTITUDE_V2_LEN: usize = 148;
 const CENTROID_LEN: usize = 36;
 const REFERENCE_LEN: usize = 37;
 
@@ -98,6 +101,92 @@ pub struct AttitudePacket {
     pub mode: LearningMode,
 }
 
+/// Why an attitude is or is not valid: the reason code of ICD-OUT §3.4 (semantics in §3.1,
+/// "Validity").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ValidityReason {
+    /// 0: valid.
+    Valid,
+    /// 1: too few stars.
+    TooFewStars,
+    /// 2: residual test failed.
+    ResidualTestFailed,
+    /// 3: inconsistent identification.
+    InconsistentIdentification,
+    /// 4: no solution (solver failed, degenerate geometry).
+    NoSolution,
+    /// 5: poorly conditioned (a 1-sigma above the configured bound).
+    PoorlyConditioned,
+}
+
+impl ValidityReason {
+    /// Wire code.
+    pub fn code(self) -> u8 {
+        match self {
+            Self::Valid => 0,
+            Self::TooFewStars => 1,
+            Self::ResidualTestFailed => 2,
+            Self::InconsistentIdentification => 3,
+            Self::NoSolution => 4,
+            Self::PoorlyConditioned => 5,
+        }
+    }
+
+    /// From a wire code; `None` above 5 (ICD-OUT §4: `invalid_field`).
+    pub fn from_code(c: u8) -> Option<Self> {
+        Some(match c {
+            0 => Self::Valid,
+            1 => Self::TooFewStars,
+            2 => Self::ResidualTestFailed,
+            3 => Self::InconsistentIdentification,
+            4 => Self::NoSolution,
+            5 => Self::PoorlyConditioned,
+            _ => return None,
+        })
+    }
+}
+
+/// Corrected attitude of one exposure, version 2, with its validity statistics (ICD-OUT §3.4).
+/// The valid flag on the wire is derived from `reason`, so the two always agree.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeV2Packet {
+    /// Exposure counter from the tracker.
+    pub counter: u32,
+    /// Exposure time tag, tracker clock, us.
+    pub time_us: u64,
+    /// Whether learning is frozen.
+    pub frozen: bool,
+    /// Learning mode.
+    pub mode: LearningMode,
+    /// Stars kept in the solution after gating.
+    pub stars_used: u16,
+    /// STU attitude `q_stu_icrs`, `[w, x, y, z]` (identity when no solution exists).
+    pub q_stu_icrs: [f64; 4],
+    /// Body attitude `q_body_icrs`, `[w, x, y, z]` (identity when no solution exists).
+    pub q_body_icrs: [f64; 4],
+    /// RMS of the kept stars' residuals, arcsec.
+    pub residual_rms_arcsec: f64,
+    /// Samples learned so far.
+    pub samples_learned: u64,
+    /// Valid, or why not.
+    pub reason: ValidityReason,
+    /// Stars offered to the solver (identified, finite, on the detector; before gating).
+    pub stars_offered: u16,
+    /// 1-sigma attitude error about STU x, y, z from the reported covariance, arcsec.
+    pub sigma_arcsec: [f64; 3],
+    /// Correlation coefficients of the covariance: xy, xz, yz.
+    pub correlations: [f64; 3],
+    /// Sum of squared normalised residuals over degrees of freedom.
+    pub statistic: f64,
+}
+
+impl AttitudeV2Packet {
+    /// Whether the solution is valid (flags bit 0).
+    pub fn valid(&self) -> bool {
+        self.reason == ValidityReason::Valid
+    }
+}
+
 /// One star's measured and corrected centroid (ICD-OUT §3.2).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CorrectedStar {
@@ -142,6 +231,8 @@ pub struct ReferenceAttitudePacket {
 pub enum Packet {
     /// APID [`APID_ATTITUDE`].
     Attitude(AttitudePacket),
+    /// APID [`APID_ATTITUDE_V2`].
+    AttitudeV2(AttitudeV2Packet),
     /// APID [`APID_CENTROIDS`].
     Centroids(CentroidsPacket),
     /// APID [`APID_REFERENCE`].
@@ -153,6 +244,7 @@ impl Packet {
     pub fn apid(&self) -> u16 {
         match self {
             Self::Attitude(_) => APID_ATTITUDE,
+            Self::AttitudeV2(_) => APID_ATTITUDE_V2,
             Self::Centroids(_) => APID_CENTROIDS,
             Self::Reference(_) => APID_REFERENCE,
         }
@@ -161,6 +253,7 @@ impl Packet {
     fn time_us(&self) -> u64 {
         match self {
             Self::Attitude(p) => p.time_us,
+            Self::AttitudeV2(p) => p.time_us,
             Self::Centroids(p) => p.time_us,
             Self::Reference(p) => p.time_us,
         }
@@ -259,6 +352,23 @@ fn user_data(p: &Packet, out: &mut Vec<u8>) -> Result<(), EncodeError> {
             put_f64s(out, &[a.residual_rms_arcsec]);
             out.extend_from_slice(&a.samples_learned.to_be_bytes());
         }
+        Packet::AttitudeV2(a) => {
+            // ICD-OUT §3.4, offsets 0-87 as §3.1, then the validity fields from 88.
+            out.extend_from_slice(&a.counter.to_be_bytes());
+            out.push(u8::from(a.valid()) | (u8::from(a.frozen) << 1));
+            out.push(a.mode.code());
+            out.extend_from_slice(&a.stars_used.to_be_bytes());
+            put_f64s(out, &a.q_stu_icrs);
+            put_f64s(out, &a.q_body_icrs);
+            put_f64s(out, &[a.residual_rms_arcsec]);
+            out.extend_from_slice(&a.samples_learned.to_be_bytes());
+            out.push(a.reason.code());
+            out.push(0); // reserved
+            out.extend_from_slice(&a.stars_offered.to_be_bytes());
+            put_f64s(out, &a.sigma_arcsec);
+            put_f64s(out, &a.correlations);
+            put_f64s(out, &[a.statistic]);
+        }
         Packet::Centroids(c) => {
             if c.stars.len() > MAX_CENTROIDS {
                 return Err(EncodeError::TooManyStars {
@@ -318,6 +428,7 @@ pub fn encode_packet(
 #[derive(Debug, Clone, Default)]
 pub struct CcsdsEncoder {
     attitude: u16,
+    attitude_v2: u16,
     centroids: u16,
     reference: u16,
 }
@@ -333,6 +444,7 @@ impl CcsdsEncoder {
     pub fn encode(&mut self, packet: &Packet, out: &mut Vec<u8>) -> Result<u16, EncodeError> {
         let ctr = match packet {
             Packet::Attitude(_) => &mut self.attitude,
+            Packet::AttitudeV2(_) => &mut self.attitude_v2,
             Packet::Centroids(_) => &mut self.centroids,
             Packet::Reference(_) => &mut self.reference,
         };
@@ -345,6 +457,60 @@ impl CcsdsEncoder {
 
 fn f64x4(r: &mut Reader<'_>) -> Option<[f64; 4]> {
     Some([r.f64()?, r.f64()?, r.f64()?, r.f64()?])
+}
+
+fn f64x3(r: &mut Reader<'_>) -> Option<[f64; 3]> {
+    Some([r.f64()?, r.f64()?, r.f64()?])
+}
+
+/// User data of APID 0x102 (ICD-OUT §3.4) with the receiver checks of §4.
+fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Packet, CcsdsError> {
+    let short = CcsdsError::TooShort {
+        found: 0,
+        expected: ATTITUDE_V2_LEN,
+    };
+    let counter = r.uint(4).ok_or(short)? as u32;
+    let flags = r.u8().ok_or(short)?;
+    if flags & !0b11 != 0 {
+        return Err(CcsdsError::InvalidField("attitude flags"));
+    }
+    let mode = LearningMode::from_code(r.u8().ok_or(short)?)
+        .ok_or(CcsdsError::InvalidField("learning mode"))?;
+    let stars_used = r.uint(2).ok_or(short)? as u16;
+    let q_stu_icrs = f64x4(r).ok_or(short)?;
+    let q_body_icrs = f64x4(r).ok_or(short)?;
+    let residual_rms_arcsec = r.f64().ok_or(short)?;
+    let samples_learned = r.uint(8).ok_or(short)?;
+    let reason = ValidityReason::from_code(r.u8().ok_or(short)?)
+        .ok_or(CcsdsError::InvalidField("reason code"))?;
+    if r.u8().ok_or(short)? != 0 {
+        return Err(CcsdsError::InvalidField("reserved byte"));
+    }
+    if (flags & 1 != 0) != (reason == ValidityReason::Valid) {
+        return Err(CcsdsError::InvalidField(
+            "valid flag disagrees with reason code",
+        ));
+    }
+    let stars_offered = r.uint(2).ok_or(short)? as u16;
+    let sigma_arcsec = f64x3(r).ok_or(short)?;
+    let correlations = f64x3(r).ok_or(short)?;
+    let statistic = r.f64().ok_or(short)?;
+    Ok(AttitudeV2Packet {
+        counter,
+        time_us,
+        frozen: flags & 2 != 0,
+        mode,
+        stars_used,
+        q_stu_icrs,
+        q_body_icrs,
+        residual_rms_arcsec,
+        samples_learned,
+        reason,
+        stars_offered,
+        sigma_arcsec,
+        correlations,
+        statistic,
+    })
 }
 
 /// Decode one packet occupying all of `bytes` (one UDP datagram), ICD-OUT §2-3.
@@ -433,6 +599,12 @@ pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
                 frozen: flags & 2 != 0,
                 mode,
             })
+        }
+        APID_ATTITUDE_V2 => {
+            if n != ATTITUDE_V2_LEN {
+                return Err(mismatch(ATTITUDE_V2_LEN));
+            }
+            Packet::AttitudeV2(decode_attitude_v2(&mut r, time_us)?)
         }
         APID_CENTROIDS => {
             let counter = r.uint(4).ok_or(short)? as u32;

@@ -30,8 +30,8 @@ use crate::rng::SimRng;
 use input::InputEvent;
 use nalgebra::UnitQuaternion;
 use output::{
-    attitude_packet, centroids_packet, corrected_exposure_message, CorrectedLog, LearningState,
-    UdpForwarder,
+    attitude_packet, attitude_v2_packet, centroids_packet, corrected_exposure_message,
+    CorrectedLog, LearningState, UdpForwarder,
 };
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
@@ -360,7 +360,7 @@ pub async fn run(
         detector: settings.detector,
         q_stu_body: settings.q_stu_body,
         epoch_jyear: settings.epoch_jyear,
-        centroid_sigma_px: settings.centroid_sigma_px,
+        noise: settings.noise,
         gate: settings.gate,
         max_learn_error_px: settings.max_learn_error_px,
         refresh_every_samples: settings.model_file.refresh_every_samples,
@@ -472,8 +472,13 @@ pub async fn run(
                         frozen: pipeline.model().is_frozen(),
                         source,
                     };
-                    let attitude = attitude_packet(&corrected, &state);
-                    udp.send(&Packet::Attitude(attitude)).await;
+                    let attitude = attitude_v2_packet(&corrected, &state);
+                    if settings.attitude_packets.v2 {
+                        udp.send(&Packet::AttitudeV2(attitude)).await;
+                    }
+                    if settings.attitude_packets.v1 {
+                        udp.send(&Packet::Attitude(attitude_packet(&attitude))).await;
+                    }
                     udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
                     if let Some(tx) = &inline {
                         if tx.try_send(corrected_exposure_message(&corrected)).is_err() {

@@ -2,6 +2,7 @@
 //! exposures in the tracker's own protocol on a second serial port, and the corrected CSV log
 //! (`protocols/csv-formats.md` section 6).
 
+use crate::attitude::Reason;
 use crate::config::SerialSettings;
 use crate::geometry::quat_to_wxyz;
 use crate::pipeline::{CorrectedExposure, LearningSource};
@@ -11,7 +12,8 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::time::Duration;
 use stu_protocols::ccsds::{
-    self, AttitudePacket, CcsdsEncoder, CentroidsPacket, LearningMode, Packet,
+    self, AttitudePacket, AttitudeV2Packet, CcsdsEncoder, CentroidsPacket, LearningMode, Packet,
+    ValidityReason,
 };
 use stu_protocols::slcan::SlcanCanEncoder;
 use stu_protocols::uart::UartEncoder;
@@ -36,29 +38,73 @@ fn wire_mode(source: LearningSource) -> LearningMode {
     }
 }
 
-/// The attitude packet (ICD-OUT section 3.1) of a corrected exposure.
-pub fn attitude_packet(e: &CorrectedExposure, state: &LearningState) -> AttitudePacket {
-    let (valid, stars_used, q_stu, q_body, rms) = match (&e.attitude, &e.q_body_icrs) {
-        (Some(a), Some(b)) => (
-            true,
-            a.stars_used() as u16,
-            quat_to_wxyz(&a.q_stu_icrs),
-            quat_to_wxyz(b),
-            a.residual_rms_rad.to_degrees() * 3600.0,
-        ),
-        _ => (false, 0, [1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], 0.0),
+fn wire_reason(reason: Reason) -> ValidityReason {
+    match reason {
+        Reason::Valid => ValidityReason::Valid,
+        Reason::TooFewStars => ValidityReason::TooFewStars,
+        Reason::ResidualTestFailed => ValidityReason::ResidualTestFailed,
+        Reason::InconsistentIdentification => ValidityReason::InconsistentIdentification,
+        Reason::NoSolution => ValidityReason::NoSolution,
+        Reason::PoorlyConditioned => ValidityReason::PoorlyConditioned,
+    }
+}
+
+const ARCSEC_PER_RAD: f64 = 180.0 * 3600.0 / std::f64::consts::PI;
+
+/// The versioned attitude packet (ICD-OUT section 3.4) of a corrected exposure. When a solution
+/// was computed but failed a test it is carried with valid = 0 and its statistics; when none
+/// exists the quaternions are identity and every statistic 0 (ICD-OUT section 3.1, "Validity").
+pub fn attitude_v2_packet(e: &CorrectedExposure, state: &LearningState) -> AttitudeV2Packet {
+    // A solution without a body attitude cannot happen (both come from the same solve); treat
+    // it as no solution rather than invent one.
+    let solved = e.attitude.as_ref().zip(e.q_body_icrs.as_ref());
+    let reason = match solved {
+        Some(_) => e.reason,
+        None if e.reason == Reason::Valid => Reason::NoSolution,
+        None => e.reason,
     };
-    AttitudePacket {
+    let mut packet = AttitudeV2Packet {
         counter: e.counter,
         time_us: e.time_us,
-        valid,
-        stars_used,
-        q_stu_icrs: q_stu,
-        q_body_icrs: q_body,
-        residual_rms_arcsec: rms,
-        samples_learned: state.samples_learned,
         frozen: state.frozen,
         mode: wire_mode(state.source),
+        stars_used: 0,
+        q_stu_icrs: [1.0, 0.0, 0.0, 0.0],
+        q_body_icrs: [1.0, 0.0, 0.0, 0.0],
+        residual_rms_arcsec: 0.0,
+        samples_learned: state.samples_learned,
+        reason: wire_reason(reason),
+        stars_offered: u16::try_from(e.stars_offered).unwrap_or(u16::MAX),
+        sigma_arcsec: [0.0; 3],
+        correlations: [0.0; 3],
+        statistic: 0.0,
+    };
+    if let Some((a, b)) = solved {
+        packet.stars_used = u16::try_from(a.stars_used()).unwrap_or(u16::MAX);
+        packet.q_stu_icrs = quat_to_wxyz(&a.q_stu_icrs);
+        packet.q_body_icrs = quat_to_wxyz(b);
+        packet.residual_rms_arcsec = a.residual_rms_rad * ARCSEC_PER_RAD;
+        packet.sigma_arcsec = a.sigma_rad().map(|s| s * ARCSEC_PER_RAD);
+        packet.correlations = a.correlations();
+        packet.statistic = a.statistic();
+    }
+    packet
+}
+
+/// The version-1 attitude packet (ICD-OUT section 3.1): the first 88 bytes of version 2, with
+/// the same valid flag.
+pub fn attitude_packet(v2: &AttitudeV2Packet) -> AttitudePacket {
+    AttitudePacket {
+        counter: v2.counter,
+        time_us: v2.time_us,
+        valid: v2.valid(),
+        stars_used: v2.stars_used,
+        q_stu_icrs: v2.q_stu_icrs,
+        q_body_icrs: v2.q_body_icrs,
+        residual_rms_arcsec: v2.residual_rms_arcsec,
+        samples_learned: v2.samples_learned,
+        frozen: v2.frozen,
+        mode: v2.mode,
     }
 }
 
@@ -126,7 +172,9 @@ impl UdpForwarder {
 
 /// The corrected exposure as the tracker's own message, for inline re-emission: same counter,
 /// time and temperatures, corrected centroids, and the corrected attitude in place of the
-/// tracker's own solution.
+/// tracker's own solution. Its flags follow the validity rule of ICD-OUT section 3.1: present
+/// when a solution was computed, valid only when it passed every test (ICD-TM section 3.3:
+/// `0b01` present and invalid, `0b11` present and valid, `0b00` no solution).
 pub fn corrected_exposure_message(e: &CorrectedExposure) -> Exposure {
     Exposure {
         counter: e.counter,
@@ -135,7 +183,7 @@ pub fn corrected_exposure_message(e: &CorrectedExposure) -> Exposure {
         optics_temp_c: e.optics_temp_c,
         attitude: e.attitude.as_ref().map(|a| TrackerAttitude {
             q_stu_icrs: quat_to_wxyz(&a.q_stu_icrs),
-            valid: true,
+            valid: e.is_valid(),
         }),
         stars: e
             .stars
@@ -286,7 +334,8 @@ pub fn spawn_inline_can(interface: String, max_backoff_ms: u64) -> mpsc::Sender<
 const STAR_HEADER: &str =
     "exposure,time_us,hip,x_meas_px,y_meas_px,x_corr_px,y_corr_px,dx_px,dy_px";
 const ATTITUDE_HEADER: &str = "exposure,time_us,valid,stars_used,q_stu_icrs_w,q_stu_icrs_x,q_stu_icrs_y,q_stu_icrs_z,\
-q_body_icrs_w,q_body_icrs_x,q_body_icrs_y,q_body_icrs_z,residual_rms_arcsec,samples_learned,frozen,learning_mode";
+q_body_icrs_w,q_body_icrs_x,q_body_icrs_y,q_body_icrs_z,residual_rms_arcsec,samples_learned,frozen,learning_mode,\
+reason,stars_offered,sigma_x_arcsec,sigma_y_arcsec,sigma_z_arcsec,corr_xy,corr_xz,corr_yz,statistic";
 
 /// The corrected CSV log: `corrected.csv` (per star) and `corrected_attitude.csv` (per exposure).
 pub struct CorrectedLog {
@@ -316,11 +365,11 @@ impl CorrectedLog {
         Ok(Self { stars, attitude })
     }
 
-    /// Append one exposure.
+    /// Append one exposure (`protocols/csv-formats.md` section 6).
     pub fn write(
         &mut self,
         e: &CorrectedExposure,
-        packet: &AttitudePacket,
+        packet: &AttitudeV2Packet,
         source: LearningSource,
     ) -> std::io::Result<()> {
         for s in &e.stars {
@@ -340,12 +389,14 @@ impl CorrectedLog {
         }
         let q = packet.q_stu_icrs;
         let b = packet.q_body_icrs;
+        let s = packet.sigma_arcsec;
+        let c = packet.correlations;
         writeln!(
             self.attitude,
-            "{},{},{},{},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.4},{},{},{}",
+            "{},{},{},{},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.12},{:.4},{},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
             e.counter,
             e.time_us,
-            u8::from(packet.valid),
+            u8::from(packet.valid()),
             packet.stars_used,
             q[0],
             q[1],
@@ -358,7 +409,16 @@ impl CorrectedLog {
             packet.residual_rms_arcsec,
             packet.samples_learned,
             u8::from(packet.frozen),
-            source.name()
+            source.name(),
+            e.reason.name(),
+            packet.stars_offered,
+            s[0],
+            s[1],
+            s[2],
+            c[0],
+            c[1],
+            c[2],
+            packet.statistic
         )
     }
 
