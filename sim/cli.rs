@@ -324,6 +324,16 @@ pub struct Args {
     #[arg(long, default_value_t = 0.0, help_heading = "Faults")]
     pub misid_rate: f64,
 
+    /// Report every star with the id of the star N places later in the exposure's own list
+    /// (wrapping): a whole field misidentified with ids of stars that are in view. 0 = off.
+    #[arg(long, value_name = "N", default_value_t = 0, help_heading = "Faults")]
+    pub id_shift: usize,
+
+    /// Send every centroid with its x_px sign flipped (a mirrored field: ids right, geometry
+    /// reflected). The truth CSV keeps the true, unflipped positions.
+    #[arg(long, help_heading = "Faults")]
+    pub mirror_x: bool,
+
     /// Close the port every S seconds of wall-clock time and open a new one (a new pty; --link
     /// is re-pointed) after --reopen-gap.
     #[arg(long, value_name = "S", help_heading = "Faults")]
@@ -385,6 +395,8 @@ pub struct FaultConfig {
     pub garbage_max: usize,
     pub truncate_rate: f64,
     pub misid_rate: f64,
+    pub id_shift: usize,
+    pub mirror_x: bool,
     pub reopen_every_s: Option<f64>,
     pub reopen_gap_s: f64,
 }
@@ -729,6 +741,8 @@ impl Args {
             garbage_max: self.garbage_max.max(1),
             truncate_rate: check_rate("--truncate-rate", self.truncate_rate)?,
             misid_rate: check_rate("--misid-rate", self.misid_rate)?,
+            id_shift: self.id_shift,
+            mirror_x: self.mirror_x,
             reopen_every_s: match self.reopen_every {
                 Some(v) if v.is_finite() && v > 0.0 => Some(v),
                 Some(v) => return Err(invalid("--reopen-every", v, "must be > 0")),

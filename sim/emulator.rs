@@ -249,6 +249,10 @@ pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
                 mag_reported: mag,
             });
         }
+        faults.apply_field(&mut stars);
+        for (row, star) in rows.iter_mut().zip(&stars) {
+            row.hip_reported = star.hip;
+        }
         let attitude = truth.attitude_noise_rad().map(|sigma| TrackerAttitude {
             q_stu_icrs: quat_to_wxyz(
                 &(attitude_error(&mut att_noise, sigma) * pointing.q_stu_icrs),

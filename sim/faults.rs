@@ -1,5 +1,6 @@
 //! Faults on demand for reliability tests: corrupted bytes, dropped and truncated frames,
-//! garbage bursts and misidentified stars. (Closing and reopening the port is done by the
+//! garbage bursts, misidentified stars, and whole fields that are wrong: ids shifted along the
+//! exposure's own star list, or a mirrored field (x flipped). (Closing and reopening the port is done by the
 //! emulator loop, since it is about the port, not the bytes.)
 //!
 //! Each kind of decision draws from its own seeded substream, so enabling one fault does not
@@ -7,6 +8,7 @@
 
 use stu_hil::rng::SimRng;
 use stu_protocols::can::CanFrame;
+use stu_protocols::Star;
 
 use crate::cli::FaultConfig;
 
@@ -81,6 +83,24 @@ impl Faults {
             Some(self.misid_rng.below(catalog_len as u64) as usize)
         } else {
             None
+        }
+    }
+
+    /// Whole-field faults on one exposure's stars, in place: ids shifted by `--id-shift`
+    /// places along the list (wrapping), x mirrored with `--mirror-x`. Deterministic.
+    pub fn apply_field(&self, stars: &mut [Star]) {
+        let n = stars.len();
+        let shift = self.config.id_shift % n.max(1);
+        if shift > 0 {
+            let ids: Vec<u32> = stars.iter().map(|s| s.hip).collect();
+            for (i, star) in stars.iter_mut().enumerate() {
+                star.hip = ids[(i + shift) % n];
+            }
+        }
+        if self.config.mirror_x {
+            for star in stars.iter_mut() {
+                star.x_px = -star.x_px;
+            }
         }
     }
 
@@ -179,6 +199,32 @@ mod tests {
         let r = f.apply_bytes(b"\xC0abc\xC0", &mut out);
         assert_eq!(r.label(), "none");
         assert_eq!(out, b"\xC0abc\xC0");
+    }
+
+    #[test]
+    fn field_faults_shift_ids_along_the_list_and_mirror_x() {
+        let star = |hip, x_px| Star {
+            hip,
+            x_px,
+            y_px: 1.5,
+            mag: 4.0,
+        };
+        let mut stars = vec![star(10, 1.0), star(20, -2.0), star(30, 3.0)];
+        let cfg = FaultConfig {
+            id_shift: 1,
+            mirror_x: true,
+            ..FaultConfig::default()
+        };
+        Faults::new(cfg, 1).apply_field(&mut stars);
+        let seen: Vec<(u32, f64, f64)> = stars.iter().map(|s| (s.hip, s.x_px, s.y_px)).collect();
+        assert_eq!(seen, [(20, -1.0, 1.5), (30, 2.0, 1.5), (10, -3.0, 1.5)]);
+        let mut one = vec![star(7, 5.0)];
+        let shift_only = FaultConfig {
+            id_shift: 1,
+            ..FaultConfig::default()
+        };
+        Faults::new(shift_only, 1).apply_field(&mut one);
+        assert_eq!((one[0].hip, one[0].x_px), (7, 5.0));
     }
 
     #[test]

@@ -152,10 +152,15 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
         while Instant::now() < deadline {
             if let Ok(n) = listener.recv(&mut buf) {
                 let at = Instant::now();
-                if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
+                let counter = match decode_packet(&buf[..n]) {
+                    Ok((Packet::Attitude(a), _)) => Some(a.counter),
+                    Ok((Packet::AttitudeV2(a), _)) => Some(a.counter),
+                    _ => None,
+                };
+                if let Some(counter) = counter {
                     let mut m = recv_map.lock().unwrap_or_else(|p| p.into_inner());
-                    m.insert(a.counter, at);
-                    if a.counter + 1 >= count {
+                    m.insert(counter, at);
+                    if counter + 1 >= count {
                         return;
                     }
                 }

@@ -6,8 +6,8 @@ mod common;
 use common::{f, hex, load, quat, u};
 use serde_json::Value;
 use stu_protocols::ccsds::{
-    decode_packet, encode_packet, AttitudePacket, CcsdsError, CentroidsPacket, CorrectedStar,
-    LearningMode, Packet, ReferenceAttitudePacket,
+    decode_packet, encode_packet, AttitudePacket, AttitudeV2Packet, CcsdsError, CentroidsPacket,
+    CorrectedStar, LearningMode, Packet, ReferenceAttitudePacket, ValidityReason,
 };
 
 fn mode(s: &str) -> LearningMode {
@@ -18,6 +18,25 @@ fn mode(s: &str) -> LearningMode {
         "bootstrap" => LearningMode::Bootstrap,
         other => panic!("mode {other}"),
     }
+}
+
+/// Reason codes by name (ICD-OUT §3.4).
+fn reason(s: &str) -> ValidityReason {
+    match s {
+        "valid" => ValidityReason::Valid,
+        "too_few_stars" => ValidityReason::TooFewStars,
+        "residual_test_failed" => ValidityReason::ResidualTestFailed,
+        "inconsistent_identification" => ValidityReason::InconsistentIdentification,
+        "no_solution" => ValidityReason::NoSolution,
+        "poorly_conditioned" => ValidityReason::PoorlyConditioned,
+        other => panic!("reason {other}"),
+    }
+}
+
+fn f3(v: &Value) -> [f64; 3] {
+    let a = v.as_array().expect("array of 3");
+    assert_eq!(a.len(), 3);
+    [f(&a[0]), f(&a[1]), f(&a[2])]
 }
 
 fn packet(v: &Value) -> Packet {
@@ -34,6 +53,22 @@ fn packet(v: &Value) -> Packet {
             samples_learned: u(&v["samples_learned"]),
             frozen: b("frozen"),
             mode: mode(v["mode"].as_str().expect("mode")),
+        }),
+        "attitude_v2" => Packet::AttitudeV2(AttitudeV2Packet {
+            counter: u(&v["counter"]) as u32,
+            time_us: u(&v["time_us"]),
+            frozen: b("frozen"),
+            mode: mode(v["mode"].as_str().expect("mode")),
+            stars_used: u(&v["stars_used"]) as u16,
+            q_stu_icrs: quat(&v["q_stu_icrs"]),
+            q_body_icrs: quat(&v["q_body_icrs"]),
+            residual_rms_arcsec: f(&v["residual_rms_arcsec"]),
+            samples_learned: u(&v["samples_learned"]),
+            reason: reason(v["reason"].as_str().expect("reason")),
+            stars_offered: u(&v["stars_offered"]) as u16,
+            sigma_arcsec: f3(&v["sigma_arcsec"]),
+            correlations: f3(&v["correlations"]),
+            statistic: f(&v["statistic"]),
         }),
         "centroids" => Packet::Centroids(CentroidsPacket {
             counter: u(&v["counter"]) as u32,
@@ -78,7 +113,32 @@ fn error_name(e: &CcsdsError) -> &'static str {
 fn every_ccsds_vector() {
     let v = load("ccsds.json");
     let cases = v["cases"].as_array().expect("cases");
-    assert!(cases.len() >= 15);
+    assert!(cases.len() >= 28);
+    // Every reason code and every receiver check of §4 for APID 0x102 has a case.
+    let v2: Vec<&Value> = cases
+        .iter()
+        .filter(|c| c["packet"]["type"] == "attitude_v2")
+        .collect();
+    let mut codes: Vec<u8> = v2
+        .iter()
+        .map(|c| reason(c["packet"]["reason"].as_str().unwrap_or("?")).code())
+        .collect();
+    codes.sort_unstable();
+    codes.dedup();
+    assert_eq!(codes, [0, 1, 2, 3, 4, 5]);
+    let v2_rejections = cases
+        .iter()
+        .filter(|c| {
+            c["name"]
+                .as_str()
+                .is_some_and(|n| n.starts_with("attitude_v2_"))
+        })
+        .filter(|c| c.get("error").is_some())
+        .count();
+    assert!(
+        v2_rejections >= 6,
+        "{v2_rejections} rejection cases for APID 0x102"
+    );
     for case in cases {
         let name = case["name"].as_str().unwrap_or("?");
         let bytes = hex(&case["hex"]);
@@ -89,6 +149,10 @@ fn every_ccsds_vector() {
                 assert_eq!(u64::from(info.seq_count), u(&case["seq_count"]), "{name}");
                 assert_eq!(info.len, bytes.len());
                 assert_eq!(p, packet(&case["packet"]), "{name}");
+                if let Packet::AttitudeV2(a) = &p {
+                    assert_eq!(info.len, 6 + 8 + 148 + 2, "{name}");
+                    assert_eq!(bytes[14 + 4] & 1 == 1, a.valid(), "{name}: flag vs reason");
+                }
                 let mut out = Vec::new();
                 encode_packet(&p, info.seq_count, &mut out).expect("encodable");
                 assert_eq!(out, bytes, "{name} re-encoded");

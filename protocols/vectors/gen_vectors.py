@@ -621,7 +621,9 @@ def slcan_vectors():
 # ---------------------------------------------------------------------------------------------
 # ICD-OUT: CCSDS Space Packets.
 
-APID_ATTITUDE, APID_CENTROIDS, APID_REFERENCE = 0x100, 0x101, 0x110
+APID_ATTITUDE, APID_ATTITUDE_V2, APID_CENTROIDS, APID_REFERENCE = 0x100, 0x102, 0x101, 0x110
+REASONS = {"valid": 0, "too_few_stars": 1, "residual_test_failed": 2,
+           "inconsistent_identification": 3, "no_solution": 4, "poorly_conditioned": 5}
 
 def cuc(time_us):
     coarse, frac = divmod(time_us, 1_000_000)
@@ -706,6 +708,67 @@ def ccsds_vectors():
     add("invalid_mode", "Learning mode 9.",
         space_packet(APID_ATTITUDE, 0, 0, att_user(att)[:5] + b"\x09" + att_user(att)[6:]),
         {"error": "invalid_field"})
+
+    # ICD-OUT §3.4: APID 0x102, 148 bytes: §3.1's 88 bytes, then reason, reserved, stars
+    # offered, three sigmas, three correlations, the statistic. Flags bit 0 = (reason == 0).
+    def att2_user(a, flags=None, reason=None, reserved=0):
+        f = (int(a["reason"] == "valid") | (int(a["frozen"]) << 1)) if flags is None else flags
+        code = REASONS[a["reason"]] if reason is None else reason
+        u = (struct.pack(">IBBH", a["counter"], f, modes[a["mode"]], a["stars_used"])
+             + struct.pack(">4d", *a["q_stu_icrs"]) + struct.pack(">4d", *a["q_body_icrs"])
+             + struct.pack(">dQ", a["residual_rms_arcsec"], a["samples_learned"])
+             + struct.pack(">BBH", code, reserved, a["stars_offered"])
+             + struct.pack(">3d", *a["sigma_arcsec"]) + struct.pack(">3d", *a["correlations"])
+             + struct.pack(">d", a["statistic"]))
+        assert len(u) == 148
+        return u
+    v2 = {"type": "attitude_v2", "counter": 654321, "time_us": 7_200_000_456, "frozen": False,
+          "mode": "self_solution", "stars_used": 12, "q_stu_icrs": q, "q_body_icrs": qb,
+          "residual_rms_arcsec": 3.25, "samples_learned": 123_456, "reason": "valid",
+          "stars_offered": 14, "sigma_arcsec": [0.61, 0.58, 11.5],
+          "correlations": [0.125, -0.03125, 0.5], "statistic": 0.96875}
+    add("attitude_v2_valid", "Version-2 attitude, valid, with its covariance and statistic.",
+        space_packet(APID_ATTITUDE_V2, 0, v2["time_us"], att2_user(v2)),
+        {"apid": APID_ATTITUDE_V2, "seq_count": 0, "packet": v2})
+    v2r = dict(v2, reason="inconsistent_identification", frozen=True, mode="external",
+               stars_used=3, stars_offered=15, statistic=412.5, residual_rms_arcsec=1234.0)
+    add("attitude_v2_rejected", "A computed solution that failed the identification check: "
+        "carried with valid = 0, reason 3, frozen.",
+        space_packet(APID_ATTITUDE_V2, 1, v2["time_us"], att2_user(v2r)),
+        {"apid": APID_ATTITUDE_V2, "seq_count": 1, "packet": v2r})
+    ident = [1.0, 0.0, 0.0, 0.0]
+    v2n = dict(v2, reason="no_solution", mode="off", stars_used=0, stars_offered=1,
+               q_stu_icrs=ident, q_body_icrs=ident, residual_rms_arcsec=0.0,
+               sigma_arcsec=[0.0] * 3, correlations=[0.0] * 3, statistic=0.0, time_us=0)
+    add("attitude_v2_no_solution", "No solution (one star): identity quaternions, zero "
+        "statistics, reason 4, sequence count 16383.",
+        space_packet(APID_ATTITUDE_V2, 16383, 0, att2_user(v2n)),
+        {"apid": APID_ATTITUDE_V2, "seq_count": 16383, "packet": v2n})
+    for code, name in [(1, "too_few_stars"), (2, "residual_test_failed"),
+                       (5, "poorly_conditioned")]:
+        c = dict(v2, reason=name, stars_used=2, stars_offered=2)
+        add(f"attitude_v2_reason_{code}", f"Reason {code} ({name}) with valid = 0.",
+            space_packet(APID_ATTITUDE_V2, 2 + code, v2["time_us"], att2_user(c)),
+            {"apid": APID_ATTITUDE_V2, "seq_count": 2 + code, "packet": c})
+    add("attitude_v2_reason_6", "Reason code 6 (above 5).",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att2_user(v2r, reason=6)),
+        {"error": "invalid_field"})
+    add("attitude_v2_reserved", "Reserved byte 89 nonzero.",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att2_user(v2, reserved=0x10)),
+        {"error": "invalid_field"})
+    add("attitude_v2_valid_with_reason", "Flags bit 0 set but reason 2.",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att2_user(v2, flags=1, reason=2)),
+        {"error": "invalid_field"})
+    add("attitude_v2_invalid_with_reason_0", "Flags bit 0 clear but reason 0.",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att2_user(v2, flags=0, reason=0)),
+        {"error": "invalid_field"})
+    add("attitude_v2_reserved_flag", "Flags bit 2 set.",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att2_user(v2, flags=0b101)),
+        {"error": "invalid_field"})
+    add("attitude_v2_v1_length", "APID 0x102 with the 88-byte version-1 user data.",
+        space_packet(APID_ATTITUDE_V2, 0, 0, att_user(att)), {"error": "length_mismatch"})
+    add("attitude_v1_v2_length", "APID 0x100 with 148 bytes of version-2 user data.",
+        space_packet(APID_ATTITUDE, 0, 0, att2_user(v2)), {"error": "length_mismatch"})
     return {"spec": "icd-output.md", "cases": cases}
 
 def main():

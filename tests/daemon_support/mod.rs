@@ -68,6 +68,8 @@ impl Drop for Daemon {
 }
 
 /// Collect CCSDS attitude packets on a listener until `done` says stop (bounded by `timeout`).
+/// Version-2 packets (APID 0x102, the default) are read as their version-1 part, which they
+/// carry unchanged (ICD-OUT section 3.4).
 pub fn collect_attitude(
     socket: &UdpSocket,
     timeout: Duration,
@@ -81,8 +83,21 @@ pub fn collect_attitude(
     let mut buf = [0u8; 4096];
     while Instant::now() < deadline && !done(&packets) {
         if let Ok(n) = socket.recv(&mut buf) {
-            if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
-                packets.push(a);
+            match decode_packet(&buf[..n]) {
+                Ok((Packet::Attitude(a), _)) => packets.push(a),
+                Ok((Packet::AttitudeV2(a), _)) => packets.push(AttitudePacket {
+                    counter: a.counter,
+                    time_us: a.time_us,
+                    valid: a.valid(),
+                    stars_used: a.stars_used,
+                    q_stu_icrs: a.q_stu_icrs,
+                    q_body_icrs: a.q_body_icrs,
+                    residual_rms_arcsec: a.residual_rms_arcsec,
+                    samples_learned: a.samples_learned,
+                    frozen: a.frozen,
+                    mode: a.mode,
+                }),
+                _ => {}
             }
         }
     }
