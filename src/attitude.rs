@@ -88,8 +88,10 @@ pub struct Gate {
     /// A star whose normalised residual `|r_i| / sigma_i` exceeds this is an outlier: removed,
     /// worst first, one at a time. The same multiple bounds the inter-star angle check.
     pub sigma_multiple: f64,
-    /// Fewest stars a valid solution keeps (2-star solutions fix the roll by one pair only and
-    /// cannot check their identification: refused by default).
+    /// Fewest stars a valid solution keeps. 2-star solutions fix the roll by one pair only and
+    /// cannot check their identification; 3 stars leave 3 degrees of freedom, and a mirrored
+    /// field of 3 stars often fits a wrong attitude (217 of 1500 such exposures did): 4 by
+    /// default.
     pub min_stars: usize,
     /// Significance of the residual test: the solution fails when `sum d_i` exceeds the
     /// chi-square quantile of `2 n - 3` degrees of freedom at `1 - alpha`.
@@ -102,11 +104,11 @@ pub struct Gate {
 }
 
 impl Default for Gate {
-    /// 5 sigma, at least 3 stars, alpha 0.001, 1-sigma below 100 arcsec, a quarter kept.
+    /// 5 sigma, at least 4 stars, alpha 0.001, 1-sigma below 100 arcsec, a quarter kept.
     fn default() -> Self {
         Self {
             sigma_multiple: 5.0,
-            min_stars: 3,
+            min_stars: 4,
             alpha: 1e-3,
             max_sigma_rad: (100.0f64 / 3600.0).to_radians(),
             min_kept_fraction: 0.25,

@@ -208,7 +208,7 @@ pub struct LearningFile {
     /// (worst first); the inter-star angle check uses the same multiple.
     pub gate_sigma: f64,
     /// Fewest stars a valid attitude keeps (2 allows roll-ambiguous pairs, checked only by
-    /// `max_sigma_arcsec`).
+    /// `max_sigma_arcsec`; 3 lets a mirrored 3-star field through).
     pub min_stars: usize,
     /// Significance of the residual chi-square test.
     pub residual_alpha: f64,
@@ -234,7 +234,7 @@ impl Default for LearningFile {
             model_sigma_px: 0.05,
             model_sigma_samples: 500.0,
             gate_sigma: 5.0,
-            min_stars: 3,
+            min_stars: 4,
             residual_alpha: 1e-3,
             max_sigma_arcsec: 100.0,
             min_kept_fraction: 0.25,
