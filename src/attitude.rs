@@ -476,7 +476,7 @@ pub fn solve_validated(obs: &[Observation], gate: &Gate) -> Verdict {
     if solution
         .sigma_rad()
         .iter()
-        .any(|s| !(*s <= gate.max_sigma_rad))
+        .any(|s| s.is_nan() || *s > gate.max_sigma_rad)
     {
         return verdict(Some(solution), Reason::PoorlyConditioned);
     }
@@ -694,7 +694,10 @@ mod tests {
         let sigma = 1.4e-5;
         let mut obs = scene(&mut rng, &q, 14, sigma);
         for o in obs.iter_mut().take(6) {
-            o.icrs = radec_to_unit(rng.uniform_in(0.0, 6.28), rng.uniform_in(-1.5, 1.5));
+            o.icrs = radec_to_unit(
+                rng.uniform_in(0.0, std::f64::consts::TAU),
+                rng.uniform_in(-1.5, 1.5),
+            );
         }
         let v = solve_validated(&obs, &Gate::default());
         assert_eq!(v.reason, Reason::Valid);

@@ -126,6 +126,8 @@ pub struct ModelFile {
     pub prior_grid: Option<PathBuf>,
     /// Weight of the prior map in equivalent samples per grid node.
     pub prior_weight: f64,
+    /// A prior map with an offset beyond this (either axis, px) is refused at start.
+    pub prior_max_offset_px: f64,
     /// Covariate nodes of the bounded model (eq 22): star colour B-V (mag).
     pub b_v_axis: AxisFile,
     /// CCD temperature nodes (deg C).
@@ -171,6 +173,7 @@ impl Default for ModelFile {
             cv_every_samples: 3_000,
             prior_grid: None,
             prior_weight: 1.0,
+            prior_max_offset_px: 5.0,
             b_v_axis: AxisFile::default(),
             ccd_temp_axis: AxisFile::default(),
             optics_temp_axis: AxisFile::default(),
@@ -672,6 +675,7 @@ impl ConfigFile {
         positive("model.schedule_n0", m.schedule_n0)?;
         positive("model.schedule_q", m.schedule_q)?;
         positive("model.prior_weight", m.prior_weight)?;
+        positive("model.prior_max_offset_px", m.prior_max_offset_px)?;
         if !(m.sigma_floor_steps.is_finite() && m.sigma_floor_steps >= 0.0) {
             return Err(key_error(
                 "model.sigma_floor_steps",

@@ -260,9 +260,9 @@ fn pty_run(name: &str, sim_args: &[&str], exposures: u64) -> (Score, Vec<Attitud
     let mut buf = [0u8; 4096];
     let deadline = Instant::now() + Duration::from_secs(60);
     while Instant::now() < deadline
-        && !packets
+        && packets
             .last()
-            .is_some_and(|p| u64::from(p.counter) + 1 >= exposures)
+            .is_none_or(|p| u64::from(p.counter) + 1 < exposures)
     {
         if let Ok(n) = ground.recv(&mut buf) {
             match decode_packet(&buf[..n]) {

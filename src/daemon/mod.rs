@@ -50,6 +50,15 @@ pub enum DaemonError {
     Model(#[from] OnlineConfigError),
     #[error("prior map: {0}")]
     Prior(#[from] crate::csvio::CsvError),
+    #[error("prior map {path}: node ({x_px}, {y_px}) px has offset ({dx_px}, {dy_px}) px, beyond the bound of {bound_px} px (model.prior_max_offset_px); a distortion map of this tracker should not move a star that far")]
+    PriorBound {
+        path: std::path::PathBuf,
+        x_px: f64,
+        y_px: f64,
+        dx_px: f64,
+        dy_px: f64,
+        bound_px: f64,
+    },
     #[error("{what}: {source}")]
     Io {
         what: String,
@@ -249,6 +258,7 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
+        check_prior_bound(&grid, prior, settings.model_file.prior_max_offset_px)?;
         let weight = settings.model_file.prior_weight;
         let limit = settings.detector.half_extent_px() + 1.0;
         let off = grid
@@ -283,6 +293,30 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
         );
     }
     Ok(model)
+}
+
+/// Refuse a prior map with an offset (either axis, or not finite) beyond `bound_px`: taken at
+/// face value it would move corrected centroids off the detector while the attitude still
+/// looked fine. The error names the file and the first such node.
+fn check_prior_bound(
+    grid: &DistortionGrid,
+    path: &std::path::Path,
+    bound_px: f64,
+) -> Result<(), DaemonError> {
+    match grid
+        .nodes()
+        .find(|(_, _, d)| d.iter().any(|v| v.is_nan() || v.abs() > bound_px))
+    {
+        Some((x_px, y_px, [dx_px, dy_px])) => Err(DaemonError::PriorBound {
+            path: path.to_path_buf(),
+            x_px,
+            y_px,
+            dx_px,
+            dy_px,
+            bound_px,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
@@ -723,4 +757,27 @@ pub async fn run(
         checkpoint_failures,
         model: pipeline.model().clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_prior_beyond_the_bound_is_refused_naming_file_and_node() {
+        let mut values = vec![[0.1, -0.2]; 9];
+        let grid = DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, values.clone());
+        let path = std::path::Path::new("ground-cal.csv");
+        assert!(check_prior_bound(&grid, path, 5.0).is_ok());
+        values[5] = [0.0, -500.0];
+        let grid = DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, values);
+        let err = check_prior_bound(&grid, path, 5.0).unwrap_err().to_string();
+        assert!(err.contains("ground-cal.csv"), "{err}");
+        // Node 5 row-major in a 3 x 3 grid: ix 2, iy 1 -> (256, 0).
+        assert!(
+            err.contains("node (256, 0) px") && err.contains("-500"),
+            "{err}"
+        );
+        assert!(check_prior_bound(&grid, path, 600.0).is_ok());
+    }
 }

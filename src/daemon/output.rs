@@ -428,3 +428,91 @@ impl CorrectedLog {
         self.attitude.flush()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::attitude::{solve_wahba, Observation};
+    use crate::distortion::Covariates;
+    use crate::pipeline::CorrectedStar;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn exposure(reason: Reason, solved: bool) -> CorrectedExposure {
+        let obs: Vec<Observation> = [(0.01, 0.0), (0.0, 0.01), (-0.01, -0.005)]
+            .iter()
+            .map(|(x, y)| {
+                let v = Vector3::new(*x, *y, 1.0).normalize();
+                Observation {
+                    stu: v,
+                    icrs: v,
+                    sigma_rad: 1e-5,
+                }
+            })
+            .collect();
+        let attitude = solved.then(|| solve_wahba(&obs, None).unwrap());
+        CorrectedExposure {
+            counter: 7,
+            time_us: 1_000,
+            ccd_temp_c: 0.0,
+            optics_temp_c: 0.0,
+            stars: vec![CorrectedStar {
+                hip: 1,
+                x_meas_px: 1.0,
+                y_meas_px: 2.0,
+                x_corr_px: 1.0,
+                y_corr_px: 2.0,
+                mag: 4.0,
+                covariates: Covariates::default(),
+                icrs: Vector3::z(),
+                used: solved,
+            }],
+            q_body_icrs: attitude.as_ref().map(|a| a.q_stu_icrs),
+            attitude,
+            reason,
+            stars_offered: 3,
+        }
+    }
+
+    const STATE: LearningState = LearningState {
+        samples_learned: 5,
+        frozen: false,
+        source: LearningSource::SelfSolution,
+    };
+
+    #[test]
+    fn inline_flags_follow_validity() {
+        // ICD-TM section 3.3: present and valid, present and invalid, no solution.
+        let valid = corrected_exposure_message(&exposure(Reason::Valid, true));
+        assert_eq!(valid.attitude.map(|a| a.valid), Some(true));
+        let rejected = corrected_exposure_message(&exposure(Reason::ResidualTestFailed, true));
+        assert_eq!(rejected.attitude.map(|a| a.valid), Some(false));
+        let none = corrected_exposure_message(&exposure(Reason::TooFewStars, false));
+        assert!(none.attitude.is_none());
+    }
+
+    #[test]
+    fn packets_carry_the_reason_and_identity_without_a_solution() {
+        let rejected =
+            attitude_v2_packet(&exposure(Reason::InconsistentIdentification, true), &STATE);
+        assert!(!rejected.valid());
+        assert_eq!(rejected.reason, ValidityReason::InconsistentIdentification);
+        assert_eq!((rejected.stars_used, rejected.stars_offered), (3, 3));
+        assert!(rejected.sigma_arcsec.iter().all(|s| *s > 0.0));
+        assert!(!attitude_packet(&rejected).valid);
+        let none = attitude_v2_packet(&exposure(Reason::NoSolution, false), &STATE);
+        assert_eq!(none.q_stu_icrs, [1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(none.q_body_icrs, [1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(
+            (none.stars_used, none.residual_rms_arcsec, none.statistic),
+            (0, 0.0, 0.0)
+        );
+        assert_eq!((none.sigma_arcsec, none.correlations), ([0.0; 3], [0.0; 3]));
+        // A "valid" reason with no solution cannot be sent as valid.
+        let odd = attitude_v2_packet(&exposure(Reason::Valid, false), &STATE);
+        assert_eq!(odd.reason, ValidityReason::NoSolution);
+        let valid = attitude_v2_packet(&exposure(Reason::Valid, true), &STATE);
+        assert!(valid.valid() && attitude_packet(&valid).valid);
+        let identity = UnitQuaternion::<f64>::identity();
+        assert!(crate::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity) < 1e-9);
+    }
+}
