@@ -6,6 +6,13 @@
 //! the listed measured position: what the tracker adds there, what the correction subtracts
 //! (eq 27-28). Nothing is written unless the whole run succeeds, and every file is replaced
 //! atomically.
+//!
+//! Gross outliers (a misidentified star, a bad reference) are removed before the fit, robustly
+//! and on residuals, never on raw offsets (that would remove real large distortion at the
+//! edges): first against a coarse leave-one-out fit (eq 20-21 at [`COARSE_SIGMA_PX`] without the
+//! sample itself), worst first in rounds, then once more on the leave-one-out residuals at the
+//! sigma chosen; a residual beyond [`OUTLIER_MADS`] robust sigmas (1.4826 times the median
+//! absolute deviation, per axis) is dropped. The report says how many rows went.
 
 use crate::atomic_file::write_atomic;
 use crate::csvio::{CsvError, CsvTable};
@@ -67,10 +74,21 @@ pub struct CalibrateOptions {
     pub predictions: Option<PathBuf>,
 }
 
+/// Kernel width of the coarse fit the first outlier pass measures residuals against, px: wide
+/// enough that one gross outlier moves its neighbours' fit by far less than the cut.
+pub const COARSE_SIGMA_PX: f64 = 40.0;
+/// Residuals beyond this many robust sigmas (per axis) are outliers.
+pub const OUTLIER_MADS: f64 = 6.0;
+/// Most rounds of the coarse pass.
+const MAX_GATE_ROUNDS: usize = 12;
+
 /// What a calibration run did.
 #[derive(Debug, Clone)]
 pub struct CalibrateReport {
+    /// Samples fitted (after the outlier gate).
     pub samples: usize,
+    /// Rows the outlier gate dropped: (coarse pass, leave-one-out pass at the chosen sigma).
+    pub rows_dropped: (usize, usize),
     pub sigma_px: f64,
     pub cv: Option<CvResult>,
     pub covariates_used: Vec<&'static str>,
@@ -221,16 +239,35 @@ pub fn run(
         .filter(|(_, p)| *p)
         .map(|(c, _)| *c)
         .collect();
-    let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-    let (sigma_px, cv) = match options.sigma {
-        SigmaChoice::Fixed(s) if s.is_finite() && s > 0.0 => (s, None),
-        SigmaChoice::Fixed(s) => return Err(CalibrateError::Sigma(s)),
-        SigmaChoice::Auto { min_px, max_px } => {
-            let cv = cross_validate(&exact, min_px, max_px)
-                .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
-            (cv.best.sigma_px, Some(cv))
+    if let SigmaChoice::Fixed(s) = options.sigma {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(CalibrateError::Sigma(s));
+        }
+    }
+    let choose = |samples: &[Sample]| -> Result<(f64, Option<CvResult>), CalibrateError> {
+        match options.sigma {
+            SigmaChoice::Fixed(s) => Ok((s, None)),
+            SigmaChoice::Auto { min_px, max_px } => {
+                let exact = ExactGrnn::from_samples(samples, scale, 1.0);
+                let cv = cross_validate(&exact, min_px, max_px)
+                    .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
+                Ok((cv.best.sigma_px, Some(cv)))
+            }
         }
     };
+    let total = samples.len();
+    let samples = gate_coarse(samples, scale);
+    let after_coarse = samples.len();
+    let (first_sigma_px, first_cv) = choose(&samples)?;
+    let samples = gate_once(samples, scale, first_sigma_px);
+    let rows_dropped = (total - after_coarse, after_coarse - samples.len());
+    // Sigma is chosen again only when the second pass changed the samples.
+    let (sigma_px, cv) = if rows_dropped.1 > 0 {
+        choose(&samples)?
+    } else {
+        (first_sigma_px, first_cv)
+    };
+    let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
     exact.set_sigma_px(sigma_px);
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
         EstimatorKind::Exact => Box::new(exact),
@@ -275,6 +312,7 @@ pub fn run(
     };
     let mut report = CalibrateReport {
         samples: samples.len(),
+        rows_dropped,
         sigma_px,
         cv,
         covariates_used,
@@ -293,6 +331,108 @@ pub fn run(
         report.predictions_written = Some(rows);
     }
     Ok(report)
+}
+
+/// Leave-one-out residuals `Y_i - Y_hat_(-i)(X_i)` of eq 20-21 at `sigma_px` (the sample's own
+/// term left out of both sums), in the scaled input space of eq 16.
+fn loo_residuals(samples: &[Sample], scale: InputScale, sigma_px: f64) -> Vec<[f64; 2]> {
+    let inputs: Vec<[f64; 5]> = samples
+        .iter()
+        .map(|s| {
+            let c = scale.scaled_covariates(&s.covariates);
+            [s.x_meas_px, s.y_meas_px, c[0], c[1], c[2]]
+        })
+        .collect();
+    let inv = 1.0 / (2.0 * sigma_px * sigma_px);
+    inputs
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let (mut n1, mut n2, mut den) = (0.0, 0.0, 0.0);
+            for (j, b) in inputs.iter().enumerate() {
+                if i == j {
+                    continue;
+                }
+                let d2: f64 = a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum();
+                let w = (-d2 * inv).exp();
+                n1 += w * samples[j].error_px[0];
+                n2 += w * samples[j].error_px[1];
+                den += w;
+            }
+            let e = samples[i].error_px;
+            if den > 0.0 {
+                [e[0] - n1 / den, e[1] - n2 / den]
+            } else {
+                // Nothing near: no evidence against the sample.
+                [0.0, 0.0]
+            }
+        })
+        .collect()
+}
+
+/// Per axis: the median of the residuals and the robust sigma, 1.4826 MAD.
+fn robust_spread(residuals: &[[f64; 2]]) -> [(f64, f64); 2] {
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    [0, 1].map(|k| {
+        let m = median(residuals.iter().map(|r| r[k]).collect());
+        let mad = median(residuals.iter().map(|r| (r[k] - m).abs()).collect());
+        (m, 1.4826 * mad)
+    })
+}
+
+/// How far out each residual is, in robust sigmas (the larger axis).
+fn outlyingness(residuals: &[[f64; 2]]) -> Vec<f64> {
+    let spread = robust_spread(residuals);
+    residuals
+        .iter()
+        .map(|r| {
+            [0, 1]
+                .map(|k| {
+                    let (m, s) = spread[k];
+                    if s > 0.0 {
+                        (r[k] - m).abs() / s
+                    } else {
+                        0.0
+                    }
+                })
+                .iter()
+                .fold(0.0, |a: f64, b| a.max(*b))
+        })
+        .collect()
+}
+
+/// The coarse pass: rounds of leave-one-out residuals at [`COARSE_SIGMA_PX`]; each round drops
+/// the outliers beyond the cut that are also within a factor 2 of the round's worst, so a
+/// gross outlier's neighbours (whose fit it drags) are judged again once it has gone.
+fn gate_coarse(mut samples: Vec<Sample>, scale: InputScale) -> Vec<Sample> {
+    for _ in 0..MAX_GATE_ROUNDS {
+        if samples.len() < 10 {
+            break;
+        }
+        let z = outlyingness(&loo_residuals(&samples, scale, COARSE_SIGMA_PX));
+        let worst = z.iter().fold(0.0f64, |a, b| a.max(*b));
+        if worst <= OUTLIER_MADS {
+            break;
+        }
+        let cut = OUTLIER_MADS.max(worst / 2.0);
+        let mut keep = z.iter().map(|v| *v <= cut);
+        samples.retain(|_| keep.next().unwrap_or(true));
+    }
+    samples
+}
+
+/// The second pass: one cut on the leave-one-out residuals at the chosen sigma.
+fn gate_once(mut samples: Vec<Sample>, scale: InputScale, sigma_px: f64) -> Vec<Sample> {
+    if samples.len() < 10 {
+        return samples;
+    }
+    let z = outlyingness(&loo_residuals(&samples, scale, sigma_px));
+    let mut keep = z.iter().map(|v| *v <= OUTLIER_MADS);
+    samples.retain(|_| keep.next().unwrap_or(true));
+    samples
 }
 
 /// Per-covariate medians over the samples for the covariates present (0 for absent ones).
@@ -350,4 +490,112 @@ fn predict_query(
         ));
     }
     Ok((text, table.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::distortion::{DistortionField, Shape, ShapeField};
+    use crate::rng::SimRng;
+
+    /// A samples CSV of `n` stars at random positions measured through the radial pattern
+    /// (1 px at the edge: large real offsets a raw-offset cut would remove), 0.02 px noise.
+    fn samples_csv(rng: &mut SimRng, n: usize) -> String {
+        let d = Detector::default();
+        let field = ShapeField::new(Shape::Radial, &d, 1.0);
+        let mut text = String::from("x_meas_px,y_meas_px,x_ref_px,y_ref_px\n");
+        for _ in 0..n {
+            let (x, y) = (rng.uniform_in(-255.0, 255.0), rng.uniform_in(-255.0, 255.0));
+            let f = field.offset_px(x, y, &Covariates::default());
+            let (xm, ym) = (
+                x + f[0] + 0.02 * rng.normal(),
+                y + f[1] + 0.02 * rng.normal(),
+            );
+            text.push_str(&format!("{xm:.6},{ym:.6},{x:.6},{y:.6}\n"));
+        }
+        text
+    }
+
+    /// Gross outliers: `n` rows at random positions whose reference is off by 5-50 px, random
+    /// sign, on each axis.
+    fn outlier_rows(rng: &mut SimRng, n: usize) -> String {
+        let mut text = String::new();
+        for _ in 0..n {
+            let (x, y) = (rng.uniform_in(-250.0, 250.0), rng.uniform_in(-250.0, 250.0));
+            let mut off = || {
+                let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+                sign * rng.uniform_in(5.0, 50.0)
+            };
+            let (dx, dy) = (off(), off());
+            text.push_str(&format!("{x:.6},{y:.6},{:.6},{:.6}\n", x - dx, y - dy));
+        }
+        text
+    }
+
+    fn fit(dir: &Path, name: &str, text: &str) -> (CalibrateReport, Vec<[f64; 2]>) {
+        let samples = dir.join(format!("{name}.csv"));
+        let grid = dir.join(format!("{name}-grid.csv"));
+        std::fs::write(&samples, text).unwrap();
+        let options = CalibrateOptions {
+            samples,
+            sigma: SigmaChoice::Auto {
+                min_px: 4.0,
+                max_px: 200.0,
+            },
+            estimator: EstimatorKind::Exact,
+            detector: Detector::default(),
+            scale: InputScale::DEFAULT,
+            export_grid: Some(grid.clone()),
+            grid_step_px: 16.0,
+            query: None,
+            predictions: None,
+        };
+        let report = run(&options, |_| {}).unwrap();
+        let nodes = DistortionGrid::read_csv(&grid)
+            .unwrap()
+            .nodes()
+            .map(|(_, _, d)| d)
+            .collect();
+        (report, nodes)
+    }
+
+    #[test]
+    fn one_percent_gross_outliers_leave_the_fitted_grid_unchanged() {
+        let dir = std::env::temp_dir().join(format!("stu-hil-gate-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut rng = SimRng::new(81);
+        let clean = samples_csv(&mut rng, 4_500);
+        let dirty = format!("{clean}{}", outlier_rows(&mut rng, 45));
+        let (clean_report, clean_grid) = fit(&dir, "clean", &clean);
+        let (dirty_report, dirty_grid) = fit(&dir, "dirty", &dirty);
+        let dropped = |r: &CalibrateReport| r.rows_dropped.0 + r.rows_dropped.1;
+        // The gate leaves real (1 px) distortion alone and takes the gross outliers out.
+        assert!(
+            dropped(&clean_report) <= 9,
+            "{:?}",
+            clean_report.rows_dropped
+        );
+        assert!(
+            dropped(&dirty_report) >= 45,
+            "{:?}",
+            dirty_report.rows_dropped
+        );
+        assert_eq!(clean_grid.len(), dirty_grid.len());
+        let rms = (clean_grid
+            .iter()
+            .zip(&dirty_grid)
+            .map(|(a, b)| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2))
+            .sum::<f64>()
+            / clean_grid.len() as f64)
+            .sqrt();
+        eprintln!(
+            "sigma {:.2} -> {:.2} px, dropped {:?} / {:?}, grid change RMS {rms:.5} px",
+            clean_report.sigma_px,
+            dirty_report.sigma_px,
+            clean_report.rows_dropped,
+            dirty_report.rows_dropped
+        );
+        assert!(rms < 0.005, "grid moved by {rms} px RMS");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -338,7 +338,10 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
         .map_err(|e| e.to_string())?;
     eprintln!(
-        "calibrate: n = {}, covariates: {}, sigma = {:.2} px ({:.5} at unit focal length){}",
+        "calibrate: n = {}, outlier rows dropped: {} (coarse fit) + {} (leave-one-out), {} fitted, covariates: {}, sigma = {:.2} px ({:.5} at unit focal length){}",
+        report.samples + report.rows_dropped.0 + report.rows_dropped.1,
+        report.rows_dropped.0,
+        report.rows_dropped.1,
         report.samples,
         if report.covariates_used.is_empty() {
             "none".to_string()
