@@ -1,5 +1,8 @@
 //! Attitude from star vectors: Wahba's problem solved by SVD (Markley 1988), with the attitude
-//! error covariance and rejection of misidentified stars by residual gating.
+//! error covariance, rejection of misidentified stars, and the validity tests of
+//! `protocols/icd-output.md` section 3.1 ("Validity"): star count, identification (inter-star
+//! angles against the catalogue), a chi-square residual test against each star's expected
+//! noise, and conditioning; a failing solution comes back with its [`Reason`].
 //!
 //! Observations pair a measured STU-frame unit vector `b_i` (from a corrected centroid, eq 10-11
 //! inverted) with the catalogue ICRS vector `r_i`; the solution is `q_stu_icrs`, the rotation `A`

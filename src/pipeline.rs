@@ -1,6 +1,8 @@
 //! The per-exposure pipeline of DESIGN.md "Data flow": catalog lookup, covariates, live
 //! correction with the bounded GRNN (eq 27-28), Wahba attitude from the corrected stars with
-//! outlier gating, and learning from a reference attitude (eq 8, 23-26).
+//! outlier removal and the validity tests of `protocols/icd-output.md` section 3.1 (each star
+//! weighted by its expected noise, [`NoiseModel`]), and learning from a reference attitude
+//! (eq 8, 23-26); `self` learning uses valid solutions only.
 //!
 //! Pure and synchronous: the daemon's tasks feed it decoded exposures and reference attitudes
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.

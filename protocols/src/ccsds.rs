@@ -466,7 +466,7 @@ fn f64x3(r: &mut Reader<'_>) -> Option<[f64; 3]> {
 /// User data of APID 0x102 (ICD-OUT §3.4) with the receiver checks of §4.
 fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Packet, CcsdsError> {
     let short = CcsdsError::TooShort {
-        found: 0,
+        found: r.remaining(),
         expected: ATTITUDE_V2_LEN,
     };
     let counter = r.uint(4).ok_or(short)? as u32;

@@ -319,6 +319,29 @@ fn check_prior_bound(
     }
 }
 
+/// Invalid attitudes so far by reason, for the status line: `too_few_stars 3, ...`.
+fn invalid_attitudes(c: &PipelineCounters) -> String {
+    use crate::attitude::Reason;
+    [
+        Reason::TooFewStars,
+        Reason::ResidualTestFailed,
+        Reason::InconsistentIdentification,
+        Reason::NoSolution,
+        Reason::PoorlyConditioned,
+    ]
+    .iter()
+    .filter_map(|r| {
+        let n = c
+            .attitudes_invalid
+            .get(usize::from(r.code()))
+            .copied()
+            .unwrap_or(0);
+        (n > 0).then(|| format!("{} {n}", r.name()))
+    })
+    .collect::<Vec<_>>()
+    .join(", ")
+}
+
 /// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
 type Reference = (u32, u64, UnitQuaternion<f64>);
 
@@ -520,7 +543,7 @@ pub async fn run(
                         }
                     }
                     latencies.push(received.elapsed());
-                    if let Some(a) = &corrected.attitude {
+                    if let Some(a) = corrected.attitude.as_ref().filter(|_| corrected.is_valid()) {
                         residuals_arcsec.push(a.residual_rms_rad.to_degrees() * 3600.0);
                     }
                     if let Some(l) = &mut log {
@@ -680,11 +703,13 @@ pub async fn run(
                     };
                     let c = pipeline.counters();
                     let bad: Vec<String> = summary_bad.iter().map(|(k, v)| format!("{k} {v}")).collect();
+                    let invalid = invalid_attitudes(c);
                     tracing::info!(
-                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" | latency p50 {} us p99 {} us",
+                        "status: link {} | exposures in {} out {} ({:.1}/s) | bad frames [{}] | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | sigma {:.1} px | refs {} unmatched {} mismatched {} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us",
                         if link_up { "up" } else { "down" },
                         c.exposures, exposures_out, (exposures_out - exposures_at_status) as f64 / interval,
                         bad.join(", "),
+                        invalid,
                         c.stars_unknown_id, c.stars_non_finite, c.stars_off_detector, c.stars_gated_out,
                         pipeline.model().samples_learned(), if pipeline.model().is_frozen() { " (frozen)" } else { "" },
                         pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
