@@ -321,12 +321,35 @@ const HYPOTHESIS_SLACK: f64 = 3.0;
 /// Refit rounds: re-admitting stars the better solution agrees with, dropping the rest.
 const REFIT_ROUNDS: usize = 6;
 
-/// The stars within `k` sigmas of a solution.
+/// The stars within `k` sigmas of a solution. The chord `|A r - b|` stands in for the angle
+/// (they differ by a factor below 1 + 1e-8 at these sizes) and needs no arc function.
 fn inliers(obs: &[Observation], ok: &[bool], q: &UnitQuaternion<f64>, k: f64) -> Vec<bool> {
+    let a = q.to_rotation_matrix();
     obs.iter()
         .zip(ok)
-        .map(|(o, ok)| *ok && residual(q, o) <= k * o.sigma_rad)
+        .map(|(o, ok)| {
+            *ok && (a * o.icrs.normalize() - o.stu.normalize()).norm_squared()
+                <= (k * o.sigma_rad).powi(2)
+        })
         .collect()
+}
+
+/// The attitude two stars fix (TRIAD: the first star exactly, the second in its plane), a
+/// cheap proposal for the pair search; `None` for (nearly) parallel stars.
+fn triad(a: &Observation, b: &Observation) -> Option<UnitQuaternion<f64>> {
+    let frame = |u: Vector3<f64>, v: Vector3<f64>| -> Option<Matrix3<f64>> {
+        let t1 = u.normalize();
+        let t2 = t1.cross(&v.normalize());
+        let n = t2.norm();
+        (n > 1e-9).then(|| {
+            let t2 = t2 / n;
+            Matrix3::from_columns(&[t1, t2, t1.cross(&t2)])
+        })
+    };
+    let seen = frame(a.stu, b.stu)?;
+    let catalogue = frame(a.icrs, b.icrs)?;
+    let rotation = Rotation3::from_matrix_unchecked(seen * catalogue.transpose());
+    Some(UnitQuaternion::from_rotation_matrix(&rotation))
 }
 
 /// The largest consistent identification: every pair of stars whose inter-star angle matches
@@ -344,19 +367,19 @@ fn best_hypothesis(obs: &[Observation], ok: &[bool], gate: &Gate) -> Option<Vec<
             if !pair_consistent(&obs[i], &obs[j], gate.sigma_multiple) {
                 continue;
             }
-            let mut pair = vec![false; obs.len()];
-            pair[i] = true;
-            pair[j] = true;
-            let Ok(s) = solve_wahba(obs, Some(&pair)) else {
+            let Some(q) = triad(&obs[i], &obs[j]) else {
                 continue;
             };
-            let mask = inliers(obs, ok, &s.q_stu_icrs, k);
+            let mask = inliers(obs, ok, &q, k);
             let count = mask.iter().filter(|m| **m).count();
+            if count < 3 && best.is_some() {
+                continue; // a bare pair: no better than what is already held
+            }
             let cost: f64 = obs
                 .iter()
                 .zip(&mask)
                 .filter(|(_, m)| **m)
-                .map(|(o, _)| (residual(&s.q_stu_icrs, o) / o.sigma_rad).powi(2))
+                .map(|(o, _)| (residual(&q, o) / o.sigma_rad).powi(2))
                 .sum();
             let better = match &best {
                 None => true,
