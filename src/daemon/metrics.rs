@@ -54,6 +54,8 @@ pub struct Metrics<'a> {
     pub samples_rejected: Vec<(&'static str, u64)>,
     pub frozen: bool,
     pub sigma_px: f64,
+    /// Attitudes sent with valid = 0, by reason code name (ICD-OUT §3.4).
+    pub attitudes_invalid: Vec<(&'static str, u64)>,
     pub references: u64,
     pub references_rejected: Vec<(&'static str, u64)>,
     pub unmatched: u64,
@@ -85,7 +87,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" | latency p50 {} us p99 {} us{}",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -95,6 +97,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.inline_dropped,
         reasons(&m.bad_frames),
         m.garbage_bytes,
+        reasons(&m.attitudes_invalid),
         value(&m.stars_dropped, "unknown_id"),
         value(&m.stars_dropped, "non_finite"),
         value(&m.stars_dropped, "off_detector"),
@@ -290,6 +293,13 @@ pub fn render(m: &Metrics<'_>) -> String {
         let _ = writeln!(
             s,
             "stu_hil_samples_rejected_total{{reason=\"{reason}\"}} {n}"
+        );
+    }
+    let _ = writeln!(s, "# HELP stu_hil_attitudes_invalid_total attitudes sent with valid = 0, by reason\n# TYPE stu_hil_attitudes_invalid_total counter");
+    for (reason, n) in &m.attitudes_invalid {
+        let _ = writeln!(
+            s,
+            "stu_hil_attitudes_invalid_total{{reason=\"{reason}\"}} {n}"
         );
     }
     let _ = writeln!(s, "# HELP stu_hil_telecommands_total telecommands received, by outcome (accepted, a rejection reason, dropped_*)\n# TYPE stu_hil_telecommands_total counter");

@@ -38,8 +38,8 @@ use crate::rng::SimRng;
 use input::InputEvent;
 use nalgebra::UnitQuaternion;
 use output::{
-    attitude_packet, centroids_packet, corrected_exposure_message, CorrectedLog, InlineItem,
-    LearningState, RelayCounters, UdpForwarder,
+    attitude_packet, attitude_v2_packet, centroids_packet, corrected_exposure_message,
+    CorrectedLog, InlineItem, LearningState, RelayCounters, UdpForwarder,
 };
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
@@ -58,6 +58,15 @@ pub enum DaemonError {
     Model(#[from] OnlineConfigError),
     #[error("prior map: {0}")]
     Prior(#[from] crate::csvio::CsvError),
+    #[error("prior map {path}: node ({x_px}, {y_px}) px has offset ({dx_px}, {dy_px}) px, beyond the bound of {bound_px} px (model.prior_max_offset_px); a distortion map of this tracker should not move a star that far")]
+    PriorBound {
+        path: std::path::PathBuf,
+        x_px: f64,
+        y_px: f64,
+        dx_px: f64,
+        dy_px: f64,
+        bound_px: f64,
+    },
     #[error("{what}: {source}")]
     Io {
         what: String,
@@ -309,6 +318,7 @@ fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, Da
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
+        check_prior_bound(&grid, prior, settings.model_file.prior_max_offset_px)?;
         let weight = settings.model_file.prior_weight;
         let limit = settings.detector.half_extent_px() + 1.0;
         let off = grid
@@ -343,6 +353,52 @@ fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, Da
         );
     }
     Ok(model)
+}
+
+/// Refuse a prior map with an offset (either axis, or not finite) beyond `bound_px`: taken at
+/// face value it would move corrected centroids off the detector while the attitude still
+/// looked fine. The error names the file and the first such node.
+fn check_prior_bound(
+    grid: &DistortionGrid,
+    path: &std::path::Path,
+    bound_px: f64,
+) -> Result<(), DaemonError> {
+    match grid
+        .nodes()
+        .find(|(_, _, d)| d.iter().any(|v| v.is_nan() || v.abs() > bound_px))
+    {
+        Some((x_px, y_px, [dx_px, dy_px])) => Err(DaemonError::PriorBound {
+            path: path.to_path_buf(),
+            x_px,
+            y_px,
+            dx_px,
+            dy_px,
+            bound_px,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Invalid attitudes so far by reason, for the status line: `too_few_stars 3, ...`.
+fn invalid_attitudes(c: &PipelineCounters) -> Vec<(&'static str, u64)> {
+    use crate::attitude::Reason;
+    [
+        Reason::TooFewStars,
+        Reason::ResidualTestFailed,
+        Reason::InconsistentIdentification,
+        Reason::NoSolution,
+        Reason::PoorlyConditioned,
+    ]
+    .iter()
+    .map(|r| {
+        let n = c
+            .attitudes_invalid
+            .get(usize::from(r.code()))
+            .copied()
+            .unwrap_or(0);
+        (r.name(), n)
+    })
+    .collect()
 }
 
 /// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
@@ -459,7 +515,7 @@ pub async fn run_with_signals(
         detector: settings.detector,
         q_stu_body: settings.q_stu_body,
         epoch_jyear: settings.epoch_jyear,
-        centroid_sigma_px: settings.centroid_sigma_px,
+        noise: settings.noise,
         gate: settings.gate,
         max_learn_error_px: settings.max_learn_error_px,
         refresh_every_samples: settings.model_file.refresh_every_samples,
@@ -606,11 +662,23 @@ pub async fn run_with_signals(
                         frozen: pipeline.model().is_frozen(),
                         source,
                     };
-                    let attitude = attitude_packet(&corrected, &state);
+                    let attitude = attitude_v2_packet(&corrected, &state);
                     // Out means delivered: to a UDP destination, or queued for the inline port.
                     let mut delivered = false;
-                    if let Some(reached) = udp.send(&Packet::Attitude(attitude)).await {
-                        delivered = reached > 0;
+                    let mut encodable = true;
+                    if settings.attitude_packets.v2 {
+                        match udp.send(&Packet::AttitudeV2(attitude)).await {
+                            Some(reached) => delivered |= reached > 0,
+                            None => encodable = false,
+                        }
+                    }
+                    if settings.attitude_packets.v1 && encodable {
+                        match udp.send(&Packet::Attitude(attitude_packet(&attitude))).await {
+                            Some(reached) => delivered |= reached > 0,
+                            None => encodable = false,
+                        }
+                    }
+                    if encodable {
                         udp.send(&Packet::Centroids(centroids_packet(&corrected))).await;
                     }
                     if let Some(tx) = &inline {
@@ -621,7 +689,7 @@ pub async fn run_with_signals(
                         }
                     }
                     latencies.push(received.elapsed());
-                    if let Some(a) = &corrected.attitude {
+                    if let Some(a) = corrected.attitude.as_ref().filter(|_| corrected.is_valid()) {
                         residuals_arcsec.push(a.residual_rms_rad.to_degrees() * 3600.0);
                     }
                     if let Some(l) = &mut log {
@@ -807,6 +875,7 @@ pub async fn run_with_signals(
                         replay_bytes,
                         checkpoints: checkpoints_written,
                         checkpoint_failures,
+                        attitudes_invalid: invalid_attitudes(pipeline.counters()),
                         telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
                         telecommand_status: telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
                         residual_rms_arcsec: rms,
@@ -948,4 +1017,27 @@ pub async fn run_with_signals(
         final_checkpoint_error,
         model: pipeline.model().clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_prior_beyond_the_bound_is_refused_naming_file_and_node() {
+        let mut values = vec![[0.1, -0.2]; 9];
+        let grid = DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, values.clone());
+        let path = std::path::Path::new("ground-cal.csv");
+        assert!(check_prior_bound(&grid, path, 5.0).is_ok());
+        values[5] = [0.0, -500.0];
+        let grid = DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, values);
+        let err = check_prior_bound(&grid, path, 5.0).unwrap_err().to_string();
+        assert!(err.contains("ground-cal.csv"), "{err}");
+        // Node 5 row-major in a 3 x 3 grid: ix 2, iy 1 -> (256, 0).
+        assert!(
+            err.contains("node (256, 0) px") && err.contains("-500"),
+            "{err}"
+        );
+        assert!(check_prior_bound(&grid, path, 600.0).is_ok());
+    }
 }
