@@ -269,7 +269,8 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded
     // and sigma fixed, so what varies between runs is only which frames and references the pty
     // and UDP timing let through (measured spread, idle and at load 15 on 2 cores:
-    // 0.0762-0.0765 px, 0.0273-0.0277 px, 4.534-4.544", 2.065-2.075").
+    // 0.0762-0.0765 px, 0.0273-0.0277 px; the attitude figures as re-measured once the solver
+    // weighted stars by their magnitude-dependent noise (issue 8): 4.409", 1.848-1.855").
     assert_near_stated("distortion RMS, px", plain.rms_d, 0.0827, 0.02);
     assert_near_stated(
         "distortion RMS (covariate run), px",
@@ -292,13 +293,13 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     assert_near_stated(
         "cross-boresight, position only, arcsec",
         plain.att_cor,
-        4.54,
+        4.41,
         0.10,
     );
     assert_near_stated(
         "cross-boresight, CCD axis, arcsec",
         with_axis.att_cor,
-        2.07,
+        1.85,
         0.10,
     );
     assert!(

@@ -71,8 +71,10 @@ fn drain_attitude(socket: &UdpSocket, quiet: Duration) -> Vec<u32> {
     let mut counters = Vec::new();
     let mut buf = [0u8; 4096];
     while let Ok(n) = socket.recv(&mut buf) {
-        if let Ok((Packet::Attitude(a), _)) = decode_packet(&buf[..n]) {
-            counters.push(a.counter);
+        match decode_packet(&buf[..n]) {
+            Ok((Packet::Attitude(a), _)) => counters.push(a.counter),
+            Ok((Packet::AttitudeV2(a), _)) => counters.push(a.counter),
+            _ => {}
         }
     }
     counters

@@ -405,7 +405,7 @@ fn a_checkpoint_that_cannot_be_written_is_loud_and_fails_the_exit() {
     let deadline = Instant::now() + Duration::from_secs(10);
     while !log_text(&log)
         .lines()
-        .any(|l| l.contains("status:") && !l.contains("failed 0"))
+        .any(|l| l.contains("status:") && checkpoint_failures_shown(l) > 0)
     {
         assert!(Instant::now() < deadline, "{}", log_text(&log));
         std::thread::sleep(Duration::from_millis(50));
@@ -618,4 +618,14 @@ fn a_format_1_checkpoint_from_an_older_build_still_loads() {
     let (saved, _) = inspect(&ckpt).unwrap();
     assert!(saved > 9817, "{saved}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// M of the status line's `| checkpoints N failed M` field (0 when the field is absent).
+fn checkpoint_failures_shown(status_line: &str) -> u64 {
+    status_line
+        .split(" | ")
+        .find_map(|field| field.strip_prefix("checkpoints "))
+        .and_then(|rest| rest.split_whitespace().nth(2))
+        .and_then(|m| m.parse().ok())
+        .unwrap_or(0)
 }
