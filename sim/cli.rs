@@ -285,10 +285,24 @@ pub struct Args {
     #[arg(long, default_value_t = 0.03, help_heading = "Distortion and noise")]
     pub mag_noise: f64,
 
-    /// Noise of the tracker's own attitude solution, 1 sigma cross-boresight, arcsec (roll
-    /// noise is 8 times larger).
-    #[arg(long, default_value_t = 5.0, help_heading = "Distortion and noise")]
-    pub attitude_noise_arcsec: f64,
+    /// How the tracker computes the attitude it reports: `solve` (default) = a Wahba solution
+    /// on the stars it reports (its distorted, noisy centroids, weighted by their NEA), as a
+    /// real tracker's own solution is, so it carries the distortion; `truth-noise` = the true
+    /// attitude plus white noise of --attitude-noise-arcsec (the old, optimistic behaviour).
+    #[arg(
+        long,
+        default_value = "solve",
+        value_name = "solve|truth-noise",
+        help_heading = "Distortion and noise"
+    )]
+    pub tracker_attitude: String,
+
+    /// Noise on the tracker's own attitude, 1 sigma cross-boresight, arcsec; roll noise is 8
+    /// times larger. With --tracker-attitude solve it is extra noise added on top of the
+    /// solution (e.g. the tracker's filter or quantisation; default 0: the solution's own error
+    /// comes from the centroids). With truth-noise it is the whole error (default 5).
+    #[arg(long, value_name = "ARCSEC", help_heading = "Distortion and noise")]
+    pub attitude_noise_arcsec: Option<f64>,
 
     /// Do not include the tracker's own attitude solution in the telemetry.
     #[arg(long, help_heading = "Distortion and noise")]
@@ -405,7 +419,18 @@ pub struct TruthConfig {
     pub nea_ref_mag: f64,
     pub s_curve_px: f64,
     pub mag_noise: f64,
-    pub attitude_noise_rad: Option<f64>,
+    /// The tracker's own attitude in the telemetry; `None` when it reports none.
+    pub tracker_attitude: Option<TrackerAttitudeModel>,
+}
+
+/// How the emulated tracker's own attitude is made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TrackerAttitudeModel {
+    /// A Wahba solution on the reported centroids, plus optional extra white noise (rad,
+    /// cross-boresight 1 sigma).
+    Solve { extra_noise_rad: f64 },
+    /// The true attitude plus white noise (rad, cross-boresight 1 sigma).
+    TruthPlusNoise { noise_rad: f64 },
 }
 
 /// Scene parameters (see the Scene options).
@@ -519,8 +544,37 @@ pub fn parse_udp_addr(text: &str) -> Result<SocketAddr, SimError> {
 }
 
 impl Args {
+    /// The tracker-attitude model from --tracker-attitude, --attitude-noise-arcsec and
+    /// --no-tracker-attitude.
+    fn tracker_attitude_model(&self) -> Result<Option<TrackerAttitudeModel>, SimError> {
+        let noise = |default: f64| -> Result<f64, SimError> {
+            let arcsec = check_nonneg(
+                "--attitude-noise-arcsec",
+                self.attitude_noise_arcsec.unwrap_or(default),
+            )?;
+            Ok(arcsec.to_radians() / 3600.0)
+        };
+        let model = match self.tracker_attitude.as_str() {
+            "solve" => TrackerAttitudeModel::Solve {
+                extra_noise_rad: noise(0.0)?,
+            },
+            "truth-noise" => TrackerAttitudeModel::TruthPlusNoise {
+                noise_rad: noise(5.0)?,
+            },
+            other => {
+                return Err(invalid(
+                    "--tracker-attitude",
+                    other,
+                    "expected solve or truth-noise",
+                ))
+            }
+        };
+        Ok((!self.no_tracker_attitude).then_some(model))
+    }
+
     /// Check every value and resolve dependent defaults.
     pub fn into_config(self) -> Result<Config, SimError> {
+        let tracker_attitude = self.tracker_attitude_model()?;
         let detector = Detector::new(self.pixels, self.fov_deg)
             .map_err(|e| invalid("--pixels/--fov-deg", self.pixels, &e.to_string()))?;
         if self.pixels > 2040 {
@@ -699,15 +753,7 @@ impl Args {
             nea_ref_mag: check_finite("--nea-ref-mag", self.nea_ref_mag)?,
             s_curve_px: check_nonneg("--s-curve-px", self.s_curve_px)?,
             mag_noise: check_nonneg("--mag-noise", self.mag_noise)?,
-            attitude_noise_rad: if self.no_tracker_attitude {
-                None
-            } else {
-                Some(
-                    check_nonneg("--attitude-noise-arcsec", self.attitude_noise_arcsec)?
-                        .to_radians()
-                        / 3600.0,
-                )
-            },
+            tracker_attitude,
         };
         let scene = SceneConfig {
             detector,

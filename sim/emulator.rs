@@ -6,15 +6,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
+use stu_hil::attitude::{solve_gated, Gate, Observation};
 use stu_hil::catalog::Catalog;
+use stu_hil::detector::Detector;
 use stu_hil::distortion::Covariates;
-use stu_hil::geometry::quat_to_wxyz;
+use stu_hil::geometry::{quat_to_wxyz, unproject};
 use stu_hil::rng::SimRng;
 use stu_protocols::can::{self, CanFrame};
 use stu_protocols::telemetry::{Exposure, Star, TrackerAttitude};
 use stu_protocols::uart;
 
-use crate::cli::{Config, SerialTarget, WireProtocol};
+use crate::cli::{Config, SerialTarget, TrackerAttitudeModel, WireProtocol};
 use crate::error::SimError;
 use crate::faults::{Faults, FrameFaults};
 use crate::reference::ReferenceFeed;
@@ -26,6 +28,15 @@ use crate::truth_csv::{TruthCsv, TruthExposure, TruthRow};
 
 /// Fewest stars for which the tracker flags its own attitude solution valid.
 const MIN_STARS_VALID: usize = 3;
+/// The tracker's own residual gate, in sigmas of each star's NEA: wide enough that an unlearned
+/// 0.1 px distortion on a bright star (NEA 0.0125 px) is kept, while a misidentified star
+/// (pixels off) is not.
+const OWN_GATE: Gate = Gate {
+    sigma_multiple: 20.0,
+    min_stars: MIN_STARS_VALID,
+};
+/// Smallest NEA the tracker assumes in its weights, px.
+const MIN_OWN_NEA_PX: f64 = 0.01;
 /// Roll noise of the tracker's solution relative to its cross-boresight noise.
 const ROLL_NOISE_FACTOR: f64 = 8.0;
 /// How long a pty stays open after the last exposure while its reader is still there.
@@ -143,6 +154,32 @@ fn attitude_error(rng: &mut SimRng, sigma: f64) -> UnitQuaternion<f64> {
     ))
 }
 
+/// The tracker's own attitude, as a real tracker computes it: Wahba on the stars it reports
+/// (the ids on the wire, their distorted and noisy centroids), each weighted by its NEA, with
+/// residual gating of misidentified stars. Valid with at least [`MIN_STARS_VALID`] stars kept.
+fn own_solution(
+    catalog: &Catalog,
+    stars: &[Star],
+    epoch_jyear: f64,
+    detector: &Detector,
+    truth: &TruthField,
+) -> Option<UnitQuaternion<f64>> {
+    let f = detector.focal_px();
+    let observations: Vec<Observation> = stars
+        .iter()
+        .filter_map(|s| {
+            let entry = catalog.get(s.hip)?;
+            Some(Observation {
+                stu: unproject(s.x_px / f, s.y_px / f),
+                icrs: entry.unit_vector_at(epoch_jyear),
+                sigma_rad: truth.nea_px(s.mag).max(MIN_OWN_NEA_PX) / f,
+            })
+        })
+        .collect();
+    let solution = solve_gated(&observations, &OWN_GATE).ok()?;
+    (solution.stars_used() >= MIN_STARS_VALID).then_some(solution.q_stu_icrs)
+}
+
 /// Run until the configured number of exposures, or until `stop` is raised.
 pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
     let catalog = Catalog::hipparcos()?;
@@ -249,12 +286,32 @@ pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
                 mag_reported: mag,
             });
         }
-        let attitude = truth.attitude_noise_rad().map(|sigma| TrackerAttitude {
-            q_stu_icrs: quat_to_wxyz(
-                &(attitude_error(&mut att_noise, sigma) * pointing.q_stu_icrs),
-            ),
-            valid: stars.len() >= MIN_STARS_VALID,
-        });
+        let attitude = match truth.tracker_attitude() {
+            None => None,
+            Some(TrackerAttitudeModel::TruthPlusNoise { noise_rad }) => Some(TrackerAttitude {
+                q_stu_icrs: quat_to_wxyz(
+                    &(attitude_error(&mut att_noise, noise_rad) * pointing.q_stu_icrs),
+                ),
+                valid: stars.len() >= MIN_STARS_VALID,
+            }),
+            Some(TrackerAttitudeModel::Solve { extra_noise_rad }) => {
+                let epoch = scene.epoch_at(t_s);
+                let own = own_solution(scene.catalog(), &stars, epoch, &detector, &truth);
+                Some(match own {
+                    Some(q) => TrackerAttitude {
+                        q_stu_icrs: quat_to_wxyz(
+                            &(attitude_error(&mut att_noise, extra_noise_rad) * q),
+                        ),
+                        valid: true,
+                    },
+                    // No solution: the tracker reports its last word as invalid (identity).
+                    None => TrackerAttitude {
+                        q_stu_icrs: [1.0, 0.0, 0.0, 0.0],
+                        valid: false,
+                    },
+                })
+            }
+        };
         let exposure = Exposure {
             counter,
             time_us,

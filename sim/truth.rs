@@ -18,7 +18,7 @@ use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, DistortionGrid, ShapeField};
 use stu_hil::rng::SimRng;
 
-use crate::cli::{DistortionSource, TruthConfig};
+use crate::cli::{DistortionSource, TrackerAttitudeModel, TruthConfig};
 use crate::error::SimError;
 
 /// Largest centroid noise sigma, px: faint stars are not allowed to wander off wholesale.
@@ -83,9 +83,9 @@ impl TruthField {
         self.config.mag_noise
     }
 
-    /// Noise of the tracker's attitude solution (cross-boresight sigma, rad), if reported.
-    pub fn attitude_noise_rad(&self) -> Option<f64> {
-        self.config.attitude_noise_rad
+    /// How the tracker's own attitude is made, if it reports one.
+    pub fn tracker_attitude(&self) -> Option<TrackerAttitudeModel> {
+        self.config.tracker_attitude
     }
 
     /// One measurement, eq 12-13: `(distorted, measured)` centroids for a true centroid.
