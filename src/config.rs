@@ -6,6 +6,8 @@ use crate::attitude::Gate;
 use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::online::OnlineGrnnConfig;
+use crate::bootstrap::{BootstrapSettings, PriorSource};
+use crate::grnn::gauge::Gauge;
 use crate::pipeline::LearningSource;
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -185,8 +187,15 @@ impl Default for ModelFile {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearningFile {
-    /// `external`, `self` or `off`.
+    /// `external`, `self`, `bootstrap` or `off`.
     pub mode: String,
+    /// Which rigid component the map keeps (section 3.2): `free`, `rigid-free` (projected out
+    /// at every refresh), or `auto` = rigid-free for `self` and `bootstrap`, free otherwise.
+    pub gauge: String,
+    /// `bootstrap`: radius gamma of the undistorted neighbourhood N0 of the centre, px.
+    pub n0_radius_px: f64,
+    /// `bootstrap`: the prior attitude, `solution`, `tracker` or `propagated`.
+    pub bootstrap_prior: String,
     /// Where reference-attitude packets arrive (UDP), for `external`.
     pub reference_listen: String,
     /// How long an exposure waits for its reference before it is counted unmatched, ms.
@@ -209,6 +218,9 @@ impl Default for LearningFile {
     fn default() -> Self {
         Self {
             mode: "external".into(),
+            gauge: "auto".into(),
+            n0_radius_px: crate::bootstrap::DEFAULT_N0_RADIUS_PX,
+            bootstrap_prior: "solution".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
             frozen: false,
@@ -426,6 +438,10 @@ pub struct Settings {
     pub model_file: ModelFile,
     pub sigma: SigmaMode,
     pub learning: LearningSource,
+    /// The map's gauge (section 3.2), resolved from `learning.gauge`.
+    pub gauge: Gauge,
+    /// `gamma` and the prior of the bootstrap.
+    pub bootstrap: BootstrapSettings,
     pub reference_listen: Option<SocketAddr>,
     pub reference_wait_ms: u64,
     pub start_frozen: bool,
@@ -697,9 +713,34 @@ impl ConfigFile {
         let learning = LearningSource::parse(&l.mode).ok_or_else(|| {
             key_error(
                 "learning.mode",
-                format!("`{}`: expected external, self or off", l.mode),
+                format!("`{}`: expected external, self, bootstrap or off", l.mode),
             )
         })?;
+        let gauge = match l.gauge.as_str() {
+            "auto" => match learning {
+                LearningSource::SelfSolution | LearningSource::Bootstrap => Gauge::RigidFree,
+                LearningSource::External | LearningSource::Off => Gauge::Free,
+            },
+            other => Gauge::parse(other).ok_or_else(|| {
+                key_error(
+                    "learning.gauge",
+                    format!("`{other}`: expected auto, free or rigid-free"),
+                )
+            })?,
+        };
+        positive("learning.n0_radius_px", l.n0_radius_px)?;
+        let bootstrap = BootstrapSettings {
+            n0_radius_px: l.n0_radius_px,
+            prior: PriorSource::parse(&l.bootstrap_prior).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_prior",
+                    format!(
+                        "`{}`: expected solution, tracker or propagated",
+                        l.bootstrap_prior
+                    ),
+                )
+            })?,
+        };
         let reference_listen = match learning {
             LearningSource::External => {
                 Some(address("learning.reference_listen", &l.reference_listen)?)
@@ -786,6 +827,8 @@ impl ConfigFile {
             model_file: m.clone(),
             sigma,
             learning,
+            gauge,
+            bootstrap,
             reference_listen,
             reference_wait_ms: l.reference_wait_ms,
             start_frozen: l.frozen,

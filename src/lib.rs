@@ -10,6 +10,7 @@
 //! - [`grnn`]: the GRNN (eq 14-28): exact, bounded online, local-linear, sigma selection.
 //! - [`legendre`]: the parametric baseline, a 2-D Legendre least-squares fit.
 //! - [`attitude`]: Wahba's problem with covariance and outlier gating.
+//! - [`bootstrap`]: the paper's Case 2 learning reference (section 3.2, the N0 bootstrap).
 //! - [`scoring`]: residual distortion after correction on a dense grid (worst case, RMS).
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
@@ -19,6 +20,7 @@
 pub mod atomic_file;
 pub mod attitude;
 pub mod bench;
+pub mod bootstrap;
 pub mod calibrate;
 pub mod catalog;
 pub mod checkpoint;

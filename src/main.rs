@@ -74,7 +74,7 @@ struct RunArgs {
     /// input.replay_pace: recorded or fast.
     #[arg(long)]
     replay_pace: Option<String>,
-    /// learning.mode: external, self or off.
+    /// learning.mode: external, self, bootstrap or off.
     #[arg(long)]
     learning: Option<String>,
     /// learning.reference_listen: UDP address for reference-attitude packets.

@@ -6,6 +6,7 @@
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.
 
 use crate::attitude::{solve_gated, AttitudeSolution, Gate, Observation};
+use crate::bootstrap::{Bootstrap, BootstrapCounters, BootstrapSettings};
 use crate::catalog::Catalog;
 use crate::detector::Detector;
 use crate::distortion::Covariates;
@@ -25,6 +26,8 @@ pub enum LearningSource {
     External,
     /// The daemon's own multi-star solution: Case 1 with many stars per frame.
     SelfSolution,
+    /// The paper's Case 2 (section 3.2): the N0 bootstrap of [`crate::bootstrap`].
+    Bootstrap,
 }
 
 impl LearningSource {
@@ -34,15 +37,17 @@ impl LearningSource {
             Self::Off => "off",
             Self::External => "external",
             Self::SelfSolution => "self",
+            Self::Bootstrap => "bootstrap",
         }
     }
 
-    /// Parse `off`, `external` or `self`.
+    /// Parse `off`, `external`, `self` or `bootstrap`.
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "off" => Some(Self::Off),
             "external" => Some(Self::External),
             "self" => Some(Self::SelfSolution),
+            "bootstrap" => Some(Self::Bootstrap),
             _ => None,
         }
     }
@@ -109,6 +114,8 @@ pub struct CorrectedExposure {
     pub attitude: Option<AttitudeSolution>,
     /// `q_body_icrs` through the configured mounting.
     pub q_body_icrs: Option<UnitQuaternion<f64>>,
+    /// The tracker's own attitude from the telemetry, when it carries one flagged valid.
+    pub tracker_attitude: Option<UnitQuaternion<f64>>,
 }
 
 /// The pipeline: catalogue, model and counters.
@@ -119,6 +126,7 @@ pub struct Pipeline {
     model: OnlineGrnn,
     source: LearningSource,
     counters: PipelineCounters,
+    bootstrap: Bootstrap,
 }
 
 impl Pipeline {
@@ -135,7 +143,19 @@ impl Pipeline {
             model,
             source,
             counters: PipelineCounters::default(),
+            bootstrap: Bootstrap::new(BootstrapSettings::default()),
         }
+    }
+
+    /// Set the bootstrap's `gamma` and prior source (for [`LearningSource::Bootstrap`]).
+    pub fn with_bootstrap(mut self, settings: BootstrapSettings) -> Self {
+        self.bootstrap = Bootstrap::new(settings);
+        self
+    }
+
+    /// What the bootstrap did (zero unless the source is bootstrap).
+    pub fn bootstrap_counters(&self) -> &BootstrapCounters {
+        self.bootstrap.counters()
     }
 
     /// The model.
@@ -241,6 +261,10 @@ impl Pipeline {
             stars,
             attitude,
             q_body_icrs,
+            tracker_attitude: exposure
+                .attitude
+                .filter(|a| a.valid && a.q_stu_icrs.iter().all(|v| v.is_finite()))
+                .map(|a| crate::geometry::quat_from_wxyz(a.q_stu_icrs)),
         }
     }
 
@@ -311,15 +335,52 @@ impl Pipeline {
         exposure: &CorrectedExposure,
         learned_samples: &mut Vec<Sample>,
     ) -> usize {
-        match &exposure.attitude {
-            // Fewer than 4 stars leave the solution too dependent on each star to teach anything.
-            Some(a) if a.stars_used() >= 4 => {
+        match valid_solution(exposure) {
+            Some(a) => {
                 let q = a.q_stu_icrs;
                 self.learn_stars(exposure, &q, true, learned_samples)
             }
-            _ => 0,
+            None => 0,
         }
     }
+
+    /// Learn from the N0 bootstrap (the `bootstrap` source, paper section 3.2): the exposure's
+    /// reference is the bootstrapped attitude of [`crate::bootstrap`]; only exposures with a
+    /// valid solution are considered, and only the stars it kept are learned.
+    pub fn learn_bootstrapped(
+        &mut self,
+        exposure: &CorrectedExposure,
+        learned_samples: &mut Vec<Sample>,
+    ) -> usize {
+        let Some(solution) = valid_solution(exposure).map(|a| a.q_stu_icrs) else {
+            return 0;
+        };
+        let f = self.settings.detector.focal_px();
+        match self.bootstrap.reference(exposure, &solution, f) {
+            Some(r) => self.learn_stars(exposure, &r.q_stu_icrs, true, learned_samples),
+            None => 0,
+        }
+    }
+
+    /// Learn with whichever source is configured and needs no outside reference (`self` or
+    /// `bootstrap`); `off` and `external` learn nothing here.
+    pub fn learn_autonomous(
+        &mut self,
+        exposure: &CorrectedExposure,
+        learned_samples: &mut Vec<Sample>,
+    ) -> usize {
+        match self.source {
+            LearningSource::SelfSolution => self.learn_from_own_solution(exposure, learned_samples),
+            LearningSource::Bootstrap => self.learn_bootstrapped(exposure, learned_samples),
+            LearningSource::Off | LearningSource::External => 0,
+        }
+    }
+}
+
+/// The solution an autonomous source may learn from: the rule both `self` and `bootstrap` use.
+/// Fewer than 4 stars leave the solution too dependent on each star to teach anything.
+fn valid_solution(exposure: &CorrectedExposure) -> Option<&AttitudeSolution> {
+    exposure.attitude.as_ref().filter(|a| a.stars_used() >= 4)
 }
 
 #[cfg(test)]

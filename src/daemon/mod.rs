@@ -338,6 +338,8 @@ pub async fn run(
     let mut tuner = SigmaTuner::new(&settings, 0.0);
     let mut model = initial_model(&settings, &tuner)?;
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
+    model.set_gauge(settings.gauge);
+    model.refresh();
     if settings.start_frozen {
         model.set_frozen(true);
     } else if model.is_frozen() {
@@ -366,7 +368,8 @@ pub async fn run(
         refresh_every_samples: settings.model_file.refresh_every_samples,
     };
     let source = settings.learning;
-    let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source);
+    let mut pipeline =
+        Pipeline::new(catalog, pipeline_settings, model, source).with_bootstrap(settings.bootstrap);
 
     let (input_tx, mut input_rx) = mpsc::channel(1024);
     let input_task = tokio::spawn(input::run_input(
@@ -455,7 +458,7 @@ pub async fn run(
         learned_now.clear();
         match q {
             Some(q) => pipeline.learn(exposure, q, learned_now),
-            None => pipeline.learn_from_own_solution(exposure, learned_now),
+            None => pipeline.learn_autonomous(exposure, learned_now),
         };
         tuner.observe(learned_now);
         tuner.apply(pipeline.model_mut());
@@ -508,7 +511,7 @@ pub async fn run(
                                 }
                             }
                         }
-                        LearningSource::SelfSolution => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
+                        LearningSource::SelfSolution | LearningSource::Bootstrap => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
                         LearningSource::Off => {}
                     }
                     if let Some(p) = &progress {

@@ -33,6 +33,7 @@ fn wire_mode(source: LearningSource) -> LearningMode {
         LearningSource::Off => LearningMode::Off,
         LearningSource::External => LearningMode::External,
         LearningSource::SelfSolution => LearningMode::SelfSolution,
+        LearningSource::Bootstrap => LearningMode::Bootstrap,
     }
 }
 

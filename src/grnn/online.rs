@@ -21,6 +21,7 @@
 //! that learned both sample sets.
 
 use super::fastexp::exp_nonpositive;
+use super::gauge::{project_lattice, Gauge, RigidMotion};
 use super::{ErrorEstimator, InputScale, Sample};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
@@ -182,6 +183,10 @@ pub struct OnlineGrnn {
     learned_at_refresh: u64,
     /// Whether the lattice was built from any data (learned samples or a prior).
     lattice_has_data: bool,
+    /// Which rigid component the estimate keeps (section 3.2; [`super::gauge`]).
+    gauge: Gauge,
+    /// Per covariate bin, the rigid motion the last refresh removed (zero when free).
+    gauge_removed: Vec<RigidMotion>,
 }
 
 impl OnlineGrnn {
@@ -207,6 +212,8 @@ impl OnlineGrnn {
             lattice_sigma_px: sigma_px,
             learned_at_refresh: 0,
             lattice_has_data: false,
+            gauge: Gauge::Free,
+            gauge_removed: vec![RigidMotion::default(); bins],
         })
     }
 
@@ -263,6 +270,23 @@ impl OnlineGrnn {
     /// Set the sigma for the next refresh (px).
     pub fn set_sigma_px(&mut self, sigma_px: f64) {
         self.sigma_px = sigma_px;
+    }
+
+    /// The gauge the estimate is built in.
+    pub fn gauge(&self) -> Gauge {
+        self.gauge
+    }
+
+    /// Choose the gauge for the next refresh. The accumulators are untouched (they hold what was
+    /// learned), so the choice can change at any time and a checkpoint does not carry it.
+    pub fn set_gauge(&mut self, gauge: Gauge) {
+        self.gauge = gauge;
+    }
+
+    /// The rigid motion the last refresh removed from covariate bin 0 (zero in the free gauge):
+    /// what the learned data say about the rigid component before the projection.
+    pub fn gauge_removed(&self) -> RigidMotion {
+        self.gauge_removed.first().copied().unwrap_or_default()
     }
 
     /// Bytes held by the model's storage.
@@ -437,6 +461,14 @@ impl OnlineGrnn {
                     out[qy * side + qx] = s;
                 }
             }
+            self.gauge_removed[bin] = match self.gauge {
+                Gauge::Free => RigidMotion::default(),
+                // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
+                Gauge::RigidFree => {
+                    project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
+                        .unwrap_or_default()
+                }
+            };
         }
         self.lattice_sigma_px = sigma;
         self.learned_at_refresh = self.samples_learned;
@@ -519,9 +551,12 @@ impl OnlineGrnn {
         let mut sums = [0.0; 3];
         for k in occupied() {
             let w = exp_nonpositive(-(node_distance(k) - d2_min) / (2.0 * sigma * sigma));
-            for (s, a) in sums.iter_mut().zip(self.accumulators[k]) {
-                *s += w * a;
-            }
+            let a = self.accumulators[k];
+            // The same gauge as the lattice: each bin's removed rigid motion, weighted by count.
+            let g = self.gauge_removed[k / area].at(x_px, y_px);
+            sums[0] += w * (a[0] - a[2] * g[0]);
+            sums[1] += w * (a[1] - a[2] * g[1]);
+            sums[2] += w * a[2];
         }
         Some([sums[0] / sums[2], sums[1] / sums[2]])
     }
@@ -664,6 +699,60 @@ mod tests {
             2.0
         )
         .is_err());
+    }
+
+    #[test]
+    fn rigid_free_gauge_is_blind_to_a_rigid_motion_in_the_data() {
+        // The same smooth field learned twice, once with a rigid motion added to every sample
+        // (what an attitude error common to the whole field looks like). In the rigid-free gauge
+        // the two estimates agree and carry no rigid component; in the free gauge they differ by
+        // that motion. Compared away from the edges, where a kernel average of a linear field is
+        // biased inward (the GRNN's first-order edge bias, not a rigid motion).
+        use crate::grnn::gauge::{rigid_component, RigidMotion};
+        let motion = RigidMotion {
+            shift_px: [0.04, -0.03],
+            roll_rad: 2e-4,
+        };
+        let config = OnlineGrnnConfig::new(Detector::default());
+        let build = |gauge: Gauge, with_motion: bool| {
+            let mut m = OnlineGrnn::new(config, 25.0).unwrap();
+            m.set_gauge(gauge);
+            for mut s in samples(6000, 11) {
+                if with_motion {
+                    let g = motion.at(s.x_meas_px, s.y_meas_px);
+                    s.error_px = [s.error_px[0] + g[0], s.error_px[1] + g[1]];
+                }
+                m.learn(&s);
+            }
+            m.refresh();
+            m
+        };
+        let p = Covariates::default();
+        let (a, b) = (build(Gauge::RigidFree, false), build(Gauge::RigidFree, true));
+        let (fa, fb) = (build(Gauge::Free, false), build(Gauge::Free, true));
+        let mut worst: f64 = 0.0;
+        let mut worst_free: f64 = 0.0;
+        for i in 0..=20 {
+            for j in 0..=20 {
+                let (x, y) = (-200.0 + 20.0 * i as f64, -200.0 + 20.0 * j as f64);
+                let (ea, eb) = (a.estimate(x, y, &p).unwrap(), b.estimate(x, y, &p).unwrap());
+                worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
+                let (ga, gb) = (fa.estimate(x, y, &p).unwrap(), fb.estimate(x, y, &p).unwrap());
+                let g = motion.at(x, y);
+                worst_free = worst_free
+                    .max((gb[0] - ga[0] - g[0]).abs())
+                    .max((gb[1] - ga[1] - g[1]).abs());
+            }
+        }
+        // The motion reaches 0.1 px at the corners: agreement to 3% of it.
+        assert!(worst < 3e-3, "rigid-free estimates differ by {worst} px");
+        assert!(worst_free < 3e-3, "free gauge lost the motion: {worst_free} px");
+        for m in [&a, &b] {
+            let r = rigid_component(m, &p, 8.0).unwrap().rms_over_square_px(256.0);
+            assert!(r < 1e-3, "rigid component {r} px left");
+        }
+        let removed = b.gauge_removed();
+        assert!((removed.roll_rad - a.gauge_removed().roll_rad - 2e-4).abs() < 1e-5);
     }
 
     #[test]
