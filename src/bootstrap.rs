@@ -62,12 +62,45 @@ impl PriorSource {
     }
 }
 
+/// Which centroids the two updates fit (`learning.bootstrap_positions`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Positions {
+    /// `raw`: the measured centroids `x'`, with `F = 0` in `N0` assumed, as section 3.2 is
+    /// written. The references never depend on the map.
+    #[default]
+    Raw,
+    /// `corrected`: the centroids corrected by the map learned so far: the bootstrap iterated,
+    /// the assumption `F = 0` in `N0` replaced by the current estimate of `F` there. The shifts
+    /// and the roll are then fixed by the map's gauge ([`crate::grnn::gauge`]) instead.
+    Corrected,
+}
+
+impl Positions {
+    /// The name used in the config file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Raw => "raw",
+            Self::Corrected => "corrected",
+        }
+    }
+
+    /// Parse `raw` or `corrected`.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "raw" => Some(Self::Raw),
+            "corrected" => Some(Self::Corrected),
+            _ => None,
+        }
+    }
+}
+
 /// Settings of the bootstrap.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BootstrapSettings {
     /// `gamma`, the radius of `N0` around the detector centre (px).
     pub n0_radius_px: f64,
     pub prior: PriorSource,
+    pub positions: Positions,
 }
 
 impl Default for BootstrapSettings {
@@ -77,6 +110,7 @@ impl Default for BootstrapSettings {
         Self {
             n0_radius_px: DEFAULT_N0_RADIUS_PX,
             prior: PriorSource::Solution,
+            positions: Positions::Raw,
         }
     }
 }
@@ -191,9 +225,15 @@ impl Bootstrap {
             .stars
             .iter()
             .filter(|s| s.used)
-            .map(|s| Pair {
-                measured: unproject(s.x_meas_px / focal_px, s.y_meas_px / focal_px),
-                icrs: s.icrs,
+            .map(|s| {
+                let (x, y) = match self.settings.positions {
+                    Positions::Raw => (s.x_meas_px, s.y_meas_px),
+                    Positions::Corrected => (s.x_corr_px, s.y_corr_px),
+                };
+                Pair {
+                    measured: unproject(x / focal_px, y / focal_px),
+                    icrs: s.icrs,
+                }
             })
             .collect();
         let reference = bootstrap_attitude(&pairs, &prior, self.settings.n0_radius_px / focal_px);

@@ -6,7 +6,7 @@ use crate::attitude::Gate;
 use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::online::OnlineGrnnConfig;
-use crate::bootstrap::{BootstrapSettings, PriorSource};
+use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
 use crate::grnn::gauge::Gauge;
 use crate::pipeline::LearningSource;
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
@@ -196,6 +196,8 @@ pub struct LearningFile {
     pub n0_radius_px: f64,
     /// `bootstrap`: the prior attitude, `solution`, `tracker` or `propagated`.
     pub bootstrap_prior: String,
+    /// `bootstrap`: centroids the updates fit, `raw` (as the paper writes it) or `corrected`.
+    pub bootstrap_positions: String,
     /// Where reference-attitude packets arrive (UDP), for `external`.
     pub reference_listen: String,
     /// How long an exposure waits for its reference before it is counted unmatched, ms.
@@ -221,6 +223,7 @@ impl Default for LearningFile {
             gauge: "auto".into(),
             n0_radius_px: crate::bootstrap::DEFAULT_N0_RADIUS_PX,
             bootstrap_prior: "solution".into(),
+            bootstrap_positions: "raw".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
             frozen: false,
@@ -738,6 +741,12 @@ impl ConfigFile {
                         "`{}`: expected solution, tracker or propagated",
                         l.bootstrap_prior
                     ),
+                )
+            })?,
+            positions: Positions::parse(&l.bootstrap_positions).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_positions",
+                    format!("`{}`: expected raw or corrected", l.bootstrap_positions),
                 )
             })?,
         };

@@ -12,6 +12,8 @@
 //! - [`attitude`]: Wahba's problem with covariance and outlier gating.
 //! - [`bootstrap`]: the paper's Case 2 learning reference (section 3.2, the N0 bootstrap).
 //! - [`scoring`]: residual distortion after correction on a dense grid (worst case, RMS).
+//! - [`case2`]: gauge-free scoring of calibration without a reference attitude (Case 2).
+//! - [`case2_study`]: `stu-hil case2`, the measured comparison of Case 1 with Case 2.
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
@@ -22,6 +24,8 @@ pub mod attitude;
 pub mod bench;
 pub mod bootstrap;
 pub mod calibrate;
+pub mod case2;
+pub mod case2_study;
 pub mod catalog;
 pub mod checkpoint;
 pub mod config;

@@ -41,6 +41,9 @@ enum Command {
     Demo(stu_hil::demo::DemoArgs),
     /// Measure the daemon: latency at 100 Hz over a pty, and replay throughput.
     Bench(stu_hil::bench::BenchArgs),
+    /// Calibration without a reference attitude: Case 1 (external) vs Case 2 (bootstrap, self)
+    /// on the same emulator recordings; tables and residual maps.
+    Case2(stu_hil::case2_study::Case2Args),
 }
 
 /// `stu-hil run`: every config key is also a flag. The named flags below cover the common
@@ -616,6 +619,7 @@ fn main() -> ExitCode {
         Command::Model(command) => run_model(command),
         Command::Demo(args) => stu_hil::demo::run_demo(args),
         Command::Bench(args) => stu_hil::bench::run_bench(args),
+        Command::Case2(args) => stu_hil::case2_study::run_case2(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
