@@ -10,12 +10,14 @@
 //! 3. after that last update, the remaining error of every star is its learning target
 //!    (eq 23-26, done by the pipeline with the returned attitude).
 //!
-//! An exposure with no star in `N0` is not learned from (counted). The measured positions used
-//! in steps 1 and 2 are the raw ones `x'`, as in eq 12-13, not the map-corrected ones: the
-//! bootstrapped attitude then depends on the data alone, never on what the map has learned, so
-//! the map cannot feed back into its own references. Its gauge (section 3.2: a rigid rotation
-//! cannot be told from an attitude error) is the paper's: zero distortion at the centre for the
-//! two shifts, zero mean roll of the distortion over each exposure's stars for the roll.
+//! An exposure with no star in `N0` is not learned from (counted). The positions the two updates
+//! fit are chosen by [`Positions`]: the raw centroids `x'` as the paper writes it (its gauge is
+//! then the paper's: zero distortion at the centre for the two shifts, zero mean roll of the
+//! distortion over each exposure's stars), or, by default, the centroids corrected by the map
+//! learned so far (the bootstrap iterated; the gauge is the map's rigid-free one). Measured on
+//! the emulator, the raw form is biased wherever `F` is not zero inside `N0` (the paper's own
+//! pattern has a plate-scale-like slope at the centre): the N0 stars, matched exactly by step 1,
+//! teach the map `F = 0` there, and more data do not remove a bias.
 //!
 //! The prior comes from a named source ([`PriorSource`]): the exposure's own multi-star
 //! solution, the tracker's own attitude from the telemetry, or the previous solution propagated
@@ -66,12 +68,14 @@ impl PriorSource {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Positions {
     /// `raw`: the measured centroids `x'`, with `F = 0` in `N0` assumed, as section 3.2 is
-    /// written. The references never depend on the map.
-    #[default]
+    /// written. The references never depend on the map. Biased wherever `F` is not zero in
+    /// `N0`: the N0 stars then teach the map `F = 0` there.
     Raw,
     /// `corrected`: the centroids corrected by the map learned so far: the bootstrap iterated,
     /// the assumption `F = 0` in `N0` replaced by the current estimate of `F` there. The shifts
-    /// and the roll are then fixed by the map's gauge ([`crate::grnn::gauge`]) instead.
+    /// and the roll are then fixed by the map's gauge ([`crate::grnn::gauge`]) instead. The
+    /// first pass (nothing learned yet) is the paper's as written. The default.
+    #[default]
     Corrected,
 }
 
@@ -104,13 +108,13 @@ pub struct BootstrapSettings {
 }
 
 impl Default for BootstrapSettings {
-    /// `gamma` = 100 px (see the README's Case 2 section for the measurement behind it) and the
-    /// exposure's own solution as the prior.
+    /// `gamma` = 100 px, the exposure's own solution as the prior, corrected centroids (see the
+    /// README's Case 2 section for the measurements behind each choice).
     fn default() -> Self {
         Self {
             n0_radius_px: DEFAULT_N0_RADIUS_PX,
             prior: PriorSource::Solution,
-            positions: Positions::Raw,
+            positions: Positions::Corrected,
         }
     }
 }
@@ -371,7 +375,11 @@ mod tests {
         let positions = [(5.0, 5.0), (200.0, 100.0), (-150.0, 220.0), (100.0, -200.0)];
         let p = pairs(&q_true, &positions, f, |_, _| [0.2, 0.0]);
         let r = bootstrap_attitude(&p, &q_true, 30.0 / f).unwrap();
-        assert!((r.two_axis_rad[1] - 0.2 / f).abs() < 1e-9, "{:?}", r.two_axis_rad);
+        assert!(
+            (r.two_axis_rad[1] - 0.2 / f).abs() < 1e-9,
+            "{:?}",
+            r.two_axis_rad
+        );
         assert!(r.two_axis_rad[0].abs() < 1e-9 && r.roll_rad.abs() < 1e-9);
         assert!(bootstrap_attitude(&p[1..], &q_true, 30.0 / f).is_none());
     }

@@ -132,7 +132,12 @@ mod tests {
         // scale 1e-4 (x, y) on a symmetric pattern: the scale survives (it is not rigid), whole.
         let mut stars = Vec::new();
         for e in 0..2u64 {
-            for (x, y) in [(-200.0, -200.0), (200.0, -200.0), (-200.0, 200.0), (200.0, 200.0)] {
+            for (x, y) in [
+                (-200.0, -200.0),
+                (200.0, -200.0),
+                (-200.0, 200.0),
+                (200.0, 200.0),
+            ] {
                 let (tx, ty, w) = (0.1 * e as f64 - 0.05, 0.02, 1e-4 * (e as f64 + 1.0));
                 let k = if e == 1 { 1e-4 } else { 0.0 };
                 stars.push(StarVector {

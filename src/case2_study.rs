@@ -49,6 +49,10 @@ pub struct Case2Args {
     /// Emulator seed.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Gauge of the self and bootstrap models: `rigid-free` (their default) or `free` (the map
+    /// keeps whatever rigid component the loop gives it: the behaviour before issue 9).
+    #[arg(long, default_value = "rigid-free")]
+    pub case2_gauge: String,
 }
 
 /// Exposures between two grid scores of the map.
@@ -174,7 +178,12 @@ fn record(
         .args(["--exposures", &exposures.to_string()])
         .args(["--seed", &seed.to_string()])
         .args(["--nea-px", &s.nea_px.to_string()])
-        .args(["--plate-scale-ppm-per-c", "0", "--ccd-shift-px-per-c", "0,0"])
+        .args([
+            "--plate-scale-ppm-per-c",
+            "0",
+            "--ccd-shift-px-per-c",
+            "0,0",
+        ])
         .args(["--amplitude-px", &AMPLITUDE_PX.to_string()])
         .arg("--out-file")
         .arg(&raw)
@@ -280,14 +289,15 @@ fn replay(
     rec: &Recording,
     catalog: &Arc<Catalog>,
     spec: ModeSpec,
-    sigma_px: f64,
+    study: &Study,
     checkpoints: &[u64],
 ) -> Result<ModeResult, String> {
+    let sigma_px = study.sigma_px;
     let detector = Detector::default();
     let mut model =
         OnlineGrnn::new(OnlineGrnnConfig::new(detector), sigma_px).map_err(|e| e.to_string())?;
     model.set_gauge(match spec.source {
-        LearningSource::SelfSolution | LearningSource::Bootstrap => Gauge::RigidFree,
+        LearningSource::SelfSolution | LearningSource::Bootstrap => study.case2_gauge,
         LearningSource::External | LearningSource::Off => Gauge::Free,
     });
     let mut pipeline = Pipeline::new(
@@ -364,6 +374,12 @@ fn replay(
     })
 }
 
+/// Settings shared by every replay of a study.
+struct Study {
+    sigma_px: f64,
+    case2_gauge: Gauge,
+}
+
 /// The first checkpoint from which `mode` stays within 1.2x of `reference`.
 fn within(mode: &ModeResult, reference: &ModeResult) -> Option<u64> {
     let mut first = None;
@@ -416,12 +432,24 @@ fn residual_map(truth: &dyn DistortionField, model: &OnlineGrnn, title: String) 
 }
 
 fn mode_name(spec: &ModeSpec) -> &'static str {
-    spec.source.name()
+    match (spec.source, spec.bootstrap.positions) {
+        (LearningSource::Bootstrap, Positions::Raw) => "bootstrap-raw",
+        (source, _) => source.name(),
+    }
 }
 
 /// Run the study and write `out/case2/tables.md` and the residual maps.
 pub fn run_case2(args: Case2Args) -> Result<(), String> {
     let sim = emulator_binary()?;
+    let study = Study {
+        sigma_px: args.sigma_px,
+        case2_gauge: Gauge::parse(&args.case2_gauge).ok_or_else(|| {
+            format!(
+                "--case2-gauge {}: expected free or rigid-free",
+                args.case2_gauge
+            )
+        })?,
+    };
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let detector = Detector::default();
     let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
@@ -439,7 +467,10 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
         vec![
             (Truth::Shape(Shape::Paper), "paper".to_string()),
             (Truth::Shape(Shape::Radial), "radial".to_string()),
-            (Truth::Grid(grid_path.clone()), "grid (legendre:5)".to_string()),
+            (
+                Truth::Grid(grid_path.clone()),
+                "grid (legendre:5)".to_string(),
+            ),
         ]
     };
     let noises: &[f64] = if args.quick { &[0.05] } else { &[0.02, 0.05] };
@@ -453,6 +484,13 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
         ModeSpec::plain(LearningSource::Off),
         ModeSpec::plain(LearningSource::External),
         ModeSpec::plain(LearningSource::Bootstrap),
+        ModeSpec {
+            source: LearningSource::Bootstrap,
+            bootstrap: BootstrapSettings {
+                positions: Positions::Raw,
+                ..BootstrapSettings::default()
+            },
+        },
         ModeSpec::plain(LearningSource::SelfSolution),
     ];
     let mut residual_table = String::new();
@@ -493,7 +531,7 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
                 );
                 let results: Vec<ModeResult> = modes
                     .iter()
-                    .map(|m| replay(&rec, &catalog, *m, args.sigma_px, &checkpoints))
+                    .map(|m| replay(&rec, &catalog, *m, &study, &checkpoints))
                     .collect::<Result<_, _>>()?;
                 let external = &results[1];
                 for (spec, r) in modes.iter().zip(&results) {
@@ -575,7 +613,10 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
         "| distortion (slew, NEA 0.05 px) | prior | positions | gamma px | exposures with an N0 star | residual at {} (px, grid) | stars, last third | cross / roll RMS (\"), last window |",
         heads.join(" / ")
     );
-    let _ = writeln!(gamma_table, "| --- | --- | --- | --- | --- | --- | --- | --- |");
+    let _ = writeln!(
+        gamma_table,
+        "| --- | --- | --- | --- | --- | --- | --- | --- |"
+    );
     let gamma_truths = if args.quick {
         vec![(Truth::Shape(Shape::Paper), "paper".to_string())]
     } else {
@@ -601,8 +642,10 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
                 specs.push((PriorSource::Solution, gamma, positions));
             }
         }
-        specs.push((PriorSource::Tracker, DEFAULT_N0_RADIUS_PX, Positions::Raw));
-        specs.push((PriorSource::Propagated, DEFAULT_N0_RADIUS_PX, Positions::Raw));
+        for positions in [Positions::Raw, Positions::Corrected] {
+            specs.push((PriorSource::Tracker, DEFAULT_N0_RADIUS_PX, positions));
+            specs.push((PriorSource::Propagated, DEFAULT_N0_RADIUS_PX, positions));
+        }
         for (prior, gamma, positions) in specs {
             let spec = ModeSpec {
                 source: LearningSource::Bootstrap,
@@ -612,7 +655,7 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
                     positions,
                 },
             };
-            let r = replay(&rec, &catalog, spec, args.sigma_px, &checkpoints)?;
+            let r = replay(&rec, &catalog, spec, &study, &checkpoints)?;
             let res: Vec<String> = checkpoints
                 .iter()
                 .map(|&c| format!("{:.4}", r.at(c)))
@@ -639,6 +682,9 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
     crate::atomic_file::write_atomic(&path, text.as_bytes())
         .map_err(|e| format!("{}: {e}", path.display()))?;
     println!("{text}");
-    eprintln!("case2: tables in {}, maps residual-*.svg/png", path.display());
+    eprintln!(
+        "case2: tables in {}, maps residual-*.svg/png",
+        path.display()
+    );
     Ok(())
 }

@@ -3,11 +3,11 @@
 //! Errors name the key (`input.baud: ...`).
 
 use crate::attitude::Gate;
+use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
 use crate::detector::Detector;
 use crate::geometry::euler123;
-use crate::grnn::online::OnlineGrnnConfig;
-use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
 use crate::grnn::gauge::Gauge;
+use crate::grnn::online::OnlineGrnnConfig;
 use crate::pipeline::LearningSource;
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -223,7 +223,7 @@ impl Default for LearningFile {
             gauge: "auto".into(),
             n0_radius_px: crate::bootstrap::DEFAULT_N0_RADIUS_PX,
             bootstrap_prior: "solution".into(),
-            bootstrap_positions: "raw".into(),
+            bootstrap_positions: "corrected".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
             frozen: false,

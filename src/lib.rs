@@ -16,6 +16,7 @@
 //! - [`case2_study`]: `stu-hil case2`, the measured comparison of Case 1 with Case 2.
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
+//! - [`calibrate_record`]: offline calibration from a truth-free recorded stream (Case 1 or 2).
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
@@ -24,6 +25,7 @@ pub mod attitude;
 pub mod bench;
 pub mod bootstrap;
 pub mod calibrate;
+pub mod calibrate_record;
 pub mod case2;
 pub mod case2_study;
 pub mod catalog;

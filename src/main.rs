@@ -41,6 +41,9 @@ enum Command {
     Demo(stu_hil::demo::DemoArgs),
     /// Measure the daemon: latency at 100 Hz over a pty, and replay throughput.
     Bench(stu_hil::bench::BenchArgs),
+    /// Learn a map from a recorded raw telemetry stream (no truth needed): external (with a
+    /// reference CSV), bootstrap or self; export it as a grid or a checkpoint.
+    CalibrateRecord(stu_hil::calibrate_record::CalibrateRecordArgs),
     /// Calibration without a reference attitude: Case 1 (external) vs Case 2 (bootstrap, self)
     /// on the same emulator recordings; tables and residual maps.
     Case2(stu_hil::case2_study::Case2Args),
@@ -620,6 +623,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => stu_hil::demo::run_demo(args),
         Command::Bench(args) => stu_hil::bench::run_bench(args),
         Command::Case2(args) => stu_hil::case2_study::run_case2(args),
+        Command::CalibrateRecord(args) => stu_hil::calibrate_record::run_calibrate_record(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -90,18 +90,7 @@ impl RigidFit {
     pub fn add(&mut self, x_px: f64, y_px: f64, d: [f64; 2], weight: f64) {
         // Rows of the design matrix: d_x = [1, 0, -y] . (t_x, t_y, w), d_y = [0, 1, x] . (...).
         let (x, y) = (x_px, y_px);
-        self.normal += weight
-            * Matrix3::new(
-                1.0,
-                0.0,
-                -y,
-                0.0,
-                1.0,
-                x,
-                -y,
-                x,
-                x * x + y * y,
-            );
+        self.normal += weight * Matrix3::new(1.0, 0.0, -y, 0.0, 1.0, x, -y, x, x * x + y * y);
         self.rhs += weight * Vector3::new(d[0], d[1], -y * d[0] + x * d[1]);
         self.count += 1;
     }
@@ -207,7 +196,10 @@ mod tests {
         let side = 9;
         let mut nodes: Vec<[f64; 3]> = (0..side * side)
             .map(|k| {
-                let (x, y) = (-256.0 + 64.0 * (k % side) as f64, -256.0 + 64.0 * (k / side) as f64);
+                let (x, y) = (
+                    -256.0 + 64.0 * (k % side) as f64,
+                    -256.0 + 64.0 * (k / side) as f64,
+                );
                 let d = 2.0 + (k % 5) as f64; // uneven kernel density
                 let e = [0.05 - 1e-4 * y + 0.01 * (x / 90.0).sin(), 0.02 + 1e-4 * x];
                 [d * e[0], d * e[1], d]
@@ -217,7 +209,10 @@ mod tests {
         assert!(removed.rms_over_square_px(256.0) > 0.01);
         let mut after = RigidFit::new();
         for (k, n) in nodes.iter().enumerate() {
-            let (x, y) = (-256.0 + 64.0 * (k % side) as f64, -256.0 + 64.0 * (k / side) as f64);
+            let (x, y) = (
+                -256.0 + 64.0 * (k % side) as f64,
+                -256.0 + 64.0 * (k / side) as f64,
+            );
             after.add(x, y, [n[0] / n[2], n[1] / n[2]], 1.0);
         }
         assert!(after.solve().unwrap().rms_over_square_px(256.0) < 1e-12);

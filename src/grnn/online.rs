@@ -728,7 +728,10 @@ mod tests {
             m
         };
         let p = Covariates::default();
-        let (a, b) = (build(Gauge::RigidFree, false), build(Gauge::RigidFree, true));
+        let (a, b) = (
+            build(Gauge::RigidFree, false),
+            build(Gauge::RigidFree, true),
+        );
         let (fa, fb) = (build(Gauge::Free, false), build(Gauge::Free, true));
         let mut worst: f64 = 0.0;
         let mut worst_free: f64 = 0.0;
@@ -737,7 +740,10 @@ mod tests {
                 let (x, y) = (-200.0 + 20.0 * i as f64, -200.0 + 20.0 * j as f64);
                 let (ea, eb) = (a.estimate(x, y, &p).unwrap(), b.estimate(x, y, &p).unwrap());
                 worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
-                let (ga, gb) = (fa.estimate(x, y, &p).unwrap(), fb.estimate(x, y, &p).unwrap());
+                let (ga, gb) = (
+                    fa.estimate(x, y, &p).unwrap(),
+                    fb.estimate(x, y, &p).unwrap(),
+                );
                 let g = motion.at(x, y);
                 worst_free = worst_free
                     .max((gb[0] - ga[0] - g[0]).abs())
@@ -746,9 +752,14 @@ mod tests {
         }
         // The motion reaches 0.1 px at the corners: agreement to 3% of it.
         assert!(worst < 3e-3, "rigid-free estimates differ by {worst} px");
-        assert!(worst_free < 3e-3, "free gauge lost the motion: {worst_free} px");
+        assert!(
+            worst_free < 3e-3,
+            "free gauge lost the motion: {worst_free} px"
+        );
         for m in [&a, &b] {
-            let r = rigid_component(m, &p, 8.0).unwrap().rms_over_square_px(256.0);
+            let r = rigid_component(m, &p, 8.0)
+                .unwrap()
+                .rms_over_square_px(256.0);
             assert!(r < 1e-3, "rigid component {r} px left");
         }
         let removed = b.gauge_removed();

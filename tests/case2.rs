@@ -1,0 +1,477 @@
+//! Calibration without a reference attitude (issue 9, paper section 3.2), end to end.
+//!
+//! - The honest emulator: the tracker's own attitude is a Wahba solution on its distorted
+//!   centroids, so a known rigid shift of the whole field shows up in it exactly.
+//! - Case 1 vs Case 2 over a pty: stu-sim and `stu-hil run` as separate processes, built-in
+//!   `paper` and `radial` 0.1 px distortions, slew 0.2 deg/s, 3 000 exposures at 100 Hz, default
+//!   noise, `--no-tracker-attitude`. Learning off, `external`, `bootstrap` and `self` each run
+//!   against their own emulator with the same seed (the emulator is deterministic, so the four
+//!   see the same exposures), concurrently. Scored on the emulator's truth CSV with the
+//!   gauge-free residual of `stu_hil::case2`.
+//! - A reference-free replay of 10^5 exposures: the map's global rigid component stays below
+//!   0.005 px at every checkpoint the daemon writes.
+
+mod daemon_support;
+mod sim_support;
+
+use daemon_support::{free_port, Daemon};
+use nalgebra::UnitQuaternion;
+use sim_support::*;
+use std::collections::HashMap;
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use stu_hil::attitude::error_vector;
+use stu_hil::case2::{attitude_stats, gauge_free_rms, AttitudeStats, StarVector};
+use stu_hil::detector::Detector;
+use stu_hil::distortion::Covariates;
+use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::grnn::gauge::{rigid_component, Gauge};
+use stu_hil::grnn::online::OnlineGrnnConfig;
+use stu_protocols::uart::UartDecoder;
+use stu_protocols::{TelemetryDecoder, TelemetryEvent};
+
+const EXPOSURES: u64 = 3_000;
+
+fn truth_quat(r: &Row) -> UnitQuaternion<f64> {
+    quat_from_wxyz([
+        r.f("q_stu_icrs_w"),
+        r.f("q_stu_icrs_x"),
+        r.f("q_stu_icrs_y"),
+        r.f("q_stu_icrs_z"),
+    ])
+}
+
+#[test]
+fn the_trackers_own_attitude_carries_a_rigid_shift_of_its_centroids() {
+    // A truth grid that shifts every centroid by +0.5 px in x, no noise: the tracker's Wahba
+    // solution on those centroids is off by a rotation of 0.5 / f rad about STU +y (a star at
+    // the centre moves to x = f phi_y, eq 7 and 10). With --tracker-attitude truth-noise and no noise it is
+    // the truth itself.
+    let dir = scratch("case2-tracker");
+    let grid = dir.join("shift.csv");
+    let mut text = String::from("x_px,y_px,dx_px,dy_px\n");
+    for iy in 0..=8 {
+        for ix in 0..=8 {
+            let (x, y) = (-256.0 + 64.0 * ix as f64, -256.0 + 64.0 * iy as f64);
+            text.push_str(&format!("{x},{y},0.5,0\n"));
+        }
+    }
+    std::fs::write(&grid, text).unwrap();
+    let f = Detector::default().focal_px();
+    for (mode, expected_y) in [("solve", 0.5 / f), ("truth-noise", 0.0)] {
+        let (raw, truth) = (
+            dir.join(format!("{mode}.bin")),
+            dir.join(format!("{mode}.csv")),
+        );
+        let sim = Sim::spawn(&[
+            "--out-file",
+            raw.to_str().unwrap(),
+            "--truth",
+            truth.to_str().unwrap(),
+            "--rate",
+            "0",
+            "--exposures",
+            "50",
+            "--nea-px",
+            "0",
+            "--plate-scale-ppm-per-c",
+            "0",
+            "--ccd-shift-px-per-c",
+            "0,0",
+            "--distortion-grid",
+            grid.to_str().unwrap(),
+            "--tracker-attitude",
+            mode,
+            "--attitude-noise-arcsec",
+            "0",
+        ]);
+        assert!(sim.wait(Duration::from_secs(30)));
+        let (_, rows) = read_truth(&truth);
+        let truth_q: HashMap<u64, UnitQuaternion<f64>> = rows
+            .iter()
+            .map(|r| (r.u("exposure"), truth_quat(r)))
+            .collect();
+        let mut decoder = UartDecoder::new();
+        let mut events = Vec::new();
+        decoder.push(&std::fs::read(&raw).unwrap(), 0, &mut events);
+        let mut checked = 0;
+        for e in events.iter().filter_map(|e| match e {
+            TelemetryEvent::Exposure(x) => Some(x),
+            _ => None,
+        }) {
+            let a = e.attitude.expect("tracker attitude in the telemetry");
+            assert!(a.valid);
+            let err = error_vector(
+                &quat_from_wxyz(a.q_stu_icrs),
+                &truth_q[&u64::from(e.counter)],
+            );
+            // A uniform shift is a rotation only to first order in the field angle: off-centre
+            // stars move by phi f (1 + x^2 / f^2) under the gnomonic projection (eq 10-11), so the
+            // rotation that explains the shift is up to 0.5% smaller and picks up a small roll.
+            let arcsec = (1.0f64 / 3600.0).to_radians();
+            assert!(
+                err.x.abs() < 0.01 * arcsec
+                    && (err.y - expected_y).abs() <= 0.005 * expected_y + 0.01 * arcsec
+                    && err.z.abs() < 0.5 * arcsec,
+                "{mode}: error {err:?} rad, expected y {expected_y}"
+            );
+            checked += 1;
+        }
+        assert_eq!(checked, 50);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// One emulator + daemon pair over a pty, learning in `mode`.
+struct PtyRun {
+    dir: PathBuf,
+}
+
+/// What a run measured on its last third.
+#[derive(Debug, Clone, Copy)]
+struct Scored {
+    residual_px: f64,
+    distortion_px: f64,
+    attitude: AttitudeStats,
+}
+
+fn start_pair(
+    distortion: &str,
+    label: &str,
+    mode: &str,
+    extra: &[&str],
+) -> (Sim, Daemon, UdpSocket, PtyRun) {
+    let dir = scratch(&format!("case2-{distortion}-{label}"));
+    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+    let ref_port = free_port().to_string();
+    let exposures = EXPOSURES.to_string();
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--rate",
+        "100",
+        "--exposures",
+        &exposures,
+        "--slew-rate",
+        "0.2",
+        "--distortion",
+        distortion,
+        "--amplitude-px",
+        "0.1",
+        "--no-tracker-attitude",
+        "--seed",
+        "3",
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut args: Vec<String> = [
+        "--input",
+        "uart",
+        "--device",
+        link.to_str().unwrap(),
+        "--learning",
+        mode,
+        "--reference-listen",
+        &format!("127.0.0.1:{ref_port}"),
+        "--udp",
+        &ground.local_addr().unwrap().to_string(),
+        "--log-dir",
+        dir.to_str().unwrap(),
+        "--checkpoint",
+        dir.join("model.ckpt").to_str().unwrap(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let daemon = Daemon::run(&args, None);
+    (sim, daemon, ground, PtyRun { dir })
+}
+
+/// Score a finished run on its last third: gauge-free residual `r = corrected - measured + d`
+/// and distortion `d` per exposure on the truth CSV, and the forwarded attitude (the lossless
+/// log) against the true attitude.
+fn score(run: &PtyRun) -> Scored {
+    let (_, truth) = read_truth(&run.dir.join("truth.csv"));
+    let from = EXPOSURES * 2 / 3;
+    let stars =
+        daemon_support::star_residuals(&truth, &run.dir.join("corrected.csv"), |e| e >= from);
+    let vectors = |pick: fn(&daemon_support::StarResidual) -> [f64; 2]| -> Vec<StarVector> {
+        stars
+            .iter()
+            .map(|s| StarVector {
+                exposure: s.exposure,
+                x_px: s.x_meas_px,
+                y_px: s.y_meas_px,
+                v: pick(s),
+            })
+            .collect()
+    };
+    let (residual_px, n) = gauge_free_rms(&vectors(|s| s.r));
+    let (distortion_px, _) = gauge_free_rms(&vectors(|s| s.d));
+    assert!(n > 10_000, "only {n} stars scored");
+    let truth_q: HashMap<u64, UnitQuaternion<f64>> = truth
+        .iter()
+        .map(|r| (r.u("exposure"), truth_quat(r)))
+        .collect();
+    let (_, attitude_rows) = read_truth(&run.dir.join("corrected_attitude.csv"));
+    let errors: Vec<_> = attitude_rows
+        .iter()
+        .filter(|a| a.u("valid") == 1 && a.u("exposure") >= from)
+        .filter_map(|a| {
+            let q = truth_q.get(&a.u("exposure"))?;
+            Some(error_vector(&truth_quat(a), q))
+        })
+        .collect();
+    assert!(errors.len() > 800, "{} attitudes scored", errors.len());
+    Scored {
+        residual_px,
+        distortion_px,
+        attitude: attitude_stats(&errors),
+    }
+}
+
+/// Off, external, bootstrap (default and raw) and self on one distortion, concurrently; each
+/// scored.
+fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
+    let modes: [(&str, &str, &[&str]); 5] = [
+        ("off", "off", &[]),
+        ("external", "external", &[]),
+        ("bootstrap", "bootstrap", &[]),
+        (
+            "bootstrap-raw",
+            "bootstrap",
+            &["--set", "learning.bootstrap_positions=raw"],
+        ),
+        ("self", "self", &[]),
+    ];
+    let mut running = Vec::new();
+    for (label, mode, extra) in modes {
+        running.push((label, start_pair(distortion, label, mode, extra)));
+    }
+    let mut out = HashMap::new();
+    for (mode, (sim, mut daemon, ground, run)) in running {
+        assert!(sim.wait(Duration::from_secs(90)), "{mode}: stu-sim failed");
+        // The daemon has read everything once the pty is gone; let it log the last exposures.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let log = run.dir.join("corrected_attitude.csv");
+        let mut last_len = 0;
+        while Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(300));
+            let len = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
+            if len == last_len && len > 0 {
+                break;
+            }
+            last_len = len;
+        }
+        daemon.signal(libc::SIGTERM);
+        assert!(
+            daemon.wait(Duration::from_secs(10)),
+            "{mode}: daemon did not stop"
+        );
+        drop(ground);
+        let s = score(&run);
+        eprintln!(
+            "{distortion} {mode}: gauge-free residual {:.4} px of {:.4} px ({:.3}); attitude cross {:.3}\" roll {:.2}\"",
+            s.residual_px,
+            s.distortion_px,
+            s.residual_px / s.distortion_px,
+            s.attitude.cross_rms_arcsec,
+            s.attitude.roll_rms_arcsec
+        );
+        let _ = std::fs::remove_dir_all(&run.dir);
+        out.insert(mode, s);
+    }
+    out
+}
+
+fn assert_case2_bars(distortion: &str) -> HashMap<&'static str, Scored> {
+    let s = compare_modes(distortion);
+    let (off, ext, boot, own) = (s["off"], s["external"], s["bootstrap"], s["self"]);
+    assert!(
+        boot.residual_px <= 0.2 * boot.distortion_px,
+        "{distortion}: bootstrap leaves {:.4} px of {:.4} px",
+        boot.residual_px,
+        boot.distortion_px
+    );
+    assert!(
+        own.residual_px <= 1.2 * ext.residual_px,
+        "{distortion}: self {:.4} px vs external {:.4} px",
+        own.residual_px,
+        ext.residual_px
+    );
+    for (mode, m) in [("bootstrap", boot), ("self", own)] {
+        assert!(
+            m.attitude.cross_rms_arcsec <= off.attitude.cross_rms_arcsec
+                && m.attitude.roll_rms_arcsec <= off.attitude.roll_rms_arcsec,
+            "{distortion} {mode}: attitude {:?} vs learning off {:?}",
+            m.attitude,
+            off.attitude
+        );
+    }
+    s
+}
+
+#[test]
+fn case2_over_a_pty_paper_distortion() {
+    let s = assert_case2_bars("paper");
+    // The paper's pattern slopes at the centre (a 0.12% plate scale), so the scheme as written
+    // (raw centroids, F = 0 assumed in N0) teaches the map F = 0 there: biased well beyond the
+    // iterated default.
+    let (raw, boot) = (s["bootstrap-raw"], s["bootstrap"]);
+    assert!(
+        raw.residual_px > 2.0 * boot.residual_px,
+        "bootstrap as written {:.4} px vs default {:.4} px",
+        raw.residual_px,
+        boot.residual_px
+    );
+}
+
+#[test]
+fn case2_over_a_pty_radial_distortion() {
+    let s = assert_case2_bars("radial");
+    // Radial is flat at the centre (F ~ r^3): the N0 assumption holds and the scheme as written
+    // meets the same bar.
+    let raw = s["bootstrap-raw"];
+    assert!(
+        raw.residual_px <= 0.2 * raw.distortion_px,
+        "radial: bootstrap as written leaves {:.4} px of {:.4} px",
+        raw.residual_px,
+        raw.distortion_px
+    );
+}
+
+/// Copy the newest checkpoint (written atomically by rename) and load it.
+fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::grnn::online::OnlineGrnn> {
+    std::fs::copy(path, copy).ok()?;
+    let layout = OnlineGrnnConfig::new(Detector::default());
+    let _ = std::fs::remove_file(copy.with_extension("ckpt.prev"));
+    stu_hil::checkpoint::load(copy, &layout)
+        .ok()
+        .flatten()
+        .map(|l| l.model)
+}
+
+#[test]
+fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
+    let dir = scratch("case2-replay");
+    let raw = dir.join("raw.bin");
+    let sim = Sim::spawn(&[
+        "--out-file",
+        raw.to_str().unwrap(),
+        "--rate",
+        "0",
+        "--exposure-interval",
+        "0.01",
+        "--exposures",
+        "100000",
+        "--no-tracker-attitude",
+        "--distortion",
+        "legendre:5",
+        "--misalign-arcsec",
+        "20,-10,60",
+        "--seed",
+        "9",
+    ]);
+    assert!(sim.wait(Duration::from_secs(120)));
+    let p = Covariates::default();
+    for mode in ["self", "bootstrap"] {
+        let ckpt = dir.join(format!("{mode}.ckpt"));
+        let port = free_port();
+        let args: Vec<String> = [
+            "--input",
+            "replay",
+            "--replay",
+            raw.to_str().unwrap(),
+            "--replay-pace",
+            "fast",
+            "--learning",
+            mode,
+            "--udp",
+            &format!("127.0.0.1:{port}"),
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--set",
+            "checkpoint.every_s=0.05",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        let mut daemon = Daemon::run(&args, None);
+        let copy = dir.join("snapshot.ckpt");
+        let mut seen: Vec<u64> = Vec::new();
+        // The served map (rigid-free gauge) for both modes; for `self` also the learned data
+        // themselves (free gauge): its references are then not feeding a rotation back into the
+        // map. `bootstrap` data hold the N0 gauge instead (the distortion at the centre).
+        let mut worst: f64 = 0.0;
+        let mut worst_data: f64 = 0.0;
+        let mut check = |model: stu_hil::grnn::online::OnlineGrnn, seen: &mut Vec<u64>| {
+            if seen.last() == Some(&model.samples_learned()) || model.samples_learned() == 0 {
+                return;
+            }
+            seen.push(model.samples_learned());
+            // As the daemon serves it (rigid-free gauge), and as the learned data hold it.
+            for gauge in [Gauge::RigidFree, Gauge::Free] {
+                let mut m = model.clone();
+                m.set_gauge(gauge);
+                m.refresh();
+                let rigid = rigid_component(&m, &p, 8.0).unwrap();
+                let rms = rigid.rms_over_square_px(256.0);
+                match gauge {
+                    Gauge::RigidFree => worst = worst.max(rms),
+                    Gauge::Free => worst_data = worst_data.max(rms),
+                }
+                eprintln!(
+                    "{mode}: {} samples, {} gauge: rigid component {rms:.5} px (shift {:.4}, {:.4} px, roll {:.2}\")",
+                    m.samples_learned(),
+                    gauge.name(),
+                    rigid.shift_px[0],
+                    rigid.shift_px[1],
+                    rigid.roll_rad.to_degrees() * 3600.0
+                );
+            }
+        };
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let ended = loop {
+            if let Ok(Some(status)) = daemon.0.try_wait() {
+                break status.success();
+            }
+            if Instant::now() > deadline {
+                panic!("{mode}: replay did not finish");
+            }
+            if let Some(model) = snapshot(&ckpt, &copy) {
+                check(model, &mut seen);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert!(ended, "{mode}: the daemon failed");
+        if let Some(model) = snapshot(&ckpt, &copy) {
+            check(model, &mut seen);
+        }
+        assert!(
+            seen.len() >= 5,
+            "{mode}: only {} checkpoints seen",
+            seen.len()
+        );
+        assert!(
+            *seen.last().unwrap() > 500_000,
+            "{mode}: {} samples learned",
+            seen.last().unwrap()
+        );
+        assert!(worst < 0.005, "{mode}: rigid component up to {worst:.5} px");
+        if mode == "self" {
+            assert!(
+                worst_data < 0.005,
+                "self: the learned data carry a rigid component up to {worst_data:.5} px"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
