@@ -30,7 +30,7 @@ fn exposures(catalog: &Catalog, count: usize) -> Vec<Exposure> {
         let q = attitude_from_boresight(
             rng.uniform_in(0.0, std::f64::consts::TAU),
             rng.uniform_in(-1.2, 1.2),
-            rng.uniform_in(0.0, 6.28),
+            rng.uniform_in(0.0, std::f64::consts::TAU),
         );
         let view = catalog.stars_in_view(&q, &detector, 7.0, 2026.0);
         if view.len() < 15 {

@@ -25,7 +25,7 @@ use crate::grnn::ErrorEstimator;
 use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
 use nalgebra::UnitQuaternion;
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use stu_protocols::slcan::SlcanCanDecoder;
 use stu_protocols::uart::UartDecoder;
@@ -75,7 +75,7 @@ pub struct CalibrateRecordArgs {
 }
 
 /// Reference attitudes by exposure counter from a CSV.
-fn read_references(path: &PathBuf) -> Result<HashMap<u32, UnitQuaternion<f64>>, String> {
+fn read_references(path: &Path) -> Result<HashMap<u32, UnitQuaternion<f64>>, String> {
     let table = CsvTable::read(path).map_err(|e| e.to_string())?;
     table.require_rows().map_err(|e| e.to_string())?;
     let mut cols = [0usize; 5];

@@ -4,7 +4,7 @@
 //! which move every star by the same amount on a narrow field) and a roll about the boresight --
 //! cannot be told from an attitude error: the misalignment `dT(theta)` of eq 5-6 and the
 //! attitude error `dA(phi_k)` enter eq 7 only as their sum `theta + T_bar phi_k`. Shuster and
-//! Lopes (the paper's reference [7]) resolve this by parametrising `F1, F2` so that they carry no
+//! Lopes (the paper's reference 7) resolve this by parametrising `F1, F2` so that they carry no
 //! rotation. This module does the same for the bounded GRNN: it fits the rigid motion
 //! `g(x, y) = (t_x - w y, t_y + w x)` (pixels; `w` in rad) to the map over its lattice nodes and
 //! subtracts it, so the map stays free of the one direction the data cannot fix and the
