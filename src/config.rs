@@ -917,6 +917,44 @@ mod tests {
             .to_string();
         assert!(err.contains("c.toml") && err.contains("baudrate"), "{err}");
     }
+
+    #[test]
+    fn case2_keys_resolve_the_gauge_per_mode_and_name_bad_values() {
+        let parse = |text: &str| {
+            ConfigFile::parse(Path::new("c.toml"), text)
+                .unwrap()
+                .validate()
+        };
+        let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"bootstrap\"\nn0_radius_px = 60\nbootstrap_prior = \"propagated\"\n").unwrap();
+        assert_eq!(s.learning, LearningSource::Bootstrap);
+        assert_eq!(s.gauge, Gauge::RigidFree);
+        assert_eq!(s.bootstrap.n0_radius_px, 60.0);
+        assert_eq!(s.bootstrap.prior, PriorSource::Propagated);
+        assert_eq!(s.bootstrap.positions, Positions::Corrected);
+        let s = parse("[input]\ndevice = \"x\"\n").unwrap();
+        assert_eq!(
+            s.gauge,
+            Gauge::Free,
+            "external keeps the alignment in the map"
+        );
+        let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"self\"\ngauge = \"free\"\n")
+            .unwrap();
+        assert_eq!(s.gauge, Gauge::Free);
+        for (line, key) in [
+            ("gauge = \"loose\"", "learning.gauge"),
+            ("n0_radius_px = -1", "learning.n0_radius_px"),
+            ("bootstrap_prior = \"star\"", "learning.bootstrap_prior"),
+            (
+                "bootstrap_positions = \"fixed\"",
+                "learning.bootstrap_positions",
+            ),
+        ] {
+            let text =
+                format!("[input]\ndevice = \"x\"\n[learning]\nmode = \"bootstrap\"\n{line}\n");
+            let err = parse(&text).unwrap_err().to_string();
+            assert!(err.starts_with(key), "{line}: {err}");
+        }
+    }
 }
 
 #[cfg(test)]

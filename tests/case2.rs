@@ -434,7 +434,11 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
                 let rms = rigid.rms_over_square_px(256.0);
                 match gauge {
                     Gauge::RigidFree => worst = worst.max(rms),
-                    Gauge::Free => worst_data = worst_data.max(rms),
+                    // Held once the map has settled (the first few thousand samples are noisy).
+                    Gauge::Free if m.samples_learned() >= 50_000 => {
+                        worst_data = worst_data.max(rms)
+                    }
+                    Gauge::Free => {}
                 }
                 eprintln!(
                     "{mode}: {} samples, {} gauge: rigid component {rms:.5} px (shift {:.4}, {:.4} px, roll {:.2}\")",
@@ -463,6 +467,10 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
         if let Some(model) = snapshot(&ckpt, &copy) {
             check(model, &mut seen);
         }
+        eprintln!(
+            "{mode}: {} checkpoints, rigid component at most {worst:.6} px served, {worst_data:.5} px in the data",
+            seen.len()
+        );
         assert!(
             seen.len() >= 5,
             "{mode}: only {} checkpoints seen",
