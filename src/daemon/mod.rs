@@ -654,6 +654,13 @@ pub async fn run(
                         pipeline.model().lattice_sigma_px(), references_received, unmatched, references_mismatched, rms,
                         percentile(&latencies, 0.5).as_micros(), percentile(&latencies, 0.99).as_micros(),
                     );
+                    if source == LearningSource::Bootstrap {
+                        let b = pipeline.bootstrap_counters();
+                        tracing::info!(
+                            "bootstrap: {} references ({} N0 stars), {} exposures with no N0 star, {} without a prior (not learned from)",
+                            b.references, b.n0_stars, b.no_n0_star, b.no_prior
+                        );
+                    }
                     exposures_at_status = exposures_out;
                     latencies.clear();
                     residuals_arcsec.clear();
