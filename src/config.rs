@@ -3,8 +3,10 @@
 //! Errors name the key (`input.baud: ...`).
 
 use crate::attitude::Gate;
+use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
 use crate::detector::Detector;
 use crate::geometry::euler123;
+use crate::grnn::gauge::Gauge;
 use crate::grnn::online::OnlineGrnnConfig;
 use crate::pipeline::{LearningSource, NoiseModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
@@ -220,8 +222,17 @@ impl Default for ModelFile {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearningFile {
-    /// `external`, `self` or `off`.
+    /// `external`, `self`, `bootstrap` or `off`.
     pub mode: String,
+    /// Which rigid component the map keeps (section 3.2): `free`, `rigid-free` (projected out
+    /// at every refresh), or `auto` = rigid-free for `self` and `bootstrap`, free otherwise.
+    pub gauge: String,
+    /// `bootstrap`: radius gamma of the undistorted neighbourhood N0 of the centre, px.
+    pub n0_radius_px: f64,
+    /// `bootstrap`: the prior attitude, `solution`, `tracker` or `propagated`.
+    pub bootstrap_prior: String,
+    /// `bootstrap`: centroids the updates fit, `raw` (as the paper writes it) or `corrected`.
+    pub bootstrap_positions: String,
     /// Where reference-attitude packets arrive (UDP), for `external`.
     pub reference_listen: String,
     /// How long an exposure waits for its reference before it is counted unmatched, ms.
@@ -261,6 +272,10 @@ impl Default for LearningFile {
     fn default() -> Self {
         Self {
             mode: "external".into(),
+            gauge: "auto".into(),
+            n0_radius_px: crate::bootstrap::DEFAULT_N0_RADIUS_PX,
+            bootstrap_prior: "solution".into(),
+            bootstrap_positions: "corrected".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
             frozen: false,
@@ -573,6 +588,10 @@ pub struct Settings {
     pub model_file: ModelFile,
     pub sigma: SigmaMode,
     pub learning: LearningSource,
+    /// The map's gauge (section 3.2), resolved from `learning.gauge`.
+    pub gauge: Gauge,
+    /// `gamma` and the prior of the bootstrap.
+    pub bootstrap: BootstrapSettings,
     pub reference_listen: Option<SocketAddr>,
     pub reference_wait_ms: u64,
     pub start_frozen: bool,
@@ -883,9 +902,40 @@ impl ConfigFile {
         let learning = LearningSource::parse(&l.mode).ok_or_else(|| {
             key_error(
                 "learning.mode",
-                format!("`{}`: expected external, self or off", l.mode),
+                format!("`{}`: expected external, self, bootstrap or off", l.mode),
             )
         })?;
+        let gauge = match l.gauge.as_str() {
+            "auto" => match learning {
+                LearningSource::SelfSolution | LearningSource::Bootstrap => Gauge::RigidFree,
+                LearningSource::External | LearningSource::Off => Gauge::Free,
+            },
+            other => Gauge::parse(other).ok_or_else(|| {
+                key_error(
+                    "learning.gauge",
+                    format!("`{other}`: expected auto, free or rigid-free"),
+                )
+            })?,
+        };
+        positive("learning.n0_radius_px", l.n0_radius_px)?;
+        let bootstrap = BootstrapSettings {
+            n0_radius_px: l.n0_radius_px,
+            prior: PriorSource::parse(&l.bootstrap_prior).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_prior",
+                    format!(
+                        "`{}`: expected solution, tracker or propagated",
+                        l.bootstrap_prior
+                    ),
+                )
+            })?,
+            positions: Positions::parse(&l.bootstrap_positions).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_positions",
+                    format!("`{}`: expected raw or corrected", l.bootstrap_positions),
+                )
+            })?,
+        };
         let reference_listen = match learning {
             LearningSource::External => {
                 Some(address("learning.reference_listen", &l.reference_listen)?)
@@ -1022,6 +1072,8 @@ impl ConfigFile {
             model_file: m.clone(),
             sigma,
             learning,
+            gauge,
+            bootstrap,
             reference_listen,
             reference_wait_ms: l.reference_wait_ms,
             start_frozen: l.frozen,
@@ -1146,6 +1198,44 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("c.toml") && err.contains("baudrate"), "{err}");
+    }
+
+    #[test]
+    fn case2_keys_resolve_the_gauge_per_mode_and_name_bad_values() {
+        let parse = |text: &str| {
+            ConfigFile::parse(Path::new("c.toml"), text)
+                .unwrap()
+                .validate()
+        };
+        let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"bootstrap\"\nn0_radius_px = 60\nbootstrap_prior = \"propagated\"\n").unwrap();
+        assert_eq!(s.learning, LearningSource::Bootstrap);
+        assert_eq!(s.gauge, Gauge::RigidFree);
+        assert_eq!(s.bootstrap.n0_radius_px, 60.0);
+        assert_eq!(s.bootstrap.prior, PriorSource::Propagated);
+        assert_eq!(s.bootstrap.positions, Positions::Corrected);
+        let s = parse("[input]\ndevice = \"x\"\n").unwrap();
+        assert_eq!(
+            s.gauge,
+            Gauge::Free,
+            "external keeps the alignment in the map"
+        );
+        let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"self\"\ngauge = \"free\"\n")
+            .unwrap();
+        assert_eq!(s.gauge, Gauge::Free);
+        for (line, key) in [
+            ("gauge = \"loose\"", "learning.gauge"),
+            ("n0_radius_px = -1", "learning.n0_radius_px"),
+            ("bootstrap_prior = \"star\"", "learning.bootstrap_prior"),
+            (
+                "bootstrap_positions = \"fixed\"",
+                "learning.bootstrap_positions",
+            ),
+        ] {
+            let text =
+                format!("[input]\ndevice = \"x\"\n[learning]\nmode = \"bootstrap\"\n{line}\n");
+            let err = parse(&text).unwrap_err().to_string();
+            assert!(err.starts_with(key), "{line}: {err}");
+        }
     }
 }
 

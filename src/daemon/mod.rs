@@ -493,6 +493,8 @@ pub async fn run_with_signals(
     let mut tuner = SigmaTuner::new(&settings, 0.0);
     let mut model = initial_model(&settings, &tuner)?;
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
+    model.set_gauge(settings.gauge);
+    model.refresh();
     if settings.start_frozen {
         model.set_frozen(true);
     } else if model.is_frozen() {
@@ -521,7 +523,8 @@ pub async fn run_with_signals(
         refresh_every_samples: settings.model_file.refresh_every_samples,
     };
     let source = settings.learning;
-    let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source);
+    let mut pipeline =
+        Pipeline::new(catalog, pipeline_settings, model, source).with_bootstrap(settings.bootstrap);
 
     // Every output destination and the input file are checked before any link is opened.
     let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
@@ -644,7 +647,7 @@ pub async fn run_with_signals(
         learned_now.clear();
         match q {
             Some(q) => pipeline.learn(exposure, q, learned_now),
-            None => pipeline.learn_from_own_solution(exposure, learned_now),
+            None => pipeline.learn_autonomous(exposure, learned_now),
         };
         tuner.observe(learned_now);
         tuner.apply(pipeline.model_mut());
@@ -716,7 +719,7 @@ pub async fn run_with_signals(
                                 }
                             }
                         }
-                        LearningSource::SelfSolution => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
+                        LearningSource::SelfSolution | LearningSource::Bootstrap => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
                         LearningSource::Off => {}
                     }
                     if let Some(p) = &progress {
@@ -893,6 +896,13 @@ pub async fn run_with_signals(
                 }
                 if status_due {
                     last_status = now;
+                    if source == LearningSource::Bootstrap {
+                        let b = pipeline.bootstrap_counters();
+                        tracing::info!(
+                            "bootstrap: {} references ({} N0 stars), {} exposures with no N0 star, {} without a prior (not learned from)",
+                            b.references, b.n0_stars, b.no_n0_star, b.no_prior
+                        );
+                    }
                     exposures_at_status = exposures_out;
                     latencies.clear();
                     residuals_arcsec.clear();

@@ -42,6 +42,7 @@ fn wire_mode(source: LearningSource) -> LearningMode {
         LearningSource::Off => LearningMode::Off,
         LearningSource::External => LearningMode::External,
         LearningSource::SelfSolution => LearningMode::SelfSolution,
+        LearningSource::Bootstrap => LearningMode::Bootstrap,
     }
 }
 
@@ -747,6 +748,7 @@ mod tests {
                 used: solved,
             }],
             q_body_icrs: attitude.as_ref().map(|a| a.q_stu_icrs),
+            tracker_attitude: None,
             attitude,
             reason,
             stars_offered: 3,
