@@ -11,7 +11,9 @@ use crate::atomic_file::write_atomic;
 use crate::csvio::{CsvError, CsvTable};
 use crate::detector::Detector;
 use crate::distortion::{Covariates, DistortionGrid};
+use crate::estimator_select::{self, gp_parameters, Candidate, Selection};
 use crate::grnn::exact::ExactGrnn;
+use crate::grnn::gp::{GaussianProcess, GpError, GpOptions};
 use crate::grnn::local_linear::LocalLinearGrnn;
 use crate::grnn::online::{OnlineConfigError, OnlineGrnn, OnlineGrnnConfig};
 use crate::grnn::sigma::{cross_validate, CvResult};
@@ -28,15 +30,21 @@ pub enum EstimatorKind {
     Online,
     /// The local-linear variant (beyond the paper; less edge bias).
     LocalLinear,
+    /// The exact Gaussian process (beyond the paper), hyperparameters by marginal likelihood.
+    Gp,
+    /// Every candidate ranked by leave-one-out error, the best used (`estimator_select`).
+    Auto,
 }
 
 impl EstimatorKind {
-    /// Parse `exact`, `online` or `local-linear`.
+    /// Parse `exact`, `online`, `local-linear`, `gp` or `auto`.
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "exact" => Some(Self::Exact),
             "online" => Some(Self::Online),
             "local-linear" => Some(Self::LocalLinear),
+            "gp" => Some(Self::Gp),
+            "auto" => Some(Self::Auto),
             _ => None,
         }
     }
@@ -65,6 +73,8 @@ pub struct CalibrateOptions {
     pub grid_step_px: f64,
     pub query: Option<PathBuf>,
     pub predictions: Option<PathBuf>,
+    /// How `gp` (and the GP candidate of `auto`) is fitted.
+    pub gp: GpOptions,
 }
 
 /// What a calibration run did.
@@ -79,6 +89,10 @@ pub struct CalibrateReport {
     /// Covariates the exported grid was evaluated at (medians of the samples').
     pub grid_covariates: Covariates,
     pub predictions_written: Option<usize>,
+    /// The candidates and their leave-one-out errors (`auto`; `gp` alone for `gp`).
+    pub selection: Option<Selection>,
+    /// Where the selection was written (beside the grid).
+    pub selection_file: Option<PathBuf>,
 }
 
 /// A calibration that could not be done.
@@ -100,6 +114,8 @@ pub enum CalibrateError {
     TooFewSamples(usize),
     #[error("bounded model: {0}")]
     Online(#[from] OnlineConfigError),
+    #[error("Gaussian process: {0}")]
+    Gp(#[from] GpError),
 }
 
 const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
@@ -222,9 +238,34 @@ pub fn run(
         .map(|(c, _)| *c)
         .collect();
     let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-    let (sigma_px, cv) = match options.sigma {
-        SigmaChoice::Fixed(s) if s.is_finite() && s > 0.0 => (s, None),
+    let (min_px, max_px) = match options.sigma {
+        SigmaChoice::Fixed(s) if s.is_finite() && s > 0.0 => (s, s),
         SigmaChoice::Fixed(s) => return Err(CalibrateError::Sigma(s)),
+        SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
+    };
+    let mut selection = None;
+    if options.estimator == EstimatorKind::Auto {
+        let outcome = estimator_select::select(&exact, &samples, min_px, max_px, &options.gp)?
+            .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
+        let cv = matches!(options.sigma, SigmaChoice::Auto { .. }).then(|| outcome.grnn_cv.clone());
+        selection = Some(outcome.selection);
+        return finish(
+            options,
+            Fitted {
+                estimator: outcome.fitted,
+                samples: &samples,
+                sigma_px: outcome.grnn_cv.best.sigma_px,
+                cv,
+                covariates_used,
+                ignored_columns,
+                present,
+                selection,
+            },
+        );
+    }
+    let (sigma_px, cv) = match options.sigma {
+        SigmaChoice::Fixed(s) => (s, None),
+        SigmaChoice::Auto { .. } if options.estimator == EstimatorKind::Gp => (0.0, None),
         SigmaChoice::Auto { min_px, max_px } => {
             let cv = cross_validate(&exact, min_px, max_px)
                 .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
@@ -235,6 +276,18 @@ pub fn run(
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
         EstimatorKind::Exact => Box::new(exact),
         EstimatorKind::LocalLinear => Box::new(LocalLinearGrnn::new(exact)),
+        EstimatorKind::Gp | EstimatorKind::Auto => {
+            let gp = GaussianProcess::fit(&samples, scale, &options.gp)?;
+            selection = Some(Selection {
+                candidates: vec![Candidate {
+                    name: "gp",
+                    loo_rms_px: gp.loo_rms_px(),
+                    parameters: gp_parameters(&gp),
+                }],
+                chosen: 0,
+            });
+            Box::new(gp)
+        }
         EstimatorKind::Online => {
             if !covariates_used.is_empty() {
                 warn("--estimator online builds the bounded model on position only here (its covariate axes are daemon settings); the covariate columns are not used");
@@ -249,6 +302,54 @@ pub fn run(
             Box::new(model)
         }
     };
+    finish(
+        options,
+        Fitted {
+            estimator,
+            samples: &samples,
+            sigma_px,
+            cv,
+            covariates_used,
+            ignored_columns,
+            present,
+            selection,
+        },
+    )
+}
+
+/// A fitted estimator and what the report says about it.
+struct Fitted<'a> {
+    estimator: Box<dyn ErrorEstimator + 'a>,
+    samples: &'a [Sample],
+    sigma_px: f64,
+    cv: Option<CvResult>,
+    covariates_used: Vec<&'static str>,
+    ignored_columns: Vec<String>,
+    present: [bool; 3],
+    selection: Option<Selection>,
+}
+
+/// Where the estimator selection of a grid is written: `GRID.estimator.csv` beside `GRID.csv`.
+pub fn selection_path(grid: &Path) -> PathBuf {
+    grid.with_extension("estimator.csv")
+}
+
+/// Export the grid and the predictions of a fitted estimator.
+fn finish(
+    options: &CalibrateOptions,
+    fitted: Fitted<'_>,
+) -> Result<CalibrateReport, CalibrateError> {
+    let Fitted {
+        estimator,
+        samples,
+        sigma_px,
+        cv,
+        covariates_used,
+        ignored_columns,
+        present,
+        selection,
+    } = fitted;
+    let samples = samples.to_vec();
     // Build every output in memory first: nothing is written unless all of it succeeds.
     // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
     let grid_covariates = median_covariates(&samples, &present);
@@ -282,9 +383,16 @@ pub fn run(
         grid_nodes: None,
         grid_covariates,
         predictions_written: None,
+        selection,
+        selection_file: None,
     };
     if let Some((path, grid)) = grid {
         write(path, &grid.to_csv())?;
+        if let Some(selection) = &report.selection {
+            let side = selection_path(path);
+            write(&side, &selection.to_csv())?;
+            report.selection_file = Some(side);
+        }
         let (nx, ny) = grid.dimensions();
         report.grid_nodes = Some(nx * ny);
     }

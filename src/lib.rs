@@ -13,6 +13,7 @@
 //! - [`scoring`]: residual distortion after correction on a dense grid (worst case, RMS).
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
+//! - [`estimator_select`]: `calibrate --estimator auto`, candidates ranked by leave-one-out error.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
@@ -28,6 +29,7 @@ pub mod daemon;
 pub mod demo;
 pub mod detector;
 pub mod distortion;
+pub mod estimator_select;
 pub mod figures;
 pub mod geometry;
 pub mod grnn;

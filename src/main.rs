@@ -9,6 +9,7 @@ use stu_hil::csvio::CsvWriter;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Shape;
 use stu_hil::distortion::ShapeField;
+use stu_hil::grnn::gp::GpOptions;
 use stu_hil::grnn::InputScale;
 use stu_hil::reproduce::{self, ReproduceConfig};
 
@@ -169,9 +170,17 @@ struct CalibrateArgs {
     /// Kernel width in px, or `auto` for leave-one-out cross-validation over 4-200 px.
     #[arg(long, default_value = "auto")]
     sigma: String,
-    /// exact (eq 20-21, the reference), online (the daemon's bounded model) or local-linear.
-    #[arg(long, default_value = "exact")]
+    /// auto (every candidate ranked by leave-one-out error, the best used), exact (eq 20-21,
+    /// the reference), local-linear, gp (Gaussian process) or online (the daemon's model).
+    #[arg(long, default_value = "auto")]
     estimator: String,
+    /// gp/auto: most samples the GP hyperparameter search uses (a random subsample above).
+    #[arg(long, default_value_t = GpOptions::default().fit_subsample)]
+    gp_hyperfit_samples: usize,
+    /// gp/auto: most samples of the exact GP solve (a random subsample above; memory
+    /// 8 n^2 bytes per axis).
+    #[arg(long, default_value_t = GpOptions::default().max_exact)]
+    gp_max_exact: usize,
     /// Write the learned error profile as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
     #[arg(long)]
     export_grid: Option<PathBuf>,
@@ -307,7 +316,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     };
     let estimator = EstimatorKind::parse(&args.estimator).ok_or_else(|| {
         format!(
-            "--estimator `{}`: expected exact, online or local-linear",
+            "--estimator `{}`: expected auto, exact, local-linear, gp or online",
             args.estimator
         )
     })?;
@@ -331,6 +340,11 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         grid_step_px: args.grid_step,
         query: args.query,
         predictions: args.predictions.clone(),
+        gp: GpOptions {
+            fit_subsample: args.gp_hyperfit_samples,
+            max_exact: args.gp_max_exact,
+            ..GpOptions::default()
+        },
     };
     if !options.scale.is_valid() {
         return Err("covariate scales must be finite and non-negative".into());
@@ -338,12 +352,16 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
         .map_err(|e| e.to_string())?;
     eprintln!(
-        "calibrate: n = {}, covariates: {}, sigma = {:.2} px ({:.5} at unit focal length){}",
+        "calibrate: n = {}, covariates: {}, {}GRNN sigma = {:.2} px ({:.5} at unit focal length){}",
         report.samples,
         if report.covariates_used.is_empty() {
             "none".to_string()
         } else {
             report.covariates_used.join(",")
+        },
+        match &report.selection {
+            Some(s) => format!("estimator {}, ", s.chosen().name),
+            None => String::new(),
         },
         report.sigma_px,
         report.sigma_px / options.detector.focal_px(),
@@ -356,6 +374,27 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             None => String::new(),
         }
     );
+    if let Some(selection) = &report.selection {
+        for (k, c) in selection.candidates.iter().enumerate() {
+            eprintln!(
+                "calibrate: estimator {:<12} leave-one-out RMS {:.5} px ({}){}",
+                c.name,
+                c.loo_rms_px,
+                c.parameters,
+                if k == selection.chosen {
+                    "  <- chosen"
+                } else {
+                    ""
+                }
+            );
+        }
+        if let Some(path) = &report.selection_file {
+            eprintln!(
+                "calibrate: wrote the estimator selection to {}",
+                path.display()
+            );
+        }
+    }
     if let (Some(nodes), Some(path)) = (report.grid_nodes, &args.export_grid) {
         let c = report.grid_covariates;
         let at = if report.covariates_used.is_empty() {

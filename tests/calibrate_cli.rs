@@ -72,7 +72,14 @@ fn auto_sigma_meets_the_accuracy_targets_on_several_shapes() {
         let predictions = dir.join(format!("{shape}.pred.csv"));
         let grid = dir.join(format!("{shape}.grid.csv"));
         let out = stu_hil()
-            .args(["calibrate", "--sigma", "auto", "--samples"])
+            .args([
+                "calibrate",
+                "--estimator",
+                "exact",
+                "--sigma",
+                "auto",
+                "--samples",
+            ])
             .arg(&samples)
             .arg("--query")
             .arg(&query_path)

@@ -4,6 +4,7 @@
 //! - [`online`]: the bounded model for the live daemon, Specht's clustered form on a fixed grid.
 //! - [`sigma`]: the smoothing parameter: fixed, the schedule of eq 17-19, or leave-one-out.
 //! - [`local_linear`]: a local-linear variant that removes the estimator's bias at the field edges.
+//! - [`gp`]: an exact Gaussian process (kriging), hyperparameters by marginal likelihood.
 //!
 //! Inputs are `X = [x', y', p1, p2, p3]` (eq 22) in pixels: the measured centroid and the
 //! covariates times a scale per dimension (px per unit), so that one sigma in pixels fits every
@@ -12,6 +13,7 @@
 
 pub mod exact;
 pub mod fastexp;
+pub mod gp;
 pub mod local_linear;
 pub mod online;
 pub mod sigma;
