@@ -86,17 +86,24 @@ pub struct Outcome {
     pub grnn_cv: CvResult,
 }
 
-/// Fit every candidate on `model`'s samples and keep the best by leave-one-out RMS. `sigma`
+/// Every candidate fitted, in the order of [`Selection::candidates`].
+pub struct AllCandidates {
+    pub fitted: Vec<Fitted>,
+    pub selection: Selection,
+    pub grnn_cv: CvResult,
+}
+
+/// Fit every candidate on `model`'s samples and rank them by leave-one-out RMS. The sigma
 /// range `min_px..max_px` is searched by the GRNN and by the local-linear variant, each for its own
 /// sigma (`min_px == max_px` for a fixed sigma). `None` with fewer than 4 samples (the
 /// local-linear search needs them).
-pub fn select(
+pub fn fit_candidates(
     model: &ExactGrnn,
     samples: &[Sample],
     min_px: f64,
     max_px: f64,
     gp_options: &GpOptions,
-) -> Result<Option<Outcome>, GpError> {
+) -> Result<Option<AllCandidates>, GpError> {
     let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
     let Some(grnn_cv) = cross_validate(model, min_px, max_px) else {
         return Ok(None);
@@ -127,22 +134,41 @@ pub fn select(
         .enumerate()
         .min_by(|a, b| a.1.loo_rms_px.total_cmp(&b.1.loo_rms_px))
         .map_or(0, |(k, _)| k);
-    let fitted: Fitted = match chosen {
-        0 => {
-            let mut m = model.clone();
-            m.set_sigma_px(grnn_cv.best.sigma_px);
-            Box::new(m)
-        }
-        1 => {
-            let mut m = model.clone();
-            m.set_sigma_px(ll_cv.best.sigma_px);
-            Box::new(LocalLinearGrnn::new(m))
-        }
-        _ => Box::new(gp),
-    };
-    Ok(Some(Outcome {
-        fitted,
+    let mut grnn = model.clone();
+    grnn.set_sigma_px(grnn_cv.best.sigma_px);
+    let mut ll = model.clone();
+    ll.set_sigma_px(ll_cv.best.sigma_px);
+    Ok(Some(AllCandidates {
+        fitted: vec![
+            Box::new(grnn),
+            Box::new(LocalLinearGrnn::new(ll)),
+            Box::new(gp),
+        ],
         selection: Selection { candidates, chosen },
         grnn_cv,
+    }))
+}
+
+/// [`fit_candidates`], keeping only the best by leave-one-out RMS.
+pub fn select(
+    model: &ExactGrnn,
+    samples: &[Sample],
+    min_px: f64,
+    max_px: f64,
+    gp_options: &GpOptions,
+) -> Result<Option<Outcome>, GpError> {
+    let Some(all) = fit_candidates(model, samples, min_px, max_px, gp_options)? else {
+        return Ok(None);
+    };
+    let chosen = all.selection.chosen;
+    let fitted = all
+        .fitted
+        .into_iter()
+        .nth(chosen)
+        .ok_or(GpError::NoOptimum)?;
+    Ok(Some(Outcome {
+        fitted,
+        selection: all.selection,
+        grnn_cv: all.grnn_cv,
     }))
 }

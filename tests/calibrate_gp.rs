@@ -129,3 +129,131 @@ fn fitted_hyperparameters_reach_scikit_learns_marginal_likelihood() {
         }
     }
 }
+
+fn stu_hil() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+}
+
+fn read_column(path: &std::path::Path, name: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == name).unwrap();
+    lines
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect()
+}
+
+/// Issue 11 on the paper shape (seed 1, n = 4 500, 0.02 px noise, 101 x 101 grid inset 6 px),
+/// scored against the truth field: the default `calibrate` (`--estimator auto`) ranks the three
+/// candidates, writes the ranking beside the grid, and what it picks is within 10% of the
+/// scikit-learn GP's 0.0111 px worst case on these samples (the issue's escape for this shape)
+/// with RMS <= 0.0022 px, and no more than 5% worse than the best single candidate, each of
+/// which is re-scored here at the parameters the ranking file states.
+#[test]
+fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
+    use stu_hil::detector::Detector;
+    use stu_hil::distortion::{DistortionField, Shape, ShapeField};
+    use stu_hil::grnn::exact::ExactGrnn;
+    use stu_hil::grnn::local_linear::LocalLinearGrnn;
+    use stu_hil::scoring::ScoreGrid;
+
+    let dir = std::env::temp_dir().join(format!("stu-hil-calibrate-gp-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let samples = dir.join("paper.samples.csv");
+    let status = stu_hil()
+        .args(["simulate-samples", "--shape", "paper", "--noise", "0.02"])
+        .args(["--count", "4500", "--seed", "1", "--out"])
+        .arg(&samples)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let detector = Detector::default();
+    let field = ShapeField::new(Shape::Paper, &detector, 0.1);
+    let axis = ScoreGrid::INSET_6.axis(&detector);
+    let p = Covariates::default();
+    let mut query = String::from("x_meas_px,y_meas_px\n");
+    let mut points = Vec::new();
+    for &y in &axis {
+        for &x in &axis {
+            let f = field.offset_px(x, y, &p);
+            query.push_str(&format!("{:.9},{:.9}\n", x + f[0], y + f[1]));
+            points.push(([x + f[0], y + f[1]], f));
+        }
+    }
+    let query_path = dir.join("query.csv");
+    std::fs::write(&query_path, query).unwrap();
+    let (predictions, grid) = (dir.join("pred.csv"), dir.join("map.csv"));
+    let out = stu_hil()
+        .arg("calibrate")
+        .arg("--samples")
+        .arg(&samples)
+        .arg("--query")
+        .arg(&query_path)
+        .arg("--predictions")
+        .arg(&predictions)
+        .arg("--export-grid")
+        .arg(&grid)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("<- chosen"), "{stderr}");
+    // The ranking beside the grid: three candidates, the lowest leave-one-out RMS chosen.
+    let ranking = std::fs::read_to_string(dir.join("map.estimator.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = ranking
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(
+        rows.iter().map(|r| r[0]).collect::<Vec<_>>(),
+        ["exact", "local-linear", "gp"],
+        "{ranking}"
+    );
+    let loo: Vec<f64> = rows.iter().map(|r| r[1].parse().unwrap()).collect();
+    let chosen = rows.iter().position(|r| r[2] == "1").unwrap();
+    assert!(loo.iter().all(|l| *l >= loo[chosen]), "{ranking}");
+    let sigma =
+        |row: &[&str]| -> f64 { row[3].strip_prefix("sigma_px=").unwrap().parse().unwrap() };
+    // Score what calibrate wrote, and the kernel candidates at their stated sigmas.
+    let score = |estimate: &dyn Fn(usize, [f64; 2]) -> [f64; 2]| {
+        let (mut worst, mut sum_sq) = (0.0f64, 0.0);
+        for (k, (q, f)) in points.iter().enumerate() {
+            let e = estimate(k, *q);
+            let r = [f[0] - e[0], f[1] - e[1]];
+            worst = worst.max(r[0].abs()).max(r[1].abs());
+            sum_sq += r[0] * r[0] + r[1] * r[1];
+        }
+        (worst, (sum_sq / (2 * points.len()) as f64).sqrt())
+    };
+    let (dx, dy) = (
+        read_column(&predictions, "dx_px"),
+        read_column(&predictions, "dy_px"),
+    );
+    let auto = score(&|k, _| [dx[k], dy[k]]);
+    let sample_rows = stu_hil::calibrate::read_samples(&samples, &detector).unwrap();
+    let grnn = ExactGrnn::from_samples(
+        &sample_rows.samples,
+        InputScale::POSITION_ONLY,
+        sigma(&rows[0]),
+    );
+    let mut ll_base = grnn.clone();
+    ll_base.set_sigma_px(sigma(&rows[1]));
+    let ll = LocalLinearGrnn::new(ll_base);
+    let grnn_score = score(&|_, q| grnn.estimate(q[0], q[1], &p).unwrap());
+    let ll_score = score(&|_, q| ll.estimate(q[0], q[1], &p).unwrap());
+    eprintln!(
+        "paper: auto ({}) worst {:.4} RMS {:.4}; GRNN {:.4} {:.4}; local-linear {:.4} {:.4} px",
+        rows[chosen][0], auto.0, auto.1, grnn_score.0, grnn_score.1, ll_score.0, ll_score.1
+    );
+    assert_eq!(rows[chosen][0], "gp", "{ranking}");
+    assert!(auto.0 <= 1.1 * 0.0111 && auto.1 <= 0.0022, "auto {auto:?}");
+    for other in [grnn_score, ll_score] {
+        assert!(
+            auto.0 <= 1.05 * other.0 && auto.1 <= 1.05 * other.1,
+            "auto {auto:?} vs {other:?}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -460,7 +460,7 @@ fn profiled_objective(d2: &[f64], n: usize, y: &[f64], theta: [f64; 2]) -> Optio
     let f = factor_and_solve(a, n, y).ok()?;
     let nf = n as f64;
     let quad: f64 = y.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
-    if !(quad > 0.0) {
+    if quad.is_nan() || quad <= 0.0 {
         return None;
     }
     let value = 0.5 * nf * (quad / nf).ln()
