@@ -351,8 +351,25 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     }
     let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
         .map_err(|e| e.to_string())?;
+    let sigma = if report.sigma_px > 0.0 {
+        format!(
+            ", GRNN sigma = {:.2} px ({:.5} at unit focal length){}",
+            report.sigma_px,
+            report.sigma_px / options.detector.focal_px(),
+            match &report.cv {
+                Some(cv) => format!(
+                    ", chosen by leave-one-out over {} values, LOO RMS {:.4} px",
+                    cv.curve.len(),
+                    cv.best.loo_rms_px
+                ),
+                None => String::new(),
+            }
+        )
+    } else {
+        String::new()
+    };
     eprintln!(
-        "calibrate: n = {}, covariates: {}, {}GRNN sigma = {:.2} px ({:.5} at unit focal length){}",
+        "calibrate: n = {}, covariates: {}{}{sigma}",
         report.samples,
         if report.covariates_used.is_empty() {
             "none".to_string()
@@ -360,19 +377,9 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             report.covariates_used.join(",")
         },
         match &report.selection {
-            Some(s) => format!("estimator {}, ", s.chosen().name),
+            Some(s) => format!(", estimator {}", s.chosen().name),
             None => String::new(),
         },
-        report.sigma_px,
-        report.sigma_px / options.detector.focal_px(),
-        match &report.cv {
-            Some(cv) => format!(
-                ", chosen by leave-one-out over {} values, LOO RMS {:.4} px",
-                cv.curve.len(),
-                cv.best.loo_rms_px
-            ),
-            None => String::new(),
-        }
     );
     if let Some(selection) = &report.selection {
         for (k, c) in selection.candidates.iter().enumerate() {

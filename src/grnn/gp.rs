@@ -109,6 +109,28 @@ struct AxisFit {
     evaluations: usize,
 }
 
+/// Outputs within this of their mean (px) make a constant axis: the GP is its mean, with zero
+/// variance and zero leave-one-out residuals (no likelihood to maximise).
+const CONSTANT_AXIS_PX: f64 = 1e-12;
+
+impl AxisFit {
+    fn constant(mean: f64, n: usize) -> Self {
+        Self {
+            hyper: GpHyper {
+                signal_var_px2: 0.0,
+                length_px: 1.0,
+                noise_var_px2: 0.0,
+            },
+            mean,
+            coef: vec![0.0; n],
+            loo: vec![0.0; n],
+            log_marginal_likelihood: f64::INFINITY,
+            inverse_factor: None,
+            evaluations: 0,
+        }
+    }
+}
+
 /// The exact GP estimator, both axes.
 #[derive(Debug, Clone)]
 pub struct GaussianProcess {
@@ -161,6 +183,9 @@ impl GaussianProcess {
             let y = outputs(&exact_set, axis);
             let mean = y.iter().sum::<f64>() / y.len() as f64;
             let centred: Vec<f64> = y.iter().map(|v| v - mean).collect();
+            if centred.iter().all(|v| v.abs() <= CONSTANT_AXIS_PX) {
+                return Ok(AxisFit::constant(mean, centred.len()));
+            }
             let (hyper, evaluations) = match options.hyper {
                 Some(h) => (h[axis], 0),
                 None => {
@@ -206,7 +231,7 @@ impl GaussianProcess {
     }
 
     /// The log marginal likelihood of axis `axis` at its hyperparameters, over the samples of the
-    /// exact solve (with the constant mean subtracted).
+    /// exact solve (with the constant mean subtracted); infinite for a constant axis.
     pub fn log_marginal_likelihood(&self, axis: usize) -> f64 {
         self.axes[axis].log_marginal_likelihood
     }
@@ -274,6 +299,9 @@ impl GaussianProcess {
         let n = d2.len();
         let mut out = [0.0; 2];
         for (slot, axis) in out.iter_mut().zip(&self.axes) {
+            if axis.hyper.signal_var_px2 == 0.0 {
+                continue;
+            }
             let x = axis.inverse_factor.as_ref()?;
             let inv = 1.0 / (2.0 * axis.hyper.length_px * axis.hyper.length_px);
             let r: Vec<f64> = d2.iter().map(|d| (-d * inv).exp()).collect();
