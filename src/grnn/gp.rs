@@ -387,6 +387,23 @@ fn scaled_kernel(d2: &[f64], n: usize, length_px: f64, g: f64) -> Vec<f64> {
     a
 }
 
+/// [`scaled_kernel`] straight from the inputs (no distance matrix: one `n x n` matrix in memory).
+fn kernel_from_inputs(inputs: &[f64], dims: usize, length_px: f64, g: f64) -> Vec<f64> {
+    let n = inputs.len() / dims;
+    let inv = 1.0 / (2.0 * length_px * length_px);
+    let mut a = vec![0.0; n * n];
+    for j in 0..n {
+        let b = &inputs[j * dims..(j + 1) * dims];
+        for i in j..n {
+            let p = &inputs[i * dims..(i + 1) * dims];
+            let d2: f64 = p.iter().zip(b).map(|(u, v)| (u - v) * (u - v)).sum();
+            a[i + j * n] = (-d2 * inv).exp();
+        }
+        a[j + j * n] += g;
+    }
+    a
+}
+
 /// What one factorisation of `A = R + g I` gives.
 struct Factored {
     /// `L^-1` in place (column-major, lower, upper zero).
@@ -435,10 +452,7 @@ fn solve_axis(
 ) -> Result<AxisFit, GpError> {
     let n = y.len();
     let g = hyper.noise_var_px2 / hyper.signal_var_px2;
-    let d2 = pairwise_distances(inputs, dims);
-    let a = scaled_kernel(&d2, n, hyper.length_px, g);
-    drop(d2);
-    let f = factor_and_solve(a, n, y)?;
+    let f = factor_and_solve(kernel_from_inputs(inputs, dims, hyper.length_px, g), n, y)?;
     let quad: f64 = y.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
     let s = if profile_signal {
         quad / n as f64
