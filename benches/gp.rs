@@ -1,4 +1,5 @@
-//! The exact GP's dense linear algebra: one exact solve at fixed hyperparameters (kernel matrix,
+//! The exact GP's dense linear algebra: one exact solve at fixed hyperparameters (n = 2 000 and
+//! 4 500) (kernel matrix,
 //! blocked Cholesky, blocked triangular inverse, closed-form leave-one-out; both axes on two
 //! threads) against nalgebra's own (unblocked) Cholesky of one axis' matrix of the same size.
 //!
@@ -29,13 +30,16 @@ fn gp(c: &mut Criterion) {
     };
     let mut group = c.benchmark_group("gp");
     group.sample_size(10);
-    group.bench_function("exact solve, both axes, n = 2000", |b| {
-        b.iter(|| {
-            GaussianProcess::fit(black_box(&samples), InputScale::POSITION_ONLY, &options)
-                .unwrap()
-                .loo_rms_px()
-        })
-    });
+    for n in [N, 4500] {
+        let samples = generate_samples(&field, &detector, n, 0.02, 1);
+        group.bench_function(format!("exact solve, both axes, n = {n}"), |b| {
+            b.iter(|| {
+                GaussianProcess::fit(black_box(&samples), InputScale::POSITION_ONLY, &options)
+                    .unwrap()
+                    .loo_rms_px()
+            })
+        });
+    }
     let kernel = nalgebra::DMatrix::from_fn(N, N, |i, j| {
         let (a, b) = (&samples[i], &samples[j]);
         let d2 = (a.x_meas_px - b.x_meas_px).powi(2) + (a.y_meas_px - b.y_meas_px).powi(2);
