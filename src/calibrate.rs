@@ -91,7 +91,7 @@ pub struct CalibrateReport {
     pub predictions_written: Option<usize>,
     /// The candidates and their leave-one-out errors (`auto`; `gp` alone for `gp`).
     pub selection: Option<Selection>,
-    /// Where the selection was written (beside the grid).
+    /// Where the selection was written (beside the grid, [`selection_path`]).
     pub selection_file: Option<PathBuf>,
 }
 
@@ -238,34 +238,15 @@ pub fn run(
         .map(|(c, _)| *c)
         .collect();
     let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-    let (min_px, max_px) = match options.sigma {
-        SigmaChoice::Fixed(s) if s.is_finite() && s > 0.0 => (s, s),
+    let (mut sigma_px, mut cv) = match options.sigma {
+        SigmaChoice::Fixed(s) if s.is_finite() && s > 0.0 => (s, None),
         SigmaChoice::Fixed(s) => return Err(CalibrateError::Sigma(s)),
-        SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
-    };
-    let mut selection = None;
-    if options.estimator == EstimatorKind::Auto {
-        let outcome = estimator_select::select(&exact, &samples, min_px, max_px, &options.gp)?
-            .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
-        let cv = matches!(options.sigma, SigmaChoice::Auto { .. }).then(|| outcome.grnn_cv.clone());
-        selection = Some(outcome.selection);
-        return finish(
-            options,
-            Fitted {
-                estimator: outcome.fitted,
-                samples: &samples,
-                sigma_px: outcome.grnn_cv.best.sigma_px,
-                cv,
-                covariates_used,
-                ignored_columns,
-                present,
-                selection,
-            },
-        );
-    }
-    let (sigma_px, cv) = match options.sigma {
-        SigmaChoice::Fixed(s) => (s, None),
-        SigmaChoice::Auto { .. } if options.estimator == EstimatorKind::Gp => (0.0, None),
+        // The GP has no sigma; `auto` searches the GRNN's and local-linear's own below.
+        SigmaChoice::Auto { .. }
+            if matches!(options.estimator, EstimatorKind::Gp | EstimatorKind::Auto) =>
+        {
+            (0.0, None)
+        }
         SigmaChoice::Auto { min_px, max_px } => {
             let cv = cross_validate(&exact, min_px, max_px)
                 .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
@@ -273,10 +254,11 @@ pub fn run(
         }
     };
     exact.set_sigma_px(sigma_px);
+    let mut selection = None;
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
         EstimatorKind::Exact => Box::new(exact),
         EstimatorKind::LocalLinear => Box::new(LocalLinearGrnn::new(exact)),
-        EstimatorKind::Gp | EstimatorKind::Auto => {
+        EstimatorKind::Gp => {
             let gp = GaussianProcess::fit(&samples, scale, &options.gp)?;
             selection = Some(Selection {
                 candidates: vec![Candidate {
@@ -287,6 +269,20 @@ pub fn run(
                 chosen: 0,
             });
             Box::new(gp)
+        }
+        EstimatorKind::Auto => {
+            let (min_px, max_px) = match options.sigma {
+                SigmaChoice::Fixed(s) => (s, s),
+                SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
+            };
+            let outcome = estimator_select::select(&exact, &samples, min_px, max_px, &options.gp)?
+                .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
+            sigma_px = outcome.grnn_cv.best.sigma_px;
+            if matches!(options.sigma, SigmaChoice::Auto { .. }) {
+                cv = Some(outcome.grnn_cv);
+            }
+            selection = Some(outcome.selection);
+            outcome.fitted
         }
         EstimatorKind::Online => {
             if !covariates_used.is_empty() {
@@ -302,54 +298,6 @@ pub fn run(
             Box::new(model)
         }
     };
-    finish(
-        options,
-        Fitted {
-            estimator,
-            samples: &samples,
-            sigma_px,
-            cv,
-            covariates_used,
-            ignored_columns,
-            present,
-            selection,
-        },
-    )
-}
-
-/// A fitted estimator and what the report says about it.
-struct Fitted<'a> {
-    estimator: Box<dyn ErrorEstimator + 'a>,
-    samples: &'a [Sample],
-    sigma_px: f64,
-    cv: Option<CvResult>,
-    covariates_used: Vec<&'static str>,
-    ignored_columns: Vec<String>,
-    present: [bool; 3],
-    selection: Option<Selection>,
-}
-
-/// Where the estimator selection of a grid is written: `GRID.estimator.csv` beside `GRID.csv`.
-pub fn selection_path(grid: &Path) -> PathBuf {
-    grid.with_extension("estimator.csv")
-}
-
-/// Export the grid and the predictions of a fitted estimator.
-fn finish(
-    options: &CalibrateOptions,
-    fitted: Fitted<'_>,
-) -> Result<CalibrateReport, CalibrateError> {
-    let Fitted {
-        estimator,
-        samples,
-        sigma_px,
-        cv,
-        covariates_used,
-        ignored_columns,
-        present,
-        selection,
-    } = fitted;
-    let samples = samples.to_vec();
     // Build every output in memory first: nothing is written unless all of it succeeds.
     // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
     let grid_covariates = median_covariates(&samples, &present);
@@ -401,6 +349,12 @@ fn finish(
         report.predictions_written = Some(rows);
     }
     Ok(report)
+}
+
+/// Where the estimator selection of a grid is written: `GRID.estimator.csv` beside `GRID.csv`
+/// (`protocols/csv-formats.md` §7).
+pub fn selection_path(grid: &Path) -> PathBuf {
+    grid.with_extension("estimator.csv")
 }
 
 /// Per-covariate medians over the samples for the covariates present (0 for absent ones).
