@@ -18,7 +18,9 @@ use crate::atomic_file::write_atomic;
 use crate::csvio::{CsvError, CsvTable};
 use crate::detector::Detector;
 use crate::distortion::{Covariates, DistortionGrid};
+use crate::estimator_select::{self, gp_parameters, Candidate, Selection};
 use crate::grnn::exact::ExactGrnn;
+use crate::grnn::gp::{GaussianProcess, GpError, GpOptions};
 use crate::grnn::local_linear::LocalLinearGrnn;
 use crate::grnn::online::{OnlineConfigError, OnlineGrnn, OnlineGrnnConfig};
 use crate::grnn::sigma::{cross_validate, CvResult};
@@ -35,15 +37,21 @@ pub enum EstimatorKind {
     Online,
     /// The local-linear variant (beyond the paper; less edge bias).
     LocalLinear,
+    /// The exact Gaussian process (beyond the paper), hyperparameters by marginal likelihood.
+    Gp,
+    /// Every candidate ranked by leave-one-out error, the best used (`estimator_select`).
+    Auto,
 }
 
 impl EstimatorKind {
-    /// Parse `exact`, `online` or `local-linear`.
+    /// Parse `exact`, `online`, `local-linear`, `gp` or `auto`.
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "exact" => Some(Self::Exact),
             "online" => Some(Self::Online),
             "local-linear" => Some(Self::LocalLinear),
+            "gp" => Some(Self::Gp),
+            "auto" => Some(Self::Auto),
             _ => None,
         }
     }
@@ -72,6 +80,8 @@ pub struct CalibrateOptions {
     pub grid_step_px: f64,
     pub query: Option<PathBuf>,
     pub predictions: Option<PathBuf>,
+    /// How `gp` (and the GP candidate of `auto`) is fitted.
+    pub gp: GpOptions,
 }
 
 /// Kernel width of the coarse fit the first outlier pass measures residuals against, px: wide
@@ -97,6 +107,10 @@ pub struct CalibrateReport {
     /// Covariates the exported grid was evaluated at (medians of the samples').
     pub grid_covariates: Covariates,
     pub predictions_written: Option<usize>,
+    /// The candidates and their leave-one-out errors (`auto`; `gp` alone for `gp`).
+    pub selection: Option<Selection>,
+    /// Where the selection was written (beside the grid, [`selection_path`]).
+    pub selection_file: Option<PathBuf>,
 }
 
 /// A calibration that could not be done.
@@ -118,6 +132,8 @@ pub enum CalibrateError {
     TooFewSamples(usize),
     #[error("bounded model: {0}")]
     Online(#[from] OnlineConfigError),
+    #[error("Gaussian process: {0}")]
+    Gp(#[from] GpError),
 }
 
 const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
@@ -267,16 +283,44 @@ pub fn run(
     let samples = gate_once(samples, scale, first_sigma_px);
     let rows_dropped = (total - after_coarse, after_coarse - samples.len());
     // Sigma is chosen again only when the second pass changed the samples.
-    let (sigma_px, cv) = if rows_dropped.1 > 0 {
+    // (`auto` below replaces both by what its own candidates chose.)
+    let (mut sigma_px, mut cv) = if rows_dropped.1 > 0 {
         choose(&samples)?
     } else {
         (first_sigma_px, first_cv)
     };
     let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
     exact.set_sigma_px(sigma_px);
+    let mut selection = None;
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
         EstimatorKind::Exact => Box::new(exact),
         EstimatorKind::LocalLinear => Box::new(LocalLinearGrnn::new(exact)),
+        EstimatorKind::Gp => {
+            let gp = GaussianProcess::fit(&samples, scale, &options.gp)?;
+            selection = Some(Selection {
+                candidates: vec![Candidate {
+                    name: "gp",
+                    loo_rms_px: gp.loo_rms_px(),
+                    parameters: gp_parameters(&gp),
+                }],
+                chosen: 0,
+            });
+            Box::new(gp)
+        }
+        EstimatorKind::Auto => {
+            let (min_px, max_px) = match options.sigma {
+                SigmaChoice::Fixed(s) => (s, s),
+                SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
+            };
+            let outcome = estimator_select::select(&exact, &samples, min_px, max_px, &options.gp)?
+                .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
+            sigma_px = outcome.grnn_cv.best.sigma_px;
+            if matches!(options.sigma, SigmaChoice::Auto { .. }) {
+                cv = Some(outcome.grnn_cv);
+            }
+            selection = Some(outcome.selection);
+            outcome.fitted
+        }
         EstimatorKind::Online => {
             if !covariates_used.is_empty() {
                 warn("--estimator online builds the bounded model on position only here (its covariate axes are daemon settings); the covariate columns are not used");
@@ -322,9 +366,16 @@ pub fn run(
         grid_nodes: None,
         grid_covariates,
         predictions_written: None,
+        selection,
+        selection_file: None,
     };
     if let Some((path, grid)) = grid {
         write(path, &grid.to_csv())?;
+        if let Some(selection) = &report.selection {
+            let side = selection_path(path);
+            write(&side, &selection.to_csv())?;
+            report.selection_file = Some(side);
+        }
         let (nx, ny) = grid.dimensions();
         report.grid_nodes = Some(nx * ny);
     }
@@ -435,6 +486,12 @@ fn gate_once(mut samples: Vec<Sample>, scale: InputScale, sigma_px: f64) -> Vec<
     let mut keep = z.iter().map(|v| *v <= OUTLIER_MADS);
     samples.retain(|_| keep.next().unwrap_or(true));
     samples
+}
+
+/// Where the estimator selection of a grid is written: `GRID.estimator.csv` beside `GRID.csv`
+/// (`protocols/csv-formats.md` §7).
+pub fn selection_path(grid: &Path) -> PathBuf {
+    grid.with_extension("estimator.csv")
 }
 
 /// Per-covariate medians over the samples for the covariates present (0 for absent ones).
@@ -566,6 +623,7 @@ mod tests {
             grid_step_px: 16.0,
             query: None,
             predictions: None,
+            gp: GpOptions::default(),
         };
         let report = run(&options, |_| {}).unwrap();
         let nodes = DistortionGrid::read_csv(&grid)

@@ -17,6 +17,7 @@
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
 //! - [`calibrate_record`]: offline calibration from a truth-free recorded stream (Case 1 or 2).
+//! - [`estimator_select`]: `calibrate --estimator auto`, candidates ranked by leave-one-out error.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
@@ -36,6 +37,7 @@ pub mod daemon;
 pub mod demo;
 pub mod detector;
 pub mod distortion;
+pub mod estimator_select;
 pub mod figures;
 pub mod geometry;
 pub mod grnn;

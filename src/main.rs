@@ -9,6 +9,7 @@ use stu_hil::csvio::CsvWriter;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Shape;
 use stu_hil::distortion::ShapeField;
+use stu_hil::grnn::gp::GpOptions;
 use stu_hil::grnn::InputScale;
 use stu_hil::reproduce::{self, ReproduceConfig};
 
@@ -182,9 +183,17 @@ struct CalibrateArgs {
     /// down to 3.6 px.
     #[arg(long, default_value = "auto")]
     sigma: String,
-    /// exact (eq 20-21, the reference), online (the daemon's bounded model) or local-linear.
-    #[arg(long, default_value = "exact")]
+    /// auto (every candidate ranked by leave-one-out error, the best used), exact (eq 20-21,
+    /// the reference), local-linear, gp (Gaussian process) or online (the daemon's model).
+    #[arg(long, default_value = "auto")]
     estimator: String,
+    /// gp/auto: most samples the GP hyperparameter search uses (a random subsample above).
+    #[arg(long, default_value_t = GpOptions::default().fit_subsample)]
+    gp_hyperfit_samples: usize,
+    /// gp/auto: most samples of the exact GP solve (a random subsample above; memory
+    /// 8 n^2 bytes per axis).
+    #[arg(long, default_value_t = GpOptions::default().max_exact)]
+    gp_max_exact: usize,
     /// Write the learned error profile as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
     #[arg(long)]
     export_grid: Option<PathBuf>,
@@ -384,7 +393,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     }
     let estimator = EstimatorKind::parse(&args.estimator).ok_or_else(|| {
         format!(
-            "--estimator `{}`: expected exact, online or local-linear",
+            "--estimator `{}`: expected auto, exact, local-linear, gp or online",
             args.estimator
         )
     })?;
@@ -408,14 +417,36 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         grid_step_px: args.grid_step,
         query: args.query,
         predictions: args.predictions.clone(),
+        gp: GpOptions {
+            fit_subsample: args.gp_hyperfit_samples,
+            max_exact: args.gp_max_exact,
+            ..GpOptions::default()
+        },
     };
     if !options.scale.is_valid() {
         return Err("covariate scales must be finite and non-negative".into());
     }
     let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
         .map_err(|e| e.to_string())?;
+    let sigma = if report.sigma_px > 0.0 {
+        format!(
+            ", GRNN sigma = {:.2} px ({:.5} at unit focal length){}",
+            report.sigma_px,
+            report.sigma_px / options.detector.focal_px(),
+            match &report.cv {
+                Some(cv) => format!(
+                    ", chosen by leave-one-out over {} values, LOO RMS {:.4} px",
+                    cv.curve.len(),
+                    cv.best.loo_rms_px
+                ),
+                None => String::new(),
+            }
+        )
+    } else {
+        String::new()
+    };
     eprintln!(
-        "calibrate: n = {}, outlier rows dropped: {} (coarse fit) + {} (leave-one-out), {} fitted, covariates: {}, sigma = {:.2} px ({:.5} at unit focal length){}",
+        "calibrate: n = {}, outlier rows dropped: {} (coarse fit) + {} (leave-one-out), {} fitted, covariates: {}{}{sigma}",
         report.samples + report.rows_dropped.0 + report.rows_dropped.1,
         report.rows_dropped.0,
         report.rows_dropped.1,
@@ -425,17 +456,32 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         } else {
             report.covariates_used.join(",")
         },
-        report.sigma_px,
-        report.sigma_px / options.detector.focal_px(),
-        match &report.cv {
-            Some(cv) => format!(
-                ", chosen by leave-one-out over {} values, LOO RMS {:.4} px",
-                cv.curve.len(),
-                cv.best.loo_rms_px
-            ),
+        match &report.selection {
+            Some(s) => format!(", estimator {}", s.chosen().name),
             None => String::new(),
-        }
+        },
     );
+    if let Some(selection) = &report.selection {
+        for (k, c) in selection.candidates.iter().enumerate() {
+            eprintln!(
+                "calibrate: estimator {:<12} leave-one-out RMS {:.5} px ({}){}",
+                c.name,
+                c.loo_rms_px,
+                c.parameters,
+                if k == selection.chosen {
+                    "  <- chosen"
+                } else {
+                    ""
+                }
+            );
+        }
+        if let Some(path) = &report.selection_file {
+            eprintln!(
+                "calibrate: wrote the estimator selection to {}",
+                path.display()
+            );
+        }
+    }
     if let (Some(nodes), Some(path)) = (report.grid_nodes, &args.export_grid) {
         let c = report.grid_covariates;
         let at = if report.covariates_used.is_empty() {

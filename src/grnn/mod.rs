@@ -6,6 +6,7 @@
 //! - [`local_linear`]: a local-linear variant that removes the estimator's bias at the field edges.
 //! - [`gauge`]: the rigid component a map learned without an outside attitude must not carry
 //!   (section 3.2).
+//! - [`gp`]: an exact Gaussian process (kriging), hyperparameters by marginal likelihood.
 //!
 //! Inputs are `X = [x', y', p1, p2, p3]` (eq 22) in pixels: the measured centroid and the
 //! covariates times a scale per dimension (px per unit), so that one sigma in pixels fits every
@@ -15,6 +16,7 @@
 pub mod exact;
 pub mod fastexp;
 pub mod gauge;
+pub mod gp;
 pub mod local_linear;
 pub mod online;
 pub mod sigma;
