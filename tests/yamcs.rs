@@ -259,7 +259,9 @@ fn yamcs_decodes_and_commands_the_daemon() {
         session["attitude_v2"].as_array().unwrap(),
     );
     let attitude = if v2.is_empty() { v1 } else { v2 };
-    assert!(attitude.len() >= 140, "{} attitude packets", attitude.len());
+    // The session waits for 100 packets, then 15 after FREEZE, 15 after UNFREEZE and 3 after
+    // RESET_MODEL: at least 133 arrive, and the issue asks for 100 compared.
+    assert!(attitude.len() >= 100, "{} attitude packets", attitude.len());
     assert_eq!(session["acks"].as_array().unwrap().len(), 3);
     for a in v1.iter().chain(v2) {
         let e = a["exposure_counter"].as_u64().unwrap();

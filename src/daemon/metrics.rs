@@ -277,38 +277,52 @@ pub fn render(m: &Metrics<'_>) -> String {
         "counter",
         m.checkpoint_failures.to_string(),
     );
-    let _ = writeln!(s, "# HELP stu_hil_bad_frames_total frames rejected by the decoder, by reason\n# TYPE stu_hil_bad_frames_total counter");
-    for (reason, n) in &m.bad_frames {
-        let _ = writeln!(s, "stu_hil_bad_frames_total{{reason=\"{reason}\"}} {n}");
-    }
-    let _ = writeln!(s, "# HELP stu_hil_references_rejected_total reference datagrams not used, by reason\n# TYPE stu_hil_references_rejected_total counter");
-    for (reason, n) in &m.references_rejected {
+    let families: [(&str, &str, &str, &[(&str, u64)]); 6] = [
+        (
+            "bad_frames_total",
+            "frames rejected by the decoder, by reason",
+            "reason",
+            &m.bad_frames,
+        ),
+        (
+            "references_rejected_total",
+            "reference datagrams not used, by reason",
+            "reason",
+            &m.references_rejected,
+        ),
+        (
+            "samples_rejected_total",
+            "samples not learned, by reason",
+            "reason",
+            &m.samples_rejected,
+        ),
+        (
+            "attitudes_invalid_total",
+            "attitudes sent with valid = 0, by reason",
+            "reason",
+            &m.attitudes_invalid,
+        ),
+        (
+            "telecommands_total",
+            "telecommands received, by outcome (accepted, a rejection reason, dropped_*)",
+            "outcome",
+            &m.telecommands,
+        ),
+        (
+            "stars_dropped_total",
+            "stars dropped from exposures, by reason",
+            "reason",
+            &m.stars_dropped,
+        ),
+    ];
+    for (name, help, label, values) in families {
         let _ = writeln!(
             s,
-            "stu_hil_references_rejected_total{{reason=\"{reason}\"}} {n}"
+            "# HELP stu_hil_{name} {help}\n# TYPE stu_hil_{name} counter"
         );
-    }
-    let _ = writeln!(s, "# HELP stu_hil_samples_rejected_total samples not learned, by reason\n# TYPE stu_hil_samples_rejected_total counter");
-    for (reason, n) in &m.samples_rejected {
-        let _ = writeln!(
-            s,
-            "stu_hil_samples_rejected_total{{reason=\"{reason}\"}} {n}"
-        );
-    }
-    let _ = writeln!(s, "# HELP stu_hil_attitudes_invalid_total attitudes sent with valid = 0, by reason\n# TYPE stu_hil_attitudes_invalid_total counter");
-    for (reason, n) in &m.attitudes_invalid {
-        let _ = writeln!(
-            s,
-            "stu_hil_attitudes_invalid_total{{reason=\"{reason}\"}} {n}"
-        );
-    }
-    let _ = writeln!(s, "# HELP stu_hil_telecommands_total telecommands received, by outcome (accepted, a rejection reason, dropped_*)\n# TYPE stu_hil_telecommands_total counter");
-    for (outcome, n) in &m.telecommands {
-        let _ = writeln!(s, "stu_hil_telecommands_total{{outcome=\"{outcome}\"}} {n}");
-    }
-    let _ = writeln!(s, "# HELP stu_hil_stars_dropped_total stars dropped from exposures, by reason\n# TYPE stu_hil_stars_dropped_total counter");
-    for (reason, n) in &m.stars_dropped {
-        let _ = writeln!(s, "stu_hil_stars_dropped_total{{reason=\"{reason}\"}} {n}");
+        for (key, n) in values {
+            let _ = writeln!(s, "stu_hil_{name}{{{label}=\"{key}\"}} {n}");
+        }
     }
     s
 }
