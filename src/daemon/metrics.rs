@@ -131,6 +131,9 @@ fn value(list: &[(&str, u64)], key: &str) -> u64 {
     list.iter().find(|(k, _)| *k == key).map_or(0, |(_, v)| *v)
 }
 
+/// A labelled counter family: name (after `stu_hil_`), help text, label name, values by label.
+type LabelledFamily<'a> = (&'a str, &'a str, &'a str, &'a [(&'a str, u64)]);
+
 /// Render in the Prometheus text exposition format.
 pub fn render(m: &Metrics<'_>) -> String {
     let mut s = String::new();
@@ -277,7 +280,7 @@ pub fn render(m: &Metrics<'_>) -> String {
         "counter",
         m.checkpoint_failures.to_string(),
     );
-    let families: [(&str, &str, &str, &[(&str, u64)]); 6] = [
+    let families: [LabelledFamily<'_>; 6] = [
         (
             "bad_frames_total",
             "frames rejected by the decoder, by reason",
