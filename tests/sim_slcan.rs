@@ -154,10 +154,12 @@ fn slcan_pty_handshake_frames_only_while_open_and_truth_agreement() {
         "{compared} of {} exposures compared",
         exps.len()
     );
-    // Exposures before the open were not delivered (the adapter was closed).
+    // Exposures before the open were not delivered (the adapter was closed). The one just
+    // before the first decoded exposure may straddle the open: its later frames go out (the
+    // emulator counts it delivered) but without its header frame no decoder keeps it.
     let first = u64::from(exps[0].counter);
     assert!(first > 0);
-    for (k, rows) in truth.range(..first) {
+    for (k, rows) in truth.range(..first - 1) {
         assert_eq!(
             rows[0].s("delivered"),
             "0",
