@@ -9,59 +9,15 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::sync::Arc;
 use stu_hil::attitude::Gate;
+use stu_hil::bench::fifteen_star_exposures;
 use stu_hil::bootstrap::{Bootstrap, BootstrapSettings};
 use stu_hil::catalog::Catalog;
 use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::geometry::attitude_from_boresight;
 use stu_hil::grnn::gauge::Gauge;
 use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
 use stu_hil::pipeline::{
     CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
 };
-use stu_hil::rng::SimRng;
-use stu_protocols::{Exposure, Star};
-
-/// Exposures of 15 real catalogue stars each (the paper's count), paper distortion, 0.05 px noise.
-fn exposures(catalog: &Catalog, count: usize) -> Vec<Exposure> {
-    let detector = Detector::default();
-    let field = ShapeField::new(Shape::Paper, &detector, 0.1);
-    let mut rng = SimRng::new(5);
-    let mut out = Vec::with_capacity(count);
-    while out.len() < count {
-        let q = attitude_from_boresight(
-            rng.uniform_in(0.0, std::f64::consts::TAU),
-            rng.uniform_in(-1.2, 1.2),
-            rng.uniform_in(0.0, std::f64::consts::TAU),
-        );
-        let view = catalog.stars_in_view(&q, &detector, 7.0, 2026.0);
-        if view.len() < 15 {
-            continue;
-        }
-        let stars = view
-            .iter()
-            .take(15)
-            .map(|s| {
-                let d = field.offset_px(s.x_px, s.y_px, &Covariates::default());
-                Star {
-                    hip: s.star.hip,
-                    x_px: s.x_px + d[0] + 0.05 * rng.normal(),
-                    y_px: s.y_px + d[1] + 0.05 * rng.normal(),
-                    mag: s.star.vmag,
-                }
-            })
-            .collect();
-        out.push(Exposure {
-            counter: out.len() as u32,
-            time_us: out.len() as u64 * 10_000,
-            ccd_temp_c: 20.0,
-            optics_temp_c: 20.0,
-            attitude: None,
-            stars,
-        });
-    }
-    out
-}
 
 fn pipeline(catalog: &Arc<Catalog>, source: LearningSource) -> Pipeline {
     let detector = Detector::default();
@@ -85,7 +41,7 @@ fn pipeline(catalog: &Arc<Catalog>, source: LearningSource) -> Pipeline {
 
 fn learning(c: &mut Criterion) {
     let catalog = Arc::new(Catalog::hipparcos().unwrap());
-    let raw = exposures(&catalog, 1_000);
+    let raw = fifteen_star_exposures(&catalog, 1_000, 5, 0.05);
     let mut corrector = pipeline(&catalog, LearningSource::Off);
     let corrected: Vec<CorrectedExposure> = raw.iter().map(|e| corrector.correct(e)).collect();
     for (name, source) in [

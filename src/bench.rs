@@ -38,8 +38,15 @@ pub struct BenchArgs {
     pub replay_exposures: u32,
 }
 
-/// Exposures of real catalogue stars (15 each, the paper's count) with the paper distortion.
-fn exposures(catalog: &Catalog, count: u32, seed: u64) -> Vec<Exposure> {
+/// Exposures of real catalogue stars (15 each, the paper's count) at boresights uniform on the
+/// sky, with the paper distortion and `noise_px` of white centroid noise per axis: the scenes of
+/// this command and of `benches/case2.rs`.
+pub fn fifteen_star_exposures(
+    catalog: &Catalog,
+    count: u32,
+    seed: u64,
+    noise_px: f64,
+) -> Vec<Exposure> {
     let detector = Detector::default();
     let field = ShapeField::new(Shape::Paper, &detector, 0.1);
     let mut rng = SimRng::new(seed);
@@ -61,8 +68,8 @@ fn exposures(catalog: &Catalog, count: u32, seed: u64) -> Vec<Exposure> {
                 let f = field.offset_px(s.x_px, s.y_px, &Covariates::default());
                 Star {
                     hip: s.star.hip,
-                    x_px: s.x_px + f[0] + 0.02 * rng.normal(),
-                    y_px: s.y_px + f[1] + 0.02 * rng.normal(),
+                    x_px: s.x_px + f[0] + noise_px * rng.normal(),
+                    y_px: s.y_px + f[1] + noise_px * rng.normal(),
                     mag: s.star.vmag,
                 }
             })
@@ -121,7 +128,7 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
         ("checkpoint.path", "\"\"".into()),
         ("status.every_s", "0".into()),
     ])?;
-    let frames: Vec<Vec<u8>> = exposures(&catalog, count, 7)
+    let frames: Vec<Vec<u8>> = fifteen_star_exposures(&catalog, count, 7, 0.02)
         .iter()
         .map(|e| {
             let mut bytes = Vec::new();
@@ -207,7 +214,7 @@ pub fn throughput(catalog: Arc<Catalog>, count: u32, learning: &str) -> Result<(
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let file = dir.join("replay.bin");
     let mut bytes = Vec::new();
-    for e in exposures(&catalog, count, 9) {
+    for e in fifteen_star_exposures(&catalog, count, 9, 0.02) {
         stu_protocols::uart::encode_exposure(&e, &mut bytes).map_err(|e| e.to_string())?;
     }
     std::fs::write(&file, &bytes).map_err(|e| e.to_string())?;
