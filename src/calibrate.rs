@@ -227,6 +227,7 @@ pub fn run(
     options: &CalibrateOptions,
     mut warn: impl FnMut(&str),
 ) -> Result<CalibrateReport, CalibrateError> {
+    let options = &crate::uncertainty::keep_gp_variance(options);
     if options.query.is_some() != options.predictions.is_some() {
         return Err(CalibrateError::QueryWithoutPredictions);
     }
@@ -344,7 +345,11 @@ pub fn run(
                 .estimate(x, y, &grid_covariates)
                 .unwrap_or([0.0, 0.0])
         });
-        (path, grid)
+        let attach = crate::uncertainty::attach;
+        (
+            path,
+            attach(grid, estimator.as_ref(), &samples, scale, &grid_covariates),
+        )
     });
     let predictions = match (&query, &options.predictions) {
         (Some(query), Some(out)) => Some((out, predict_query(query, estimator.as_ref()))),

@@ -6,6 +6,7 @@
 
 use crate::csvio::{CsvError, CsvTable, CsvWriter};
 use crate::detector::Detector;
+use crate::grnn::Uncertainty;
 use crate::rng::SimRng;
 use std::f64::consts::PI;
 use std::path::Path;
@@ -166,7 +167,9 @@ impl DistortionField for ShapeField {
 }
 
 /// A distortion map on a regular grid (`x_px,y_px,dx_px,dy_px`), interpolated bicubically
-/// (Catmull-Rom) between nodes and held at the edge value outside the grid.
+/// (Catmull-Rom) between nodes and held at the edge value outside the grid; optionally with each
+/// node's effective sample count and standard error (`n_eff,se_x_px,se_y_px`,
+/// `protocols/csv-formats.md` §3).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DistortionGrid {
     x0: f64,
@@ -176,7 +179,12 @@ pub struct DistortionGrid {
     ny: usize,
     /// Row-major (`iy * nx + ix`) offsets.
     values: Vec<[f64; 2]>,
+    /// Per node, same order as `values`, when the grid carries it.
+    uncertainty: Option<Vec<Uncertainty>>,
 }
+
+/// The optional uncertainty columns of a grid (`protocols/csv-formats.md` §3).
+pub const UNCERTAINTY_COLUMNS: [&str; 3] = ["n_eff", "se_x_px", "se_y_px"];
 
 impl DistortionGrid {
     /// A grid with nodes at `x0 + ix * step`, `y0 + iy * step`; `values` row-major.
@@ -188,7 +196,28 @@ impl DistortionGrid {
             nx,
             ny,
             values,
+            uncertainty: None,
         }
+    }
+
+    /// The same grid carrying one [`Uncertainty`] per node (row-major, as [`Self::nodes`]);
+    /// `None` when the count does not match or a value is negative or not finite.
+    pub fn with_uncertainty(mut self, per_node: Vec<Uncertainty>) -> Option<Self> {
+        let valid = |u: &Uncertainty| {
+            u.n_eff.is_finite()
+                && u.n_eff >= 0.0
+                && u.se_px.iter().all(|s| s.is_finite() && *s >= 0.0)
+        };
+        if per_node.len() != self.values.len() || !per_node.iter().all(valid) {
+            return None;
+        }
+        self.uncertainty = Some(per_node);
+        Some(self)
+    }
+
+    /// Each node's effective sample count and standard error, when the grid carries them.
+    pub fn uncertainty(&self) -> Option<&[Uncertainty]> {
+        self.uncertainty.as_deref()
     }
 
     /// Sample a field at the nodes of a grid covering the whole detector with a step of at most
@@ -282,13 +311,40 @@ impl DistortionGrid {
             }
             return Err(table.invalid(0, "missing columns"));
         };
+        // The uncertainty columns are optional, but all three or none.
+        let extra = UNCERTAINTY_COLUMNS.map(|c| table.column(c));
+        let extra = if extra.iter().any(Option::is_some) {
+            let mut cols = [0; 3];
+            for (slot, name) in cols.iter_mut().zip(UNCERTAINTY_COLUMNS) {
+                *slot = table.require_column(name)?;
+            }
+            Some(cols)
+        } else {
+            None
+        };
         let mut points = Vec::with_capacity(table.len());
         for row in 0..table.len() {
+            let uncertainty = match extra {
+                Some([cn, csx, csy]) => {
+                    let u = Uncertainty {
+                        n_eff: table.number(row, cn)?,
+                        se_px: [table.number(row, csx)?, table.number(row, csy)?],
+                    };
+                    if u.n_eff < 0.0 || u.se_px.iter().any(|s| *s < 0.0) {
+                        return Err(
+                            table.invalid(row, "n_eff, se_x_px and se_y_px must not be negative")
+                        );
+                    }
+                    Some(u)
+                }
+                None => None,
+            };
             points.push((
                 table.number(row, cx)?,
                 table.number(row, cy)?,
                 [table.number(row, cdx)?, table.number(row, cdy)?],
                 row,
+                uncertainty,
             ));
         }
         let mut xs: Vec<f64> = points.iter().map(|p| p.0).collect();
@@ -326,7 +382,12 @@ impl DistortionGrid {
             ));
         }
         let mut values = vec![[f64::NAN; 2]; nx * ny];
-        for (x, y, d, row) in points {
+        let blank = Uncertainty {
+            n_eff: 0.0,
+            se_px: [0.0; 2],
+        };
+        let mut uncertainty = extra.map(|_| vec![blank; nx * ny]);
+        for (x, y, d, row, u) in points {
             let ix = ((x - xs[0]) / step).round() as usize;
             let iy = ((y - ys[0]) / step).round() as usize;
             let slot = &mut values[iy * nx + ix];
@@ -334,15 +395,36 @@ impl DistortionGrid {
                 return Err(table.invalid(row, format!("node ({x}, {y}) appears twice")));
             }
             *slot = d;
+            if let (Some(all), Some(u)) = (uncertainty.as_mut(), u) {
+                all[iy * nx + ix] = u;
+            }
         }
-        Ok(Self::new(xs[0], ys[0], step, nx, ny, values))
+        let mut grid = Self::new(xs[0], ys[0], step, nx, ny, values);
+        grid.uncertainty = uncertainty;
+        Ok(grid)
     }
 
-    /// The grid as CSV text.
+    /// The grid as CSV text, with the uncertainty columns when the grid carries them
+    /// (`n_eff` to 3 decimals, standard errors to 8).
     pub fn to_csv(&self) -> String {
-        let mut w = CsvWriter::with_header(&["x_px", "y_px", "dx_px", "dy_px"]);
-        for (x, y, d) in self.nodes() {
-            w.row(&[x, y, d[0], d[1]], 6);
+        let mut header = vec!["x_px", "y_px", "dx_px", "dy_px"];
+        if self.uncertainty.is_some() {
+            header.extend(UNCERTAINTY_COLUMNS);
+        }
+        let mut w = CsvWriter::with_header(&header);
+        for (k, (x, y, d)) in self.nodes().enumerate() {
+            let mut fields = vec![
+                format!("{x:.6}"),
+                format!("{y:.6}"),
+                format!("{:.6}", d[0]),
+                format!("{:.6}", d[1]),
+            ];
+            if let Some(u) = self.uncertainty.as_ref().and_then(|u| u.get(k)) {
+                fields.push(format!("{:.3}", u.n_eff));
+                fields.push(format!("{:.8}", u.se_px[0]));
+                fields.push(format!("{:.8}", u.se_px[1]));
+            }
+            w.raw_row(&fields);
         }
         w.finish()
     }
@@ -423,6 +505,32 @@ mod tests {
         let back = DistortionGrid::from_table(&table).unwrap();
         assert_eq!(back.dimensions(), grid.dimensions());
         assert!((back.interpolate(10.0, 10.0)[0] - grid.interpolate(10.0, 10.0)[0]).abs() < 1e-6);
+        // The optional uncertainty columns: written, read back, all three or none.
+        let per_node: Vec<Uncertainty> = (0..65 * 65)
+            .map(|k| Uncertainty {
+                n_eff: k as f64 / 7.0,
+                se_px: [1e-4 * (k % 13) as f64, 2.5e-3],
+            })
+            .collect();
+        let with = grid.clone().with_uncertainty(per_node.clone()).unwrap();
+        let text = with.to_csv();
+        assert!(text.starts_with("x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px\n"));
+        let back = DistortionGrid::from_table(&CsvTable::parse(Path::new("u.csv"), &text).unwrap())
+            .unwrap();
+        for (a, b) in back.uncertainty().unwrap().iter().zip(&per_node) {
+            assert!((a.n_eff - b.n_eff).abs() < 1e-3 && (a.se_px[0] - b.se_px[0]).abs() < 1e-8);
+        }
+        assert_eq!(back.interpolate(10.0, 10.0), with.interpolate(10.0, 10.0));
+        assert!(grid
+            .clone()
+            .with_uncertainty(per_node[1..].to_vec())
+            .is_none());
+        let partial = "x_px,y_px,dx_px,dy_px,n_eff\n0,0,0,0,1\n1,0,0,0,1\n0,1,0,0,1\n1,1,0,0,1\n";
+        let e = DistortionGrid::from_table(&CsvTable::parse(Path::new("p.csv"), partial).unwrap());
+        assert!(e.unwrap_err().to_string().contains("se_x_px"));
+        let negative = "x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px\n0,0,0,0,1,0,0\n1,0,0,0,1,0,0\n0,1,0,0,1,-1,0\n1,1,0,0,1,0,0\n";
+        let e = DistortionGrid::from_table(&CsvTable::parse(Path::new("n.csv"), negative).unwrap());
+        assert!(e.unwrap_err().to_string().contains("must not be negative"));
         let holey = "x_px,y_px,dx_px,dy_px\n0,0,0,0\n1,0,0,0\n0,1,0,0\n";
         let e = DistortionGrid::from_table(&CsvTable::parse(Path::new("h.csv"), holey).unwrap());
         assert!(e.unwrap_err().to_string().contains("complete 2 x 2 grid"));

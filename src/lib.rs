@@ -19,6 +19,7 @@
 //! - [`calibrate_record`]: offline calibration from a truth-free recorded stream (Case 1 or 2).
 //! - [`estimator_select`]: `calibrate --estimator auto`, candidates ranked by leave-one-out error.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
+//! - [`uncertainty`]: effective sample count and standard error of a learned map.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
 pub mod atomic_file;
@@ -46,3 +47,4 @@ pub mod pipeline;
 pub mod reproduce;
 pub mod rng;
 pub mod scoring;
+pub mod uncertainty;

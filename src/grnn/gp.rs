@@ -278,6 +278,14 @@ impl GaussianProcess {
         [self.axes[0].evaluations, self.axes[1].evaluations]
     }
 
+    /// For batched posterior variances ([`crate::uncertainty`]): the training inputs (row-major,
+    /// `dims` values each), `dims`, and axis `axis`'s `L^-1` (column-major `n x n`, lower) when
+    /// the model was fitted with [`GpOptions::keep_variance`].
+    pub fn variance_parts(&self, axis: usize) -> (&[f64], usize, Option<&[f64]>) {
+        let factor = self.axes[axis].inverse_factor.as_deref();
+        (&self.inputs, self.dims, factor)
+    }
+
     fn query_row(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 5] {
         let c = self.scale.scaled_covariates(p);
         [x_px, y_px, c[0], c[1], c[2]]

@@ -111,8 +111,16 @@ impl Sample {
     }
 }
 
-/// Anything that estimates the error profile `E[Y | X]` at a measured centroid.
-pub trait ErrorEstimator {
+/// Effective sample count and standard error per axis at a point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Uncertainty {
+    pub n_eff: f64,
+    pub se_px: [f64; 2],
+}
+
+/// Anything that estimates the error profile `E[Y | X]` at a measured centroid. `Any` is a
+/// supertrait so that a boxed estimator can be recognised again ([`crate::uncertainty`]).
+pub trait ErrorEstimator: std::any::Any {
     /// `E[Y | X]` (px) at a measured position with covariates; `None` before any sample.
     fn estimate(&self, x_meas_px: f64, y_meas_px: f64, p: &Covariates) -> Option<[f64; 2]>;
 
