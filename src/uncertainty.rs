@@ -22,7 +22,8 @@
 //! - **The bounded model** ([`crate::grnn::online`]): `n_eff = (sum_k K_k B_k)^2 /
 //!   sum_k K_k^2 B_k` over its centres (counts `B_k`, kernel `K_k` of eq 21 at the centre): each
 //!   sample's weight in the estimate is a bilinear mix of its centres' kernel values, so by
-//!   Jensen this is a lower bound of the Kish count of the samples. The standard error comes
+//!   Jensen this is a lower bound of the Kish count of the samples' weights in the bounded
+//!   estimate (and close to the exact GRNN's at the same sigma). The standard error comes
 //!   either from samples (offline, as for the kernel estimators at the model's sigma) or, for a
 //!   checkpoint, from per-centre sums of squared outputs `Q_k = sum w e^2` when the model keeps
 //!   them: `s^2(X) = sum_k K_k (Q_k - A_k^2 / B_k) / sum_k K_k B_k` (the spread within the
