@@ -622,6 +622,14 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     )?;
     let field = ShapeField::new(shape, &detector, args.amplitude);
     write_maps(&args.out, &detector, &field, &summary.model)?;
+    crate::uncertainty::draw_bounded_maps(
+        &args.out,
+        "coverage",
+        &summary.model,
+        &Covariates::default(),
+        None,
+    )
+    .map_err(|e| e.to_string())?;
     println!("stu-hil demo: {} exposures in {:.1} s over a real pty, {} samples learned (sigma {:.1} px), {} CCSDS packets received on {ground}",
         summary.exposures_out, elapsed, summary.model.samples_learned(), summary.model.lattice_sigma_px(), packets);
     println!(
@@ -662,7 +670,7 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     );
     println!();
     println!(
-        "maps (SVG + PNG) of the true, learned and residual distortion, logs and checkpoint: {}",
+        "maps (SVG + PNG) of the true, learned and residual distortion, the learned map beside its coverage (coverage.svg), logs and checkpoint: {}",
         args.out.display()
     );
     Ok(())

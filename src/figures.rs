@@ -2,8 +2,11 @@
 //! and an SVG that wraps the same pixels with a title, axes and a colour bar.
 //!
 //! Orientation follows the pixel frame: image columns are `x_px` (growing rightwards) and image
-//! rows are `y_px` (growing downwards, as detector rows are read out). Colours are a diverging
-//! blue-white-red scale symmetric about zero, so maps drawn with one limit compare directly.
+//! rows are `y_px` (growing downwards, as detector rows are read out). Signed maps use a
+//! diverging blue-white-red scale symmetric about zero, so maps drawn with one limit compare
+//! directly; non-negative maps (coverage `n_eff`, standard errors) a sequential white-to-green
+//! scale from 0 to the limit ([`Palette`]). Several maps can be drawn side by side in one figure
+//! ([`write_panels`]), e.g. a learned map beside its coverage and uncertainty.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -38,7 +41,32 @@ pub struct Map {
     pub unit: String,
 }
 
+/// How values map to colours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Palette {
+    /// Blue (`-limit`) to white (0) to red (`+limit`).
+    Diverging,
+    /// White (0) to dark green (`limit`), for non-negative quantities.
+    Sequential,
+}
+
 const UPSCALE: usize = 4;
+
+fn paint(palette: Palette, value: f64, limit: f64) -> [u8; 3] {
+    match palette {
+        Palette::Diverging => colour(value, limit),
+        Palette::Sequential => {
+            let t = if limit > 0.0 {
+                (value / limit).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let end = [0.0, 90.0, 50.0];
+            let mix = |k: usize| (255.0 + (end[k] - 255.0) * t).round() as u8;
+            [mix(0), mix(1), mix(2)]
+        }
+    }
+}
 
 fn colour(value: f64, limit: f64) -> [u8; 3] {
     let t = if limit > 0.0 {
@@ -94,6 +122,12 @@ fn base64(data: &[u8]) -> String {
 
 impl Map {
     fn heat_png(&self) -> Result<Vec<u8>, FigureError> {
+        let (w, rgb) = self.heat_rgb(Palette::Diverging)?;
+        encode_png(w, w, &rgb)
+    }
+
+    /// The upscaled heat map as RGB rows and its side in image pixels.
+    fn heat_rgb(&self, palette: Palette) -> Result<(usize, Vec<u8>), FigureError> {
         let expected = self.side * self.side;
         if self.values.len() != expected {
             return Err(FigureError::Shape {
@@ -105,18 +139,25 @@ impl Map {
         let mut rgb = Vec::with_capacity(w * w * 3);
         for row in 0..w {
             for col in 0..w {
-                rgb.extend(colour(
+                rgb.extend(paint(
+                    palette,
                     self.values[(row / UPSCALE) * self.side + col / UPSCALE],
                     self.limit,
                 ));
             }
         }
-        encode_png(w, w, &rgb)
+        Ok((w, rgb))
     }
 
     /// The labelled SVG document.
     pub fn to_svg(&self) -> Result<String, FigureError> {
-        let png = self.heat_png()?;
+        self.to_svg_with(Palette::Diverging)
+    }
+
+    /// The labelled SVG document in the given palette.
+    pub fn to_svg_with(&self, palette: Palette) -> Result<String, FigureError> {
+        let (w, rgb) = self.heat_rgb(palette)?;
+        let png = encode_png(w, w, &rgb)?;
         let size = self.side * UPSCALE;
         // The title wraps at "; ": the first part large, the details below it.
         let title_lines: Vec<&str> = self.title.split("; ").collect();
@@ -178,9 +219,13 @@ impl Map {
             top + size / 2
         );
         let steps = 40;
+        let bottom = match palette {
+            Palette::Diverging => -self.limit,
+            Palette::Sequential => 0.0,
+        };
         for k in 0..steps {
-            let v = self.limit * (1.0 - 2.0 * k as f64 / (steps - 1) as f64);
-            let [r, g, b] = colour(v, self.limit);
+            let v = self.limit + (bottom - self.limit) * k as f64 / (steps - 1) as f64;
+            let [r, g, b] = paint(palette, v, self.limit);
             let _ = write!(
                 s,
                 r#"<rect x="{bar_x}" y="{}" width="20" height="{}" fill="rgb({r},{g},{b})"/>"#,
@@ -188,14 +233,27 @@ impl Map {
                 size / steps + 1
             );
         }
-        for (frac, v) in [(0.0, self.limit), (0.5, 0.0), (1.0, -self.limit)] {
+        let middle = 0.5 * (self.limit + bottom);
+        for (frac, v) in [(0.0, self.limit), (0.5, middle), (1.0, bottom)] {
+            let text = match palette {
+                Palette::Diverging => format!("{v:+.3}"),
+                Palette::Sequential => format!("{v:.3}"),
+            };
             let _ = write!(
                 s,
-                r#"<text x="{}" y="{}">{v:+.3} {}</text>"#,
+                r#"<text x="{}" y="{}">{text} {}</text>"#,
                 bar_x + 26,
                 top as f64 + frac * size as f64 + 4.0,
                 escape(&self.unit)
             );
+            if palette == Palette::Sequential && frac == 0.0 {
+                // The top of a sequential scale is a cap: larger values share its colour.
+                s.push_str(&format!(
+                    r#"<text x="{}" y="{}" font-size="11">and above</text>"#,
+                    bar_x + 26,
+                    top + 18
+                ));
+            }
         }
         s.push_str("</svg>\n");
         Ok(s)
@@ -215,6 +273,61 @@ impl Map {
         crate::atomic_file::write_atomic(&png_path, &self.heat_png()?).map_err(io(&png_path))?;
         Ok(())
     }
+}
+
+/// Draw maps side by side: `<stem>.svg` (each panel labelled as [`Map::to_svg_with`]) and
+/// `<stem>.png` (the heat maps in a row, 8 white pixels apart) in `dir`.
+pub fn write_panels(dir: &Path, stem: &str, panels: &[(&Map, Palette)]) -> Result<(), FigureError> {
+    let io = |path: &Path| {
+        let path = path.display().to_string();
+        move |source| FigureError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut svg = String::new();
+    let (mut width, mut height) = (0usize, 0usize);
+    let mut images = Vec::new();
+    for (map, palette) in panels {
+        let inner = map.to_svg_with(*palette)?;
+        let size = |attr: &str| -> usize {
+            inner
+                .split(&format!("{attr}=\""))
+                .nth(1)
+                .and_then(|rest| rest.split('"').next())
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        };
+        let (w, h) = (size("width"), size("height"));
+        svg.push_str(&inner.replacen("<svg ", &format!(r#"<svg x="{width}" y="0" "#), 1));
+        width += w;
+        height = height.max(h);
+        images.push(map.heat_rgb(*palette)?);
+    }
+    let document = format!(
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}">{svg}</svg>
+"#
+    );
+    let svg_path = dir.join(format!("{stem}.svg"));
+    crate::atomic_file::write_atomic(&svg_path, document.as_bytes()).map_err(io(&svg_path))?;
+    const GAP: usize = 8;
+    let rows = images.iter().map(|(w, _)| *w).max().unwrap_or(0);
+    let cols = images
+        .iter()
+        .map(|(w, _)| *w + GAP)
+        .sum::<usize>()
+        .saturating_sub(GAP);
+    let mut rgb = vec![255u8; rows * cols * 3];
+    let mut x0 = 0;
+    for (w, pixels) in &images {
+        for row in 0..*w {
+            let dst = (row * cols + x0) * 3;
+            rgb[dst..dst + w * 3].copy_from_slice(&pixels[row * w * 3..(row + 1) * w * 3]);
+        }
+        x0 += w + GAP;
+    }
+    let png_path = dir.join(format!("{stem}.png"));
+    crate::atomic_file::write_atomic(&png_path, &encode_png(cols.max(1), rows.max(1), &rgb)?)
+        .map_err(io(&png_path))?;
+    Ok(())
 }
 
 fn escape(text: &str) -> String {
@@ -256,6 +369,24 @@ mod tests {
         );
         assert_eq!(colour(-4.0, 4.0), [59, 76, 192]);
         assert_eq!(colour(0.0, 4.0), [255, 255, 255]);
+        assert_eq!(paint(Palette::Sequential, 0.0, 4.0), [255, 255, 255]);
+        assert_eq!(paint(Palette::Sequential, 9.0, 4.0), [0, 90, 50]);
+        let dir = std::env::temp_dir().join(format!("stu-hil-panels-{}", std::process::id()));
+        write_panels(
+            &dir,
+            "two",
+            &[(&map, Palette::Diverging), (&map, Palette::Sequential)],
+        )
+        .unwrap();
+        let svg = std::fs::read_to_string(dir.join("two.svg")).unwrap();
+        assert_eq!(svg.matches("<svg ").count(), 3);
+        let png = std::fs::read(dir.join("two.png")).unwrap();
+        let info = png::Decoder::new(std::io::Cursor::new(png))
+            .read_info()
+            .unwrap();
+        // Two 12 px panels and an 8 px gap.
+        assert_eq!((info.info().width, info.info().height), (32, 12));
+        let _ = std::fs::remove_dir_all(&dir);
         let bad = Map {
             values: vec![0.0; 4],
             ..map

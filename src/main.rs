@@ -138,6 +138,10 @@ enum ModelCommand {
     Inspect {
         /// Checkpoint file.
         checkpoint: PathBuf,
+        /// Also draw the learned map beside its coverage (n_eff) and standard errors into this
+        /// directory (model_maps.svg and .png).
+        #[arg(long)]
+        figures: Option<PathBuf>,
     },
     /// Export a model's map as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
     ExportGrid {
@@ -678,7 +682,10 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
         checkpoint::decode(path, &bytes).map_err(|e| e.to_string())
     };
     match command {
-        ModelCommand::Inspect { checkpoint: path } => {
+        ModelCommand::Inspect {
+            checkpoint: path,
+            figures,
+        } => {
             let m = read(&path)?;
             let c = m.config();
             let occupied = m.accumulators().iter().filter(|a| a[2] > 0.0).count();
@@ -709,6 +716,17 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
                 if m.is_frozen() { "frozen" } else { "active" }
             );
             println!("memory           {} bytes", m.memory_bytes());
+            if let Some(dir) = figures {
+                let p = stu_hil::distortion::Covariates::default();
+                let drawn =
+                    stu_hil::uncertainty::draw_bounded_maps(&dir, "model_maps", &m, &p, None)
+                        .map_err(|e| e.to_string())?;
+                println!(
+                    "maps             {} in {}",
+                    drawn.join(" | "),
+                    dir.display()
+                );
+            }
             Ok(())
         }
         ModelCommand::ExportGrid {

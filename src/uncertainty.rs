@@ -622,3 +622,85 @@ pub fn bounded_uncertainty(
         })
         .collect()
 }
+
+/// The value at the `q` quantile of `values` (0 when empty).
+fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Draw a bounded model's learned map beside its coverage and uncertainty as one figure,
+/// `<stem>.svg` and `<stem>.png` in `dir`: learned x and y, `n_eff` and, when the per-centre sums
+/// of squared outputs are given ([`bounded_uncertainty`]), the standard errors; on an 8 px grid
+/// edge to edge at covariates `p`. Returns the panel titles.
+pub fn draw_bounded_maps(
+    dir: &std::path::Path,
+    stem: &str,
+    model: &OnlineGrnn,
+    p: &Covariates,
+    sum_squares: Option<&[[f64; 2]]>,
+) -> Result<Vec<String>, crate::figures::FigureError> {
+    use crate::figures::{write_panels, Map, Palette};
+    let half = model.config().detector.half_extent_px();
+    let side = ((2.0 * half / 8.0).ceil() as usize).max(1) + 1;
+    let step = 2.0 * half / (side - 1) as f64;
+    let points: Vec<(f64, f64)> = (0..side * side)
+        .map(|k| {
+            (
+                -half + (k % side) as f64 * step,
+                -half + (k / side) as f64 * step,
+            )
+        })
+        .collect();
+    let learned: Vec<[f64; 2]> = points
+        .iter()
+        .map(|&(x, y)| model.estimate(x, y, p).unwrap_or([0.0; 2]))
+        .collect();
+    let u = bounded_uncertainty(model, &points, p, sum_squares);
+    let limit = learned
+        .iter()
+        .flat_map(|v| v.iter().map(|c| c.abs()))
+        .fold(0.0, f64::max)
+        .max(1e-6);
+    let map = |title: String, values: Vec<f64>, limit: f64, unit: &str| Map {
+        title,
+        values,
+        side,
+        half_extent_px: half,
+        limit,
+        unit: unit.into(),
+    };
+    let mut maps = Vec::new();
+    for (k, axis) in ["x", "y"].iter().enumerate() {
+        let values = learned.iter().map(|v| v[k]).collect();
+        let title = format!("Learned {axis} distortion (px)");
+        maps.push((map(title, values, limit, "px"), Palette::Diverging));
+    }
+    let n_eff: Vec<f64> = u.iter().map(|(n, _)| *n).collect();
+    let cap = quantile(&n_eff, 0.99).max(1.0);
+    let title = format!(
+        "Coverage: effective samples n_eff; median {:.1}, min {:.1}",
+        quantile(&n_eff, 0.5),
+        quantile(&n_eff, 0.0)
+    );
+    maps.push((map(title, n_eff, cap, ""), Palette::Sequential));
+    if u.iter().all(|(_, se)| se.is_some()) {
+        for (k, axis) in ["x", "y"].iter().enumerate() {
+            let se: Vec<f64> = u.iter().map(|(_, s)| s.map_or(0.0, |s| s[k])).collect();
+            let cap = quantile(&se, 0.99).max(1e-6);
+            let title = format!(
+                "Standard error {axis} (px); median {:.4}, worst {:.4}",
+                quantile(&se, 0.5),
+                quantile(&se, 1.0)
+            );
+            maps.push((map(title, se, cap, "px"), Palette::Sequential));
+        }
+    }
+    let panels: Vec<(&Map, Palette)> = maps.iter().map(|(m, p)| (m, *p)).collect();
+    write_panels(dir, stem, &panels)?;
+    Ok(maps.into_iter().map(|(m, _)| m.title).collect())
+}

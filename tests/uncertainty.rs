@@ -411,3 +411,98 @@ fn bounded_model_n_eff_is_a_close_lower_bound_of_the_samples_kish_count() {
         }
     }
 }
+
+fn column(text: &str, name: &str) -> Vec<f64> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let c = header.iter().position(|h| *h == name).unwrap();
+    lines
+        .map(|l| l.split(',').nth(c).unwrap().parse().unwrap())
+        .collect()
+}
+
+/// `calibrate --export-grid` writes the columns; the emulator (`--distortion-grid`) and the grid
+/// reader the daemon's prior uses take such a grid; `model inspect --figures` draws the learned
+/// map beside its coverage.
+#[test]
+fn exported_grids_carry_uncertainty_and_are_read_everywhere() {
+    let dir = std::env::temp_dir().join(format!("stu-hil-uncertainty-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (samples, grid) = (dir.join("s.csv"), dir.join("g.csv"));
+    let hil = env!("CARGO_BIN_EXE_stu-hil");
+    let ok = std::process::Command::new(hil)
+        .args([
+            "simulate-samples",
+            "--count",
+            "1500",
+            "--seed",
+            "4",
+            "--out",
+        ])
+        .arg(&samples)
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    for estimator in ["exact", "local-linear", "online"] {
+        let out = std::process::Command::new(hil)
+            .args(["calibrate", "--sigma", "20", "--estimator", estimator])
+            .arg("--samples")
+            .arg(&samples)
+            .arg("--export-grid")
+            .arg(&grid)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = std::fs::read_to_string(&grid).unwrap();
+        assert!(text.starts_with("x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px\n"));
+        let (n, se) = (column(&text, "n_eff"), column(&text, "se_x_px"));
+        assert_eq!(n.len(), 65 * 65);
+        // 1 500 samples, sigma 20 px: about 4 pi sigma^2 density = 29 samples in the middle.
+        let mid = n[32 * 65 + 32];
+        assert!((10.0..60.0).contains(&mid), "{estimator}: n_eff {mid}");
+        assert!(se.iter().all(|s| *s > 0.0 && *s < 0.05), "{estimator}");
+        let read = stu_hil::distortion::DistortionGrid::read_csv(&grid).unwrap();
+        assert_eq!(read.uncertainty().unwrap().len(), 65 * 65);
+    }
+    let truth = dir.join("truth.csv");
+    let sim = std::process::Command::new(env!("CARGO_BIN_EXE_stu-sim"))
+        .args(["--rate", "0", "--exposures", "5", "--out-file"])
+        .arg(dir.join("raw.bin"))
+        .arg("--truth")
+        .arg(&truth)
+        .arg("--distortion-grid")
+        .arg(&grid)
+        .output()
+        .unwrap();
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    assert!(std::fs::read_to_string(&truth).unwrap().lines().count() > 5);
+    let maps = dir.join("maps");
+    let inspect = std::process::Command::new(hil)
+        .args([
+            "model",
+            "inspect",
+            "tests/fixtures/checkpoint-v1/model-v1.ckpt",
+            "--figures",
+        ])
+        .arg(&maps)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&inspect.stdout);
+    assert!(inspect.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("Coverage: effective samples n_eff"),
+        "{stdout}"
+    );
+    let svg = std::fs::read_to_string(maps.join("model_maps.svg")).unwrap();
+    assert!(svg.contains("Learned x distortion") && svg.contains("n_eff"));
+    assert!(maps.join("model_maps.png").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
