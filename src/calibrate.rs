@@ -76,6 +76,8 @@ pub struct CalibrateOptions {
     pub estimator: EstimatorKind,
     pub detector: Detector,
     pub scale: InputScale,
+    /// Which covariate scales are chosen by leave-one-out (`crate::covariate_scales`).
+    pub scale_auto: [bool; 3],
     pub export_grid: Option<PathBuf>,
     pub grid_step_px: f64,
     pub query: Option<PathBuf>,
@@ -102,6 +104,8 @@ pub struct CalibrateReport {
     pub sigma_px: f64,
     pub cv: Option<CvResult>,
     pub covariates_used: Vec<&'static str>,
+    /// The covariate scales chosen by leave-one-out, when any was `auto`.
+    pub covariate_scales: Option<crate::covariate_scales::ChosenScales>,
     pub ignored_columns: Vec<String>,
     pub grid_nodes: Option<usize>,
     /// Covariates the exported grid was evaluated at (medians of the samples').
@@ -250,6 +254,9 @@ pub fn run(
         ccd_px_per_c: if present[1] { full[1] } else { 0.0 },
         optics_px_per_c: if present[2] { full[2] } else { 0.0 },
     };
+    let choose_scales = crate::covariate_scales::choose_for_calibrate;
+    let covariate_scales = choose_scales(&samples, scale, options.scale_auto, options.sigma);
+    let scale = covariate_scales.map_or(scale, |c| c.scale);
     // Every input is checked before the fit: a bad query file fails in seconds, not after it.
     let query = match &options.query {
         Some(path) => Some(read_query(path, &options.detector, &present)?),
@@ -367,6 +374,7 @@ pub fn run(
         sigma_px,
         cv,
         covariates_used,
+        covariate_scales,
         ignored_columns,
         grid_nodes: None,
         grid_covariates,
@@ -624,6 +632,7 @@ mod tests {
             estimator: EstimatorKind::Exact,
             detector: Detector::default(),
             scale: InputScale::DEFAULT,
+            scale_auto: [false; 3],
             export_grid: Some(grid.clone()),
             grid_step_px: 16.0,
             query: None,

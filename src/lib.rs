@@ -19,6 +19,7 @@
 //! - [`calibrate_record`]: offline calibration from a truth-free recorded stream (Case 1 or 2).
 //! - [`estimator_select`]: `calibrate --estimator auto`, candidates ranked by leave-one-out error.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
+//! - [`covariate_scales`]: eq 16's covariate scales chosen by leave-one-out (`auto`).
 //! - [`uncertainty`]: effective sample count and standard error of a learned map.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
@@ -33,6 +34,7 @@ pub mod case2_study;
 pub mod catalog;
 pub mod checkpoint;
 pub mod config;
+pub mod covariate_scales;
 pub mod csvio;
 pub mod daemon;
 pub mod demo;

@@ -212,15 +212,19 @@ struct CalibrateArgs {
     /// Where to write the query rows with dx_px,dy_px,x_corr_px,y_corr_px added.
     #[arg(long, requires = "query")]
     predictions: Option<PathBuf>,
-    /// Covariate scale: px per magnitude of B-V (eq 16).
-    #[arg(long, default_value_t = InputScale::DEFAULT.b_v_px_per_mag)]
-    b_v_scale: f64,
-    /// Covariate scale: px per degree C of CCD temperature.
-    #[arg(long, default_value_t = InputScale::DEFAULT.ccd_px_per_c)]
-    ccd_scale: f64,
-    /// Covariate scale: px per degree C of optics temperature.
-    #[arg(long, default_value_t = InputScale::DEFAULT.optics_px_per_c)]
-    optics_scale: f64,
+    /// Covariate scale: px per magnitude of B-V (eq 16), or `auto` (leave-one-out).
+    #[arg(long, default_value_t = InputScale::DEFAULT.b_v_px_per_mag.to_string())]
+    b_v_scale: String,
+    /// Covariate scale: px per degree C of CCD temperature, or `auto`.
+    #[arg(long, default_value_t = InputScale::DEFAULT.ccd_px_per_c.to_string())]
+    ccd_scale: String,
+    /// Covariate scale: px per degree C of optics temperature, or `auto`.
+    #[arg(long, default_value_t = InputScale::DEFAULT.optics_px_per_c.to_string())]
+    optics_scale: String,
+    /// `auto`: every covariate scale chosen by leave-one-out, starting from the values given;
+    /// `fixed`: as given (a per-scale `auto` still applies).
+    #[arg(long, default_value = "fixed")]
+    covariate_scales: String,
     #[command(flatten)]
     detector: DetectorArgs,
 }
@@ -407,16 +411,29 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             args.grid_step
         ));
     }
+    use stu_hil::covariate_scales::{parse_scale, resolve};
+    let parsed = [&args.b_v_scale, &args.ccd_scale, &args.optics_scale].map(|t| parse_scale(t));
+    let mut values = [None; 3];
+    for ((slot, p), flag) in values.iter_mut().zip(parsed).zip(["b-v", "ccd", "optics"]) {
+        *slot = p.map_err(|m| format!("--{flag}-scale {m}"))?;
+    }
+    let (scale, mut scale_auto) = resolve(values, InputScale::DEFAULT);
+    match args.covariate_scales.as_str() {
+        "auto" => scale_auto = [true; 3],
+        "fixed" => {}
+        other => {
+            return Err(format!(
+                "--covariate-scales `{other}`: expected auto or fixed"
+            ))
+        }
+    }
     let options = CalibrateOptions {
         samples: args.samples,
         sigma,
         estimator,
         detector: args.detector.detector()?,
-        scale: InputScale {
-            b_v_px_per_mag: args.b_v_scale,
-            ccd_px_per_c: args.ccd_scale,
-            optics_px_per_c: args.optics_scale,
-        },
+        scale,
+        scale_auto,
         export_grid: args.export_grid.clone(),
         grid_step_px: args.grid_step,
         query: args.query,
@@ -465,6 +482,9 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             None => String::new(),
         },
     );
+    if let Some(c) = &report.covariate_scales {
+        eprintln!("calibrate: {}", stu_hil::covariate_scales::describe(c));
+    }
     if let Some(selection) = &report.selection {
         for (k, c) in selection.candidates.iter().enumerate() {
             eprintln!(
