@@ -4,6 +4,7 @@
 
 use crate::attitude::Gate;
 use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
+use crate::covariate_scales::ScaleValue;
 use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::gauge::Gauge;
@@ -141,10 +142,12 @@ pub struct ModelFile {
     pub ccd_temp_axis: AxisFile,
     /// Optics temperature nodes (deg C).
     pub optics_temp_axis: AxisFile,
-    /// Covariate scales (eq 16): px per magnitude of B-V and px per deg C.
-    pub b_v_px_per_mag: f64,
-    pub ccd_px_per_c: f64,
-    pub optics_px_per_c: f64,
+    /// Covariate scales (eq 16): px per magnitude of B-V and px per deg C, or `"auto"`
+    /// (chosen by leave-one-out on the reservoir, starting from the default;
+    /// [`crate::covariate_scales`]).
+    pub b_v_px_per_mag: ScaleValue,
+    pub ccd_px_per_c: ScaleValue,
+    pub optics_px_per_c: ScaleValue,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -211,9 +214,9 @@ impl Default for ModelFile {
             b_v_axis: AxisFile::default(),
             ccd_temp_axis: AxisFile::default(),
             optics_temp_axis: AxisFile::default(),
-            b_v_px_per_mag: crate::grnn::InputScale::DEFAULT.b_v_px_per_mag,
-            ccd_px_per_c: crate::grnn::InputScale::DEFAULT.ccd_px_per_c,
-            optics_px_per_c: crate::grnn::InputScale::DEFAULT.optics_px_per_c,
+            b_v_px_per_mag: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.b_v_px_per_mag),
+            ccd_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.ccd_px_per_c),
+            optics_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.optics_px_per_c),
         }
     }
 }
@@ -856,18 +859,17 @@ impl ConfigFile {
         model.max_grid_step_px = m.grid_step_px;
         // A covariate takes part where it has at least two nodes and a positive scale.
         let axes = [m.b_v_axis, m.ccd_temp_axis, m.optics_temp_axis];
-        let scales = [m.b_v_px_per_mag, m.ccd_px_per_c, m.optics_px_per_c];
         let names = [
             "model.b_v_px_per_mag",
             "model.ccd_px_per_c",
             "model.optics_px_per_c",
         ];
-        for (scale, name) in scales.iter().zip(names) {
-            if !(scale.is_finite() && *scale >= 0.0) {
-                return Err(key_error(
-                    name,
-                    format!("{scale} must be a non-negative number"),
-                ));
+        // `auto` starts from the documented default.
+        let written = [&m.b_v_px_per_mag, &m.ccd_px_per_c, &m.optics_px_per_c];
+        let mut scales = crate::grnn::InputScale::DEFAULT.as_array();
+        for ((slot, value), name) in scales.iter_mut().zip(written).zip(names) {
+            if let Some(v) = value.value().map_err(|msg| key_error(name, msg))? {
+                *slot = v;
             }
         }
         let active = |k: usize| axes[k].nodes > 1 && scales[k] > 0.0;

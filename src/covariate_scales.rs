@@ -14,9 +14,18 @@
 //! units) carry over to the full set, whose own sigma the fit then chooses as usual.
 //!
 //! The chosen values persist in checkpoint section `CSCL` ([`ChosenScales::to_bytes`]).
+//!
+//! Live ([`LiveScaleSearch`]), the same search runs in the background on the daemon's reservoir
+//! of learned samples, on one thread, every `model.cv_every_samples`. A changed scale takes
+//! effect at once and loses nothing: the bounded model's accumulators are binned by covariate
+//! *value* (its covariate axes are in degrees C and magnitudes), so they do not depend on the
+//! scale, which enters only the kernel distance along the covariate axes when the lattice is
+//! read ([`crate::grnn::online`]); the model is rebuilt from its accumulators with the new
+//! scale in its layout and its estimate refreshed.
 
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::sigma::cross_validate;
+use crate::grnn::online::OnlineGrnn;
+use crate::grnn::sigma::cross_validate_on;
 use crate::grnn::{InputScale, Sample};
 use crate::rng::SimRng;
 
@@ -110,6 +119,34 @@ impl ChosenScales {
     }
 }
 
+/// A covariate scale key as written in the configuration: a number (px per unit) or `"auto"`.
+#[derive(Debug, Clone, serde::Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum ScaleValue {
+    Px(f64),
+    Text(String),
+}
+
+impl ScaleValue {
+    /// The scale, `None` for `auto`, or what is wrong with it.
+    pub fn value(&self) -> Result<Option<f64>, String> {
+        match self {
+            Self::Px(v) => parse_scale(&v.to_string()),
+            Self::Text(t) => parse_scale(t),
+        }
+    }
+
+    /// Whether it is `auto`.
+    pub fn is_auto(&self) -> bool {
+        matches!(self.value(), Ok(None))
+    }
+}
+
+/// Which of `model.b_v_px_per_mag`, `model.ccd_px_per_c`, `model.optics_px_per_c` are `auto`.
+pub fn auto_in(m: &crate::config::ModelFile) -> AutoScales {
+    [&m.b_v_px_per_mag, &m.ccd_px_per_c, &m.optics_px_per_c].map(ScaleValue::is_auto)
+}
+
 /// Parse a covariate scale flag or key: a number of px per unit, or `auto` (`None`).
 pub fn parse_scale(text: &str) -> Result<Option<f64>, String> {
     let text = text.trim();
@@ -149,14 +186,14 @@ fn with(scale: InputScale, k: usize, value: f64) -> InputScale {
 }
 
 /// Choose the `auto` scales by leave-one-out (module doc), starting from `start`; sigma is
-/// searched over `min_px..max_px` at each trial. `None` with fewer than 10 samples or when no
-/// scale is `auto`.
+/// searched over `min_px..max_px` at each trial, on up to `threads` threads. `None` with fewer
+/// than 10 samples or when no scale is `auto`.
 pub fn choose(
     samples: &[Sample],
     start: InputScale,
     auto: AutoScales,
-    min_px: f64,
-    max_px: f64,
+    (min_px, max_px): (f64, f64),
+    threads: usize,
 ) -> Option<ChosenScales> {
     if samples.len() < 10 || !auto.iter().any(|a| *a) {
         return None;
@@ -179,7 +216,8 @@ pub fn choose(
     let mut eval = |scale: InputScale| -> Option<(f64, f64)> {
         evaluations += 1;
         let model = ExactGrnn::from_samples(&search, scale, 1.0);
-        cross_validate(&model, min_px, max_px).map(|cv| (cv.best.loo_rms_px, cv.best.sigma_px))
+        cross_validate_on(&model, min_px, max_px, threads)
+            .map(|cv| (cv.best.loo_rms_px, cv.best.sigma_px))
     };
     let spread = |k: usize| -> f64 {
         let v: Vec<f64> = search.iter().map(|s| s.covariates.as_array()[k]).collect();
@@ -236,7 +274,98 @@ pub fn choose_for_calibrate(
         crate::calibrate::SigmaChoice::Fixed(s) => (s, s),
         crate::calibrate::SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
     };
-    choose(samples, start, auto, min_px, max_px)
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    choose(samples, start, auto, (min_px, max_px), threads)
+}
+
+/// The bounded model with another covariate scale in its layout, rebuilt from its
+/// accumulators (which do not depend on the scale; module doc), gauge and sigma kept; `None`
+/// when the scale is the same or invalid.
+pub fn rescaled(model: &OnlineGrnn, scale: InputScale) -> Option<OnlineGrnn> {
+    let mut config = *model.config();
+    // A covariate without nodes stays out, whatever its scale.
+    let s = scale.as_array();
+    let on = |k: usize| config.covariate_axes[k].nodes > 1;
+    config.scale = InputScale {
+        b_v_px_per_mag: if on(0) { s[0] } else { 0.0 },
+        ccd_px_per_c: if on(1) { s[1] } else { 0.0 },
+        optics_px_per_c: if on(2) { s[2] } else { 0.0 },
+    };
+    if config.scale == model.config().scale {
+        return None;
+    }
+    let accumulators = model.accumulators().to_vec();
+    let rebuilt = OnlineGrnn::from_parts(
+        config,
+        model.sigma_px(),
+        accumulators,
+        model.samples_learned(),
+        model.is_frozen(),
+    );
+    let mut rebuilt = rebuilt.ok().flatten()?;
+    rebuilt.set_gauge(model.gauge());
+    rebuilt.refresh();
+    Some(rebuilt)
+}
+
+/// The daemon's background choice of the `auto` scales on its reservoir (module doc).
+#[derive(Debug)]
+pub struct LiveScaleSearch {
+    auto: AutoScales,
+    every: u64,
+    next_at: u64,
+    search: Option<std::thread::JoinHandle<Option<ChosenScales>>>,
+    /// The last choice (for checkpoint section `CSCL`).
+    pub chosen: Option<ChosenScales>,
+}
+
+impl LiveScaleSearch {
+    /// A search for the `auto` scales every `every` samples learned (none when nothing is auto).
+    pub fn new(auto: AutoScales, every: u64) -> Self {
+        Self {
+            auto,
+            every: every.max(1),
+            next_at: every.clamp(1, 1_500),
+            search: None,
+            chosen: None,
+        }
+    }
+
+    /// Apply a finished search to the model, start a due one; never blocks. `floor_px` bounds
+    /// the sigma searched from below.
+    pub fn poll(&mut self, model: &mut OnlineGrnn, reservoir: &[Sample], floor_px: f64) {
+        if !self.auto.iter().any(|a| *a) {
+            return;
+        }
+        if self.search.as_ref().is_some_and(|h| !h.is_finished()) {
+            return;
+        }
+        if let Some(handle) = self.search.take() {
+            if let Ok(Some(chosen)) = handle.join() {
+                tracing::info!("{} (reservoir)", describe(&chosen));
+                if let Some(rebuilt) = rescaled(model, chosen.scale) {
+                    *model = rebuilt;
+                }
+                self.chosen = Some(chosen);
+            }
+        }
+        let n = model.samples_learned();
+        // Only covariates the model has nodes for can take part.
+        let axes = model.config().covariate_axes;
+        let auto = [0, 1, 2].map(|k| self.auto[k] && axes[k].nodes > 1);
+        if n >= self.next_at && reservoir.len() >= 200 && auto.iter().any(|a| *a) {
+            self.next_at = n + self.every;
+            let (samples, start) = (reservoir.to_vec(), model.config().scale);
+            let range = (floor_px.max(2.0), 200.0);
+            let spawned = std::thread::Builder::new()
+                .name("scale-search".into())
+                .spawn(move || choose(&samples, start, auto, range, 1));
+            match spawned {
+                Ok(handle) => self.search = Some(handle),
+                Err(e) => tracing::warn!("covariate scale search not started: {e}"),
+            }
+        }
+    }
 }
 
 /// One line for a report: the chosen scales and the criterion before and after.
@@ -296,6 +425,85 @@ mod tests {
             b[10..18].copy_from_slice(&bad.to_le_bytes());
             assert_eq!(ChosenScales::from_bytes(&b), None);
         }
+    }
+
+    #[test]
+    fn config_takes_auto_and_the_live_search_rescales_the_model_without_losing_data() {
+        use crate::config::ConfigFile;
+        use crate::distortion::Covariates;
+        use crate::grnn::online::CovariateAxis;
+        use crate::grnn::ErrorEstimator;
+        use crate::rng::SimRng;
+        let text = "[model]\nccd_px_per_c = \"auto\"\nb_v_px_per_mag = 0.0\n";
+        let parsed =
+            ConfigFile::parse_with_overrides(std::path::Path::new("t.toml"), text, &[]).unwrap();
+        assert_eq!(auto_in(&parsed.model), [false, true, false]);
+        let bad = "[input]\ndevice = \"/dev/null\"\n[model]\nccd_px_per_c = \"fast\"\n";
+        let e = ConfigFile::parse_with_overrides(std::path::Path::new("t.toml"), bad, &[])
+            .and_then(|f| f.validate())
+            .unwrap_err();
+        assert!(e.to_string().contains("model.ccd_px_per_c"), "{e}");
+        // A model with a CCD temperature axis learning a temperature-dependent shift.
+        let mut config =
+            crate::grnn::online::OnlineGrnnConfig::new(crate::detector::Detector::default());
+        config.scale = InputScale {
+            ccd_px_per_c: 0.5,
+            ..InputScale::POSITION_ONLY
+        };
+        config.covariate_axes[1] = CovariateAxis {
+            min: -15.0,
+            max: 5.0,
+            nodes: 6,
+        };
+        let mut model = OnlineGrnn::new(config, 30.0).unwrap();
+        let mut rng = SimRng::new(3);
+        let mut reservoir = Vec::new();
+        for _ in 0..1200 {
+            let t = rng.uniform_in(-15.0, 5.0);
+            let s = Sample {
+                x_meas_px: rng.uniform_in(-256.0, 256.0),
+                y_meas_px: rng.uniform_in(-256.0, 256.0),
+                covariates: Covariates {
+                    ccd_temp_c: t,
+                    ..Covariates::default()
+                },
+                error_px: [0.01 * (t + 5.0) + 0.02 * rng.normal(), 0.02 * rng.normal()],
+            };
+            model.learn(&s);
+            reservoir.push(s);
+        }
+        model.refresh();
+        let before = model.accumulators().to_vec();
+        let mut search = LiveScaleSearch::new([false, true, false], 1000);
+        search.poll(&mut model, &reservoir, 8.0);
+        for _ in 0..600 {
+            if search.chosen.is_some() {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            search.poll(&mut model, &reservoir, 8.0);
+        }
+        let chosen = search.chosen.expect("the search finished");
+        // 0.5 px/C blurs a 0.2 px swing over 20 C into a fraction of it: a larger scale wins.
+        assert!(chosen.scale.ccd_px_per_c > 0.5, "{chosen:?}");
+        assert!(chosen.loo_rms_px < chosen.start_loo_rms_px);
+        assert_eq!(model.config().scale, chosen.scale);
+        assert_eq!(model.accumulators(), &before[..]);
+        assert_eq!(model.samples_learned(), 1200);
+        let at = |t: f64| {
+            let p = Covariates {
+                ccd_temp_c: t,
+                ..Covariates::default()
+            };
+            model.estimate(0.0, 0.0, &p).unwrap()[0]
+        };
+        // The learned swing now shows: 0.01 px per C between -13 and 3 C.
+        assert!(
+            (at(3.0) - at(-13.0) - 0.16).abs() < 0.04,
+            "{} {}",
+            at(3.0),
+            at(-13.0)
+        );
     }
 
     #[test]

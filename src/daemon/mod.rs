@@ -25,6 +25,7 @@ mod telecommand;
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
+use crate::covariate_scales::LiveScaleSearch;
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
@@ -132,6 +133,8 @@ struct SigmaTuner {
     sigma0_px: f64,
     n0: f64,
     q: f64,
+    /// `auto` covariate scales, chosen on the reservoir ([`crate::covariate_scales`]).
+    scales: crate::covariate_scales::LiveScaleSearch,
 }
 
 const RESERVOIR: usize = 4_000;
@@ -151,6 +154,7 @@ impl SigmaTuner {
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
             q: m.schedule_q,
+            scales: LiveScaleSearch::new(crate::covariate_scales::auto_in(m), m.cv_every_samples),
         }
     }
 
@@ -182,6 +186,7 @@ impl SigmaTuner {
 
     /// Move the model to the sigma the rule wants now, if it changed, and rebuild its estimate.
     fn apply(&mut self, model: &mut OnlineGrnn) {
+        self.scales.poll(model, &self.reservoir, self.floor_px);
         if let Some(sigma) = self.update(model) {
             match self.mode {
                 SigmaMode::Auto => tracing::info!(
