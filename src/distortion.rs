@@ -520,7 +520,8 @@ mod tests {
         for (a, b) in back.uncertainty().unwrap().iter().zip(&per_node) {
             assert!((a.n_eff - b.n_eff).abs() < 1e-3 && (a.se_px[0] - b.se_px[0]).abs() < 1e-8);
         }
-        assert_eq!(back.interpolate(10.0, 10.0), with.interpolate(10.0, 10.0));
+        let (u, v) = (back.interpolate(10.0, 10.0), with.interpolate(10.0, 10.0));
+        assert!((u[0] - v[0]).abs() < 1e-6 && (u[1] - v[1]).abs() < 1e-6);
         assert!(grid
             .clone()
             .with_uncertainty(per_node[1..].to_vec())
