@@ -7,6 +7,7 @@
 //! - [`gauge`]: the rigid component a map learned without an outside attitude must not carry
 //!   (section 3.2).
 //! - [`gp`]: an exact Gaussian process (kriging), hyperparameters by marginal likelihood.
+//! - [`phase`]: the pixel-phase (S-curve) term, a Fourier series on the phase circle per axis.
 //!
 //! Inputs are `X = [x', y', p1, p2, p3]` (eq 22) in pixels: the measured centroid and the
 //! covariates times a scale per dimension (px per unit), so that one sigma in pixels fits every
@@ -19,6 +20,7 @@ pub mod gauge;
 pub mod gp;
 pub mod local_linear;
 pub mod online;
+pub mod phase;
 pub mod sigma;
 
 use crate::distortion::Covariates;
