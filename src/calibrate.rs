@@ -82,6 +82,9 @@ pub struct CalibrateOptions {
     pub predictions: Option<PathBuf>,
     /// How `gp` (and the GP candidate of `auto`) is fitted.
     pub gp: GpOptions,
+    /// `--s-curve`: fit the pixel-phase term with this many harmonics, jointly with the smooth
+    /// map by backfitting ([`crate::grnn::phase`]).
+    pub s_curve_harmonics: Option<usize>,
 }
 
 /// Kernel width of the coarse fit the first outlier pass measures residuals against, px: wide
@@ -111,6 +114,9 @@ pub struct CalibrateReport {
     pub selection: Option<Selection>,
     /// Where the selection was written (beside the grid, [`selection_path`]).
     pub selection_file: Option<PathBuf>,
+    /// The S-curve backfit (`--s-curve`), written beside the grid as
+    /// [`crate::grnn::phase::s_curve_path`].
+    pub s_curve: Option<crate::grnn::phase::Backfit>,
 }
 
 /// A calibration that could not be done.
@@ -134,6 +140,8 @@ pub enum CalibrateError {
     Online(#[from] OnlineConfigError),
     #[error("Gaussian process: {0}")]
     Gp(#[from] GpError),
+    #[error("--s-curve: {0}")]
+    SCurve(String),
 }
 
 const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
@@ -289,6 +297,22 @@ pub fn run(
     } else {
         (first_sigma_px, first_cv)
     };
+    // `--s-curve`: the phase term by backfitting at this sigma; the smooth fit below then sees
+    // the samples with it taken out.
+    let (s_curve, samples) = match options.s_curve_harmonics {
+        Some(h) => {
+            let (fit, adjusted) = crate::grnn::phase::backfit_samples(
+                &samples,
+                scale,
+                sigma_px,
+                h,
+                &options.detector,
+            )
+            .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
+            (Some(fit), adjusted)
+        }
+        None => (None, samples),
+    };
     let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
     exact.set_sigma_px(sigma_px);
     let mut selection = None;
@@ -347,7 +371,19 @@ pub fn run(
         (path, grid)
     });
     let predictions = match (&query, &options.predictions) {
-        (Some(query), Some(out)) => Some((out, predict_query(query, estimator.as_ref()))),
+        (Some(query), Some(out)) => Some((
+            out,
+            match &s_curve {
+                Some(fit) => predict_query(
+                    query,
+                    &crate::grnn::phase::PhaseCorrected {
+                        smooth: estimator.as_ref(),
+                        phase: &fit.model,
+                    },
+                ),
+                None => predict_query(query, estimator.as_ref()),
+            },
+        )),
         _ => None,
     };
     let write = |path: &Path, text: &str| {
@@ -368,6 +404,7 @@ pub fn run(
         predictions_written: None,
         selection,
         selection_file: None,
+        s_curve,
     };
     if let Some((path, grid)) = grid {
         write(path, &grid.to_csv())?;
@@ -375,6 +412,9 @@ pub fn run(
             let side = selection_path(path);
             write(&side, &selection.to_csv())?;
             report.selection_file = Some(side);
+        }
+        if let Some(fit) = &report.s_curve {
+            write(&crate::grnn::phase::s_curve_path(path), &fit.model.to_csv())?;
         }
         let (nx, ny) = grid.dimensions();
         report.grid_nodes = Some(nx * ny);
@@ -624,6 +664,7 @@ mod tests {
             query: None,
             predictions: None,
             gp: GpOptions::default(),
+            s_curve_harmonics: None,
         };
         let report = run(&options, |_| {}).unwrap();
         let nodes = DistortionGrid::read_csv(&grid)

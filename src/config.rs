@@ -145,6 +145,11 @@ pub struct ModelFile {
     pub b_v_px_per_mag: f64,
     pub ccd_px_per_c: f64,
     pub optics_px_per_c: f64,
+    /// Learn and correct the pixel-phase (S-curve) error after the smooth map
+    /// ([`crate::grnn::phase`]).
+    pub s_curve: bool,
+    /// Harmonics per axis of the S-curve series (1 ..= 8).
+    pub s_curve_harmonics: usize,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -214,6 +219,8 @@ impl Default for ModelFile {
             b_v_px_per_mag: crate::grnn::InputScale::DEFAULT.b_v_px_per_mag,
             ccd_px_per_c: crate::grnn::InputScale::DEFAULT.ccd_px_per_c,
             optics_px_per_c: crate::grnn::InputScale::DEFAULT.optics_px_per_c,
+            s_curve: false,
+            s_curve_harmonics: crate::grnn::phase::DEFAULT_HARMONICS,
         }
     }
 }
@@ -587,6 +594,8 @@ pub struct Settings {
     pub model: OnlineGrnnConfig,
     pub model_file: ModelFile,
     pub sigma: SigmaMode,
+    /// Harmonics of the S-curve term when `model.s_curve` is on, else `None`.
+    pub s_curve_harmonics: Option<usize>,
     pub learning: LearningSource,
     /// The map's gauge (section 3.2), resolved from `learning.gauge`.
     pub gauge: Gauge,
@@ -852,6 +861,8 @@ impl ConfigFile {
                 "sample counts must be positive",
             ));
         }
+        let s_curve_harmonics = crate::grnn::phase::check_harmonics(m.s_curve_harmonics)
+            .map_err(|e| key_error("model.s_curve_harmonics", e.to_string()))?;
         let mut model = OnlineGrnnConfig::new(detector);
         model.max_grid_step_px = m.grid_step_px;
         // A covariate takes part where it has at least two nodes and a positive scale.
@@ -1071,6 +1082,7 @@ impl ConfigFile {
             model,
             model_file: m.clone(),
             sigma,
+            s_curve_harmonics: m.s_curve.then_some(s_curve_harmonics),
             learning,
             gauge,
             bootstrap,

@@ -208,6 +208,12 @@ struct CalibrateArgs {
     /// Where to write the query rows with dx_px,dy_px,x_corr_px,y_corr_px added.
     #[arg(long, requires = "query")]
     predictions: Option<PathBuf>,
+    /// Also fit the pixel-phase (S-curve) error, a Fourier series of H harmonics (default 3,
+    /// at most 8) in each axis' sub-pixel phase, jointly with the smooth map by backfitting;
+    /// its coefficients go beside the grid as GRID.s-curve.csv (protocols/csv-formats.md) and
+    /// the predictions include it.
+    #[arg(long, value_name = "H", num_args = 0..=1)]
+    s_curve: Option<Option<usize>>,
     /// Covariate scale: px per magnitude of B-V (eq 16).
     #[arg(long, default_value_t = InputScale::DEFAULT.b_v_px_per_mag)]
     b_v_scale: f64,
@@ -238,6 +244,10 @@ struct SimulateArgs {
     /// Worst-case amplitude of the truth distortion, px.
     #[arg(long, default_value_t = 0.1)]
     amplitude: f64,
+    /// Pixel-phase (S-curve) error added to each measured axis, px: A sin(2 pi phase) of the
+    /// true position, phase = x - floor(x) - 1/2 (as stu-sim's --s-curve-px).
+    #[arg(long, default_value_t = 0.0)]
+    s_curve_px: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     #[command(flatten)]
@@ -422,6 +432,15 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             max_exact: args.gp_max_exact,
             ..GpOptions::default()
         },
+        s_curve_harmonics: args
+            .s_curve
+            .map(|h| {
+                stu_hil::grnn::phase::check_harmonics(
+                    h.unwrap_or(stu_hil::grnn::phase::DEFAULT_HARMONICS),
+                )
+            })
+            .transpose()
+            .map_err(|e| format!("--s-curve: {e}"))?,
     };
     if !options.scale.is_valid() {
         return Err("covariate scales must be finite and non-negative".into());
@@ -461,6 +480,9 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             None => String::new(),
         },
     );
+    if let Some(fit) = &report.s_curve {
+        eprintln!("{}", stu_hil::grnn::phase::describe_backfit(fit));
+    }
     if let Some(selection) = &report.selection {
         for (k, c) in selection.candidates.iter().enumerate() {
             eprintln!(
@@ -510,9 +532,21 @@ fn run_simulate(args: SimulateArgs) -> Result<(), String> {
     if !(args.noise.is_finite() && args.noise >= 0.0) || args.count == 0 {
         return Err("--noise must be non-negative and --count positive".into());
     }
+    if !(args.s_curve_px.is_finite() && args.s_curve_px >= 0.0) {
+        return Err("--s-curve-px must be non-negative".into());
+    }
     let detector = args.detector.detector()?;
     let field = ShapeField::new(args.shape, &detector, args.amplitude);
-    let samples = reproduce::generate_samples(&field, &detector, args.count, args.noise, args.seed);
+    let mut samples =
+        reproduce::generate_samples(&field, &detector, args.count, args.noise, args.seed);
+    for s in samples.iter_mut().filter(|_| args.s_curve_px > 0.0) {
+        let truth = [s.x_meas_px - s.error_px[0], s.y_meas_px - s.error_px[1]];
+        let add = truth.map(|v| {
+            args.s_curve_px * (std::f64::consts::TAU * stu_hil::grnn::phase::pixel_phase(v)).sin()
+        });
+        (s.x_meas_px, s.y_meas_px) = (s.x_meas_px + add[0], s.y_meas_px + add[1]);
+        s.error_px = [s.error_px[0] + add[0], s.error_px[1] + add[1]];
+    }
     let mut w = CsvWriter::with_header(&["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"]);
     for s in &samples {
         w.row(

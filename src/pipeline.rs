@@ -14,6 +14,7 @@ use crate::detector::Detector;
 use crate::distortion::Covariates;
 use crate::geometry::{project, unproject};
 use crate::grnn::online::{LearnOutcome, OnlineGrnn};
+use crate::grnn::phase::PhaseModel;
 use crate::grnn::{ErrorEstimator, Sample};
 use nalgebra::{UnitQuaternion, Vector3};
 use std::sync::Arc;
@@ -191,6 +192,8 @@ pub struct Pipeline {
     source: LearningSource,
     counters: PipelineCounters,
     bootstrap: Bootstrap,
+    /// The pixel-phase (S-curve) term after the smooth map (`model.s_curve`), if on.
+    phase: Option<PhaseModel>,
 }
 
 impl Pipeline {
@@ -208,7 +211,20 @@ impl Pipeline {
             source,
             counters: PipelineCounters::default(),
             bootstrap: Bootstrap::new(BootstrapSettings::default()),
+            phase: None,
         }
+    }
+
+    /// Correct and learn the pixel-phase (S-curve) term after the smooth map
+    /// ([`crate::grnn::phase`]; `None`: off).
+    pub fn with_phase(mut self, phase: Option<PhaseModel>) -> Self {
+        self.phase = phase;
+        self
+    }
+
+    /// The S-curve term, when on (for its counters and the checkpoint section `PHAS`).
+    pub fn phase(&self) -> Option<&PhaseModel> {
+        self.phase.as_ref()
     }
 
     /// Set the bootstrap's `gamma` and prior source (for [`LearningSource::Bootstrap`]).
@@ -295,15 +311,26 @@ impl Pipeline {
             .settings
             .noise
             .model_term_px(self.model.samples_learned());
-        let observations: Vec<Observation> = stars
-            .iter()
-            .map(|s| Observation {
-                stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
-                icrs: s.icrs,
-                sigma_rad: self.settings.noise.sigma_px(s.mag, model_term_px) / f,
-            })
-            .collect();
-        let verdict = solve_validated(&observations, &self.settings.gate);
+        let observe = |stars: &[CorrectedStar]| -> Vec<Observation> {
+            stars
+                .iter()
+                .map(|s| Observation {
+                    stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
+                    icrs: s.icrs,
+                    sigma_rad: self.settings.noise.sigma_px(s.mag, model_term_px) / f,
+                })
+                .collect()
+        };
+        let mut verdict = solve_validated(&observe(&stars), &self.settings.gate);
+        if let Some(phase) = &self.phase {
+            // The S-curve at the phase of each star's position predicted by this attitude
+            // (the noisy centroid's own phase would blur it), then the attitude again.
+            let q = verdict.solution.as_ref().map(|a| a.q_stu_icrs);
+            apply_phase(phase, &mut stars, q.as_ref(), f);
+            if q.is_some() {
+                verdict = solve_validated(&observe(&stars), &self.settings.gate);
+            }
+        }
         if let Some(solution) = &verdict.solution {
             for (star, used) in stars.iter_mut().zip(&solution.used) {
                 star.used = *used;
@@ -372,7 +399,7 @@ impl Pipeline {
                 self.counters.samples_outlier += 1;
                 continue;
             };
-            let sample = Sample::from_positions(
+            let mut sample = Sample::from_positions(
                 (star.x_meas_px, star.y_meas_px),
                 (x * f, y * f),
                 star.covariates,
@@ -384,6 +411,9 @@ impl Pipeline {
             {
                 self.counters.samples_outlier += 1;
                 continue;
+            }
+            if let Some(phase) = self.phase.as_mut().filter(|_| !self.model.is_frozen()) {
+                sample.error_px = learn_phase(phase, &self.model, &sample);
             }
             match self.model.learn(&sample) {
                 LearnOutcome::Learned => {
@@ -397,6 +427,9 @@ impl Pipeline {
         }
         if self.model.pending_samples() >= self.settings.refresh_every_samples {
             self.model.refresh();
+            if let Some(phase) = &mut self.phase {
+                phase.refit();
+            }
         }
         learned
     }
@@ -448,6 +481,43 @@ impl Pipeline {
             LearningSource::Bootstrap => self.learn_bootstrapped(exposure, learned_samples),
             LearningSource::Off | LearningSource::External => 0,
         }
+    }
+}
+
+/// One joint step of the additive model `e = E[Y | X] + s(phi)` ([`crate::grnn::phase`]): the
+/// phase term learns the smooth map's residual `e - E[Y | X]` at the phase of the reference
+/// position `x' - e` (the true position up to the reference's error), and the smooth map is
+/// given `e - s(phi)` to learn (returned). Before the smooth map has a lattice the phase term
+/// learns nothing (its residual would be the whole distortion).
+fn learn_phase(phase: &mut PhaseModel, model: &OnlineGrnn, sample: &Sample) -> [f64; 2] {
+    let e = sample.error_px;
+    let Some(m) = model.estimate(sample.x_meas_px, sample.y_meas_px, &sample.covariates) else {
+        return e;
+    };
+    let (xr, yr) = (sample.x_meas_px - e[0], sample.y_meas_px - e[1]);
+    phase.learn(xr, yr, [e[0] - m[0], e[1] - m[1]]);
+    let s = phase.estimate(xr, yr);
+    [e[0] - s[0], e[1] - s[1]]
+}
+
+/// Subtract the S-curve from every smooth-corrected star: at the phase of the position the
+/// attitude `q_stu_icrs` predicts for it (eq 2, 10-11), or, without an attitude, at the
+/// smooth-corrected position itself.
+fn apply_phase(
+    phase: &PhaseModel,
+    stars: &mut [CorrectedStar],
+    q_stu_icrs: Option<&UnitQuaternion<f64>>,
+    focal_px: f64,
+) {
+    for star in stars {
+        let at = q_stu_icrs
+            .and_then(|q| project(&(q * star.icrs)))
+            .map_or((star.x_corr_px, star.y_corr_px), |(x, y)| {
+                (x * focal_px, y * focal_px)
+            });
+        let s = phase.estimate(at.0, at.1);
+        star.x_corr_px -= s[0];
+        star.y_corr_px -= s[1];
     }
 }
 

@@ -29,6 +29,7 @@ use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::online::{OnlineConfigError, OnlineGrnn};
+use crate::grnn::phase::{s_curve_path, PhaseModel};
 use crate::grnn::sigma::{cross_validate_on, scheduled_sigma};
 use crate::grnn::Sample;
 use crate::pipeline::{
@@ -355,6 +356,33 @@ fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, Da
     Ok(model)
 }
 
+/// The S-curve term (`model.s_curve`), seeded by the coefficients `calibrate --s-curve` wrote
+/// beside the prior map when there are some (as much weight as the whole prior map).
+fn phase_model(settings: &Settings) -> Result<Option<PhaseModel>, DaemonError> {
+    let Some(harmonics) = settings.s_curve_harmonics else {
+        return Ok(None);
+    };
+    let beside = settings.model_file.prior_grid.as_deref().map(s_curve_path);
+    if let Some(path) = beside.filter(|p| p.exists()) {
+        let grid = settings
+            .model_file
+            .prior_grid
+            .as_deref()
+            .map(DistortionGrid::read_csv);
+        let nodes = grid.transpose()?.map_or(1, |g| g.nodes().count());
+        let weight = settings.model_file.prior_weight * nodes as f64;
+        let model = PhaseModel::seeded_from_csv(harmonics, &path, weight)?;
+        tracing::info!(
+            "S-curve term seeded from {} (first harmonic {:.4}, {:.4} px)",
+            path.display(),
+            model.amplitude_px(1)[0],
+            model.amplitude_px(1)[1]
+        );
+        return Ok(Some(model));
+    }
+    Ok(PhaseModel::new(harmonics).ok())
+}
+
 /// Refuse a prior map with an offset (either axis, or not finite) beyond `bound_px`: taken at
 /// face value it would move corrected centroids off the detector while the attitude still
 /// looked fine. The error names the file and the first such node.
@@ -523,8 +551,9 @@ pub async fn run_with_signals(
         refresh_every_samples: settings.model_file.refresh_every_samples,
     };
     let source = settings.learning;
-    let mut pipeline =
-        Pipeline::new(catalog, pipeline_settings, model, source).with_bootstrap(settings.bootstrap);
+    let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source)
+        .with_bootstrap(settings.bootstrap)
+        .with_phase(phase_model(&settings)?);
 
     // Every output destination and the input file are checked before any link is opened.
     let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
@@ -901,6 +930,14 @@ pub async fn run_with_signals(
                         tracing::info!(
                             "bootstrap: {} references ({} N0 stars), {} exposures with no N0 star, {} without a prior (not learned from)",
                             b.references, b.n0_stars, b.no_n0_star, b.no_prior
+                        );
+                    }
+                    if let Some(phase) = pipeline.phase() {
+                        let (c, a) = (phase.counters(), phase.amplitude_px(1));
+                        tracing::info!(
+                            "s-curve: {} (first harmonic {:.4}, {:.4} px), {} samples learned, {} rejected (non-finite), {} failed fits",
+                            if phase.is_fitted() { "applied" } else { "not yet fitted" },
+                            a[0], a[1], c.learned, c.rejected, c.fit_failures
                         );
                     }
                     exposures_at_status = exposures_out;

@@ -24,10 +24,19 @@
 //! x_hat = x_s - s_x(phi(x_s))       (y likewise)
 //! ```
 //!
-//! The phase is taken at the smooth-corrected position `x_s`, not at the raw `x'`: the smooth
-//! distortion itself (up to 0.2 px on the paper's field) would otherwise shift the phase by up to
-//! a fifth of a cycle, differently across the field, and smear a one-pixel-period term. `x_s`
-//! differs from the true position only by the S-curve and the centroid noise.
+//! The error is a function of the *true* position's phase, and the phase is taken at the best
+//! estimate of the true position available:
+//! - learning: the reference position `x' - e` (eq 23-24: the reference attitude's prediction);
+//! - live correction: the position that the exposure's own attitude solution predicts for the
+//!   star (the daemon then solves the attitude again with the S-curve removed); only without a
+//!   solution, the smooth-corrected position `x_s`.
+//!
+//! Not the raw `x'`: the smooth distortion (up to 0.2 px on the paper's field) shifts its phase
+//! by up to a fifth of a cycle. And not the centroid's own phase where anything better exists:
+//! a star measured with noise `sigma` has its phase blurred, and a correction at that phase
+//! removes only `exp(-(2 pi sigma)^2)` of the harmonic (measured in the daemon at the emulator's
+//! magnitude-dependent noise: half of a 0.03 px S-curve was left at the centroid's phase, see
+//! tests/s_curve.rs and the README).
 //!
 //! # Learning (O(1) per sample, closed-form fit)
 //! The phase term learns the smooth map's residual `r = e - E[Y | X]` (eq 25-26 minus the
@@ -88,12 +97,16 @@ pub struct PhaseCounters {
     pub fit_failures: u64,
 }
 
-/// One axis: normal equations of the series and the fitted coefficients
-/// `[a_1, b_1, a_2, b_2, ...]`.
+/// One axis: normal equations of the series (`N`, `b`, the weighted sum of squared targets and
+/// the total weight), the least-squares coefficients `[a_1, b_1, a_2, b_2, ...]` and the applied
+/// (shrunk) ones.
 #[derive(Debug, Clone, PartialEq)]
 struct Axis {
     normal: Vec<f64>,
     rhs: Vec<f64>,
+    sum_squares: f64,
+    weight: f64,
+    least_squares: Vec<f64>,
     coefficients: Vec<f64>,
 }
 
@@ -102,6 +115,9 @@ impl Axis {
         Self {
             normal: vec![0.0; m * m],
             rhs: vec![0.0; m],
+            sum_squares: 0.0,
+            weight: 0.0,
+            least_squares: vec![0.0; m],
             coefficients: vec![0.0; m],
         }
     }
@@ -114,11 +130,74 @@ impl Axis {
                 self.normal[i * m + j] += weight * basis[i] * basis[j];
             }
         }
+        self.sum_squares += weight * target * target;
+        self.weight += weight;
+    }
+
+    /// Least squares `c = N^{-1} b`, then each harmonic shrunk by the empirical Wiener factor
+    /// `max(0, 1 - 2 / z^2)`, `z^2 = c_k^T Cov_k^{-1} c_k` its squared significance over its
+    /// 2 x 2 covariance block `Cov = sigma^2 N^{-1}`, `sigma^2 = (sum r^2 - c^T b) / (n - 2H)`:
+    /// the factor `theta^2 / (theta^2 + se^2)` with `theta^2` estimated by `|c|^2 - 2 se^2`.
+    /// A harmonic that is pure noise is mostly zeroed (its expected squared error falls from
+    /// `2 se^2` to `0.44 se^2`); one well above its noise is kept as fitted.
+    fn fit(&mut self) -> bool {
+        let m = self.rhs.len();
+        let Some(c) = solve_spd(&self.normal, &self.rhs) else {
+            return false;
+        };
+        let fitted: f64 = c.iter().zip(&self.rhs).map(|(c, b)| c * b).sum();
+        let dof = (self.weight - m as f64).max(1.0);
+        let sigma2 = ((self.sum_squares - fitted) / dof).max(0.0);
+        let mut inverse = vec![0.0; m * m];
+        for i in 0..m {
+            let mut unit = vec![0.0; m];
+            unit[i] = 1.0;
+            let Some(col) = solve_spd(&self.normal, &unit) else {
+                return false;
+            };
+            for (j, v) in col.iter().enumerate() {
+                inverse[j * m + i] = *v;
+            }
+        }
+        let mut applied = c.clone();
+        for k in 0..m / 2 {
+            let (i, j) = (2 * k, 2 * k + 1);
+            let (p, q, r) = (
+                sigma2 * inverse[i * m + i],
+                sigma2 * inverse[i * m + j],
+                sigma2 * inverse[j * m + j],
+            );
+            let det = p * r - q * q;
+            let factor = if det > 0.0 {
+                let z2 = (r * c[i] * c[i] - 2.0 * q * c[i] * c[j] + p * c[j] * c[j]) / det;
+                if z2 > 2.0 {
+                    1.0 - 2.0 / z2
+                } else {
+                    0.0
+                }
+            } else {
+                1.0 // no noise left: the fit is exact
+            };
+            applied[i] *= factor;
+            applied[j] *= factor;
+        }
+        self.least_squares = c;
+        self.coefficients = applied;
+        true
     }
 
     fn value(&self, basis: &[f64]) -> f64 {
-        self.coefficients.iter().zip(basis).map(|(c, f)| c * f).sum()
+        self.coefficients
+            .iter()
+            .zip(basis)
+            .map(|(c, f)| c * f)
+            .sum()
     }
+}
+
+/// Floats per axis in [`PhaseModel::to_bytes`] for `m = 2H` coefficients.
+fn axis_floats(m: usize) -> usize {
+    m * m + 3 * m + 2
 }
 
 /// The basis `[sin 2 pi phi, cos 2 pi phi, ..., sin 2 pi H phi, cos 2 pi H phi]` at `v`'s phase.
@@ -207,9 +286,15 @@ impl PhaseModel {
         self.fitted
     }
 
-    /// Coefficients `[a_1, b_1, ..., a_H, b_H]` (px) of axis 0 (x) or 1 (y).
+    /// Applied coefficients `[a_1, b_1, ..., a_H, b_H]` (px) of axis 0 (x) or 1 (y): least
+    /// squares, each harmonic shrunk by its significance.
     pub fn coefficients(&self, axis: usize) -> &[f64] {
         &self.axes[axis.min(1)].coefficients
+    }
+
+    /// Least-squares coefficients before the shrinkage (px).
+    pub fn least_squares_coefficients(&self, axis: usize) -> &[f64] {
+        &self.axes[axis.min(1)].least_squares
     }
 
     /// Amplitude `hypot(a_k, b_k)` (px) of harmonic `k` (1-based) on each axis.
@@ -273,8 +358,9 @@ impl PhaseModel {
                 axis.normal[i * m + i] += 0.5 * weight;
                 axis.rhs[i] += 0.5 * weight * c[i];
             }
+            axis.sum_squares += 0.5 * weight * c.iter().map(|v| v * v).sum::<f64>();
+            axis.weight += weight;
         }
-        self.counters.learned += weight.round() as u64;
         self.refit()
     }
 
@@ -282,31 +368,26 @@ impl PhaseModel {
     /// solve keeps the previous coefficients and is counted. Returns whether the model is fitted.
     pub fn refit(&mut self) -> bool {
         let m = 2 * self.harmonics;
-        if self.counters.learned < MIN_SAMPLES_PER_COEFFICIENT * m as u64 {
+        if self.axes[0].weight < (MIN_SAMPLES_PER_COEFFICIENT * m as u64) as f64 {
             return self.fitted;
         }
-        let solved: Vec<Option<Vec<f64>>> = self
-            .axes
-            .iter()
-            .map(|a| solve_spd(&a.normal, &a.rhs))
-            .collect();
-        match (&solved[0], &solved[1]) {
-            (Some(cx), Some(cy)) => {
-                self.axes[0].coefficients.clone_from(cx);
-                self.axes[1].coefficients.clone_from(cy);
-                self.fitted = true;
-            }
-            _ => self.counters.fit_failures += 1,
+        let mut next = self.axes.clone();
+        if next.iter_mut().all(Axis::fit) {
+            self.axes = next;
+            self.fitted = true;
+        } else {
+            self.counters.fit_failures += 1;
         }
         self.fitted
     }
 
     /// The state as bytes (checkpoint section `PHAS`): version 1, harmonics `H`, fitted flag
-    /// (u8 each), counters learned, rejected, fit_failures (u64 LE), then per axis the
-    /// `2H x 2H` normal matrix, the `2H` right-hand side and the `2H` coefficients (f64 LE).
+    /// (u8 each), counters learned, rejected, fit_failures (u64 LE), then per axis (f64 LE) the
+    /// `2H x 2H` normal matrix, the `2H` right-hand side, the sum of squared targets, the total
+    /// weight, the `2H` least-squares and the `2H` applied coefficients.
     pub fn to_bytes(&self) -> Vec<u8> {
         let m = 2 * self.harmonics;
-        let mut out = Vec::with_capacity(27 + 2 * 8 * (m * m + 2 * m));
+        let mut out = Vec::with_capacity(27 + 2 * 8 * axis_floats(m));
         out.push(BYTES_VERSION);
         out.push(self.harmonics as u8);
         out.push(u8::from(self.fitted));
@@ -318,7 +399,14 @@ impl PhaseModel {
             out.extend_from_slice(&c.to_le_bytes());
         }
         for a in &self.axes {
-            for v in a.normal.iter().chain(&a.rhs).chain(&a.coefficients) {
+            for v in a
+                .normal
+                .iter()
+                .chain(&a.rhs)
+                .chain([&a.sum_squares, &a.weight])
+                .chain(&a.least_squares)
+                .chain(&a.coefficients)
+            {
                 out.extend_from_slice(&v.to_le_bytes());
             }
         }
@@ -336,11 +424,12 @@ impl PhaseModel {
         }
         let mut model = Self::new(usize::from(harmonics)).ok()?;
         let m = 2 * model.harmonics;
-        if rest.len() != 3 * 8 + 2 * 8 * (m * m + 2 * m) {
+        if rest.len() != 3 * 8 + 2 * 8 * axis_floats(m) {
             return None;
         }
         let (counts, mut floats) = rest.split_at(24);
-        let count = |i: usize| u64::from_le_bytes(counts[8 * i..8 * i + 8].try_into().unwrap_or([0; 8]));
+        let count =
+            |i: usize| u64::from_le_bytes(counts[8 * i..8 * i + 8].try_into().unwrap_or([0; 8]));
         model.counters = PhaseCounters {
             learned: count(0),
             rejected: count(1),
@@ -352,6 +441,8 @@ impl PhaseModel {
                 .normal
                 .iter_mut()
                 .chain(a.rhs.iter_mut())
+                .chain([&mut a.sum_squares, &mut a.weight])
+                .chain(a.least_squares.iter_mut())
                 .chain(a.coefficients.iter_mut())
             {
                 let (head, tail) = floats.split_at(8);
@@ -397,9 +488,7 @@ impl PhaseModel {
             let a = match table.text(row, axis) {
                 "x" => 0,
                 "y" => 1,
-                other => {
-                    return Err(table.invalid(row, format!("axis `{other}`: expected x or y")))
-                }
+                other => return Err(table.invalid(row, format!("axis `{other}`: expected x or y"))),
             };
             let k = table.number(row, harmonic)?;
             if !(k.fract() == 0.0 && (1.0..=MAX_HARMONICS as f64).contains(&k)) {
@@ -408,7 +497,12 @@ impl PhaseModel {
                     format!("harmonic {k}: expected an integer 1 ..= {MAX_HARMONICS}"),
                 ));
             }
-            rows.push((a, k as usize, table.number(row, sin)?, table.number(row, cos)?));
+            rows.push((
+                a,
+                k as usize,
+                table.number(row, sin)?,
+                table.number(row, cos)?,
+            ));
         }
         let h = rows.iter().map(|r| r.1).max().unwrap_or(1);
         let mut out = [vec![0.0; 2 * h], vec![0.0; 2 * h]];
@@ -417,6 +511,35 @@ impl PhaseModel {
             out[a][2 * (k - 1) + 1] = c;
         }
         Ok(out)
+    }
+}
+
+/// Where the S-curve coefficients of a distortion grid are written and looked for:
+/// `GRID.s-curve.csv` beside `GRID.csv` (`protocols/csv-formats.md`, "S-curve coefficients").
+pub fn s_curve_path(grid: &std::path::Path) -> std::path::PathBuf {
+    grid.with_extension("s-curve.csv")
+}
+
+impl PhaseModel {
+    /// A model of `harmonics` harmonics seeded with the coefficients of an S-curve CSV worth
+    /// `weight` samples ([`PhaseModel::add_prior`]); harmonics beyond `harmonics` in the file
+    /// are left out, missing ones are zero.
+    pub fn seeded_from_csv(
+        harmonics: usize,
+        path: &std::path::Path,
+        weight: f64,
+    ) -> Result<Self, crate::csvio::CsvError> {
+        let table = crate::csvio::CsvTable::read(path)?;
+        let read = Self::coefficients_from_csv(&table)?;
+        let mut model = Self::new(harmonics.clamp(1, MAX_HARMONICS))
+            .map_err(|e| table.invalid(0, e.to_string()))?;
+        let m = 2 * model.harmonics;
+        let c = read.map(|mut v| {
+            v.resize(m, 0.0);
+            v
+        });
+        model.add_prior([&c[0], &c[1]], weight);
+        Ok(model)
     }
 }
 
@@ -435,10 +558,10 @@ pub struct Backfit {
 
 /// Offline backfitting of the additive model `e = m(X) + s(phi) + noise`: alternate the smooth
 /// fit on `e - s(phi)` (`smooth` returns its fitted values `m(X_i)` at every sample for the given
-/// targets: eq 20-21 evaluated at the samples) and the phase fit on `e - m(X)` at the phase of
-/// the smooth-corrected position `x' - m(X)`, until no coefficient moves by more than
-/// `tolerance_px` (or `max_sweeps`). `positions` are the measured centroids `(x', y')`, `errors`
-/// the error profile `e` (eq 25-26).
+/// targets: eq 20-21 evaluated at the samples) and the phase fit on `e - m(X)`, until no
+/// coefficient moves by more than `tolerance_px` (or `max_sweeps`). `positions` are where the
+/// phase is taken (the reference positions `x' - e`), `errors` the error profile `e`
+/// (eq 25-26).
 pub fn backfit(
     positions: &[(f64, f64)],
     errors: &[[f64; 2]],
@@ -456,7 +579,7 @@ pub fn backfit(
         let fitted = smooth(&targets);
         let mut next = PhaseModel::new(harmonics)?;
         for ((&(x, y), e), m) in positions.iter().zip(errors).zip(&fitted) {
-            next.learn(x - m[0], y - m[1], [e[0] - m[0], e[1] - m[1]]);
+            next.learn(x, y, [e[0] - m[0], e[1] - m[1]]);
         }
         next.refit();
         let moved = (0..2)
@@ -472,9 +595,8 @@ pub fn backfit(
         targets = positions
             .iter()
             .zip(errors)
-            .zip(&fitted)
-            .map(|((&(x, y), e), m)| {
-                let s = next.estimate(x - m[0], y - m[1]);
+            .map(|(&(x, y), e)| {
+                let s = next.estimate(x, y);
                 [e[0] - s[0], e[1] - s[1]]
             })
             .collect();
@@ -490,6 +612,115 @@ pub fn backfit(
         sweeps,
         converged,
     })
+}
+
+/// Samples above which the offline backfit's smooth part is the bounded model (O(n) per
+/// sweep, position only) instead of the exact GRNN (O(n^2) per sweep, every covariate).
+pub const BACKFIT_EXACT_MAX_SAMPLES: usize = 20_000;
+/// Offline backfit tolerance on the coefficients, px, and most sweeps.
+pub const BACKFIT_TOLERANCE_PX: f64 = 1e-6;
+/// Most sweeps of the offline backfit.
+pub const BACKFIT_MAX_SWEEPS: usize = 30;
+
+/// `calibrate --s-curve`: [`backfit`] with the GRNN of eq 20-21 at `sigma_px` as the smooth
+/// part (the bounded model of eq 27-28 above [`BACKFIT_EXACT_MAX_SAMPLES`]). Returns the fit and
+/// the samples with the S-curve taken out of their error profile, `e - s(phi)`, for the final
+/// smooth estimator to fit.
+pub fn backfit_samples(
+    samples: &[super::Sample],
+    scale: super::InputScale,
+    sigma_px: f64,
+    harmonics: usize,
+    detector: &crate::detector::Detector,
+) -> Result<(Backfit, Vec<super::Sample>), HarmonicsError> {
+    use super::ErrorEstimator;
+    let positions: Vec<(f64, f64)> = samples
+        .iter()
+        .map(|s| (s.x_meas_px - s.error_px[0], s.y_meas_px - s.error_px[1]))
+        .collect();
+    let errors: Vec<[f64; 2]> = samples.iter().map(|s| s.error_px).collect();
+    let with_targets = |targets: &[[f64; 2]]| -> Vec<super::Sample> {
+        samples
+            .iter()
+            .zip(targets)
+            .map(|(s, t)| super::Sample { error_px: *t, ..*s })
+            .collect()
+    };
+    let smooth = |targets: &[[f64; 2]]| -> Vec<[f64; 2]> {
+        let adjusted = with_targets(targets);
+        let estimator: Box<dyn ErrorEstimator> = if samples.len() <= BACKFIT_EXACT_MAX_SAMPLES {
+            Box::new(super::exact::ExactGrnn::from_samples(
+                &adjusted, scale, sigma_px,
+            ))
+        } else {
+            let config = super::online::OnlineGrnnConfig::new(*detector);
+            match super::online::OnlineGrnn::new(config, sigma_px) {
+                Ok(mut model) => {
+                    for s in &adjusted {
+                        model.learn(s);
+                    }
+                    model.refresh();
+                    Box::new(model)
+                }
+                Err(_) => Box::new(super::exact::ExactGrnn::from_samples(
+                    &adjusted, scale, sigma_px,
+                )),
+            }
+        };
+        samples
+            .iter()
+            .map(|s| {
+                estimator
+                    .estimate(s.x_meas_px, s.y_meas_px, &s.covariates)
+                    .unwrap_or([0.0, 0.0])
+            })
+            .collect()
+    };
+    let fit = backfit(
+        &positions,
+        &errors,
+        harmonics,
+        smooth,
+        BACKFIT_TOLERANCE_PX,
+        BACKFIT_MAX_SWEEPS,
+    )?;
+    let adjusted = with_targets(&fit.smooth_targets);
+    Ok((fit, adjusted))
+}
+
+/// One line for the calibrate report: the fitted first harmonic per axis and the sweeps.
+pub fn describe_backfit(fit: &Backfit) -> String {
+    let a = fit.model.amplitude_px(1);
+    format!(
+        "calibrate: s-curve ({} harmonics): first harmonic {:.5} px (x), {:.5} px (y); backfitting {} after {} sweeps",
+        fit.model.harmonics(),
+        a[0],
+        a[1],
+        if fit.converged { "converged" } else { "stopped without converging" },
+        fit.sweeps
+    )
+}
+
+/// A smooth estimator followed by the phase term: `E[Y | X] + s(phi(x' - E[Y | X]))`, the whole
+/// offset that the correction `x_hat = x' - E[Y | X] - s(phi)` removes, for points with no
+/// reference or attitude to predict their true position (`calibrate --query`): the phase is the
+/// smooth-corrected position's.
+pub struct PhaseCorrected<'a> {
+    pub smooth: &'a dyn super::ErrorEstimator,
+    pub phase: &'a PhaseModel,
+}
+
+impl super::ErrorEstimator for PhaseCorrected<'_> {
+    fn estimate(
+        &self,
+        x_meas_px: f64,
+        y_meas_px: f64,
+        p: &crate::distortion::Covariates,
+    ) -> Option<[f64; 2]> {
+        let m = self.smooth.estimate(x_meas_px, y_meas_px, p)?;
+        let s = self.phase.estimate(x_meas_px - m[0], y_meas_px - m[1]);
+        Some([m[0] + s[0], m[1] + s[1]])
+    }
 }
 
 #[cfg(test)]
@@ -535,7 +766,10 @@ mod tests {
         let se = sigma * (2.0 / n as f64).sqrt();
         for (axis, truth) in [truth_x, truth_y].iter().enumerate() {
             for (c, t) in m.coefficients(axis).iter().zip(truth) {
-                assert!((c - t).abs() < 4.0 * se, "axis {axis}: {c} vs {t} (se {se})");
+                assert!(
+                    (c - t).abs() < 4.0 * se,
+                    "axis {axis}: {c} vs {t} (se {se})"
+                );
             }
         }
         // Applying it: at x = 2.25 (phase -0.25) the x term is -0.03 + cos terms.
@@ -594,7 +828,7 @@ mod tests {
             assert!(m.refit());
             for k in 1..=h {
                 let (a, b) = quadrature(k);
-                let c = m.coefficients(0);
+                let c = m.least_squares_coefficients(0);
                 assert!((c[2 * (k - 1)] - a).abs() < 1e-9 && (c[2 * k - 1] - b).abs() < 1e-9);
             }
             let sum: f64 = xs
@@ -607,7 +841,47 @@ mod tests {
         let total = (values.iter().map(|v| v * v).sum::<f64>() / n as f64).sqrt();
         let (one, three) = (rms_left(1), rms_left(3));
         assert!(total > 0.02, "an S-curve of {total} px");
-        assert!(three < 0.8 * one && one < total, "{total} -> {one} (H=1) -> {three} (H=3)");
+        assert!(
+            three < 0.8 * one && one < total,
+            "{total} -> {one} (H=1) -> {three} (H=3)"
+        );
+    }
+
+    /// The shrinkage against an oracle of known truth: over 200 noise-only data sets the
+    /// applied coefficients' mean squared error is well below the least-squares one (expected
+    /// 0.22 of it), while a harmonic 20 standard errors strong is kept within 1%.
+    #[test]
+    fn noise_only_harmonics_are_shrunk_and_real_ones_kept() {
+        let mut rng = SimRng::new(5);
+        let (mut mse_ls, mut mse_applied) = (0.0, 0.0);
+        for _ in 0..200 {
+            let mut m = PhaseModel::new(2).unwrap();
+            for _ in 0..400 {
+                let (x, y) = (rng.uniform_in(-50.0, 50.0), rng.uniform_in(-50.0, 50.0));
+                m.learn(x, y, [0.05 * rng.normal(), 0.05 * rng.normal()]);
+            }
+            assert!(m.refit());
+            for axis in 0..2 {
+                mse_ls += m
+                    .least_squares_coefficients(axis)
+                    .iter()
+                    .map(|c| c * c)
+                    .sum::<f64>();
+                mse_applied += m.coefficients(axis).iter().map(|c| c * c).sum::<f64>();
+            }
+        }
+        assert!(mse_applied < 0.4 * mse_ls, "{mse_applied} vs {mse_ls}");
+        let mut m = PhaseModel::new(1).unwrap();
+        let (n, sigma) = (5000, 0.05);
+        let amplitude = 20.0 * sigma * (2.0 / n as f64).sqrt();
+        for _ in 0..n {
+            let x = rng.uniform_in(-50.0, 50.0);
+            let r = amplitude * (TAU * pixel_phase(x)).sin() + sigma * rng.normal();
+            m.learn(x, x, [r, sigma * rng.normal()]);
+        }
+        assert!(m.refit());
+        let (ls, applied) = (m.least_squares_coefficients(0)[0], m.coefficients(0)[0]);
+        assert!(applied < ls && applied > 0.99 * ls, "{applied} vs {ls}");
     }
 
     #[test]
@@ -673,7 +947,10 @@ mod tests {
         for (index, value) in [(0, 2u8), (1, 0), (1, 9), (2, 7)] {
             let mut bad = good.clone();
             bad[index] = value;
-            assert!(PhaseModel::from_bytes(&bad).is_none(), "byte {index} = {value}");
+            assert!(
+                PhaseModel::from_bytes(&bad).is_none(),
+                "byte {index} = {value}"
+            );
         }
         // A NaN coefficient.
         let mut bad = good.clone();
@@ -703,8 +980,8 @@ mod tests {
         let s = seeded.estimate(2.25, 0.0);
         let t = a.estimate(2.25, 0.0);
         assert!((s[0] - t[0]).abs() < 1e-8, "{s:?} vs {t:?}");
-        let bad = crate::csvio::CsvTable::parse(path, "axis,harmonic,sin_px,cos_px\nz,1,0,0\n")
-            .unwrap();
+        let bad =
+            crate::csvio::CsvTable::parse(path, "axis,harmonic,sin_px,cos_px\nz,1,0,0\n").unwrap();
         assert!(PhaseModel::coefficients_from_csv(&bad).is_err());
         let bad = crate::csvio::CsvTable::parse(path, "axis,harmonic,sin_px,cos_px\nx,0.5,0,0\n")
             .unwrap();
@@ -720,13 +997,16 @@ mod tests {
         let pos: Vec<(f64, f64)> = (0..n)
             .map(|_| (rng.uniform_in(-500.0, 500.0), rng.uniform_in(-500.0, 500.0)))
             .collect();
-        // e = m + s(phi(x_true)), x' = x_true + e: here x' is given, x_true = x' - e.
+        // e = m + s(phi(x_true)) + noise at true (reference) positions.
         let errors: Vec<[f64; 2]> = pos
             .iter()
             .map(|&(x, y)| {
                 let m = [1e-4 * x + 0.05, -2e-4 * y];
-                let s = [0.03 * (TAU * pixel_phase(x - m[0])).sin(), 0.0];
-                [m[0] + s[0] + 0.01 * rng.normal(), m[1] + s[1] + 0.01 * rng.normal()]
+                let s = [0.03 * (TAU * pixel_phase(x)).sin(), 0.0];
+                [
+                    m[0] + s[0] + 0.01 * rng.normal(),
+                    m[1] + s[1] + 0.01 * rng.normal(),
+                ]
             })
             .collect();
         // The smoother: least-squares plane per axis (an independent, exact fit of the smooth
