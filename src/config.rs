@@ -1306,6 +1306,23 @@ mod silent_failure_tests {
     }
 
     #[test]
+    fn the_s_curve_term_is_off_by_default_and_its_harmonics_are_checked() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        assert_eq!(settings(base).unwrap().s_curve_harmonics, None);
+        let on = settings(&format!("{base}s_curve = true\n")).unwrap();
+        assert_eq!(
+            on.s_curve_harmonics,
+            Some(crate::grnn::phase::DEFAULT_HARMONICS)
+        );
+        let five = settings(&format!("{base}s_curve = true\ns_curve_harmonics = 5\n")).unwrap();
+        assert_eq!(five.s_curve_harmonics, Some(5));
+        for bad in ["0", "9"] {
+            let err = settings(&format!("{base}s_curve_harmonics = {bad}\n")).unwrap_err();
+            assert!(err.starts_with("model.s_curve_harmonics:"), "{err}");
+        }
+    }
+
+    #[test]
     fn inline_device_without_kind_takes_the_input_kind_or_is_refused() {
         let uart = settings("[input]\ndevice = \"a\"\n[output]\ninline_device = \"b\"\n").unwrap();
         assert!(

@@ -64,10 +64,16 @@ struct Scored {
     stars: usize,
 }
 
-/// Score residuals `r = d - d_hat` with their true positions: `(x_true, y_true, d, r)`.
-fn score(rows: &[(f64, f64, [f64; 2], [f64; 2])]) -> Scored {
+/// One scored star: true position (px), distortion `d` and residual `r = d - d_hat` (px).
+type StarRow = (f64, f64, [f64; 2], [f64; 2]);
+
+/// A true centroid and its distortion (px).
+type TrueStar = (f64, f64, [f64; 2]);
+
+/// Score residuals with their true positions.
+fn score(rows: &[StarRow]) -> Scored {
     let n = rows.len().max(1) as f64;
-    let rms = |f: &dyn Fn(&(f64, f64, [f64; 2], [f64; 2])) -> [f64; 2]| {
+    let rms = |f: &dyn Fn(&StarRow) -> [f64; 2]| {
         (rows
             .iter()
             .map(|r| {
@@ -249,11 +255,7 @@ fn exposure(
     rng: &mut SimRng,
     field: &ShapeField,
     s_curve_px: f64,
-) -> (
-    Exposure,
-    nalgebra::UnitQuaternion<f64>,
-    Vec<(f64, f64, [f64; 2])>,
-) {
+) -> (Exposure, nalgebra::UnitQuaternion<f64>, Vec<TrueStar>) {
     let q = attitude_from_boresight(0.3 + 0.002 * f64::from(k), 0.4, 0.2 + 0.01 * f64::from(k));
     let d = Detector::default();
     let mut truth = Vec::new();

@@ -48,13 +48,21 @@
 //! over the stream); offline, [`backfit`] alternates the two fits to convergence (backfitting of
 //! an additive model, Hastie and Tibshirani 1990).
 //!
+//! Each harmonic is then shrunk by its significance (`Axis::fit`): the empirical Wiener factor
+//! `max(0, 1 - 2 / z^2)`, so that a harmonic that is only noise costs little (measured: with no
+//! S-curve the term cost 3% of the residual without it, 0.2% with it; README "Pixel phase").
+//!
 //! # Harmonics
 //! A centre-of-mass centroid of a Gaussian PSF is dominated by the first harmonic when the
 //! window is wide; a window that truncates the PSF adds a sawtooth with harmonics falling as
-//! `1/k` (computed by quadrature in [`tests::a_truncated_window_s_curve_is_fitted_by_its_quadrature_coefficients`]).
-//! Each harmonic costs two coefficients per axis, whose noise is `sigma sqrt(2 / n)` (0.0004 px
-//! at 0.06 px noise and 40 000 samples): [`DEFAULT_HARMONICS`] = 3 keeps the first three, and
-//! the measurement that chose it is in tests/s_curve.rs and the README ("Pixel phase").
+//! `1/k` (the unit test `a_truncated_window_s_curve_is_fitted_by_its_quadrature_coefficients`:
+//! one harmonic leaves 0.66 of it, three 0.44). Each harmonic costs two coefficients per axis,
+//! whose noise is `sigma sqrt(2 / n)` (0.0004 px at 0.06 px noise and 40 000 samples):
+//! [`DEFAULT_HARMONICS`] = 3, chosen by measurement (README "Beyond the GRNN: pixel phase":
+//! with no S-curve 1, 3 and 8 harmonics cost 0.04%, 0.18% and 1.1% of the residual).
+//!
+//! The smooth part cites the paper: eq 20-21 (exact GRNN, offline), eq 27-28 (correction with
+//! the bounded model, live); the S-curve: Wei et al. 2013.
 
 use std::f64::consts::TAU;
 
@@ -354,9 +362,9 @@ impl PhaseModel {
             return false;
         }
         for (axis, c) in self.axes.iter_mut().zip(coefficients) {
-            for i in 0..m {
+            for (i, ci) in c.iter().enumerate() {
                 axis.normal[i * m + i] += 0.5 * weight;
-                axis.rhs[i] += 0.5 * weight * c[i];
+                axis.rhs[i] += 0.5 * weight * ci;
             }
             axis.sum_squares += 0.5 * weight * c.iter().map(|v| v * v).sum::<f64>();
             axis.weight += weight;
@@ -840,6 +848,11 @@ mod tests {
         };
         let total = (values.iter().map(|v| v * v).sum::<f64>() / n as f64).sqrt();
         let (one, three) = (rms_left(1), rms_left(3));
+        eprintln!(
+            "truncated-window S-curve {total:.4} px RMS: {:.2} left by one harmonic, {:.2} by three",
+            one / total,
+            three / total
+        );
         assert!(total > 0.02, "an S-curve of {total} px");
         assert!(
             three < 0.8 * one && one < total,
@@ -970,8 +983,8 @@ mod tests {
         let path = std::path::Path::new("s-curve.csv");
         let table = crate::csvio::CsvTable::parse(path, &a.to_csv()).unwrap();
         let c = PhaseModel::coefficients_from_csv(&table).unwrap();
-        for axis in 0..2 {
-            for (p, q) in c[axis].iter().zip(a.coefficients(axis)) {
+        for (axis, read) in c.iter().enumerate() {
+            for (p, q) in read.iter().zip(a.coefficients(axis)) {
                 assert!((p - q).abs() < 1e-8);
             }
         }
