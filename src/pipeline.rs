@@ -218,8 +218,13 @@ impl Pipeline {
     /// Correct and learn the pixel-phase (S-curve) term after the smooth map
     /// ([`crate::grnn::phase`]; `None`: off).
     pub fn with_phase(mut self, phase: Option<PhaseModel>) -> Self {
-        self.phase = phase;
+        self.set_phase(phase);
         self
+    }
+
+    /// Replace the S-curve term (a model reset, a checkpoint's `PHAS` section).
+    pub fn set_phase(&mut self, phase: Option<PhaseModel>) {
+        self.phase = phase;
     }
 
     /// The S-curve term, when on (for its counters and the checkpoint section `PHAS`).

@@ -383,10 +383,15 @@ async fn execute(command: &Telecommand, mut target: Target<'_>) -> Result<(), Tc
                 tracing::error!("reset: a fresh model could not be made: {e}");
                 TcReason::ExecutionFailed
             })?;
+            let phase = super::phase_model(target.settings).map_err(|e| {
+                tracing::error!("reset: a fresh S-curve term could not be made: {e}");
+                TcReason::ExecutionFailed
+            })?;
             tuner.floor_px = target.settings.model_file.sigma_floor_steps * model.grid_step_px();
             model.set_frozen(target.pipeline.model().is_frozen());
             let old = target.pipeline.model().samples_learned();
             *target.pipeline.model_mut() = model;
+            target.pipeline.set_phase(phase);
             *target.tuner = tuner;
             tracing::warn!(
                 "model reset (telecommand): {old} samples learned kept in {}",
