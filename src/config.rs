@@ -148,6 +148,11 @@ pub struct ModelFile {
     pub b_v_px_per_mag: ScaleValue,
     pub ccd_px_per_c: ScaleValue,
     pub optics_px_per_c: ScaleValue,
+    /// Learn and correct the pixel-phase (S-curve) error after the smooth map
+    /// ([`crate::grnn::phase`]).
+    pub s_curve: bool,
+    /// Harmonics per axis of the S-curve series (1 ..= 8).
+    pub s_curve_harmonics: usize,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -217,6 +222,8 @@ impl Default for ModelFile {
             b_v_px_per_mag: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.b_v_px_per_mag),
             ccd_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.ccd_px_per_c),
             optics_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.optics_px_per_c),
+            s_curve: false,
+            s_curve_harmonics: crate::grnn::phase::DEFAULT_HARMONICS,
         }
     }
 }
@@ -590,6 +597,8 @@ pub struct Settings {
     pub model: OnlineGrnnConfig,
     pub model_file: ModelFile,
     pub sigma: SigmaMode,
+    /// Harmonics of the S-curve term when `model.s_curve` is on, else `None`.
+    pub s_curve_harmonics: Option<usize>,
     pub learning: LearningSource,
     /// The map's gauge (section 3.2), resolved from `learning.gauge`.
     pub gauge: Gauge,
@@ -855,6 +864,8 @@ impl ConfigFile {
                 "sample counts must be positive",
             ));
         }
+        let s_curve_harmonics = crate::grnn::phase::check_harmonics(m.s_curve_harmonics)
+            .map_err(|e| key_error("model.s_curve_harmonics", e.to_string()))?;
         let mut model = OnlineGrnnConfig::new(detector);
         model.max_grid_step_px = m.grid_step_px;
         // A covariate takes part where it has at least two nodes and a positive scale.
@@ -1073,6 +1084,7 @@ impl ConfigFile {
             model,
             model_file: m.clone(),
             sigma,
+            s_curve_harmonics: m.s_curve.then_some(s_curve_harmonics),
             learning,
             gauge,
             bootstrap,
@@ -1293,6 +1305,23 @@ mod silent_failure_tests {
         // The ends of the range are allowed.
         assert!(settings(&format!("{base}sigma = 0.1\n")).is_ok());
         assert!(settings(&format!("{base}sigma = 10000\n")).is_ok());
+    }
+
+    #[test]
+    fn the_s_curve_term_is_off_by_default_and_its_harmonics_are_checked() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        assert_eq!(settings(base).unwrap().s_curve_harmonics, None);
+        let on = settings(&format!("{base}s_curve = true\n")).unwrap();
+        assert_eq!(
+            on.s_curve_harmonics,
+            Some(crate::grnn::phase::DEFAULT_HARMONICS)
+        );
+        let five = settings(&format!("{base}s_curve = true\ns_curve_harmonics = 5\n")).unwrap();
+        assert_eq!(five.s_curve_harmonics, Some(5));
+        for bad in ["0", "9"] {
+            let err = settings(&format!("{base}s_curve_harmonics = {bad}\n")).unwrap_err();
+            assert!(err.starts_with("model.s_curve_harmonics:"), "{err}");
+        }
     }
 
     #[test]
