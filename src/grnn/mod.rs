@@ -7,6 +7,7 @@
 //! - [`gauge`]: the rigid component a map learned without an outside attitude must not carry
 //!   (section 3.2).
 //! - [`gp`]: an exact Gaussian process (kriging), hyperparameters by marginal likelihood.
+//! - [`lattice_gp`]: a Gaussian process on the bounded model's lattice from its binned statistics.
 //!
 //! Inputs are `X = [x', y', p1, p2, p3]` (eq 22) in pixels: the measured centroid and the
 //! covariates times a scale per dimension (px per unit), so that one sigma in pixels fits every
@@ -17,6 +18,7 @@ pub mod exact;
 pub mod fastexp;
 pub mod gauge;
 pub mod gp;
+pub mod lattice_gp;
 pub mod local_linear;
 pub mod online;
 pub mod sigma;
