@@ -89,6 +89,8 @@ use thiserror::Error;
 pub const MAX_ITERATIONS: usize = 2000;
 /// Relative residual the estimator wrapper and the hyperparameter search solve to.
 pub const DEFAULT_TOLERANCE: f64 = 1e-8;
+/// Relative residual of the solves inside [`fit_hyper`] (the quadratic term needs no more).
+const LIKELIHOOD_TOLERANCE: f64 = 1e-5;
 /// Nodes with at least this count take part in [`noise_from_spread`].
 pub const SPREAD_MIN_COUNT: f64 = 10.0;
 /// [`noise_from_spread`] needs at least this many such nodes.
@@ -577,12 +579,17 @@ pub fn fit_hyper(
     let log_counts: f64 = counts.iter().filter(|c| **c > 0.0).map(|c| c.ln()).sum();
     let mut evaluations = 0;
     // -2 log p (constants dropped) and the signal variance of one axis at (l, g).
-    let mut objective = |system: &mut LatticeSystem, axis: usize, g: f64| -> Option<(f64, f64)> {
+    let mut objective = |system: &mut LatticeSystem,
+                         axis: usize,
+                         g: f64,
+                         start: &mut DMatrix<f64>|
+     -> Option<(f64, f64)> {
         evaluations += 1;
-        let cg = system.solve(&rhs[axis], g, 1e-6, DMatrix::zeros(side, side));
+        let cg = system.solve(&rhs[axis], g, LIKELIHOOD_TOLERANCE, start.clone());
         if !cg.converged {
             return None;
         }
+        start.copy_from(&cg.solution);
         let quad = dot(&rhs[axis], &cg.solution);
         let log_det =
             system.precond.log_det(g) - (n - occupied) as f64 * g.ln() - log_counts;
@@ -602,9 +609,11 @@ pub fn fit_hyper(
     let mut at_length = |length: f64, gs: &[[f64; 2]]| -> Result<Option<[(f64, f64, f64); 2]>, LatticeGpError> {
         let mut system = LatticeSystem::new(side, step_px, length, counts)?;
         let mut best: [Option<(f64, f64, f64)>; 2] = [None; 2];
+        // Each solve starts from the previous g's solution (g descends: easiest first).
+        let mut starts = [DMatrix::zeros(side, side), DMatrix::zeros(side, side)];
         for g in gs {
-            for axis in 0..2 {
-                if let Some((v, s)) = objective(&mut system, axis, g[axis]) {
+            for (axis, start) in starts.iter_mut().enumerate() {
+                if let Some((v, s)) = objective(&mut system, axis, g[axis], start) {
                     if best[axis].is_none_or(|b| v < b.0) {
                         best[axis] = Some((v, g[axis], s));
                     }
@@ -620,7 +629,7 @@ pub fn fit_hyper(
     let coarse_l: Vec<f64> = (0..10)
         .map(|k| 2.0 * step_px * (width / (2.0 * step_px)).powf(k as f64 / 9.0))
         .collect();
-    let coarse_g: Vec<[f64; 2]> = (-8..=4).map(|k| [10f64.powf(k as f64 * 0.5); 2]).collect();
+    let coarse_g: Vec<[f64; 2]> = (-8..=4).rev().map(|k| [10f64.powf(k as f64 * 0.5); 2]).collect();
     let mut best: Option<(f64, f64, [(f64, f64, f64); 2])> = None;
     let consider = |l: f64, r: [(f64, f64, f64); 2], best: &mut Option<(f64, f64, [(f64, f64, f64); 2])>| {
         let total = r[0].0 + r[1].0;
@@ -637,7 +646,7 @@ pub fn fit_hyper(
     if let Some((_, l0, r0)) = best {
         for kl in -2..=2 {
             let l = l0 * 2f64.powf(kl as f64 / 4.0);
-            let gs: Vec<[f64; 2]> = (-3..=3)
+            let gs: Vec<[f64; 2]> = (-3..=3).rev()
                 .map(|kg| {
                     let f = 10f64.powf(kg as f64 / 8.0);
                     [r0[0].1 * f, r0[1].1 * f]
