@@ -21,6 +21,7 @@ use crate::distortion::{Covariates, DistortionGrid};
 use crate::estimator_select::{self, gp_parameters, Candidate, Selection};
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::gp::{GaussianProcess, GpError, GpOptions};
+use crate::grnn::lattice_gp::{LatticeGp, LatticeGpError};
 use crate::grnn::local_linear::LocalLinearGrnn;
 use crate::grnn::online::{OnlineConfigError, OnlineGrnn, OnlineGrnnConfig};
 use crate::grnn::sigma::{cross_validate, CvResult};
@@ -41,10 +42,12 @@ pub enum EstimatorKind {
     Gp,
     /// Every candidate ranked by leave-one-out error, the best used (`estimator_select`).
     Auto,
+    /// The GP on the bounded model's lattice (`grnn::lattice_gp`), any n.
+    LatticeGp,
 }
 
 impl EstimatorKind {
-    /// Parse `exact`, `online`, `local-linear`, `gp` or `auto`.
+    /// Parse `exact`, `online`, `local-linear`, `gp`, `auto` or `lattice-gp`.
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "exact" => Some(Self::Exact),
@@ -52,6 +55,7 @@ impl EstimatorKind {
             "local-linear" => Some(Self::LocalLinear),
             "gp" => Some(Self::Gp),
             "auto" => Some(Self::Auto),
+            "lattice-gp" => Some(Self::LatticeGp),
             _ => None,
         }
     }
@@ -134,6 +138,8 @@ pub enum CalibrateError {
     Online(#[from] OnlineConfigError),
     #[error("Gaussian process: {0}")]
     Gp(#[from] GpError),
+    #[error("lattice GP: {0}")]
+    LatticeGp(#[from] LatticeGpError),
 }
 
 const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
@@ -320,6 +326,13 @@ pub fn run(
             }
             selection = Some(outcome.selection);
             outcome.fitted
+        }
+        EstimatorKind::LatticeGp => {
+            if !covariates_used.is_empty() {
+                warn("--estimator lattice-gp models position only; the covariate columns are not used");
+            }
+            let step = options.grid_step_px.min(8.0);
+            Box::new(LatticeGp::from_samples(&samples, &options.detector, step)?)
         }
         EstimatorKind::Online => {
             if !covariates_used.is_empty() {

@@ -89,6 +89,9 @@ use thiserror::Error;
 pub const MAX_ITERATIONS: usize = 2000;
 /// Relative residual the estimator wrapper and the hyperparameter search solve to.
 pub const DEFAULT_TOLERANCE: f64 = 1e-8;
+/// A cached preconditioner is rescaled rather than rebuilt when the new separable fit is
+/// proportional to its own within this (relative, per axis).
+const RESCALE_TOLERANCE: f64 = 0.01;
 /// Relative residual of the solves inside [`fit_hyper`] (the quadratic term needs no more).
 const LIKELIHOOD_TOLERANCE: f64 = 1e-5;
 /// Nodes with at least this count take part in [`noise_from_spread`].
@@ -202,7 +205,11 @@ fn separable_fit(m: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>) {
 }
 
 /// `(Dx K1 Dx) (x) (Dy K1 Dy) + g I` through the eigendecompositions of its two factors.
+#[derive(Debug, Clone)]
 struct Preconditioner {
+    /// The separable fit it was built for.
+    dx: Vec<f64>,
+    dy: Vec<f64>,
     qx: DMatrix<f64>,
     qx_t: DMatrix<f64>,
     qy: DMatrix<f64>,
@@ -223,6 +230,8 @@ impl Preconditioner {
         let (qx, lx) = factor(dx)?;
         let (qy, ly) = factor(dy)?;
         Ok(Self {
+            dx: dx.to_vec(),
+            dy: dy.to_vec(),
             qx_t: qx.transpose(),
             qy_t: qy.transpose(),
             qx,
@@ -230,6 +239,25 @@ impl Preconditioner {
             lx,
             ly,
         })
+    }
+
+    /// This preconditioner for a fit `(a dx, b dy)` proportional to its own within
+    /// [`RESCALE_TOLERANCE`] (relative): same eigenvectors, eigenvalues times `a^2` and `b^2`.
+    fn rescaled(&self, dx: &[f64], dy: &[f64]) -> Option<Self> {
+        let factor = |new: &[f64], old: &[f64]| -> Option<f64> {
+            let oo: f64 = old.iter().map(|v| v * v).sum();
+            let a = new.iter().zip(old).map(|(n, o)| n * o).sum::<f64>() / oo;
+            let nn: f64 = new.iter().map(|v| v * v).sum();
+            let off: f64 = new.iter().zip(old).map(|(n, o)| (n - a * o).powi(2)).sum();
+            (oo > 0.0 && a > 0.0 && off <= RESCALE_TOLERANCE * RESCALE_TOLERANCE * nn).then_some(a)
+        };
+        let (a, b) = (factor(dx, &self.dx)?, factor(dy, &self.dy)?);
+        let mut out = self.clone();
+        out.dx = dx.to_vec();
+        out.dy = dy.to_vec();
+        out.lx.iter_mut().for_each(|v| *v *= a * a);
+        out.ly.iter_mut().for_each(|v| *v *= b * b);
+        Some(out)
     }
 
     /// `sum_ij log(lx_i ly_j + g)`: the log determinant of the preconditioner.
@@ -278,10 +306,23 @@ fn axpy(y: &mut DMatrix<f64>, a: f64, x: &DMatrix<f64>, b: f64) {
 
 impl LatticeSystem {
     fn new(side: usize, step_px: f64, length_px: f64, counts: &[f64]) -> Result<Self, LatticeGpError> {
-        let kernel = axis_kernel(side, step_px, length_px);
+        Self::reusing(side, axis_kernel(side, step_px, length_px), counts, None)
+    }
+
+    /// The system for `counts`, reusing `cached` (built for the same kernel) when the counts'
+    /// separable fit is proportional to the one it was built for.
+    fn reusing(
+        side: usize,
+        kernel: DMatrix<f64>,
+        counts: &[f64],
+        cached: Option<&Preconditioner>,
+    ) -> Result<Self, LatticeGpError> {
         let root_counts = DMatrix::from_iterator(side, side, counts.iter().map(|c| c.sqrt()));
         let (dx, dy) = separable_fit(&root_counts);
-        let precond = Preconditioner::new(&kernel, &dx, &dy)?;
+        let precond = match cached.and_then(|p| p.rescaled(&dx, &dy)) {
+            Some(p) => p,
+            None => Preconditioner::new(&kernel, &dx, &dy)?,
+        };
         let separable_counts = DMatrix::from_fn(side, side, |i, j| (dx[i] * dy[j]).powi(2));
         Ok(Self {
             side,
@@ -358,12 +399,15 @@ impl LatticeSystem {
         }
         let mut ap = DMatrix::zeros(side, side);
         let mut x = start;
-        self.apply_system(&x, g, &mut ap);
-        let mut r = rhs - &ap;
-        // A warm start worse than none is dropped.
-        if dot(&r, &r).sqrt() > norm_rhs {
-            x.fill(0.0);
-            r.copy_from(rhs);
+        let mut r = rhs.clone();
+        if x.iter().any(|v| *v != 0.0) {
+            self.apply_system(&x, g, &mut ap);
+            r -= &ap;
+            // A warm start worse than none is dropped.
+            if dot(&r, &r).sqrt() > norm_rhs {
+                x.fill(0.0);
+                r.copy_from(rhs);
+            }
         }
         let mut z = DMatrix::zeros(side, side);
         let mut iterations = 0;
@@ -453,6 +497,53 @@ fn check_inputs(
     Ok((mu, rhs, occupied))
 }
 
+/// A lattice GP solver that keeps its kernel and preconditioner between refreshes: the live
+/// model's counts grow in proportion, so a refresh usually rescales the previous
+/// preconditioner instead of computing two eigendecompositions again (the answer does not
+/// depend on it, only the iteration count).
+#[derive(Debug, Clone, Default)]
+pub struct LatticeGpSolver {
+    /// `(side, step, length)`, the 1-D kernel and the last preconditioner.
+    cache: Option<((usize, f64, f64), DMatrix<f64>, Preconditioner)>,
+}
+
+impl LatticeGpSolver {
+    /// A solver with nothing cached.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// [`posterior_mean_on_lattice`], reusing what the previous call left when it fits.
+    #[allow(clippy::too_many_arguments)]
+    pub fn solve(
+        &mut self,
+        side: usize,
+        step_px: f64,
+        counts: &[f64],
+        sums: &[[f64; 2]],
+        hyper: &LatticeGpHyper,
+        tolerance: f64,
+        warm_start: Option<&[[f64; 2]]>,
+    ) -> Result<LatticeGpSolution, LatticeGpError> {
+        if !hyper.is_valid() {
+            return Err(LatticeGpError::Hyper(*hyper));
+        }
+        if !(tolerance > 0.0 && tolerance < 1.0) {
+            return Err(LatticeGpError::Tolerance(tolerance));
+        }
+        let (mu, rhs, _) = check_inputs(side, step_px, counts, sums)?;
+        let key = (side, step_px, hyper.length_px);
+        let (kernel, cached) = match self.cache.take() {
+            Some((k, kernel, p)) if k == key => (kernel, Some(p)),
+            _ => (axis_kernel(side, step_px, hyper.length_px), None),
+        };
+        let mut system = LatticeSystem::reusing(side, kernel, counts, cached.as_ref())?;
+        let out = solve_system(&mut system, mu, &rhs, hyper, tolerance, warm_start);
+        self.cache = Some((key, system.kernel, system.precond));
+        Ok(out)
+    }
+}
+
 /// The GP posterior mean at every lattice node from the binned statistics (contract 4).
 ///
 /// `counts[n]` and `sums[n]` are the node's `sum w` and `sum w e` (index `iy * side + ix`, nodes
@@ -469,14 +560,19 @@ pub fn posterior_mean_on_lattice(
     tolerance: f64,
     warm_start: Option<&[[f64; 2]]>,
 ) -> Result<LatticeGpSolution, LatticeGpError> {
-    if !hyper.is_valid() {
-        return Err(LatticeGpError::Hyper(*hyper));
-    }
-    if !(tolerance > 0.0 && tolerance < 1.0) {
-        return Err(LatticeGpError::Tolerance(tolerance));
-    }
-    let (mu, rhs, _) = check_inputs(side, step_px, counts, sums)?;
-    let mut system = LatticeSystem::new(side, step_px, hyper.length_px, counts)?;
+    LatticeGpSolver::new().solve(side, step_px, counts, sums, hyper, tolerance, warm_start)
+}
+
+/// Both axes' solves on a prepared system, and the mean from their weights.
+fn solve_system(
+    system: &mut LatticeSystem,
+    mu: [f64; 2],
+    rhs: &[DMatrix<f64>; 2],
+    hyper: &LatticeGpHyper,
+    tolerance: f64,
+    warm_start: Option<&[[f64; 2]]>,
+) -> LatticeGpSolution {
+    let side = system.side;
     let n = side * side;
     let warm = warm_start.filter(|w| w.len() == n && w.iter().flatten().all(|v| v.is_finite()));
     let mut out = LatticeGpSolution {
@@ -515,7 +611,7 @@ pub fn posterior_mean_on_lattice(
         out.residual[axis] = cg.residual;
         out.converged[axis] = cg.converged;
     }
-    Ok(out)
+    out
 }
 
 /// The per-sample noise variance per axis from the within-node spread (module doc), or `None`
@@ -626,10 +722,14 @@ pub fn fit_hyper(
         })
     };
     let width = (side - 1) as f64 * step_px;
-    let coarse_l: Vec<f64> = (0..10)
-        .map(|k| 2.0 * step_px * (width / (2.0 * step_px)).powf(k as f64 / 9.0))
+    // Length scales from 2 steps to the lattice width, g from 1e-4 to 10 (half decades).
+    let coarse_l: Vec<f64> = (0..8)
+        .map(|k| 2.0 * step_px * (width / (2.0 * step_px)).powf(k as f64 / 7.0))
         .collect();
-    let coarse_g: Vec<[f64; 2]> = (-8..=4).rev().map(|k| [10f64.powf(k as f64 * 0.5); 2]).collect();
+    let coarse_g: Vec<[f64; 2]> = (-8..=2)
+        .rev()
+        .map(|k| [10f64.powf(k as f64 * 0.5); 2])
+        .collect();
     let mut best: Option<(f64, f64, [(f64, f64, f64); 2])> = None;
     let consider = |l: f64, r: [(f64, f64, f64); 2], best: &mut Option<(f64, f64, [(f64, f64, f64); 2])>| {
         let total = r[0].0 + r[1].0;
@@ -807,6 +907,17 @@ impl LatticeGp {
             noise_given,
             solution,
         })
+    }
+
+    /// Bin `samples` onto the lattice over `detector` (step at most `max_step_px`) and fit with
+    /// hyperparameters chosen from the data (`calibrate --estimator lattice-gp`). Covariates are
+    /// not modelled; non-finite samples are left out.
+    pub fn from_samples(
+        samples: &[Sample],
+        detector: &Detector,
+        max_step_px: f64,
+    ) -> Result<Self, LatticeGpError> {
+        Self::fit(&LatticeStats::from_samples(detector, max_step_px, samples)?, None)
     }
 
     /// The hyperparameters used.
@@ -1117,6 +1228,27 @@ mod tests {
             assert!((a[1] - stats.sums[k][1]).abs() < 1e-12);
         }
         assert_eq!(stats.samples, 3000);
+    }
+
+    /// A solver reused across refreshes (its preconditioner rescaled for proportional counts,
+    /// rebuilt for others) gives the fresh solve's answer.
+    #[test]
+    fn a_reused_solver_gives_the_fresh_answer() {
+        let (counts, sums) = statistics(8, 500.0, 0.0);
+        let h = hyper();
+        let mut solver = LatticeGpSolver::new();
+        solver.solve(SIDE, STEP, &counts, &sums, &h, 1e-10, None).unwrap();
+        let scaled: Vec<f64> = counts.iter().map(|c| 1.5 * c).collect();
+        let scaled_sums: Vec<[f64; 2]> = sums.iter().map(|s| [1.5 * s[0], 1.5 * s[1]]).collect();
+        let (other, other_sums) = statistics(9, 50.0, 0.2);
+        for (c, s) in [(&scaled, &scaled_sums), (&other, &other_sums)] {
+            let reused = solver.solve(SIDE, STEP, c, s, &h, 1e-10, None).unwrap();
+            let fresh = posterior_mean_on_lattice(SIDE, STEP, c, s, &h, 1e-10, None).unwrap();
+            assert!(reused.is_converged());
+            let want = dense_posterior_mean(c, s, &h);
+            assert!(relative_error(&reused.mean_px, &want, reused.prior_mean_px) < 1e-8);
+            assert!(relative_error(&fresh.mean_px, &want, fresh.prior_mean_px) < 1e-8);
+        }
     }
 
     /// The within-node spread recovers the noise of a flat map (0.02 px and 0.05 px).
