@@ -14,8 +14,7 @@ use std::hint::black_box;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::grnn::lattice_gp::{
-    posterior_mean_on_lattice, LatticeGpHyper, LatticeGpSolution, LatticeGpSolver, LatticeStats,
-    DEFAULT_TOLERANCE,
+    posterior_mean_on_lattice, LatticeGpHyper, LatticeGpSolution, LatticeStats, DEFAULT_TOLERANCE,
 };
 use stu_hil::grnn::Sample;
 use stu_hil::rng::SimRng;
@@ -53,13 +52,8 @@ fn binned(n: u64) -> (LatticeStats, LatticeStats) {
     (earlier.expect("n >= 100"), stats)
 }
 
-fn solve(
-    solver: &mut LatticeGpSolver,
-    stats: &LatticeStats,
-    warm: Option<&LatticeGpSolution>,
-) -> LatticeGpSolution {
-    solver
-        .solve(
+fn solve(stats: &LatticeStats, warm: Option<&LatticeGpSolution>) -> LatticeGpSolution {
+    posterior_mean_on_lattice(
         stats.side,
         stats.step_px,
         &stats.counts,
@@ -67,20 +61,22 @@ fn solve(
         &HYPER,
         DEFAULT_TOLERANCE,
         warm.map(|w| w.weights.as_slice()),
-        )
-        .expect("valid statistics")
+    )
+    .expect("valid statistics")
 }
 
 fn lattice_gp(c: &mut Criterion) {
     let mut group = c.benchmark_group("lattice_gp");
     group.sample_size(10);
-    for (n, label) in [(100_000u64, "1e5"), (1_000_000, "1e6"), (100_000_000, "1e8")] {
+    for (n, label) in [
+        (100_000u64, "1e5"),
+        (1_000_000, "1e6"),
+        (100_000_000, "1e8"),
+    ] {
         let (earlier, stats) = binned(n);
-        // The daemon's solver after the previous refresh: its weights and preconditioner.
-        let mut primed = LatticeGpSolver::new();
-        let previous = solve(&mut primed, &earlier, None);
-        let cold = solve(&mut LatticeGpSolver::new(), &stats, None);
-        let warm = solve(&mut primed.clone(), &stats, Some(&previous));
+        let previous = solve(&earlier, None);
+        let cold = solve(&stats, None);
+        let warm = solve(&stats, Some(&previous));
         let tight = posterior_mean_on_lattice(
             stats.side,
             stats.step_px,
@@ -109,10 +105,10 @@ fn lattice_gp(c: &mut Criterion) {
         );
         assert!(cold.is_converged() && warm.is_converged());
         group.bench_function(format!("refresh 129x129, n = {label}, cold"), |b| {
-            b.iter(|| solve(&mut LatticeGpSolver::new(), black_box(&stats), None))
+            b.iter(|| solve(black_box(&stats), None))
         });
         group.bench_function(format!("refresh 129x129, n = {label}, warm"), |b| {
-            b.iter(|| solve(&mut primed.clone(), black_box(&stats), Some(&previous)))
+            b.iter(|| solve(black_box(&stats), Some(&previous)))
         });
     }
     group.finish();

@@ -25,7 +25,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .skip(1)
         .map(|a| a.parse())
         .collect::<Result<_, _>>()?;
-    let counts = if counts.is_empty() { vec![4500, 1_000_000] } else { counts };
+    let counts = if counts.is_empty() {
+        vec![4500, 1_000_000]
+    } else {
+        counts
+    };
     let detector = Detector::default();
     let field = ShapeField::new(Shape::Paper, &detector, 0.1);
     let p = Covariates::default();

@@ -89,9 +89,6 @@ use thiserror::Error;
 pub const MAX_ITERATIONS: usize = 2000;
 /// Relative residual the estimator wrapper and the hyperparameter search solve to.
 pub const DEFAULT_TOLERANCE: f64 = 1e-8;
-/// A cached preconditioner is rescaled rather than rebuilt when the new separable fit is
-/// proportional to its own within this (relative, per axis).
-const RESCALE_TOLERANCE: f64 = 0.01;
 /// Relative residual of the solves inside [`fit_hyper`] (the quadratic term needs no more).
 const LIKELIHOOD_TOLERANCE: f64 = 1e-5;
 /// Nodes with at least this count take part in [`noise_from_spread`].
@@ -205,11 +202,7 @@ fn separable_fit(m: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>) {
 }
 
 /// `(Dx K1 Dx) (x) (Dy K1 Dy) + g I` through the eigendecompositions of its two factors.
-#[derive(Debug, Clone)]
 struct Preconditioner {
-    /// The separable fit it was built for.
-    dx: Vec<f64>,
-    dy: Vec<f64>,
     qx: DMatrix<f64>,
     qx_t: DMatrix<f64>,
     qy: DMatrix<f64>,
@@ -230,8 +223,6 @@ impl Preconditioner {
         let (qx, lx) = factor(dx)?;
         let (qy, ly) = factor(dy)?;
         Ok(Self {
-            dx: dx.to_vec(),
-            dy: dy.to_vec(),
             qx_t: qx.transpose(),
             qy_t: qy.transpose(),
             qx,
@@ -239,25 +230,6 @@ impl Preconditioner {
             lx,
             ly,
         })
-    }
-
-    /// This preconditioner for a fit `(a dx, b dy)` proportional to its own within
-    /// [`RESCALE_TOLERANCE`] (relative): same eigenvectors, eigenvalues times `a^2` and `b^2`.
-    fn rescaled(&self, dx: &[f64], dy: &[f64]) -> Option<Self> {
-        let factor = |new: &[f64], old: &[f64]| -> Option<f64> {
-            let oo: f64 = old.iter().map(|v| v * v).sum();
-            let a = new.iter().zip(old).map(|(n, o)| n * o).sum::<f64>() / oo;
-            let nn: f64 = new.iter().map(|v| v * v).sum();
-            let off: f64 = new.iter().zip(old).map(|(n, o)| (n - a * o).powi(2)).sum();
-            (oo > 0.0 && a > 0.0 && off <= RESCALE_TOLERANCE * RESCALE_TOLERANCE * nn).then_some(a)
-        };
-        let (a, b) = (factor(dx, &self.dx)?, factor(dy, &self.dy)?);
-        let mut out = self.clone();
-        out.dx = dx.to_vec();
-        out.dy = dy.to_vec();
-        out.lx.iter_mut().for_each(|v| *v *= a * a);
-        out.ly.iter_mut().for_each(|v| *v *= b * b);
-        Some(out)
     }
 
     /// `sum_ij log(lx_i ly_j + g)`: the log determinant of the preconditioner.
@@ -305,24 +277,16 @@ fn axpy(y: &mut DMatrix<f64>, a: f64, x: &DMatrix<f64>, b: f64) {
 }
 
 impl LatticeSystem {
-    fn new(side: usize, step_px: f64, length_px: f64, counts: &[f64]) -> Result<Self, LatticeGpError> {
-        Self::reusing(side, axis_kernel(side, step_px, length_px), counts, None)
-    }
-
-    /// The system for `counts`, reusing `cached` (built for the same kernel) when the counts'
-    /// separable fit is proportional to the one it was built for.
-    fn reusing(
+    fn new(
         side: usize,
-        kernel: DMatrix<f64>,
+        step_px: f64,
+        length_px: f64,
         counts: &[f64],
-        cached: Option<&Preconditioner>,
     ) -> Result<Self, LatticeGpError> {
+        let kernel = axis_kernel(side, step_px, length_px);
         let root_counts = DMatrix::from_iterator(side, side, counts.iter().map(|c| c.sqrt()));
         let (dx, dy) = separable_fit(&root_counts);
-        let precond = match cached.and_then(|p| p.rescaled(&dx, &dy)) {
-            Some(p) => p,
-            None => Preconditioner::new(&kernel, &dx, &dy)?,
-        };
+        let precond = Preconditioner::new(&kernel, &dx, &dy)?;
         let separable_counts = DMatrix::from_fn(side, side, |i, j| (dx[i] * dy[j]).powi(2));
         Ok(Self {
             side,
@@ -386,7 +350,13 @@ impl LatticeSystem {
     }
 
     /// Preconditioned CG on `A b = rhs` from `start`, to a true relative residual `tolerance`.
-    fn solve(&mut self, rhs: &DMatrix<f64>, g: f64, tolerance: f64, start: DMatrix<f64>) -> CgOutcome {
+    fn solve(
+        &mut self,
+        rhs: &DMatrix<f64>,
+        g: f64,
+        tolerance: f64,
+        start: DMatrix<f64>,
+    ) -> CgOutcome {
         let side = self.side;
         let norm_rhs = dot(rhs, rhs).sqrt();
         if norm_rhs == 0.0 {
@@ -497,53 +467,6 @@ fn check_inputs(
     Ok((mu, rhs, occupied))
 }
 
-/// A lattice GP solver that keeps its kernel and preconditioner between refreshes: the live
-/// model's counts grow in proportion, so a refresh usually rescales the previous
-/// preconditioner instead of computing two eigendecompositions again (the answer does not
-/// depend on it, only the iteration count).
-#[derive(Debug, Clone, Default)]
-pub struct LatticeGpSolver {
-    /// `(side, step, length)`, the 1-D kernel and the last preconditioner.
-    cache: Option<((usize, f64, f64), DMatrix<f64>, Preconditioner)>,
-}
-
-impl LatticeGpSolver {
-    /// A solver with nothing cached.
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    /// [`posterior_mean_on_lattice`], reusing what the previous call left when it fits.
-    #[allow(clippy::too_many_arguments)]
-    pub fn solve(
-        &mut self,
-        side: usize,
-        step_px: f64,
-        counts: &[f64],
-        sums: &[[f64; 2]],
-        hyper: &LatticeGpHyper,
-        tolerance: f64,
-        warm_start: Option<&[[f64; 2]]>,
-    ) -> Result<LatticeGpSolution, LatticeGpError> {
-        if !hyper.is_valid() {
-            return Err(LatticeGpError::Hyper(*hyper));
-        }
-        if !(tolerance > 0.0 && tolerance < 1.0) {
-            return Err(LatticeGpError::Tolerance(tolerance));
-        }
-        let (mu, rhs, _) = check_inputs(side, step_px, counts, sums)?;
-        let key = (side, step_px, hyper.length_px);
-        let (kernel, cached) = match self.cache.take() {
-            Some((k, kernel, p)) if k == key => (kernel, Some(p)),
-            _ => (axis_kernel(side, step_px, hyper.length_px), None),
-        };
-        let mut system = LatticeSystem::reusing(side, kernel, counts, cached.as_ref())?;
-        let out = solve_system(&mut system, mu, &rhs, hyper, tolerance, warm_start);
-        self.cache = Some((key, system.kernel, system.precond));
-        Ok(out)
-    }
-}
-
 /// The GP posterior mean at every lattice node from the binned statistics (contract 4).
 ///
 /// `counts[n]` and `sums[n]` are the node's `sum w` and `sum w e` (index `iy * side + ix`, nodes
@@ -560,7 +483,22 @@ pub fn posterior_mean_on_lattice(
     tolerance: f64,
     warm_start: Option<&[[f64; 2]]>,
 ) -> Result<LatticeGpSolution, LatticeGpError> {
-    LatticeGpSolver::new().solve(side, step_px, counts, sums, hyper, tolerance, warm_start)
+    if !hyper.is_valid() {
+        return Err(LatticeGpError::Hyper(*hyper));
+    }
+    if !(tolerance > 0.0 && tolerance < 1.0) {
+        return Err(LatticeGpError::Tolerance(tolerance));
+    }
+    let (mu, rhs, _) = check_inputs(side, step_px, counts, sums)?;
+    let mut system = LatticeSystem::new(side, step_px, hyper.length_px, counts)?;
+    Ok(solve_system(
+        &mut system,
+        mu,
+        &rhs,
+        hyper,
+        tolerance,
+        warm_start,
+    ))
 }
 
 /// Both axes' solves on a prepared system, and the mean from their weights.
@@ -687,8 +625,7 @@ pub fn fit_hyper(
         }
         start.copy_from(&cg.solution);
         let quad = dot(&rhs[axis], &cg.solution);
-        let log_det =
-            system.precond.log_det(g) - (n - occupied) as f64 * g.ln() - log_counts;
+        let log_det = system.precond.log_det(g) - (n - occupied) as f64 * g.ln() - log_counts;
         let (value, signal) = match noise_var_px2 {
             None => {
                 let s = quad / s_count;
@@ -702,25 +639,26 @@ pub fn fit_hyper(
         (value.is_finite() && signal > 0.0).then_some((value, signal))
     };
     // Best (value, g, s) per axis at one length scale over a set of g.
-    let mut at_length = |length: f64, gs: &[[f64; 2]]| -> Result<Option<[(f64, f64, f64); 2]>, LatticeGpError> {
-        let mut system = LatticeSystem::new(side, step_px, length, counts)?;
-        let mut best: [Option<(f64, f64, f64)>; 2] = [None; 2];
-        // Each solve starts from the previous g's solution (g descends: easiest first).
-        let mut starts = [DMatrix::zeros(side, side), DMatrix::zeros(side, side)];
-        for g in gs {
-            for (axis, start) in starts.iter_mut().enumerate() {
-                if let Some((v, s)) = objective(&mut system, axis, g[axis], start) {
-                    if best[axis].is_none_or(|b| v < b.0) {
-                        best[axis] = Some((v, g[axis], s));
+    let mut at_length =
+        |length: f64, gs: &[[f64; 2]]| -> Result<Option<[(f64, f64, f64); 2]>, LatticeGpError> {
+            let mut system = LatticeSystem::new(side, step_px, length, counts)?;
+            let mut best: [Option<(f64, f64, f64)>; 2] = [None; 2];
+            // Each solve starts from the previous g's solution (g descends: easiest first).
+            let mut starts = [DMatrix::zeros(side, side), DMatrix::zeros(side, side)];
+            for g in gs {
+                for (axis, start) in starts.iter_mut().enumerate() {
+                    if let Some((v, s)) = objective(&mut system, axis, g[axis], start) {
+                        if best[axis].is_none_or(|b| v < b.0) {
+                            best[axis] = Some((v, g[axis], s));
+                        }
                     }
                 }
             }
-        }
-        Ok(match best {
-            [Some(a), Some(b)] => Some([a, b]),
-            _ => None,
-        })
-    };
+            Ok(match best {
+                [Some(a), Some(b)] => Some([a, b]),
+                _ => None,
+            })
+        };
     let width = (side - 1) as f64 * step_px;
     // Length scales from 2 steps to the lattice width, g from 1e-4 to 10 (half decades).
     let coarse_l: Vec<f64> = (0..8)
@@ -731,12 +669,13 @@ pub fn fit_hyper(
         .map(|k| [10f64.powf(k as f64 * 0.5); 2])
         .collect();
     let mut best: Option<(f64, f64, [(f64, f64, f64); 2])> = None;
-    let consider = |l: f64, r: [(f64, f64, f64); 2], best: &mut Option<(f64, f64, [(f64, f64, f64); 2])>| {
-        let total = r[0].0 + r[1].0;
-        if best.is_none_or(|b| total < b.0) {
-            *best = Some((total, l, r));
-        }
-    };
+    let consider =
+        |l: f64, r: [(f64, f64, f64); 2], best: &mut Option<(f64, f64, [(f64, f64, f64); 2])>| {
+            let total = r[0].0 + r[1].0;
+            if best.is_none_or(|b| total < b.0) {
+                *best = Some((total, l, r));
+            }
+        };
     for &l in &coarse_l {
         if let Some(r) = at_length(l, &coarse_g)? {
             consider(l, r, &mut best);
@@ -746,7 +685,8 @@ pub fn fit_hyper(
     if let Some((_, l0, r0)) = best {
         for kl in -2..=2 {
             let l = l0 * 2f64.powf(kl as f64 / 4.0);
-            let gs: Vec<[f64; 2]> = (-3..=3).rev()
+            let gs: Vec<[f64; 2]> = (-3..=3)
+                .rev()
                 .map(|kg| {
                     let f = 10f64.powf(kg as f64 / 8.0);
                     [r0[0].1 * f, r0[1].1 * f]
@@ -875,7 +815,10 @@ pub struct LatticeGp {
 impl LatticeGp {
     /// Fit to binned statistics: the given hyperparameters, or [`fit_hyper`] with the noise from
     /// [`noise_from_spread`] where the data allow it. An unconverged solve is an error.
-    pub fn fit(stats: &LatticeStats, hyper: Option<LatticeGpHyper>) -> Result<Self, LatticeGpError> {
+    pub fn fit(
+        stats: &LatticeStats,
+        hyper: Option<LatticeGpHyper>,
+    ) -> Result<Self, LatticeGpError> {
         let (hyper, noise_given) = match hyper {
             Some(h) => (h, false),
             None => {
@@ -917,7 +860,10 @@ impl LatticeGp {
         detector: &Detector,
         max_step_px: f64,
     ) -> Result<Self, LatticeGpError> {
-        Self::fit(&LatticeStats::from_samples(detector, max_step_px, samples)?, None)
+        Self::fit(
+            &LatticeStats::from_samples(detector, max_step_px, samples)?,
+            None,
+        )
     }
 
     /// The hyperparameters used.
@@ -1007,7 +953,11 @@ mod tests {
 
     /// R&W eq 2.25 over the non-empty nodes with noise `sigma^2 / c_n`, written out densely and
     /// solved by nalgebra's Cholesky: `m = mu + K_NS (K_SS + sigma^2 C_S^-1)^-1 (ybar_S - mu)`.
-    fn dense_posterior_mean(counts: &[f64], sums: &[[f64; 2]], h: &LatticeGpHyper) -> Vec<[f64; 2]> {
+    fn dense_posterior_mean(
+        counts: &[f64],
+        sums: &[[f64; 2]],
+        h: &LatticeGpHyper,
+    ) -> Vec<[f64; 2]> {
         let n = counts.len();
         let pos = |k: usize| ((k % SIDE) as f64 * STEP, (k / SIDE) as f64 * STEP);
         let occupied: Vec<usize> = (0..n).filter(|&k| counts[k] > 0.0).collect();
@@ -1056,11 +1006,21 @@ mod tests {
     /// sparse and very full nodes (10^8-like counts, the worst-conditioned case).
     #[test]
     fn matches_a_dense_cholesky_of_the_textbook_form() {
-        for (seed, scale, empty) in [(1, 1.0, 0.3), (2, 0.2, 0.7), (3, 6000.0, 0.0), (4, 6000.0, 0.1)] {
+        for (seed, scale, empty) in [
+            (1, 1.0, 0.3),
+            (2, 0.2, 0.7),
+            (3, 6000.0, 0.0),
+            (4, 6000.0, 0.1),
+        ] {
             let (counts, sums) = statistics(seed, scale, empty);
-            let got =
-                posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &hyper(), 1e-12, None).unwrap();
-            assert!(got.is_converged(), "seed {seed} {:?} {:?}", got.iterations, got.residual);
+            let got = posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &hyper(), 1e-12, None)
+                .unwrap();
+            assert!(
+                got.is_converged(),
+                "seed {seed} {:?} {:?}",
+                got.iterations,
+                got.residual
+            );
             let want = dense_posterior_mean(&counts, &sums, &hyper());
             let rel = relative_error(&got.mean_px, &want, got.prior_mean_px);
             eprintln!(
@@ -1139,7 +1099,13 @@ mod tests {
         let g = h.noise_var_px2[0] / h.signal_var_px2[0];
         let k1 = axis_kernel(SIDE, STEP, h.length_px);
         let b: Vec<f64> = (0..n)
-            .map(|k| if counts[k] > 0.0 { cold.weights[k][0] / counts[k].sqrt() } else { 0.0 })
+            .map(|k| {
+                if counts[k] > 0.0 {
+                    cold.weights[k][0] / counts[k].sqrt()
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let mu = cold.prior_mean_px[0];
         let mut res2 = 0.0;
@@ -1150,7 +1116,11 @@ mod tests {
                 let kij = k1[(i % SIDE, j % SIDE)] * k1[(i / SIDE, j / SIDE)];
                 av += counts[i].sqrt() * kij * counts[j].sqrt() * b[j];
             }
-            let rhs = if counts[i] > 0.0 { (sums[i][0] - mu * counts[i]) / counts[i].sqrt() } else { 0.0 };
+            let rhs = if counts[i] > 0.0 {
+                (sums[i][0] - mu * counts[i]) / counts[i].sqrt()
+            } else {
+                0.0
+            };
             res2 += (rhs - av).powi(2);
             rhs2 += rhs * rhs;
         }
@@ -1160,16 +1130,29 @@ mod tests {
             "reported {} vs dense {residual}",
             cold.residual[0]
         );
-        let capped = posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-300, None).unwrap();
+        let capped =
+            posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-300, None).unwrap();
         assert!(!capped.is_converged());
         assert_eq!(capped.iterations, [MAX_ITERATIONS; 2]);
         assert!(capped.residual.iter().all(|r| *r > 1e-300));
         // 2% more data everywhere: warm from the previous weights.
         let more: Vec<f64> = counts.iter().map(|c| 1.02 * c).collect();
-        let more_sums: Vec<[f64; 2]> = sums.iter().map(|s| [1.02 * s[0], 1.02 * s[1] + 1e-4]).collect();
-        let from_cold = posterior_mean_on_lattice(SIDE, STEP, &more, &more_sums, &h, 1e-10, None).unwrap();
-        let warm =
-            posterior_mean_on_lattice(SIDE, STEP, &more, &more_sums, &h, 1e-10, Some(&cold.weights)).unwrap();
+        let more_sums: Vec<[f64; 2]> = sums
+            .iter()
+            .map(|s| [1.02 * s[0], 1.02 * s[1] + 1e-4])
+            .collect();
+        let from_cold =
+            posterior_mean_on_lattice(SIDE, STEP, &more, &more_sums, &h, 1e-10, None).unwrap();
+        let warm = posterior_mean_on_lattice(
+            SIDE,
+            STEP,
+            &more,
+            &more_sums,
+            &h,
+            1e-10,
+            Some(&cold.weights),
+        )
+        .unwrap();
         assert!(warm.is_converged());
         assert!(
             warm.iterations[0] < from_cold.iterations[0],
@@ -1186,19 +1169,27 @@ mod tests {
     fn separable_log_determinant_is_exact_for_separable_counts() {
         let edge = |i: usize| if i == 0 || i == SIDE - 1 { 0.5 } else { 1.0 };
         let counts: Vec<f64> = (0..SIDE * SIDE)
-            .map(|k| 40.0 * edge(k % SIDE) * edge(k / SIDE) * (1.0 + 0.3 * ((k % SIDE) as f64 / 5.0).sin()))
+            .map(|k| {
+                40.0 * edge(k % SIDE)
+                    * edge(k / SIDE)
+                    * (1.0 + 0.3 * ((k % SIDE) as f64 / 5.0).sin())
+            })
             .collect();
         let system = LatticeSystem::new(SIDE, STEP, 30.0, &counts).unwrap();
         let k1 = axis_kernel(SIDE, STEP, 30.0);
         for g in [1e-3, 0.1, 3.0] {
             let n = counts.len();
             let dense = DMatrix::from_fn(n, n, |i, j| {
-                k1[(i % SIDE, j % SIDE)] * k1[(i / SIDE, j / SIDE)] + if i == j { g / counts[i] } else { 0.0 }
+                k1[(i % SIDE, j % SIDE)] * k1[(i / SIDE, j / SIDE)]
+                    + if i == j { g / counts[i] } else { 0.0 }
             });
             let l = dense.cholesky().unwrap();
             let want: f64 = 2.0 * l.l().diagonal().iter().map(|v| v.ln()).sum::<f64>();
             let got = system.precond.log_det(g) - counts.iter().map(|c| c.ln()).sum::<f64>();
-            assert!((got - want).abs() < 1e-6 * want.abs().max(1.0), "g {g}: {got} vs {want}");
+            assert!(
+                (got - want).abs() < 1e-6 * want.abs().max(1.0),
+                "g {g}: {got} vs {want}"
+            );
         }
     }
 
@@ -1230,27 +1221,6 @@ mod tests {
         assert_eq!(stats.samples, 3000);
     }
 
-    /// A solver reused across refreshes (its preconditioner rescaled for proportional counts,
-    /// rebuilt for others) gives the fresh solve's answer.
-    #[test]
-    fn a_reused_solver_gives_the_fresh_answer() {
-        let (counts, sums) = statistics(8, 500.0, 0.0);
-        let h = hyper();
-        let mut solver = LatticeGpSolver::new();
-        solver.solve(SIDE, STEP, &counts, &sums, &h, 1e-10, None).unwrap();
-        let scaled: Vec<f64> = counts.iter().map(|c| 1.5 * c).collect();
-        let scaled_sums: Vec<[f64; 2]> = sums.iter().map(|s| [1.5 * s[0], 1.5 * s[1]]).collect();
-        let (other, other_sums) = statistics(9, 50.0, 0.2);
-        for (c, s) in [(&scaled, &scaled_sums), (&other, &other_sums)] {
-            let reused = solver.solve(SIDE, STEP, c, s, &h, 1e-10, None).unwrap();
-            let fresh = posterior_mean_on_lattice(SIDE, STEP, c, s, &h, 1e-10, None).unwrap();
-            assert!(reused.is_converged());
-            let want = dense_posterior_mean(c, s, &h);
-            assert!(relative_error(&reused.mean_px, &want, reused.prior_mean_px) < 1e-8);
-            assert!(relative_error(&fresh.mean_px, &want, fresh.prior_mean_px) < 1e-8);
-        }
-    }
-
     /// The within-node spread recovers the noise of a flat map (0.02 px and 0.05 px).
     #[test]
     fn noise_from_spread_recovers_the_noise() {
@@ -1270,7 +1240,10 @@ mod tests {
         assert!((noise[1] / 2.5e-3 - 1.0).abs() < 0.03, "{noise:?}");
         // Too little data: no estimate.
         let sparse = LatticeStats::from_samples(&detector, 8.0, &[]).unwrap();
-        assert_eq!(noise_from_spread(&sparse.counts, &sparse.sums, &sparse.sum_squares), None);
+        assert_eq!(
+            noise_from_spread(&sparse.counts, &sparse.sums, &sparse.sum_squares),
+            None
+        );
     }
 
     /// Bad input is refused by name, never a panic.
@@ -1283,25 +1256,48 @@ mod tests {
         };
         assert_eq!(
             run(&counts[1..], &sums, &h, 1e-8),
-            Some(LatticeGpError::Length { expected: 289, found: 288 })
+            Some(LatticeGpError::Length {
+                expected: 289,
+                found: 288
+            })
         );
         let mut bad = counts.clone();
         bad[5] = -1.0;
-        assert_eq!(run(&bad, &sums, &h, 1e-8), Some(LatticeGpError::BadStatistic(5)));
+        assert_eq!(
+            run(&bad, &sums, &h, 1e-8),
+            Some(LatticeGpError::BadStatistic(5))
+        );
         let mut nan = sums.clone();
         nan[7][1] = f64::NAN;
-        assert_eq!(run(&counts, &nan, &h, 1e-8), Some(LatticeGpError::BadStatistic(7)));
-        assert_eq!(run(&vec![0.0; 289], &vec![[0.0; 2]; 289], &h, 1e-8), Some(LatticeGpError::NoData));
-        let zero = LatticeGpHyper { length_px: 0.0, ..h };
-        assert_eq!(run(&counts, &sums, &zero, 1e-8), Some(LatticeGpError::Hyper(zero)));
-        assert_eq!(run(&counts, &sums, &h, 0.0), Some(LatticeGpError::Tolerance(0.0)));
+        assert_eq!(
+            run(&counts, &nan, &h, 1e-8),
+            Some(LatticeGpError::BadStatistic(7))
+        );
+        assert_eq!(
+            run(&vec![0.0; 289], &vec![[0.0; 2]; 289], &h, 1e-8),
+            Some(LatticeGpError::NoData)
+        );
+        let zero = LatticeGpHyper {
+            length_px: 0.0,
+            ..h
+        };
+        assert_eq!(
+            run(&counts, &sums, &zero, 1e-8),
+            Some(LatticeGpError::Hyper(zero))
+        );
+        assert_eq!(
+            run(&counts, &sums, &h, 0.0),
+            Some(LatticeGpError::Tolerance(0.0))
+        );
         assert!(matches!(
             posterior_mean_on_lattice(1, STEP, &[1.0], &[[0.0; 2]], &h, 1e-8, None),
             Err(LatticeGpError::Geometry { .. })
         ));
         // A warm start of the wrong length is ignored (the answer is the cold one).
         let cold = posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-10, None).unwrap();
-        let odd = posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-10, Some(&[[1.0; 2]; 3])).unwrap();
+        let odd =
+            posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-10, Some(&[[1.0; 2]; 3]))
+                .unwrap();
         assert_eq!(cold, odd);
     }
 }
