@@ -419,13 +419,20 @@ impl LatticeSystem {
     }
 }
 
-/// Checked inputs: `(prior mean, right sides, pseudo-observation count |S|)` per axis.
+/// Checked inputs: `(prior mean, right sides, pseudo-observation count |S|)`.
+type CheckedInputs = ([f64; 2], [DMatrix<f64>; 2], usize);
+/// `(value of -2 log p, g, signal variance)` per axis at one length scale.
+type AxisBest = [(f64, f64, f64); 2];
+/// `(total of -2 log p, length, per-axis best)`.
+type Best = Option<(f64, f64, AxisBest)>;
+
+/// Check the node statistics; the prior mean and the right sides per axis.
 fn check_inputs(
     side: usize,
     step_px: f64,
     counts: &[f64],
     sums: &[[f64; 2]],
-) -> Result<([f64; 2], [DMatrix<f64>; 2], usize), LatticeGpError> {
+) -> Result<CheckedInputs, LatticeGpError> {
     if side < 2 || !(step_px.is_finite() && step_px > 0.0) {
         return Err(LatticeGpError::Geometry { side, step_px });
     }
@@ -640,7 +647,7 @@ pub fn fit_hyper(
     };
     // Best (value, g, s) per axis at one length scale over a set of g.
     let mut at_length =
-        |length: f64, gs: &[[f64; 2]]| -> Result<Option<[(f64, f64, f64); 2]>, LatticeGpError> {
+        |length: f64, gs: &[[f64; 2]]| -> Result<Option<AxisBest>, LatticeGpError> {
             let mut system = LatticeSystem::new(side, step_px, length, counts)?;
             let mut best: [Option<(f64, f64, f64)>; 2] = [None; 2];
             // Each solve starts from the previous g's solution (g descends: easiest first).
@@ -668,14 +675,13 @@ pub fn fit_hyper(
         .rev()
         .map(|k| [10f64.powf(k as f64 * 0.5); 2])
         .collect();
-    let mut best: Option<(f64, f64, [(f64, f64, f64); 2])> = None;
-    let consider =
-        |l: f64, r: [(f64, f64, f64); 2], best: &mut Option<(f64, f64, [(f64, f64, f64); 2])>| {
-            let total = r[0].0 + r[1].0;
-            if best.is_none_or(|b| total < b.0) {
-                *best = Some((total, l, r));
-            }
-        };
+    let mut best: Best = None;
+    let consider = |l: f64, r: AxisBest, best: &mut Best| {
+        let total = r[0].0 + r[1].0;
+        if best.is_none_or(|b| total < b.0) {
+            *best = Some((total, l, r));
+        }
+    };
     for &l in &coarse_l {
         if let Some(r) = at_length(l, &coarse_g)? {
             consider(l, r, &mut best);
@@ -778,9 +784,9 @@ impl LatticeStats {
         ] {
             let k = base + offset;
             self.counts[k] += w;
-            for a in 0..2 {
-                self.sums[k][a] += w * e[a];
-                self.sum_squares[k][a] += w * e[a] * e[a];
+            for (a, v) in e.iter().enumerate() {
+                self.sums[k][a] += w * v;
+                self.sum_squares[k][a] += w * v * v;
             }
         }
         self.samples += 1;
@@ -1059,7 +1065,7 @@ mod tests {
         let h = hyper();
         let stats = LatticeStats::from_samples(&detector, 8.0, &samples).unwrap();
         assert_eq!((stats.side, stats.step_px), (SIDE, STEP));
-        assert!(stats.counts.iter().any(|c| *c == 0.0));
+        assert!(stats.counts.contains(&0.0));
         let lattice = LatticeGp::fit(&stats, Some(h)).unwrap();
         let per_axis = |a: usize| GpHyper {
             signal_var_px2: h.signal_var_px2[a],
