@@ -8,6 +8,7 @@
 //!   (section 3.2).
 //! - [`gp`]: an exact Gaussian process (kriging), hyperparameters by marginal likelihood.
 //! - [`phase`]: the pixel-phase (S-curve) term, a Fourier series on the phase circle per axis.
+//! - [`lattice_gp`]: a Gaussian process on the bounded model's lattice from its binned statistics.
 //!
 //! Inputs are `X = [x', y', p1, p2, p3]` (eq 22) in pixels: the measured centroid and the
 //! covariates times a scale per dimension (px per unit), so that one sigma in pixels fits every
@@ -18,6 +19,7 @@ pub mod exact;
 pub mod fastexp;
 pub mod gauge;
 pub mod gp;
+pub mod lattice_gp;
 pub mod local_linear;
 pub mod online;
 pub mod phase;
