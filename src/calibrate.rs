@@ -15,6 +15,7 @@
 //! absolute deviation, per axis) is dropped. The report says how many rows went.
 
 use crate::atomic_file::write_atomic;
+use crate::calibrate_scale::{self, ScaleError, ScaleOptions, StreamSummary};
 use crate::csvio::{CsvError, CsvTable};
 use crate::detector::Detector;
 use crate::distortion::{Covariates, DistortionGrid};
@@ -82,6 +83,8 @@ pub struct CalibrateOptions {
     pub predictions: Option<PathBuf>,
     /// How `gp` (and the GP candidate of `auto`) is fitted.
     pub gp: GpOptions,
+    /// More inputs, `--save-model`, streaming ([`calibrate_scale`]).
+    pub large: ScaleOptions,
 }
 
 /// Kernel width of the coarse fit the first outlier pass measures residuals against, px: wide
@@ -111,6 +114,8 @@ pub struct CalibrateReport {
     pub selection: Option<Selection>,
     /// Where the selection was written (beside the grid, [`selection_path`]).
     pub selection_file: Option<PathBuf>,
+    /// What the streaming path did (above the threshold of [`calibrate_scale`]).
+    pub stream: Option<StreamSummary>,
 }
 
 /// A calibration that could not be done.
@@ -134,6 +139,8 @@ pub enum CalibrateError {
     Online(#[from] OnlineConfigError),
     #[error("Gaussian process: {0}")]
     Gp(#[from] GpError),
+    #[error(transparent)]
+    Scale(#[from] ScaleError),
 }
 
 const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
@@ -161,6 +168,15 @@ fn read_covariates(
     })
 }
 
+/// The message for a measured position off the detector.
+pub(crate) fn off_detector_message(detector: &Detector, x: f64, y: f64) -> String {
+    format!(
+        "measured position ({x}, {y}) px is off the {} px detector (|x|, |y| <= {})",
+        detector.pixels,
+        detector.half_extent_px()
+    )
+}
+
 fn check_on_detector(
     table: &CsvTable,
     row: usize,
@@ -171,14 +187,7 @@ fn check_on_detector(
     // Centroids are on the detector; allow 1 px of slack for distortion at the very edge.
     let limit = detector.half_extent_px() + 1.0;
     if x.abs() > limit || y.abs() > limit {
-        return Err(table.invalid(
-            row,
-            format!(
-                "measured position ({x}, {y}) px is off the {} px detector (|x|, |y| <= {})",
-                detector.pixels,
-                detector.half_extent_px()
-            ),
-        ));
+        return Err(table.invalid(row, off_detector_message(detector, x, y)));
     }
     Ok(())
 }
@@ -230,11 +239,15 @@ pub fn run(
     if options.query.is_some() != options.predictions.is_some() {
         return Err(CalibrateError::QueryWithoutPredictions);
     }
+    let files = calibrate_scale::sample_inputs(options)?;
+    if calibrate_scale::streams(options, &files) {
+        return calibrate_scale::run_streaming(options, &files, warn);
+    }
     let SamplesFile {
         samples,
         covariates_present: present,
         ignored_columns,
-    } = read_samples(&options.samples, &options.detector)?;
+    } = calibrate_scale::read_all(&files, &options.detector)?;
     if !ignored_columns.is_empty() {
         warn(&format!(
             "{}: ignoring columns {}",
@@ -335,6 +348,7 @@ pub fn run(
             Box::new(model)
         }
     };
+    let model_file = calibrate_scale::small_model_bytes(options, &samples, sigma_px)?;
     // Build every output in memory first: nothing is written unless all of it succeeds.
     // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
     let grid_covariates = median_covariates(&samples, &present);
@@ -368,6 +382,7 @@ pub fn run(
         predictions_written: None,
         selection,
         selection_file: None,
+        stream: None,
     };
     if let Some((path, grid)) = grid {
         write(path, &grid.to_csv())?;
@@ -383,12 +398,13 @@ pub fn run(
         write(path, &text)?;
         report.predictions_written = Some(rows);
     }
+    calibrate_scale::write_model(options, model_file)?;
     Ok(report)
 }
 
 /// Leave-one-out residuals `Y_i - Y_hat_(-i)(X_i)` of eq 20-21 at `sigma_px` (the sample's own
 /// term left out of both sums), in the scaled input space of eq 16.
-fn loo_residuals(samples: &[Sample], scale: InputScale, sigma_px: f64) -> Vec<[f64; 2]> {
+pub(crate) fn loo_residuals(samples: &[Sample], scale: InputScale, sigma_px: f64) -> Vec<[f64; 2]> {
     let inputs: Vec<[f64; 5]> = samples
         .iter()
         .map(|s| {
@@ -424,7 +440,7 @@ fn loo_residuals(samples: &[Sample], scale: InputScale, sigma_px: f64) -> Vec<[f
 }
 
 /// Per axis: the median of the residuals and the robust sigma, 1.4826 MAD.
-fn robust_spread(residuals: &[[f64; 2]]) -> [(f64, f64); 2] {
+pub(crate) fn robust_spread(residuals: &[[f64; 2]]) -> [(f64, f64); 2] {
     let median = |mut v: Vec<f64>| -> f64 {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(0.0)
@@ -460,7 +476,7 @@ fn outlyingness(residuals: &[[f64; 2]]) -> Vec<f64> {
 /// The coarse pass: rounds of leave-one-out residuals at [`COARSE_SIGMA_PX`]; each round drops
 /// the outliers beyond the cut that are also within a factor 2 of the round's worst, so a
 /// gross outlier's neighbours (whose fit it drags) are judged again once it has gone.
-fn gate_coarse(mut samples: Vec<Sample>, scale: InputScale) -> Vec<Sample> {
+pub(crate) fn gate_coarse(mut samples: Vec<Sample>, scale: InputScale) -> Vec<Sample> {
     for _ in 0..MAX_GATE_ROUNDS {
         if samples.len() < 10 {
             break;
@@ -478,7 +494,7 @@ fn gate_coarse(mut samples: Vec<Sample>, scale: InputScale) -> Vec<Sample> {
 }
 
 /// The second pass: one cut on the leave-one-out residuals at the chosen sigma.
-fn gate_once(mut samples: Vec<Sample>, scale: InputScale, sigma_px: f64) -> Vec<Sample> {
+pub(crate) fn gate_once(mut samples: Vec<Sample>, scale: InputScale, sigma_px: f64) -> Vec<Sample> {
     if samples.len() < 10 {
         return samples;
     }
@@ -512,14 +528,14 @@ fn median_covariates(samples: &[Sample], present: &[bool; 3]) -> Covariates {
 }
 
 /// A query file, read and checked: its table and each row's position and covariates.
-struct Query {
+pub(crate) struct Query {
     table: CsvTable,
     points: Vec<(f64, f64, Covariates)>,
 }
 
 /// Read and check a query CSV (`protocols/csv-formats.md`): `x_meas_px,y_meas_px` on the
 /// detector, and the covariates the model uses.
-fn read_query(
+pub(crate) fn read_query(
     path: &Path,
     detector: &Detector,
     covariates_in_model: &[bool; 3],
@@ -545,7 +561,7 @@ fn read_query(
 }
 
 /// The query rows with `dx_px,dy_px,x_corr_px,y_corr_px` appended.
-fn predict_query(query: &Query, estimator: &dyn ErrorEstimator) -> (String, usize) {
+pub(crate) fn predict_query(query: &Query, estimator: &dyn ErrorEstimator) -> (String, usize) {
     let table = &query.table;
     let mut text = table.header().join(",");
     text.push_str(",dx_px,dy_px,x_corr_px,y_corr_px\n");
@@ -624,6 +640,7 @@ mod tests {
             query: None,
             predictions: None,
             gp: GpOptions::default(),
+            large: ScaleOptions::default(),
         };
         let report = run(&options, |_| {}).unwrap();
         let nodes = DistortionGrid::read_csv(&grid)

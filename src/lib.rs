@@ -16,6 +16,7 @@
 //! - [`case2_study`]: `stu-hil case2`, the measured comparison of Case 1 with Case 2.
 //! - [`reproduce`]: the paper's section 5 numerical example.
 //! - [`calibrate`]: offline calibration from a samples CSV.
+//! - [`calibrate_scale`]: `calibrate` at scale: streamed inputs, many files, saved and merged models.
 //! - [`calibrate_record`]: offline calibration from a truth-free recorded stream (Case 1 or 2).
 //! - [`estimator_select`]: `calibrate --estimator auto`, candidates ranked by leave-one-out error.
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
@@ -27,6 +28,7 @@ pub mod bench;
 pub mod bootstrap;
 pub mod calibrate;
 pub mod calibrate_record;
+pub mod calibrate_scale;
 pub mod case2;
 pub mod case2_study;
 pub mod catalog;

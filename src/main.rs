@@ -5,7 +5,6 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use stu_hil::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
-use stu_hil::csvio::CsvWriter;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Shape;
 use stu_hil::distortion::ShapeField;
@@ -148,12 +147,18 @@ enum ModelCommand {
         #[arg(long, default_value_t = 8.0)]
         grid_step: f64,
     },
-    /// Merge two models of the same layout (accumulators add) into a new checkpoint.
+    /// Merge N models of the same layout (accumulators add exactly) into a new checkpoint:
+    /// `model merge OUT IN...` (OUT must not exist yet) or `model merge --out OUT IN...`.
     Merge {
-        first: PathBuf,
-        second: PathBuf,
+        /// OUT then the inputs, or only the inputs with --out.
+        #[arg(required = true, num_args = 1..)]
+        paths: Vec<PathBuf>,
         #[arg(long)]
-        out: PathBuf,
+        out: Option<PathBuf>,
+        /// Sigma of the merged model, px, or `rate`: the sigma of the input with the most
+        /// samples scaled by (n_total / n_input)^(-1/(d+4)).
+        #[arg(long, default_value = "rate")]
+        sigma: String,
     },
 }
 
@@ -176,9 +181,23 @@ impl DetectorArgs {
 
 #[derive(clap::Args)]
 struct CalibrateArgs {
-    /// Samples CSV: x_meas_px,y_meas_px,x_ref_px,y_ref_px[,b_v,ccd_temp_c,optics_temp_c].
+    /// Samples CSV: x_meas_px,y_meas_px,x_ref_px,y_ref_px[,b_v,ccd_temp_c,optics_temp_c]; several
+    /// files (repeat the flag or list them) or directories of *.csv are merged.
+    #[arg(long, required = true, num_args = 1..)]
+    samples: Vec<PathBuf>,
+    /// Write the bounded model (checkpoint format) for `model merge` or the daemon.
     #[arg(long)]
-    samples: PathBuf,
+    save_model: Option<PathBuf>,
+    /// Lattice step of the bounded model, px (default: from the row count when streaming, 8
+    /// otherwise); models to be merged need the same step.
+    #[arg(long)]
+    lattice_step: Option<f64>,
+    /// Progress bar on stderr: auto (when stderr is a terminal), always or never.
+    #[arg(long, default_value = "auto")]
+    progress: String,
+    /// Stream the inputs (two passes, bounded memory) above this many rows.
+    #[arg(long, default_value_t = stu_hil::calibrate_scale::STREAM_ABOVE_ROWS)]
+    stream_above: usize,
     /// Kernel width in px (0.1 to 10000), or `auto`: leave-one-out over 23 values from 200 px
     /// down to 3.6 px.
     #[arg(long, default_value = "auto")]
@@ -372,7 +391,11 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             stu_hil::config::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
         )
     };
-    let mut inputs = vec![("--samples", args.samples.as_path())];
+    let mut inputs: Vec<(&str, &std::path::Path)> = args
+        .samples
+        .iter()
+        .map(|p| ("--samples", p.as_path()))
+        .collect();
     if let Some(q) = &args.query {
         inputs.push(("--query", q.as_path()));
     }
@@ -381,8 +404,16 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         &[
             ("--export-grid", args.export_grid.as_deref()),
             ("--predictions", args.predictions.as_deref()),
+            ("--save-model", args.save_model.as_deref()),
         ],
     )?;
+    let progress =
+        stu_hil::calibrate_scale::ProgressMode::parse(&args.progress).ok_or_else(|| {
+            format!(
+                "--progress `{}`: expected auto, always or never",
+                args.progress
+            )
+        })?;
     if let (Some(grid), Some(predictions)) = (&args.export_grid, &args.predictions) {
         if resolved(grid).is_some() && resolved(grid) == resolved(predictions) {
             return Err(format!(
@@ -403,8 +434,9 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             args.grid_step
         ));
     }
+    let mut samples = args.samples.into_iter();
     let options = CalibrateOptions {
-        samples: args.samples,
+        samples: samples.next().ok_or("--samples: give at least one file")?,
         sigma,
         estimator,
         detector: args.detector.detector()?,
@@ -421,6 +453,13 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             fit_subsample: args.gp_hyperfit_samples,
             max_exact: args.gp_max_exact,
             ..GpOptions::default()
+        },
+        large: stu_hil::calibrate_scale::ScaleOptions {
+            extra_samples: samples.collect(),
+            save_model: args.save_model.clone(),
+            lattice_step_px: args.lattice_step,
+            progress,
+            stream_above: args.stream_above,
         },
     };
     if !options.scale.is_valid() {
@@ -461,6 +500,15 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             None => String::new(),
         },
     );
+    if let Some(s) = &report.stream {
+        eprintln!(
+            "calibrate: streamed {} rows in two passes; gate dropped {} (reservoir of {}: {} dropped); bounded model lattice {:.3} px, leave-one-out over {} rows",
+            s.rows, s.dropped, s.reservoir, s.reservoir_dropped, s.lattice_step_px, s.loo_rows
+        );
+    }
+    if let Some(path) = &args.save_model {
+        eprintln!("calibrate: wrote the bounded model to {}", path.display());
+    }
     if let Some(selection) = &report.selection {
         for (k, c) in selection.candidates.iter().enumerate() {
             eprintln!(
@@ -512,24 +560,14 @@ fn run_simulate(args: SimulateArgs) -> Result<(), String> {
     }
     let detector = args.detector.detector()?;
     let field = ShapeField::new(args.shape, &detector, args.amplitude);
-    let samples = reproduce::generate_samples(&field, &detector, args.count, args.noise, args.seed);
-    let mut w = CsvWriter::with_header(&["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"]);
-    for s in &samples {
-        w.row(
-            &[
-                s.x_meas_px,
-                s.y_meas_px,
-                s.x_meas_px - s.error_px[0],
-                s.y_meas_px - s.error_px[1],
-            ],
-            6,
-        );
-    }
-    stu_hil::atomic_file::write_atomic(&args.out, w.finish().as_bytes())
+    // Streamed: constant memory whatever the count.
+    let samples = stu_hil::calibrate_scale::SimulatedSamples::new(
+        &field, &detector, args.count, args.noise, args.seed,
+    );
+    let rows = stu_hil::calibrate_scale::write_samples_csv(&args.out, samples)
         .map_err(|e| format!("{}: cannot write: {e}", args.out.display()))?;
     eprintln!(
-        "simulate-samples: wrote {} samples to {}",
-        samples.len(),
+        "simulate-samples: wrote {rows} samples to {}",
         args.out.display()
     );
     Ok(())
@@ -738,16 +776,46 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             );
             Ok(())
         }
-        ModelCommand::Merge { first, second, out } => {
-            let mut a = read(&first)?;
-            let b = read(&second)?;
-            a.merge(&b)
-                .map_err(|e| format!("{} + {}: {e}", first.display(), second.display()))?;
-            stu_hil::atomic_file::write_atomic(&out, &checkpoint::encode(&a))
+        ModelCommand::Merge { paths, out, sigma } => {
+            use stu_hil::calibrate_scale::{merge_models, MergeSigma};
+            let (out, inputs) = match out {
+                Some(out) => (out, paths),
+                None => {
+                    let mut paths = paths.into_iter();
+                    let out = paths.next().ok_or("model merge: give OUT and the inputs")?;
+                    if out.exists() {
+                        return Err(format!(
+                            "model merge: {} exists; the first path is the output (OUT IN...): use --out to overwrite",
+                            out.display()
+                        ));
+                    }
+                    (out, paths.collect())
+                }
+            };
+            if inputs.is_empty() {
+                return Err("model merge: no input models".into());
+            }
+            let sigma = if sigma == "rate" {
+                MergeSigma::Rate
+            } else {
+                let value: f64 = sigma.trim().parse().map_err(|_| {
+                    format!("--sigma `{sigma}` is neither a number of pixels nor `rate`")
+                })?;
+                MergeSigma::Fixed(
+                    stu_hil::config::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
+                )
+            };
+            let input_refs: Vec<(&str, &std::path::Path)> =
+                inputs.iter().map(|p| ("input", p.as_path())).collect();
+            check_outputs_are_not_inputs(&input_refs, &[("--out", Some(out.as_path()))])?;
+            let merged = merge_models(&inputs, sigma).map_err(|e| e.to_string())?;
+            stu_hil::atomic_file::write_atomic(&out, &checkpoint::encode(&merged))
                 .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
             eprintln!(
-                "model: merged {} samples into {}",
-                a.samples_learned(),
+                "model: merged {} models, {} samples, sigma {:.2} px, into {}",
+                inputs.len(),
+                merged.samples_learned(),
+                merged.sigma_px(),
                 out.display()
             );
             Ok(())
