@@ -42,7 +42,7 @@ use crate::calibrate::{
 use crate::csvio::{CsvError, CsvStream};
 use crate::detector::Detector;
 use crate::distortion::{Covariates, DistortionField, DistortionGrid};
-use crate::estimator_select::{self, gp_parameters, Candidate, Selection};
+use crate::estimator_select::{self, gp_parameters, Candidate, Fitted, Selection};
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::gp::{GaussianProcess, GpOptions};
 use crate::grnn::local_linear::{cross_validate_local_linear, LocalLinearGrnn};
@@ -145,6 +145,8 @@ pub enum ScaleError {
     LatticeStep(f64),
     #[error("every sample was dropped by the outlier gate")]
     NothingKept,
+    #[error("the candidate fitting thread failed")]
+    CandidateThread,
 }
 
 /// The sample files named by `--samples` (files, or directories of `*.csv` in name order).
@@ -729,42 +731,53 @@ pub fn run_streaming(
         reference.learn(s);
     }
     reference.refresh();
-    // Pass 2: gate every row against the reference, learn the kept ones.
-    let mut model = OnlineGrnn::new(config, reference_sigma.max(1.5 * step))?;
-    let mut eval = Reservoir::new(LOO_EVAL_MAX, 0xE7A1);
-    let mut validation = Reservoir::new(VALIDATION_ROWS, 0x7A11D);
-    let mut row = 0u64;
-    let mut dropped = 0u64;
-    let mut first_dropped: Vec<RowPlace> = Vec::new();
-    for_each_sample(
-        files,
-        &options.detector,
-        &mut progress,
-        "pass 2/2: gate, accumulate",
-        |s, place| {
-            let fit = reference
-                .estimate(s.x_meas_px, s.y_meas_px, &s.covariates)
-                .unwrap_or([0.0, 0.0]);
-            let out = (0..2).any(|k| {
-                let (median, sigma) = spread[k];
-                sigma > 0.0 && ((s.error_px[k] - fit[k]) - median).abs() > OUTLIER_MADS * sigma
-            });
-            if out {
-                dropped += 1;
-                if first_dropped.len() < 5 {
-                    first_dropped.push(place);
-                }
-            } else {
-                model.learn(&s);
-                let point = [s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]];
-                eval.offer(point);
-                if in_reservoir.binary_search(&row).is_err() {
-                    validation.offer(point);
-                }
-            }
-            row += 1;
+    // Pass 2: gate every row against the reference, learn the kept ones, while a second
+    // thread fits the kernel candidates on the gated reservoir.
+    let (kernel, pass2) = std::thread::scope(|scope| {
+        let kernel = scope.spawn(|| {
+            kernel_candidates(
+                options.estimator,
+                &gated,
+                (min_px, max_px),
+                reference_cv.best,
+                &options.gp,
+            )
+        });
+        let pass2 = pass_two(
+            files,
+            options,
+            &mut progress,
+            config,
+            reference_sigma.max(1.5 * step),
+            &reference,
+            spread,
+            &in_reservoir,
+        )
+        .and_then(|mut pass| {
+            // The bounded model's sigma by exact leave-one-out on all the kept rows (or a
+            // uniform subsample of them).
+            progress.update("sigma: bounded model", 0, 1, "");
+            let grid = cv_grid(min_px, max_px);
+            let online = online_cv(&pass.model, &grid, &pass.eval)
+                .ok_or(CalibrateError::TooFewSamples(pass.eval.len()))?;
+            pass.model.set_sigma_px(online.best.sigma_px);
+            pass.model.refresh();
+            progress.update("candidates on the reservoir", 0, 1, "");
+            Ok((pass, online))
+        });
+        (kernel.join(), pass2)
+    });
+    let (
+        PassTwo {
+            model,
+            eval,
+            validation,
+            dropped,
+            first_dropped,
         },
-    )?;
+        online,
+    ) = pass2?;
+    let (mut candidates, mut fitted) = kernel.map_err(|_| ScaleError::CandidateThread)??;
     if model.samples_learned() == 0 {
         return Err(ScaleError::NothingKept.into());
     }
@@ -778,15 +791,6 @@ pub fn run_streaming(
             places.join(", ")
         ));
     }
-    // The bounded model's sigma by exact leave-one-out on all the kept rows (or a uniform
-    // subsample of them).
-    progress.update("sigma: bounded model", 0, 1, "");
-    let grid = cv_grid(min_px, max_px);
-    let online = online_cv(&model, &grid, &eval.items)
-        .ok_or(CalibrateError::TooFewSamples(eval.items.len()))?;
-    model.set_sigma_px(online.best.sigma_px);
-    model.refresh();
-    progress.update("candidates on the reservoir", 0, 1, "");
     let online_candidate = Candidate {
         name: "online",
         loo_rms_px: online.best.loo_rms_px,
@@ -795,76 +799,13 @@ pub fn run_streaming(
             online.best.sigma_px,
             model.grid_step_px(),
             model.samples_learned(),
-            eval.items.len()
+            eval.len()
         ),
     };
-    let gp_options = GpOptions {
-        fit_subsample: options.gp.fit_subsample.min(GP_HYPERFIT_AT_SCALE),
-        max_exact: options.gp.max_exact.min(GP_EXACT_AT_SCALE),
-        ..options.gp.clone()
-    };
-    let mut exact = ExactGrnn::from_samples(&gated, scale, 1.0);
-    let subsample = |c: Candidate| Candidate {
-        parameters: format!("{};n_subsample={}", c.parameters, gated.len()),
-        ..c
-    };
-    let (mut candidates, mut fitted): (Vec<Candidate>, Vec<Box<dyn ErrorEstimator>>) =
-        match options.estimator {
-            EstimatorKind::Auto => {
-                let all =
-                    estimator_select::fit_candidates(&exact, &gated, min_px, max_px, &gp_options)?
-                        .ok_or(CalibrateError::TooFewSamples(gated.len()))?;
-                (
-                    all.selection
-                        .candidates
-                        .into_iter()
-                        .map(subsample)
-                        .collect(),
-                    all.fitted
-                        .into_iter()
-                        .map(|f| f as Box<dyn ErrorEstimator>)
-                        .collect(),
-                )
-            }
-            EstimatorKind::Exact => {
-                exact.set_sigma_px(reference_sigma);
-                let c = Candidate {
-                    name: "exact",
-                    loo_rms_px: reference_cv.best.loo_rms_px,
-                    parameters: format!("sigma_px={reference_sigma:.3}"),
-                };
-                (vec![subsample(c)], vec![Box::new(exact)])
-            }
-            EstimatorKind::LocalLinear => {
-                let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
-                let cv = cross_validate_local_linear(&exact, min_px, max_px, threads)
-                    .ok_or(CalibrateError::TooFewSamples(gated.len()))?;
-                exact.set_sigma_px(cv.best.sigma_px);
-                let c = Candidate {
-                    name: "local-linear",
-                    loo_rms_px: cv.best.loo_rms_px,
-                    parameters: format!("sigma_px={:.3}", cv.best.sigma_px),
-                };
-                (
-                    vec![subsample(c)],
-                    vec![Box::new(LocalLinearGrnn::new(exact))],
-                )
-            }
-            EstimatorKind::Gp => {
-                let gp = GaussianProcess::fit(&gated, scale, &gp_options)?;
-                let c = Candidate {
-                    name: "gp",
-                    loo_rms_px: gp.loo_rms_px(),
-                    parameters: gp_parameters(&gp),
-                };
-                (vec![subsample(c)], vec![Box::new(gp)])
-            }
-            EstimatorKind::Online => (Vec::new(), Vec::new()),
-        };
     progress.finish();
     // The ranking: every candidate scored on the same rows, which the kernel candidates never
     // saw (held out of the reservoir) and from which the bounded model leaves each row out.
-    let held_out = &validation.items;
+    let held_out = &validation;
     for (c, f) in candidates.iter_mut().zip(&fitted) {
         let own = c.loo_rms_px;
         c.loo_rms_px = held_out_rms(f.as_ref(), held_out).unwrap_or(f64::INFINITY);
@@ -942,7 +883,7 @@ pub fn run_streaming(
             reservoir: sample_count,
             reservoir_dropped,
             lattice_step_px: step,
-            loo_rows: eval.items.len(),
+            loo_rows: eval.len(),
         }),
     };
     if let Some((path, grid)) = grid {
@@ -963,6 +904,144 @@ pub fn run_streaming(
         write(path, &bytes)?;
     }
     Ok(report)
+}
+
+/// What pass 2 gives: the bounded model of the kept rows, the rows its leave-one-out runs over,
+/// the held-out rows every candidate is scored on, and the gate's count.
+struct PassTwo {
+    model: OnlineGrnn,
+    eval: Vec<[f64; 4]>,
+    validation: Vec<[f64; 4]>,
+    dropped: u64,
+    first_dropped: Vec<RowPlace>,
+}
+
+/// Pass 2 (module docs): every row gated against `reference` (residual median and robust sigma
+/// per axis in `spread`), the kept ones learned.
+#[allow(clippy::too_many_arguments)]
+fn pass_two(
+    files: &[PathBuf],
+    options: &CalibrateOptions,
+    progress: &mut Progress,
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    reference: &OnlineGrnn,
+    spread: [(f64, f64); 2],
+    in_reservoir: &[u64],
+) -> Result<PassTwo, CalibrateError> {
+    let mut model = OnlineGrnn::new(config, sigma_px)?;
+    let mut eval = Reservoir::new(LOO_EVAL_MAX, 0xE7A1);
+    let mut validation = Reservoir::new(VALIDATION_ROWS, 0x7A11D);
+    let mut row = 0u64;
+    let mut dropped = 0u64;
+    let mut first_dropped: Vec<RowPlace> = Vec::new();
+    for_each_sample(
+        files,
+        &options.detector,
+        progress,
+        "pass 2/2: gate, accumulate",
+        |s, place| {
+            let fit = reference
+                .estimate(s.x_meas_px, s.y_meas_px, &s.covariates)
+                .unwrap_or([0.0, 0.0]);
+            let out = (0..2).any(|k| {
+                let (median, sigma) = spread[k];
+                sigma > 0.0 && ((s.error_px[k] - fit[k]) - median).abs() > OUTLIER_MADS * sigma
+            });
+            if out {
+                dropped += 1;
+                if first_dropped.len() < 5 {
+                    first_dropped.push(place);
+                }
+            } else {
+                model.learn(&s);
+                let point = [s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]];
+                eval.offer(point);
+                if in_reservoir.binary_search(&row).is_err() {
+                    validation.offer(point);
+                }
+            }
+            row += 1;
+        },
+    )?;
+    Ok(PassTwo {
+        model,
+        eval: eval.items,
+        validation: validation.items,
+        dropped,
+        first_dropped,
+    })
+}
+
+/// The kernel candidates fitted on the gated reservoir (all of them for `auto`, the one asked
+/// for otherwise, none for `online`), each with its leave-one-out RMS on the reservoir.
+fn kernel_candidates(
+    estimator: EstimatorKind,
+    gated: &[Sample],
+    (min_px, max_px): (f64, f64),
+    reference_cv: CvPoint,
+    gp: &GpOptions,
+) -> Result<(Vec<Candidate>, Vec<Fitted>), CalibrateError> {
+    let scale = InputScale::POSITION_ONLY;
+    let gp_options = GpOptions {
+        fit_subsample: gp.fit_subsample.min(GP_HYPERFIT_AT_SCALE),
+        max_exact: gp.max_exact.min(GP_EXACT_AT_SCALE),
+        ..gp.clone()
+    };
+    let mut exact = ExactGrnn::from_samples(gated, scale, 1.0);
+    let subsample = |c: Candidate| Candidate {
+        parameters: format!("{};n_subsample={}", c.parameters, gated.len()),
+        ..c
+    };
+    let kernel = match estimator {
+        EstimatorKind::Auto => {
+            let all = estimator_select::fit_candidates(&exact, gated, min_px, max_px, &gp_options)?
+                .ok_or(CalibrateError::TooFewSamples(gated.len()))?;
+            (
+                all.selection
+                    .candidates
+                    .into_iter()
+                    .map(subsample)
+                    .collect(),
+                all.fitted,
+            )
+        }
+        EstimatorKind::Exact => {
+            exact.set_sigma_px(reference_cv.sigma_px);
+            let c = Candidate {
+                name: "exact",
+                loo_rms_px: reference_cv.loo_rms_px,
+                parameters: format!("sigma_px={:.3}", reference_cv.sigma_px),
+            };
+            (vec![subsample(c)], vec![Box::new(exact) as Fitted])
+        }
+        EstimatorKind::LocalLinear => {
+            let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+            let cv = cross_validate_local_linear(&exact, min_px, max_px, threads)
+                .ok_or(CalibrateError::TooFewSamples(gated.len()))?;
+            exact.set_sigma_px(cv.best.sigma_px);
+            let c = Candidate {
+                name: "local-linear",
+                loo_rms_px: cv.best.loo_rms_px,
+                parameters: format!("sigma_px={:.3}", cv.best.sigma_px),
+            };
+            (
+                vec![subsample(c)],
+                vec![Box::new(LocalLinearGrnn::new(exact)) as Fitted],
+            )
+        }
+        EstimatorKind::Gp => {
+            let gp = GaussianProcess::fit(gated, scale, &gp_options)?;
+            let c = Candidate {
+                name: "gp",
+                loo_rms_px: gp.loo_rms_px(),
+                parameters: gp_parameters(&gp),
+            };
+            (vec![subsample(c)], vec![Box::new(gp) as Fitted])
+        }
+        EstimatorKind::Online => (Vec::new(), Vec::new()),
+    };
+    Ok(kernel)
 }
 
 /// How `model merge` sets the merged model's sigma.
