@@ -6,8 +6,9 @@
 //!    counts them and keeps a uniform random reservoir of [`RESERVOIR`] samples. The reservoir
 //!    is gated by the in-memory rules ([`crate::calibrate`]: coarse rounds at 40 px, then the
 //!    leave-one-out cut at the chosen sigma), and the kernel candidates of `--estimator auto`
-//!    (exact GRNN, local-linear, GP, [`crate::estimator_select`]) are fitted on it, the GP on
-//!    at most [`GP_EXACT_AT_SCALE`] of it with hyperparameters from [`GP_HYPERFIT_AT_SCALE`].
+//!    (exact GRNN, local-linear, GP, [`crate::estimator_select`]) are fitted on a random
+//!    [`KERNEL_SUBSAMPLE`] of it, the GP's exact solve on at most [`GP_EXACT_AT_SCALE`] with
+//!    hyperparameters from [`GP_HYPERFIT_AT_SCALE`].
 //! 2. **Pass 2** gates every row against a reference (the bounded model of the gated reservoir
 //!    at the GRNN's leave-one-out sigma): a residual beyond [`OUTLIER_MADS`] robust sigmas of
 //!    the reservoir's leave-one-out residuals (per axis) drops the row, counted. Every kept row
@@ -24,9 +25,18 @@
 //! is `s e` and in the denominator `s`, with `s = sum_ab w_a w_b K(c_a - c_b)`. Removing them
 //! is the leave-one-out estimate, O(1) per sample. The error is averaged over a uniform random
 //! subsample of at most [`LOO_EVAL_MAX`] of the kept rows (all of them below that), so memory
-//! stays bounded. Its leave-one-out RMS estimates the error of the model fitted on `n` rows;
-//! the kernel candidates' estimate that of models fitted on the reservoir: the table ranks the
-//! estimators actually delivered.
+//! stays bounded.
+//!
+//! The ranking (`GRID.estimator.csv`, column `loo_rms_px`) scores every candidate on the same
+//! [`VALIDATION_ROWS`] rows, drawn uniformly from the kept rows outside the reservoir: for the
+//! kernel candidates they are held out (never fitted on, so their error there is what leave-one-
+//! out estimates), for the bounded model each is left out of the node sums as above. Scores on
+//! different rows would differ by the noise of the rows themselves (0.02 px / sqrt(2 k)), more
+//! than the estimators differ; on the same rows that noise is common. Each candidate's own
+//! leave-one-out RMS (on the reservoir, or on all rows) is kept in its `parameters`. The table
+//! thus ranks the estimators actually delivered: the kernel ones fitted on the reservoir, the
+//! bounded one on all `n` rows. The kernel candidates are fitted on a second thread while
+//! pass 2 reads.
 //!
 //! Covariates are not used at this size (the bounded model is position only here, as
 //! `--estimator online` is); a warning says so. `--save-model` writes the bounded model in the
@@ -60,8 +70,11 @@ use thiserror::Error;
 pub const STREAM_ABOVE_ROWS: usize = 50_000;
 /// Samples of the pass-1 reservoir (the kernel candidates and the gate's reference).
 pub const RESERVOIR: usize = 6_000;
+/// Samples of the gated reservoir the kernel candidates are fitted on (a random subset: the
+/// local-linear leave-one-out search is the costliest part, O(n^2)).
+pub const KERNEL_SUBSAMPLE: usize = 3_000;
 /// Most samples of the GP's exact solve at scale.
-pub const GP_EXACT_AT_SCALE: usize = 2_500;
+pub const GP_EXACT_AT_SCALE: usize = 2_000;
 /// Most samples of the GP's hyperparameter search at scale.
 pub const GP_HYPERFIT_AT_SCALE: usize = 600;
 /// Most rows the bounded model's leave-one-out error is averaged over.
@@ -733,11 +746,17 @@ pub fn run_streaming(
     reference.refresh();
     // Pass 2: gate every row against the reference, learn the kept ones, while a second
     // thread fits the kernel candidates on the gated reservoir.
+    let mut subset = gated.clone();
+    let mut shuffle = SimRng::new(0x5B5E7);
+    for i in (1..subset.len()).rev() {
+        subset.swap(i, shuffle.below(i as u64 + 1) as usize);
+    }
+    subset.truncate(KERNEL_SUBSAMPLE);
     let (kernel, pass2) = std::thread::scope(|scope| {
         let kernel = scope.spawn(|| {
             kernel_candidates(
                 options.estimator,
-                &gated,
+                &subset,
                 (min_px, max_px),
                 reference_cv.best,
                 &options.gp,
