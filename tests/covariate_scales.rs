@@ -138,6 +138,8 @@ fn auto_scales_match_or_beat_the_hand_set_scales_on_a_thermal_run() {
             query: Some(query.clone()),
             predictions: Some(predictions.clone()),
             gp: GpOptions::default(),
+            s_curve_harmonics: None,
+            large: Default::default(),
         };
         let report = calibrate::run(&options, |_| {}).unwrap();
         (report, rms_against_truth(&predictions, &truth))
