@@ -12,34 +12,59 @@ use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::estimator_select::fit_candidates;
 use stu_hil::grnn::exact::ExactGrnn;
 use stu_hil::grnn::gp::GpOptions;
-use stu_hil::grnn::{ErrorEstimator, InputScale};
+use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
 use stu_hil::reproduce::generate_samples;
 use stu_hil::scoring::{residual_field, summarize, ScoreGrid};
 
+/// The shapes and sample seeds of `tests/calibrate_cli.rs` (the last two are the random shapes
+/// whose seeds were fixed before any tuning).
+const SHAPES: [&str; 6] = [
+    "paper@11",
+    "radial@12",
+    "legendre:1@13",
+    "legendre:2@14",
+    "legendre:4242@15",
+    "legendre:5077@16",
+];
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
-    let out = std::path::PathBuf::from(args.next().ok_or("usage: gp_compare OUT_DIR [SHAPE ...]")?);
-    let mut shapes: Vec<String> = args.collect();
+    let out = std::path::PathBuf::from(
+        args.next()
+            .ok_or("usage: gp_compare OUT_DIR [--files-only] [SHAPE@SEED ...]")?,
+    );
+    let mut files_only = false;
+    let mut shapes = Vec::new();
+    for a in args {
+        if a == "--files-only" {
+            files_only = true;
+        } else {
+            shapes.push(a);
+        }
+    }
     if shapes.is_empty() {
-        shapes = [
-            "paper",
-            "radial",
-            "legendre:1",
-            "legendre:2",
-            "legendre:301",
-            "legendre:302",
-        ]
-        .map(String::from)
-        .to_vec();
+        shapes = SHAPES.map(String::from).to_vec();
     }
     std::fs::create_dir_all(&out)?;
     let detector = Detector::default();
     let p = Covariates::default();
     println!("shape,estimator,loo_rms_px,inset6_worst_px,inset6_rms_px,edge_worst_px,edge_rms_px,chosen,fit_s");
-    for name in &shapes {
+    for spec in &shapes {
+        let (name, seed) = spec.split_once('@').unwrap_or((spec.as_str(), "1"));
+        let seed: u64 = seed.parse()?;
         let shape = Shape::parse(name).ok_or("unknown shape")?;
         let field = ShapeField::new(shape, &detector, 0.1);
-        let samples = generate_samples(&field, &detector, 4500, 0.02, 1);
+        // As `stu-hil simulate-samples` writes them (6 decimals), so that these are the samples
+        // `calibrate` reads in the test.
+        let round = |v: f64| (v * 1e6).round() / 1e6;
+        let samples: Vec<Sample> = generate_samples(&field, &detector, 4500, 0.02, seed)
+            .iter()
+            .map(|s| {
+                let (xm, ym) = (round(s.x_meas_px), round(s.y_meas_px));
+                let (xr, yr) = (round(s.x_meas_px - s.error_px[0]), round(s.y_meas_px - s.error_px[1]));
+                Sample::from_positions((xm, ym), (xr, yr), s.covariates)
+            })
+            .collect();
         let tag = name.replace(':', "-");
         let mut f = std::fs::File::create(out.join(format!("{tag}.samples.csv")))?;
         writeln!(f, "x_meas_px,y_meas_px,dx_px,dy_px")?;
@@ -63,6 +88,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     writeln!(f, "{:.9},{:.9},{:.9},{:.9}", x + t[0], y + t[1], t[0], t[1])?;
                 }
             }
+        }
+        if files_only {
+            continue;
         }
         let start = std::time::Instant::now();
         let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
@@ -88,6 +116,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             all.selection.candidates[chosen].loo_rms_px,
             all.fitted[chosen].as_ref(),
         ));
+        let last = rows.len() - 1;
         for (k, (label, loo, est)) in rows.iter().enumerate() {
             let inset = summarize(&residual_field(
                 &field,
@@ -109,10 +138,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 inset.rms_px,
                 edge.worst_px,
                 edge.rms_px,
-                u8::from(k == chosen || k == 3)
+                u8::from(k == chosen || k == last)
             );
         }
-        eprintln!("{name}: {}", all.selection.candidates[2].parameters);
+        for c in &all.selection.candidates[2..] {
+            eprintln!("{name} {}: {}", c.name, c.parameters);
+        }
     }
     Ok(())
 }

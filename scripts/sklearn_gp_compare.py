@@ -23,7 +23,7 @@ import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-SHAPES = ["paper", "radial", "legendre:1", "legendre:2", "legendre:301", "legendre:302"]
+SHAPES = ["paper", "radial", "legendre:1", "legendre:2", "legendre:4242", "legendre:5077"]
 
 
 def load(path):

@@ -39,18 +39,21 @@ pub enum EstimatorKind {
     LocalLinear,
     /// The exact Gaussian process (beyond the paper), hyperparameters by marginal likelihood.
     Gp,
+    /// The same GP with a Legendre trend as its mean function (universal kriging).
+    GpTrend,
     /// Every candidate ranked by leave-one-out error, the best used (`estimator_select`).
     Auto,
 }
 
 impl EstimatorKind {
-    /// Parse `exact`, `online`, `local-linear`, `gp` or `auto`.
+    /// Parse `exact`, `online`, `local-linear`, `gp`, `gp-trend` or `auto`.
     pub fn parse(text: &str) -> Option<Self> {
         match text {
             "exact" => Some(Self::Exact),
             "online" => Some(Self::Online),
             "local-linear" => Some(Self::LocalLinear),
             "gp" => Some(Self::Gp),
+            "gp-trend" => Some(Self::GpTrend),
             "auto" => Some(Self::Auto),
             _ => None,
         }
@@ -295,11 +298,15 @@ pub fn run(
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
         EstimatorKind::Exact => Box::new(exact),
         EstimatorKind::LocalLinear => Box::new(LocalLinearGrnn::new(exact)),
-        EstimatorKind::Gp => {
-            let gp = GaussianProcess::fit(&samples, scale, &options.gp)?;
+        EstimatorKind::Gp | EstimatorKind::GpTrend => {
+            let (name, gp_options) = match options.estimator {
+                EstimatorKind::GpTrend => ("gp-trend", options.gp.with_trend()),
+                _ => ("gp", options.gp.clone()),
+            };
+            let gp = GaussianProcess::fit(&samples, scale, &gp_options)?;
             selection = Some(Selection {
                 candidates: vec![Candidate {
-                    name: "gp",
+                    name,
                     loo_rms_px: gp.loo_rms_px(),
                     parameters: gp_parameters(&gp),
                 }],

@@ -5,7 +5,9 @@
 //!   term left out of eq 20-21's sums: exact),
 //! - the local-linear variant at its own leave-one-out sigma (the same, for the weighted plane),
 //! - the exact Gaussian process ([`crate::grnn::gp`]) with marginal-likelihood hyperparameters,
-//!   its leave-one-out residuals in closed form (Rasmussen and Williams eq 5.12).
+//!   its leave-one-out residuals in closed form (Rasmussen and Williams eq 5.12),
+//! - the same GP with a Legendre trend as its mean function (universal kriging, `gp-trend`),
+//!   the trend's degree by PRESS, its leave-one-out residuals in closed form (Dubrule 1983).
 //!
 //! The candidate with the lowest leave-one-out RMS is used.
 
@@ -18,7 +20,7 @@ use crate::grnn::{ErrorEstimator, Sample};
 /// One ranked candidate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Candidate {
-    /// `exact`, `local-linear` or `gp` (the `--estimator` names).
+    /// `exact`, `local-linear`, `gp` or `gp-trend` (the `--estimator` names).
     pub name: &'static str,
     /// Leave-one-out RMS, px.
     pub loo_rms_px: f64,
@@ -68,6 +70,9 @@ pub fn gp_parameters(gp: &GaussianProcess) -> String {
             h.noise_var_px2.sqrt()
         ));
     }
+    if let Some(t) = gp.trend() {
+        parts.push(format!("trend_degree={}", t.degree()));
+    }
     parts.push(format!(
         "n_exact={};n_hyperfit={}",
         gp.len(),
@@ -111,7 +116,8 @@ pub fn fit_candidates(
     let Some(ll_cv) = cross_validate_local_linear(model, min_px, max_px, threads) else {
         return Ok(None);
     };
-    let gp = GaussianProcess::fit(samples, model.scale(), gp_options)?;
+    let gp = GaussianProcess::fit(samples, model.scale(), &gp_options.without_trend())?;
+    let gp_trend = GaussianProcess::fit(samples, model.scale(), &gp_options.with_trend())?;
     let candidates = vec![
         Candidate {
             name: "exact",
@@ -128,6 +134,11 @@ pub fn fit_candidates(
             loo_rms_px: gp.loo_rms_px(),
             parameters: gp_parameters(&gp),
         },
+        Candidate {
+            name: "gp-trend",
+            loo_rms_px: gp_trend.loo_rms_px(),
+            parameters: gp_parameters(&gp_trend),
+        },
     ];
     let chosen = candidates
         .iter()
@@ -143,6 +154,7 @@ pub fn fit_candidates(
             Box::new(grnn),
             Box::new(LocalLinearGrnn::new(ll)),
             Box::new(gp),
+            Box::new(gp_trend),
         ],
         selection: Selection { candidates, chosen },
         grnn_cv,

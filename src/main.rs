@@ -184,7 +184,8 @@ struct CalibrateArgs {
     #[arg(long, default_value = "auto")]
     sigma: String,
     /// auto (every candidate ranked by leave-one-out error, the best used), exact (eq 20-21,
-    /// the reference), local-linear, gp (Gaussian process) or online (the daemon's model).
+    /// the reference), local-linear, gp (Gaussian process), gp-trend (the GP with a Legendre
+    /// trend) or online (the daemon's model).
     #[arg(long, default_value = "auto")]
     estimator: String,
     /// gp/auto: most samples the GP hyperparameter search uses (a random subsample above).
@@ -393,7 +394,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     }
     let estimator = EstimatorKind::parse(&args.estimator).ok_or_else(|| {
         format!(
-            "--estimator `{}`: expected auto, exact, local-linear, gp or online",
+            "--estimator `{}`: expected auto, exact, local-linear, gp, gp-trend or online",
             args.estimator
         )
     })?;

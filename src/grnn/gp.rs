@@ -28,6 +28,7 @@
 
 use super::{ErrorEstimator, InputScale, Sample};
 use crate::distortion::Covariates;
+use crate::legendre::legendre;
 use crate::rng::SimRng;
 use nalgebra::{DMatrixView, DMatrixViewMut};
 use thiserror::Error;
@@ -65,10 +66,15 @@ pub struct GpOptions {
     pub keep_variance: bool,
     /// Seed of the subsample draws.
     pub seed: u64,
+    /// Mean function: `None` for the constant sample mean (the model scikit-learn fits), or
+    /// `Some(D)` for universal kriging with a 2-D Legendre trend of total degree at most `D`,
+    /// its degree chosen by PRESS (see [`Trend`]).
+    pub trend_max_degree: Option<usize>,
 }
 
 impl Default for GpOptions {
-    /// Fitted hyperparameters on up to 1 500 samples, exact solve up to 10 000, no variance.
+    /// Fitted hyperparameters on up to 1 500 samples, exact solve up to 10 000, no variance,
+    /// constant mean.
     fn default() -> Self {
         Self {
             hyper: None,
@@ -76,6 +82,30 @@ impl Default for GpOptions {
             max_exact: 10_000,
             keep_variance: false,
             seed: 1,
+            trend_max_degree: None,
+        }
+    }
+}
+
+/// Largest trend degree `gp-trend` searches (66 terms): enough for the smooth optical
+/// distortions of the test shapes; PRESS picks lower ones when they predict better.
+pub const DEFAULT_TREND_MAX_DEGREE: usize = 10;
+
+impl GpOptions {
+    /// These options with the constant mean (the model scikit-learn fits).
+    pub fn without_trend(&self) -> Self {
+        Self {
+            trend_max_degree: None,
+            ..self.clone()
+        }
+    }
+
+    /// These options with a Legendre trend (their own maximum degree, else
+    /// [`DEFAULT_TREND_MAX_DEGREE`]).
+    pub fn with_trend(&self) -> Self {
+        Self {
+            trend_max_degree: Some(self.trend_max_degree.unwrap_or(DEFAULT_TREND_MAX_DEGREE)),
+            ..self.clone()
         }
     }
 }
@@ -91,6 +121,8 @@ pub enum GpError {
     NotPositiveDefinite(usize),
     #[error("no starting point of the marginal-likelihood search gave a finite value")]
     NoOptimum,
+    #[error("the generalised least-squares system of the GP trend is singular")]
+    TrendSingular,
 }
 
 /// One fitted output axis.
@@ -107,6 +139,18 @@ struct AxisFit {
     inverse_factor: Option<Vec<f64>>,
     /// Marginal-likelihood evaluations the hyperparameter search made (0 when fixed).
     evaluations: usize,
+    /// The trend coefficients (universal kriging), `None` for the constant mean.
+    trend: Option<AxisTrend>,
+}
+
+/// The fitted trend of one axis: `beta` and, when variance is kept, what the trend's share of
+/// the posterior variance needs.
+#[derive(Debug, Clone)]
+struct AxisTrend {
+    /// Generalised least-squares coefficients, one per [`Trend`] term.
+    beta: Vec<f64>,
+    /// `A^-1 Phi` (column-major `n x m`) and `(Phi^T A^-1 Phi)^-1` (`m x m`), `A = K / s`.
+    variance_terms: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 /// Outputs within this of their mean (px) make a constant axis: the GP is its mean, with zero
@@ -127,6 +171,7 @@ impl AxisFit {
             log_marginal_likelihood: f64::INFINITY,
             inverse_factor: None,
             evaluations: 0,
+            trend: None,
         }
     }
 }
@@ -139,6 +184,8 @@ pub struct GaussianProcess {
     /// Training inputs, row by row, `dims` values each.
     inputs: Vec<f64>,
     axes: [AxisFit; 2],
+    /// The mean function's basis (universal kriging), `None` for the constant mean.
+    trend: Option<Trend>,
     samples_given: usize,
     fit_subsample_used: usize,
 }
@@ -179,6 +226,16 @@ impl GaussianProcess {
         let outputs = |set: &[usize], axis: usize| -> Vec<f64> {
             set.iter().map(|&i| samples[i].error_px[axis]).collect()
         };
+        // The trend's degree by PRESS on both axes, and its ordinary least-squares coefficients
+        // (whose residuals the hyperparameter search sees).
+        let trend = options.trend_max_degree.and_then(|max_degree| {
+            let half_px = inputs
+                .chunks_exact(dims)
+                .fold(1.0f64, |m, r| m.max(r[0].abs()).max(r[1].abs()));
+            let ys = [outputs(&exact_set, 0), outputs(&exact_set, 1)];
+            choose_trend(&inputs, dims, [&ys[0], &ys[1]], max_degree, half_px)
+        });
+        let design = trend.as_ref().map(|(t, _)| t.design(&inputs, dims));
         let fit_axis = |axis: usize| -> Result<AxisFit, GpError> {
             let y = outputs(&exact_set, axis);
             let mean = y.iter().sum::<f64>() / y.len() as f64;
@@ -189,22 +246,34 @@ impl GaussianProcess {
             let (hyper, evaluations) = match options.hyper {
                 Some(h) => (h[axis], 0),
                 None => {
-                    let yf: Vec<f64> = outputs(&fit_set, axis).iter().map(|v| v - mean).collect();
+                    let yf: Vec<f64> = match &trend {
+                        None => outputs(&fit_set, axis).iter().map(|v| v - mean).collect(),
+                        Some((t, ols)) => outputs(&fit_set, axis)
+                            .iter()
+                            .zip(fit_inputs.chunks_exact(dims))
+                            .map(|(v, r)| v - dot(&t.basis(r[0], r[1]), &ols[axis]))
+                            .collect(),
+                    };
                     maximise_marginal_likelihood(&fit_inputs, dims, &yf)?
                 }
             };
             // Fitted hyperparameters: the signal variance is re-profiled on the full set at the
             // chosen l and w/s.
+            let (target, trend_design) = match (&trend, &design) {
+                (Some((t, _)), Some(phi)) => (y.clone(), Some((t.terms.len(), phi.as_slice()))),
+                _ => (centred, None),
+            };
             solve_axis(
                 &inputs,
                 dims,
-                &centred,
+                &target,
                 hyper,
                 options.hyper.is_none(),
                 options.keep_variance,
+                trend_design,
             )
             .map(|mut fit| {
-                fit.mean = mean;
+                fit.mean = if trend_design.is_some() { 0.0 } else { mean };
                 fit.evaluations = evaluations;
                 fit
             })
@@ -220,6 +289,7 @@ impl GaussianProcess {
             dims,
             inputs,
             axes: [a0?, a1?],
+            trend: trend.map(|(t, _)| t),
             samples_given: n_all,
             fit_subsample_used: fit_set.len(),
         })
@@ -273,6 +343,11 @@ impl GaussianProcess {
         self.fit_subsample_used
     }
 
+    /// The mean function (universal kriging), `None` for the constant mean.
+    pub fn trend(&self) -> Option<&Trend> {
+        self.trend.as_ref()
+    }
+
     /// Marginal-likelihood evaluations of the hyperparameter search, per axis.
     pub fn evaluations(&self) -> [usize; 2] {
         [self.axes[0].evaluations, self.axes[1].evaluations]
@@ -317,7 +392,23 @@ impl GaussianProcess {
                 }
             }
             let q: f64 = v.iter().map(|t| t * t).sum();
-            *slot = (axis.hyper.signal_var_px2 * (1.0 - q)).max(0.0);
+            // The trend's share (R&W eq 2.42): s R^T (Phi^T A^-1 Phi)^-1 R with
+            // R = phi(x) - (A^-1 Phi)^T r.
+            let trend_part = match (&self.trend, &axis.trend) {
+                (None, None) => 0.0,
+                (Some(t), Some(AxisTrend { variance_terms: Some((w, minv)), .. })) => {
+                    let m = t.terms.len();
+                    let phi = t.basis(x_px, y_px);
+                    let rr: Vec<f64> = (0..m)
+                        .map(|a| phi[a] - dot(&w[a * n..(a + 1) * n], &r))
+                        .collect();
+                    (0..m)
+                        .map(|a| rr[a] * (0..m).map(|b| minv[a + b * m] * rr[b]).sum::<f64>())
+                        .sum()
+                }
+                _ => return None,
+            };
+            *slot = (axis.hyper.signal_var_px2 * (1.0 - q + trend_part)).max(0.0);
         }
         Some(out)
     }
@@ -326,8 +417,13 @@ impl GaussianProcess {
 impl ErrorEstimator for GaussianProcess {
     fn estimate(&self, x_meas_px: f64, y_meas_px: f64, p: &Covariates) -> Option<[f64; 2]> {
         let d2 = self.distances(&self.query_row(x_meas_px, y_meas_px, p));
+        let phi = self.trend.as_ref().map(|t| t.basis(x_meas_px, y_meas_px));
         let mut out = [0.0; 2];
         for (slot, axis) in out.iter_mut().zip(&self.axes) {
+            let base = match (&phi, &axis.trend) {
+                (Some(phi), Some(t)) => dot(phi, &t.beta),
+                _ => axis.mean,
+            };
             let inv = 1.0 / (2.0 * axis.hyper.length_px * axis.hyper.length_px);
             let s = axis.hyper.signal_var_px2;
             let dot: f64 = d2
@@ -335,7 +431,7 @@ impl ErrorEstimator for GaussianProcess {
                 .zip(&axis.coef)
                 .map(|(d, c)| (-d * inv).exp() * c)
                 .sum();
-            *slot = axis.mean + s * dot;
+            *slot = base + s * dot;
         }
         out.iter().all(|v| v.is_finite()).then_some(out)
     }
@@ -449,13 +545,29 @@ fn solve_axis(
     hyper: GpHyper,
     profile_signal: bool,
     keep_variance: bool,
+    trend: Option<(usize, &[f64])>,
 ) -> Result<AxisFit, GpError> {
     let n = y.len();
     let g = hyper.noise_var_px2 / hyper.signal_var_px2;
     let f = factor_and_solve(kernel_from_inputs(inputs, dims, hyper.length_px, g), n, y)?;
-    let quad: f64 = y.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
+    // `A^-1 (y - Phi beta)`, `(y - Phi beta)^T A^-1 (y - Phi beta)`, the degrees of freedom left
+    // and the closed-form leave-one-out residuals (eq 5.12; for the trend, Dubrule's).
+    let (coef_a, quad, dof, loo, axis_trend) = match trend {
+        None => {
+            let quad: f64 = y.iter().zip(&f.alpha).map(|(a, b)| a * b).sum();
+            // [A^-1]_ii = |column i of L^-1|^2; K^-1 = A^-1 / s, alpha_K = alpha_A / s: s cancels.
+            let loo: Vec<f64> = (0..n)
+                .map(|i| f.alpha[i] / inverse_diagonal(&f.inverse_factor, n, i))
+                .collect();
+            (f.alpha.clone(), quad, n, loo, None)
+        }
+        Some((m, phi)) => {
+            let u = universal_kriging(&f, n, y, m, phi, keep_variance)?;
+            (u.coef_a, u.quad, n.saturating_sub(m).max(1), u.loo, Some(u.trend))
+        }
+    };
     let s = if profile_signal {
-        quad / n as f64
+        quad / dof as f64
     } else {
         hyper.signal_var_px2
     };
@@ -469,17 +581,9 @@ fn solve_axis(
         - f.half_log_det
         - 0.5 * nf * s.ln()
         - 0.5 * nf * (2.0 * std::f64::consts::PI).ln();
-    // [A^-1]_ii = |column i of L^-1|^2; K^-1 = A^-1 / s, alpha_K = alpha_A / s: s cancels.
-    let loo: Vec<f64> = (0..n)
-        .map(|i| {
-            let col = &f.inverse_factor[i * n..(i + 1) * n];
-            let d: f64 = col[i..].iter().map(|v| v * v).sum();
-            f.alpha[i] / d
-        })
-        .collect();
     // m(x) = mean + k^T K^-1 y = mean + s r^T (A^-1 y / s): keep A^-1 y / s so that the
     // prediction multiplies by s (the kernel's own scale).
-    let coef: Vec<f64> = f.alpha.iter().map(|a| a / s).collect();
+    let coef: Vec<f64> = coef_a.iter().map(|a| a / s).collect();
     Ok(AxisFit {
         hyper,
         mean: 0.0,
@@ -488,7 +592,195 @@ fn solve_axis(
         log_marginal_likelihood,
         inverse_factor: keep_variance.then_some(f.inverse_factor),
         evaluations: 0,
+        trend: axis_trend,
     })
+}
+
+/// `[A^-1]_ii = |column i of L^-1|^2` (the factor lower triangular, column-major).
+fn inverse_diagonal(inverse_factor: &[f64], n: usize, i: usize) -> f64 {
+    inverse_factor[i * n + i..(i + 1) * n]
+        .iter()
+        .map(|v| v * v)
+        .sum()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| p * q).sum()
+}
+
+/// What the universal-kriging solve gives.
+struct Universal {
+    coef_a: Vec<f64>,
+    quad: f64,
+    loo: Vec<f64>,
+    trend: AxisTrend,
+}
+
+/// Universal kriging from one factorisation of `A`: `beta = (Phi^T A^-1 Phi)^-1 Phi^T A^-1 y`
+/// (R&W eq 2.42 with a vague prior), `A^-1 (y - Phi beta)`, and the leave-one-out residuals in
+/// closed form (Dubrule 1983): `[P y]_i / P_ii` with
+/// `P = A^-1 - A^-1 Phi (Phi^T A^-1 Phi)^-1 Phi^T A^-1`, where `P y = A^-1 (y - Phi beta)`.
+/// `phi` is the column-major `n x m` design.
+fn universal_kriging(
+    f: &Factored,
+    n: usize,
+    y: &[f64],
+    m: usize,
+    phi: &[f64],
+    keep_variance: bool,
+) -> Result<Universal, GpError> {
+    let x = &f.inverse_factor;
+    // Z = L^-1 Phi; Phi^T A^-1 Phi = Z^T Z; W = A^-1 Phi = L^-T Z.
+    let mut z = vec![0.0; n * m];
+    gemm(&mut z, 0, n, (x, 0, n, n, 1, n), (phi, 0, n, m, 1, n), 1.0, 0.0);
+    let mut w = vec![0.0; n * m];
+    gemm(&mut w, 0, n, (x, 0, n, n, n, 1), (&z, 0, n, m, 1, n), 1.0, 0.0);
+    let gram = nalgebra::DMatrix::from_fn(m, m, |a, b| {
+        dot(&z[a * n..(a + 1) * n], &z[b * n..(b + 1) * n])
+    });
+    let rhs = nalgebra::DVector::from_fn(m, |a, _| dot(&phi[a * n..(a + 1) * n], &f.alpha));
+    let chol = gram.cholesky().ok_or(GpError::TrendSingular)?;
+    let beta = chol.solve(&rhs);
+    let minv = chol.inverse();
+    let mut coef_a = f.alpha.clone();
+    for (a, b) in beta.iter().enumerate() {
+        for (c, wv) in coef_a.iter_mut().zip(&w[a * n..(a + 1) * n]) {
+            *c -= wv * b;
+        }
+    }
+    let mut quad = 0.0;
+    let mut loo = Vec::with_capacity(n);
+    let mut wi = vec![0.0; m];
+    for i in 0..n {
+        let fitted: f64 = (0..m).map(|a| phi[i + a * n] * beta[a]).sum();
+        quad += (y[i] - fitted) * coef_a[i];
+        for (a, v) in wi.iter_mut().enumerate() {
+            *v = w[i + a * n];
+        }
+        let trend_part: f64 = (0..m)
+            .map(|a| wi[a] * (0..m).map(|b| minv[(a, b)] * wi[b]).sum::<f64>())
+            .sum();
+        let p_ii = inverse_diagonal(x, n, i) - trend_part;
+        loo.push(coef_a[i] / p_ii);
+    }
+    Ok(Universal {
+        coef_a,
+        quad,
+        loo,
+        trend: AxisTrend {
+            beta: beta.iter().copied().collect(),
+            variance_terms: keep_variance.then(|| (w, minv.iter().copied().collect())),
+        },
+    })
+}
+
+/// The mean function of universal kriging (Rasmussen and Williams section 2.7): 2-D Legendre
+/// polynomials `P_i(u) P_j(v)`, `i + j <= degree`, of the measured position scaled by the
+/// largest coordinate of the samples (`u = x' / half`), as `crate::legendre` fits them alone.
+/// The posterior mean is `phi(x)^T beta + k(x)^T K^-1 (y - Phi beta)` with `beta` the
+/// generalised least-squares coefficients: the GP models what the polynomial leaves, which
+/// matters where the distortion grows steeply into the corners and past the last samples.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trend {
+    degree: usize,
+    half_px: f64,
+    terms: Vec<(usize, usize)>,
+}
+
+impl Trend {
+    fn new(degree: usize, half_px: f64) -> Self {
+        let terms = (0..=degree)
+            .flat_map(|total| (0..=total).map(move |i| (i, total - i)))
+            .collect();
+        Self {
+            degree,
+            half_px,
+            terms,
+        }
+    }
+
+    /// The total degree chosen by PRESS.
+    pub fn degree(&self) -> usize {
+        self.degree
+    }
+
+    /// The basis at a measured position, one value per term.
+    fn basis(&self, x_px: f64, y_px: f64) -> Vec<f64> {
+        let (u, v) = (x_px / self.half_px, y_px / self.half_px);
+        let pu: Vec<f64> = (0..=self.degree).map(|k| legendre(k, u)).collect();
+        let pv: Vec<f64> = (0..=self.degree).map(|k| legendre(k, v)).collect();
+        self.terms.iter().map(|&(i, j)| pu[i] * pv[j]).collect()
+    }
+
+    /// The design matrix of the inputs (rows of `dims`, position first), column-major `n x m`.
+    fn design(&self, inputs: &[f64], dims: usize) -> Vec<f64> {
+        let n = inputs.len() / dims;
+        let m = self.terms.len();
+        let mut phi = vec![0.0; n * m];
+        for (i, r) in inputs.chunks_exact(dims).enumerate() {
+            for (a, b) in self.basis(r[0], r[1]).into_iter().enumerate() {
+                phi[i + a * n] = b;
+            }
+        }
+        phi
+    }
+}
+
+/// The trend degree `0..=max_degree` with the lowest PRESS (the exact leave-one-out error of the
+/// ordinary least-squares fit, `e_i / (1 - h_ii)`, both axes), and its least-squares
+/// coefficients per axis; `None` if no degree has fewer terms than samples.
+fn choose_trend(
+    inputs: &[f64],
+    dims: usize,
+    ys: [&[f64]; 2],
+    max_degree: usize,
+    half_px: f64,
+) -> Option<(Trend, [Vec<f64>; 2])> {
+    let n = inputs.len() / dims;
+    let mut best: Option<(f64, Trend, [Vec<f64>; 2])> = None;
+    for degree in 0..=max_degree {
+        let trend = Trend::new(degree, half_px);
+        let m = trend.terms.len();
+        if m + 1 >= n {
+            break;
+        }
+        let phi = trend.design(inputs, dims);
+        let col = |a: usize| &phi[a * n..(a + 1) * n];
+        let gram = nalgebra::DMatrix::from_fn(m, m, |a, b| dot(col(a), col(b)));
+        let Some(chol) = gram.cholesky() else {
+            continue;
+        };
+        let ginv = chol.inverse();
+        let betas = ys.map(|y| {
+            let rhs = nalgebra::DVector::from_fn(m, |a, _| dot(col(a), y));
+            chol.solve(&rhs).iter().copied().collect::<Vec<f64>>()
+        });
+        let mut press = 0.0;
+        let mut row = vec![0.0; m];
+        let mut singular = false;
+        for i in 0..n {
+            for (a, v) in row.iter_mut().enumerate() {
+                *v = phi[i + a * n];
+            }
+            let h: f64 = (0..m)
+                .map(|a| row[a] * (0..m).map(|b| ginv[(a, b)] * row[b]).sum::<f64>())
+                .sum();
+            if h >= 1.0 - 1e-12 {
+                singular = true;
+                break;
+            }
+            for (y, beta) in ys.iter().zip(&betas) {
+                press += ((y[i] - dot(&row, beta)) / (1.0 - h)).powi(2);
+            }
+        }
+        if singular {
+            continue;
+        }
+        if best.as_ref().is_none_or(|(p, _, _)| press < *p) {
+            best = Some((press, trend, betas));
+        }
+    }
+    best.map(|(_, t, b)| (t, b))
 }
 
 /// Bounds of the search in log space: length scale (px) and noise-to-signal ratio.
