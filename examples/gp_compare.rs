@@ -2,14 +2,17 @@
 //! `calibrate` candidate (GRNN at its leave-one-out sigma, local-linear at its own, the exact
 //! GP) and `auto` on n = 4 500 samples with 0.02 px noise, scored on the 101 x 101 grid inset
 //! 6 px and edge to edge (`stu_hil::scoring`). Also writes, per shape, the samples, the query
-//! points of the inset grid and the truth there, for `scripts/sklearn_gp_compare.py`.
+//! points of both grids and the truth there, for `scripts/sklearn_gp_compare.py`, and the
+//! edge-to-edge residual maps of what `auto` picks (`OUT_DIR/figures/*.svg`).
 //!
-//! `cargo run --release --example gp_compare -- OUT_DIR [SHAPE ...]`
+//! `cargo run --release --example gp_compare -- OUT_DIR [--files-only] [SHAPE@SEED ...]`
+//! (default: the six shapes and sample seeds of `tests/calibrate_cli.rs`).
 
 use std::io::Write;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::estimator_select::fit_candidates;
+use stu_hil::figures::Map;
 use stu_hil::grnn::exact::ExactGrnn;
 use stu_hil::grnn::gp::GpOptions;
 use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
@@ -61,7 +64,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .iter()
             .map(|s| {
                 let (xm, ym) = (round(s.x_meas_px), round(s.y_meas_px));
-                let (xr, yr) = (round(s.x_meas_px - s.error_px[0]), round(s.y_meas_px - s.error_px[1]));
+                let (xr, yr) = (
+                    round(s.x_meas_px - s.error_px[0]),
+                    round(s.y_meas_px - s.error_px[1]),
+                );
                 Sample::from_positions((xm, ym), (xr, yr), s.covariates)
             })
             .collect();
@@ -140,6 +146,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 edge.rms_px,
                 u8::from(k == chosen || k == last)
             );
+        }
+        // The full-detector residual maps of what auto picks, one per axis, limit the 0.02 px bar.
+        let edge = residual_field(
+            &field,
+            Some(all.fitted[chosen].as_ref()),
+            &detector,
+            &ScoreGrid::EDGE_TO_EDGE,
+            &p,
+        );
+        let figures = out.join("figures");
+        std::fs::create_dir_all(&figures)?;
+        for (axis, label) in ["x", "y"].iter().enumerate() {
+            let map = Map {
+                title: format!(
+                    "{name}: residual {label} of calibrate auto ({}), edge to edge; n = 4 500, 0.02 px noise, samples seed {seed}",
+                    all.selection.candidates[chosen].name
+                ),
+                values: edge.iter().map(|r| r[axis]).collect(),
+                side: ScoreGrid::EDGE_TO_EDGE.points,
+                half_extent_px: detector.half_extent_px(),
+                limit: 0.02,
+                unit: "px".into(),
+            };
+            std::fs::write(
+                figures.join(format!("{tag}-residual-{label}.svg")),
+                map.to_svg()?,
+            )?;
         }
         for c in &all.selection.candidates[2..] {
             eprintln!("{name} {}: {}", c.name, c.parameters);

@@ -197,3 +197,97 @@ fn bad_input_is_named_precisely_and_writes_nothing() {
     assert!(dx.iter().all(|v| (v - 0.05).abs() < 1e-6));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Issue 11 "Estimator chosen by the data": n = 4 500, 0.02 px noise, the four built-in 0.1 px
+/// shapes and two random ones (legendre:4242 and legendre:5077, seeds fixed before any tuning),
+/// scored against the truth field on the 101 x 101 grid inset 6 px and edge to edge. What `auto`
+/// picks (every candidate fitted and ranked by leave-one-out RMS, as `calibrate` does, at its
+/// default options) leaves worst <= 0.010 px and RMS <= 0.0022 px inset 6 px (the issue's bars
+/// without its scikit-learn escape), edge to edge worst <= 0.02 px, and is never more than 5%
+/// worse than the best single candidate, in worst case and in RMS.
+#[test]
+fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
+    use stu_hil::estimator_select::fit_candidates;
+    use stu_hil::grnn::exact::ExactGrnn;
+    use stu_hil::grnn::gp::GpOptions;
+    use stu_hil::grnn::InputScale;
+    use stu_hil::scoring::{residual_field, summarize};
+
+    let detector = Detector::default();
+    let p = Covariates::default();
+    let dir = scratch("issue11");
+    for (shape, seed) in [
+        ("paper", 11),
+        ("radial", 12),
+        ("legendre:1", 13),
+        ("legendre:2", 14),
+        ("legendre:4242", 15),
+        ("legendre:5077", 16),
+    ] {
+        let path = dir.join(format!("{}.samples.csv", shape.replace(':', "-")));
+        let status = stu_hil()
+            .args(["simulate-samples", "--shape", shape, "--noise", "0.02"])
+            .args(["--count", "4500", "--seed", &seed.to_string(), "--out"])
+            .arg(&path)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let samples = stu_hil::calibrate::read_samples(&path, &detector)
+            .unwrap()
+            .samples;
+        let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);
+        let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
+        // calibrate's default sigma search range.
+        let all = fit_candidates(&model, &samples, 4.0, 200.0, &GpOptions::default())
+            .unwrap()
+            .unwrap();
+        let scores: Vec<(f64, f64, f64)> = all
+            .fitted
+            .iter()
+            .map(|e| {
+                let inset = summarize(&residual_field(
+                    &field,
+                    Some(e.as_ref()),
+                    &detector,
+                    &ScoreGrid::INSET_6,
+                    &p,
+                ));
+                let edge = summarize(&residual_field(
+                    &field,
+                    Some(e.as_ref()),
+                    &detector,
+                    &ScoreGrid::EDGE_TO_EDGE,
+                    &p,
+                ));
+                (inset.worst_px, inset.rms_px, edge.worst_px)
+            })
+            .collect();
+        for (c, s) in all.selection.candidates.iter().zip(&scores) {
+            eprintln!(
+                "{shape}: {:<12} LOO {:.5} worst {:.5} RMS {:.5} edge worst {:.5} px",
+                c.name, c.loo_rms_px, s.0, s.1, s.2
+            );
+        }
+        let chosen = all.selection.chosen;
+        let auto = scores[chosen];
+        let name = all.selection.chosen().name;
+        assert!(
+            auto.0 <= 0.010 && auto.1 <= 0.0022,
+            "{shape}: auto ({name}) worst {:.5} RMS {:.5} px",
+            auto.0,
+            auto.1
+        );
+        assert!(
+            auto.2 <= 0.02,
+            "{shape}: auto ({name}) edge worst {:.5} px",
+            auto.2
+        );
+        let best_worst = scores.iter().map(|s| s.0).fold(f64::INFINITY, f64::min);
+        let best_rms = scores.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
+        assert!(
+            auto.0 <= 1.05 * best_worst && auto.1 <= 1.05 * best_rms,
+            "{shape}: auto ({name}) {auto:?}, best worst {best_worst:.5} RMS {best_rms:.5}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

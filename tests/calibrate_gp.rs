@@ -145,7 +145,7 @@ fn read_column(path: &std::path::Path, name: &str) -> Vec<f64> {
 }
 
 /// Issue 11 on the paper shape (seed 1, n = 4 500, 0.02 px noise, 101 x 101 grid inset 6 px),
-/// scored against the truth field: the default `calibrate` (`--estimator auto`) ranks the three
+/// scored against the truth field: the default `calibrate` (`--estimator auto`) ranks the four
 /// candidates, writes the ranking beside the grid, and what it picks is within 10% of the
 /// scikit-learn GP's 0.0111 px worst case on these samples (the issue's escape for this shape)
 /// with RMS <= 0.0022 px, and no more than 5% worse than the best single candidate, each of
@@ -199,7 +199,7 @@ fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("<- chosen"), "{stderr}");
-    // The ranking beside the grid: three candidates, the lowest leave-one-out RMS chosen.
+    // The ranking beside the grid: four candidates, the lowest leave-one-out RMS chosen.
     let ranking = std::fs::read_to_string(dir.join("map.estimator.csv")).unwrap();
     let rows: Vec<Vec<&str>> = ranking
         .lines()
@@ -208,7 +208,7 @@ fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
         .collect();
     assert_eq!(
         rows.iter().map(|r| r[0]).collect::<Vec<_>>(),
-        ["exact", "local-linear", "gp"],
+        ["exact", "local-linear", "gp", "gp-trend"],
         "{ranking}"
     );
     let loo: Vec<f64> = rows.iter().map(|r| r[1].parse().unwrap()).collect();
@@ -247,7 +247,7 @@ fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
         "paper: auto ({}) worst {:.4} RMS {:.4}; GRNN {:.4} {:.4}; local-linear {:.4} {:.4} px",
         rows[chosen][0], auto.0, auto.1, grnn_score.0, grnn_score.1, ll_score.0, ll_score.1
     );
-    assert_eq!(rows[chosen][0], "gp", "{ranking}");
+    assert!(rows[chosen][0].starts_with("gp"), "{ranking}");
     assert!(auto.0 <= 1.1 * 0.0111 && auto.1 <= 0.0022, "auto {auto:?}");
     for other in [grnn_score, ll_score] {
         assert!(

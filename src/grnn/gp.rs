@@ -13,6 +13,14 @@
 //! - leave-one-out residual in closed form (R&W eq 5.12):
 //!   `y_i - m_(-i)(x_i) = alpha_i / [K^-1]_ii`.
 //!
+//! With [`GpOptions::trend_max_degree`] the constant becomes a mean function: universal kriging
+//! with a 2-D Legendre polynomial trend ([`Trend`], R&W section 2.7, eq 2.42 with a vague prior
+//! on its coefficients), its degree chosen by PRESS, the hyperparameters fitted on the residuals
+//! of the trend's least-squares fit, the coefficients by generalised least squares, and the
+//! leave-one-out residuals in closed form (Dubrule 1983): `[P y]_i / P_ii`,
+//! `P = K^-1 - K^-1 Phi (Phi^T K^-1 Phi)^-1 Phi^T K^-1`. The polynomial carries what grows
+//! steeply into the corners and past the last samples; the GP what the polynomial leaves.
+//!
 //! Hyperparameters are chosen by maximising the marginal likelihood (R&W section 5.4.1). The
 //! signal variance has a closed-form optimum given the other two (`s = y^T A^-1 y / n` with
 //! `K = s A`), so the search runs over `(log l, log w/s)` with analytic gradients (R&W eq 5.9):
@@ -396,7 +404,13 @@ impl GaussianProcess {
             // R = phi(x) - (A^-1 Phi)^T r.
             let trend_part = match (&self.trend, &axis.trend) {
                 (None, None) => 0.0,
-                (Some(t), Some(AxisTrend { variance_terms: Some((w, minv)), .. })) => {
+                (
+                    Some(t),
+                    Some(AxisTrend {
+                        variance_terms: Some((w, minv)),
+                        ..
+                    }),
+                ) => {
                     let m = t.terms.len();
                     let phi = t.basis(x_px, y_px);
                     let rr: Vec<f64> = (0..m)
@@ -563,7 +577,13 @@ fn solve_axis(
         }
         Some((m, phi)) => {
             let u = universal_kriging(&f, n, y, m, phi, keep_variance)?;
-            (u.coef_a, u.quad, n.saturating_sub(m).max(1), u.loo, Some(u.trend))
+            (
+                u.coef_a,
+                u.quad,
+                n.saturating_sub(m).max(1),
+                u.loo,
+                Some(u.trend),
+            )
         }
     };
     let s = if profile_signal {
@@ -632,9 +652,25 @@ fn universal_kriging(
     let x = &f.inverse_factor;
     // Z = L^-1 Phi; Phi^T A^-1 Phi = Z^T Z; W = A^-1 Phi = L^-T Z.
     let mut z = vec![0.0; n * m];
-    gemm(&mut z, 0, n, (x, 0, n, n, 1, n), (phi, 0, n, m, 1, n), 1.0, 0.0);
+    gemm(
+        &mut z,
+        0,
+        n,
+        (x, 0, n, n, 1, n),
+        (phi, 0, n, m, 1, n),
+        1.0,
+        0.0,
+    );
     let mut w = vec![0.0; n * m];
-    gemm(&mut w, 0, n, (x, 0, n, n, n, 1), (&z, 0, n, m, 1, n), 1.0, 0.0);
+    gemm(
+        &mut w,
+        0,
+        n,
+        (x, 0, n, n, n, 1),
+        (&z, 0, n, m, 1, n),
+        1.0,
+        0.0,
+    );
     let gram = nalgebra::DMatrix::from_fn(m, m, |a, b| {
         dot(&z[a * n..(a + 1) * n], &z[b * n..(b + 1) * n])
     });
@@ -1200,6 +1236,101 @@ mod tests {
                     (fd - g[k]).abs() < 1e-4 * (1.0 + fd.abs()),
                     "theta {theta:?} k {k}: analytic {} vs {fd}",
                     g[k]
+                );
+            }
+        }
+    }
+
+    /// Universal kriging against its definition written out with nalgebra's own Cholesky
+    /// (R&W eq 2.42, vague prior): the prediction at new points, and the closed-form
+    /// leave-one-out residuals against refitting trend and GP without each sample.
+    #[test]
+    fn universal_kriging_equals_its_definition_and_refitting() {
+        let mut rng = SimRng::new(33);
+        let samples: Vec<Sample> = (0..70)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                let e = 0.04 * (x / 256.0).powi(3) + 0.03 * (y / 90.0).sin() + 0.02 * rng.normal();
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: [e, 0.01 * x / 256.0 + 0.01 * rng.normal()],
+                }
+            })
+            .collect();
+        let h = GpHyper {
+            signal_var_px2: 0.002,
+            length_px: 110.0,
+            noise_var_px2: 4e-4,
+        };
+        let options = GpOptions {
+            hyper: Some([h, h]),
+            trend_max_degree: Some(3),
+            keep_variance: true,
+            ..GpOptions::default()
+        };
+        let gp = GaussianProcess::fit(&samples, InputScale::POSITION_ONLY, &options).unwrap();
+        let trend = gp.trend().unwrap().clone();
+        assert!(trend.degree() <= 3);
+        let k = |a: (f64, f64), b: (f64, f64)| {
+            let d2 = (a.0 - b.0).powi(2) + (a.1 - b.1).powi(2);
+            h.signal_var_px2 * (-d2 / (2.0 * h.length_px * h.length_px)).exp()
+        };
+        let pos = |s: &Sample| (s.x_meas_px, s.y_meas_px);
+        // The oracle: beta by generalised least squares, then the GP on the residual.
+        let predict = |train: &[Sample], q: (f64, f64), axis: usize| -> (f64, f64) {
+            let m = train.len();
+            let kmat = nalgebra::DMatrix::from_fn(m, m, |r, c| {
+                k(pos(&train[r]), pos(&train[c])) + if r == c { h.noise_var_px2 } else { 0.0 }
+            });
+            let terms = trend.terms.len();
+            let phi = nalgebra::DMatrix::from_fn(m, terms, |r, c| {
+                trend.basis(train[r].x_meas_px, train[r].y_meas_px)[c]
+            });
+            let y = nalgebra::DVector::from_fn(m, |r, _| train[r].error_px[axis]);
+            let chol = kmat.cholesky().unwrap();
+            let kinv_phi = chol.solve(&phi);
+            let gram = phi.transpose() * &kinv_phi;
+            let gram_chol = gram.clone().cholesky().unwrap();
+            let beta = gram_chol.solve(&(phi.transpose() * chol.solve(&y)));
+            let resid = &y - &phi * &beta;
+            let kstar = nalgebra::DVector::from_fn(m, |r, _| k(pos(&train[r]), q));
+            let fq = nalgebra::DVector::from_vec(trend.basis(q.0, q.1));
+            let mean = fq.dot(&beta) + kstar.dot(&chol.solve(&resid));
+            // R&W eq 2.42: V + R^T (Phi^T K^-1 Phi)^-1 R, R = f(x) - Phi^T K^-1 k(x).
+            let r = &fq - phi.transpose() * chol.solve(&kstar);
+            let var =
+                h.signal_var_px2 - kstar.dot(&chol.solve(&kstar)) + r.dot(&gram_chol.solve(&r));
+            (mean, var)
+        };
+        let p = Covariates::default();
+        for q in [(0.0, 0.0), (-250.0, 251.0), (255.0, -10.0), (37.5, 120.0)] {
+            let got = gp.estimate(q.0, q.1, &p).unwrap();
+            let var = gp.posterior_variance(q.0, q.1, &p).unwrap();
+            for axis in 0..2 {
+                let (mean, want_var) = predict(&samples, q, axis);
+                assert!(
+                    (got[axis] - mean).abs() < 1e-9,
+                    "{q:?} axis {axis}: {} vs {mean}",
+                    got[axis]
+                );
+                assert!(
+                    (var[axis] - want_var).abs() < 1e-9,
+                    "{q:?} axis {axis}: variance {} vs {want_var}",
+                    var[axis]
+                );
+            }
+        }
+        for i in (0..samples.len()).step_by(7) {
+            let mut others = samples.clone();
+            let out = others.remove(i);
+            for axis in 0..2 {
+                let want = out.error_px[axis] - predict(&others, pos(&out), axis).0;
+                let got = gp.loo_residuals(axis)[i];
+                assert!(
+                    (got - want).abs() < 1e-9,
+                    "sample {i} axis {axis}: {got} vs {want}"
                 );
             }
         }
