@@ -5,7 +5,8 @@
 //! points of both grids and the truth there, for `scripts/sklearn_gp_compare.py`, and the
 //! edge-to-edge residual maps of what `auto` picks (`OUT_DIR/figures/*.svg`).
 //!
-//! `cargo run --release --example gp_compare -- OUT_DIR [--files-only] [SHAPE@SEED ...]`
+//! `cargo run --release --example gp_compare -- OUT_DIR [--files-only | --maps-of gp|gp-trend]
+//! [SHAPE@SEED ...]` (`--maps-of`: fit that one GP candidate alone, score it and draw its maps)
 //! (default: the six shapes and sample seeds of `tests/calibrate_cli.rs`).
 
 use std::io::Write;
@@ -14,7 +15,7 @@ use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::estimator_select::fit_candidates;
 use stu_hil::figures::Map;
 use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::gp::GpOptions;
+use stu_hil::grnn::gp::{GaussianProcess, GpOptions};
 use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
 use stu_hil::reproduce::generate_samples;
 use stu_hil::scoring::{residual_field, summarize, ScoreGrid};
@@ -37,10 +38,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .ok_or("usage: gp_compare OUT_DIR [--files-only] [SHAPE@SEED ...]")?,
     );
     let mut files_only = false;
+    let mut maps_of = None;
     let mut shapes = Vec::new();
-    for a in args {
+    while let Some(a) = args.next() {
         if a == "--files-only" {
             files_only = true;
+        } else if a == "--maps-of" {
+            maps_of = Some(args.next().ok_or("--maps-of gp|gp-trend")?);
         } else {
             shapes.push(a);
         }
@@ -98,6 +102,39 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         if files_only {
             continue;
         }
+        if let Some(kind) = &maps_of {
+            // One GP candidate alone (what the table says `auto` picks): its scores and maps.
+            let options = match kind.as_str() {
+                "gp" => GpOptions::default(),
+                "gp-trend" => GpOptions::default().with_trend(),
+                _ => return Err("--maps-of gp|gp-trend".into()),
+            };
+            let gp = GaussianProcess::fit(&samples, InputScale::POSITION_ONLY, &options)?;
+            let inset = summarize(&residual_field(
+                &field,
+                Some(&gp),
+                &detector,
+                &ScoreGrid::INSET_6,
+                &p,
+            ));
+            let edge = summarize(&residual_field(
+                &field,
+                Some(&gp),
+                &detector,
+                &ScoreGrid::EDGE_TO_EDGE,
+                &p,
+            ));
+            println!(
+                "{name},{kind},{:.6},{:.5},{:.5},{:.5},{:.5},,",
+                gp.loo_rms_px(),
+                inset.worst_px,
+                inset.rms_px,
+                edge.worst_px,
+                edge.rms_px
+            );
+            write_maps(&out, &tag, name, seed, kind, &gp, &field, &detector)?;
+            continue;
+        }
         let start = std::time::Instant::now();
         let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
         let all = fit_candidates(&model, &samples, 4.0, 200.0, &GpOptions::default())?
@@ -147,36 +184,60 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 u8::from(k == chosen || k == last)
             );
         }
-        // The full-detector residual maps of what auto picks, one per axis, limit the 0.02 px bar.
-        let edge = residual_field(
+        write_maps(
+            &out,
+            &tag,
+            name,
+            seed,
+            all.selection.candidates[chosen].name,
+            all.fitted[chosen].as_ref(),
             &field,
-            Some(all.fitted[chosen].as_ref()),
             &detector,
-            &ScoreGrid::EDGE_TO_EDGE,
-            &p,
-        );
-        let figures = out.join("figures");
-        std::fs::create_dir_all(&figures)?;
-        for (axis, label) in ["x", "y"].iter().enumerate() {
-            let map = Map {
-                title: format!(
-                    "{name}: residual {label} of calibrate auto ({}), edge to edge; n = 4 500, 0.02 px noise, samples seed {seed}",
-                    all.selection.candidates[chosen].name
-                ),
-                values: edge.iter().map(|r| r[axis]).collect(),
-                side: ScoreGrid::EDGE_TO_EDGE.points,
-                half_extent_px: detector.half_extent_px(),
-                limit: 0.02,
-                unit: "px".into(),
-            };
-            std::fs::write(
-                figures.join(format!("{tag}-residual-{label}.svg")),
-                map.to_svg()?,
-            )?;
-        }
+        )?;
         for c in &all.selection.candidates[2..] {
             eprintln!("{name} {}: {}", c.name, c.parameters);
         }
+    }
+    Ok(())
+}
+
+/// The full-detector (edge-to-edge) residual maps of `estimator`, one per axis, colour limit the
+/// 0.02 px bar, as `OUT_DIR/figures/TAG-residual-{x,y}.svg`.
+#[allow(clippy::too_many_arguments)]
+fn write_maps(
+    out: &std::path::Path,
+    tag: &str,
+    name: &str,
+    seed: u64,
+    estimator_name: &str,
+    estimator: &dyn ErrorEstimator,
+    field: &ShapeField,
+    detector: &Detector,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let edge = residual_field(
+        field,
+        Some(estimator),
+        detector,
+        &ScoreGrid::EDGE_TO_EDGE,
+        &Covariates::default(),
+    );
+    let figures = out.join("figures");
+    std::fs::create_dir_all(&figures)?;
+    for (axis, label) in ["x", "y"].iter().enumerate() {
+        let map = Map {
+            title: format!(
+                "{name}: residual {label} of {estimator_name} (what auto picks), edge to edge; n = 4 500, 0.02 px noise, samples seed {seed}"
+            ),
+            values: edge.iter().map(|r| r[axis]).collect(),
+            side: ScoreGrid::EDGE_TO_EDGE.points,
+            half_extent_px: detector.half_extent_px(),
+            limit: 0.02,
+            unit: "px".into(),
+        };
+        std::fs::write(
+            figures.join(format!("{tag}-residual-{label}.svg")),
+            map.to_svg()?,
+        )?;
     }
     Ok(())
 }
