@@ -1059,10 +1059,14 @@ fn kernel_candidates(
                 vec![Box::new(LocalLinearGrnn::new(exact)) as Fitted],
             )
         }
-        EstimatorKind::Gp => {
+        EstimatorKind::Gp | EstimatorKind::GpTrend => {
+            let (name, gp_options) = match estimator {
+                EstimatorKind::GpTrend => ("gp-trend", gp_options.with_trend()),
+                _ => ("gp", gp_options),
+            };
             let gp = GaussianProcess::fit(gated, scale, &gp_options)?;
             let c = Candidate {
-                name: "gp",
+                name,
                 loo_rms_px: gp.loo_rms_px(),
                 parameters: gp_parameters(&gp),
             };
