@@ -1,9 +1,11 @@
 //! The cost of the Case 2 learning sources (issue 9): learning from one 15-star exposure with
 //! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone. The difference of the first two is what the bootstrap adds per exposure.
+//! reference alone; and the leave-one-out references `self` learns against
+//! (`stu_hil::loo_reference`) alone. The difference of the first two is what the bootstrap adds
+//! per exposure.
 //!
-//! Run: `cargo bench --bench case2`.
+//! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
@@ -14,7 +16,9 @@ use stu_hil::bootstrap::{Bootstrap, BootstrapSettings};
 use stu_hil::catalog::Catalog;
 use stu_hil::detector::Detector;
 use stu_hil::grnn::gauge::Gauge;
+use stu_hil::geometry::unproject;
 use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::loo_reference::{leave_one_out_predictions, SolvedStar};
 use stu_hil::pipeline::{
     CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
 };
@@ -81,6 +85,34 @@ fn learning(c: &mut Criterion) {
                 .map(|a| a.q_stu_icrs)
                 .unwrap_or_default();
             black_box(bootstrap.reference(e, &q, f))
+        })
+    });
+    // What `self` computes per exposure for its references: the gated-in stars as the solution
+    // weighted them, then one leave-one-out step per star.
+    let noise = NoiseModel::default();
+    let solved: Vec<(nalgebra::UnitQuaternion<f64>, Vec<SolvedStar>)> = corrected
+        .iter()
+        .filter_map(|e| {
+            let q = e.attitude.as_ref()?.q_stu_icrs;
+            let stars = e
+                .stars
+                .iter()
+                .filter(|s| s.used)
+                .map(|s| SolvedStar {
+                    stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
+                    icrs: s.icrs,
+                    weight: (noise.sigma_px(s.mag, noise.model_term_px(0)) / f).powi(-2),
+                })
+                .collect();
+            Some((q, stars))
+        })
+        .collect();
+    let mut k = 0;
+    c.bench_function("leave-one-out references alone, 15 stars", |b| {
+        b.iter(|| {
+            k = (k + 1) % solved.len();
+            let (q, stars) = &solved[k];
+            black_box(leave_one_out_predictions(q, stars))
         })
     });
 }

@@ -42,6 +42,7 @@ pub mod figures;
 pub mod geometry;
 pub mod grnn;
 pub mod legendre;
+pub mod loo_reference;
 pub mod pipeline;
 pub mod reproduce;
 pub mod rng;

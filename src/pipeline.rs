@@ -15,6 +15,7 @@ use crate::distortion::Covariates;
 use crate::geometry::{project, unproject};
 use crate::grnn::online::{LearnOutcome, OnlineGrnn};
 use crate::grnn::{ErrorEstimator, Sample};
+use crate::loo_reference::{leave_one_out_predictions, SolvedStar};
 use nalgebra::{UnitQuaternion, Vector3};
 use std::sync::Arc;
 use stu_protocols::Exposure;
@@ -364,11 +365,26 @@ impl Pipeline {
         only_gated_in: bool,
         learned_samples: &mut Vec<Sample>,
     ) -> usize {
+        let targets: Vec<(&CorrectedStar, Vector3<f64>)> = exposure
+            .stars
+            .iter()
+            .filter(|s| s.used || !only_gated_in)
+            .map(|s| (s, q_ref_stu_icrs * s.icrs))
+            .collect();
+        self.learn_targets(&targets, learned_samples)
+    }
+
+    /// Learn each star against its own predicted STU direction `z_hat` (eq 8), projected (eq
+    /// 23-24) into the error sample (eq 25-26).
+    fn learn_targets(
+        &mut self,
+        targets: &[(&CorrectedStar, Vector3<f64>)],
+        learned_samples: &mut Vec<Sample>,
+    ) -> usize {
         let f = self.settings.detector.focal_px();
         let mut learned = 0;
-        for star in exposure.stars.iter().filter(|s| s.used || !only_gated_in) {
-            let z_hat = q_ref_stu_icrs * star.icrs;
-            let Some((x, y)) = project(&z_hat) else {
+        for (star, z_hat) in targets {
+            let Some((x, y)) = project(z_hat) else {
                 self.counters.samples_outlier += 1;
                 continue;
             };
@@ -403,19 +419,38 @@ impl Pipeline {
 
     /// Learn from the exposure's own corrected solution (the `self` source): only a valid
     /// solution, and only the stars it kept, since a star it rejected would otherwise teach its
-    /// own error.
+    /// own error. Each star's reference is the solution of the *other* stars
+    /// ([`crate::loo_reference`], paper section 3.2): eq 8 with that attitude, eq 23-26 as for
+    /// an external reference. The weights are the solution's (the noise model at the current
+    /// sample count).
     pub fn learn_from_own_solution(
         &mut self,
         exposure: &CorrectedExposure,
         learned_samples: &mut Vec<Sample>,
     ) -> usize {
-        match valid_solution(exposure) {
-            Some(a) => {
-                let q = a.q_stu_icrs;
-                self.learn_stars(exposure, &q, true, learned_samples)
-            }
-            None => 0,
-        }
+        let Some(q) = valid_solution(exposure).map(|a| a.q_stu_icrs) else {
+            return 0;
+        };
+        let f = self.settings.detector.focal_px();
+        let model_term_px = self
+            .settings
+            .noise
+            .model_term_px(self.model.samples_learned());
+        let used: Vec<&CorrectedStar> = exposure.stars.iter().filter(|s| s.used).collect();
+        let solved: Vec<SolvedStar> = used
+            .iter()
+            .map(|s| SolvedStar {
+                stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
+                icrs: s.icrs,
+                weight: (self.settings.noise.sigma_px(s.mag, model_term_px) / f).powi(-2),
+            })
+            .collect();
+        let targets: Vec<(&CorrectedStar, Vector3<f64>)> = used
+            .iter()
+            .zip(leave_one_out_predictions(&q, &solved))
+            .map(|(s, z)| (*s, z.unwrap_or_else(|| q * s.icrs)))
+            .collect();
+        self.learn_targets(&targets, learned_samples)
     }
 
     /// Learn from the N0 bootstrap (the `bootstrap` source, paper section 3.2): the exposure's

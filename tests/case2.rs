@@ -313,14 +313,12 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
         own.residual_px,
         ext.residual_px
     );
-    // Roll about the boresight is ~17" of centroid noise on this narrow field; the Case 2 maps
-    // add up to 2% to it at 3 000 exposures (their error lies where a rigid fit over the
-    // exposure's stars puts it: in the attitude). Held to within 3% of learning off; the
-    // cross-boresight error is held to no worse at all.
+    // The issue's bar as written: cross-boresight and roll no worse than learning off on the
+    // same run (roll measured 7-9% below off with the leave-one-out `self` references).
     for (mode, m) in [("bootstrap", boot), ("self", own)] {
         assert!(
             m.attitude.cross_rms_arcsec <= off.attitude.cross_rms_arcsec
-                && m.attitude.roll_rms_arcsec <= 1.03 * off.attitude.roll_rms_arcsec,
+                && m.attitude.roll_rms_arcsec <= off.attitude.roll_rms_arcsec,
             "{distortion} {mode}: attitude {:?} vs learning off {:?}",
             m.attitude,
             off.attitude
