@@ -15,8 +15,8 @@ use stu_hil::bench::fifteen_star_exposures;
 use stu_hil::bootstrap::{Bootstrap, BootstrapSettings};
 use stu_hil::catalog::Catalog;
 use stu_hil::detector::Detector;
-use stu_hil::grnn::gauge::Gauge;
 use stu_hil::geometry::unproject;
+use stu_hil::grnn::gauge::Gauge;
 use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
 use stu_hil::loo_reference::{leave_one_out_predictions, SolvedStar};
 use stu_hil::pipeline::{
