@@ -47,6 +47,7 @@ pub mod figures;
 pub mod geometry;
 pub mod grnn;
 pub mod legendre;
+pub mod loo_reference;
 pub mod pipeline;
 pub mod reproduce;
 pub mod rng;
