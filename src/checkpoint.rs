@@ -4,16 +4,30 @@
 //! File layout (little-endian throughout):
 //! ```text
 //! magic "STUHILCK" | format version u32 | payload length u64 | payload | CRC-32C (u32) of all before
+//! payload, version 2: pixels u32, fov_deg f64, max_grid_step_px f64, scales 3 x f64,
+//!          axes 3 x (min f64, max f64, nodes u32), sigma_px f64, samples_learned u64,
+//!          frozen u8, node count u64, nodes count x 14 x f64 (NodeStats::to_array order:
+//!          s0, s1 x 2, s2 x 3, e x 2, ex x 4, q x 2),
+//!          section count u32, sections count x (tag [u8; 4], length u64, bytes)
 //! payload, version 1: pixels u32, fov_deg f64, max_grid_step_px f64, scales 3 x f64,
 //!          axes 3 x (min f64, max f64, nodes u32), sigma_px f64, samples_learned u64,
-//!          frozen u8, accumulator count u64, accumulators count x 3 x f64
+//!          frozen u8, accumulator count u64, accumulators count x 3 x f64 (A1, A2, B)
 //! ```
 //! The CRC is the `crc` crate's `CRC_32_ISCSI` (CRC-32C, check value 0xE3069283).
 //!
+//! Sections ([`Section`]) let other parts of the daemon persist state without another version
+//! bump. Known tags: `PHAS` (S-curve state), `CSCL` (chosen covariate scales), `ESEL` (the live
+//! estimator choice). A section with a tag this build does not know is kept in
+//! [`Loaded::sections`] and logged, never dropped silently.
+//!
 //! Versions: [`FORMAT_VERSION`] is written; every version from 1 up to it is read, each by its
 //! own payload parser ([`decode`]), so a checkpoint written by an older build always loads. A
-//! change to the payload adds a version and a parser for it, never edits an old one;
-//! `tests/fixtures/checkpoint-v1/` holds a version-1 file written by the build that defined it.
+//! change to the payload adds a version and a parser for it, never edits an old one.
+//! A version-1 file holds only the GRNN's `[A1, A2, B]` per centre; it is **migrated** on load
+//! ([`NodeStats::from_grnn_accumulators`]: the samples taken at their centre, so no first or
+//! second position moments, and squared outputs `A^2 / B`, no spread within a centre), and the
+//! log says so. `tests/fixtures/checkpoint-v1/` and `tests/fixtures/checkpoint-v2/` hold files
+//! written by the builds that defined those versions.
 //!
 //! Crash safety ([`save`]): the newest good checkpoint exists under its own name at every
 //! instant. The current file is hard-linked (copied where links are not supported) to
@@ -27,7 +41,9 @@
 
 use crate::atomic_file::{self, write_atomic};
 use crate::detector::Detector;
-use crate::grnn::online::{CovariateAxis, OnlineConfigError, OnlineGrnn, OnlineGrnnConfig};
+use crate::grnn::online::{
+    CovariateAxis, NodeStats, OnlineConfigError, OnlineGrnn, OnlineGrnnConfig,
+};
 use crate::grnn::InputScale;
 use crc::{Crc, CRC_32_ISCSI};
 use std::path::{Path, PathBuf};
@@ -35,7 +51,7 @@ use thiserror::Error;
 
 const MAGIC: &[u8; 8] = b"STUHILCK";
 /// Format version written by this build; every version from 1 up to it is read.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 const CRC32C: Crc<u32> = Crc::<u32>::new(&CRC_32_ISCSI);
 /// Largest checkpoint accepted (bounded by the model size limit plus headers).
 const MAX_FILE_BYTES: u64 = (crate::grnn::online::MAX_MODEL_BYTES as u64) + 4096;
@@ -93,10 +109,28 @@ pub enum CheckpointError {
     },
 }
 
-/// Serialise a model.
+/// A tagged block of state persisted beside the model (module docs).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Section {
+    pub tag: [u8; 4],
+    pub bytes: Vec<u8>,
+}
+
+/// Section tags this build knows (module docs); others are kept and logged.
+pub const KNOWN_TAGS: [[u8; 4]; 3] = [*b"PHAS", *b"CSCL", *b"ESEL"];
+
+/// Serialise a model (no sections).
 pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
+    encode_with(model, &[])
+}
+
+/// Serialise a model and sections in the current format (module docs).
+pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
     let c = model.config();
-    let mut p = Vec::with_capacity(128 + model.accumulators().len() * 24);
+    let nodes = model.node_stats();
+    let mut p = Vec::with_capacity(
+        160 + nodes.len() * 112 + sections.iter().map(|s| 12 + s.bytes.len()).sum::<usize>(),
+    );
     p.extend(c.detector.pixels.to_le_bytes());
     p.extend(c.detector.fov_deg.to_le_bytes());
     p.extend(c.max_grid_step_px.to_le_bytes());
@@ -111,11 +145,17 @@ pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
     p.extend(model.sigma_px().to_le_bytes());
     p.extend(model.samples_learned().to_le_bytes());
     p.push(u8::from(model.is_frozen()));
-    p.extend((model.accumulators().len() as u64).to_le_bytes());
-    for acc in model.accumulators() {
-        for v in acc {
+    p.extend((nodes.len() as u64).to_le_bytes());
+    for node in nodes {
+        for v in node.to_array() {
             p.extend(v.to_le_bytes());
         }
+    }
+    p.extend((sections.len() as u32).to_le_bytes());
+    for section in sections {
+        p.extend(section.tag);
+        p.extend((section.bytes.len() as u64).to_le_bytes());
+        p.extend(&section.bytes);
     }
     let mut out = Vec::with_capacity(p.len() + 24);
     out.extend(MAGIC);
@@ -173,8 +213,17 @@ pub fn verify(bytes: &[u8]) -> bool {
 }
 
 /// Parse a checkpoint's bytes into its layout and model, checking magic, version and checksum,
-/// with the payload parser of the file's own format version.
+/// with the payload parser of the file's own format version (sections: [`decode_with`]).
 pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> {
+    decode_with(path, bytes).map(|(model, _)| model)
+}
+
+/// [`decode`], also returning the file's sections (none from a version-1 file). A version-1
+/// file is migrated (module docs) and the log says so; unknown section tags are logged.
+pub fn decode_with(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<(OnlineGrnn, Vec<Section>), CheckpointError> {
     let path_buf = || path.to_path_buf();
     let version =
         header_version(bytes).ok_or_else(|| CheckpointError::Magic { path: path_buf() })?;
@@ -197,14 +246,34 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> 
     }
     let parts = match version {
         1 => payload_v1(&mut r),
+        2 => payload_v2(&mut r),
         // `readable_version` admits only the versions matched above.
         _ => None,
     }
     .ok_or_else(malformed)?;
-    OnlineGrnn::from_parts(
+    if version == 1 {
+        tracing::info!(
+            "{}: format-1 checkpoint migrated to format {FORMAT_VERSION} ({} centres: samples \
+             taken at their centre, no within-centre spread); the next save writes format \
+             {FORMAT_VERSION}",
+            path.display(),
+            parts.nodes.len()
+        );
+    }
+    for section in &parts.sections {
+        if !KNOWN_TAGS.contains(&section.tag) {
+            tracing::warn!(
+                "{}: section {:?} ({} bytes) is not known to this build; kept",
+                path.display(),
+                String::from_utf8_lossy(&section.tag),
+                section.bytes.len()
+            );
+        }
+    }
+    let model = OnlineGrnn::from_parts(
         parts.config,
         parts.sigma_px,
-        parts.accumulators,
+        parts.nodes,
         parts.samples_learned,
         parts.frozen,
     )
@@ -212,7 +281,8 @@ pub fn decode(path: &Path, bytes: &[u8]) -> Result<OnlineGrnn, CheckpointError> 
         path: path_buf(),
         source,
     })?
-    .ok_or_else(malformed)
+    .ok_or_else(malformed)?;
+    Ok((model, parts.sections))
 }
 
 /// What a payload holds, whatever its version.
@@ -221,12 +291,19 @@ struct Parts {
     sigma_px: f64,
     samples_learned: u64,
     frozen: bool,
-    accumulators: Vec<[f64; 3]>,
+    nodes: Vec<NodeStats>,
+    sections: Vec<Section>,
 }
 
-/// The version-1 payload (module docs). `None` when it is truncated, malformed or has bytes
-/// left over.
-fn payload_v1(r: &mut Reader) -> Option<Parts> {
+/// The header shared by versions 1 and 2: layout, sigma, samples learned, frozen.
+struct Head {
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+}
+
+fn payload_head(r: &mut Reader) -> Option<Head> {
     let pixels = r.u32()?;
     let fov_deg = r.f64()?;
     let detector = Detector::new(pixels, fov_deg).ok()?;
@@ -253,20 +330,81 @@ fn payload_v1(r: &mut Reader) -> Option<Parts> {
     let sigma_px = r.f64().filter(|s| s.is_finite() && *s > 0.0)?;
     let samples_learned = r.u64()?;
     let frozen = r.take::<1>()?[0] != 0;
-    let count = r.u64()?;
-    if count.checked_mul(24) != Some(r.bytes.len() as u64) {
-        return None;
-    }
-    let mut accumulators = Vec::with_capacity(count as usize);
-    for _ in 0..count {
-        accumulators.push([r.f64()?, r.f64()?, r.f64()?]);
-    }
-    Some(Parts {
+    Some(Head {
         config,
         sigma_px,
         samples_learned,
         frozen,
-        accumulators,
+    })
+}
+
+/// The version-1 payload (module docs), migrated to node statistics. `None` when it is
+/// truncated, malformed or has bytes left over.
+fn payload_v1(r: &mut Reader) -> Option<Parts> {
+    let head = payload_head(r)?;
+    let count = r.u64()?;
+    if count.checked_mul(24) != Some(r.bytes.len() as u64) {
+        return None;
+    }
+    let mut nodes = Vec::with_capacity(count as usize);
+    for _ in 0..count {
+        nodes.push(NodeStats::from_grnn_accumulators([
+            r.f64()?,
+            r.f64()?,
+            r.f64()?,
+        ]));
+    }
+    Some(Parts {
+        config: head.config,
+        sigma_px: head.sigma_px,
+        samples_learned: head.samples_learned,
+        frozen: head.frozen,
+        nodes,
+        sections: Vec::new(),
+    })
+}
+
+/// The version-2 payload (module docs). `None` when it is truncated, malformed or has bytes
+/// left over.
+fn payload_v2(r: &mut Reader) -> Option<Parts> {
+    let head = payload_head(r)?;
+    let count = r.u64()?;
+    if count.checked_mul(112)? > r.bytes.len() as u64 {
+        return None;
+    }
+    let mut nodes = Vec::with_capacity(count as usize);
+    for _ in 0..count {
+        let mut v = [0.0; 14];
+        for x in &mut v {
+            *x = r.f64()?;
+        }
+        nodes.push(NodeStats::from_array(v));
+    }
+    let section_count = r.u32()?;
+    let mut sections = Vec::new();
+    for _ in 0..section_count {
+        let tag = r.take::<4>()?;
+        let len = r.u64()?;
+        if len > r.bytes.len() as u64 {
+            return None;
+        }
+        let (bytes, rest) = r.bytes.split_at(len as usize);
+        r.bytes = rest;
+        sections.push(Section {
+            tag,
+            bytes: bytes.to_vec(),
+        });
+    }
+    if !r.bytes.is_empty() {
+        return None;
+    }
+    Some(Parts {
+        config: head.config,
+        sigma_px: head.sigma_px,
+        samples_learned: head.samples_learned,
+        frozen: head.frozen,
+        nodes,
+        sections,
     })
 }
 
@@ -279,12 +417,21 @@ pub fn previous_path(path: &Path) -> PathBuf {
 
 /// Write a checkpoint crash-safely (module docs), keeping the last good one as `PATH.prev`.
 pub fn save(path: &Path, model: &OnlineGrnn) -> Result<(), CheckpointError> {
+    save_with(path, model, &[])
+}
+
+/// [`save`] with sections.
+pub fn save_with(
+    path: &Path,
+    model: &OnlineGrnn,
+    sections: &[Section],
+) -> Result<(), CheckpointError> {
     let write_err = |source| CheckpointError::Write {
         path: path.to_path_buf(),
         source,
     };
     keep_as_previous(path).map_err(write_err)?;
-    write_atomic(path, &encode(model)).map_err(write_err)
+    write_atomic(path, &encode_with(model, sections)).map_err(write_err)
 }
 
 /// Make `PATH.prev` the current `PATH` without touching `PATH`: a hard link put in place by
@@ -390,7 +537,7 @@ impl CheckpointLock {
     }
 }
 
-fn load_one(path: &Path) -> Result<OnlineGrnn, CheckpointError> {
+fn load_one(path: &Path) -> Result<(OnlineGrnn, Vec<Section>), CheckpointError> {
     let read_err = |source| CheckpointError::Read {
         path: path.to_path_buf(),
         source,
@@ -401,7 +548,7 @@ fn load_one(path: &Path) -> Result<OnlineGrnn, CheckpointError> {
             path: path.to_path_buf(),
         });
     }
-    decode(path, &std::fs::read(path).map_err(read_err)?)
+    decode_with(path, &std::fs::read(path).map_err(read_err)?)
 }
 
 /// What [`load`] found.
@@ -409,6 +556,8 @@ fn load_one(path: &Path) -> Result<OnlineGrnn, CheckpointError> {
 pub struct Loaded {
     pub model: OnlineGrnn,
     pub from: PathBuf,
+    /// The file's sections, unknown tags included (module docs).
+    pub sections: Vec<Section>,
     /// Why a newer file was passed over, if one was.
     pub skipped: Option<CheckpointError>,
 }
@@ -418,24 +567,25 @@ pub struct Loaded {
 /// caller does not overwrite learned state it could not read.
 pub fn load(path: &Path, expected: &OnlineGrnnConfig) -> Result<Option<Loaded>, CheckpointError> {
     let prev = previous_path(path);
-    let check = |p: &Path| -> Result<OnlineGrnn, CheckpointError> {
-        let model = load_one(p)?;
+    let check = |p: &Path| -> Result<(OnlineGrnn, Vec<Section>), CheckpointError> {
+        let (model, sections) = load_one(p)?;
         if model.config() != expected {
             return Err(CheckpointError::Incompatible {
                 path: p.to_path_buf(),
                 detail: format!("file {:?}, configured {:?}", model.config(), expected),
             });
         }
-        Ok(model)
+        Ok((model, sections))
     };
     if !path.exists() && !prev.exists() {
         return Ok(None);
     }
     let first_error = match path.exists().then(|| check(path)) {
-        Some(Ok(model)) => {
+        Some(Ok((model, sections))) => {
             return Ok(Some(Loaded {
                 model,
                 from: path.to_path_buf(),
+                sections,
                 skipped: None,
             }))
         }
@@ -451,10 +601,11 @@ pub fn load(path: &Path, expected: &OnlineGrnnConfig) -> Result<Option<Loaded>, 
     };
     if prev.exists() {
         match check(&prev) {
-            Ok(model) => {
+            Ok((model, sections)) => {
                 return Ok(Some(Loaded {
                     model,
                     from: prev,
+                    sections,
                     skipped: first_error,
                 }))
             }
@@ -517,7 +668,7 @@ mod tests {
         // A corrupt file is never promoted to .prev.
         save(&path, &model(400)).unwrap();
         assert_eq!(
-            load_one(&previous_path(&path)).unwrap().samples_learned(),
+            load_one(&previous_path(&path)).unwrap().0.samples_learned(),
             100
         );
         // Truncation, wrong version, other layout: clear errors.
@@ -526,11 +677,11 @@ mod tests {
             load_one(&path),
             Err(CheckpointError::Checksum { .. })
         ));
-        let mut v2 = encode(&model(5));
-        v2[8] = 2;
+        let mut v3 = encode(&model(5));
+        v3[8] = 3;
         assert!(matches!(
-            decode(&path, &v2),
-            Err(CheckpointError::Version { found: 2, .. })
+            decode(&path, &v3),
+            Err(CheckpointError::Version { found: 3, .. })
         ));
         let other = OnlineGrnnConfig {
             max_grid_step_px: 16.0,
@@ -579,7 +730,7 @@ mod tests {
             );
             assert!(err.to_string().contains("reads versions 1 to"), "{err}");
         }
-        // Version 1 with bytes left over after its payload is malformed, not silently cut.
+        // Bytes left over after the payload are malformed, not silently cut.
         let mut long = bytes[..bytes.len() - 4].to_vec();
         long.push(0);
         let len = u64::from_le_bytes(long[12..20].try_into().unwrap()) + 1;
@@ -590,6 +741,46 @@ mod tests {
             decode(path, &long),
             Err(CheckpointError::Malformed { .. })
         ));
+    }
+
+    #[test]
+    fn sections_round_trip_and_unknown_tags_are_kept() {
+        let path = Path::new("s.ckpt");
+        let m = model(200);
+        let sections = vec![
+            Section {
+                tag: *b"ESEL",
+                bytes: vec![1, 2, 3],
+            },
+            Section {
+                tag: *b"ZZZZ",
+                bytes: vec![],
+            },
+            Section {
+                tag: *b"PHAS",
+                bytes: (0..=255).collect(),
+            },
+        ];
+        let bytes = encode_with(&m, &sections);
+        let (back, got) = decode_with(path, &bytes).unwrap();
+        assert_eq!(got, sections);
+        assert_eq!(back.node_stats(), m.node_stats());
+        assert_eq!(back.samples_learned(), 200);
+        // `encode` is `encode_with` no sections.
+        assert_eq!(decode_with(path, &encode(&m)).unwrap().1, vec![]);
+        // A section running past the end, or a section count too high: malformed, not a panic.
+        let body = &bytes[..bytes.len() - 4];
+        let tail = body.len() - 256 - 12;
+        for (at, value) in [(tail + 4, 0xFFu8), (tail - 12 - 15 - 4, 9)] {
+            let mut bad = body.to_vec();
+            bad[at] = value;
+            let crc = CRC32C.checksum(&bad);
+            bad.extend(crc.to_le_bytes());
+            assert!(
+                matches!(decode(path, &bad), Err(CheckpointError::Malformed { .. })),
+                "{at}"
+            );
+        }
     }
 
     #[test]

@@ -572,11 +572,16 @@ fn a_format_1_checkpoint_from_an_older_build_still_loads() {
     assert!(inspect_out.status.success());
     let then = std::fs::read_to_string(fixtures.join("inspect.txt")).unwrap();
     let now = String::from_utf8_lossy(&inspect_out.stdout).into_owned();
-    // The first line names the file, which is elsewhere now.
-    assert_eq!(
-        now.lines().skip(1).collect::<Vec<_>>(),
-        then.lines().skip(1).collect::<Vec<_>>()
-    );
+    // The first line names the file, which is elsewhere now; the memory line grew with format 2
+    // (node statistics and their lattices), which is the migration, not a change of meaning.
+    let meaning = |text: &str| -> Vec<String> {
+        text.lines()
+            .skip(1)
+            .filter(|l| !l.starts_with("memory"))
+            .map(str::to_string)
+            .collect()
+    };
+    assert_eq!(meaning(&now), meaning(&then));
     let grid = dir.join("grid.csv");
     let export = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
         .args(["model", "export-grid"])

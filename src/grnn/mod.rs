@@ -1,7 +1,8 @@
 //! The General Regression Neural Network of paper section 4 (Specht 1991).
 //!
 //! - [`exact`]: every sample kept, eq 20-21, the reference the others are measured against.
-//! - [`online`]: the bounded model for the live daemon, Specht's clustered form on a fixed grid.
+//! - [`online`]: the bounded model for the live daemon, Specht's clustered form on a fixed grid,
+//!   serving the GRNN or the local-linear fit from lattices of per-node moments.
 //! - [`sigma`]: the smoothing parameter: fixed, the schedule of eq 17-19, or leave-one-out.
 //! - [`local_linear`]: a local-linear variant that removes the estimator's bias at the field edges.
 //! - [`gauge`]: the rigid component a map learned without an outside attitude must not carry
@@ -78,6 +79,13 @@ impl InputScale {
     pub fn is_valid(&self) -> bool {
         self.as_array().iter().all(|s| s.is_finite() && *s >= 0.0)
     }
+}
+
+/// Effective sample count and standard error per axis at a point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Uncertainty {
+    pub n_eff: f64,
+    pub se_px: [f64; 2],
 }
 
 /// One learning sample: the measured centroid and covariates (GRNN input, eq 22) and the error

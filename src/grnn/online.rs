@@ -3,7 +3,11 @@
 //!
 //! Each centre `c_i` holds accumulators `A_i = sum Y` (both axes) and `B_i = sum 1` of the
 //! samples assigned to it, and the estimate is `sum A_i K(X - c_i) / sum B_i K(X - c_i)` with
-//! the Gaussian kernel of eq 21. Centres lie on a regular grid over the focal plane (and, when
+//! the Gaussian kernel of eq 21. Beside them each centre keeps the position and output moments
+//! of its samples ([`NodeStats`]: offsets from the centre, their squares, output times offset
+//! and squared outputs), from which a local-linear estimate (the plane fit of
+//! [`super::local_linear`], module [`LiveEstimator`]) and the uncertainty of contract 3
+//! ([`OnlineGrnn::uncertainty`]) come at the same bounded cost. Centres lie on a regular grid over the focal plane (and, when
 //! enabled, on coarse nodes along each covariate). A sample is shared between its neighbouring
 //! centres with linear (bilinear) weights, which keeps the binning error second order in the
 //! grid step instead of first.
@@ -21,8 +25,8 @@
 //! that learned both sample sets.
 
 use super::fastexp::exp_nonpositive;
-use super::gauge::{project_lattice, Gauge, RigidMotion};
-use super::{ErrorEstimator, InputScale, Sample};
+use super::gauge::{project_lattice, Gauge, RigidFit, RigidMotion};
+use super::{ErrorEstimator, InputScale, Sample, Uncertainty};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
@@ -100,7 +104,8 @@ impl OnlineGrnnConfig {
     pub fn memory_bytes(&self) -> usize {
         let g = self.nodes_per_side();
         let bins: usize = self.covariate_axes.iter().map(|a| a.nodes.max(1)).product();
-        2 * bins * g * g * std::mem::size_of::<[f64; 3]>()
+        // Node statistics plus the three lattices (kernel sums, moment sums, local-linear sums).
+        bins * g * g * BYTES_PER_NODE
     }
 
     /// Check the layout, naming the first setting that is wrong.
@@ -134,6 +139,12 @@ impl OnlineGrnnConfig {
     }
 }
 
+/// Storage per centre: its [`NodeStats`] and the three lattices built from them at refresh.
+const BYTES_PER_NODE: usize = std::mem::size_of::<NodeStats>()
+    + std::mem::size_of::<[f64; 3]>()
+    + std::mem::size_of::<[f64; 6]>()
+    + std::mem::size_of::<[f64; 12]>();
+
 /// Largest model the daemon agrees to build (512 MiB).
 pub const MAX_MODEL_BYTES: usize = 512 << 20;
 
@@ -162,6 +173,141 @@ pub enum LearnOutcome {
     Rejected,
 }
 
+/// The statistics one centre keeps of the samples assigned to it (SPEC contract 2), each sample
+/// entering with its bilinear weight `w` and its offset `d = x - x_node` from the centre (px).
+/// Everything an estimate needs is a kernel sum of these, so they are the model's state.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct NodeStats {
+    /// `S0 = sum w` (the GRNN's `B`).
+    pub s0: f64,
+    /// `S1 = sum w d`, `[x, y]`.
+    pub s1: [f64; 2],
+    /// `S2 = sum w d d^T` as `[xx, xy, yy]`.
+    pub s2: [f64; 3],
+    /// `E = sum w e`, one per output axis (the GRNN's `A1, A2`).
+    pub e: [f64; 2],
+    /// `EX[a][k] = sum w e_a d_k`: output axis `a` times offset component `k`.
+    pub ex: [[f64; 2]; 2],
+    /// `Q = sum w e^2`, one per output axis.
+    pub q: [f64; 2],
+}
+
+impl NodeStats {
+    /// Add one (piece of a) sample.
+    fn add(&mut self, w: f64, d: [f64; 2], e: [f64; 2]) {
+        self.s0 += w;
+        self.s1[0] += w * d[0];
+        self.s1[1] += w * d[1];
+        self.s2[0] += w * d[0] * d[0];
+        self.s2[1] += w * d[0] * d[1];
+        self.s2[2] += w * d[1] * d[1];
+        for a in 0..2 {
+            self.e[a] += w * e[a];
+            self.ex[a][0] += w * e[a] * d[0];
+            self.ex[a][1] += w * e[a] * d[1];
+            self.q[a] += w * e[a] * e[a];
+        }
+    }
+
+    /// Add another node's statistics (a merge).
+    fn absorb(&mut self, o: &NodeStats) {
+        self.s0 += o.s0;
+        for k in 0..2 {
+            self.s1[k] += o.s1[k];
+            self.e[k] += o.e[k];
+            self.q[k] += o.q[k];
+            self.ex[k][0] += o.ex[k][0];
+            self.ex[k][1] += o.ex[k][1];
+        }
+        for k in 0..3 {
+            self.s2[k] += o.s2[k];
+        }
+    }
+
+    /// The statistics a format-1 checkpoint's `[A1, A2, B]` stand for when every sample sat at
+    /// its centre and the outputs had no spread within a centre (contract 1): first and second
+    /// moments zero, `Q = A^2 / B`.
+    pub fn from_grnn_accumulators(a: [f64; 3]) -> Self {
+        let q = |v: f64| if a[2] > 0.0 { v * v / a[2] } else { 0.0 };
+        Self {
+            s0: a[2],
+            e: [a[0], a[1]],
+            q: [q(a[0]), q(a[1])],
+            ..Self::default()
+        }
+    }
+
+    /// The values in a fixed order (checkpoints): `s0, s1, s2, e, ex[0], ex[1], q`.
+    pub fn to_array(&self) -> [f64; 14] {
+        [
+            self.s0,
+            self.s1[0],
+            self.s1[1],
+            self.s2[0],
+            self.s2[1],
+            self.s2[2],
+            self.e[0],
+            self.e[1],
+            self.ex[0][0],
+            self.ex[0][1],
+            self.ex[1][0],
+            self.ex[1][1],
+            self.q[0],
+            self.q[1],
+        ]
+    }
+
+    /// The inverse of [`Self::to_array`].
+    pub fn from_array(v: [f64; 14]) -> Self {
+        Self {
+            s0: v[0],
+            s1: [v[1], v[2]],
+            s2: [v[3], v[4], v[5]],
+            e: [v[6], v[7]],
+            ex: [[v[8], v[9]], [v[10], v[11]]],
+            q: [v[12], v[13]],
+        }
+    }
+}
+
+/// Which estimate the bounded model serves from its lattices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LiveEstimator {
+    /// The clustered GRNN, eq 20-21 (a locally constant fit).
+    Grnn,
+    /// The local-linear fit with the same kernel weights ([`super::local_linear`]).
+    LocalLinear,
+}
+
+impl LiveEstimator {
+    /// The name used in configuration, logs and metrics.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Grnn => "grnn",
+            Self::LocalLinear => "local-linear",
+        }
+    }
+
+    /// The estimator of a name, if it is one.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "grnn" => Some(Self::Grnn),
+            "local-linear" => Some(Self::LocalLinear),
+            _ => None,
+        }
+    }
+
+    /// The checkpoint section `ESEL` ([`crate::checkpoint`]): the name in UTF-8.
+    pub fn to_bytes(self) -> Vec<u8> {
+        self.name().as_bytes().to_vec()
+    }
+
+    /// The inverse of [`Self::to_bytes`]; `None` for anything else.
+    pub fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        std::str::from_utf8(bytes).ok().and_then(Self::parse)
+    }
+}
+
 /// The bounded online GRNN.
 #[derive(Debug, Clone)]
 pub struct OnlineGrnn {
@@ -170,15 +316,21 @@ pub struct OnlineGrnn {
     origin_px: f64,
     step_px: f64,
     bins: usize,
-    /// `[A1, A2, B]` per centre: index `bin * side^2 + iy * side + ix`.
-    accumulators: Vec<[f64; 3]>,
+    /// Per centre: index `bin * side^2 + iy * side + ix`.
+    stats: Vec<NodeStats>,
     samples_learned: u64,
     samples_frozen_out: u64,
     samples_rejected: u64,
     frozen: bool,
     sigma_px: f64,
-    /// Kernel sums at the nodes for `lattice_sigma_px`, same indexing as `accumulators`.
+    /// GRNN kernel sums `[N1, N2, D]` at the nodes for `lattice_sigma_px` (gauge applied), same
+    /// indexing as `stats`.
     lattice: Vec<[f64; 3]>,
+    /// Raw kernel sums `[D, N1, N2, Q1, Q2, D2]` (no gauge): `D2` is the sum with the squared
+    /// kernel, for the effective sample count ([`OnlineGrnn::uncertainty`]).
+    moments: Vec<[f64; 6]>,
+    /// Local-linear kernel sums ([`LL_TERMS`]), built only while that estimator is served.
+    plane: Vec<[f64; 12]>,
     lattice_sigma_px: f64,
     learned_at_refresh: u64,
     /// Whether the lattice was built from any data (learned samples or a prior).
@@ -187,6 +339,203 @@ pub struct OnlineGrnn {
     gauge: Gauge,
     /// Per covariate bin, the rigid motion the last refresh removed (zero when free).
     gauge_removed: Vec<RigidMotion>,
+    /// The estimator the next refresh builds, and the one the current lattices serve.
+    estimator: LiveEstimator,
+    lattice_estimator: LiveEstimator,
+    /// Shrinkage scale in effective samples (0 = off): see [`OnlineGrnn::set_shrink_n_eff`].
+    shrink_n_eff: f64,
+}
+
+/// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
+const K_PLAIN: usize = 0;
+const K_FIRST: usize = 1;
+const K_SECOND: usize = 2;
+const K_SQUARED: usize = 3;
+
+/// Kernel taps of the four shapes for offsets `-width..=width` lattice steps.
+struct Taps {
+    width: usize,
+    values: [Vec<f64>; 4],
+}
+
+impl Taps {
+    fn new(sigma: f64, step: f64, width: usize) -> Self {
+        let shape = |kind: usize| -> Vec<f64> {
+            (0..=2 * width)
+                .map(|i| {
+                    let u = (i as f64 - width as f64) * step;
+                    let k = exp_nonpositive(-u * u / (2.0 * sigma * sigma));
+                    match kind {
+                        K_PLAIN => k,
+                        K_FIRST => u * k,
+                        K_SECOND => u * u * k,
+                        _ => k * k,
+                    }
+                })
+                .collect()
+        };
+        Self {
+            width,
+            values: [shape(0), shape(1), shape(2), shape(3)],
+        }
+    }
+}
+
+/// The GRNN and uncertainty sums `[D, N1, N2, Q1, Q2, D2]`: channel -> (statistic, x shape),
+/// and each output is that channel with the same shape along y.
+const MOMENT_CHANNELS: [usize; 6] = [K_PLAIN, K_PLAIN, K_PLAIN, K_PLAIN, K_PLAIN, K_SQUARED];
+
+fn moment_inputs(n: &NodeStats) -> [f64; 6] {
+    [n.s0, n.e[0], n.e[1], n.q[0], n.q[1], n.s0]
+}
+
+const MOMENT_TERMS: [(usize, usize, usize, f64); 6] = [
+    (0, 0, K_PLAIN, 1.0),
+    (1, 1, K_PLAIN, 1.0),
+    (2, 2, K_PLAIN, 1.0),
+    (3, 3, K_PLAIN, 1.0),
+    (4, 4, K_PLAIN, 1.0),
+    (5, 5, K_SQUARED, 1.0),
+];
+
+/// Local-linear sums at a node `q`, with `v = x - q` the full offset of a sample from the node
+/// (`v = u + d`: node-to-node offset `u = c - q` plus the offset `d` within its centre) and `K`
+/// the kernel at the sample's centre:
+/// `[M00, M0x, M0y, Mxx, Mxy, Myy] = sum K w [1, vx, vy, vx^2, vx vy, vy^2]` and, per axis,
+/// `[R0, Rx, Ry] = sum K w e [1, vx, vy]` (outputs 6..9 and 9..12). Expanding `v = u + d` turns
+/// each into convolutions of the node statistics with `k`, `u k` and `u^2 k` per axis; the x pass
+/// makes the 18 channels below and the y pass combines them ([`LL_TERMS`]).
+const LL_CHANNELS: [usize; 18] = [
+    K_PLAIN, K_FIRST, K_SECOND, // S0
+    K_PLAIN, K_FIRST, // S1x
+    K_PLAIN, K_FIRST, // S1y
+    K_PLAIN, K_PLAIN, K_PLAIN, // S2 xx, xy, yy
+    K_PLAIN, K_FIRST, K_PLAIN, K_PLAIN, // E1, E1, EX1x, EX1y
+    K_PLAIN, K_FIRST, K_PLAIN, K_PLAIN, // E2, E2, EX2x, EX2y
+];
+
+fn ll_inputs(n: &NodeStats) -> [f64; 18] {
+    [
+        n.s0, n.s0, n.s0, n.s1[0], n.s1[0], n.s1[1], n.s1[1], n.s2[0], n.s2[1], n.s2[2], n.e[0],
+        n.e[0], n.ex[0][0], n.ex[0][1], n.e[1], n.e[1], n.ex[1][0], n.ex[1][1],
+    ]
+}
+
+/// `(output, x channel, y shape, coefficient)`.
+const LL_TERMS: [(usize, usize, usize, f64); 25] = [
+    (0, 0, K_PLAIN, 1.0),  // M00 = S0 k k
+    (1, 1, K_PLAIN, 1.0),  // M0x = S0 ux + S1x
+    (1, 3, K_PLAIN, 1.0),
+    (2, 0, K_FIRST, 1.0),  // M0y = S0 uy + S1y
+    (2, 5, K_PLAIN, 1.0),
+    (3, 2, K_PLAIN, 1.0),  // Mxx = S0 ux^2 + 2 S1x ux + S2xx
+    (3, 4, K_PLAIN, 2.0),
+    (3, 7, K_PLAIN, 1.0),
+    (4, 1, K_FIRST, 1.0),  // Mxy = S0 ux uy + S1x uy + S1y ux + S2xy
+    (4, 3, K_FIRST, 1.0),
+    (4, 6, K_PLAIN, 1.0),
+    (4, 8, K_PLAIN, 1.0),
+    (5, 0, K_SECOND, 1.0), // Myy = S0 uy^2 + 2 S1y uy + S2yy
+    (5, 5, K_FIRST, 2.0),
+    (5, 9, K_PLAIN, 1.0),
+    (6, 10, K_PLAIN, 1.0), // R0 = E
+    (7, 11, K_PLAIN, 1.0), // Rx = E ux + EXx
+    (7, 12, K_PLAIN, 1.0),
+    (8, 10, K_FIRST, 1.0), // Ry = E uy + EXy
+    (8, 13, K_PLAIN, 1.0),
+    (9, 14, K_PLAIN, 1.0), // the same for axis 2
+    (10, 15, K_PLAIN, 1.0),
+    (10, 16, K_PLAIN, 1.0),
+    (11, 14, K_FIRST, 1.0),
+    (11, 17, K_PLAIN, 1.0),
+];
+
+/// Separable convolution of one covariate bin's node statistics: along x with each channel's
+/// shape, then along y, each output a sum of `terms` over the x channels.
+fn convolve<const I: usize, const O: usize>(
+    stats: &[NodeStats],
+    side: usize,
+    taps: &Taps,
+    inputs: impl Fn(&NodeStats) -> [f64; I],
+    channels: &[usize; I],
+    terms: &[(usize, usize, usize, f64)],
+    out: &mut [[f64; O]],
+) {
+    let w = taps.width;
+    let picked: Vec<[f64; I]> = stats.iter().map(&inputs).collect();
+    let mut along_x = vec![[0.0; I]; side * side];
+    for iy in 0..side {
+        let row = &picked[iy * side..(iy + 1) * side];
+        for qx in 0..side {
+            let (lo, hi) = (qx.saturating_sub(w), (qx + w).min(side - 1));
+            let mut s = [0.0; I];
+            for (ix, a) in row.iter().enumerate().take(hi + 1).skip(lo) {
+                let t = ix + w - qx;
+                for c in 0..I {
+                    s[c] += taps.values[channels[c]][t] * a[c];
+                }
+            }
+            along_x[iy * side + qx] = s;
+        }
+    }
+    for qy in 0..side {
+        let (lo, hi) = (qy.saturating_sub(w), (qy + w).min(side - 1));
+        for qx in 0..side {
+            let mut s = [0.0; O];
+            for iy in lo..=hi {
+                let t = iy + w - qy;
+                let a = &along_x[iy * side + qx];
+                for &(o, c, kind, coeff) in terms {
+                    s[o] += coeff * taps.values[kind][t] * a[c];
+                }
+            }
+            out[qy * side + qx] = s;
+        }
+    }
+}
+
+/// Move local-linear sums taken about a node to a point `delta = node - point` away: the
+/// offsets `v` become `v + delta` (the kernel weights stay those of the node).
+fn shift_plane_sums(m: &[f64; 12], delta: [f64; 2]) -> [f64; 12] {
+    let [dx, dy] = delta;
+    let mut s = *m;
+    s[1] = m[1] + dx * m[0];
+    s[2] = m[2] + dy * m[0];
+    s[3] = m[3] + 2.0 * dx * m[1] + dx * dx * m[0];
+    s[4] = m[4] + dx * m[2] + dy * m[1] + dx * dy * m[0];
+    s[5] = m[5] + 2.0 * dy * m[2] + dy * dy * m[0];
+    for r in [6, 9] {
+        s[r + 1] = m[r + 1] + dx * m[r];
+        s[r + 2] = m[r + 2] + dy * m[r];
+    }
+    s
+}
+
+/// The local-linear estimate from sums about the query point: the intercept `a` of the weighted
+/// least-squares plane `e ~ a + b . v` (the normal equations
+/// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]`, offsets in units of
+/// sigma with the ridge of [`super::local_linear`] on the slope terms), by the first row of the
+/// cofactor inverse. The GRNN value `R0 / M00` (eq 20-21) where the plane is not determined
+/// (determinant below `1e-12 M00^3`: fewer than three well-spread centres within reach).
+fn plane_intercept(m: &[f64; 12], sigma: f64) -> [f64; 2] {
+    let s = 1.0 / sigma;
+    let ridge = 1e-9 * m[0];
+    let (m00, m01, m02) = (m[0], m[1] * s, m[2] * s);
+    let (m11, m12, m22) = (m[3] * s * s + ridge, m[4] * s * s, m[5] * s * s + ridge);
+    let c0 = m11 * m22 - m12 * m12;
+    let c1 = m02 * m12 - m01 * m22;
+    let c2 = m01 * m12 - m11 * m02;
+    let det = m00 * c0 + m01 * c1 + m02 * c2;
+    let mut out = [m[6] / m00, m[9] / m00];
+    if det > 1e-12 * m00 * m00 * m00 && det.is_finite() {
+        for (a, r) in [6, 9].into_iter().enumerate() {
+            let v = (c0 * m[r] + c1 * m[r + 1] * s + c2 * m[r + 2] * s) / det;
+            if v.is_finite() {
+                out[a] = v;
+            }
+        }
+    }
+    out
 }
 
 impl OnlineGrnn {
@@ -202,18 +551,23 @@ impl OnlineGrnn {
             origin_px: -half,
             step_px: 2.0 * half / (side - 1) as f64,
             bins,
-            accumulators: vec![[0.0; 3]; bins * side * side],
+            stats: vec![NodeStats::default(); bins * side * side],
             samples_learned: 0,
             samples_frozen_out: 0,
             samples_rejected: 0,
             frozen: false,
             sigma_px,
             lattice: vec![[0.0; 3]; bins * side * side],
+            moments: vec![[0.0; 6]; bins * side * side],
+            plane: Vec::new(),
             lattice_sigma_px: sigma_px,
             learned_at_refresh: 0,
             lattice_has_data: false,
             gauge: Gauge::Free,
             gauge_removed: vec![RigidMotion::default(); bins],
+            estimator: LiveEstimator::Grnn,
+            lattice_estimator: LiveEstimator::Grnn,
+            shrink_n_eff: 0.0,
         })
     }
 
@@ -225,6 +579,18 @@ impl OnlineGrnn {
     /// Actual grid step (px).
     pub fn grid_step_px(&self) -> f64 {
         self.step_px
+    }
+
+    /// The lattice: `(nodes per side, origin px, step px, covariate bins)`; node `(ix, iy)` of
+    /// bin `b` sits at `origin + (ix, iy) step` and is entry `b side^2 + iy side + ix` of
+    /// [`Self::node_stats`].
+    pub fn lattice_geometry(&self) -> (usize, f64, f64, usize) {
+        (self.side, self.origin_px, self.step_px, self.bins)
+    }
+
+    /// The statistics of every centre (contract 2), indexed as [`Self::lattice_geometry`] says.
+    pub fn node_stats(&self) -> &[NodeStats] {
+        &self.stats
     }
 
     /// Samples learned so far.
@@ -272,6 +638,35 @@ impl OnlineGrnn {
         self.sigma_px = sigma_px;
     }
 
+    /// The estimator the next refresh builds.
+    pub fn estimator(&self) -> LiveEstimator {
+        self.estimator
+    }
+
+    /// The estimator the current estimate comes from.
+    pub fn lattice_estimator(&self) -> LiveEstimator {
+        self.lattice_estimator
+    }
+
+    /// Choose the estimator for the next refresh (like sigma, it takes effect there).
+    pub fn set_estimator(&mut self, estimator: LiveEstimator) {
+        self.estimator = estimator;
+    }
+
+    /// The shrinkage scale in effective samples (0 = off).
+    pub fn shrink_n_eff(&self) -> f64 {
+        self.shrink_n_eff
+    }
+
+    /// Shrink every estimate toward zero by `n^2 / (n^2 + n0^2)`, with `n` the effective sample
+    /// count at the query ([`Self::uncertainty`]) and `n0` this scale: a factor near 1 where
+    /// many samples are in reach, falling smoothly to 0 where almost none are. A prior seeded
+    /// with [`Self::learn_prior`] counts toward `n` with its weight, so where only the prior is
+    /// in reach the estimate stays the prior's. `0` (or any value not above 0) switches it off.
+    pub fn set_shrink_n_eff(&mut self, n0: f64) {
+        self.shrink_n_eff = if n0.is_finite() && n0 > 0.0 { n0 } else { 0.0 };
+    }
+
     /// The gauge the estimate is built in.
     pub fn gauge(&self) -> Gauge {
         self.gauge
@@ -291,29 +686,35 @@ impl OnlineGrnn {
 
     /// Bytes held by the model's storage.
     pub fn memory_bytes(&self) -> usize {
-        (self.accumulators.capacity() + self.lattice.capacity()) * std::mem::size_of::<[f64; 3]>()
+        self.stats.capacity() * std::mem::size_of::<NodeStats>()
+            + self.lattice.capacity() * std::mem::size_of::<[f64; 3]>()
+            + self.moments.capacity() * std::mem::size_of::<[f64; 6]>()
+            + self.plane.capacity() * std::mem::size_of::<[f64; 12]>()
     }
 
-    /// The accumulators `[A1, A2, B]`, for checkpoints.
-    pub fn accumulators(&self) -> &[[f64; 3]] {
-        &self.accumulators
+    /// The GRNN's accumulators `[A1, A2, B]` of every centre (`[e[0], e[1], s0]`).
+    pub fn accumulators(&self) -> Vec<[f64; 3]> {
+        self.stats.iter().map(|n| [n.e[0], n.e[1], n.s0]).collect()
     }
 
-    /// Rebuild a model from checkpointed state; `None` if the accumulator count does not fit.
+    /// Rebuild a model from checkpointed state; `None` if the node count does not fit or a
+    /// value is not finite.
     pub fn from_parts(
         config: OnlineGrnnConfig,
         sigma_px: f64,
-        accumulators: Vec<[f64; 3]>,
+        stats: Vec<NodeStats>,
         samples_learned: u64,
         frozen: bool,
     ) -> Result<Option<Self>, OnlineConfigError> {
         let mut model = Self::new(config, sigma_px)?;
-        if accumulators.len() != model.accumulators.len()
-            || accumulators.iter().flatten().any(|v| !v.is_finite())
+        if stats.len() != model.stats.len()
+            || stats
+                .iter()
+                .any(|n| n.to_array().iter().any(|v| !v.is_finite()))
         {
             return Ok(None);
         }
-        model.accumulators = accumulators;
+        model.stats = stats;
         model.samples_learned = samples_learned;
         model.frozen = frozen;
         model.refresh();
@@ -374,105 +775,99 @@ impl OnlineGrnn {
     }
 
     /// Share `weight` of a sample between its neighbouring centres (bilinear in position, linear
-    /// along each enabled covariate axis) and add it to their accumulators.
+    /// along each enabled covariate axis) and add it to their statistics.
     fn splat(&mut self, sample: &Sample, weight: f64) {
         let (ix, tx) = self.spatial_locate(sample.x_meas_px);
         let (iy, ty) = self.spatial_locate(sample.y_meas_px);
         let (corners, count) = self.covariate_corners(&sample.covariates);
         let area = self.side * self.side;
-        let [y1, y2] = sample.error_px;
+        let cx = self.origin_px + ix as f64 * self.step_px;
+        let cy = self.origin_px + iy as f64 * self.step_px;
+        let (dx, dy) = (sample.x_meas_px - cx, sample.y_meas_px - cy);
+        let step = self.step_px;
         for &(bin, wc) in &corners[..count] {
             let base = bin * area + iy * self.side + ix;
-            for (offset, w) in [
-                (0, (1.0 - tx) * (1.0 - ty)),
-                (1, tx * (1.0 - ty)),
-                (self.side, (1.0 - tx) * ty),
-                (self.side + 1, tx * ty),
+            for (offset, w, d) in [
+                (0, (1.0 - tx) * (1.0 - ty), [dx, dy]),
+                (1, tx * (1.0 - ty), [dx - step, dy]),
+                (self.side, (1.0 - tx) * ty, [dx, dy - step]),
+                (self.side + 1, tx * ty, [dx - step, dy - step]),
             ] {
-                let w = w * wc * weight;
-                let acc = &mut self.accumulators[base + offset];
-                acc[0] += w * y1;
-                acc[1] += w * y2;
-                acc[2] += w;
+                self.stats[base + offset].add(w * wc * weight, d, sample.error_px);
             }
         }
     }
 
-    /// Add another model's accumulators to this one (same layout required).
+    /// Add another model's statistics to this one (same layout required).
     pub fn merge(&mut self, other: &OnlineGrnn) -> Result<(), OnlineConfigError> {
         if self.config != other.config {
             return Err(OnlineConfigError::LayoutMismatch);
         }
-        for (a, b) in self.accumulators.iter_mut().zip(&other.accumulators) {
-            for k in 0..3 {
-                a[k] += b[k];
-            }
+        for (a, b) in self.stats.iter_mut().zip(&other.stats) {
+            a.absorb(b);
         }
         self.samples_learned = self.samples_learned.saturating_add(other.samples_learned);
         self.refresh();
         Ok(())
     }
 
-    /// Rebuild the lattice of kernel sums from the accumulators at the current sigma: a separable
-    /// Gaussian convolution along x, then along y, for every covariate bin.
+    /// Rebuild the lattices of kernel sums from the node statistics at the current sigma, for
+    /// the current estimator: separable Gaussian convolutions along x, then along y, for every
+    /// covariate bin. The GRNN and uncertainty sums always; the local-linear sums while that
+    /// estimator is chosen (about four times the work).
     pub fn refresh(&mut self) {
         let side = self.side;
         let sigma = self.sigma_px.max(1e-9);
         let reach = ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma / self.step_px).ceil() as usize;
-        let width = reach.min(side - 1);
-        let taps: Vec<f64> = (0..=width)
-            .map(|d| {
-                let dist = d as f64 * self.step_px;
-                exp_nonpositive(-dist * dist / (2.0 * sigma * sigma))
-            })
-            .collect();
+        let taps = Taps::new(sigma, self.step_px, reach.min(side - 1));
         let area = side * side;
-        let mut along_x = vec![[0.0; 3]; area];
+        let local_linear = self.estimator == LiveEstimator::LocalLinear;
+        if local_linear {
+            self.plane.resize(self.stats.len(), [0.0; 12]);
+        } else {
+            self.plane = Vec::new();
+        }
         for bin in 0..self.bins {
-            let acc = &self.accumulators[bin * area..(bin + 1) * area];
-            for iy in 0..side {
-                let row = &acc[iy * side..(iy + 1) * side];
-                for qx in 0..side {
-                    let lo = qx.saturating_sub(width);
-                    let hi = (qx + width).min(side - 1);
-                    let mut s = [0.0; 3];
-                    for (ix, a) in row.iter().enumerate().take(hi + 1).skip(lo) {
-                        let w = taps[ix.abs_diff(qx)];
-                        s[0] += w * a[0];
-                        s[1] += w * a[1];
-                        s[2] += w * a[2];
-                    }
-                    along_x[iy * side + qx] = s;
-                }
+            let range = bin * area..(bin + 1) * area;
+            let stats = &self.stats[range.clone()];
+            let moments = &mut self.moments[range.clone()];
+            convolve(
+                stats,
+                side,
+                &taps,
+                moment_inputs,
+                &MOMENT_CHANNELS,
+                &MOMENT_TERMS,
+                moments,
+            );
+            let out = &mut self.lattice[range.clone()];
+            for (l, m) in out.iter_mut().zip(moments.iter()) {
+                *l = [m[1], m[2], m[0]];
             }
-            let out = &mut self.lattice[bin * area..(bin + 1) * area];
-            for qy in 0..side {
-                let lo = qy.saturating_sub(width);
-                let hi = (qy + width).min(side - 1);
-                for qx in 0..side {
-                    let mut s = [0.0; 3];
-                    for iy in lo..=hi {
-                        let w = taps[iy.abs_diff(qy)];
-                        let a = along_x[iy * side + qx];
-                        s[0] += w * a[0];
-                        s[1] += w * a[1];
-                        s[2] += w * a[2];
+            let removed = if local_linear {
+                let plane = &mut self.plane[range];
+                convolve(stats, side, &taps, ll_inputs, &LL_CHANNELS, &LL_TERMS, plane);
+                match self.gauge {
+                    Gauge::Free => None,
+                    Gauge::RigidFree => {
+                        project_plane(plane, side, self.origin_px, self.step_px, sigma)
                     }
-                    out[qy * side + qx] = s;
                 }
-            }
-            self.gauge_removed[bin] = match self.gauge {
-                Gauge::Free => RigidMotion::default(),
-                // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
-                Gauge::RigidFree => {
-                    project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
-                        .unwrap_or_default()
+            } else {
+                match self.gauge {
+                    Gauge::Free => None,
+                    // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
+                    Gauge::RigidFree => {
+                        project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
+                    }
                 }
             };
+            self.gauge_removed[bin] = removed.unwrap_or_default();
         }
         self.lattice_sigma_px = sigma;
+        self.lattice_estimator = self.estimator;
         self.learned_at_refresh = self.samples_learned;
-        self.lattice_has_data = self.accumulators.iter().any(|a| a[2] > 0.0);
+        self.lattice_has_data = self.stats.iter().any(|a| a.s0 > 0.0);
     }
 
     /// Covariate kernel weight of bin `bin` for a query (Gaussian in scaled covariate space).
@@ -495,13 +890,51 @@ impl OnlineGrnn {
         exp_nonpositive(-exponent / (2.0 * sigma * sigma))
     }
 
-    /// Interpolated lattice sums at a query.
-    fn lattice_sums(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 3] {
+    /// Bilinear interpolation of a lattice at a query, summed over the covariate bins with
+    /// their kernel weights (`weight_power` 2 for sums of the squared kernel).
+    fn interpolate<const N: usize>(
+        &self,
+        lattice: &[[f64; N]],
+        x_px: f64,
+        y_px: f64,
+        p: &Covariates,
+        weight_power: i32,
+    ) -> [f64; N] {
         let (ix, tx) = self.spatial_locate(x_px);
         let (iy, ty) = self.spatial_locate(y_px);
         let side = self.side;
         let area = side * side;
-        let mut total = [0.0; 3];
+        let mut total = [0.0; N];
+        for bin in 0..self.bins {
+            let wc = if self.bins == 1 {
+                1.0
+            } else {
+                self.covariate_weight(bin, p, self.lattice_sigma_px)
+                    .powi(weight_power)
+            };
+            let base = bin * area + iy * side + ix;
+            let l = lattice;
+            for k in 0..N {
+                let v = (1.0 - ty) * ((1.0 - tx) * l[base][k] + tx * l[base + 1][k])
+                    + ty * ((1.0 - tx) * l[base + side][k] + tx * l[base + side + 1][k]);
+                total[k] += wc * v;
+            }
+        }
+        total
+    }
+
+    /// Local-linear sums about the query: each of the four surrounding nodes' sums moved to the
+    /// query ([`shift_plane_sums`]), then interpolated bilinearly as the GRNN's sums are.
+    fn plane_sums(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 12] {
+        let (ix, tx) = self.spatial_locate(x_px);
+        let (iy, ty) = self.spatial_locate(y_px);
+        let side = self.side;
+        let area = side * side;
+        let cx = self.origin_px + ix as f64 * self.step_px;
+        let cy = self.origin_px + iy as f64 * self.step_px;
+        let (dx, dy) = (cx - x_px, cy - y_px);
+        let step = self.step_px;
+        let mut total = [0.0; 12];
         for bin in 0..self.bins {
             let wc = if self.bins == 1 {
                 1.0
@@ -509,14 +942,66 @@ impl OnlineGrnn {
                 self.covariate_weight(bin, p, self.lattice_sigma_px)
             };
             let base = bin * area + iy * side + ix;
-            let l = &self.lattice;
-            for k in 0..3 {
-                let v = (1.0 - ty) * ((1.0 - tx) * l[base][k] + tx * l[base + 1][k])
-                    + ty * ((1.0 - tx) * l[base + side][k] + tx * l[base + side + 1][k]);
-                total[k] += wc * v;
+            for (offset, w, delta) in [
+                (0, (1.0 - tx) * (1.0 - ty), [dx, dy]),
+                (1, tx * (1.0 - ty), [dx + step, dy]),
+                (side, (1.0 - tx) * ty, [dx, dy + step]),
+                (side + 1, tx * ty, [dx + step, dy + step]),
+            ] {
+                let s = shift_plane_sums(&self.plane[base + offset], delta);
+                let w = w * wc;
+                for k in 0..12 {
+                    total[k] += w * s[k];
+                }
             }
         }
         total
+    }
+
+    /// The estimate before shrinkage.
+    fn raw_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
+        match self.lattice_estimator {
+            LiveEstimator::LocalLinear if !self.plane.is_empty() => {
+                let m = self.plane_sums(x_px, y_px, p);
+                if m[0] > TINY_DENOMINATOR {
+                    Some(plane_intercept(&m, self.lattice_sigma_px))
+                } else {
+                    self.direct_estimate(x_px, y_px, p)
+                }
+            }
+            _ => {
+                let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p, 1);
+                if d > TINY_DENOMINATOR {
+                    Some([n1 / d, n2 / d])
+                } else {
+                    self.direct_estimate(x_px, y_px, p)
+                }
+            }
+        }
+    }
+
+    /// Effective sample count and standard error per axis at a query (contract 3), from the
+    /// current lattices. With the kernel weights `K_i` of eq 21 the estimate is a weighted mean
+    /// whose effective count is `n_eff = (sum K_i)^2 / sum K_i^2` (each centre's samples taken
+    /// at its position, so `sum K_i^2 = sum_c K(c)^2 S0_c`); the local residual variance per
+    /// axis is `s^2 = sum K Q / sum K S0 - (sum K E / sum K S0)^2` (the spread of the outputs
+    /// about the local mean, which includes the signal's own variation across the kernel, so it
+    /// errs on the large side), and `se = s / sqrt(n_eff)`. `None` where no data are in reach.
+    pub fn uncertainty(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<Uncertainty> {
+        if !self.lattice_has_data || !x_px.is_finite() || !y_px.is_finite() {
+            return None;
+        }
+        let [d, n1, n2, q1, q2, _] = self.interpolate(&self.moments, x_px, y_px, p, 1);
+        let d2 = self.interpolate(&self.moments, x_px, y_px, p, 2)[5];
+        if !(d > TINY_DENOMINATOR && d2 > 0.0) {
+            return None;
+        }
+        let n_eff = d * d / d2;
+        let se = |n: f64, q: f64| ((q / d - (n / d).powi(2)).max(0.0) / n_eff).sqrt();
+        Some(Uncertainty {
+            n_eff,
+            se_px: [se(n1, q1), se(n2, q2)],
+        })
     }
 
     /// Exact clustered-GRNN estimate at a query with shifted exponents (the slow path, used when
@@ -543,7 +1028,7 @@ impl OnlineGrnn {
             }
             d2
         };
-        let occupied = || (0..self.accumulators.len()).filter(|&k| self.accumulators[k][2] > 0.0);
+        let occupied = || (0..self.stats.len()).filter(|&k| self.stats[k].s0 > 0.0);
         let d2_min = occupied().map(node_distance).fold(f64::INFINITY, f64::min);
         if !d2_min.is_finite() {
             return None;
@@ -551,15 +1036,58 @@ impl OnlineGrnn {
         let mut sums = [0.0; 3];
         for k in occupied() {
             let w = exp_nonpositive(-(node_distance(k) - d2_min) / (2.0 * sigma * sigma));
-            let a = self.accumulators[k];
+            let a = &self.stats[k];
             // The same gauge as the lattice: each bin's removed rigid motion, weighted by count.
             let g = self.gauge_removed[k / area].at(x_px, y_px);
-            sums[0] += w * (a[0] - a[2] * g[0]);
-            sums[1] += w * (a[1] - a[2] * g[1]);
-            sums[2] += w * a[2];
+            sums[0] += w * (a.e[0] - a.s0 * g[0]);
+            sums[1] += w * (a.e[1] - a.s0 * g[1]);
+            sums[2] += w * a.s0;
         }
         Some([sums[0] / sums[2], sums[1] / sums[2]])
     }
+}
+
+/// The rigid-free gauge for the local-linear sums of one covariate bin: fits the rigid motion
+/// `g` to the node estimates (equal weight per node with data, as [`project_lattice`] does) and
+/// replaces the outputs `e` by `e - g(x)`. `g` is linear in position, so the sums change exactly:
+/// with `g(x) = g(node) + J v`, `R <- R - g(node) [M00, M0x, M0y] - J . [first, second moments]`,
+/// and every fitted plane loses `g` exactly. Returns the motion removed.
+fn project_plane(
+    plane: &mut [[f64; 12]],
+    side: usize,
+    origin_px: f64,
+    step_px: f64,
+    sigma: f64,
+) -> Option<RigidMotion> {
+    let position = |k: usize| {
+        (
+            origin_px + (k % side) as f64 * step_px,
+            origin_px + (k / side) as f64 * step_px,
+        )
+    };
+    let mut fit = RigidFit::new();
+    for (k, m) in plane.iter().enumerate() {
+        if m[0] > TINY_DENOMINATOR {
+            let (x, y) = position(k);
+            fit.add(x, y, plane_intercept(m, sigma), 1.0);
+        }
+    }
+    let motion = fit.solve()?;
+    let w = motion.roll_rad;
+    for (k, m) in plane.iter_mut().enumerate() {
+        let (x, y) = position(k);
+        let g = motion.at(x, y);
+        // Axis 1: g1 = t_x - w y, J = (0, -w); axis 2: g2 = t_y + w x, J = (w, 0).
+        let (r0, rx, ry) = (m[6], m[7], m[8]);
+        m[6] = r0 - g[0] * m[0] + w * m[2];
+        m[7] = rx - g[0] * m[1] + w * m[4];
+        m[8] = ry - g[0] * m[2] + w * m[5];
+        let (r0, rx, ry) = (m[9], m[10], m[11]);
+        m[9] = r0 - g[1] * m[0] - w * m[1];
+        m[10] = rx - g[1] * m[1] - w * m[3];
+        m[11] = ry - g[1] * m[2] - w * m[4];
+    }
+    Some(motion)
 }
 
 impl ErrorEstimator for OnlineGrnn {
@@ -567,12 +1095,16 @@ impl ErrorEstimator for OnlineGrnn {
         if !self.lattice_has_data || !x_meas_px.is_finite() || !y_meas_px.is_finite() {
             return None;
         }
-        let [n1, n2, d] = self.lattice_sums(x_meas_px, y_meas_px, p);
-        if d > TINY_DENOMINATOR {
-            Some([n1 / d, n2 / d])
-        } else {
-            self.direct_estimate(x_meas_px, y_meas_px, p)
+        let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
+        if self.shrink_n_eff > 0.0 {
+            let n = self
+                .uncertainty(x_meas_px, y_meas_px, p)
+                .map_or(0.0, |u| u.n_eff);
+            let n0 = self.shrink_n_eff;
+            let keep = n * n / (n * n + n0 * n0);
+            return Some([keep * e[0], keep * e[1]]);
         }
+        Some(e)
     }
 }
 

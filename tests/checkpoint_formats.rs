@@ -1,0 +1,168 @@
+//! Checkpoint formats written by older builds keep loading (src/checkpoint.rs module docs):
+//! format 1 is migrated to node statistics exactly as contract 1 of the wave-3 spec says, and
+//! the format-2 fixture (written by the build that defined format 2) reads back to the
+//! statistics of the samples it was made from, sections included.
+
+use std::path::Path;
+use stu_hil::checkpoint::{self, Section};
+use stu_hil::detector::Detector;
+use stu_hil::distortion::Covariates;
+use stu_hil::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::grnn::Sample;
+
+fn fixtures() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+/// Reads the `[A1, A2, B]` accumulators of a format-1 file straight from its bytes (the layout
+/// in the module docs of src/checkpoint.rs), independently of the build's own parser.
+fn v1_accumulators(bytes: &[u8]) -> Vec<[f64; 3]> {
+    assert_eq!(&bytes[..8], b"STUHILCK");
+    assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 1);
+    // header 20, pixels 4, fov 8, step 8, scales 24, axes 3 x 20, sigma 8, learned 8, frozen 1
+    let at = 20 + 4 + 8 + 8 + 24 + 60 + 8 + 8 + 1;
+    let count = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()) as usize;
+    let f = |i: usize| f64::from_le_bytes(bytes[i..i + 8].try_into().unwrap());
+    (0..count)
+        .map(|k| {
+            let base = at + 8 + 24 * k;
+            [f(base), f(base + 8), f(base + 16)]
+        })
+        .collect()
+}
+
+#[test]
+fn a_format_1_checkpoint_is_migrated_to_node_statistics() {
+    let path = fixtures().join("checkpoint-v1/model-v1.ckpt");
+    let bytes = std::fs::read(&path).unwrap();
+    let accumulators = v1_accumulators(&bytes);
+    let (model, sections) = checkpoint::decode_with(&path, &bytes).unwrap();
+    assert!(sections.is_empty());
+    assert_eq!(model.samples_learned(), 9817);
+    let stats = model.node_stats();
+    assert_eq!(stats.len(), accumulators.len());
+    assert_eq!(stats.len(), 289);
+    let mut occupied = 0;
+    for (n, a) in stats.iter().zip(&accumulators) {
+        // The samples at their centre: no position moments; no output spread: Q = A^2 / B.
+        assert_eq!((n.s0, n.e), (a[2], [a[0], a[1]]));
+        assert_eq!((n.s1, n.s2, n.ex), ([0.0; 2], [0.0; 3], [[0.0; 2]; 2]));
+        for k in 0..2 {
+            let want = if a[2] > 0.0 { a[k] * a[k] / a[2] } else { 0.0 };
+            assert!((n.q[k] - want).abs() <= 1e-15 * want.abs(), "{n:?} {a:?}");
+        }
+        occupied += usize::from(a[2] > 0.0);
+    }
+    assert_eq!(occupied, 255);
+    // Re-encoded it is a format-2 file that reads back to the same statistics.
+    let again = checkpoint::encode(&model);
+    assert_eq!(u32::from_le_bytes(again[8..12].try_into().unwrap()), 2);
+    assert_eq!(checkpoint::decode(&path, &again).unwrap().node_stats(), stats);
+}
+
+/// The fixture's samples: closed-form positions and outputs (no RNG, so any build makes them).
+fn fixture_samples() -> Vec<Sample> {
+    (0..400)
+        .map(|i| {
+            let t = i as f64;
+            let x = 250.0 * (0.731 * t).sin();
+            let y = 250.0 * (0.377 * t + 0.5).cos();
+            Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: Covariates::default(),
+                error_px: [0.05 * (x / 80.0).sin() + 1e-4 * y, -0.03 + 2e-4 * x],
+            }
+        })
+        .collect()
+}
+
+fn fixture_config() -> OnlineGrnnConfig {
+    OnlineGrnnConfig {
+        max_grid_step_px: 64.0,
+        ..OnlineGrnnConfig::new(Detector::default())
+    }
+}
+
+fn fixture_sections() -> Vec<Section> {
+    vec![
+        Section {
+            tag: *b"ESEL",
+            bytes: LiveEstimator::LocalLinear.to_bytes(),
+        },
+        // A tag no build defines: kept, not dropped.
+        Section {
+            tag: *b"XTRA",
+            bytes: b"kept as is".to_vec(),
+        },
+    ]
+}
+
+/// The statistics of contract 2 by brute force: every sample shared bilinearly between the
+/// four nodes around it, each piece with its offset from its node.
+fn brute_force_stats(samples: &[Sample], side: usize, origin: f64, step: f64) -> Vec<NodeStats> {
+    let mut out = vec![NodeStats::default(); side * side];
+    for s in samples {
+        let gx = (s.x_meas_px - origin) / step;
+        let gy = (s.y_meas_px - origin) / step;
+        let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
+        for (jx, jy) in [(ix, iy), (ix + 1, iy), (ix, iy + 1), (ix + 1, iy + 1)] {
+            let w = (1.0 - (gx - jx as f64).abs()) * (1.0 - (gy - jy as f64).abs());
+            let d = [
+                s.x_meas_px - (origin + jx as f64 * step),
+                s.y_meas_px - (origin + jy as f64 * step),
+            ];
+            let n = &mut out[jy * side + jx];
+            n.s0 += w;
+            n.s1 = [n.s1[0] + w * d[0], n.s1[1] + w * d[1]];
+            n.s2 = [
+                n.s2[0] + w * d[0] * d[0],
+                n.s2[1] + w * d[0] * d[1],
+                n.s2[2] + w * d[1] * d[1],
+            ];
+            for a in 0..2 {
+                let e = s.error_px[a];
+                n.e[a] += w * e;
+                n.ex[a] = [n.ex[a][0] + w * e * d[0], n.ex[a][1] + w * e * d[1]];
+                n.q[a] += w * e * e;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_format_2_fixture_reads_back_to_the_statistics_of_its_samples() {
+    let path = fixtures().join("checkpoint-v2/model-v2.ckpt");
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 2);
+    let (model, sections) = checkpoint::decode_with(&path, &bytes).unwrap();
+    assert_eq!(model.config(), &fixture_config());
+    assert_eq!(model.samples_learned(), 400);
+    assert_eq!(sections, fixture_sections());
+    assert_eq!(
+        LiveEstimator::from_bytes(&sections[0].bytes),
+        Some(LiveEstimator::LocalLinear)
+    );
+    let (side, origin, step, bins) = model.lattice_geometry();
+    assert_eq!((side, origin, step, bins), (9, -256.0, 64.0, 1));
+    let want = brute_force_stats(&fixture_samples(), side, origin, step);
+    for (got, want) in model.node_stats().iter().zip(&want) {
+        for (g, w) in got.to_array().iter().zip(want.to_array()) {
+            assert!((g - w).abs() <= 1e-9 * (1.0 + w.abs()), "{got:?} vs {want:?}");
+        }
+    }
+}
+
+/// Writes `tests/fixtures/checkpoint-v2/model-v2.ckpt` (run once by the build that defined
+/// format 2; see that directory's README). Ignored: a fixture is never rewritten by CI.
+#[test]
+#[ignore]
+fn write_the_format_2_fixture() {
+    let mut model = OnlineGrnn::new(fixture_config(), 40.0).unwrap();
+    for s in fixture_samples() {
+        model.learn(&s);
+    }
+    let path = fixtures().join("checkpoint-v2/model-v2.ckpt");
+    std::fs::write(path, checkpoint::encode_with(&model, &fixture_sections())).unwrap();
+}
