@@ -1,6 +1,7 @@
 //! Calibration-core benchmarks (issue 2): correcting a 15-star exposure and learning a sample
 //! with the exact GRNN (n = 4 500 and 100 000) and the bounded model (after 10^6 samples), the
-//! bounded model's refresh and memory, and leave-one-out sigma selection at n = 4 500.
+//! bounded model's refresh and memory, the same for its local-linear estimate (with and without
+//! shrinkage), and leave-one-out sigma selection at n = 4 500.
 //!
 //! Run: `cargo bench --bench calibration` (one core is used except by the CV benchmark, which
 //! uses every core, as `calibrate` does).
@@ -10,7 +11,7 @@ use std::hint::black_box;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, Shape, ShapeField};
 use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig, DEFAULT_SHRINK_N_EFF};
 use stu_hil::grnn::sigma::cross_validate;
 use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
 use stu_hil::reproduce::generate_samples;
@@ -84,6 +85,23 @@ fn bounded(c: &mut Criterion) {
     c.bench_function("bounded GRNN: refresh lattice at CV sigma", |b| {
         b.iter(|| model.refresh())
     });
+    // The same model serving the local-linear fit from its moment lattices (issue 11: within 3x
+    // of the bounded GRNN's correction, still independent of the samples learned).
+    model.set_estimator(LiveEstimator::LocalLinear);
+    model.refresh();
+    c.bench_function(
+        "bounded local-linear: correct 15-star exposure, 1e6 learned",
+        |b| b.iter(|| correct_all(black_box(&model), black_box(&stars))),
+    );
+    c.bench_function("bounded local-linear: refresh lattices at CV sigma", |b| {
+        b.iter(|| model.refresh())
+    });
+    // And the correction with shrinkage toward zero on (the effective-count lattice read too).
+    model.set_shrink_n_eff(DEFAULT_SHRINK_N_EFF);
+    c.bench_function(
+        "bounded local-linear + shrinkage: correct 15-star exposure, 1e6 learned",
+        |b| b.iter(|| correct_all(black_box(&model), black_box(&stars))),
+    );
 }
 
 fn sigma_selection(c: &mut Criterion) {

@@ -7,7 +7,7 @@ use crate::bootstrap::{BootstrapSettings, Positions, PriorSource};
 use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::gauge::Gauge;
-use crate::grnn::online::OnlineGrnnConfig;
+use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineGrnnConfig};
 use crate::pipeline::{LearningSource, NoiseModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -145,6 +145,15 @@ pub struct ModelFile {
     pub b_v_px_per_mag: f64,
     pub ccd_px_per_c: f64,
     pub optics_px_per_c: f64,
+    /// Which estimate the live model serves: `auto` (ranked by leave-one-out on the reservoir,
+    /// switching only past `estimator_margin`), `grnn` or `local-linear`.
+    pub estimator: String,
+    /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
+    /// fraction (hysteresis).
+    pub estimator_margin: f64,
+    /// Shrink the live correction toward the prior (or zero) where the effective sample count
+    /// falls below about this many samples; 0 switches it off.
+    pub shrink_n_eff: f64,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -214,6 +223,9 @@ impl Default for ModelFile {
             b_v_px_per_mag: crate::grnn::InputScale::DEFAULT.b_v_px_per_mag,
             ccd_px_per_c: crate::grnn::InputScale::DEFAULT.ccd_px_per_c,
             optics_px_per_c: crate::grnn::InputScale::DEFAULT.optics_px_per_c,
+            estimator: "auto".into(),
+            estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
+            shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
         }
     }
 }
@@ -587,6 +599,8 @@ pub struct Settings {
     pub model: OnlineGrnnConfig,
     pub model_file: ModelFile,
     pub sigma: SigmaMode,
+    /// `model.estimator`.
+    pub estimator: EstimatorMode,
     pub learning: LearningSource,
     /// The map's gauge (section 3.2), resolved from `learning.gauge`.
     pub gauge: Gauge,
@@ -852,6 +866,39 @@ impl ConfigFile {
                 "sample counts must be positive",
             ));
         }
+        let estimator = match m.estimator.as_str() {
+            "auto" => EstimatorMode::Auto,
+            "lattice-gp" => {
+                return Err(key_error(
+                    "model.estimator",
+                    "`lattice-gp` is not connected to the live model in this build: expected auto, grnn or local-linear",
+                ))
+            }
+            other => EstimatorMode::Fixed(LiveEstimator::parse(other).ok_or_else(|| {
+                key_error(
+                    "model.estimator",
+                    format!("`{other}`: expected auto, grnn or local-linear"),
+                )
+            })?),
+        };
+        if !(m.estimator_margin.is_finite() && (0.0..1.0).contains(&m.estimator_margin)) {
+            return Err(key_error(
+                "model.estimator_margin",
+                format!(
+                    "{} must be a fraction at least 0 and below 1",
+                    m.estimator_margin
+                ),
+            ));
+        }
+        if !(m.shrink_n_eff.is_finite() && m.shrink_n_eff >= 0.0) {
+            return Err(key_error(
+                "model.shrink_n_eff",
+                format!(
+                    "{} must be a non-negative number of samples (0 = off)",
+                    m.shrink_n_eff
+                ),
+            ));
+        }
         let mut model = OnlineGrnnConfig::new(detector);
         model.max_grid_step_px = m.grid_step_px;
         // A covariate takes part where it has at least two nodes and a positive scale.
@@ -1071,6 +1118,7 @@ impl ConfigFile {
             model,
             model_file: m.clone(),
             sigma,
+            estimator,
             learning,
             gauge,
             bootstrap,
@@ -1265,6 +1313,34 @@ mod silent_failure_tests {
             let s = settings(&format!("{base}sigma = {value}\n")).unwrap();
             assert_eq!(s.sigma, expected, "sigma = {value}");
         }
+    }
+
+    #[test]
+    fn estimator_keys_resolve_and_bad_values_name_the_key() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        let s = settings(base).unwrap();
+        assert_eq!(s.estimator, EstimatorMode::Auto);
+        assert_eq!(s.model_file.shrink_n_eff, crate::grnn::online::DEFAULT_SHRINK_N_EFF);
+        for (value, want) in [
+            ("grnn", LiveEstimator::Grnn),
+            ("local-linear", LiveEstimator::LocalLinear),
+        ] {
+            let s = settings(&format!("{base}estimator = \"{value}\"\n")).unwrap();
+            assert_eq!(s.estimator, EstimatorMode::Fixed(want));
+        }
+        for (line, key) in [
+            ("estimator = \"kriging\"", "model.estimator:"),
+            ("estimator = \"lattice-gp\"", "model.estimator:"),
+            ("estimator_margin = 1.0", "model.estimator_margin:"),
+            ("estimator_margin = -0.1", "model.estimator_margin:"),
+            ("estimator_margin = nan", "model.estimator_margin:"),
+            ("shrink_n_eff = -1", "model.shrink_n_eff:"),
+            ("shrink_n_eff = inf", "model.shrink_n_eff:"),
+        ] {
+            let err = settings(&format!("{base}{line}\n")).unwrap_err();
+            assert!(err.starts_with(key), "{line}: {err}");
+        }
+        assert!(settings(&format!("{base}shrink_n_eff = 0\nestimator_margin = 0\n")).is_ok());
     }
 
     #[test]

@@ -54,6 +54,8 @@ pub struct Metrics<'a> {
     pub samples_rejected: Vec<(&'static str, u64)>,
     pub frozen: bool,
     pub sigma_px: f64,
+    /// The estimator the live correction comes from (`grnn`, `local-linear`).
+    pub estimator: &'static str,
     /// Attitudes sent with valid = 0, by reason code name (ICD-OUT §3.4).
     pub attitudes_invalid: Vec<(&'static str, u64)>,
     pub references: u64,
@@ -87,7 +89,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -106,6 +108,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         if m.frozen { " (frozen)" } else { "" },
         reasons(&m.samples_rejected),
         m.sigma_px,
+        m.estimator,
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
@@ -327,6 +330,11 @@ pub fn render(m: &Metrics<'_>) -> String {
             let _ = writeln!(s, "stu_hil_{name}{{{label}=\"{key}\"}} {n}");
         }
     }
+    let _ = writeln!(
+        s,
+        "# HELP stu_hil_estimator the estimator the live correction comes from (1 for the one in use)\n# TYPE stu_hil_estimator gauge\nstu_hil_estimator{{estimator=\"{}\"}} 1",
+        m.estimator
+    );
     s
 }
 
@@ -374,11 +382,18 @@ mod tests {
             bad_frames: vec![("bad_crc", 2)],
             stars_dropped: vec![("unknown_id", 1)],
             sigma_px: 14.5,
+            estimator: "local-linear",
             ..Metrics::default()
         });
         assert!(text
             .contains("# TYPE stu_hil_exposures_in_total counter\nstu_hil_exposures_in_total 7\n"));
         assert!(text.contains("stu_hil_bad_frames_total{reason=\"bad_crc\"} 2\n"));
         assert!(text.contains("stu_hil_link_up 1\n") && text.contains("stu_hil_sigma_px 14.5\n"));
+        assert!(text.contains("stu_hil_estimator{estimator=\"local-linear\"} 1\n"));
+        assert!(status_line(&Metrics {
+            estimator: "grnn",
+            ..Metrics::default()
+        })
+        .contains("| estimator grnn |"));
     }
 }

@@ -28,8 +28,9 @@ use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::online::{OnlineConfigError, OnlineGrnn};
-use crate::grnn::sigma::{cross_validate_on, scheduled_sigma};
+use crate::grnn::local_linear::cross_validate_local_linear;
+use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn};
+use crate::grnn::sigma::{cross_validate_on, scheduled_sigma, CvPoint};
 use crate::grnn::Sample;
 use crate::pipeline::{
     CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
@@ -119,19 +120,78 @@ pub struct RunSummary {
 }
 
 /// Chooses sigma as samples accumulate: fixed, the eq 19 schedule, or leave-one-out on a
-/// reservoir of learned samples, scaled to the number learned.
+/// reservoir of learned samples, scaled to the number learned; and, with `model.estimator =
+/// auto`, the estimator the live model serves, ranked by the same leave-one-out error.
 struct SigmaTuner {
     mode: SigmaMode,
+    estimator_mode: EstimatorMode,
+    /// Hysteresis of the estimator choice (`model.estimator_margin`).
+    margin: f64,
     reservoir: Vec<Sample>,
     seen: u64,
     rng: SimRng,
     next_search_at: u64,
     every: u64,
-    search: Option<std::thread::JoinHandle<Option<f64>>>,
+    search: Option<std::thread::JoinHandle<Ranking>>,
     floor_px: f64,
     sigma0_px: f64,
     n0: f64,
     q: f64,
+}
+
+/// Each candidate's best leave-one-out point on the reservoir (`None`: not searched or too few
+/// samples). Room for more candidates (`lattice-gp`) as further fields.
+#[derive(Debug, Clone, Copy, Default)]
+struct Ranking {
+    grnn: Option<CvPoint>,
+    local_linear: Option<CvPoint>,
+}
+
+impl Ranking {
+    fn of(&self, estimator: LiveEstimator) -> Option<CvPoint> {
+        match estimator {
+            LiveEstimator::Grnn => self.grnn,
+            LiveEstimator::LocalLinear => self.local_linear,
+        }
+    }
+
+    /// The estimator to serve: the current one unless another's leave-one-out RMS is lower by
+    /// more than `margin` (a fraction of the current one's).
+    fn choose(&self, current: LiveEstimator, margin: f64) -> LiveEstimator {
+        let Some(now) = self.of(current) else {
+            return [LiveEstimator::Grnn, LiveEstimator::LocalLinear]
+                .into_iter()
+                .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map_or(current, |(e, _)| e);
+        };
+        [LiveEstimator::Grnn, LiveEstimator::LocalLinear]
+            .into_iter()
+            .filter(|e| *e != current)
+            .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
+            .filter(|(_, rms)| *rms < now.loo_rms_px * (1.0 - margin))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(current, |(e, _)| e)
+    }
+
+    fn describe(&self) -> String {
+        let one = |name: &str, p: Option<CvPoint>| match p {
+            Some(p) => format!("{name} {:.4} px at sigma {:.1} px", p.loo_rms_px, p.sigma_px),
+            None => format!("{name} not ranked"),
+        };
+        format!(
+            "{}, {}",
+            one("grnn", self.grnn),
+            one("local-linear", self.local_linear)
+        )
+    }
+}
+
+/// What the tuner wants changed on the model.
+#[derive(Debug, Clone, Copy, Default)]
+struct Change {
+    sigma_px: Option<f64>,
+    estimator: Option<LiveEstimator>,
 }
 
 const RESERVOIR: usize = 4_000;
@@ -141,6 +201,8 @@ impl SigmaTuner {
         let m = &settings.model_file;
         Self {
             mode: settings.sigma,
+            estimator_mode: settings.estimator,
+            margin: m.estimator_margin,
             reservoir: Vec::with_capacity(RESERVOIR),
             seen: 0,
             rng: SimRng::new(0x5167),
@@ -180,9 +242,11 @@ impl SigmaTuner {
         }
     }
 
-    /// Move the model to the sigma the rule wants now, if it changed, and rebuild its estimate.
+    /// Move the model to the sigma and estimator the rules want now, if they changed, and
+    /// rebuild its estimate.
     fn apply(&mut self, model: &mut OnlineGrnn) {
-        if let Some(sigma) = self.update(model) {
+        let change = self.update(model);
+        if let Some(sigma) = change.sigma_px {
             match self.mode {
                 SigmaMode::Auto => tracing::info!(
                     "sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)",
@@ -195,56 +259,105 @@ impl SigmaTuner {
                 ),
             }
             model.set_sigma_px(sigma);
+        }
+        if let Some(estimator) = change.estimator {
+            model.set_estimator(estimator);
+        }
+        if change.sigma_px.is_some() || change.estimator.is_some() {
             model.refresh();
         }
     }
 
-    /// The sigma to use now, if it changed.
-    fn update(&mut self, model: &OnlineGrnn) -> Option<f64> {
+    /// Whether a background leave-one-out search is wanted at all.
+    fn searches(&self) -> bool {
+        self.mode == SigmaMode::Auto || self.estimator_mode == EstimatorMode::Auto
+    }
+
+    /// The sigma and estimator to use now, where they changed.
+    fn update(&mut self, model: &OnlineGrnn) -> Change {
         let n = model.samples_learned();
         let dimension = model.config().scale.dimension();
-        match self.mode {
-            SigmaMode::Fixed(_) => None,
-            SigmaMode::Schedule => {
-                let s = self.initial(n, dimension);
-                ((s - model.sigma_px()).abs() > 1e-9).then_some(s)
-            }
-            SigmaMode::Auto => {
-                if let Some(handle) = &self.search {
-                    if !handle.is_finished() {
-                        return None;
-                    }
-                }
-                if let Some(handle) = self.search.take() {
-                    // Finished: joining does not block.
-                    if let Ok(Some(sigma_res)) = handle.join() {
-                        // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
-                        let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
-                        let s = (sigma_res * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
-                            .max(self.floor_px);
-                        return Some(s);
-                    }
-                }
-                if n >= self.next_search_at && self.reservoir.len() >= 200 {
-                    self.next_search_at = n + self.every;
-                    let samples = self.reservoir.clone();
-                    let scale = model.config().scale;
-                    let floor = self.floor_px.max(2.0);
-                    let spawned = std::thread::Builder::new()
-                        .name("sigma-search".into())
-                        .spawn(move || {
-                            lower_thread_priority();
-                            let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-                            cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best.sigma_px)
-                        });
-                    match spawned {
-                        Ok(handle) => self.search = Some(handle),
-                        Err(e) => tracing::warn!("sigma search not started: {e}"),
-                    }
-                }
-                None
+        let mut change = Change::default();
+        if self.mode == SigmaMode::Schedule {
+            let s = self.initial(n, dimension);
+            change.sigma_px = ((s - model.sigma_px()).abs() > 1e-9).then_some(s);
+        }
+        if !self.searches() {
+            return change;
+        }
+        if let Some(handle) = &self.search {
+            if !handle.is_finished() {
+                return change;
             }
         }
+        if let Some(handle) = self.search.take() {
+            // Finished: joining does not block.
+            if let Ok(ranking) = handle.join() {
+                let current = model.estimator();
+                let chosen = match self.estimator_mode {
+                    EstimatorMode::Fixed(e) => e,
+                    EstimatorMode::Auto => ranking.choose(current, self.margin),
+                };
+                if self.estimator_mode == EstimatorMode::Auto {
+                    let verdict = if chosen == current { "keeps" } else { "switches to" };
+                    tracing::info!(
+                        "estimator: leave-one-out on {} reservoir samples: {}; {verdict} {} (margin {:.0}%)",
+                        self.reservoir.len(),
+                        ranking.describe(),
+                        chosen.name(),
+                        100.0 * self.margin
+                    );
+                }
+                if chosen != current {
+                    change.estimator = Some(chosen);
+                }
+                if let (SigmaMode::Auto, Some(best)) = (self.mode, ranking.of(chosen)) {
+                    // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
+                    let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
+                    let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
+                        .max(self.floor_px);
+                    change.sigma_px = ((s - model.sigma_px()).abs() > 1e-9).then_some(s);
+                }
+                return change;
+            }
+        }
+        if n >= self.next_search_at && self.reservoir.len() >= 200 {
+            self.next_search_at = n + self.every;
+            let samples = self.reservoir.clone();
+            let scale = model.config().scale;
+            let floor = self.floor_px.max(2.0);
+            // Which candidates need a search: every one under `auto`, else the configured one
+            // (for its sigma).
+            let (grnn, local_linear) = match self.estimator_mode {
+                EstimatorMode::Auto => (true, true),
+                EstimatorMode::Fixed(e) => (
+                    e == LiveEstimator::Grnn,
+                    e == LiveEstimator::LocalLinear,
+                ),
+            };
+            let spawned = std::thread::Builder::new()
+                .name("sigma-search".into())
+                .spawn(move || {
+                    lower_thread_priority();
+                    let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
+                    Ranking {
+                        grnn: grnn
+                            .then(|| cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best))
+                            .flatten(),
+                        local_linear: local_linear
+                            .then(|| {
+                                cross_validate_local_linear(&exact, floor, 200.0, 1)
+                                    .map(|r| r.best)
+                            })
+                            .flatten(),
+                    }
+                });
+            match spawned {
+                Ok(handle) => self.search = Some(handle),
+                Err(e) => tracing::warn!("sigma search not started: {e}"),
+            }
+        }
+        change
     }
 }
 
@@ -294,7 +407,12 @@ async fn checkpoint_done(job: &mut Option<CheckpointJob>) -> Result<(), String> 
 }
 
 /// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
-fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
+/// Also returns the checkpoint's sections other than `ESEL` (kept and written back at every
+/// save; the estimator choice in `ESEL` is applied here).
+fn initial_model(
+    settings: &Settings,
+    tuner: &SigmaTuner,
+) -> Result<(OnlineGrnn, Vec<checkpoint::Section>), DaemonError> {
     if let Some(path) = &settings.checkpoint {
         if let Some(loaded) = checkpoint::load(path, &settings.model)? {
             if let Some(why) = &loaded.skipped {
@@ -306,16 +424,59 @@ fn initial_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, 
                 loaded.model.samples_learned(),
                 loaded.model.sigma_px()
             );
-            return Ok(loaded.model);
+            let mut model = loaded.model;
+            configure_live_model(settings, &mut model);
+            let (choice, kept): (Vec<_>, Vec<_>) = loaded
+                .sections
+                .into_iter()
+                .partition(|s| s.tag == ESTIMATOR_SECTION);
+            if settings.estimator == EstimatorMode::Auto {
+                match choice.first().map(|s| LiveEstimator::from_bytes(&s.bytes)) {
+                    Some(Some(e)) => {
+                        tracing::info!("estimator {} (chosen before, from the checkpoint)", e.name());
+                        model.set_estimator(e);
+                    }
+                    Some(None) => tracing::warn!(
+                        "the checkpoint's estimator choice is not one this build knows; starting with grnn"
+                    ),
+                    None => {}
+                }
+            }
+            return Ok((model, kept));
         }
     }
-    fresh_model(settings, tuner)
+    Ok((fresh_model(settings, tuner)?, Vec::new()))
+}
+
+/// The section that persists the live estimator choice.
+const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
+
+/// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
+/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`).
+fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) {
+    model.set_estimator(match settings.estimator {
+        EstimatorMode::Fixed(e) => e,
+        EstimatorMode::Auto => LiveEstimator::Grnn,
+    });
+    model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
+}
+
+/// The sections a checkpoint of `model` carries: the estimator choice and what was kept from
+/// the checkpoint the run resumed from.
+fn sections_to_save(model: &OnlineGrnn, kept: &[checkpoint::Section]) -> Vec<checkpoint::Section> {
+    let mut sections = vec![checkpoint::Section {
+        tag: ESTIMATOR_SECTION,
+        bytes: model.estimator().to_bytes(),
+    }];
+    sections.extend(kept.iter().cloned());
+    sections
 }
 
 /// A model that has learned nothing (seeded by the prior map, if one is configured).
 fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
     let dimension = settings.model.scale.dimension();
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
+    configure_live_model(settings, &mut model);
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
         check_prior_bound(&grid, prior, settings.model_file.prior_max_offset_px)?;
@@ -491,7 +652,7 @@ pub async fn run_with_signals(
         None => None,
     };
     let mut tuner = SigmaTuner::new(&settings, 0.0);
-    let mut model = initial_model(&settings, &tuner)?;
+    let (mut model, kept_sections) = initial_model(&settings, &tuner)?;
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
     model.set_gauge(settings.gauge);
     model.refresh();
@@ -862,6 +1023,7 @@ pub async fn run_with_signals(
                         ],
                         frozen: pipeline.model().is_frozen(),
                         sigma_px: pipeline.model().lattice_sigma_px(),
+                        estimator: pipeline.model().lattice_estimator().name(),
                         references: references_received,
                         references_rejected: references_rejected.iter().map(|(k, v)| (*k, *v)).collect(),
                         unmatched,
@@ -920,6 +1082,7 @@ pub async fn run_with_signals(
                         checkpoint_job: &mut checkpoint_job,
                         checkpoints_written: &mut checkpoints_written,
                         checkpoint_failures: &mut checkpoint_failures,
+                        kept_sections: &kept_sections,
                         last_time_us,
                     }).await;
                 }
@@ -931,8 +1094,9 @@ pub async fn run_with_signals(
                     next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
                     let path = path.clone();
                     let model = pipeline.model().clone();
+                    let sections = sections_to_save(&model, &kept_sections);
                     checkpoint_job_samples = model.samples_learned();
-                    checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)));
+                    checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)));
                 }
             }
             outcome = checkpoint_done(&mut checkpoint_job) => {
@@ -989,7 +1153,8 @@ pub async fn run_with_signals(
     pipeline.model_mut().refresh();
     let mut final_checkpoint_error = None;
     if let Some(path) = &settings.checkpoint {
-        match checkpoint::save(path, pipeline.model()) {
+        let sections = sections_to_save(pipeline.model(), &kept_sections);
+        match checkpoint::save_with(path, pipeline.model(), &sections) {
             Ok(()) => {
                 checkpoints_written += 1;
                 tracing::info!(

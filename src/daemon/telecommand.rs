@@ -126,6 +126,8 @@ pub(super) struct Target<'a> {
     pub checkpoint_job: &'a mut Option<tokio::task::JoinHandle<Result<(), CheckpointError>>>,
     pub checkpoints_written: &'a mut u64,
     pub checkpoint_failures: &'a mut u64,
+    /// Checkpoint sections kept from the file the run resumed from (written back at a save).
+    pub kept_sections: &'a [checkpoint::Section],
     /// Time tag of the last exposure forwarded, the acknowledgement's CUC time.
     pub last_time_us: u64,
 }
@@ -336,8 +338,10 @@ async fn save(target: &mut Target<'_>, path: PathBuf) -> Result<(), TcReason> {
         }
     }
     let model = target.pipeline.model().clone();
+    let sections = super::sections_to_save(&model, target.kept_sections);
     let shown = path.display().to_string();
-    match tokio::task::spawn_blocking(move || checkpoint::save(&path, &model)).await {
+    match tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)).await
+    {
         Ok(Ok(())) => {
             *target.checkpoints_written += 1;
             tracing::info!("checkpoint written to {shown} (telecommand)");

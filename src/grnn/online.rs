@@ -1,27 +1,44 @@
 //! The bounded online GRNN for the live daemon: Specht's clustered form (Specht 1991, section
-//! on clustering) with the cluster centres on a fixed grid.
+//! on clustering) with the cluster centres on a fixed grid, serving either the GRNN of eq 20-21
+//! or its local-linear extension from the same per-centre statistics.
 //!
-//! Each centre `c_i` holds accumulators `A_i = sum Y` (both axes) and `B_i = sum 1` of the
-//! samples assigned to it, and the estimate is `sum A_i K(X - c_i) / sum B_i K(X - c_i)` with
-//! the Gaussian kernel of eq 21. Beside them each centre keeps the position and output moments
-//! of its samples ([`NodeStats`]: offsets from the centre, their squares, output times offset
-//! and squared outputs), from which a local-linear estimate (the plane fit of
-//! [`super::local_linear`], module [`LiveEstimator`]) and the uncertainty of contract 3
-//! ([`OnlineGrnn::uncertainty`]) come at the same bounded cost. Centres lie on a regular grid over the focal plane (and, when
-//! enabled, on coarse nodes along each covariate). A sample is shared between its neighbouring
-//! centres with linear (bilinear) weights, which keeps the binning error second order in the
-//! grid step instead of first.
+//! Each centre `c` keeps, over the samples assigned to it (weight `w`, offset `d = x - c`,
+//! output `e`), the statistics of [`NodeStats`]: `S0 = sum w`, `S1 = sum w d`,
+//! `S2 = sum w d d^T`, `E = sum w e`, `EX = sum w e d^T` and `Q = sum w e^2`. `E` and `S0` are
+//! the classic accumulators `A` and `B`, and the GRNN estimate is `sum_c E_c K(X - c) /
+//! sum_c S0_c K(X - c)` with the Gaussian kernel of eq 21. Centres lie on a regular grid over
+//! the focal plane (and, when enabled, on coarse nodes along each covariate). A sample is shared
+//! between its neighbouring centres with linear (bilinear) weights, which keeps the binning
+//! error second order in the grid step instead of first.
+//!
+//! Local-linear (beyond the paper; [`super::local_linear`] is the exact version): at a node `q`
+//! fit `e ~ a + b . (x - q)` by least squares with the weights `K(c - q) w` of eq 21 (the
+//! kernel taken at each sample's centre, as the clustered GRNN does). The normal equations
+//! need `M = sum K w [1, v, v v^T]` and `R = sum K w e [1, v]` with `v = x - q = u + d`,
+//! `u = c - q`. Expanding, e.g. `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x
+//! + S2_xy)`, every entry is a sum over centres of a statistic times `u^k K(u)` (k <= 2), and
+//! since the Gaussian factorises, `u_x^i u_y^j K(u) = (u_x^i k(u_x)) (u_y^j k(u_y))`: each entry
+//! is a separable convolution of the lattice of statistics ([`LL_TERMS`] lists all 25 terms).
+//! At refresh the 3x3 system is solved at every node ([`plane_fit`]); an estimate between nodes
+//! evaluates the four surrounding nodes' planes at the query and blends them with the bilinear
+//! weights times each node's kernel mass, so at a node it is that node's fit exactly.
 //!
 //! Costs do not grow with the number of samples learned:
-//! - learning is O(1): 4 accumulator updates (times 2 per enabled covariate axis);
-//! - [`OnlineGrnn::refresh`] convolves the accumulators with the kernel once, separably, into a
-//!   lattice of numerator and denominator sums at the grid nodes (cost grid^2 x kernel width);
-//! - an estimate interpolates that lattice bilinearly. Bilinear weights are non-negative, so the
-//!   estimate stays a convex combination of the learned outputs, as eq 20-21 is.
+//! - learning is O(1): 4 statistics updates (times 2 per enabled covariate axis);
+//! - [`OnlineGrnn::refresh`] convolves the statistics with the kernel shapes separably into
+//!   lattices of kernel sums at the grid nodes (cost grid^2 x kernel width per channel: 6
+//!   channels for the GRNN and the uncertainty, 18 more while the local-linear fit is served);
+//! - a GRNN estimate interpolates its lattice bilinearly (bilinear weights are non-negative, so
+//!   the estimate stays a convex combination of the learned outputs, as eq 20-21 is); a
+//!   local-linear estimate blends four node planes.
+//!
+//! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
+//! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
+//! first is small.
 //!
 //! The estimate reflects the samples learned up to the last refresh; the daemon refreshes on a
 //! schedule (every so many samples), and [`OnlineGrnn::pending_samples`] says how stale it is.
-//! Two models with the same layout merge by adding accumulators: the result equals one model
+//! Two models with the same layout merge by adding statistics: the result equals one model
 //! that learned both sample sets.
 
 use super::fastexp::exp_nonpositive;
@@ -30,6 +47,10 @@ use super::{ErrorEstimator, InputScale, Sample, Uncertainty};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
+
+/// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
+/// [`OnlineGrnn::set_shrink_n_eff`] and the measurement in its test).
+pub const DEFAULT_SHRINK_N_EFF: f64 = 3.0;
 
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
@@ -143,7 +164,7 @@ impl OnlineGrnnConfig {
 const BYTES_PER_NODE: usize = std::mem::size_of::<NodeStats>()
     + std::mem::size_of::<[f64; 3]>()
     + std::mem::size_of::<[f64; 6]>()
-    + std::mem::size_of::<[f64; 12]>();
+    + std::mem::size_of::<[f64; 7]>();
 
 /// Largest model the daemon agrees to build (512 MiB).
 pub const MAX_MODEL_BYTES: usize = 512 << 20;
@@ -308,6 +329,22 @@ impl LiveEstimator {
     }
 }
 
+/// How the daemon chooses the live estimator (`model.estimator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimatorMode {
+    /// Ranked by leave-one-out error on the reservoir, with hysteresis.
+    Auto,
+    /// Always this one.
+    Fixed(LiveEstimator),
+}
+
+/// The default hysteresis of `model.estimator = auto`: a candidate must beat the current
+/// estimator's leave-one-out RMS by 3%. The RMS over a 4 000-sample reservoir has a relative
+/// standard error of about `1 / sqrt(2 n)` = 1.1% per estimator, and two estimators scored on
+/// the same samples differ by less than that, so 3% is about three standard errors: a switch
+/// is not noise, and two estimators that tie do not alternate.
+pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.03;
+
 /// The bounded online GRNN.
 #[derive(Debug, Clone)]
 pub struct OnlineGrnn {
@@ -329,8 +366,10 @@ pub struct OnlineGrnn {
     /// Raw kernel sums `[D, N1, N2, Q1, Q2, D2]` (no gauge): `D2` is the sum with the squared
     /// kernel, for the effective sample count ([`OnlineGrnn::uncertainty`]).
     moments: Vec<[f64; 6]>,
-    /// Local-linear kernel sums ([`LL_TERMS`]), built only while that estimator is served.
-    plane: Vec<[f64; 12]>,
+    /// The local-linear plane at every node, weighted by its kernel mass:
+    /// `[M00, M00 a1, M00 b1x, M00 b1y, M00 a2, M00 b2x, M00 b2y]` ([`plane_fit`]), built only
+    /// while that estimator is served.
+    plane: Vec<[f64; 7]>,
     lattice_sigma_px: f64,
     learned_at_refresh: u64,
     /// Whether the lattice was built from any data (learned samples or a prior).
@@ -494,44 +533,37 @@ fn convolve<const I: usize, const O: usize>(
     }
 }
 
-/// Move local-linear sums taken about a node to a point `delta = node - point` away: the
-/// offsets `v` become `v + delta` (the kernel weights stay those of the node).
-fn shift_plane_sums(m: &[f64; 12], delta: [f64; 2]) -> [f64; 12] {
-    let [dx, dy] = delta;
-    let mut s = *m;
-    s[1] = m[1] + dx * m[0];
-    s[2] = m[2] + dy * m[0];
-    s[3] = m[3] + 2.0 * dx * m[1] + dx * dx * m[0];
-    s[4] = m[4] + dx * m[2] + dy * m[1] + dx * dy * m[0];
-    s[5] = m[5] + 2.0 * dy * m[2] + dy * dy * m[0];
-    for r in [6, 9] {
-        s[r + 1] = m[r + 1] + dx * m[r];
-        s[r + 2] = m[r + 2] + dy * m[r];
-    }
-    s
-}
-
-/// The local-linear estimate from sums about the query point: the intercept `a` of the weighted
-/// least-squares plane `e ~ a + b . v` (the normal equations
-/// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]`, offsets in units of
-/// sigma with the ridge of [`super::local_linear`] on the slope terms), by the first row of the
-/// cofactor inverse. The GRNN value `R0 / M00` (eq 20-21) where the plane is not determined
-/// (determinant below `1e-12 M00^3`: fewer than three well-spread centres within reach).
-fn plane_intercept(m: &[f64; 12], sigma: f64) -> [f64; 2] {
+/// The local-linear fit at a node from its kernel sums ([`LL_TERMS`]): the weighted
+/// least-squares plane `e ~ a + b . v` over the samples in reach, whose normal equations are
+/// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]` per output axis
+/// (eq 21's weights; offsets in units of sigma, with the ridge of [`super::local_linear`] on the
+/// slope terms), solved by the cofactor inverse. Returns `[a1, b1x, b1y, a2, b2x, b2y]` (slopes
+/// per px). Where the plane is not determined (determinant below `1e-12 M00^3`: fewer than three
+/// well-spread centres in reach) the slopes are 0 and `a = R0 / M00`, the GRNN's value.
+fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
     let s = 1.0 / sigma;
     let ridge = 1e-9 * m[0];
     let (m00, m01, m02) = (m[0], m[1] * s, m[2] * s);
     let (m11, m12, m22) = (m[3] * s * s + ridge, m[4] * s * s, m[5] * s * s + ridge);
-    let c0 = m11 * m22 - m12 * m12;
-    let c1 = m02 * m12 - m01 * m22;
-    let c2 = m01 * m12 - m11 * m02;
-    let det = m00 * c0 + m01 * c1 + m02 * c2;
-    let mut out = [m[6] / m00, m[9] / m00];
+    // Cofactors of the symmetric matrix (its inverse times the determinant).
+    let c00 = m11 * m22 - m12 * m12;
+    let c01 = m02 * m12 - m01 * m22;
+    let c02 = m01 * m12 - m11 * m02;
+    let c11 = m00 * m22 - m02 * m02;
+    let c12 = m01 * m02 - m00 * m12;
+    let c22 = m00 * m11 - m01 * m01;
+    let det = m00 * c00 + m01 * c01 + m02 * c02;
+    let mut out = [m[6] / m00, 0.0, 0.0, m[9] / m00, 0.0, 0.0];
     if det > 1e-12 * m00 * m00 * m00 && det.is_finite() {
         for (a, r) in [6, 9].into_iter().enumerate() {
-            let v = (c0 * m[r] + c1 * m[r + 1] * s + c2 * m[r + 2] * s) / det;
-            if v.is_finite() {
-                out[a] = v;
+            let (r0, r1, r2) = (m[r], m[r + 1] * s, m[r + 2] * s);
+            let fit = [
+                (c00 * r0 + c01 * r1 + c02 * r2) / det,
+                (c01 * r0 + c11 * r1 + c12 * r2) / det * s,
+                (c02 * r0 + c12 * r1 + c22 * r2) / det * s,
+            ];
+            if fit.iter().all(|v| v.is_finite()) {
+                out[3 * a..3 * a + 3].copy_from_slice(&fit);
             }
         }
     }
@@ -689,7 +721,7 @@ impl OnlineGrnn {
         self.stats.capacity() * std::mem::size_of::<NodeStats>()
             + self.lattice.capacity() * std::mem::size_of::<[f64; 3]>()
             + self.moments.capacity() * std::mem::size_of::<[f64; 6]>()
-            + self.plane.capacity() * std::mem::size_of::<[f64; 12]>()
+            + self.plane.capacity() * std::mem::size_of::<[f64; 7]>()
     }
 
     /// The GRNN's accumulators `[A1, A2, B]` of every centre (`[e[0], e[1], s0]`).
@@ -822,8 +854,13 @@ impl OnlineGrnn {
         let taps = Taps::new(sigma, self.step_px, reach.min(side - 1));
         let area = side * side;
         let local_linear = self.estimator == LiveEstimator::LocalLinear;
+        let mut sums = if local_linear {
+            vec![[0.0; 12]; area]
+        } else {
+            Vec::new()
+        };
         if local_linear {
-            self.plane.resize(self.stats.len(), [0.0; 12]);
+            self.plane.resize(self.stats.len(), [0.0; 7]);
         } else {
             self.plane = Vec::new();
         }
@@ -845,14 +882,36 @@ impl OnlineGrnn {
                 *l = [m[1], m[2], m[0]];
             }
             let removed = if local_linear {
-                let plane = &mut self.plane[range];
-                convolve(stats, side, &taps, ll_inputs, &LL_CHANNELS, &LL_TERMS, plane);
-                match self.gauge {
+                convolve(stats, side, &taps, ll_inputs, &LL_CHANNELS, &LL_TERMS, &mut sums);
+                let fits: Vec<Option<[f64; 6]>> = sums
+                    .iter()
+                    .map(|m| (m[0] > TINY_DENOMINATOR).then(|| plane_fit(m, sigma)))
+                    .collect();
+                let geometry = (side, self.origin_px, self.step_px);
+                let removed = match self.gauge {
                     Gauge::Free => None,
-                    Gauge::RigidFree => {
-                        project_plane(plane, side, self.origin_px, self.step_px, sigma)
-                    }
+                    Gauge::RigidFree => rigid_part_of_planes(&fits, geometry),
+                };
+                for (k, (slot, fit)) in self.plane[range].iter_mut().zip(&fits).enumerate() {
+                    *slot = match fit {
+                        Some(f) => {
+                            let mut f = *f;
+                            if let Some(g) = removed {
+                                // g is linear: the plane of e - g is the plane of e minus g.
+                                let (x, y) = node_position(k, geometry);
+                                let at = g.at(x, y);
+                                f[0] -= at[0];
+                                f[2] += g.roll_rad;
+                                f[3] -= at[1];
+                                f[4] -= g.roll_rad;
+                            }
+                            let d = sums[k][0];
+                            [d, d * f[0], d * f[1], d * f[2], d * f[3], d * f[4], d * f[5]]
+                        }
+                        None => [0.0; 7],
+                    };
                 }
+                removed
             } else {
                 match self.gauge {
                     Gauge::Free => None,
@@ -891,14 +950,13 @@ impl OnlineGrnn {
     }
 
     /// Bilinear interpolation of a lattice at a query, summed over the covariate bins with
-    /// their kernel weights (`weight_power` 2 for sums of the squared kernel).
+    /// their kernel weights.
     fn interpolate<const N: usize>(
         &self,
         lattice: &[[f64; N]],
         x_px: f64,
         y_px: f64,
         p: &Covariates,
-        weight_power: i32,
     ) -> [f64; N] {
         let (ix, tx) = self.spatial_locate(x_px);
         let (iy, ty) = self.spatial_locate(y_px);
@@ -910,7 +968,6 @@ impl OnlineGrnn {
                 1.0
             } else {
                 self.covariate_weight(bin, p, self.lattice_sigma_px)
-                    .powi(weight_power)
             };
             let base = bin * area + iy * side + ix;
             let l = lattice;
@@ -923,18 +980,19 @@ impl OnlineGrnn {
         total
     }
 
-    /// Local-linear sums about the query: each of the four surrounding nodes' sums moved to the
-    /// query ([`shift_plane_sums`]), then interpolated bilinearly as the GRNN's sums are.
-    fn plane_sums(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 12] {
+    /// The local-linear estimate at a query: the planes of the four surrounding nodes evaluated
+    /// at the query and blended with the bilinear weights times each node's kernel mass (so
+    /// at a node it is that node's fit, and an empty node takes no part). `None` when no mass
+    /// is in reach.
+    fn plane_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
         let (ix, tx) = self.spatial_locate(x_px);
         let (iy, ty) = self.spatial_locate(y_px);
         let side = self.side;
         let area = side * side;
-        let cx = self.origin_px + ix as f64 * self.step_px;
-        let cy = self.origin_px + iy as f64 * self.step_px;
-        let (dx, dy) = (cx - x_px, cy - y_px);
+        let dx = x_px - (self.origin_px + ix as f64 * self.step_px);
+        let dy = y_px - (self.origin_px + iy as f64 * self.step_px);
         let step = self.step_px;
-        let mut total = [0.0; 12];
+        let mut total = [0.0; 3];
         for bin in 0..self.bins {
             let wc = if self.bins == 1 {
                 1.0
@@ -942,35 +1000,30 @@ impl OnlineGrnn {
                 self.covariate_weight(bin, p, self.lattice_sigma_px)
             };
             let base = bin * area + iy * side + ix;
-            for (offset, w, delta) in [
-                (0, (1.0 - tx) * (1.0 - ty), [dx, dy]),
-                (1, tx * (1.0 - ty), [dx + step, dy]),
-                (side, (1.0 - tx) * ty, [dx, dy + step]),
-                (side + 1, tx * ty, [dx + step, dy + step]),
+            for (offset, w, ox, oy) in [
+                (0, (1.0 - tx) * (1.0 - ty), dx, dy),
+                (1, tx * (1.0 - ty), dx - step, dy),
+                (side, (1.0 - tx) * ty, dx, dy - step),
+                (side + 1, tx * ty, dx - step, dy - step),
             ] {
-                let s = shift_plane_sums(&self.plane[base + offset], delta);
+                let n = &self.plane[base + offset];
                 let w = w * wc;
-                for k in 0..12 {
-                    total[k] += w * s[k];
-                }
+                total[0] += w * (n[1] + n[2] * ox + n[3] * oy);
+                total[1] += w * (n[4] + n[5] * ox + n[6] * oy);
+                total[2] += w * n[0];
             }
         }
-        total
+        (total[2] > TINY_DENOMINATOR).then(|| [total[0] / total[2], total[1] / total[2]])
     }
 
     /// The estimate before shrinkage.
     fn raw_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
         match self.lattice_estimator {
-            LiveEstimator::LocalLinear if !self.plane.is_empty() => {
-                let m = self.plane_sums(x_px, y_px, p);
-                if m[0] > TINY_DENOMINATOR {
-                    Some(plane_intercept(&m, self.lattice_sigma_px))
-                } else {
-                    self.direct_estimate(x_px, y_px, p)
-                }
-            }
+            LiveEstimator::LocalLinear if !self.plane.is_empty() => self
+                .plane_estimate(x_px, y_px, p)
+                .or_else(|| self.direct_estimate(x_px, y_px, p)),
             _ => {
-                let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p, 1);
+                let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p);
                 if d > TINY_DENOMINATOR {
                     Some([n1 / d, n2 / d])
                 } else {
@@ -991,17 +1044,43 @@ impl OnlineGrnn {
         if !self.lattice_has_data || !x_px.is_finite() || !y_px.is_finite() {
             return None;
         }
-        let [d, n1, n2, q1, q2, _] = self.interpolate(&self.moments, x_px, y_px, p, 1);
-        let d2 = self.interpolate(&self.moments, x_px, y_px, p, 2)[5];
-        if !(d > TINY_DENOMINATOR && d2 > 0.0) {
-            return None;
-        }
-        let n_eff = d * d / d2;
+        let [d, n1, n2, q1, q2, _] = self.interpolate(&self.moments, x_px, y_px, p);
+        let n_eff = self.effective_count(x_px, y_px, p)?;
         let se = |n: f64, q: f64| ((q / d - (n / d).powi(2)).max(0.0) / n_eff).sqrt();
         Some(Uncertainty {
             n_eff,
             se_px: [se(n1, q1), se(n2, q2)],
         })
+    }
+
+    /// `n_eff = (sum K)^2 / sum K^2` at a query ([`Self::uncertainty`]); `None` without data in
+    /// reach. One pass over the two channels it needs (the correction's shrinkage calls it).
+    fn effective_count(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<f64> {
+        let (ix, tx) = self.spatial_locate(x_px);
+        let (iy, ty) = self.spatial_locate(y_px);
+        let side = self.side;
+        let area = side * side;
+        let (mut d, mut d2) = (0.0, 0.0);
+        let corners = [
+            (0, (1.0 - tx) * (1.0 - ty)),
+            (1, tx * (1.0 - ty)),
+            (side, (1.0 - tx) * ty),
+            (side + 1, tx * ty),
+        ];
+        for bin in 0..self.bins {
+            let wc = if self.bins == 1 {
+                1.0
+            } else {
+                self.covariate_weight(bin, p, self.lattice_sigma_px)
+            };
+            let base = bin * area + iy * side + ix;
+            for (offset, w) in corners {
+                let m = &self.moments[base + offset];
+                d += w * wc * m[0];
+                d2 += w * wc * wc * m[5];
+            }
+        }
+        (d > TINY_DENOMINATOR && d2 > 0.0).then(|| d * d / d2)
     }
 
     /// Exact clustered-GRNN estimate at a query with shifted exponents (the slow path, used when
@@ -1047,47 +1126,31 @@ impl OnlineGrnn {
     }
 }
 
-/// The rigid-free gauge for the local-linear sums of one covariate bin: fits the rigid motion
-/// `g` to the node estimates (equal weight per node with data, as [`project_lattice`] does) and
-/// replaces the outputs `e` by `e - g(x)`. `g` is linear in position, so the sums change exactly:
-/// with `g(x) = g(node) + J v`, `R <- R - g(node) [M00, M0x, M0y] - J . [first, second moments]`,
-/// and every fitted plane loses `g` exactly. Returns the motion removed.
-fn project_plane(
-    plane: &mut [[f64; 12]],
-    side: usize,
-    origin_px: f64,
-    step_px: f64,
-    sigma: f64,
+/// Position of lattice node `k` of a bin, for `(side, origin px, step px)`.
+fn node_position(k: usize, (side, origin_px, step_px): (usize, f64, f64)) -> (f64, f64) {
+    (
+        origin_px + (k % side) as f64 * step_px,
+        origin_px + (k / side) as f64 * step_px,
+    )
+}
+
+/// The rigid motion of the local-linear node estimates of one covariate bin (the Shuster-Lopes
+/// constraint, section 3.2), fitted with equal weight per node with data as
+/// [`project_lattice`] does for the GRNN. The motion `g` is linear in position, so the plane
+/// fitted to `e - g` is the plane of `e` minus `g` (intercept `g(node)`, slopes its Jacobian):
+/// the caller subtracts it from every node's plane.
+fn rigid_part_of_planes(
+    fits: &[Option<[f64; 6]>],
+    geometry: (usize, f64, f64),
 ) -> Option<RigidMotion> {
-    let position = |k: usize| {
-        (
-            origin_px + (k % side) as f64 * step_px,
-            origin_px + (k / side) as f64 * step_px,
-        )
-    };
     let mut fit = RigidFit::new();
-    for (k, m) in plane.iter().enumerate() {
-        if m[0] > TINY_DENOMINATOR {
-            let (x, y) = position(k);
-            fit.add(x, y, plane_intercept(m, sigma), 1.0);
+    for (k, f) in fits.iter().enumerate() {
+        if let Some(f) = f {
+            let (x, y) = node_position(k, geometry);
+            fit.add(x, y, [f[0], f[3]], 1.0);
         }
     }
-    let motion = fit.solve()?;
-    let w = motion.roll_rad;
-    for (k, m) in plane.iter_mut().enumerate() {
-        let (x, y) = position(k);
-        let g = motion.at(x, y);
-        // Axis 1: g1 = t_x - w y, J = (0, -w); axis 2: g2 = t_y + w x, J = (w, 0).
-        let (r0, rx, ry) = (m[6], m[7], m[8]);
-        m[6] = r0 - g[0] * m[0] + w * m[2];
-        m[7] = rx - g[0] * m[1] + w * m[4];
-        m[8] = ry - g[0] * m[2] + w * m[5];
-        let (r0, rx, ry) = (m[9], m[10], m[11]);
-        m[9] = r0 - g[1] * m[0] - w * m[1];
-        m[10] = rx - g[1] * m[1] - w * m[3];
-        m[11] = ry - g[1] * m[2] - w * m[4];
-    }
-    Some(motion)
+    fit.solve()
 }
 
 impl ErrorEstimator for OnlineGrnn {
@@ -1098,8 +1161,8 @@ impl ErrorEstimator for OnlineGrnn {
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
         if self.shrink_n_eff > 0.0 {
             let n = self
-                .uncertainty(x_meas_px, y_meas_px, p)
-                .map_or(0.0, |u| u.n_eff);
+                .effective_count(x_meas_px, y_meas_px, p)
+                .unwrap_or(0.0);
             let n0 = self.shrink_n_eff;
             let keep = n * n / (n * n + n0 * n0);
             return Some([keep * e[0], keep * e[1]]);
@@ -1112,6 +1175,7 @@ impl ErrorEstimator for OnlineGrnn {
 mod tests {
     use super::*;
     use crate::grnn::exact::ExactGrnn;
+    use crate::grnn::local_linear::LocalLinearGrnn;
     use crate::rng::SimRng;
 
     fn samples(n: usize, seed: u64) -> Vec<Sample> {
@@ -1155,6 +1219,139 @@ mod tests {
         }
         // Stated tolerance: 2% of the 0.1 px signal, edge to edge, at an 8 px grid and sigma 25 px.
         assert!(worst < 2e-3, "worst difference {worst}");
+    }
+
+    fn local_linear_model(data: &[Sample], sigma: f64, step: f64) -> OnlineGrnn {
+        let config = OnlineGrnnConfig {
+            max_grid_step_px: step,
+            ..OnlineGrnnConfig::new(Detector::default())
+        };
+        let mut m = OnlineGrnn::new(config, sigma).unwrap();
+        m.set_estimator(LiveEstimator::LocalLinear);
+        for s in data {
+            m.learn(s);
+        }
+        m.refresh();
+        assert_eq!(m.lattice_estimator(), LiveEstimator::LocalLinear);
+        m
+    }
+
+    #[test]
+    fn local_linear_at_the_nodes_equals_the_exact_fit_of_samples_on_the_nodes() {
+        // Samples placed on lattice nodes (what the clustering makes of them when they carry no
+        // offset): the bounded local-linear at a node is the exact one of local_linear.rs.
+        let mut rng = SimRng::new(21);
+        let step = 32.0;
+        let data: Vec<Sample> = (0..300)
+            .map(|_| {
+                let (i, j) = (rng.below(17) as f64, rng.below(17) as f64);
+                let (x, y) = (-256.0 + step * i, -256.0 + step * j);
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: [
+                        0.1 * (x / 90.0).sin() + 0.02 * rng.normal(),
+                        1e-4 * y + 0.02 * rng.normal(),
+                    ],
+                }
+            })
+            .collect();
+        let sigma = 40.0;
+        let bounded = local_linear_model(&data, sigma, step);
+        let exact = LocalLinearGrnn::new(ExactGrnn::from_samples(
+            &data,
+            InputScale::POSITION_ONLY,
+            sigma,
+        ));
+        let p = Covariates::default();
+        let mut worst: f64 = 0.0;
+        for i in 0..17 {
+            for j in 0..17 {
+                let (x, y) = (-256.0 + step * i as f64, -256.0 + step * j as f64);
+                let (a, b) = (
+                    exact.estimate(x, y, &p).unwrap(),
+                    bounded.estimate(x, y, &p).unwrap(),
+                );
+                worst = worst.max((a[0] - b[0]).abs()).max((a[1] - b[1]).abs());
+            }
+        }
+        assert!(worst < 1e-12, "worst difference {worst}");
+    }
+
+    #[test]
+    fn local_linear_at_the_nodes_equals_a_brute_force_fit_of_the_shared_samples() {
+        // Off-node samples: each is shared bilinearly between four centres, its kernel weight
+        // taken at the centre and its offset kept. The weighted least-squares plane over those
+        // pieces, solved directly, is what the moment lattices must give at every node.
+        let data = samples(200, 8);
+        let (sigma, step) = (30.0, 32.0);
+        let bounded = local_linear_model(&data, sigma, step);
+        let p = Covariates::default();
+        let node = |k: usize| -256.0 + step * k as f64;
+        let mut worst: f64 = 0.0;
+        for (qi, qj) in [(0, 0), (3, 5), (8, 8), (16, 2), (16, 16), (9, 12)] {
+            let (qx, qy) = (node(qi), node(qj));
+            let mut m = nalgebra::Matrix3::<f64>::zeros();
+            let mut r = [nalgebra::Vector3::<f64>::zeros(); 2];
+            for s in &data {
+                let gx = (s.x_meas_px + 256.0) / step;
+                let gy = (s.y_meas_px + 256.0) / step;
+                let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
+                for (jx, jy) in [(ix, iy), (ix + 1, iy), (ix, iy + 1), (ix + 1, iy + 1)] {
+                    let share = (1.0 - (gx - jx as f64).abs()) * (1.0 - (gy - jy as f64).abs());
+                    let d2 = (node(jx) - qx).powi(2) + (node(jy) - qy).powi(2);
+                    let w = share * (-d2 / (2.0 * sigma * sigma)).exp();
+                    let u = nalgebra::Vector3::new(
+                        1.0,
+                        (s.x_meas_px - qx) / sigma,
+                        (s.y_meas_px - qy) / sigma,
+                    );
+                    m += w * u * u.transpose();
+                    for a in 0..2 {
+                        r[a] += w * s.error_px[a] * u;
+                    }
+                }
+            }
+            let inv = m.try_inverse().unwrap();
+            let got = bounded.estimate(qx, qy, &p).unwrap();
+            for a in 0..2 {
+                worst = worst.max(((inv * r[a])[0] - got[a]).abs());
+            }
+        }
+        // fp tolerance: the 1e-9 ridge on the slopes and the fast exp leave ~1e-10 px at the
+        // corner nodes, where the plane is least determined.
+        assert!(worst < 1e-9, "worst difference {worst}");
+    }
+
+    #[test]
+    fn local_linear_on_real_positions_is_close_to_the_exact_one() {
+        let data = samples(4500, 2);
+        let sigma = 25.0;
+        let bounded = local_linear_model(&data, sigma, 8.0);
+        let exact = LocalLinearGrnn::new(ExactGrnn::from_samples(
+            &data,
+            InputScale::POSITION_ONLY,
+            sigma,
+        ));
+        let grnn = ExactGrnn::from_samples(&data, InputScale::POSITION_ONLY, sigma);
+        let p = Covariates::default();
+        let (mut worst, mut worst_grnn): (f64, f64) = (0.0, 0.0);
+        for i in 0..=50 {
+            for j in 0..=50 {
+                let (x, y) = (-250.0 + 10.0 * i as f64, -250.0 + 10.0 * j as f64);
+                let a = exact.estimate(x, y, &p).unwrap();
+                let b = bounded.estimate(x, y, &p).unwrap();
+                let g = grnn.estimate(x, y, &p).unwrap();
+                worst = worst.max((a[0] - b[0]).abs()).max((a[1] - b[1]).abs());
+                worst_grnn = worst_grnn.max((a[0] - g[0]).abs()).max((a[1] - g[1]).abs());
+            }
+        }
+        // The same 2%-of-signal tolerance as the bounded GRNN against the exact GRNN, and the
+        // bounded fit is much closer to the exact local-linear than the GRNN is (so the test
+        // sees the estimator, not just a smooth field).
+        assert!(worst < 2e-3, "worst difference {worst}");
+        assert!(worst_grnn > 5.0 * worst, "{worst_grnn} vs {worst}");
     }
 
     #[test]
@@ -1296,6 +1493,51 @@ mod tests {
         }
         let removed = b.gauge_removed();
         assert!((removed.roll_rad - a.gauge_removed().roll_rad - 2e-4).abs() < 1e-5);
+    }
+
+    #[test]
+    fn local_linear_in_the_rigid_free_gauge_is_blind_to_a_rigid_motion_edge_to_edge() {
+        // A plane fit reproduces a linear motion exactly, so unlike the GRNN the agreement holds
+        // up to the detector edges.
+        use crate::grnn::gauge::RigidMotion;
+        let motion = RigidMotion {
+            shift_px: [0.04, -0.03],
+            roll_rad: 2e-4,
+        };
+        let build = |with_motion: bool| {
+            let data: Vec<Sample> = samples(6000, 11)
+                .into_iter()
+                .map(|mut s| {
+                    if with_motion {
+                        let g = motion.at(s.x_meas_px, s.y_meas_px);
+                        s.error_px = [s.error_px[0] + g[0], s.error_px[1] + g[1]];
+                    }
+                    s
+                })
+                .collect();
+            let config = OnlineGrnnConfig::new(Detector::default());
+            let mut m = OnlineGrnn::new(config, 25.0).unwrap();
+            m.set_estimator(LiveEstimator::LocalLinear);
+            m.set_gauge(Gauge::RigidFree);
+            data.iter().for_each(|s| {
+                m.learn(s);
+            });
+            m.refresh();
+            m
+        };
+        let (a, b) = (build(false), build(true));
+        let p = Covariates::default();
+        let mut worst: f64 = 0.0;
+        for i in 0..=25 {
+            for j in 0..=25 {
+                let (x, y) = (-250.0 + 20.0 * i as f64, -250.0 + 20.0 * j as f64);
+                let (ea, eb) = (a.estimate(x, y, &p).unwrap(), b.estimate(x, y, &p).unwrap());
+                worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
+            }
+        }
+        assert!(worst < 1e-9, "rigid-free local-linear estimates differ by {worst} px");
+        let removed = b.gauge_removed().roll_rad - a.gauge_removed().roll_rad;
+        assert!((removed - 2e-4).abs() < 1e-9, "{removed}");
     }
 
     #[test]
