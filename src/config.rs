@@ -1320,7 +1320,10 @@ mod silent_failure_tests {
         let base = "[input]\ndevice = \"x\"\n[model]\n";
         let s = settings(base).unwrap();
         assert_eq!(s.estimator, EstimatorMode::Auto);
-        assert_eq!(s.model_file.shrink_n_eff, crate::grnn::online::DEFAULT_SHRINK_N_EFF);
+        assert_eq!(
+            s.model_file.shrink_n_eff,
+            crate::grnn::online::DEFAULT_SHRINK_N_EFF
+        );
         for (value, want) in [
             ("grnn", LiveEstimator::Grnn),
             ("local-linear", LiveEstimator::LocalLinear),

@@ -176,7 +176,10 @@ impl Ranking {
 
     fn describe(&self) -> String {
         let one = |name: &str, p: Option<CvPoint>| match p {
-            Some(p) => format!("{name} {:.4} px at sigma {:.1} px", p.loo_rms_px, p.sigma_px),
+            Some(p) => format!(
+                "{name} {:.4} px at sigma {:.1} px",
+                p.loo_rms_px, p.sigma_px
+            ),
             None => format!("{name} not ranked"),
         };
         format!(
@@ -299,7 +302,11 @@ impl SigmaTuner {
                     EstimatorMode::Auto => ranking.choose(current, self.margin),
                 };
                 if self.estimator_mode == EstimatorMode::Auto {
-                    let verdict = if chosen == current { "keeps" } else { "switches to" };
+                    let verdict = if chosen == current {
+                        "keeps"
+                    } else {
+                        "switches to"
+                    };
                     tracing::info!(
                         "estimator: leave-one-out on {} reservoir samples: {}; {verdict} {} (margin {:.0}%)",
                         self.reservoir.len(),
@@ -330,10 +337,9 @@ impl SigmaTuner {
             // (for its sigma).
             let (grnn, local_linear) = match self.estimator_mode {
                 EstimatorMode::Auto => (true, true),
-                EstimatorMode::Fixed(e) => (
-                    e == LiveEstimator::Grnn,
-                    e == LiveEstimator::LocalLinear,
-                ),
+                EstimatorMode::Fixed(e) => {
+                    (e == LiveEstimator::Grnn, e == LiveEstimator::LocalLinear)
+                }
             };
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
@@ -346,8 +352,7 @@ impl SigmaTuner {
                             .flatten(),
                         local_linear: local_linear
                             .then(|| {
-                                cross_validate_local_linear(&exact, floor, 200.0, 1)
-                                    .map(|r| r.best)
+                                cross_validate_local_linear(&exact, floor, 200.0, 1).map(|r| r.best)
                             })
                             .flatten(),
                     }
@@ -1197,6 +1202,51 @@ pub async fn run_with_signals(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_estimator_switches_only_past_the_margin() {
+        use LiveEstimator as E;
+        let point = |rms: f64| {
+            Some(CvPoint {
+                sigma_px: 20.0,
+                loo_rms_px: rms,
+            })
+        };
+        let ranking = |g: f64, l: f64| Ranking {
+            grnn: point(g),
+            local_linear: point(l),
+        };
+        // 2% better is within a 3% margin: keep; 4% better: switch; and back only past it.
+        assert_eq!(ranking(0.0100, 0.0098).choose(E::Grnn, 0.03), E::Grnn);
+        assert_eq!(
+            ranking(0.0100, 0.0096).choose(E::Grnn, 0.03),
+            E::LocalLinear
+        );
+        assert_eq!(
+            ranking(0.0099, 0.0100).choose(E::LocalLinear, 0.03),
+            E::LocalLinear
+        );
+        assert_eq!(
+            ranking(0.0096, 0.0100).choose(E::LocalLinear, 0.03),
+            E::Grnn
+        );
+        // Margin 0: the better one, a tie keeps the current one.
+        assert_eq!(
+            ranking(0.0100, 0.0100).choose(E::LocalLinear, 0.0),
+            E::LocalLinear
+        );
+        // A candidate not ranked is never chosen; without a score for the current one, the best.
+        let only_grnn = Ranking {
+            grnn: point(0.02),
+            local_linear: None,
+        };
+        assert_eq!(only_grnn.choose(E::Grnn, 0.03), E::Grnn);
+        assert_eq!(only_grnn.choose(E::LocalLinear, 0.03), E::Grnn);
+        assert_eq!(
+            Ranking::default().choose(E::LocalLinear, 0.03),
+            E::LocalLinear
+        );
+    }
 
     #[test]
     fn a_prior_beyond_the_bound_is_refused_naming_file_and_node() {

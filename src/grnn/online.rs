@@ -462,15 +462,15 @@ fn ll_inputs(n: &NodeStats) -> [f64; 18] {
 
 /// `(output, x channel, y shape, coefficient)`.
 const LL_TERMS: [(usize, usize, usize, f64); 25] = [
-    (0, 0, K_PLAIN, 1.0),  // M00 = S0 k k
-    (1, 1, K_PLAIN, 1.0),  // M0x = S0 ux + S1x
+    (0, 0, K_PLAIN, 1.0), // M00 = S0 k k
+    (1, 1, K_PLAIN, 1.0), // M0x = S0 ux + S1x
     (1, 3, K_PLAIN, 1.0),
-    (2, 0, K_FIRST, 1.0),  // M0y = S0 uy + S1y
+    (2, 0, K_FIRST, 1.0), // M0y = S0 uy + S1y
     (2, 5, K_PLAIN, 1.0),
-    (3, 2, K_PLAIN, 1.0),  // Mxx = S0 ux^2 + 2 S1x ux + S2xx
+    (3, 2, K_PLAIN, 1.0), // Mxx = S0 ux^2 + 2 S1x ux + S2xx
     (3, 4, K_PLAIN, 2.0),
     (3, 7, K_PLAIN, 1.0),
-    (4, 1, K_FIRST, 1.0),  // Mxy = S0 ux uy + S1x uy + S1y ux + S2xy
+    (4, 1, K_FIRST, 1.0), // Mxy = S0 ux uy + S1x uy + S1y ux + S2xy
     (4, 3, K_FIRST, 1.0),
     (4, 6, K_PLAIN, 1.0),
     (4, 8, K_PLAIN, 1.0),
@@ -882,7 +882,15 @@ impl OnlineGrnn {
                 *l = [m[1], m[2], m[0]];
             }
             let removed = if local_linear {
-                convolve(stats, side, &taps, ll_inputs, &LL_CHANNELS, &LL_TERMS, &mut sums);
+                convolve(
+                    stats,
+                    side,
+                    &taps,
+                    ll_inputs,
+                    &LL_CHANNELS,
+                    &LL_TERMS,
+                    &mut sums,
+                );
                 let fits: Vec<Option<[f64; 6]>> = sums
                     .iter()
                     .map(|m| (m[0] > TINY_DENOMINATOR).then(|| plane_fit(m, sigma)))
@@ -906,7 +914,15 @@ impl OnlineGrnn {
                                 f[4] -= g.roll_rad;
                             }
                             let d = sums[k][0];
-                            [d, d * f[0], d * f[1], d * f[2], d * f[3], d * f[4], d * f[5]]
+                            [
+                                d,
+                                d * f[0],
+                                d * f[1],
+                                d * f[2],
+                                d * f[3],
+                                d * f[4],
+                                d * f[5],
+                            ]
                         }
                         None => [0.0; 7],
                     };
@@ -1160,9 +1176,7 @@ impl ErrorEstimator for OnlineGrnn {
         }
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
         if self.shrink_n_eff > 0.0 {
-            let n = self
-                .effective_count(x_meas_px, y_meas_px, p)
-                .unwrap_or(0.0);
+            let n = self.effective_count(x_meas_px, y_meas_px, p).unwrap_or(0.0);
             let n0 = self.shrink_n_eff;
             let keep = n * n / (n * n + n0 * n0);
             return Some([keep * e[0], keep * e[1]]);
@@ -1535,9 +1549,161 @@ mod tests {
                 worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
             }
         }
-        assert!(worst < 1e-9, "rigid-free local-linear estimates differ by {worst} px");
+        assert!(
+            worst < 1e-9,
+            "rigid-free local-linear estimates differ by {worst} px"
+        );
         let removed = b.gauge_removed().roll_rad - a.gauge_removed().roll_rad;
         assert!((removed - 2e-4).abs() < 1e-9, "{removed}");
+    }
+
+    /// RMS over both axes of `estimate - truth` at points `step` px apart in the square
+    /// `[lo, hi]^2`.
+    fn rms_against_truth(
+        m: &OnlineGrnn,
+        truth: &dyn crate::distortion::DistortionField,
+        lo: f64,
+        hi: f64,
+    ) -> f64 {
+        let p = Covariates::default();
+        let (mut sum, mut count) = (0.0, 0);
+        let n = 20;
+        for i in 0..=n {
+            for j in 0..=n {
+                let x = lo + (hi - lo) * i as f64 / n as f64;
+                let y = lo + (hi - lo) * j as f64 / n as f64;
+                let (e, t) = (m.estimate(x, y, &p).unwrap(), truth.offset_px(x, y, &p));
+                sum += (e[0] - t[0]).powi(2) + (e[1] - t[1]).powi(2);
+                count += 2;
+            }
+        }
+        (sum / count as f64).sqrt()
+    }
+
+    /// Samples of the paper shape (0.1 px) with 0.05 px noise, none in the square
+    /// `x, y > corner_px` except `in_corner` of them.
+    fn field_samples(
+        shape: crate::distortion::Shape,
+        n: usize,
+        corner_px: f64,
+        in_corner: usize,
+        seed: u64,
+    ) -> Vec<Sample> {
+        use crate::distortion::{DistortionField, ShapeField};
+        let field = ShapeField::new(shape, &Detector::default(), 0.1);
+        let mut rng = SimRng::new(seed);
+        let p = Covariates::default();
+        let mut out = Vec::new();
+        let mut corner = 0;
+        while out.len() < n {
+            let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+            if x > corner_px && y > corner_px {
+                if corner == in_corner {
+                    continue;
+                }
+                corner += 1;
+            }
+            let f = field.offset_px(x, y, &p);
+            out.push(Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: [f[0] + 0.05 * rng.normal(), f[1] + 0.05 * rng.normal()],
+            });
+        }
+        out
+    }
+
+    #[test]
+    fn shrinkage_tames_a_nearly_empty_corner_and_costs_nothing_where_data_are_dense() {
+        use crate::distortion::{Shape, ShapeField};
+        for (shape, estimator) in [
+            (Shape::Paper, LiveEstimator::LocalLinear),
+            (Shape::Paper, LiveEstimator::Grnn),
+            (Shape::Radial, LiveEstimator::LocalLinear),
+            (Shape::Radial, LiveEstimator::Grnn),
+        ] {
+            let truth = ShapeField::new(shape.clone(), &Detector::default(), 0.1);
+            // A slew that left the corner x, y > 130 px seen by three stars only.
+            let build = |data: &[Sample], n0: f64| {
+                let mut m =
+                    OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
+                m.set_estimator(estimator);
+                m.set_shrink_n_eff(n0);
+                data.iter().for_each(|s| {
+                    m.learn(s);
+                });
+                m.refresh();
+                m
+            };
+            let sparse = field_samples(shape.clone(), 4000, 130.0, 3, 5);
+            let dense = field_samples(shape.clone(), 4000, 300.0, 0, 6);
+            let corner = |n0: f64| rms_against_truth(&build(&sparse, n0), &truth, 160.0, 256.0);
+            let whole = |n0: f64| rms_against_truth(&build(&dense, n0), &truth, -256.0, 256.0);
+            let (corner_off, whole_off) = (corner(0.0), whole(0.0));
+            // The default was chosen from these (reported by --nocapture).
+            for n0 in [1.0, 2.0, DEFAULT_SHRINK_N_EFF, 5.0, 10.0] {
+                eprintln!(
+                    "{shape:?} {}: n0 {n0}: empty corner RMS {:.4} -> {:.4} px; dense run {:.5} -> {:.5} px",
+                    estimator.name(),
+                    corner_off,
+                    corner(n0),
+                    whole_off,
+                    whole(n0)
+                );
+            }
+            let (corner_on, whole_on) = (corner(DEFAULT_SHRINK_N_EFF), whole(DEFAULT_SHRINK_N_EFF));
+            // Shrinking toward zero helps where the estimate is wild (the local-linear fit
+            // extrapolating a plane from three stars, both shapes) or where the truth is small
+            // (the paper shape vanishes at the corners). Where the GRNN's flat extrapolation is
+            // already tame and the truth is large (radial, 0.1 px at the corner) it costs
+            // (measured 0.034 -> 0.049 px): the trade of shrinking toward zero without a prior.
+            if estimator == LiveEstimator::LocalLinear || matches!(shape, Shape::Paper) {
+                let factor = if estimator == LiveEstimator::LocalLinear {
+                    0.5
+                } else {
+                    0.6
+                };
+                assert!(
+                    corner_on < factor * corner_off,
+                    "{shape:?} {estimator:?}: {corner_on} vs {corner_off}"
+                );
+            }
+            assert!(
+                whole_on <= 1.02 * whole_off,
+                "{shape:?} {estimator:?}: {whole_on} vs {whole_off}"
+            );
+        }
+    }
+
+    #[test]
+    fn uncertainty_counts_the_samples_in_reach_and_their_spread() {
+        // Constant outputs with known noise on a uniform cloud: n_eff matches the kernel's
+        // effective count of a uniform density, (density 4 pi sigma^2), and se = noise / sqrt(n_eff).
+        let mut rng = SimRng::new(3);
+        let sigma = 20.0;
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
+        let n = 40_000;
+        for _ in 0..n {
+            m.learn(&Sample {
+                x_meas_px: rng.uniform_in(-256.0, 256.0),
+                y_meas_px: rng.uniform_in(-256.0, 256.0),
+                covariates: Covariates::default(),
+                error_px: [0.1 + 0.05 * rng.normal(), -0.02 + 0.01 * rng.normal()],
+            });
+        }
+        m.refresh();
+        let p = Covariates::default();
+        let u = m.uncertainty(3.0, -7.0, &p).unwrap();
+        let want = n as f64 / (512.0 * 512.0) * 4.0 * std::f64::consts::PI * sigma * sigma;
+        assert!((u.n_eff / want - 1.0).abs() < 0.1, "{} vs {want}", u.n_eff);
+        for (se, noise) in u.se_px.iter().zip([0.05, 0.01]) {
+            let want = noise / u.n_eff.sqrt();
+            assert!((se / want - 1.0).abs() < 0.1, "{se} vs {want}");
+        }
+        // Far from every sample there is nothing in reach; before learning, nothing at all.
+        let empty = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
+        assert!(empty.uncertainty(0.0, 0.0, &p).is_none());
     }
 
     #[test]
