@@ -57,7 +57,10 @@ fn a_format_1_checkpoint_is_migrated_to_node_statistics() {
     // Re-encoded it is a format-2 file that reads back to the same statistics.
     let again = checkpoint::encode(&model);
     assert_eq!(u32::from_le_bytes(again[8..12].try_into().unwrap()), 2);
-    assert_eq!(checkpoint::decode(&path, &again).unwrap().node_stats(), stats);
+    assert_eq!(
+        checkpoint::decode(&path, &again).unwrap().node_stats(),
+        stats
+    );
 }
 
 /// The fixture's samples: closed-form positions and outputs (no RNG, so any build makes them).
@@ -149,7 +152,10 @@ fn the_format_2_fixture_reads_back_to_the_statistics_of_its_samples() {
     let want = brute_force_stats(&fixture_samples(), side, origin, step);
     for (got, want) in model.node_stats().iter().zip(&want) {
         for (g, w) in got.to_array().iter().zip(want.to_array()) {
-            assert!((g - w).abs() <= 1e-9 * (1.0 + w.abs()), "{got:?} vs {want:?}");
+            assert!(
+                (g - w).abs() <= 1e-9 * (1.0 + w.abs()),
+                "{got:?} vs {want:?}"
+            );
         }
     }
 }

@@ -15,11 +15,12 @@
 //! fit `e ~ a + b . (x - q)` by least squares with the weights `K(c - q) w` of eq 21 (the
 //! kernel taken at each sample's centre, as the clustered GRNN does). The normal equations
 //! need `M = sum K w [1, v, v v^T]` and `R = sum K w e [1, v]` with `v = x - q = u + d`,
-//! `u = c - q`. Expanding, e.g. `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x
-//! + S2_xy)`, every entry is a sum over centres of a statistic times `u^k K(u)` (k <= 2), and
-//! since the Gaussian factorises, `u_x^i u_y^j K(u) = (u_x^i k(u_x)) (u_y^j k(u_y))`: each entry
-//! is a separable convolution of the lattice of statistics ([`LL_TERMS`] lists all 25 terms).
-//! At refresh the 3x3 system is solved at every node ([`plane_fit`]); an estimate between nodes
+//! `u = c - q`. Expanding, e.g.
+//! `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x + S2_xy)`, every entry is a
+//! sum over centres of a statistic times `u^k K(u)` (k <= 2), and since the Gaussian
+//! factorises, `u_x^i u_y^j K(u) = (u_x^i k(u_x)) (u_y^j k(u_y))`: each entry is a separable
+//! convolution of the lattice of statistics (`LL_TERMS` in the source lists all 25 terms).
+//! At refresh the 3x3 system is solved at every node (`plane_fit`); an estimate between nodes
 //! evaluates the four surrounding nodes' planes at the query and blends them with the bilinear
 //! weights times each node's kernel mass, so at a node it is that node's fit exactly.
 //!
@@ -222,11 +223,11 @@ impl NodeStats {
         self.s2[0] += w * d[0] * d[0];
         self.s2[1] += w * d[0] * d[1];
         self.s2[2] += w * d[1] * d[1];
-        for a in 0..2 {
-            self.e[a] += w * e[a];
-            self.ex[a][0] += w * e[a] * d[0];
-            self.ex[a][1] += w * e[a] * d[1];
-            self.q[a] += w * e[a] * e[a];
+        for (a, &ea) in e.iter().enumerate() {
+            self.e[a] += w * ea;
+            self.ex[a][0] += w * ea * d[0];
+            self.ex[a][1] += w * ea * d[1];
+            self.q[a] += w * ea * ea;
         }
     }
 
@@ -1322,8 +1323,8 @@ mod tests {
                         (s.y_meas_px - qy) / sigma,
                     );
                     m += w * u * u.transpose();
-                    for a in 0..2 {
-                        r[a] += w * s.error_px[a] * u;
+                    for (ra, ea) in r.iter_mut().zip(s.error_px) {
+                        *ra += w * ea * u;
                     }
                 }
             }
