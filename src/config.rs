@@ -145,8 +145,8 @@ pub struct ModelFile {
     pub b_v_px_per_mag: f64,
     pub ccd_px_per_c: f64,
     pub optics_px_per_c: f64,
-    /// Which estimate the live model serves: `auto` (ranked by leave-one-out on the reservoir,
-    /// switching only past `estimator_margin`), `grnn` or `local-linear`.
+    /// Which estimate the live model serves: `grnn` (the default), `local-linear`, or `auto`
+    /// (ranked by leave-one-out on the reservoir, switching only past `estimator_margin`).
     pub estimator: String,
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
     /// fraction (hysteresis).
@@ -223,7 +223,7 @@ impl Default for ModelFile {
             b_v_px_per_mag: crate::grnn::InputScale::DEFAULT.b_v_px_per_mag,
             ccd_px_per_c: crate::grnn::InputScale::DEFAULT.ccd_px_per_c,
             optics_px_per_c: crate::grnn::InputScale::DEFAULT.optics_px_per_c,
-            estimator: "auto".into(),
+            estimator: "grnn".into(),
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
         }
@@ -1319,7 +1319,9 @@ mod silent_failure_tests {
     fn estimator_keys_resolve_and_bad_values_name_the_key() {
         let base = "[input]\ndevice = \"x\"\n[model]\n";
         let s = settings(base).unwrap();
-        assert_eq!(s.estimator, EstimatorMode::Auto);
+        assert_eq!(s.estimator, EstimatorMode::Fixed(LiveEstimator::Grnn));
+        let auto = settings(&format!("{base}estimator = \"auto\"\n")).unwrap();
+        assert_eq!(auto.estimator, EstimatorMode::Auto);
         assert_eq!(
             s.model_file.shrink_n_eff,
             crate::grnn::online::DEFAULT_SHRINK_N_EFF
