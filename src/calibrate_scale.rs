@@ -437,16 +437,16 @@ impl<T> Reservoir<T> {
 
 /// The bounded model's lattice read back for leave-one-out: kernel sums at the nodes from its
 /// accumulators (the separable convolution of the model's refresh, with the exact exponential).
-pub struct LatticeLoo<'a> {
-    accumulators: &'a [[f64; 3]],
+pub struct LatticeLoo {
+    accumulators: Vec<[f64; 3]>,
     side: usize,
     origin_px: f64,
     step_px: f64,
 }
 
-impl<'a> LatticeLoo<'a> {
+impl LatticeLoo {
     /// The lattice of a position-only model; `None` with covariate bins.
-    pub fn new(model: &'a OnlineGrnn) -> Option<Self> {
+    pub fn new(model: &OnlineGrnn) -> Option<Self> {
         let accumulators = model.accumulators();
         let side = (accumulators.len() as f64).sqrt().round() as usize;
         if side < 2 || side * side != accumulators.len() {
@@ -492,7 +492,7 @@ impl<'a> LatticeLoo<'a> {
             }
             out
         };
-        let along_x = convolve(self.accumulators, side, 1);
+        let along_x = convolve(&self.accumulators, side, 1);
         convolve(&along_x, 1, side)
     }
 

@@ -294,11 +294,10 @@ pub fn rescaled(model: &OnlineGrnn, scale: InputScale) -> Option<OnlineGrnn> {
     if config.scale == model.config().scale {
         return None;
     }
-    let accumulators = model.accumulators().to_vec();
     let rebuilt = OnlineGrnn::from_parts(
         config,
         model.sigma_px(),
-        accumulators,
+        model.node_stats().to_vec(),
         model.samples_learned(),
         model.is_frozen(),
     );

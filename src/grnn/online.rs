@@ -1,31 +1,57 @@
 //! The bounded online GRNN for the live daemon: Specht's clustered form (Specht 1991, section
-//! on clustering) with the cluster centres on a fixed grid.
+//! on clustering) with the cluster centres on a fixed grid, serving either the GRNN of eq 20-21
+//! or its local-linear extension from the same per-centre statistics.
 //!
-//! Each centre `c_i` holds accumulators `A_i = sum Y` (both axes) and `B_i = sum 1` of the
-//! samples assigned to it, and the estimate is `sum A_i K(X - c_i) / sum B_i K(X - c_i)` with
-//! the Gaussian kernel of eq 21. Centres lie on a regular grid over the focal plane (and, when
-//! enabled, on coarse nodes along each covariate). A sample is shared between its neighbouring
-//! centres with linear (bilinear) weights, which keeps the binning error second order in the
-//! grid step instead of first.
+//! Each centre `c` keeps, over the samples assigned to it (weight `w`, offset `d = x - c`,
+//! output `e`), the statistics of [`NodeStats`]: `S0 = sum w`, `S1 = sum w d`,
+//! `S2 = sum w d d^T`, `E = sum w e`, `EX = sum w e d^T` and `Q = sum w e^2`. `E` and `S0` are
+//! the classic accumulators `A` and `B`, and the GRNN estimate is `sum_c E_c K(X - c) /
+//! sum_c S0_c K(X - c)` with the Gaussian kernel of eq 21. Centres lie on a regular grid over
+//! the focal plane (and, when enabled, on coarse nodes along each covariate). A sample is shared
+//! between its neighbouring centres with linear (bilinear) weights, which keeps the binning
+//! error second order in the grid step instead of first.
+//!
+//! Local-linear (beyond the paper; [`super::local_linear`] is the exact version): at a node `q`
+//! fit `e ~ a + b . (x - q)` by least squares with the weights `K(c - q) w` of eq 21 (the
+//! kernel taken at each sample's centre, as the clustered GRNN does). The normal equations
+//! need `M = sum K w [1, v, v v^T]` and `R = sum K w e [1, v]` with `v = x - q = u + d`,
+//! `u = c - q`. Expanding, e.g.
+//! `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x + S2_xy)`, every entry is a
+//! sum over centres of a statistic times `u^k K(u)` (k <= 2), and since the Gaussian
+//! factorises, `u_x^i u_y^j K(u) = (u_x^i k(u_x)) (u_y^j k(u_y))`: each entry is a separable
+//! convolution of the lattice of statistics (`LL_TERMS` in the source lists all 25 terms).
+//! At refresh the 3x3 system is solved at every node (`plane_fit`); an estimate between nodes
+//! evaluates the four surrounding nodes' planes at the query and blends them with the bilinear
+//! weights times each node's kernel mass, so at a node it is that node's fit exactly.
 //!
 //! Costs do not grow with the number of samples learned:
-//! - learning is O(1): 4 accumulator updates (times 2 per enabled covariate axis);
-//! - [`OnlineGrnn::refresh`] convolves the accumulators with the kernel once, separably, into a
-//!   lattice of numerator and denominator sums at the grid nodes (cost grid^2 x kernel width);
-//! - an estimate interpolates that lattice bilinearly. Bilinear weights are non-negative, so the
-//!   estimate stays a convex combination of the learned outputs, as eq 20-21 is.
+//! - learning is O(1): 4 statistics updates (times 2 per enabled covariate axis);
+//! - [`OnlineGrnn::refresh`] convolves the statistics with the kernel shapes separably into
+//!   lattices of kernel sums at the grid nodes (cost grid^2 x kernel width per channel: 6
+//!   channels for the GRNN and the uncertainty, 18 more while the local-linear fit is served);
+//! - a GRNN estimate interpolates its lattice bilinearly (bilinear weights are non-negative, so
+//!   the estimate stays a convex combination of the learned outputs, as eq 20-21 is); a
+//!   local-linear estimate blends four node planes.
+//!
+//! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
+//! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
+//! first is small.
 //!
 //! The estimate reflects the samples learned up to the last refresh; the daemon refreshes on a
 //! schedule (every so many samples), and [`OnlineGrnn::pending_samples`] says how stale it is.
-//! Two models with the same layout merge by adding accumulators: the result equals one model
+//! Two models with the same layout merge by adding statistics: the result equals one model
 //! that learned both sample sets.
 
 use super::fastexp::exp_nonpositive;
-use super::gauge::{project_lattice, Gauge, RigidMotion};
-use super::{ErrorEstimator, InputScale, Sample};
+use super::gauge::{project_lattice, Gauge, RigidFit, RigidMotion};
+use super::{ErrorEstimator, InputScale, Sample, Uncertainty};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
+
+/// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
+/// [`OnlineGrnn::set_shrink_n_eff`] and the measurement in its test).
+pub const DEFAULT_SHRINK_N_EFF: f64 = 3.0;
 
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
@@ -100,7 +126,8 @@ impl OnlineGrnnConfig {
     pub fn memory_bytes(&self) -> usize {
         let g = self.nodes_per_side();
         let bins: usize = self.covariate_axes.iter().map(|a| a.nodes.max(1)).product();
-        2 * bins * g * g * std::mem::size_of::<[f64; 3]>()
+        // Node statistics plus the three lattices (kernel sums, moment sums, local-linear sums).
+        bins * g * g * BYTES_PER_NODE
     }
 
     /// Check the layout, naming the first setting that is wrong.
@@ -134,6 +161,12 @@ impl OnlineGrnnConfig {
     }
 }
 
+/// Storage per centre: its [`NodeStats`] and the three lattices built from them at refresh.
+const BYTES_PER_NODE: usize = std::mem::size_of::<NodeStats>()
+    + std::mem::size_of::<[f64; 3]>()
+    + std::mem::size_of::<[f64; 6]>()
+    + std::mem::size_of::<[f64; 7]>();
+
 /// Largest model the daemon agrees to build (512 MiB).
 pub const MAX_MODEL_BYTES: usize = 512 << 20;
 
@@ -162,6 +195,157 @@ pub enum LearnOutcome {
     Rejected,
 }
 
+/// The statistics one centre keeps of the samples assigned to it (SPEC contract 2), each sample
+/// entering with its bilinear weight `w` and its offset `d = x - x_node` from the centre (px).
+/// Everything an estimate needs is a kernel sum of these, so they are the model's state.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct NodeStats {
+    /// `S0 = sum w` (the GRNN's `B`).
+    pub s0: f64,
+    /// `S1 = sum w d`, `[x, y]`.
+    pub s1: [f64; 2],
+    /// `S2 = sum w d d^T` as `[xx, xy, yy]`.
+    pub s2: [f64; 3],
+    /// `E = sum w e`, one per output axis (the GRNN's `A1, A2`).
+    pub e: [f64; 2],
+    /// `EX[a][k] = sum w e_a d_k`: output axis `a` times offset component `k`.
+    pub ex: [[f64; 2]; 2],
+    /// `Q = sum w e^2`, one per output axis.
+    pub q: [f64; 2],
+}
+
+impl NodeStats {
+    /// Add one (piece of a) sample.
+    fn add(&mut self, w: f64, d: [f64; 2], e: [f64; 2]) {
+        self.s0 += w;
+        self.s1[0] += w * d[0];
+        self.s1[1] += w * d[1];
+        self.s2[0] += w * d[0] * d[0];
+        self.s2[1] += w * d[0] * d[1];
+        self.s2[2] += w * d[1] * d[1];
+        for (a, &ea) in e.iter().enumerate() {
+            self.e[a] += w * ea;
+            self.ex[a][0] += w * ea * d[0];
+            self.ex[a][1] += w * ea * d[1];
+            self.q[a] += w * ea * ea;
+        }
+    }
+
+    /// Add another node's statistics (a merge).
+    fn absorb(&mut self, o: &NodeStats) {
+        self.s0 += o.s0;
+        for k in 0..2 {
+            self.s1[k] += o.s1[k];
+            self.e[k] += o.e[k];
+            self.q[k] += o.q[k];
+            self.ex[k][0] += o.ex[k][0];
+            self.ex[k][1] += o.ex[k][1];
+        }
+        for k in 0..3 {
+            self.s2[k] += o.s2[k];
+        }
+    }
+
+    /// The statistics a format-1 checkpoint's `[A1, A2, B]` stand for when every sample sat at
+    /// its centre and the outputs had no spread within a centre (contract 1): first and second
+    /// moments zero, `Q = A^2 / B`.
+    pub fn from_grnn_accumulators(a: [f64; 3]) -> Self {
+        let q = |v: f64| if a[2] > 0.0 { v * v / a[2] } else { 0.0 };
+        Self {
+            s0: a[2],
+            e: [a[0], a[1]],
+            q: [q(a[0]), q(a[1])],
+            ..Self::default()
+        }
+    }
+
+    /// The values in a fixed order (checkpoints): `s0, s1, s2, e, ex[0], ex[1], q`.
+    pub fn to_array(&self) -> [f64; 14] {
+        [
+            self.s0,
+            self.s1[0],
+            self.s1[1],
+            self.s2[0],
+            self.s2[1],
+            self.s2[2],
+            self.e[0],
+            self.e[1],
+            self.ex[0][0],
+            self.ex[0][1],
+            self.ex[1][0],
+            self.ex[1][1],
+            self.q[0],
+            self.q[1],
+        ]
+    }
+
+    /// The inverse of [`Self::to_array`].
+    pub fn from_array(v: [f64; 14]) -> Self {
+        Self {
+            s0: v[0],
+            s1: [v[1], v[2]],
+            s2: [v[3], v[4], v[5]],
+            e: [v[6], v[7]],
+            ex: [[v[8], v[9]], [v[10], v[11]]],
+            q: [v[12], v[13]],
+        }
+    }
+}
+
+/// Which estimate the bounded model serves from its lattices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LiveEstimator {
+    /// The clustered GRNN, eq 20-21 (a locally constant fit).
+    Grnn,
+    /// The local-linear fit with the same kernel weights ([`super::local_linear`]).
+    LocalLinear,
+}
+
+impl LiveEstimator {
+    /// The name used in configuration, logs and metrics.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Grnn => "grnn",
+            Self::LocalLinear => "local-linear",
+        }
+    }
+
+    /// The estimator of a name, if it is one.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "grnn" => Some(Self::Grnn),
+            "local-linear" => Some(Self::LocalLinear),
+            _ => None,
+        }
+    }
+
+    /// The checkpoint section `ESEL` ([`crate::checkpoint`]): the name in UTF-8.
+    pub fn to_bytes(self) -> Vec<u8> {
+        self.name().as_bytes().to_vec()
+    }
+
+    /// The inverse of [`Self::to_bytes`]; `None` for anything else.
+    pub fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        std::str::from_utf8(bytes).ok().and_then(Self::parse)
+    }
+}
+
+/// How the daemon chooses the live estimator (`model.estimator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimatorMode {
+    /// Ranked by leave-one-out error on the reservoir, with hysteresis.
+    Auto,
+    /// Always this one.
+    Fixed(LiveEstimator),
+}
+
+/// The default hysteresis of `model.estimator = auto`: a candidate must beat the current
+/// estimator's leave-one-out RMS by 3%. The RMS over a 4 000-sample reservoir has a relative
+/// standard error of about `1 / sqrt(2 n)` = 1.1% per estimator, and two estimators scored on
+/// the same samples differ by less than that, so 3% is about three standard errors: a switch
+/// is not noise, and two estimators that tie do not alternate.
+pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.03;
+
 /// The bounded online GRNN.
 #[derive(Debug, Clone)]
 pub struct OnlineGrnn {
@@ -170,15 +354,23 @@ pub struct OnlineGrnn {
     origin_px: f64,
     step_px: f64,
     bins: usize,
-    /// `[A1, A2, B]` per centre: index `bin * side^2 + iy * side + ix`.
-    accumulators: Vec<[f64; 3]>,
+    /// Per centre: index `bin * side^2 + iy * side + ix`.
+    stats: Vec<NodeStats>,
     samples_learned: u64,
     samples_frozen_out: u64,
     samples_rejected: u64,
     frozen: bool,
     sigma_px: f64,
-    /// Kernel sums at the nodes for `lattice_sigma_px`, same indexing as `accumulators`.
+    /// GRNN kernel sums `[N1, N2, D]` at the nodes for `lattice_sigma_px` (gauge applied), same
+    /// indexing as `stats`.
     lattice: Vec<[f64; 3]>,
+    /// Raw kernel sums `[D, N1, N2, Q1, Q2, D2]` (no gauge): `D2` is the sum with the squared
+    /// kernel, for the effective sample count ([`OnlineGrnn::uncertainty`]).
+    moments: Vec<[f64; 6]>,
+    /// The local-linear plane at every node, weighted by its kernel mass:
+    /// `[M00, M00 a1, M00 b1x, M00 b1y, M00 a2, M00 b2x, M00 b2y]` ([`plane_fit`]), built only
+    /// while that estimator is served.
+    plane: Vec<[f64; 7]>,
     lattice_sigma_px: f64,
     learned_at_refresh: u64,
     /// Whether the lattice was built from any data (learned samples or a prior).
@@ -187,6 +379,196 @@ pub struct OnlineGrnn {
     gauge: Gauge,
     /// Per covariate bin, the rigid motion the last refresh removed (zero when free).
     gauge_removed: Vec<RigidMotion>,
+    /// The estimator the next refresh builds, and the one the current lattices serve.
+    estimator: LiveEstimator,
+    lattice_estimator: LiveEstimator,
+    /// Shrinkage scale in effective samples (0 = off): see [`OnlineGrnn::set_shrink_n_eff`].
+    shrink_n_eff: f64,
+}
+
+/// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
+const K_PLAIN: usize = 0;
+const K_FIRST: usize = 1;
+const K_SECOND: usize = 2;
+const K_SQUARED: usize = 3;
+
+/// Kernel taps of the four shapes for offsets `-width..=width` lattice steps.
+struct Taps {
+    width: usize,
+    values: [Vec<f64>; 4],
+}
+
+impl Taps {
+    fn new(sigma: f64, step: f64, width: usize) -> Self {
+        let shape = |kind: usize| -> Vec<f64> {
+            (0..=2 * width)
+                .map(|i| {
+                    let u = (i as f64 - width as f64) * step;
+                    let k = exp_nonpositive(-u * u / (2.0 * sigma * sigma));
+                    match kind {
+                        K_PLAIN => k,
+                        K_FIRST => u * k,
+                        K_SECOND => u * u * k,
+                        _ => k * k,
+                    }
+                })
+                .collect()
+        };
+        Self {
+            width,
+            values: [shape(0), shape(1), shape(2), shape(3)],
+        }
+    }
+}
+
+/// The GRNN and uncertainty sums `[D, N1, N2, Q1, Q2, D2]`: channel -> (statistic, x shape),
+/// and each output is that channel with the same shape along y.
+const MOMENT_CHANNELS: [usize; 6] = [K_PLAIN, K_PLAIN, K_PLAIN, K_PLAIN, K_PLAIN, K_SQUARED];
+
+fn moment_inputs(n: &NodeStats) -> [f64; 6] {
+    [n.s0, n.e[0], n.e[1], n.q[0], n.q[1], n.s0]
+}
+
+const MOMENT_TERMS: [(usize, usize, usize, f64); 6] = [
+    (0, 0, K_PLAIN, 1.0),
+    (1, 1, K_PLAIN, 1.0),
+    (2, 2, K_PLAIN, 1.0),
+    (3, 3, K_PLAIN, 1.0),
+    (4, 4, K_PLAIN, 1.0),
+    (5, 5, K_SQUARED, 1.0),
+];
+
+/// Local-linear sums at a node `q`, with `v = x - q` the full offset of a sample from the node
+/// (`v = u + d`: node-to-node offset `u = c - q` plus the offset `d` within its centre) and `K`
+/// the kernel at the sample's centre:
+/// `[M00, M0x, M0y, Mxx, Mxy, Myy] = sum K w [1, vx, vy, vx^2, vx vy, vy^2]` and, per axis,
+/// `[R0, Rx, Ry] = sum K w e [1, vx, vy]` (outputs 6..9 and 9..12). Expanding `v = u + d` turns
+/// each into convolutions of the node statistics with `k`, `u k` and `u^2 k` per axis; the x pass
+/// makes the 18 channels below and the y pass combines them ([`LL_TERMS`]).
+const LL_CHANNELS: [usize; 18] = [
+    K_PLAIN, K_FIRST, K_SECOND, // S0
+    K_PLAIN, K_FIRST, // S1x
+    K_PLAIN, K_FIRST, // S1y
+    K_PLAIN, K_PLAIN, K_PLAIN, // S2 xx, xy, yy
+    K_PLAIN, K_FIRST, K_PLAIN, K_PLAIN, // E1, E1, EX1x, EX1y
+    K_PLAIN, K_FIRST, K_PLAIN, K_PLAIN, // E2, E2, EX2x, EX2y
+];
+
+fn ll_inputs(n: &NodeStats) -> [f64; 18] {
+    [
+        n.s0, n.s0, n.s0, n.s1[0], n.s1[0], n.s1[1], n.s1[1], n.s2[0], n.s2[1], n.s2[2], n.e[0],
+        n.e[0], n.ex[0][0], n.ex[0][1], n.e[1], n.e[1], n.ex[1][0], n.ex[1][1],
+    ]
+}
+
+/// `(output, x channel, y shape, coefficient)`.
+const LL_TERMS: [(usize, usize, usize, f64); 25] = [
+    (0, 0, K_PLAIN, 1.0), // M00 = S0 k k
+    (1, 1, K_PLAIN, 1.0), // M0x = S0 ux + S1x
+    (1, 3, K_PLAIN, 1.0),
+    (2, 0, K_FIRST, 1.0), // M0y = S0 uy + S1y
+    (2, 5, K_PLAIN, 1.0),
+    (3, 2, K_PLAIN, 1.0), // Mxx = S0 ux^2 + 2 S1x ux + S2xx
+    (3, 4, K_PLAIN, 2.0),
+    (3, 7, K_PLAIN, 1.0),
+    (4, 1, K_FIRST, 1.0), // Mxy = S0 ux uy + S1x uy + S1y ux + S2xy
+    (4, 3, K_FIRST, 1.0),
+    (4, 6, K_PLAIN, 1.0),
+    (4, 8, K_PLAIN, 1.0),
+    (5, 0, K_SECOND, 1.0), // Myy = S0 uy^2 + 2 S1y uy + S2yy
+    (5, 5, K_FIRST, 2.0),
+    (5, 9, K_PLAIN, 1.0),
+    (6, 10, K_PLAIN, 1.0), // R0 = E
+    (7, 11, K_PLAIN, 1.0), // Rx = E ux + EXx
+    (7, 12, K_PLAIN, 1.0),
+    (8, 10, K_FIRST, 1.0), // Ry = E uy + EXy
+    (8, 13, K_PLAIN, 1.0),
+    (9, 14, K_PLAIN, 1.0), // the same for axis 2
+    (10, 15, K_PLAIN, 1.0),
+    (10, 16, K_PLAIN, 1.0),
+    (11, 14, K_FIRST, 1.0),
+    (11, 17, K_PLAIN, 1.0),
+];
+
+/// Separable convolution of one covariate bin's node statistics: along x with each channel's
+/// shape, then along y, each output a sum of `terms` over the x channels.
+fn convolve<const I: usize, const O: usize>(
+    stats: &[NodeStats],
+    side: usize,
+    taps: &Taps,
+    inputs: impl Fn(&NodeStats) -> [f64; I],
+    channels: &[usize; I],
+    terms: &[(usize, usize, usize, f64)],
+    out: &mut [[f64; O]],
+) {
+    let w = taps.width;
+    let picked: Vec<[f64; I]> = stats.iter().map(&inputs).collect();
+    let mut along_x = vec![[0.0; I]; side * side];
+    for iy in 0..side {
+        let row = &picked[iy * side..(iy + 1) * side];
+        for qx in 0..side {
+            let (lo, hi) = (qx.saturating_sub(w), (qx + w).min(side - 1));
+            let mut s = [0.0; I];
+            for (ix, a) in row.iter().enumerate().take(hi + 1).skip(lo) {
+                let t = ix + w - qx;
+                for c in 0..I {
+                    s[c] += taps.values[channels[c]][t] * a[c];
+                }
+            }
+            along_x[iy * side + qx] = s;
+        }
+    }
+    for qy in 0..side {
+        let (lo, hi) = (qy.saturating_sub(w), (qy + w).min(side - 1));
+        for qx in 0..side {
+            let mut s = [0.0; O];
+            for iy in lo..=hi {
+                let t = iy + w - qy;
+                let a = &along_x[iy * side + qx];
+                for &(o, c, kind, coeff) in terms {
+                    s[o] += coeff * taps.values[kind][t] * a[c];
+                }
+            }
+            out[qy * side + qx] = s;
+        }
+    }
+}
+
+/// The local-linear fit at a node from its kernel sums ([`LL_TERMS`]): the weighted
+/// least-squares plane `e ~ a + b . v` over the samples in reach, whose normal equations are
+/// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]` per output axis
+/// (eq 21's weights; offsets in units of sigma, with the ridge of [`super::local_linear`] on the
+/// slope terms), solved by the cofactor inverse. Returns `[a1, b1x, b1y, a2, b2x, b2y]` (slopes
+/// per px). Where the plane is not determined (determinant below `1e-12 M00^3`: fewer than three
+/// well-spread centres in reach) the slopes are 0 and `a = R0 / M00`, the GRNN's value.
+fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
+    let s = 1.0 / sigma;
+    let ridge = 1e-9 * m[0];
+    let (m00, m01, m02) = (m[0], m[1] * s, m[2] * s);
+    let (m11, m12, m22) = (m[3] * s * s + ridge, m[4] * s * s, m[5] * s * s + ridge);
+    // Cofactors of the symmetric matrix (its inverse times the determinant).
+    let c00 = m11 * m22 - m12 * m12;
+    let c01 = m02 * m12 - m01 * m22;
+    let c02 = m01 * m12 - m11 * m02;
+    let c11 = m00 * m22 - m02 * m02;
+    let c12 = m01 * m02 - m00 * m12;
+    let c22 = m00 * m11 - m01 * m01;
+    let det = m00 * c00 + m01 * c01 + m02 * c02;
+    let mut out = [m[6] / m00, 0.0, 0.0, m[9] / m00, 0.0, 0.0];
+    if det > 1e-12 * m00 * m00 * m00 && det.is_finite() {
+        for (a, r) in [6, 9].into_iter().enumerate() {
+            let (r0, r1, r2) = (m[r], m[r + 1] * s, m[r + 2] * s);
+            let fit = [
+                (c00 * r0 + c01 * r1 + c02 * r2) / det,
+                (c01 * r0 + c11 * r1 + c12 * r2) / det * s,
+                (c02 * r0 + c12 * r1 + c22 * r2) / det * s,
+            ];
+            if fit.iter().all(|v| v.is_finite()) {
+                out[3 * a..3 * a + 3].copy_from_slice(&fit);
+            }
+        }
+    }
+    out
 }
 
 impl OnlineGrnn {
@@ -202,18 +584,23 @@ impl OnlineGrnn {
             origin_px: -half,
             step_px: 2.0 * half / (side - 1) as f64,
             bins,
-            accumulators: vec![[0.0; 3]; bins * side * side],
+            stats: vec![NodeStats::default(); bins * side * side],
             samples_learned: 0,
             samples_frozen_out: 0,
             samples_rejected: 0,
             frozen: false,
             sigma_px,
             lattice: vec![[0.0; 3]; bins * side * side],
+            moments: vec![[0.0; 6]; bins * side * side],
+            plane: Vec::new(),
             lattice_sigma_px: sigma_px,
             learned_at_refresh: 0,
             lattice_has_data: false,
             gauge: Gauge::Free,
             gauge_removed: vec![RigidMotion::default(); bins],
+            estimator: LiveEstimator::Grnn,
+            lattice_estimator: LiveEstimator::Grnn,
+            shrink_n_eff: 0.0,
         })
     }
 
@@ -225,6 +612,18 @@ impl OnlineGrnn {
     /// Actual grid step (px).
     pub fn grid_step_px(&self) -> f64 {
         self.step_px
+    }
+
+    /// The lattice: `(nodes per side, origin px, step px, covariate bins)`; node `(ix, iy)` of
+    /// bin `b` sits at `origin + (ix, iy) step` and is entry `b side^2 + iy side + ix` of
+    /// [`Self::node_stats`].
+    pub fn lattice_geometry(&self) -> (usize, f64, f64, usize) {
+        (self.side, self.origin_px, self.step_px, self.bins)
+    }
+
+    /// The statistics of every centre (contract 2), indexed as [`Self::lattice_geometry`] says.
+    pub fn node_stats(&self) -> &[NodeStats] {
+        &self.stats
     }
 
     /// Samples learned so far.
@@ -272,6 +671,35 @@ impl OnlineGrnn {
         self.sigma_px = sigma_px;
     }
 
+    /// The estimator the next refresh builds.
+    pub fn estimator(&self) -> LiveEstimator {
+        self.estimator
+    }
+
+    /// The estimator the current estimate comes from.
+    pub fn lattice_estimator(&self) -> LiveEstimator {
+        self.lattice_estimator
+    }
+
+    /// Choose the estimator for the next refresh (like sigma, it takes effect there).
+    pub fn set_estimator(&mut self, estimator: LiveEstimator) {
+        self.estimator = estimator;
+    }
+
+    /// The shrinkage scale in effective samples (0 = off).
+    pub fn shrink_n_eff(&self) -> f64 {
+        self.shrink_n_eff
+    }
+
+    /// Shrink every estimate toward zero by `n^2 / (n^2 + n0^2)`, with `n` the effective sample
+    /// count at the query ([`Self::uncertainty`]) and `n0` this scale: a factor near 1 where
+    /// many samples are in reach, falling smoothly to 0 where almost none are. A prior seeded
+    /// with [`Self::learn_prior`] counts toward `n` with its weight, so where only the prior is
+    /// in reach the estimate stays the prior's. `0` (or any value not above 0) switches it off.
+    pub fn set_shrink_n_eff(&mut self, n0: f64) {
+        self.shrink_n_eff = if n0.is_finite() && n0 > 0.0 { n0 } else { 0.0 };
+    }
+
     /// The gauge the estimate is built in.
     pub fn gauge(&self) -> Gauge {
         self.gauge
@@ -291,29 +719,35 @@ impl OnlineGrnn {
 
     /// Bytes held by the model's storage.
     pub fn memory_bytes(&self) -> usize {
-        (self.accumulators.capacity() + self.lattice.capacity()) * std::mem::size_of::<[f64; 3]>()
+        self.stats.capacity() * std::mem::size_of::<NodeStats>()
+            + self.lattice.capacity() * std::mem::size_of::<[f64; 3]>()
+            + self.moments.capacity() * std::mem::size_of::<[f64; 6]>()
+            + self.plane.capacity() * std::mem::size_of::<[f64; 7]>()
     }
 
-    /// The accumulators `[A1, A2, B]`, for checkpoints.
-    pub fn accumulators(&self) -> &[[f64; 3]] {
-        &self.accumulators
+    /// The GRNN's accumulators `[A1, A2, B]` of every centre (`[e[0], e[1], s0]`).
+    pub fn accumulators(&self) -> Vec<[f64; 3]> {
+        self.stats.iter().map(|n| [n.e[0], n.e[1], n.s0]).collect()
     }
 
-    /// Rebuild a model from checkpointed state; `None` if the accumulator count does not fit.
+    /// Rebuild a model from checkpointed state; `None` if the node count does not fit or a
+    /// value is not finite.
     pub fn from_parts(
         config: OnlineGrnnConfig,
         sigma_px: f64,
-        accumulators: Vec<[f64; 3]>,
+        stats: Vec<NodeStats>,
         samples_learned: u64,
         frozen: bool,
     ) -> Result<Option<Self>, OnlineConfigError> {
         let mut model = Self::new(config, sigma_px)?;
-        if accumulators.len() != model.accumulators.len()
-            || accumulators.iter().flatten().any(|v| !v.is_finite())
+        if stats.len() != model.stats.len()
+            || stats
+                .iter()
+                .any(|n| n.to_array().iter().any(|v| !v.is_finite()))
         {
             return Ok(None);
         }
-        model.accumulators = accumulators;
+        model.stats = stats;
         model.samples_learned = samples_learned;
         model.frozen = frozen;
         model.refresh();
@@ -374,105 +808,142 @@ impl OnlineGrnn {
     }
 
     /// Share `weight` of a sample between its neighbouring centres (bilinear in position, linear
-    /// along each enabled covariate axis) and add it to their accumulators.
+    /// along each enabled covariate axis) and add it to their statistics.
     fn splat(&mut self, sample: &Sample, weight: f64) {
         let (ix, tx) = self.spatial_locate(sample.x_meas_px);
         let (iy, ty) = self.spatial_locate(sample.y_meas_px);
         let (corners, count) = self.covariate_corners(&sample.covariates);
         let area = self.side * self.side;
-        let [y1, y2] = sample.error_px;
+        let cx = self.origin_px + ix as f64 * self.step_px;
+        let cy = self.origin_px + iy as f64 * self.step_px;
+        let (dx, dy) = (sample.x_meas_px - cx, sample.y_meas_px - cy);
+        let step = self.step_px;
         for &(bin, wc) in &corners[..count] {
             let base = bin * area + iy * self.side + ix;
-            for (offset, w) in [
-                (0, (1.0 - tx) * (1.0 - ty)),
-                (1, tx * (1.0 - ty)),
-                (self.side, (1.0 - tx) * ty),
-                (self.side + 1, tx * ty),
+            for (offset, w, d) in [
+                (0, (1.0 - tx) * (1.0 - ty), [dx, dy]),
+                (1, tx * (1.0 - ty), [dx - step, dy]),
+                (self.side, (1.0 - tx) * ty, [dx, dy - step]),
+                (self.side + 1, tx * ty, [dx - step, dy - step]),
             ] {
-                let w = w * wc * weight;
-                let acc = &mut self.accumulators[base + offset];
-                acc[0] += w * y1;
-                acc[1] += w * y2;
-                acc[2] += w;
+                self.stats[base + offset].add(w * wc * weight, d, sample.error_px);
             }
         }
     }
 
-    /// Add another model's accumulators to this one (same layout required).
+    /// Add another model's statistics to this one (same layout required).
     pub fn merge(&mut self, other: &OnlineGrnn) -> Result<(), OnlineConfigError> {
         if self.config != other.config {
             return Err(OnlineConfigError::LayoutMismatch);
         }
-        for (a, b) in self.accumulators.iter_mut().zip(&other.accumulators) {
-            for k in 0..3 {
-                a[k] += b[k];
-            }
+        for (a, b) in self.stats.iter_mut().zip(&other.stats) {
+            a.absorb(b);
         }
         self.samples_learned = self.samples_learned.saturating_add(other.samples_learned);
         self.refresh();
         Ok(())
     }
 
-    /// Rebuild the lattice of kernel sums from the accumulators at the current sigma: a separable
-    /// Gaussian convolution along x, then along y, for every covariate bin.
+    /// Rebuild the lattices of kernel sums from the node statistics at the current sigma, for
+    /// the current estimator: separable Gaussian convolutions along x, then along y, for every
+    /// covariate bin. The GRNN and uncertainty sums always; the local-linear sums while that
+    /// estimator is chosen (about four times the work).
     pub fn refresh(&mut self) {
         let side = self.side;
         let sigma = self.sigma_px.max(1e-9);
         let reach = ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma / self.step_px).ceil() as usize;
-        let width = reach.min(side - 1);
-        let taps: Vec<f64> = (0..=width)
-            .map(|d| {
-                let dist = d as f64 * self.step_px;
-                exp_nonpositive(-dist * dist / (2.0 * sigma * sigma))
-            })
-            .collect();
+        let taps = Taps::new(sigma, self.step_px, reach.min(side - 1));
         let area = side * side;
-        let mut along_x = vec![[0.0; 3]; area];
+        let local_linear = self.estimator == LiveEstimator::LocalLinear;
+        let mut sums = if local_linear {
+            vec![[0.0; 12]; area]
+        } else {
+            Vec::new()
+        };
+        if local_linear {
+            self.plane.resize(self.stats.len(), [0.0; 7]);
+        } else {
+            self.plane = Vec::new();
+        }
         for bin in 0..self.bins {
-            let acc = &self.accumulators[bin * area..(bin + 1) * area];
-            for iy in 0..side {
-                let row = &acc[iy * side..(iy + 1) * side];
-                for qx in 0..side {
-                    let lo = qx.saturating_sub(width);
-                    let hi = (qx + width).min(side - 1);
-                    let mut s = [0.0; 3];
-                    for (ix, a) in row.iter().enumerate().take(hi + 1).skip(lo) {
-                        let w = taps[ix.abs_diff(qx)];
-                        s[0] += w * a[0];
-                        s[1] += w * a[1];
-                        s[2] += w * a[2];
-                    }
-                    along_x[iy * side + qx] = s;
-                }
+            let range = bin * area..(bin + 1) * area;
+            let stats = &self.stats[range.clone()];
+            let moments = &mut self.moments[range.clone()];
+            convolve(
+                stats,
+                side,
+                &taps,
+                moment_inputs,
+                &MOMENT_CHANNELS,
+                &MOMENT_TERMS,
+                moments,
+            );
+            let out = &mut self.lattice[range.clone()];
+            for (l, m) in out.iter_mut().zip(moments.iter()) {
+                *l = [m[1], m[2], m[0]];
             }
-            let out = &mut self.lattice[bin * area..(bin + 1) * area];
-            for qy in 0..side {
-                let lo = qy.saturating_sub(width);
-                let hi = (qy + width).min(side - 1);
-                for qx in 0..side {
-                    let mut s = [0.0; 3];
-                    for iy in lo..=hi {
-                        let w = taps[iy.abs_diff(qy)];
-                        let a = along_x[iy * side + qx];
-                        s[0] += w * a[0];
-                        s[1] += w * a[1];
-                        s[2] += w * a[2];
-                    }
-                    out[qy * side + qx] = s;
+            let removed = if local_linear {
+                convolve(
+                    stats,
+                    side,
+                    &taps,
+                    ll_inputs,
+                    &LL_CHANNELS,
+                    &LL_TERMS,
+                    &mut sums,
+                );
+                let fits: Vec<Option<[f64; 6]>> = sums
+                    .iter()
+                    .map(|m| (m[0] > TINY_DENOMINATOR).then(|| plane_fit(m, sigma)))
+                    .collect();
+                let geometry = (side, self.origin_px, self.step_px);
+                let removed = match self.gauge {
+                    Gauge::Free => None,
+                    Gauge::RigidFree => rigid_part_of_planes(&fits, geometry),
+                };
+                for (k, (slot, fit)) in self.plane[range].iter_mut().zip(&fits).enumerate() {
+                    *slot = match fit {
+                        Some(f) => {
+                            let mut f = *f;
+                            if let Some(g) = removed {
+                                // g is linear: the plane of e - g is the plane of e minus g.
+                                let (x, y) = node_position(k, geometry);
+                                let at = g.at(x, y);
+                                f[0] -= at[0];
+                                f[2] += g.roll_rad;
+                                f[3] -= at[1];
+                                f[4] -= g.roll_rad;
+                            }
+                            let d = sums[k][0];
+                            [
+                                d,
+                                d * f[0],
+                                d * f[1],
+                                d * f[2],
+                                d * f[3],
+                                d * f[4],
+                                d * f[5],
+                            ]
+                        }
+                        None => [0.0; 7],
+                    };
                 }
-            }
-            self.gauge_removed[bin] = match self.gauge {
-                Gauge::Free => RigidMotion::default(),
-                // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
-                Gauge::RigidFree => {
-                    project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
-                        .unwrap_or_default()
+                removed
+            } else {
+                match self.gauge {
+                    Gauge::Free => None,
+                    // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
+                    Gauge::RigidFree => {
+                        project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
+                    }
                 }
             };
+            self.gauge_removed[bin] = removed.unwrap_or_default();
         }
         self.lattice_sigma_px = sigma;
+        self.lattice_estimator = self.estimator;
         self.learned_at_refresh = self.samples_learned;
-        self.lattice_has_data = self.accumulators.iter().any(|a| a[2] > 0.0);
+        self.lattice_has_data = self.stats.iter().any(|a| a.s0 > 0.0);
     }
 
     /// Covariate kernel weight of bin `bin` for a query (Gaussian in scaled covariate space).
@@ -495,12 +966,49 @@ impl OnlineGrnn {
         exp_nonpositive(-exponent / (2.0 * sigma * sigma))
     }
 
-    /// Interpolated lattice sums at a query.
-    fn lattice_sums(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 3] {
+    /// Bilinear interpolation of a lattice at a query, summed over the covariate bins with
+    /// their kernel weights.
+    fn interpolate<const N: usize>(
+        &self,
+        lattice: &[[f64; N]],
+        x_px: f64,
+        y_px: f64,
+        p: &Covariates,
+    ) -> [f64; N] {
         let (ix, tx) = self.spatial_locate(x_px);
         let (iy, ty) = self.spatial_locate(y_px);
         let side = self.side;
         let area = side * side;
+        let mut total = [0.0; N];
+        for bin in 0..self.bins {
+            let wc = if self.bins == 1 {
+                1.0
+            } else {
+                self.covariate_weight(bin, p, self.lattice_sigma_px)
+            };
+            let base = bin * area + iy * side + ix;
+            let l = lattice;
+            for k in 0..N {
+                let v = (1.0 - ty) * ((1.0 - tx) * l[base][k] + tx * l[base + 1][k])
+                    + ty * ((1.0 - tx) * l[base + side][k] + tx * l[base + side + 1][k]);
+                total[k] += wc * v;
+            }
+        }
+        total
+    }
+
+    /// The local-linear estimate at a query: the planes of the four surrounding nodes evaluated
+    /// at the query and blended with the bilinear weights times each node's kernel mass (so
+    /// at a node it is that node's fit, and an empty node takes no part). `None` when no mass
+    /// is in reach.
+    fn plane_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
+        let (ix, tx) = self.spatial_locate(x_px);
+        let (iy, ty) = self.spatial_locate(y_px);
+        let side = self.side;
+        let area = side * side;
+        let dx = x_px - (self.origin_px + ix as f64 * self.step_px);
+        let dy = y_px - (self.origin_px + iy as f64 * self.step_px);
+        let step = self.step_px;
         let mut total = [0.0; 3];
         for bin in 0..self.bins {
             let wc = if self.bins == 1 {
@@ -509,14 +1017,87 @@ impl OnlineGrnn {
                 self.covariate_weight(bin, p, self.lattice_sigma_px)
             };
             let base = bin * area + iy * side + ix;
-            let l = &self.lattice;
-            for k in 0..3 {
-                let v = (1.0 - ty) * ((1.0 - tx) * l[base][k] + tx * l[base + 1][k])
-                    + ty * ((1.0 - tx) * l[base + side][k] + tx * l[base + side + 1][k]);
-                total[k] += wc * v;
+            for (offset, w, ox, oy) in [
+                (0, (1.0 - tx) * (1.0 - ty), dx, dy),
+                (1, tx * (1.0 - ty), dx - step, dy),
+                (side, (1.0 - tx) * ty, dx, dy - step),
+                (side + 1, tx * ty, dx - step, dy - step),
+            ] {
+                let n = &self.plane[base + offset];
+                let w = w * wc;
+                total[0] += w * (n[1] + n[2] * ox + n[3] * oy);
+                total[1] += w * (n[4] + n[5] * ox + n[6] * oy);
+                total[2] += w * n[0];
             }
         }
-        total
+        (total[2] > TINY_DENOMINATOR).then(|| [total[0] / total[2], total[1] / total[2]])
+    }
+
+    /// The estimate before shrinkage.
+    fn raw_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
+        match self.lattice_estimator {
+            LiveEstimator::LocalLinear if !self.plane.is_empty() => self
+                .plane_estimate(x_px, y_px, p)
+                .or_else(|| self.direct_estimate(x_px, y_px, p)),
+            _ => {
+                let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p);
+                if d > TINY_DENOMINATOR {
+                    Some([n1 / d, n2 / d])
+                } else {
+                    self.direct_estimate(x_px, y_px, p)
+                }
+            }
+        }
+    }
+
+    /// Effective sample count and standard error per axis at a query (contract 3), from the
+    /// current lattices. With the kernel weights `K_i` of eq 21 the estimate is a weighted mean
+    /// whose effective count is `n_eff = (sum K_i)^2 / sum K_i^2` (each centre's samples taken
+    /// at its position, so `sum K_i^2 = sum_c K(c)^2 S0_c`); the local residual variance per
+    /// axis is `s^2 = sum K Q / sum K S0 - (sum K E / sum K S0)^2` (the spread of the outputs
+    /// about the local mean, which includes the signal's own variation across the kernel, so it
+    /// errs on the large side), and `se = s / sqrt(n_eff)`. `None` where no data are in reach.
+    pub fn uncertainty(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<Uncertainty> {
+        if !self.lattice_has_data || !x_px.is_finite() || !y_px.is_finite() {
+            return None;
+        }
+        let [d, n1, n2, q1, q2, _] = self.interpolate(&self.moments, x_px, y_px, p);
+        let n_eff = self.effective_count(x_px, y_px, p)?;
+        let se = |n: f64, q: f64| ((q / d - (n / d).powi(2)).max(0.0) / n_eff).sqrt();
+        Some(Uncertainty {
+            n_eff,
+            se_px: [se(n1, q1), se(n2, q2)],
+        })
+    }
+
+    /// `n_eff = (sum K)^2 / sum K^2` at a query ([`Self::uncertainty`]); `None` without data in
+    /// reach. One pass over the two channels it needs (the correction's shrinkage calls it).
+    fn effective_count(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<f64> {
+        let (ix, tx) = self.spatial_locate(x_px);
+        let (iy, ty) = self.spatial_locate(y_px);
+        let side = self.side;
+        let area = side * side;
+        let (mut d, mut d2) = (0.0, 0.0);
+        let corners = [
+            (0, (1.0 - tx) * (1.0 - ty)),
+            (1, tx * (1.0 - ty)),
+            (side, (1.0 - tx) * ty),
+            (side + 1, tx * ty),
+        ];
+        for bin in 0..self.bins {
+            let wc = if self.bins == 1 {
+                1.0
+            } else {
+                self.covariate_weight(bin, p, self.lattice_sigma_px)
+            };
+            let base = bin * area + iy * side + ix;
+            for (offset, w) in corners {
+                let m = &self.moments[base + offset];
+                d += w * wc * m[0];
+                d2 += w * wc * wc * m[5];
+            }
+        }
+        (d > TINY_DENOMINATOR && d2 > 0.0).then(|| d * d / d2)
     }
 
     /// Exact clustered-GRNN estimate at a query with shifted exponents (the slow path, used when
@@ -543,7 +1124,7 @@ impl OnlineGrnn {
             }
             d2
         };
-        let occupied = || (0..self.accumulators.len()).filter(|&k| self.accumulators[k][2] > 0.0);
+        let occupied = || (0..self.stats.len()).filter(|&k| self.stats[k].s0 > 0.0);
         let d2_min = occupied().map(node_distance).fold(f64::INFINITY, f64::min);
         if !d2_min.is_finite() {
             return None;
@@ -551,15 +1132,42 @@ impl OnlineGrnn {
         let mut sums = [0.0; 3];
         for k in occupied() {
             let w = exp_nonpositive(-(node_distance(k) - d2_min) / (2.0 * sigma * sigma));
-            let a = self.accumulators[k];
+            let a = &self.stats[k];
             // The same gauge as the lattice: each bin's removed rigid motion, weighted by count.
             let g = self.gauge_removed[k / area].at(x_px, y_px);
-            sums[0] += w * (a[0] - a[2] * g[0]);
-            sums[1] += w * (a[1] - a[2] * g[1]);
-            sums[2] += w * a[2];
+            sums[0] += w * (a.e[0] - a.s0 * g[0]);
+            sums[1] += w * (a.e[1] - a.s0 * g[1]);
+            sums[2] += w * a.s0;
         }
         Some([sums[0] / sums[2], sums[1] / sums[2]])
     }
+}
+
+/// Position of lattice node `k` of a bin, for `(side, origin px, step px)`.
+fn node_position(k: usize, (side, origin_px, step_px): (usize, f64, f64)) -> (f64, f64) {
+    (
+        origin_px + (k % side) as f64 * step_px,
+        origin_px + (k / side) as f64 * step_px,
+    )
+}
+
+/// The rigid motion of the local-linear node estimates of one covariate bin (the Shuster-Lopes
+/// constraint, section 3.2), fitted with equal weight per node with data as
+/// [`project_lattice`] does for the GRNN. The motion `g` is linear in position, so the plane
+/// fitted to `e - g` is the plane of `e` minus `g` (intercept `g(node)`, slopes its Jacobian):
+/// the caller subtracts it from every node's plane.
+fn rigid_part_of_planes(
+    fits: &[Option<[f64; 6]>],
+    geometry: (usize, f64, f64),
+) -> Option<RigidMotion> {
+    let mut fit = RigidFit::new();
+    for (k, f) in fits.iter().enumerate() {
+        if let Some(f) = f {
+            let (x, y) = node_position(k, geometry);
+            fit.add(x, y, [f[0], f[3]], 1.0);
+        }
+    }
+    fit.solve()
 }
 
 impl ErrorEstimator for OnlineGrnn {
@@ -567,12 +1175,14 @@ impl ErrorEstimator for OnlineGrnn {
         if !self.lattice_has_data || !x_meas_px.is_finite() || !y_meas_px.is_finite() {
             return None;
         }
-        let [n1, n2, d] = self.lattice_sums(x_meas_px, y_meas_px, p);
-        if d > TINY_DENOMINATOR {
-            Some([n1 / d, n2 / d])
-        } else {
-            self.direct_estimate(x_meas_px, y_meas_px, p)
+        let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
+        if self.shrink_n_eff > 0.0 {
+            let n = self.effective_count(x_meas_px, y_meas_px, p).unwrap_or(0.0);
+            let n0 = self.shrink_n_eff;
+            let keep = n * n / (n * n + n0 * n0);
+            return Some([keep * e[0], keep * e[1]]);
         }
+        Some(e)
     }
 }
 
@@ -580,6 +1190,7 @@ impl ErrorEstimator for OnlineGrnn {
 mod tests {
     use super::*;
     use crate::grnn::exact::ExactGrnn;
+    use crate::grnn::local_linear::LocalLinearGrnn;
     use crate::rng::SimRng;
 
     fn samples(n: usize, seed: u64) -> Vec<Sample> {
@@ -623,6 +1234,139 @@ mod tests {
         }
         // Stated tolerance: 2% of the 0.1 px signal, edge to edge, at an 8 px grid and sigma 25 px.
         assert!(worst < 2e-3, "worst difference {worst}");
+    }
+
+    fn local_linear_model(data: &[Sample], sigma: f64, step: f64) -> OnlineGrnn {
+        let config = OnlineGrnnConfig {
+            max_grid_step_px: step,
+            ..OnlineGrnnConfig::new(Detector::default())
+        };
+        let mut m = OnlineGrnn::new(config, sigma).unwrap();
+        m.set_estimator(LiveEstimator::LocalLinear);
+        for s in data {
+            m.learn(s);
+        }
+        m.refresh();
+        assert_eq!(m.lattice_estimator(), LiveEstimator::LocalLinear);
+        m
+    }
+
+    #[test]
+    fn local_linear_at_the_nodes_equals_the_exact_fit_of_samples_on_the_nodes() {
+        // Samples placed on lattice nodes (what the clustering makes of them when they carry no
+        // offset): the bounded local-linear at a node is the exact one of local_linear.rs.
+        let mut rng = SimRng::new(21);
+        let step = 32.0;
+        let data: Vec<Sample> = (0..300)
+            .map(|_| {
+                let (i, j) = (rng.below(17) as f64, rng.below(17) as f64);
+                let (x, y) = (-256.0 + step * i, -256.0 + step * j);
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: Covariates::default(),
+                    error_px: [
+                        0.1 * (x / 90.0).sin() + 0.02 * rng.normal(),
+                        1e-4 * y + 0.02 * rng.normal(),
+                    ],
+                }
+            })
+            .collect();
+        let sigma = 40.0;
+        let bounded = local_linear_model(&data, sigma, step);
+        let exact = LocalLinearGrnn::new(ExactGrnn::from_samples(
+            &data,
+            InputScale::POSITION_ONLY,
+            sigma,
+        ));
+        let p = Covariates::default();
+        let mut worst: f64 = 0.0;
+        for i in 0..17 {
+            for j in 0..17 {
+                let (x, y) = (-256.0 + step * i as f64, -256.0 + step * j as f64);
+                let (a, b) = (
+                    exact.estimate(x, y, &p).unwrap(),
+                    bounded.estimate(x, y, &p).unwrap(),
+                );
+                worst = worst.max((a[0] - b[0]).abs()).max((a[1] - b[1]).abs());
+            }
+        }
+        assert!(worst < 1e-12, "worst difference {worst}");
+    }
+
+    #[test]
+    fn local_linear_at_the_nodes_equals_a_brute_force_fit_of_the_shared_samples() {
+        // Off-node samples: each is shared bilinearly between four centres, its kernel weight
+        // taken at the centre and its offset kept. The weighted least-squares plane over those
+        // pieces, solved directly, is what the moment lattices must give at every node.
+        let data = samples(200, 8);
+        let (sigma, step) = (30.0, 32.0);
+        let bounded = local_linear_model(&data, sigma, step);
+        let p = Covariates::default();
+        let node = |k: usize| -256.0 + step * k as f64;
+        let mut worst: f64 = 0.0;
+        for (qi, qj) in [(0, 0), (3, 5), (8, 8), (16, 2), (16, 16), (9, 12)] {
+            let (qx, qy) = (node(qi), node(qj));
+            let mut m = nalgebra::Matrix3::<f64>::zeros();
+            let mut r = [nalgebra::Vector3::<f64>::zeros(); 2];
+            for s in &data {
+                let gx = (s.x_meas_px + 256.0) / step;
+                let gy = (s.y_meas_px + 256.0) / step;
+                let (ix, iy) = (gx.floor() as usize, gy.floor() as usize);
+                for (jx, jy) in [(ix, iy), (ix + 1, iy), (ix, iy + 1), (ix + 1, iy + 1)] {
+                    let share = (1.0 - (gx - jx as f64).abs()) * (1.0 - (gy - jy as f64).abs());
+                    let d2 = (node(jx) - qx).powi(2) + (node(jy) - qy).powi(2);
+                    let w = share * (-d2 / (2.0 * sigma * sigma)).exp();
+                    let u = nalgebra::Vector3::new(
+                        1.0,
+                        (s.x_meas_px - qx) / sigma,
+                        (s.y_meas_px - qy) / sigma,
+                    );
+                    m += w * u * u.transpose();
+                    for (ra, ea) in r.iter_mut().zip(s.error_px) {
+                        *ra += w * ea * u;
+                    }
+                }
+            }
+            let inv = m.try_inverse().unwrap();
+            let got = bounded.estimate(qx, qy, &p).unwrap();
+            for a in 0..2 {
+                worst = worst.max(((inv * r[a])[0] - got[a]).abs());
+            }
+        }
+        // fp tolerance: the 1e-9 ridge on the slopes and the fast exp leave ~1e-10 px at the
+        // corner nodes, where the plane is least determined.
+        assert!(worst < 1e-9, "worst difference {worst}");
+    }
+
+    #[test]
+    fn local_linear_on_real_positions_is_close_to_the_exact_one() {
+        let data = samples(4500, 2);
+        let sigma = 25.0;
+        let bounded = local_linear_model(&data, sigma, 8.0);
+        let exact = LocalLinearGrnn::new(ExactGrnn::from_samples(
+            &data,
+            InputScale::POSITION_ONLY,
+            sigma,
+        ));
+        let grnn = ExactGrnn::from_samples(&data, InputScale::POSITION_ONLY, sigma);
+        let p = Covariates::default();
+        let (mut worst, mut worst_grnn): (f64, f64) = (0.0, 0.0);
+        for i in 0..=50 {
+            for j in 0..=50 {
+                let (x, y) = (-250.0 + 10.0 * i as f64, -250.0 + 10.0 * j as f64);
+                let a = exact.estimate(x, y, &p).unwrap();
+                let b = bounded.estimate(x, y, &p).unwrap();
+                let g = grnn.estimate(x, y, &p).unwrap();
+                worst = worst.max((a[0] - b[0]).abs()).max((a[1] - b[1]).abs());
+                worst_grnn = worst_grnn.max((a[0] - g[0]).abs()).max((a[1] - g[1]).abs());
+            }
+        }
+        // The same 2%-of-signal tolerance as the bounded GRNN against the exact GRNN, and the
+        // bounded fit is much closer to the exact local-linear than the GRNN is (so the test
+        // sees the estimator, not just a smooth field).
+        assert!(worst < 2e-3, "worst difference {worst}");
+        assert!(worst_grnn > 5.0 * worst, "{worst_grnn} vs {worst}");
     }
 
     #[test]
@@ -764,6 +1508,203 @@ mod tests {
         }
         let removed = b.gauge_removed();
         assert!((removed.roll_rad - a.gauge_removed().roll_rad - 2e-4).abs() < 1e-5);
+    }
+
+    #[test]
+    fn local_linear_in_the_rigid_free_gauge_is_blind_to_a_rigid_motion_edge_to_edge() {
+        // A plane fit reproduces a linear motion exactly, so unlike the GRNN the agreement holds
+        // up to the detector edges.
+        use crate::grnn::gauge::RigidMotion;
+        let motion = RigidMotion {
+            shift_px: [0.04, -0.03],
+            roll_rad: 2e-4,
+        };
+        let build = |with_motion: bool| {
+            let data: Vec<Sample> = samples(6000, 11)
+                .into_iter()
+                .map(|mut s| {
+                    if with_motion {
+                        let g = motion.at(s.x_meas_px, s.y_meas_px);
+                        s.error_px = [s.error_px[0] + g[0], s.error_px[1] + g[1]];
+                    }
+                    s
+                })
+                .collect();
+            let config = OnlineGrnnConfig::new(Detector::default());
+            let mut m = OnlineGrnn::new(config, 25.0).unwrap();
+            m.set_estimator(LiveEstimator::LocalLinear);
+            m.set_gauge(Gauge::RigidFree);
+            data.iter().for_each(|s| {
+                m.learn(s);
+            });
+            m.refresh();
+            m
+        };
+        let (a, b) = (build(false), build(true));
+        let p = Covariates::default();
+        let mut worst: f64 = 0.0;
+        for i in 0..=25 {
+            for j in 0..=25 {
+                let (x, y) = (-250.0 + 20.0 * i as f64, -250.0 + 20.0 * j as f64);
+                let (ea, eb) = (a.estimate(x, y, &p).unwrap(), b.estimate(x, y, &p).unwrap());
+                worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
+            }
+        }
+        assert!(
+            worst < 1e-9,
+            "rigid-free local-linear estimates differ by {worst} px"
+        );
+        let removed = b.gauge_removed().roll_rad - a.gauge_removed().roll_rad;
+        assert!((removed - 2e-4).abs() < 1e-9, "{removed}");
+    }
+
+    /// RMS over both axes of `estimate - truth` at points `step` px apart in the square
+    /// `[lo, hi]^2`.
+    fn rms_against_truth(
+        m: &OnlineGrnn,
+        truth: &dyn crate::distortion::DistortionField,
+        lo: f64,
+        hi: f64,
+    ) -> f64 {
+        let p = Covariates::default();
+        let (mut sum, mut count) = (0.0, 0);
+        let n = 20;
+        for i in 0..=n {
+            for j in 0..=n {
+                let x = lo + (hi - lo) * i as f64 / n as f64;
+                let y = lo + (hi - lo) * j as f64 / n as f64;
+                let (e, t) = (m.estimate(x, y, &p).unwrap(), truth.offset_px(x, y, &p));
+                sum += (e[0] - t[0]).powi(2) + (e[1] - t[1]).powi(2);
+                count += 2;
+            }
+        }
+        (sum / count as f64).sqrt()
+    }
+
+    /// Samples of the paper shape (0.1 px) with 0.05 px noise, none in the square
+    /// `x, y > corner_px` except `in_corner` of them.
+    fn field_samples(
+        shape: crate::distortion::Shape,
+        n: usize,
+        corner_px: f64,
+        in_corner: usize,
+        seed: u64,
+    ) -> Vec<Sample> {
+        use crate::distortion::{DistortionField, ShapeField};
+        let field = ShapeField::new(shape, &Detector::default(), 0.1);
+        let mut rng = SimRng::new(seed);
+        let p = Covariates::default();
+        let mut out = Vec::new();
+        let mut corner = 0;
+        while out.len() < n {
+            let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+            if x > corner_px && y > corner_px {
+                if corner == in_corner {
+                    continue;
+                }
+                corner += 1;
+            }
+            let f = field.offset_px(x, y, &p);
+            out.push(Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: [f[0] + 0.05 * rng.normal(), f[1] + 0.05 * rng.normal()],
+            });
+        }
+        out
+    }
+
+    #[test]
+    fn shrinkage_tames_a_nearly_empty_corner_and_costs_nothing_where_data_are_dense() {
+        use crate::distortion::{Shape, ShapeField};
+        for (shape, estimator) in [
+            (Shape::Paper, LiveEstimator::LocalLinear),
+            (Shape::Paper, LiveEstimator::Grnn),
+            (Shape::Radial, LiveEstimator::LocalLinear),
+            (Shape::Radial, LiveEstimator::Grnn),
+        ] {
+            let truth = ShapeField::new(shape.clone(), &Detector::default(), 0.1);
+            // A slew that left the corner x, y > 130 px seen by three stars only.
+            let build = |data: &[Sample], n0: f64| {
+                let mut m =
+                    OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
+                m.set_estimator(estimator);
+                m.set_shrink_n_eff(n0);
+                data.iter().for_each(|s| {
+                    m.learn(s);
+                });
+                m.refresh();
+                m
+            };
+            let sparse = field_samples(shape.clone(), 4000, 130.0, 3, 5);
+            let dense = field_samples(shape.clone(), 4000, 300.0, 0, 6);
+            let corner = |n0: f64| rms_against_truth(&build(&sparse, n0), &truth, 160.0, 256.0);
+            let whole = |n0: f64| rms_against_truth(&build(&dense, n0), &truth, -256.0, 256.0);
+            let (corner_off, whole_off) = (corner(0.0), whole(0.0));
+            // The default was chosen from these (reported by --nocapture).
+            for n0 in [1.0, 2.0, DEFAULT_SHRINK_N_EFF, 5.0, 10.0] {
+                eprintln!(
+                    "{shape:?} {}: n0 {n0}: empty corner RMS {:.4} -> {:.4} px; dense run {:.5} -> {:.5} px",
+                    estimator.name(),
+                    corner_off,
+                    corner(n0),
+                    whole_off,
+                    whole(n0)
+                );
+            }
+            let (corner_on, whole_on) = (corner(DEFAULT_SHRINK_N_EFF), whole(DEFAULT_SHRINK_N_EFF));
+            // Shrinking toward zero helps where the estimate is wild (the local-linear fit
+            // extrapolating a plane from three stars, both shapes) or where the truth is small
+            // (the paper shape vanishes at the corners). Where the GRNN's flat extrapolation is
+            // already tame and the truth is large (radial, 0.1 px at the corner) it costs
+            // (measured 0.034 -> 0.049 px): the trade of shrinking toward zero without a prior.
+            if estimator == LiveEstimator::LocalLinear || matches!(shape, Shape::Paper) {
+                let factor = if estimator == LiveEstimator::LocalLinear {
+                    0.5
+                } else {
+                    0.6
+                };
+                assert!(
+                    corner_on < factor * corner_off,
+                    "{shape:?} {estimator:?}: {corner_on} vs {corner_off}"
+                );
+            }
+            assert!(
+                whole_on <= 1.02 * whole_off,
+                "{shape:?} {estimator:?}: {whole_on} vs {whole_off}"
+            );
+        }
+    }
+
+    #[test]
+    fn uncertainty_counts_the_samples_in_reach_and_their_spread() {
+        // Constant outputs with known noise on a uniform cloud: n_eff matches the kernel's
+        // effective count of a uniform density, (density 4 pi sigma^2), and se = noise / sqrt(n_eff).
+        let mut rng = SimRng::new(3);
+        let sigma = 20.0;
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
+        let n = 40_000;
+        for _ in 0..n {
+            m.learn(&Sample {
+                x_meas_px: rng.uniform_in(-256.0, 256.0),
+                y_meas_px: rng.uniform_in(-256.0, 256.0),
+                covariates: Covariates::default(),
+                error_px: [0.1 + 0.05 * rng.normal(), -0.02 + 0.01 * rng.normal()],
+            });
+        }
+        m.refresh();
+        let p = Covariates::default();
+        let u = m.uncertainty(3.0, -7.0, &p).unwrap();
+        let want = n as f64 / (512.0 * 512.0) * 4.0 * std::f64::consts::PI * sigma * sigma;
+        assert!((u.n_eff / want - 1.0).abs() < 0.1, "{} vs {want}", u.n_eff);
+        for (se, noise) in u.se_px.iter().zip([0.05, 0.01]) {
+            let want = noise / u.n_eff.sqrt();
+            assert!((se / want - 1.0).abs() < 0.1, "{se} vs {want}");
+        }
+        // Far from every sample there is nothing in reach; before learning, nothing at all.
+        let empty = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
+        assert!(empty.uncertainty(0.0, 0.0, &p).is_none());
     }
 
     #[test]
