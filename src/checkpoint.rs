@@ -189,7 +189,7 @@ impl Reader<'_> {
 }
 
 /// The format version in a checkpoint's header, if the bytes start like a checkpoint.
-fn header_version(bytes: &[u8]) -> Option<u32> {
+pub fn header_version(bytes: &[u8]) -> Option<u32> {
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
         return None;
     }
@@ -566,10 +566,36 @@ pub struct Loaded {
 /// `Ok(None)` when there is none at all; an error when files exist but none is usable, so the
 /// caller does not overwrite learned state it could not read.
 pub fn load(path: &Path, expected: &OnlineGrnnConfig) -> Result<Option<Loaded>, CheckpointError> {
+    load_compatible(path, expected, [false; 3])
+}
+
+/// [`load`], with the covariate scales marked in `free_scales` (B-V, CCD, optics; the ones
+/// configured `auto`, which the daemon chose on its reservoir and saved in the model's layout)
+/// allowed to differ from `expected`'s.
+pub fn load_compatible(
+    path: &Path,
+    expected: &OnlineGrnnConfig,
+    free_scales: [bool; 3],
+) -> Result<Option<Loaded>, CheckpointError> {
     let prev = previous_path(path);
+    let compatible = |found: &OnlineGrnnConfig| {
+        let (mut scale, wanted) = (found.scale.as_array(), expected.scale.as_array());
+        for k in 0..3 {
+            if free_scales[k] {
+                scale[k] = wanted[k];
+            }
+        }
+        let mut found = *found;
+        found.scale = InputScale {
+            b_v_px_per_mag: scale[0],
+            ccd_px_per_c: scale[1],
+            optics_px_per_c: scale[2],
+        };
+        found == *expected
+    };
     let check = |p: &Path| -> Result<(OnlineGrnn, Vec<Section>), CheckpointError> {
         let (model, sections) = load_one(p)?;
-        if model.config() != expected {
+        if !compatible(model.config()) {
             return Err(CheckpointError::Incompatible {
                 path: p.to_path_buf(),
                 detail: format!("file {:?}, configured {:?}", model.config(), expected),

@@ -622,12 +622,13 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     )?;
     let field = ShapeField::new(shape, &detector, args.amplitude);
     write_maps(&args.out, &detector, &field, &summary.model)?;
+    let squares: Vec<[f64; 2]> = summary.model.node_stats().iter().map(|n| n.q).collect();
     crate::uncertainty::draw_bounded_maps(
         &args.out,
         "coverage",
         &summary.model,
         &Covariates::default(),
-        None,
+        Some(&squares),
     )
     .map_err(|e| e.to_string())?;
     println!("stu-hil demo: {} exposures in {:.1} s over a real pty, {} samples learned (sigma {:.1} px), {} CCSDS packets received on {ground}",

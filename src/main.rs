@@ -774,21 +774,27 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
 
 fn run_model(command: ModelCommand) -> Result<(), String> {
     use stu_hil::checkpoint;
-    let read = |path: &PathBuf| -> Result<stu_hil::grnn::online::OnlineGrnn, String> {
-        let bytes =
-            std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        checkpoint::decode(path, &bytes).map_err(|e| e.to_string())
-    };
+    let read_versioned =
+        |path: &PathBuf| -> Result<(stu_hil::grnn::online::OnlineGrnn, Option<u32>), String> {
+            let bytes =
+                std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+            let model = checkpoint::decode(path, &bytes).map_err(|e| e.to_string())?;
+            Ok((model, checkpoint::header_version(&bytes)))
+        };
+    let read = |path: &PathBuf| read_versioned(path).map(|(m, _)| m);
     match command {
         ModelCommand::Inspect {
             checkpoint: path,
             figures,
         } => {
-            let m = read(&path)?;
+            let (m, version) = read_versioned(&path)?;
             let c = m.config();
             let occupied = m.accumulators().iter().filter(|a| a[2] > 0.0).count();
             let total_weight: f64 = m.accumulators().iter().map(|a| a[2]).sum();
             println!("checkpoint       {}", path.display());
+            if let Some(v) = version {
+                println!("format           {v}");
+            }
             println!(
                 "detector         {} px, {} deg",
                 c.detector.pixels, c.detector.fov_deg
@@ -816,9 +822,18 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             println!("memory           {} bytes", m.memory_bytes());
             if let Some(dir) = figures {
                 let p = stu_hil::distortion::Covariates::default();
-                let drawn =
-                    stu_hil::uncertainty::draw_bounded_maps(&dir, "model_maps", &m, &p, None)
-                        .map_err(|e| e.to_string())?;
+                // A format-1 checkpoint kept no squared outputs (its migrated ones carry no
+                // spread), so its map shows the coverage without standard errors.
+                let squares: Option<Vec<[f64; 2]>> =
+                    (version >= Some(2)).then(|| m.node_stats().iter().map(|n| n.q).collect());
+                let drawn = stu_hil::uncertainty::draw_bounded_maps(
+                    &dir,
+                    "model_maps",
+                    &m,
+                    &p,
+                    squares.as_deref(),
+                )
+                .map_err(|e| e.to_string())?;
                 println!(
                     "maps             {} in {}",
                     drawn.join(" | "),

@@ -25,7 +25,7 @@ mod telecommand;
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
-use crate::covariate_scales::LiveScaleSearch;
+use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
 use crate::grnn::exact::ExactGrnn;
@@ -425,7 +425,8 @@ fn initial_model(
     tuner: &SigmaTuner,
 ) -> Result<(OnlineGrnn, Vec<checkpoint::Section>), DaemonError> {
     if let Some(path) = &settings.checkpoint {
-        if let Some(loaded) = checkpoint::load(path, &settings.model)? {
+        let free_scales = crate::covariate_scales::auto_in(&settings.model_file);
+        if let Some(loaded) = checkpoint::load_compatible(path, &settings.model, free_scales)? {
             if let Some(why) = &loaded.skipped {
                 tracing::error!("passed over a checkpoint: {why}");
             }
@@ -472,15 +473,86 @@ fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) {
     model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
 }
 
-/// The sections a checkpoint of `model` carries: the estimator choice and what was kept from
-/// the checkpoint the run resumed from.
-fn sections_to_save(model: &OnlineGrnn, kept: &[checkpoint::Section]) -> Vec<checkpoint::Section> {
+/// The sections that persist state beside the model: the S-curve term (`model.s_curve`) and
+/// the covariate scales chosen on the reservoir (`auto`).
+const PHASE_SECTION: [u8; 4] = *b"PHAS";
+const SCALES_SECTION: [u8; 4] = *b"CSCL";
+
+/// The sections a checkpoint carries: the estimator choice, the S-curve term and the chosen
+/// scales as they are now, and whatever else was kept from the checkpoint the run resumed from
+/// (a kept `PHAS` or `CSCL` only while this run has none of its own, so switching a feature off
+/// does not throw its learned state away).
+fn sections_to_save(
+    pipeline: &Pipeline,
+    tuner: &SigmaTuner,
+    kept: &[checkpoint::Section],
+) -> Vec<checkpoint::Section> {
     let mut sections = vec![checkpoint::Section {
         tag: ESTIMATOR_SECTION,
-        bytes: model.estimator().to_bytes(),
+        bytes: pipeline.model().estimator().to_bytes(),
     }];
-    sections.extend(kept.iter().cloned());
+    if let Some(phase) = pipeline.phase() {
+        sections.push(checkpoint::Section {
+            tag: PHASE_SECTION,
+            bytes: phase.to_bytes(),
+        });
+    }
+    if let Some(chosen) = &tuner.scales.chosen {
+        sections.push(checkpoint::Section {
+            tag: SCALES_SECTION,
+            bytes: chosen.to_bytes(),
+        });
+    }
+    sections.extend(
+        kept.iter()
+            .filter(|k| !sections.iter().any(|s| s.tag == k.tag))
+            .cloned()
+            .collect::<Vec<_>>(),
+    );
     sections
+}
+
+/// Resume the S-curve term and the chosen scales from the checkpoint's sections. A section
+/// that does not fit this run (unreadable, or another number of harmonics) is logged and the
+/// run starts that part afresh; the section itself is kept (see [`sections_to_save`]).
+fn resume_sections(pipeline: &mut Pipeline, tuner: &mut SigmaTuner, kept: &[checkpoint::Section]) {
+    for section in kept {
+        match section.tag {
+            PHASE_SECTION => {
+                let Some(configured) = pipeline.phase().map(PhaseModel::harmonics) else {
+                    tracing::info!("the checkpoint holds an S-curve term; model.s_curve is off, so it is kept but not used");
+                    continue;
+                };
+                match PhaseModel::from_bytes(&section.bytes) {
+                    Some(phase) if phase.harmonics() == configured => {
+                        tracing::info!(
+                            "S-curve term resumed from the checkpoint (first harmonic {:.4}, {:.4} px)",
+                            phase.amplitude_px(1)[0],
+                            phase.amplitude_px(1)[1]
+                        );
+                        pipeline.set_phase(Some(phase));
+                    }
+                    Some(phase) => tracing::warn!(
+                        "the checkpoint's S-curve term has {} harmonics, model.s_curve_harmonics is {configured}: starting a fresh term",
+                        phase.harmonics()
+                    ),
+                    None => tracing::error!(
+                        "the checkpoint's S-curve section is unreadable: starting a fresh term"
+                    ),
+                }
+            }
+            SCALES_SECTION => match ChosenScales::from_bytes(&section.bytes) {
+                Some(chosen) => {
+                    tracing::info!("{} (from the checkpoint)", crate::covariate_scales::describe(&chosen));
+                    tuner.scales.chosen = Some(chosen);
+                }
+                None => tracing::error!(
+                    "the checkpoint's covariate-scale section is unreadable; the model keeps the scales it was saved with"
+                ),
+            },
+            _ => {}
+        }
+    }
 }
 
 /// A model that has learned nothing (seeded by the prior map, if one is configured).
@@ -725,6 +797,7 @@ pub async fn run_with_signals(
     let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source)
         .with_bootstrap(settings.bootstrap)
         .with_phase(phase_model(&settings)?);
+    resume_sections(&mut pipeline, &mut tuner, &kept_sections);
 
     // Every output destination and the input file are checked before any link is opened.
     let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
@@ -1141,7 +1214,7 @@ pub async fn run_with_signals(
                     next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
                     let path = path.clone();
                     let model = pipeline.model().clone();
-                    let sections = sections_to_save(&model, &kept_sections);
+                    let sections = sections_to_save(&pipeline, &tuner, &kept_sections);
                     checkpoint_job_samples = model.samples_learned();
                     checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)));
                 }
@@ -1200,7 +1273,7 @@ pub async fn run_with_signals(
     pipeline.model_mut().refresh();
     let mut final_checkpoint_error = None;
     if let Some(path) = &settings.checkpoint {
-        let sections = sections_to_save(pipeline.model(), &kept_sections);
+        let sections = sections_to_save(&pipeline, &tuner, &kept_sections);
         match checkpoint::save_with(path, pipeline.model(), &sections) {
             Ok(()) => {
                 checkpoints_written += 1;

@@ -338,7 +338,7 @@ async fn save(target: &mut Target<'_>, path: PathBuf) -> Result<(), TcReason> {
         }
     }
     let model = target.pipeline.model().clone();
-    let sections = super::sections_to_save(&model, target.kept_sections);
+    let sections = super::sections_to_save(target.pipeline, target.tuner, target.kept_sections);
     let shown = path.display().to_string();
     match tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)).await
     {
