@@ -665,6 +665,31 @@ mod tests {
     }
 
     #[test]
+    fn scales_chosen_live_load_only_where_the_configuration_says_auto() {
+        let dir = std::env::temp_dir().join(format!("stu-ckpt-scales-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("model.ckpt");
+        let configured = OnlineGrnnConfig::new(Detector::default());
+        let mut chosen = configured;
+        chosen.scale.ccd_px_per_c = configured.scale.ccd_px_per_c * 0.9 + 1.0;
+        let saved = OnlineGrnn::new(chosen, 25.0).unwrap();
+        save(&path, &saved).unwrap();
+        // `ccd` auto: the saved (chosen) scale is accepted and kept.
+        let loaded = load_compatible(&path, &configured, [false, true, false])
+            .unwrap()
+            .unwrap();
+        assert_eq!(loaded.model.config().scale, chosen.scale);
+        // Fixed scales, or another one auto: the layout differs, and the load says so.
+        for free in [[false; 3], [true, false, true]] {
+            assert!(matches!(
+                load_compatible(&path, &configured, free),
+                Err(CheckpointError::Incompatible { .. })
+            ));
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn round_trip_and_fallback_to_the_previous_good_file() {
         let dir = std::env::temp_dir().join(format!("stu-ckpt-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -197,7 +197,11 @@ fn streaming_auto_gates_outliers_and_meets_the_accuracy_bar() {
         .skip(1)
         .map(|l| l.split(',').next().unwrap())
         .collect();
-    assert_eq!(names, ["exact", "local-linear", "gp", "online"], "{table}");
+    assert_eq!(
+        names,
+        ["exact", "local-linear", "gp", "gp-trend", "online"],
+        "{table}"
+    );
     assert!(table.contains("scored_on=20000"), "{table}");
     let text = std::fs::read_to_string(dir.join("pred.csv")).unwrap();
     let mut sum = 0.0;

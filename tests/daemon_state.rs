@@ -1,7 +1,8 @@
 //! Learned state that is never lost, with stu-hil (and stu-sim) as separate processes: the
 //! shipped example configurations' checkpoints, SIGHUP, signals from the first instant, two
 //! daemons on one checkpoint path, a checkpoint that cannot be written, 100 `kill -9` while the
-//! daemon saves back to back, and a format-1 checkpoint written by an older build.
+//! daemon saves back to back, a format-1 checkpoint written by an older build, and the S-curve
+//! term that a restart resumes from its checkpoint section.
 
 mod daemon_support;
 mod sim_support;
@@ -573,11 +574,12 @@ fn a_format_1_checkpoint_from_an_older_build_still_loads() {
     let then = std::fs::read_to_string(fixtures.join("inspect.txt")).unwrap();
     let now = String::from_utf8_lossy(&inspect_out.stdout).into_owned();
     // The first line names the file, which is elsewhere now; the memory line grew with format 2
-    // (node statistics and their lattices), which is the migration, not a change of meaning.
+    // (node statistics and their lattices), which is the migration, not a change of meaning; the
+    // format line is newer than the record of what the old build said.
     let meaning = |text: &str| -> Vec<String> {
         text.lines()
             .skip(1)
-            .filter(|l| !l.starts_with("memory"))
+            .filter(|l| !l.starts_with("memory") && !l.starts_with("format"))
             .map(str::to_string)
             .collect()
     };
@@ -633,4 +635,69 @@ fn checkpoint_failures_shown(status_line: &str) -> u64 {
         .and_then(|rest| rest.split_whitespace().nth(2))
         .and_then(|m| m.parse().ok())
         .unwrap_or(0)
+}
+
+/// The S-curve term (`model.s_curve`, checkpoint section `PHAS`) is state like the map: a
+/// restart resumes it from the checkpoint instead of learning it again from nothing.
+#[test]
+fn a_restart_resumes_the_s_curve_term_from_the_checkpoint() {
+    let dir = scratch("state-s-curve");
+    let file = dir.join("capture.bin");
+    let sim = Sim::spawn(&[
+        "--out-file",
+        file.to_str().unwrap(),
+        "--rate",
+        "0",
+        "--exposures",
+        "1500",
+        "--exposure-interval",
+        "0.01",
+        "--seed",
+        "8",
+        "--s-curve-px",
+        "0.03",
+    ]);
+    assert!(sim.wait(Duration::from_secs(60)));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let checkpoint = dir.join("model.ckpt");
+    let mut args = replay_args(&file, &ground, &checkpoint, "100000");
+    args.extend([s("--set"), s("model.s_curve=true")]);
+    let first_log = dir.join("first.log");
+    let mut first = spawn_daemon(&args, &dir, "info", &first_log);
+    let packets = collect_attitude(&ground, Duration::from_secs(30), |p| {
+        p.last().is_some_and(|a| a.samples_learned > 5_000)
+    });
+    assert!(packets.last().map_or(0, |a| a.samples_learned) > 5_000);
+    first.signal(libc::SIGTERM);
+    assert!(
+        first.wait(Duration::from_secs(10)),
+        "{}",
+        log_text(&first_log)
+    );
+    assert!(checkpoint.exists(), "{}", log_text(&first_log));
+    let second_log = dir.join("second.log");
+    let mut second = spawn_daemon(&args, &dir, "info", &second_log);
+    let text = wait_for_log(
+        &second_log,
+        "S-curve term resumed from the checkpoint",
+        Duration::from_secs(20),
+    );
+    second.signal(libc::SIGTERM);
+    assert!(second.wait(Duration::from_secs(10)));
+    // The resumed term carries what the first run learned: a first harmonic near the 0.03 px
+    // the emulator injected, not the zero of a fresh term.
+    let line = text
+        .lines()
+        .find(|l| l.contains("S-curve term resumed"))
+        .unwrap_or_default();
+    let amplitudes: Vec<f64> = line
+        .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .filter_map(|t| t.parse().ok())
+        .filter(|v: &f64| *v < 1.0)
+        .collect();
+    assert!(
+        amplitudes.len() >= 2 && amplitudes.iter().all(|a| *a > 0.01),
+        "{line}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
