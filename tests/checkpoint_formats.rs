@@ -163,7 +163,7 @@ fn the_format_2_fixture_reads_back_to_the_statistics_of_its_samples() {
 /// Writes `tests/fixtures/checkpoint-v2/model-v2.ckpt` (run once by the build that defined
 /// format 2; see that directory's README). Ignored: a fixture is never rewritten by CI.
 #[test]
-#[ignore]
+#[ignore = "writes the format-2 fixture; run by hand once, never by CI"]
 fn write_the_format_2_fixture() {
     let mut model = OnlineGrnn::new(fixture_config(), 40.0).unwrap();
     for s in fixture_samples() {
