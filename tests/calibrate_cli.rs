@@ -1,30 +1,18 @@
 //! `stu-hil calibrate` end to end, as a user runs it: samples CSV in, corrected queries and a
 //! distortion grid out, scored against the truth field that made the samples.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::scoring::ScoreGrid;
+mod calibrate_support;
 
-fn stu_hil() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-}
+use calibrate_support::{read_column, score_predictions, stu_hil, write_truth_query};
+use std::path::PathBuf;
+use stu_hil::detector::Detector;
+use stu_hil::distortion::{Covariates, Shape, ShapeField};
+use stu_hil::scoring::ScoreGrid;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stu-hil-calibrate-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir
-}
-
-fn read_column(path: &Path, name: &str) -> Vec<f64> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == name).unwrap();
-    lines
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect()
 }
 
 /// Issue 2 "done when": `--sigma auto` on data like the reproduction's (n = 4500, noise 0.02 px,
@@ -57,18 +45,8 @@ fn auto_sigma_meets_the_accuracy_targets_on_several_shapes() {
             .unwrap();
         assert!(status.success());
         let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);
-        let axis = ScoreGrid::INSET_6.axis(&detector);
-        let mut query = String::from("x_meas_px,y_meas_px\n");
-        let mut truth = Vec::new();
-        for &y in &axis {
-            for &x in &axis {
-                let f = field.offset_px(x, y, &Covariates::default());
-                query.push_str(&format!("{:.9},{:.9}\n", x + f[0], y + f[1]));
-                truth.push(f);
-            }
-        }
         let query_path = dir.join(format!("{shape}.query.csv"));
-        std::fs::write(&query_path, query).unwrap();
+        let truth = write_truth_query(&query_path, &field, &detector);
         let predictions = dir.join(format!("{shape}.pred.csv"));
         let grid = dir.join(format!("{shape}.grid.csv"));
         let out = stu_hil()
@@ -95,18 +73,7 @@ fn auto_sigma_meets_the_accuracy_targets_on_several_shapes() {
             stderr.contains("n = 4500") && stderr.contains("leave-one-out"),
             "{stderr}"
         );
-        let (dx, dy) = (
-            read_column(&predictions, "dx_px"),
-            read_column(&predictions, "dy_px"),
-        );
-        let mut worst: f64 = 0.0;
-        let mut sum_sq = 0.0;
-        for (k, f) in truth.iter().enumerate() {
-            let r = [f[0] - dx[k], f[1] - dy[k]];
-            worst = worst.max(r[0].abs()).max(r[1].abs());
-            sum_sq += r[0] * r[0] + r[1] * r[1];
-        }
-        let rms = (sum_sq / (2 * truth.len()) as f64).sqrt();
+        let (worst, rms) = score_predictions(&predictions, &truth);
         eprintln!("{shape}: worst {worst:.4} px, RMS {rms:.4} px (inset 6 px)");
         assert!(
             worst < 0.025 && rms < 0.005,

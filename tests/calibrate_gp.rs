@@ -3,6 +3,9 @@
 //! `scripts/gen_gp_vectors.py`, committed, so this test needs no Python), and the truth field
 //! that made the samples.
 
+mod calibrate_support;
+
+use calibrate_support::{read_column, stu_hil};
 use serde_json::Value;
 use stu_hil::distortion::Covariates;
 use stu_hil::grnn::gp::{GaussianProcess, GpHyper, GpOptions};
@@ -128,20 +131,6 @@ fn fitted_hyperparameters_reach_scikit_learns_marginal_likelihood() {
             );
         }
     }
-}
-
-fn stu_hil() -> std::process::Command {
-    std::process::Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-}
-
-fn read_column(path: &std::path::Path, name: &str) -> Vec<f64> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == name).unwrap();
-    lines
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect()
 }
 
 /// Issue 11 on the paper shape (seed 1, n = 4 500, 0.02 px noise, 101 x 101 grid inset 6 px),

@@ -3,17 +3,15 @@
 //! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and
 //! `model merge` of N models against the all-at-once fit.
 
+mod calibrate_support;
+
+use calibrate_support::{stu_hil, write_truth_query};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
+use stu_hil::distortion::{Covariates, Shape, ShapeField};
 use stu_hil::grnn::ErrorEstimator;
 use stu_hil::rng::SimRng;
-use stu_hil::scoring::ScoreGrid;
-
-fn stu_hil() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stu-hil-scale-{}-{name}", std::process::id()));
@@ -154,17 +152,7 @@ fn streaming_auto_gates_outliers_and_meets_the_accuracy_bar() {
     std::fs::write(data.join("b.csv"), bad).unwrap();
     let detector = Detector::default();
     let field = ShapeField::new(Shape::Paper, &detector, 0.1);
-    let axis = ScoreGrid::INSET_6.axis(&detector);
-    let mut query = String::from("x_meas_px,y_meas_px\n");
-    let mut truth = Vec::new();
-    for &y in &axis {
-        for &x in &axis {
-            let f = field.offset_px(x, y, &Covariates::default());
-            query.push_str(&format!("{:.9},{:.9}\n", x + f[0], y + f[1]));
-            truth.push(f);
-        }
-    }
-    std::fs::write(dir.join("query.csv"), query).unwrap();
+    let truth = write_truth_query(&dir.join("query.csv"), &field, &detector);
     let grid = dir.join("grid.csv");
     let (out, err) = run(stu_hil()
         .args(["calibrate", "--progress", "never", "--samples"])

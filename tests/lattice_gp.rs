@@ -2,25 +2,12 @@
 //! scored against the truth field that made the samples (as tests/calibrate_cli.rs scores:
 //! 101 x 101 grid inset 6 px, `r = F(x) - E[Y | x + F(x)]`).
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod calibrate_support;
+
+use calibrate_support::{score_predictions, stu_hil, write_truth_query};
+use std::path::PathBuf;
 use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::scoring::ScoreGrid;
-
-fn stu_hil() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-}
-
-fn read_column(path: &Path, name: &str) -> Vec<f64> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == name).unwrap();
-    lines
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect()
-}
+use stu_hil::distortion::{Shape, ShapeField};
 
 /// n = 4 500, 0.02 px noise, the paper shape: the lattice GP with its hyperparameters from the
 /// lattice likelihood meets the RMS bar (0.0022 px) and a worst case of 0.015 px (the
@@ -41,18 +28,8 @@ fn lattice_gp_calibrates_the_paper_shape() {
         .unwrap();
     assert!(status.success());
     let field = ShapeField::new(Shape::Paper, &detector, 0.1);
-    let axis = ScoreGrid::INSET_6.axis(&detector);
-    let mut query = String::from("x_meas_px,y_meas_px\n");
-    let mut truth = Vec::new();
-    for &y in &axis {
-        for &x in &axis {
-            let f = field.offset_px(x, y, &Covariates::default());
-            query.push_str(&format!("{:.9},{:.9}\n", x + f[0], y + f[1]));
-            truth.push(f);
-        }
-    }
     let query_path = dir.join("query.csv");
-    std::fs::write(&query_path, query).unwrap();
+    let truth = write_truth_query(&query_path, &field, &detector);
     let predictions = dir.join("pred.csv");
     let out = stu_hil()
         .args(["calibrate", "--estimator", "lattice-gp", "--sigma", "10"])
@@ -66,18 +43,7 @@ fn lattice_gp_calibrates_the_paper_shape() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
-    let (dx, dy) = (
-        read_column(&predictions, "dx_px"),
-        read_column(&predictions, "dy_px"),
-    );
-    let mut worst: f64 = 0.0;
-    let mut sum_sq = 0.0;
-    for (k, f) in truth.iter().enumerate() {
-        let r = [f[0] - dx[k], f[1] - dy[k]];
-        worst = worst.max(r[0].abs()).max(r[1].abs());
-        sum_sq += r[0] * r[0] + r[1] * r[1];
-    }
-    let rms = (sum_sq / (2 * truth.len()) as f64).sqrt();
+    let (worst, rms) = score_predictions(&predictions, &truth);
     eprintln!("lattice-gp paper: worst {worst:.4} px, RMS {rms:.4} px (inset 6 px)");
     assert!(
         worst < 0.015 && rms < 0.0022,
