@@ -21,6 +21,7 @@ use crate::geometry::quat_from_wxyz;
 use crate::grnn::gauge::Gauge;
 use crate::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
 use crate::grnn::ErrorEstimator;
+use crate::loo_reference::{ReferenceWeights, SelfReferenceSettings};
 use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
 use nalgebra::{UnitQuaternion, Vector3};
 use std::collections::HashMap;
@@ -53,6 +54,14 @@ pub struct Case2Args {
     /// keeps whatever rigid component the loop gives it: the behaviour before issue 9).
     #[arg(long, default_value = "rigid-free")]
     pub case2_gauge: String,
+    /// `self`: stars this near the learned star are left out of its reference, px
+    /// (`learning.self_exclusion_px`; 0: plain leave-one-out).
+    #[arg(long, default_value_t = crate::loo_reference::DEFAULT_SELF_EXCLUSION_PX)]
+    pub self_exclusion_px: f64,
+    /// `self`: weights of the reference's stars, `map-count` or `noise`
+    /// (`learning.self_reference_weights`).
+    #[arg(long, default_value = "map-count")]
+    pub self_reference_weights: String,
 }
 
 /// Exposures between two grid scores of the map.
@@ -303,7 +312,8 @@ fn replay(
         model,
         spec.source,
     )
-    .with_bootstrap(spec.bootstrap);
+    .with_bootstrap(spec.bootstrap)
+    .with_self_reference(study.self_reference);
     let total = rec.exposures.len() as u64;
     let p = Covariates::default();
     let mut curve = Vec::new();
@@ -375,6 +385,7 @@ fn replay(
 struct Study {
     sigma_px: f64,
     case2_gauge: Gauge,
+    self_reference: SelfReferenceSettings,
 }
 
 /// The first checkpoint from which `mode` stays within 1.2x of `reference`.
@@ -446,7 +457,22 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
                 args.case2_gauge
             )
         })?,
+        self_reference: SelfReferenceSettings {
+            exclusion_px: args.self_exclusion_px,
+            weights: ReferenceWeights::parse(&args.self_reference_weights).ok_or_else(|| {
+                format!(
+                    "--self-reference-weights {}: expected map-count or noise",
+                    args.self_reference_weights
+                )
+            })?,
+        },
     };
+    if !(args.self_exclusion_px.is_finite() && args.self_exclusion_px >= 0.0) {
+        return Err(format!(
+            "--self-exclusion-px {}: expected a length >= 0 px",
+            args.self_exclusion_px
+        ));
+    }
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let detector = Detector::default();
     let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);

@@ -9,6 +9,7 @@ use crate::detector::Detector;
 use crate::geometry::euler123;
 use crate::grnn::gauge::Gauge;
 use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineGrnnConfig};
+use crate::loo_reference::{ReferenceWeights, SelfReferenceSettings};
 use crate::pipeline::{LearningSource, NoiseModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -255,6 +256,12 @@ pub struct LearningFile {
     pub bootstrap_prior: String,
     /// `bootstrap`: centroids the updates fit, `raw` (as the paper writes it) or `corrected`.
     pub bootstrap_positions: String,
+    /// `self`: stars nearer than this to a learned star are left out of its reference with it,
+    /// px (0: plain leave-one-out).
+    pub self_exclusion_px: f64,
+    /// `self`: weights of a reference's stars, `map-count` (noise weight times the map's
+    /// effective sample count at the star) or `noise`.
+    pub self_reference_weights: String,
     /// Where reference-attitude packets arrive (UDP), for `external`.
     pub reference_listen: String,
     /// How long an exposure waits for its reference before it is counted unmatched, ms.
@@ -298,6 +305,8 @@ impl Default for LearningFile {
             n0_radius_px: crate::bootstrap::DEFAULT_N0_RADIUS_PX,
             bootstrap_prior: "solution".into(),
             bootstrap_positions: "corrected".into(),
+            self_exclusion_px: crate::loo_reference::DEFAULT_SELF_EXCLUSION_PX,
+            self_reference_weights: "map-count".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
             frozen: false,
@@ -618,6 +627,8 @@ pub struct Settings {
     pub gauge: Gauge,
     /// `gamma` and the prior of the bootstrap.
     pub bootstrap: BootstrapSettings,
+    /// How `self` builds each star's reference.
+    pub self_reference: SelfReferenceSettings,
     pub reference_listen: Option<SocketAddr>,
     pub reference_wait_ms: u64,
     pub start_frozen: bool,
@@ -996,6 +1007,24 @@ impl ConfigFile {
                 )
             })?,
         };
+        if !(l.self_exclusion_px.is_finite() && l.self_exclusion_px >= 0.0) {
+            return Err(key_error(
+                "learning.self_exclusion_px",
+                format!("{}: expected a length >= 0 px", l.self_exclusion_px),
+            ));
+        }
+        let self_reference = SelfReferenceSettings {
+            exclusion_px: l.self_exclusion_px,
+            weights: ReferenceWeights::parse(&l.self_reference_weights).ok_or_else(|| {
+                key_error(
+                    "learning.self_reference_weights",
+                    format!(
+                        "`{}`: expected map-count or noise",
+                        l.self_reference_weights
+                    ),
+                )
+            })?,
+        };
         let reference_listen = match learning {
             LearningSource::External => {
                 Some(address("learning.reference_listen", &l.reference_listen)?)
@@ -1136,6 +1165,7 @@ impl ConfigFile {
             learning,
             gauge,
             bootstrap,
+            self_reference,
             reference_listen,
             reference_wait_ms: l.reference_wait_ms,
             start_frozen: l.frozen,
@@ -1284,7 +1314,16 @@ mod tests {
         let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"self\"\ngauge = \"free\"\n")
             .unwrap();
         assert_eq!(s.gauge, Gauge::Free);
+        assert_eq!(s.self_reference, SelfReferenceSettings::default());
+        let s = parse("[input]\ndevice = \"x\"\n[learning]\nmode = \"self\"\nself_exclusion_px = 0\nself_reference_weights = \"noise\"\n").unwrap();
+        assert_eq!(s.self_reference.exclusion_px, 0.0);
+        assert_eq!(s.self_reference.weights, ReferenceWeights::Noise);
         for (line, key) in [
+            ("self_exclusion_px = -5", "learning.self_exclusion_px"),
+            (
+                "self_reference_weights = \"count\"",
+                "learning.self_reference_weights",
+            ),
             ("gauge = \"loose\"", "learning.gauge"),
             ("n0_radius_px = -1", "learning.n0_radius_px"),
             ("bootstrap_prior = \"star\"", "learning.bootstrap_prior"),

@@ -17,8 +17,66 @@
 //! weights recomputed after the solve still give the exact step. The step is exact to first
 //! order in the attitude error (a few microradians), which the unit test checks against
 //! re-solving Wahba without each star.
+//!
+//! Two refinements make the reference independent of the map's error near the star, the error
+//! `self` would otherwise feed back into the map (README "Case 2"): the stars within
+//! `learning.self_exclusion_px` of the learned star are left out of its reference along with
+//! it (their map residual is correlated with its own), and with `learning.self_reference_weights
+//! = map-count` each remaining star is weighted by the effective sample count of the map where
+//! it lies, so that stars on ground the map has not learned yet (whose residual is the whole
+//! distortion) hardly pull the reference. The same one-step form removes any set of stars.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+/// Default `learning.self_exclusion_px`: measured best of 0, 60, 90, 120, 150, 200, 250, 300 px
+/// on the 512 px detector (in-process replay, paper and radial, README "Case 2").
+pub const DEFAULT_SELF_EXCLUSION_PX: f64 = 120.0;
+
+/// How the stars of a `self` reference are weighted (`learning.self_reference_weights`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceWeights {
+    /// The solution's own weights (centroid noise model).
+    Noise,
+    /// The noise weights times the map's effective sample count at the star.
+    MapCount,
+}
+
+impl ReferenceWeights {
+    /// The configuration name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Noise => "noise",
+            Self::MapCount => "map-count",
+        }
+    }
+
+    /// The weighting of a configuration name, if it is one.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "noise" => Some(Self::Noise),
+            "map-count" => Some(Self::MapCount),
+            _ => None,
+        }
+    }
+}
+
+/// How `self` builds each star's reference.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SelfReferenceSettings {
+    /// Stars nearer than this to the learned star (px, on the detector) are left out with it.
+    pub exclusion_px: f64,
+    /// Weights of the stars that remain.
+    pub weights: ReferenceWeights,
+}
+
+impl Default for SelfReferenceSettings {
+    fn default() -> Self {
+        Self {
+            exclusion_px: DEFAULT_SELF_EXCLUSION_PX,
+            weights: ReferenceWeights::MapCount,
+        }
+    }
+}
 
 /// One star of a solution: measured STU direction, catalogue ICRS direction, Wahba weight.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,9 +96,21 @@ pub fn leave_one_out_predictions(
     q_stu_icrs: &UnitQuaternion<f64>,
     stars: &[SolvedStar],
 ) -> Vec<Option<Vector3<f64>>> {
+    leave_out_predictions(q_stu_icrs, stars, 0.0)
+}
+
+/// For each star `i`, its predicted STU direction under the attitude solved from the stars
+/// farther than `exclusion_rad` from it (measured directions; star `i` itself is always left
+/// out): [`leave_one_out_predictions`] for `exclusion_rad = 0`. `None` where fewer than three
+/// stars would remain or the rest leave the attitude undetermined.
+pub fn leave_out_predictions(
+    q_stu_icrs: &UnitQuaternion<f64>,
+    stars: &[SolvedStar],
+    exclusion_rad: f64,
+) -> Vec<Option<Vector3<f64>>> {
     let mut fisher = Matrix3::zeros();
     let mut gradient = Vector3::zeros();
-    let terms: Vec<(Vector3<f64>, Vector3<f64>, Matrix3<f64>)> = stars
+    let terms: Vec<(Vector3<f64>, Vector3<f64>, Vector3<f64>, Matrix3<f64>)> = stars
         .iter()
         .map(|s| {
             let (b, p) = (s.stu.normalize(), q_stu_icrs * s.icrs.normalize());
@@ -48,17 +118,28 @@ pub fn leave_one_out_predictions(
             let f = s.weight * (Matrix3::identity() - b * b.transpose());
             fisher += f;
             gradient += g;
-            (p, g, f)
+            (b, p, g, f)
         })
         .collect();
+    let cos_limit = exclusion_rad.cos();
     terms
         .iter()
-        .map(|(p, g, f)| {
-            if stars.len() < 3 {
+        .enumerate()
+        .map(|(i, (b, p, _, _))| {
+            let (mut f_out, mut g_out, mut left) = (Matrix3::zeros(), Vector3::zeros(), 0usize);
+            for (j, (bj, _, gj, fj)) in terms.iter().enumerate() {
+                if j == i || b.dot(bj) >= cos_limit {
+                    f_out += fj;
+                    g_out += gj;
+                } else {
+                    left += 1;
+                }
+            }
+            if left < 2 || stars.len() < 3 {
                 return None;
             }
-            let inverse = (fisher - f).try_inverse()?;
-            let delta = inverse * (gradient - g);
+            let inverse = (fisher - f_out).try_inverse()?;
+            let delta = inverse * (gradient - g_out);
             // A_-i r_i = R(-delta) p_i, to first order p_i - delta x p_i.
             Some(UnitQuaternion::from_scaled_axis(-delta) * p)
         })

@@ -16,7 +16,9 @@ use crate::geometry::{project, unproject};
 use crate::grnn::online::{LearnOutcome, OnlineGrnn};
 use crate::grnn::phase::PhaseModel;
 use crate::grnn::{ErrorEstimator, Sample};
-use crate::loo_reference::{leave_one_out_predictions, SolvedStar};
+use crate::loo_reference::{
+    leave_out_predictions, ReferenceWeights, SelfReferenceSettings, SolvedStar,
+};
 use nalgebra::{UnitQuaternion, Vector3};
 use std::sync::Arc;
 use stu_protocols::Exposure;
@@ -195,6 +197,8 @@ pub struct Pipeline {
     bootstrap: Bootstrap,
     /// The pixel-phase (S-curve) term after the smooth map (`model.s_curve`), if on.
     phase: Option<PhaseModel>,
+    /// How `self` builds each star's reference ([`crate::loo_reference`]).
+    self_reference: SelfReferenceSettings,
 }
 
 impl Pipeline {
@@ -213,7 +217,15 @@ impl Pipeline {
             counters: PipelineCounters::default(),
             bootstrap: Bootstrap::new(BootstrapSettings::default()),
             phase: None,
+            self_reference: SelfReferenceSettings::default(),
         }
+    }
+
+    /// How `self` builds each star's reference (`learning.self_exclusion_px`,
+    /// `learning.self_reference_weights`).
+    pub fn with_self_reference(mut self, settings: SelfReferenceSettings) -> Self {
+        self.self_reference = settings;
+        self
     }
 
     /// Correct and learn the pixel-phase (S-curve) term after the smooth map
@@ -457,10 +469,11 @@ impl Pipeline {
 
     /// Learn from the exposure's own corrected solution (the `self` source): only a valid
     /// solution, and only the stars it kept, since a star it rejected would otherwise teach its
-    /// own error. Each star's reference is the solution of the *other* stars
-    /// ([`crate::loo_reference`], paper section 3.2): eq 8 with that attitude, eq 23-26 as for
-    /// an external reference. The weights are the solution's (the noise model at the current
-    /// sample count).
+    /// own error. Each star's reference is the solution of the *other* stars outside its
+    /// neighbourhood (`learning.self_exclusion_px`; [`crate::loo_reference`], paper section
+    /// 3.2): eq 8 with that attitude, eq 23-26 as for an external reference. The weights are the
+    /// solution's (the noise model at the current sample count), times the map's effective
+    /// sample count at each star with `learning.self_reference_weights = map-count`.
     pub fn learn_from_own_solution(
         &mut self,
         exposure: &CorrectedExposure,
@@ -480,12 +493,31 @@ impl Pipeline {
             .map(|s| SolvedStar {
                 stu: unproject(s.x_corr_px / f, s.y_corr_px / f),
                 icrs: s.icrs,
-                weight: (self.settings.noise.sigma_px(s.mag, model_term_px) / f).powi(-2),
+                weight: (self.settings.noise.sigma_px(s.mag, model_term_px) / f).powi(-2)
+                    * match self.self_reference.weights {
+                        ReferenceWeights::Noise => 1.0,
+                        // Less than one effective sample counts as one, so that a map with no
+                        // data anywhere yet weights every star alike.
+                        ReferenceWeights::MapCount => self
+                            .model
+                            .uncertainty(s.x_meas_px, s.y_meas_px, &s.covariates)
+                            .map_or(1.0, |u| u.n_eff.max(1.0)),
+                    },
             })
             .collect();
+        let exclusion_rad = self.self_reference.exclusion_px / f;
+        let mut predictions = leave_out_predictions(&q, &solved, exclusion_rad);
+        if exclusion_rad > 0.0 && predictions.iter().any(Option::is_none) {
+            // Too few stars outside a star's neighbourhood: that star falls back to the plain
+            // leave-one-out reference.
+            let one_out = leave_out_predictions(&q, &solved, 0.0);
+            for (p, fallback) in predictions.iter_mut().zip(one_out) {
+                *p = p.or(fallback);
+            }
+        }
         let targets: Vec<(&CorrectedStar, Vector3<f64>)> = used
             .iter()
-            .zip(leave_one_out_predictions(&q, &solved))
+            .zip(predictions)
             .map(|(s, z)| (*s, z.unwrap_or_else(|| q * s.icrs)))
             .collect();
         self.learn_targets(&targets, learned_samples)

@@ -190,6 +190,10 @@ fn start_pair(
         // not depend on when the background sigma search happens to finish.
         "--set",
         "model.sigma=\"10\"",
+        // The estimator pinned, so that a change of `model.estimator`'s default cannot move
+        // these figures (measured with the GRNN).
+        "--set",
+        "model.estimator=\"grnn\"",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -301,6 +305,10 @@ fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
 fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, Scored> {
     let s = compare_modes(distortion);
     let (off, ext, boot, own) = (s["off"], s["external"], s["bootstrap"], s["self"]);
+    eprintln!(
+        "{distortion}: self / external {:.3}",
+        own.residual_px / ext.residual_px
+    );
     assert!(
         boot.residual_px <= 0.2 * boot.distortion_px,
         "{distortion}: bootstrap leaves {:.4} px of {:.4} px",

@@ -796,6 +796,7 @@ pub async fn run_with_signals(
     let source = settings.learning;
     let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source)
         .with_bootstrap(settings.bootstrap)
+        .with_self_reference(settings.self_reference)
         .with_phase(phase_model(&settings)?);
     resume_sections(&mut pipeline, &mut tuner, &kept_sections);
 
