@@ -209,6 +209,64 @@ mod tests {
     }
 
     #[test]
+    fn an_exclusion_radius_matches_re_solving_without_the_neighbours() {
+        // 15 stars with a distortion-like bias: the prediction of each star with the stars
+        // within 100 px left out must agree with Wahba re-solved from the stars outside that
+        // radius, and differ from plain leave-one-out where a neighbour was left out.
+        let detector = Detector::default();
+        let f = detector.focal_px();
+        let h = detector.half_extent_px();
+        let mut rng = SimRng::new(5);
+        let q_true = attitude_from_boresight(0.3, 0.9, -1.2);
+        let radius_px = 100.0;
+        let (mut worst_px, mut moved_px): (f64, f64) = (0.0, 0.0);
+        for _trial in 0..10 {
+            let mut obs = Vec::new();
+            let mut pos = Vec::new();
+            for _ in 0..15 {
+                let (x, y) = (rng.uniform_in(-h, h), rng.uniform_in(-h, h));
+                let icrs = q_true.inverse() * unproject(x / f, y / f);
+                let bias = 0.1 * (y / h).powi(2);
+                let (mx, my) = (x - bias + 0.05 * rng.normal(), y + bias);
+                pos.push((mx, my));
+                obs.push(Observation {
+                    stu: unproject(mx / f, my / f),
+                    icrs,
+                    sigma_rad: 0.05 / f,
+                });
+            }
+            let all = solve_wahba(&obs, None).expect("15 stars solve");
+            let stars: Vec<SolvedStar> = obs
+                .iter()
+                .map(|o| SolvedStar {
+                    stu: o.stu,
+                    icrs: o.icrs,
+                    weight: o.sigma_rad.powi(-2),
+                })
+                .collect();
+            let out = leave_out_predictions(&all.q_stu_icrs, &stars, radius_px / f);
+            let one = leave_one_out_predictions(&all.q_stu_icrs, &stars);
+            for i in 0..obs.len() {
+                let mask: Vec<bool> = pos
+                    .iter()
+                    .map(|p| (p.0 - pos[i].0).hypot(p.1 - pos[i].1) > radius_px)
+                    .collect();
+                if mask.iter().filter(|&&m| m).count() < 3 {
+                    continue;
+                }
+                let without = solve_wahba(&obs, Some(&mask)).expect("the rest solve");
+                let (xo, yo) = project(&(without.q_stu_icrs * obs[i].icrs)).unwrap();
+                let (xl, yl) = project(&out[i].expect("determined")).unwrap();
+                let (x1, y1) = project(&one[i].expect("determined")).unwrap();
+                worst_px = worst_px.max(f * (xo - xl).hypot(yo - yl));
+                moved_px = moved_px.max(f * (xl - x1).hypot(yl - y1));
+            }
+        }
+        assert!(moved_px > 0.002, "the exclusion moved nothing ({moved_px} px)");
+        assert!(worst_px < 1e-4, "one-step exclusion off by {worst_px} px");
+    }
+
+    #[test]
     fn two_stars_leave_nothing_to_solve_from() {
         let q = attitude_from_boresight(0.2, 0.1, 0.0);
         let star = |x: f64| SolvedStar {

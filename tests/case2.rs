@@ -322,7 +322,7 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
         ext.residual_px
     );
     // The bar as written: cross-boresight and roll no worse than learning off on the
-    // same run (roll measured 7-9% below off with the leave-one-out `self` references).
+    // same run (roll measured 8-9% below off with the `self` defaults).
     for (mode, m) in [("bootstrap", boot), ("self", own)] {
         assert!(
             m.attitude.cross_rms_arcsec <= off.attitude.cross_rms_arcsec
