@@ -1,9 +1,9 @@
 //! The cost of the Case 2 learning sources (issue 9): learning from one 15-star exposure with
 //! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone; and the leave-one-out references `self` learns against
-//! (`stu_hil::loo_reference`) alone. The difference of the first two is what the bootstrap adds
-//! per exposure.
+//! reference alone; and the references `self` learns against (`stu_hil::loo_reference`: each
+//! star without itself and its neighbours) alone. The difference of the first two is what the
+//! bootstrap adds per exposure.
 //!
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 
@@ -18,7 +18,7 @@ use stu_hil::detector::Detector;
 use stu_hil::geometry::unproject;
 use stu_hil::grnn::gauge::Gauge;
 use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::loo_reference::{leave_one_out_predictions, SolvedStar};
+use stu_hil::loo_reference::{leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX};
 use stu_hil::pipeline::{
     CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
 };
@@ -88,7 +88,8 @@ fn learning(c: &mut Criterion) {
         })
     });
     // What `self` computes per exposure for its references: the gated-in stars as the solution
-    // weighted them, then one leave-one-out step per star.
+    // weighted them (without the map-count factor), then one step per star without the star and
+    // its neighbours.
     let noise = NoiseModel::default();
     let solved: Vec<(nalgebra::UnitQuaternion<f64>, Vec<SolvedStar>)> = corrected
         .iter()
@@ -108,13 +109,17 @@ fn learning(c: &mut Criterion) {
         })
         .collect();
     let mut k = 0;
-    c.bench_function("leave-one-out references alone, 15 stars", |b| {
-        b.iter(|| {
-            k = (k + 1) % solved.len();
-            let (q, stars) = &solved[k];
-            black_box(leave_one_out_predictions(q, stars))
-        })
-    });
+    let exclusion_rad = DEFAULT_SELF_EXCLUSION_PX / f;
+    c.bench_function(
+        "self references alone (neighbours left out), 15 stars",
+        |b| {
+            b.iter(|| {
+                k = (k + 1) % solved.len();
+                let (q, stars) = &solved[k];
+                black_box(leave_out_predictions(q, stars, exclusion_rad))
+            })
+        },
+    );
 }
 
 criterion_group!(benches, learning);
