@@ -101,8 +101,8 @@ pub fn leave_one_out_predictions(
 
 /// For each star `i`, its predicted STU direction under the attitude solved from the stars
 /// farther than `exclusion_rad` from it (measured directions; star `i` itself is always left
-/// out): [`leave_one_out_predictions`] for `exclusion_rad = 0`. `None` where fewer than three
-/// stars would remain or the rest leave the attitude undetermined.
+/// out): [`leave_one_out_predictions`] for `exclusion_rad = 0`. `None` where fewer than two
+/// stars would remain or the rest leave the attitude undetermined (collinear).
 pub fn leave_out_predictions(
     q_stu_icrs: &UnitQuaternion<f64>,
     stars: &[SolvedStar],
@@ -110,27 +110,31 @@ pub fn leave_out_predictions(
 ) -> Vec<Option<Vector3<f64>>> {
     let mut fisher = Matrix3::zeros();
     let mut gradient = Vector3::zeros();
-    let terms: Vec<(Vector3<f64>, Vector3<f64>, Vector3<f64>, Matrix3<f64>)> = stars
+    let terms: Vec<StarTerm> = stars
         .iter()
         .map(|s| {
             let (b, p) = (s.stu.normalize(), q_stu_icrs * s.icrs.normalize());
-            let g = s.weight * b.cross(&p);
-            let f = s.weight * (Matrix3::identity() - b * b.transpose());
-            fisher += f;
-            gradient += g;
-            (b, p, g, f)
+            let t = StarTerm {
+                gradient: s.weight * b.cross(&p),
+                fisher: s.weight * (Matrix3::identity() - b * b.transpose()),
+                b,
+                p,
+            };
+            fisher += t.fisher;
+            gradient += t.gradient;
+            t
         })
         .collect();
     let cos_limit = exclusion_rad.cos();
     terms
         .iter()
         .enumerate()
-        .map(|(i, (b, p, _, _))| {
+        .map(|(i, star)| {
             let (mut f_out, mut g_out, mut left) = (Matrix3::zeros(), Vector3::zeros(), 0usize);
-            for (j, (bj, _, gj, fj)) in terms.iter().enumerate() {
-                if j == i || b.dot(bj) >= cos_limit {
-                    f_out += fj;
-                    g_out += gj;
+            for (j, other) in terms.iter().enumerate() {
+                if j == i || (exclusion_rad > 0.0 && star.b.dot(&other.b) >= cos_limit) {
+                    f_out += other.fisher;
+                    g_out += other.gradient;
                 } else {
                     left += 1;
                 }
@@ -141,9 +145,18 @@ pub fn leave_out_predictions(
             let inverse = (fisher - f_out).try_inverse()?;
             let delta = inverse * (gradient - g_out);
             // A_-i r_i = R(-delta) p_i, to first order p_i - delta x p_i.
-            Some(UnitQuaternion::from_scaled_axis(-delta) * p)
+            Some(UnitQuaternion::from_scaled_axis(-delta) * star.p)
         })
         .collect()
+}
+
+/// One star's share of the small-angle solve: measured direction `b`, prediction `p`, and its
+/// terms of the gradient and the Fisher matrix.
+struct StarTerm {
+    b: Vector3<f64>,
+    p: Vector3<f64>,
+    gradient: Vector3<f64>,
+    fisher: Matrix3<f64>,
 }
 
 #[cfg(test)]
@@ -262,7 +275,10 @@ mod tests {
                 moved_px = moved_px.max(f * (xl - x1).hypot(yl - y1));
             }
         }
-        assert!(moved_px > 0.002, "the exclusion moved nothing ({moved_px} px)");
+        assert!(
+            moved_px > 0.002,
+            "the exclusion moved nothing ({moved_px} px)"
+        );
         assert!(worst_px < 1e-4, "one-step exclusion off by {worst_px} px");
     }
 
