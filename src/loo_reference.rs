@@ -28,8 +28,8 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
-/// Default `learning.self_exclusion_px`: measured best of 0, 60, 90, 120, 150, 200, 250, 300 px
-/// on the 512 px detector (in-process replay, paper and radial, README "Case 2").
+/// Default `learning.self_exclusion_px`: the best of 0, 60, 120, 200 and 300 px on the 512 px
+/// detector (in-process replay, README "Case 2").
 pub const DEFAULT_SELF_EXCLUSION_PX: f64 = 120.0;
 
 /// How the stars of a `self` reference are weighted (`learning.self_reference_weights`).
