@@ -301,7 +301,7 @@ fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
 }
 
 /// `self_bar`: the largest ratio of `self`'s residual to `external`'s the run must meet (the
-/// issue's bar is 1.2; see the call sites for what is measured).
+/// issue's bar, 1.2; the call sites say what is measured).
 fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, Scored> {
     let s = compare_modes(distortion);
     let (off, ext, boot, own) = (s["off"], s["external"], s["bootstrap"], s["self"]);
@@ -337,11 +337,11 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
 
 #[test]
 fn case2_over_a_pty_paper_distortion() {
-    // On the paper pattern `self` (leave-one-out references) measured 1.28-1.41x external over
-    // the pty in four runs (self 0.136-0.149 of the distortion, external 0.103-0.106; both move
-    // with the pty's timing and the machine's load; 1.22x in process): the 1.2 is not
-    // met, so this run is held to 1.5 (README "Case 2" says why).
-    let s = assert_case2_bars("paper", 1.5);
+    // The bar. With each star's reference solved from the stars outside 120 px of it,
+    // weighted by the map's sample count there (the `self` defaults), `self` measured
+    // 1.141-1.165x external over the pty in five runs (self 0.118-0.120 of the distortion,
+    // external 0.103-0.104); 1.28-1.41x with plain leave-one-out references.
+    let s = assert_case2_bars("paper", 1.2);
     // The paper's pattern slopes at the centre (a 0.12% plate scale), so the scheme as written
     // (raw centroids, F = 0 assumed in N0) teaches the map F = 0 there: biased well beyond the
     // iterated default.
@@ -356,10 +356,10 @@ fn case2_over_a_pty_paper_distortion() {
 
 #[test]
 fn case2_over_a_pty_radial_distortion() {
-    // On radial `self` (leave-one-out references) measured 1.15-1.27x external over the pty in
-    // four runs (1.07-1.23x before them; external itself moves between 0.0070 and 0.0079 px
-    // with the pty's timing): held to 1.4.
-    let s = assert_case2_bars("radial", 1.4);
+    // The bar: `self` measured 1.071-1.089x external over the pty in five runs (self
+    // 0.164-0.166, external 0.151-0.154 of the distortion); 1.15-1.27x with plain leave-one-out
+    // references.
+    let s = assert_case2_bars("radial", 1.2);
     // Radial is flat at the centre (F ~ r^3): the N0 assumption nearly holds and the scheme as
     // written comes close to the same bar (0.21-0.23 measured).
     let raw = s["bootstrap-raw"];
