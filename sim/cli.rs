@@ -201,6 +201,16 @@ pub struct Args {
     #[arg(long, value_name = "N", help_heading = "Scene")]
     pub paper_stars: Option<usize>,
 
+    /// An obscured (vignetted) corner: stars whose true centroid lies within this many px of
+    /// the +x, +y corner along both axes are reported only with probability --obscured-keep,
+    /// so the corner stays nearly empty of samples whatever the slew. 0 switches it off.
+    #[arg(long, value_name = "PX", default_value_t = 0.0, help_heading = "Scene")]
+    pub obscured_corner_px: f64,
+
+    /// Probability that a star in the obscured corner is reported anyway (0..=1).
+    #[arg(long, value_name = "P", default_value_t = 0.0, help_heading = "Scene")]
+    pub obscured_keep: f64,
+
     // ---------------------------------------------------------------- truth distortion
     /// Built-in truth distortion: `paper`, `radial`, `legendre[:SEED]` or `none`.
     #[arg(long, default_value = "paper", help_heading = "Distortion and noise")]
@@ -458,6 +468,9 @@ pub struct SceneConfig {
     pub vmag_max: f64,
     pub paper_stars: Option<usize>,
     pub epoch_jyear: f64,
+    /// `--obscured-corner-px` and `--obscured-keep`: `(corner size px, report probability)`,
+    /// `None` when off.
+    pub obscured_corner: Option<(f64, f64)>,
 }
 
 /// A validated configuration: everything [`crate::emulator::run`] needs.
@@ -779,6 +792,11 @@ impl Args {
             vmag_max: check_finite("--vmag-max", self.vmag_max)?,
             paper_stars: self.paper_stars,
             epoch_jyear: check_finite("--epoch", self.epoch)?,
+            obscured_corner: {
+                let size = check_nonneg("--obscured-corner-px", self.obscured_corner_px)?;
+                let keep = check_rate("--obscured-keep", self.obscured_keep)?;
+                (size > 0.0).then_some((size, keep))
+            },
         };
         let faults = FaultConfig {
             corrupt_rate: check_rate("--corrupt-rate", self.corrupt_rate)?,

@@ -121,6 +121,9 @@ pub struct Scene {
     q_misalign: UnitQuaternion<f64>,
     profile: Profile,
     attitude_rng: SimRng,
+    /// Draws which stars of the obscured corner are reported (its own stream, so switching
+    /// the corner on does not change the attitudes).
+    obscured_rng: SimRng,
 }
 
 /// A matrix from [`euler123`] as a unit quaternion.
@@ -164,6 +167,7 @@ impl Scene {
             q_misalign,
             profile,
             attitude_rng: SimRng::substream(seed, 0xA771),
+            obscured_rng: SimRng::substream(seed, 0x0B5C),
         })
     }
 
@@ -204,6 +208,18 @@ impl Scene {
         self.pointing_from_body(q_body)
     }
 
+    /// Drop the stars of the obscured corner (`--obscured-corner-px`) that are not reported:
+    /// each one whose true centroid lies within the corner's size of the +x, +y corner along
+    /// both axes stays with probability `--obscured-keep`.
+    fn obscure(&mut self, stars: &mut Vec<StarInView>) {
+        let Some((size_px, keep)) = self.config.obscured_corner else {
+            return;
+        };
+        let edge = self.config.detector.half_extent_px() - size_px;
+        let rng = &mut self.obscured_rng;
+        stars.retain(|s| !(s.x_px > edge && s.y_px > edge) || rng.chance(keep));
+    }
+
     /// The pointing and the stars on the detector for the exposure at `t_s`, brightest first.
     pub fn exposure(&mut self, t_s: f64) -> (Pointing, Vec<StarInView>) {
         let epoch = self.epoch_at(t_s);
@@ -213,9 +229,10 @@ impl Scene {
             for _ in 0..PAPER_MAX_TRIES {
                 let q = random_attitude(&mut self.attitude_rng);
                 let p = self.pointing_from_body(q);
-                let stars =
+                let mut stars =
                     self.catalog
                         .stars_in_view(&p.q_stu_icrs, &detector, PAPER_VMAG_MAX, epoch);
+                self.obscure(&mut stars);
                 let enough = stars.len() >= n;
                 if best.as_ref().is_none_or(|(_, b)| stars.len() > b.len()) {
                     best = Some((p, stars));
@@ -242,6 +259,7 @@ impl Scene {
         let mut stars =
             self.catalog
                 .stars_in_view(&p.q_stu_icrs, &detector, self.config.vmag_max, epoch);
+        self.obscure(&mut stars);
         sort_brightest_first(&mut stars);
         stars.truncate(stu_protocols::telemetry::MAX_STARS);
         (p, stars)

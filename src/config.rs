@@ -159,9 +159,13 @@ pub struct ModelFile {
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
     /// fraction (hysteresis).
     pub estimator_margin: f64,
-    /// Shrink the live correction toward the prior (or zero) where the effective sample count
-    /// falls below about this many samples; 0 switches it off.
+    /// Shrink the live local-linear correction toward the prior map (or zero) where the
+    /// effective sample count falls below about this many samples; 0 switches it off
+    /// ([`crate::grnn::online::OnlineGrnn::set_shrink_n_eff`]).
     pub shrink_n_eff: f64,
+    /// Shrink the GRNN's correction too (off: measured worse than not in most nearly-empty
+    /// corners, README "Uncertainty").
+    pub shrink_grnn: bool,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -236,6 +240,7 @@ impl Default for ModelFile {
             estimator: "grnn".into(),
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
+            shrink_grnn: false,
         }
     }
 }
@@ -1339,6 +1344,13 @@ mod silent_failure_tests {
         assert_eq!(
             s.model_file.shrink_n_eff,
             crate::grnn::online::DEFAULT_SHRINK_N_EFF
+        );
+        assert!(!s.model_file.shrink_grnn);
+        assert!(
+            settings(&format!("{base}shrink_grnn = true\n"))
+                .unwrap()
+                .model_file
+                .shrink_grnn
         );
         for (value, want) in [
             ("grnn", LiveEstimator::Grnn),

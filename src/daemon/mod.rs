@@ -437,7 +437,7 @@ fn initial_model(
                 loaded.model.sigma_px()
             );
             let mut model = loaded.model;
-            configure_live_model(settings, &mut model);
+            configure_live_model(settings, &mut model)?;
             let (choice, kept): (Vec<_>, Vec<_>) = loaded
                 .sections
                 .into_iter()
@@ -464,13 +464,23 @@ fn initial_model(
 const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
 
 /// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`).
-fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) {
+/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`, toward the
+/// prior map `model.prior_grid` when one is configured, else toward zero).
+fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
     model.set_estimator(match settings.estimator {
         EstimatorMode::Fixed(e) => e,
         EstimatorMode::Auto => LiveEstimator::Grnn,
     });
     model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
+    model.set_shrink_grnn(settings.model_file.shrink_grnn);
+    match &settings.model_file.prior_grid {
+        Some(path) if settings.model_file.shrink_n_eff > 0.0 => {
+            let grid = DistortionGrid::read_csv(path)?;
+            model.set_shrink_target(Some(&|x, y| grid.interpolate(x, y)));
+        }
+        _ => model.set_shrink_target(None),
+    }
+    Ok(())
 }
 
 /// The sections that persist state beside the model: the S-curve term (`model.s_curve`) and
@@ -559,7 +569,7 @@ fn resume_sections(pipeline: &mut Pipeline, tuner: &mut SigmaTuner, kept: &[chec
 fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
     let dimension = settings.model.scale.dimension();
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
-    configure_live_model(settings, &mut model);
+    configure_live_model(settings, &mut model)?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
         check_prior_bound(&grid, prior, settings.model_file.prior_max_offset_px)?;

@@ -50,8 +50,10 @@ use crate::distortion::Covariates;
 use thiserror::Error;
 
 /// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
-/// [`OnlineGrnn::set_shrink_n_eff`] and the measurement in its test).
-pub const DEFAULT_SHRINK_N_EFF: f64 = 3.0;
+/// [`OnlineGrnn::set_shrink_n_eff`]): chosen on the emulator runs of `tests/shrink.rs`
+/// (nearly-empty corners, three shapes, sigma 10 and 15 px), where 1 was best or near it for the
+/// local-linear estimate and larger scales cost on shapes that are large in the corners.
+pub const DEFAULT_SHRINK_N_EFF: f64 = 1.0;
 
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
@@ -384,6 +386,12 @@ pub struct OnlineGrnn {
     lattice_estimator: LiveEstimator,
     /// Shrinkage scale in effective samples (0 = off): see [`OnlineGrnn::set_shrink_n_eff`].
     shrink_n_eff: f64,
+    /// What the estimate is shrunk toward: the prior map sampled at the lattice nodes (`[dx, dy]`
+    /// per node of one covariate bin, indexed `iy * side + ix`), empty for zero
+    /// ([`OnlineGrnn::set_shrink_target`]).
+    shrink_target: Vec<[f64; 2]>,
+    /// Whether the GRNN (a weighted mean) is shrunk too ([`OnlineGrnn::set_shrink_grnn`]).
+    shrink_grnn: bool,
 }
 
 /// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
@@ -601,6 +609,8 @@ impl OnlineGrnn {
             estimator: LiveEstimator::Grnn,
             lattice_estimator: LiveEstimator::Grnn,
             shrink_n_eff: 0.0,
+            shrink_target: Vec::new(),
+            shrink_grnn: false,
         })
     }
 
@@ -691,13 +701,63 @@ impl OnlineGrnn {
         self.shrink_n_eff
     }
 
-    /// Shrink every estimate toward zero by `n^2 / (n^2 + n0^2)`, with `n` the effective sample
-    /// count at the query ([`Self::uncertainty`]) and `n0` this scale: a factor near 1 where
-    /// many samples are in reach, falling smoothly to 0 where almost none are. A prior seeded
-    /// with [`Self::learn_prior`] counts toward `n` with its weight, so where only the prior is
-    /// in reach the estimate stays the prior's. `0` (or any value not above 0) switches it off.
+    /// Shrink the local-linear estimate `e` (and the GRNN's, with [`Self::set_shrink_grnn`])
+    /// toward the target `t` (the prior map of [`Self::set_shrink_target`], else zero):
+    /// `t + keep (e - t)` with `keep = n^2 / (n^2 + n0^2)`, `n` the count of
+    /// [`Self::shrink_count`] at the query (the effective sample count, capped by the kernel
+    /// mass in reach) and `n0` this scale: a factor near 1 where many samples are in reach,
+    /// falling smoothly to 0 where almost none are. The local-linear plane fitted to a few
+    /// samples, or extrapolated from a corner's edge into it, is what goes wild; the GRNN is a
+    /// weighted mean that never leaves the range of its samples, and shrinking it toward zero
+    /// measured worse than not in most nearly-empty corners (README "Uncertainty";
+    /// `tests/shrink.rs`), so it is left alone by default. A prior seeded with
+    /// [`Self::learn_prior`] counts toward `n` with its weight (it is part of what the estimate
+    /// rests on): a prior of a few samples' weight per node keeps the factor near 1 and is
+    /// itself the shrinkage, while a light prior leaves the factor small where no stars were
+    /// seen and the estimate goes to the prior's value, not to zero. `0` (or any value not above
+    /// 0) switches it off.
     pub fn set_shrink_n_eff(&mut self, n0: f64) {
         self.shrink_n_eff = if n0.is_finite() && n0 > 0.0 { n0 } else { 0.0 };
+    }
+
+    /// Whether the shrinkage of [`Self::set_shrink_n_eff`] applies to the GRNN too (off by
+    /// default: see there).
+    pub fn set_shrink_grnn(&mut self, on: bool) {
+        self.shrink_grnn = on;
+    }
+
+    /// What [`Self::set_shrink_n_eff`] shrinks toward: `Some(prior)` samples the prior map (a
+    /// function of the focal-plane position, px, as the daemon's `model.prior_grid` gives) at
+    /// the lattice nodes and shrinks toward its bilinear interpolation; `None` shrinks toward
+    /// zero. A non-finite value of the prior counts as 0.
+    pub fn set_shrink_target(&mut self, prior: Option<&dyn Fn(f64, f64) -> [f64; 2]>) {
+        self.shrink_target = match prior {
+            Some(f) => (0..self.side * self.side)
+                .map(|k| {
+                    let (x, y) = node_position(k, (self.side, self.origin_px, self.step_px));
+                    f(x, y).map(|v| if v.is_finite() { v } else { 0.0 })
+                })
+                .collect(),
+            None => Vec::new(),
+        };
+    }
+
+    /// The shrinkage target at a query: the prior map's bilinear interpolation on the lattice,
+    /// or zero.
+    fn shrink_target_at(&self, x_px: f64, y_px: f64) -> [f64; 2] {
+        if self.shrink_target.is_empty() {
+            return [0.0; 2];
+        }
+        let (ix, tx) = self.spatial_locate(x_px);
+        let (iy, ty) = self.spatial_locate(y_px);
+        let (side, t) = (self.side, &self.shrink_target);
+        let base = iy * side + ix;
+        let mut out = [0.0; 2];
+        for (k, slot) in out.iter_mut().enumerate() {
+            *slot = (1.0 - ty) * ((1.0 - tx) * t[base][k] + tx * t[base + 1][k])
+                + ty * ((1.0 - tx) * t[base + side][k] + tx * t[base + side + 1][k]);
+        }
+        out
     }
 
     /// The gauge the estimate is built in.
@@ -1071,8 +1131,15 @@ impl OnlineGrnn {
     }
 
     /// `n_eff = (sum K)^2 / sum K^2` at a query ([`Self::uncertainty`]); `None` without data in
-    /// reach. One pass over the two channels it needs (the correction's shrinkage calls it).
+    /// reach.
     fn effective_count(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<f64> {
+        let (d, d2) = self.kernel_mass(x_px, y_px, p);
+        (d > TINY_DENOMINATOR && d2 > 0.0).then(|| d * d / d2)
+    }
+
+    /// `(sum K, sum K^2)` over the samples at a query, from the lattice: one pass over the two
+    /// channels they need (the correction's shrinkage calls it).
+    fn kernel_mass(&self, x_px: f64, y_px: f64, p: &Covariates) -> (f64, f64) {
         let (ix, tx) = self.spatial_locate(x_px);
         let (iy, ty) = self.spatial_locate(y_px);
         let side = self.side;
@@ -1097,7 +1164,25 @@ impl OnlineGrnn {
                 d2 += w * wc * wc * m[5];
             }
         }
-        (d > TINY_DENOMINATOR && d2 > 0.0).then(|| d * d / d2)
+        (d, d2)
+    }
+
+    /// The count the shrinkage uses at a query: `min(n_eff, 2 sum K)`, the Kish count of
+    /// [`Self::effective_count`] capped by twice the kernel mass in reach (`sum K` over the
+    /// samples with eq 21's kernel, 1 at the query). The Kish count measures how evenly the
+    /// weight is shared, not how much of it there is: some way into an empty corner the
+    /// estimate rests on the many samples along its edge with small, similar weights, and
+    /// `n_eff` stays large while the estimate is already an extrapolation (the emulator runs
+    /// of `tests/shrink.rs` measured it). The kernel mass falls with the distance; on data of uniform
+    /// density it is half the Kish count (`2 pi sigma^2` against `4 pi sigma^2` per unit
+    /// density), hence the factor 2, so where the data are dense the cap does not bind.
+    fn shrink_count(&self, x_px: f64, y_px: f64, p: &Covariates) -> f64 {
+        let (d, d2) = self.kernel_mass(x_px, y_px, p);
+        if d > TINY_DENOMINATOR && d2 > 0.0 {
+            (d * d / d2).min(2.0 * d)
+        } else {
+            0.0
+        }
     }
 
     /// Exact clustered-GRNN estimate at a query with shifted exponents (the slow path, used when
@@ -1176,11 +1261,13 @@ impl ErrorEstimator for OnlineGrnn {
             return None;
         }
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
-        if self.shrink_n_eff > 0.0 {
-            let n = self.effective_count(x_meas_px, y_meas_px, p).unwrap_or(0.0);
+        let shrunk = self.lattice_estimator == LiveEstimator::LocalLinear || self.shrink_grnn;
+        if self.shrink_n_eff > 0.0 && shrunk {
+            let n = self.shrink_count(x_meas_px, y_meas_px, p);
             let n0 = self.shrink_n_eff;
             let keep = n * n / (n * n + n0 * n0);
-            return Some([keep * e[0], keep * e[1]]);
+            let t = self.shrink_target_at(x_meas_px, y_meas_px);
+            return Some([t[0] + keep * (e[0] - t[0]), t[1] + keep * (e[1] - t[1])]);
         }
         Some(e)
     }
@@ -1616,65 +1703,63 @@ mod tests {
     }
 
     #[test]
-    fn shrinkage_tames_a_nearly_empty_corner_and_costs_nothing_where_data_are_dense() {
+    fn shrinkage_goes_to_the_prior_deep_in_an_empty_corner_and_leaves_dense_data_alone() {
         use crate::distortion::{Shape, ShapeField};
-        for (shape, estimator) in [
-            (Shape::Paper, LiveEstimator::LocalLinear),
-            (Shape::Paper, LiveEstimator::Grnn),
-            (Shape::Radial, LiveEstimator::LocalLinear),
-            (Shape::Radial, LiveEstimator::Grnn),
-        ] {
-            let truth = ShapeField::new(shape.clone(), &Detector::default(), 0.1);
-            // A slew that left the corner x, y > 130 px seen by three stars only.
-            let build = |data: &[Sample], n0: f64| {
-                let mut m =
-                    OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
-                m.set_estimator(estimator);
-                m.set_shrink_n_eff(n0);
-                data.iter().for_each(|s| {
-                    m.learn(s);
-                });
-                m.refresh();
-                m
-            };
-            let sparse = field_samples(shape.clone(), 4000, 130.0, 3, 5);
-            let dense = field_samples(shape.clone(), 4000, 300.0, 0, 6);
-            let corner = |n0: f64| rms_against_truth(&build(&sparse, n0), &truth, 160.0, 256.0);
-            let whole = |n0: f64| rms_against_truth(&build(&dense, n0), &truth, -256.0, 256.0);
-            let (corner_off, whole_off) = (corner(0.0), whole(0.0));
-            // The default was chosen from these (reported by --nocapture).
-            for n0 in [1.0, 2.0, DEFAULT_SHRINK_N_EFF, 5.0, 10.0] {
-                eprintln!(
-                    "{shape:?} {}: n0 {n0}: empty corner RMS {:.4} -> {:.4} px; dense run {:.5} -> {:.5} px",
-                    estimator.name(),
-                    corner_off,
-                    corner(n0),
-                    whole_off,
-                    whole(n0)
-                );
+        let sigma = 15.0;
+        let p = Covariates::default();
+        let prior = |x: f64, y: f64| [0.02 + 1e-4 * x, -0.01 + 5e-5 * y];
+        let sparse = field_samples(Shape::Radial, 4000, 100.0, 0, 5);
+        let build = |target: bool, estimator: LiveEstimator, grnn: bool| {
+            let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
+            m.set_estimator(estimator);
+            m.set_shrink_n_eff(DEFAULT_SHRINK_N_EFF);
+            m.set_shrink_grnn(grnn);
+            if target {
+                m.set_shrink_target(Some(&|x, y| prior(x, y)));
             }
-            let (corner_on, whole_on) = (corner(DEFAULT_SHRINK_N_EFF), whole(DEFAULT_SHRINK_N_EFF));
-            // Shrinking toward zero helps where the estimate is wild (the local-linear fit
-            // extrapolating a plane from three stars, both shapes) or where the truth is small
-            // (the paper shape vanishes at the corners). Where the GRNN's flat extrapolation is
-            // already tame and the truth is large (radial, 0.1 px at the corner) it costs
-            // (measured 0.034 -> 0.049 px): the trade of shrinking toward zero without a prior.
-            if estimator == LiveEstimator::LocalLinear || matches!(shape, Shape::Paper) {
-                let factor = if estimator == LiveEstimator::LocalLinear {
-                    0.5
-                } else {
-                    0.6
-                };
-                assert!(
-                    corner_on < factor * corner_off,
-                    "{shape:?} {estimator:?}: {corner_on} vs {corner_off}"
-                );
-            }
-            assert!(
-                whole_on <= 1.02 * whole_off,
-                "{shape:?} {estimator:?}: {whole_on} vs {whole_off}"
-            );
+            sparse.iter().for_each(|s| {
+                m.learn(s);
+            });
+            m.refresh();
+            m
+        };
+        // Deep in the empty corner (130 px from the nearest sample, 8.7 sigma) the kernel mass
+        // in reach is ~exp(-38) of a sample: nothing. The estimate is then the prior's value
+        // there (or zero without a prior).
+        let (x, y) = (230.0, 235.0);
+        let to_prior = build(true, LiveEstimator::LocalLinear, false);
+        let want = prior(x, y);
+        let got = to_prior.estimate(x, y, &p).unwrap();
+        assert!(
+            (got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4,
+            "{got:?}"
+        );
+        let to_zero = build(false, LiveEstimator::LocalLinear, false);
+        assert!(to_zero
+            .estimate(x, y, &p)
+            .unwrap()
+            .iter()
+            .all(|v| v.abs() < 1e-4));
+        // The GRNN is left alone unless asked: its estimate there is the flat extrapolation of
+        // the corner's edge, equal with and without a shrinkage scale.
+        let grnn = build(true, LiveEstimator::Grnn, false);
+        let mut plain = grnn.clone();
+        plain.set_shrink_n_eff(0.0);
+        assert_eq!(grnn.estimate(x, y, &p), plain.estimate(x, y, &p));
+        let shrunk = build(true, LiveEstimator::Grnn, true);
+        let g = shrunk.estimate(x, y, &p).unwrap();
+        assert!((g[0] - want[0]).abs() < 1e-4 && (g[1] - want[1]).abs() < 1e-4);
+        // Where the data are dense (about 21 samples of kernel mass in reach) the factor is
+        // 1 - 1 / 42^2: the estimate moves by less than 1e-4 px.
+        let truth = ShapeField::new(Shape::Radial, &Detector::default(), 0.1);
+        let inside = to_prior.estimate(-50.0, 20.0, &p).unwrap();
+        let mut off = to_prior.clone();
+        off.set_shrink_n_eff(0.0);
+        let raw = off.estimate(-50.0, 20.0, &p).unwrap();
+        for k in 0..2 {
+            assert!((inside[k] - raw[k]).abs() < 1e-4, "{inside:?} vs {raw:?}");
         }
+        assert!(rms_against_truth(&to_prior, &truth, -200.0, 0.0) < 0.01);
     }
 
     #[test]
