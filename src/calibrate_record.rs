@@ -63,7 +63,7 @@ pub struct CalibrateRecordArgs {
     /// `bootstrap`: centroids the updates fit, `corrected` or `raw` (as the paper writes it).
     #[arg(long, default_value = "corrected")]
     pub bootstrap_positions: String,
-    /// Write the learned map as a distortion grid CSV (x_px,y_px,dx_px,dy_px).
+    /// Write the learned map as a distortion grid CSV (x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px).
     #[arg(long)]
     pub export_grid: Option<PathBuf>,
     /// Largest spacing of the exported grid, px.
@@ -262,6 +262,7 @@ pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
         let grid = DistortionGrid::sample(&detector, args.grid_step, |x, y| {
             model.estimate(x, y, &p).unwrap_or([0.0, 0.0])
         });
+        let grid = crate::uncertainty::attach_bounded(&grid, model, &p, true).unwrap_or(grid);
         crate::atomic_file::write_atomic(path, grid.to_csv().as_bytes())
             .map_err(|e| format!("{}: {e}", path.display()))?;
         println!("  learned map: {}", path.display());

@@ -877,6 +877,14 @@ pub fn run_streaming(
         let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
             estimator.estimate(x, y, &p).unwrap_or([0.0, 0.0])
         });
+        // Each node's uncertainty: the bounded model's from its own sums (all the rows), a
+        // kernel candidate's from the reservoir subsample it was fitted on.
+        let grid = match (estimator.as_ref() as &dyn std::any::Any).downcast_ref::<OnlineGrnn>() {
+            Some(bounded) => {
+                crate::uncertainty::attach_bounded(&grid, bounded, &p, true).unwrap_or(grid)
+            }
+            None => crate::uncertainty::attach(grid, estimator.as_ref(), &subset, scale, &p),
+        };
         (path, grid)
     });
     let predictions = match (&query, &options.predictions) {

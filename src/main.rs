@@ -781,7 +781,6 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             let model = checkpoint::decode(path, &bytes).map_err(|e| e.to_string())?;
             Ok((model, checkpoint::header_version(&bytes)))
         };
-    let read = |path: &PathBuf| read_versioned(path).map(|(m, _)| m);
     match command {
         ModelCommand::Inspect {
             checkpoint: path,
@@ -848,22 +847,29 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             grid_step,
         } => {
             use stu_hil::grnn::ErrorEstimator;
-            let m = read(&path)?;
+            let (m, version) = read_versioned(&path)?;
             if !(grid_step.is_finite() && grid_step >= 0.5) {
                 return Err(format!("--grid-step {grid_step} px must be at least 0.5"));
             }
+            let p = stu_hil::distortion::Covariates::default();
             let grid = stu_hil::distortion::DistortionGrid::sample(
                 &m.config().detector,
                 grid_step,
-                |x, y| {
-                    m.estimate(x, y, &stu_hil::distortion::Covariates::default())
-                        .unwrap_or([0.0, 0.0])
-                },
+                |x, y| m.estimate(x, y, &p).unwrap_or([0.0, 0.0]),
             );
+            // n_eff and standard errors from the accumulators (format 2 keeps the squared
+            // outputs they need; a format-1 checkpoint has none, so its grid goes without).
+            let with = stu_hil::uncertainty::attach_bounded(&grid, &m, &p, version >= Some(2));
+            let columns = if with.is_some() {
+                " with n_eff,se_x_px,se_y_px"
+            } else {
+                " (a format-1 checkpoint keeps no output spread: no uncertainty columns)"
+            };
+            let grid = with.unwrap_or(grid);
             stu_hil::atomic_file::write_atomic(&out, grid.to_csv().as_bytes())
                 .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
             eprintln!(
-                "model: wrote {} nodes to {}",
+                "model: wrote {} nodes to {}{columns}",
                 grid.nodes().count(),
                 out.display()
             );

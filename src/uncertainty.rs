@@ -18,7 +18,8 @@
 //!   latent error profile (Rasmussen and Williams eq 2.26), `s (1 - r^T A^-1 r)`, computed for
 //!   many nodes at once as `|L^-1 R|^2` by matrix products; `n_eff = w / se^2` (the white noise
 //!   variance over it, averaged over the axes): the number of noise-level observations that
-//!   would give that variance.
+//!   would give that variance. With a trend (`gp-trend`, universal kriging) the variance adds
+//!   the trend's share of R&W eq 2.42 ([`GaussianProcess::trend_variance_share`]).
 //! - **The bounded model** ([`crate::grnn::online`]): `n_eff = (sum_k K_k B_k)^2 /
 //!   sum_k K_k^2 B_k` over its centres (counts `B_k`, kernel `K_k` of eq 21 at the centre): each
 //!   sample's weight in the estimate is a bilinear mix of its centres' kernel values, so by
@@ -27,7 +28,8 @@
 //!   either from samples (offline, as for the kernel estimators at the model's sigma) or, for a
 //!   checkpoint, from per-centre sums of squared outputs `Q_k = sum w e^2` when the model keeps
 //!   them: `s^2(X) = sum_k K_k (Q_k - A_k^2 / B_k) / sum_k K_k B_k` (the spread within the
-//!   centres).
+//!   centres). [`attach_bounded`] gives a bounded model's grid its columns from these sums
+//!   alone (`model export-grid`, `calibrate-record`, the streaming `calibrate`).
 
 use crate::calibrate::CalibrateOptions;
 use crate::distortion::{Covariates, DistortionGrid};
@@ -473,10 +475,18 @@ fn gp_uncertainty(
                     *slot += v.column(k).norm_squared();
                 }
             }
+            // With a trend (gp-trend, universal kriging) its coefficients' uncertainty adds
+            // to the variance (R&W eq 2.42).
             q.into_iter()
-                .map(|q| (h.signal_var_px2 * (1.0 - q)).max(0.0))
-                .collect::<Vec<f64>>()
+                .enumerate()
+                .map(|(k, q)| {
+                    let (x, y) = block[k];
+                    let trend = gp.trend_variance_share(axis, x, y, r.column(k).as_slice());
+                    trend.map(|t| (h.signal_var_px2 * (1.0 - q + t)).max(0.0))
+                })
+                .collect::<Option<Vec<f64>>>()
         });
+        let parts: Vec<Vec<f64>> = parts.into_iter().collect::<Option<_>>()?;
         for (slot, v) in variance.iter_mut().zip(parts.into_iter().flatten()) {
             slot[axis] = v;
         }
@@ -621,6 +631,30 @@ pub fn bounded_uncertainty(
             (n_eff, se)
         })
         .collect()
+}
+
+/// A bounded model's grid with each node's uncertainty from the model alone
+/// ([`bounded_uncertainty`] with its per-centre sums of squared outputs `Q`): what `model
+/// export-grid` and `calibrate-record` write, and the streaming `calibrate` for its bounded
+/// candidate, which hold no samples. `None` when `has_spread` is false (a model migrated from a
+/// format-1 checkpoint: its `Q` carry no spread, so there is no standard error to give and the
+/// grid goes without the columns, as the format allows).
+pub fn attach_bounded(
+    grid: &DistortionGrid,
+    model: &OnlineGrnn,
+    p: &Covariates,
+    has_spread: bool,
+) -> Option<DistortionGrid> {
+    if !has_spread {
+        return None;
+    }
+    let points: Vec<(f64, f64)> = grid.nodes().map(|(x, y, _)| (x, y)).collect();
+    let squares: Vec<[f64; 2]> = model.node_stats().iter().map(|n| n.q).collect();
+    let per_node = bounded_uncertainty(model, &points, p, Some(&squares))
+        .into_iter()
+        .map(|(n_eff, se)| se.map(|se_px| Uncertainty { n_eff, se_px }))
+        .collect::<Option<Vec<_>>>()?;
+    grid.clone().with_uncertainty(per_node)
 }
 
 /// The value at the `q` quantile of `values` (0 when empty).

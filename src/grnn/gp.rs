@@ -369,6 +369,43 @@ impl GaussianProcess {
         (&self.inputs, self.dims, factor)
     }
 
+    /// The trend's share of axis `axis`'s posterior variance at a query, in units of the signal
+    /// variance (R&W eq 2.42: `R^T (Phi^T A^-1 Phi)^-1 R`, `R = phi(x) - (A^-1 Phi)^T r`), for
+    /// the kernel vector `r` between the query and the training inputs; 0 without a trend,
+    /// `None` when a trend was fitted without its variance kept. For batched variances
+    /// ([`crate::uncertainty`]), which add it to `1 - |L^-1 r|^2` as
+    /// [`Self::posterior_variance`] does.
+    pub fn trend_variance_share(
+        &self,
+        axis: usize,
+        x_px: f64,
+        y_px: f64,
+        r: &[f64],
+    ) -> Option<f64> {
+        match (&self.trend, &self.axes[axis].trend) {
+            (None, _) | (_, None) => Some(0.0),
+            (
+                Some(t),
+                Some(AxisTrend {
+                    variance_terms: Some((w, minv)),
+                    ..
+                }),
+            ) => {
+                let (m, n) = (t.terms.len(), r.len());
+                let phi = t.basis(x_px, y_px);
+                let rr: Vec<f64> = (0..m)
+                    .map(|a| phi[a] - dot(&w[a * n..(a + 1) * n], r))
+                    .collect();
+                Some(
+                    (0..m)
+                        .map(|a| rr[a] * (0..m).map(|b| minv[a + b * m] * rr[b]).sum::<f64>())
+                        .sum(),
+                )
+            }
+            _ => None,
+        }
+    }
+
     fn query_row(&self, x_px: f64, y_px: f64, p: &Covariates) -> [f64; 5] {
         let c = self.scale.scaled_covariates(p);
         [x_px, y_px, c[0], c[1], c[2]]
