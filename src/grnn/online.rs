@@ -703,9 +703,9 @@ impl OnlineGrnn {
 
     /// Shrink the local-linear estimate `e` (and the GRNN's, with [`Self::set_shrink_grnn`])
     /// toward the target `t` (the prior map of [`Self::set_shrink_target`], else zero):
-    /// `t + keep (e - t)` with `keep = n^2 / (n^2 + n0^2)`, `n` the count of
-    /// [`Self::shrink_count`] at the query (the effective sample count, capped by the kernel
-    /// mass in reach) and `n0` this scale: a factor near 1 where many samples are in reach,
+    /// `t + keep (e - t)` with `keep = n^2 / (n^2 + n0^2)`, `n = min(n_eff, 2 sum K)` at the
+    /// query (the effective sample count of [`Self::uncertainty`], capped by twice the kernel
+    /// mass in reach, which unlike `n_eff` falls inside an empty region) and `n0` this scale: a factor near 1 where many samples are in reach,
     /// falling smoothly to 0 where almost none are. The local-linear plane fitted to a few
     /// samples, or extrapolated from a corner's edge into it, is what goes wild; the GRNN is a
     /// weighted mean that never leaves the range of its samples, and shrinking it toward zero
