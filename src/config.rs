@@ -153,7 +153,8 @@ pub struct ModelFile {
     pub s_curve: bool,
     /// Harmonics per axis of the S-curve series (1 ..= 8).
     pub s_curve_harmonics: usize,
-    /// Which estimate the live model serves: `grnn` (the default), `local-linear`, or `auto`
+    /// Which estimate the live model serves: `grnn` (the default), `local-linear`, `lattice-gp`
+    /// (the GP posterior mean on the model lattice), or `auto`
     /// (ranked by leave-one-out on the reservoir, switching only past `estimator_margin`).
     pub estimator: String,
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
@@ -882,16 +883,10 @@ impl ConfigFile {
             .map_err(|e| key_error("model.s_curve_harmonics", e.to_string()))?;
         let estimator = match m.estimator.as_str() {
             "auto" => EstimatorMode::Auto,
-            "lattice-gp" => {
-                return Err(key_error(
-                    "model.estimator",
-                    "`lattice-gp` is not connected to the live model in this build: expected auto, grnn or local-linear",
-                ))
-            }
             other => EstimatorMode::Fixed(LiveEstimator::parse(other).ok_or_else(|| {
                 key_error(
                     "model.estimator",
-                    format!("`{other}`: expected auto, grnn or local-linear"),
+                    format!("`{other}`: expected auto, grnn, local-linear or lattice-gp"),
                 )
             })?),
         };
@@ -1343,13 +1338,13 @@ mod silent_failure_tests {
         for (value, want) in [
             ("grnn", LiveEstimator::Grnn),
             ("local-linear", LiveEstimator::LocalLinear),
+            ("lattice-gp", LiveEstimator::LatticeGp),
         ] {
             let s = settings(&format!("{base}estimator = \"{value}\"\n")).unwrap();
             assert_eq!(s.estimator, EstimatorMode::Fixed(want));
         }
         for (line, key) in [
             ("estimator = \"kriging\"", "model.estimator:"),
-            ("estimator = \"lattice-gp\"", "model.estimator:"),
             ("estimator_margin = 1.0", "model.estimator_margin:"),
             ("estimator_margin = -0.1", "model.estimator_margin:"),
             ("estimator_margin = nan", "model.estimator_margin:"),

@@ -156,6 +156,8 @@ impl Ranking {
         match estimator {
             LiveEstimator::Grnn => self.grnn,
             LiveEstimator::LocalLinear => self.local_linear,
+            // Not ranked on the reservoir yet (contract 2 adds it).
+            LiveEstimator::LatticeGp => None,
         }
     }
 

@@ -108,7 +108,8 @@ pub struct LatticeGpHyper {
 }
 
 impl LatticeGpHyper {
-    fn is_valid(&self) -> bool {
+    /// Whether every value is positive and finite.
+    pub fn is_valid(&self) -> bool {
         self.length_px.is_finite()
             && self.length_px > 0.0
             && self

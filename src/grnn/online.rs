@@ -44,6 +44,7 @@
 
 use super::fastexp::exp_nonpositive;
 use super::gauge::{project_lattice, Gauge, RigidFit, RigidMotion};
+use super::lattice_gp::LatticeGpHyper;
 use super::{ErrorEstimator, InputScale, Sample, Uncertainty};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
@@ -299,6 +300,9 @@ pub enum LiveEstimator {
     Grnn,
     /// The local-linear fit with the same kernel weights ([`super::local_linear`]).
     LocalLinear,
+    /// The Gaussian-process posterior mean on the model's own lattice
+    /// ([`super::lattice_gp`]), interpolated bilinearly.
+    LatticeGp,
 }
 
 impl LiveEstimator {
@@ -307,6 +311,7 @@ impl LiveEstimator {
         match self {
             Self::Grnn => "grnn",
             Self::LocalLinear => "local-linear",
+            Self::LatticeGp => "lattice-gp",
         }
     }
 
@@ -315,6 +320,7 @@ impl LiveEstimator {
         match text {
             "grnn" => Some(Self::Grnn),
             "local-linear" => Some(Self::LocalLinear),
+            "lattice-gp" => Some(Self::LatticeGp),
             _ => None,
         }
     }
@@ -384,6 +390,9 @@ pub struct OnlineGrnn {
     lattice_estimator: LiveEstimator,
     /// Shrinkage scale in effective samples (0 = off): see [`OnlineGrnn::set_shrink_n_eff`].
     shrink_n_eff: f64,
+    /// Hyperparameters handed to the lattice GP ([`OnlineGrnn::set_gp_hyper`]); `None`: the
+    /// model fits its own.
+    gp_hyper: Option<LatticeGpHyper>,
 }
 
 /// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
@@ -601,6 +610,7 @@ impl OnlineGrnn {
             estimator: LiveEstimator::Grnn,
             lattice_estimator: LiveEstimator::Grnn,
             shrink_n_eff: 0.0,
+            gp_hyper: None,
         })
     }
 
@@ -698,6 +708,18 @@ impl OnlineGrnn {
     /// in reach the estimate stays the prior's. `0` (or any value not above 0) switches it off.
     pub fn set_shrink_n_eff(&mut self, n0: f64) {
         self.shrink_n_eff = if n0.is_finite() && n0 > 0.0 { n0 } else { 0.0 };
+    }
+
+    /// Hyperparameters the lattice GP uses from now on (`None`: the model chooses its own with
+    /// [`super::lattice_gp::fit_hyper`] on its node statistics). Takes effect at the next GP
+    /// solve; hyperparameters that are not positive and finite are refused (`None` kept).
+    pub fn set_gp_hyper(&mut self, hyper: Option<LatticeGpHyper>) {
+        self.gp_hyper = hyper.filter(LatticeGpHyper::is_valid);
+    }
+
+    /// The hyperparameters handed in with [`Self::set_gp_hyper`], if any.
+    pub fn gp_hyper(&self) -> Option<LatticeGpHyper> {
+        self.gp_hyper
     }
 
     /// The gauge the estimate is built in.
@@ -1209,6 +1231,43 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    #[test]
+    fn estimator_names_and_esel_bytes_round_trip() {
+        for (e, name) in [
+            (LiveEstimator::Grnn, "grnn"),
+            (LiveEstimator::LocalLinear, "local-linear"),
+            (LiveEstimator::LatticeGp, "lattice-gp"),
+        ] {
+            assert_eq!(e.name(), name);
+            assert_eq!(LiveEstimator::parse(name), Some(e));
+            assert_eq!(e.to_bytes(), name.as_bytes());
+            assert_eq!(LiveEstimator::from_bytes(name.as_bytes()), Some(e));
+        }
+        assert_eq!(LiveEstimator::from_bytes(b"lattice_gp"), None);
+        assert_eq!(LiveEstimator::from_bytes(&[0xff, 0x00]), None);
+    }
+
+    #[test]
+    fn gp_hyper_is_kept_and_invalid_values_are_refused() {
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
+        assert_eq!(m.gp_hyper(), None);
+        let h = LatticeGpHyper {
+            length_px: 120.0,
+            signal_var_px2: [1e-3, 2e-3],
+            noise_var_px2: [4e-4, 4e-4],
+        };
+        m.set_gp_hyper(Some(h));
+        assert_eq!(m.gp_hyper(), Some(h));
+        m.set_gp_hyper(Some(LatticeGpHyper {
+            length_px: f64::NAN,
+            ..h
+        }));
+        assert_eq!(m.gp_hyper(), None);
+        m.set_gp_hyper(Some(h));
+        m.set_gp_hyper(None);
+        assert_eq!(m.gp_hyper(), None);
     }
 
     #[test]
