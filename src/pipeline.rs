@@ -195,6 +195,9 @@ pub struct Pipeline {
     bootstrap: Bootstrap,
     /// The pixel-phase (S-curve) term after the smooth map (`model.s_curve`), if on.
     phase: Option<PhaseModel>,
+    /// When true a due refresh is left to the caller (the daemon refreshes in a background
+    /// thread, [`crate::daemon`]); when false `learn` refreshes the model itself.
+    defer_refresh: bool,
 }
 
 impl Pipeline {
@@ -213,7 +216,14 @@ impl Pipeline {
             counters: PipelineCounters::default(),
             bootstrap: Bootstrap::new(BootstrapSettings::default()),
             phase: None,
+            defer_refresh: false,
         }
+    }
+
+    /// Leave due refreshes to the caller (true: the daemon's background refresher) or refresh
+    /// the model in `learn` (false, the default).
+    pub fn set_defer_refresh(&mut self, defer: bool) {
+        self.defer_refresh = defer;
     }
 
     /// Correct and learn the pixel-phase (S-curve) term after the smooth map
@@ -447,7 +457,9 @@ impl Pipeline {
             }
         }
         if self.model.pending_samples() >= self.settings.refresh_every_samples {
-            self.model.refresh();
+            if !self.defer_refresh {
+                self.model.refresh();
+            }
             if let Some(phase) = &mut self.phase {
                 phase.refit();
             }

@@ -327,6 +327,22 @@ fn slcan_pty_learning_removes_the_distortion() {
     run_learning_scenario("slcan", true);
 }
 
+/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`).
+#[test]
+fn uart_pty_learning_with_the_lattice_gp() {
+    let extra = [
+        "--set".to_string(),
+        "model.estimator=\"lattice-gp\"".to_string(),
+    ];
+    let r = learn_over_pty("uart-lattice-gp", false, 900, &[], &extra);
+    assert!(
+        r.rms_r <= r.rms_d / 5.0,
+        "lattice-gp: residual {:.4} px vs distortion {:.4} px",
+        r.rms_r,
+        r.rms_d
+    );
+}
+
 #[test]
 fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
     let dir = scratch("daemon-inline");

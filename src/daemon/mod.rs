@@ -16,6 +16,7 @@
 //! later, off the event loop; every failure is logged and counted (status line, metrics), and a
 //! failed final checkpoint is reported in the [`RunSummary`] for a non-zero exit.
 
+mod background_refresh;
 pub mod input;
 pub mod metrics;
 pub mod output;
@@ -800,6 +801,12 @@ pub async fn run_with_signals(
         .with_bootstrap(settings.bootstrap)
         .with_phase(phase_model(&settings)?);
     resume_sections(&mut pipeline, &mut tuner, &kept_sections);
+    // Live links refresh the lattices in a background thread (the loop keeps serving the last
+    // ones); a replay refreshes in step, so its output does not depend on thread timing.
+    let is_replay = matches!(settings.input, InputSource::Replay { .. });
+    pipeline.set_defer_refresh(!is_replay);
+    let mut refresher = background_refresh::BackgroundRefresh::default();
+    let refresh_every = settings.model_file.refresh_every_samples;
 
     // Every output destination and the input file are checked before any link is opened.
     let mut udp = UdpForwarder::bind(settings.udp.clone(), settings.udp_broadcast)
@@ -911,14 +918,14 @@ pub async fn run_with_signals(
     let mut exposures_at_status = 0u64;
     let mut link_up = false;
     let mut down_reported = false;
-    let is_replay = matches!(settings.input, InputSource::Replay { .. });
     tokio::pin!(shutdown);
 
     let learn = |pipeline: &mut Pipeline,
                  exposure: &CorrectedExposure,
                  q: Option<&UnitQuaternion<f64>>,
                  tuner: &mut SigmaTuner,
-                 learned_now: &mut Vec<Sample>| {
+                 learned_now: &mut Vec<Sample>,
+                 refresher: &mut background_refresh::BackgroundRefresh| {
         learned_now.clear();
         match q {
             Some(q) => pipeline.learn(exposure, q, learned_now),
@@ -926,6 +933,9 @@ pub async fn run_with_signals(
         };
         tuner.observe(learned_now);
         tuner.apply(pipeline.model_mut());
+        if !is_replay {
+            refresher.step(pipeline.model_mut(), refresh_every);
+        }
     };
 
     loop {
@@ -981,7 +991,7 @@ pub async fn run_with_signals(
                         LearningSource::External => {
                             match early_refs.remove(&corrected.counter) {
                                 Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => {
-                                    learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now);
+                                    learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
                                 }
                                 Some(_) => *references_rejected.entry("time_mismatch").or_default() += 1,
                                 None => {
@@ -994,7 +1004,7 @@ pub async fn run_with_signals(
                                 }
                             }
                         }
-                        LearningSource::SelfSolution | LearningSource::Bootstrap => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now),
+                        LearningSource::SelfSolution | LearningSource::Bootstrap => learn(&mut pipeline, &corrected, None, &mut tuner, &mut learned_now, &mut refresher),
                         LearningSource::Off => {}
                     }
                     if let Some(p) = &progress {
@@ -1057,7 +1067,7 @@ pub async fn run_with_signals(
                     if let Some((exposure, _)) = pending.remove(index) {
                         // Counter and time tag must both agree (a tracker reboot reuses counters).
                         if same_time(time_us, exposure.time_us) {
-                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now);
+                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
                         } else {
                             *references_rejected.entry("time_mismatch").or_default() += 1;
                         }
@@ -1091,9 +1101,16 @@ pub async fn run_with_signals(
                 }
                 early_order.retain(|c| early_refs.contains_key(c));
                 tuner.apply(pipeline.model_mut());
+                if !is_replay {
+                    refresher.step(pipeline.model_mut(), refresh_every);
+                }
                 // Samples that have waited a second for a refresh are folded in on a quiet link too.
                 if pipeline.model().pending_samples() > 0 && now.duration_since(last_refresh) >= Duration::from_secs(1) {
-                    pipeline.model_mut().refresh();
+                    if is_replay {
+                        pipeline.model_mut().refresh();
+                    } else {
+                        refresher.start(pipeline.model_mut());
+                    }
                 }
                 if pipeline.model().pending_samples() == 0 {
                     last_refresh = now;
@@ -1272,7 +1289,20 @@ pub async fn run_with_signals(
             tracing::error!("corrected log: flush failed: {e}");
         }
     }
+    // A job still running is waited for (tens of ms); the final refresh then folds in every
+    // sample learned, and the checkpoint holds the statistics, so nothing learned is lost.
+    refresher.finish(pipeline.model_mut());
     pipeline.model_mut().refresh();
+    let c = pipeline.model().refresh_counters();
+    if c.discarded + c.gp_failures + refresher.failures > 0 {
+        tracing::info!(
+            "refreshes: {} installed, {} discarded as stale, {} lattice GP solves failed, {} background jobs failed",
+            c.installed,
+            c.discarded,
+            c.gp_failures,
+            refresher.failures
+        );
+    }
     let mut final_checkpoint_error = None;
     if let Some(path) = &settings.checkpoint {
         let sections = sections_to_save(&pipeline, &tuner, &kept_sections);

@@ -33,6 +33,14 @@
 //!   the estimate stays a convex combination of the learned outputs, as eq 20-21 is); a
 //!   local-linear estimate blends four node planes.
 //!
+//! The lattice GP ([`LiveEstimator::LatticeGp`], beyond the paper): the Gaussian-process
+//! posterior mean at every node from the same statistics (count `S0`, sum `E`, squares `Q`),
+//! solved by conjugate gradients on the Kronecker-structured kernel ([`super::lattice_gp`];
+//! the refresh in [`refresh`]); an estimate interpolates the node means bilinearly.
+//!
+//! A refresh can run off the caller's thread: [`OnlineGrnn::refresh_job`] snapshots what it
+//! reads, [`RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
+//!
 //! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
 //! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
 //! first is small.
@@ -43,12 +51,15 @@
 //! that learned both sample sets.
 
 use super::fastexp::exp_nonpositive;
-use super::gauge::{project_lattice, Gauge, RigidFit, RigidMotion};
+use super::gauge::{Gauge, RigidFit, RigidMotion};
 use super::lattice_gp::LatticeGpHyper;
 use super::{ErrorEstimator, InputScale, Sample, Uncertainty};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
+
+mod refresh;
+pub use refresh::{Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_REFIT_FACTOR};
 
 /// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
 /// [`OnlineGrnn::set_shrink_n_eff`] and the measurement in its test).
@@ -393,6 +404,15 @@ pub struct OnlineGrnn {
     /// Hyperparameters handed to the lattice GP ([`OnlineGrnn::set_gp_hyper`]); `None`: the
     /// model fits its own.
     gp_hyper: Option<LatticeGpHyper>,
+    /// The lattice GP's posterior mean per node (gauge applied) while it serves, else empty.
+    gp_mean: Vec<[f64; 2]>,
+    /// Per covariate bin, the last GP solution's representer weights (the warm start).
+    gp_weights: Vec<Vec<[f64; 2]>>,
+    /// The model's own GP hyperparameter fit and the samples learned when it was made.
+    gp_fitted: Option<(LatticeGpHyper, u64)>,
+    /// Set by [`OnlineGrnn::request_refresh`], cleared by an installed refresh.
+    refresh_requested: bool,
+    refresh_counters: RefreshCounters,
 }
 
 /// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
@@ -611,6 +631,11 @@ impl OnlineGrnn {
             lattice_estimator: LiveEstimator::Grnn,
             shrink_n_eff: 0.0,
             gp_hyper: None,
+            gp_mean: Vec::new(),
+            gp_weights: Vec::new(),
+            gp_fitted: None,
+            refresh_requested: false,
+            refresh_counters: RefreshCounters::default(),
         })
     }
 
@@ -745,6 +770,12 @@ impl OnlineGrnn {
             + self.lattice.capacity() * std::mem::size_of::<[f64; 3]>()
             + self.moments.capacity() * std::mem::size_of::<[f64; 6]>()
             + self.plane.capacity() * std::mem::size_of::<[f64; 7]>()
+            + self.gp_mean.capacity() * std::mem::size_of::<[f64; 2]>()
+            + self
+                .gp_weights
+                .iter()
+                .map(|w| w.capacity() * std::mem::size_of::<[f64; 2]>())
+                .sum::<usize>()
     }
 
     /// The GRNN's accumulators `[A1, A2, B]` of every centre (`[e[0], e[1], s0]`).
@@ -866,108 +897,6 @@ impl OnlineGrnn {
         Ok(())
     }
 
-    /// Rebuild the lattices of kernel sums from the node statistics at the current sigma, for
-    /// the current estimator: separable Gaussian convolutions along x, then along y, for every
-    /// covariate bin. The GRNN and uncertainty sums always; the local-linear sums while that
-    /// estimator is chosen (about four times the work).
-    pub fn refresh(&mut self) {
-        let side = self.side;
-        let sigma = self.sigma_px.max(1e-9);
-        let reach = ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma / self.step_px).ceil() as usize;
-        let taps = Taps::new(sigma, self.step_px, reach.min(side - 1));
-        let area = side * side;
-        let local_linear = self.estimator == LiveEstimator::LocalLinear;
-        let mut sums = if local_linear {
-            vec![[0.0; 12]; area]
-        } else {
-            Vec::new()
-        };
-        if local_linear {
-            self.plane.resize(self.stats.len(), [0.0; 7]);
-        } else {
-            self.plane = Vec::new();
-        }
-        for bin in 0..self.bins {
-            let range = bin * area..(bin + 1) * area;
-            let stats = &self.stats[range.clone()];
-            let moments = &mut self.moments[range.clone()];
-            convolve(
-                stats,
-                side,
-                &taps,
-                moment_inputs,
-                &MOMENT_CHANNELS,
-                &MOMENT_TERMS,
-                moments,
-            );
-            let out = &mut self.lattice[range.clone()];
-            for (l, m) in out.iter_mut().zip(moments.iter()) {
-                *l = [m[1], m[2], m[0]];
-            }
-            let removed = if local_linear {
-                convolve(
-                    stats,
-                    side,
-                    &taps,
-                    ll_inputs,
-                    &LL_CHANNELS,
-                    &LL_TERMS,
-                    &mut sums,
-                );
-                let fits: Vec<Option<[f64; 6]>> = sums
-                    .iter()
-                    .map(|m| (m[0] > TINY_DENOMINATOR).then(|| plane_fit(m, sigma)))
-                    .collect();
-                let geometry = (side, self.origin_px, self.step_px);
-                let removed = match self.gauge {
-                    Gauge::Free => None,
-                    Gauge::RigidFree => rigid_part_of_planes(&fits, geometry),
-                };
-                for (k, (slot, fit)) in self.plane[range].iter_mut().zip(&fits).enumerate() {
-                    *slot = match fit {
-                        Some(f) => {
-                            let mut f = *f;
-                            if let Some(g) = removed {
-                                // g is linear: the plane of e - g is the plane of e minus g.
-                                let (x, y) = node_position(k, geometry);
-                                let at = g.at(x, y);
-                                f[0] -= at[0];
-                                f[2] += g.roll_rad;
-                                f[3] -= at[1];
-                                f[4] -= g.roll_rad;
-                            }
-                            let d = sums[k][0];
-                            [
-                                d,
-                                d * f[0],
-                                d * f[1],
-                                d * f[2],
-                                d * f[3],
-                                d * f[4],
-                                d * f[5],
-                            ]
-                        }
-                        None => [0.0; 7],
-                    };
-                }
-                removed
-            } else {
-                match self.gauge {
-                    Gauge::Free => None,
-                    // The Shuster-Lopes constraint (section 3.2): the map carries no rotation.
-                    Gauge::RigidFree => {
-                        project_lattice(out, side, self.origin_px, self.step_px, TINY_DENOMINATOR)
-                    }
-                }
-            };
-            self.gauge_removed[bin] = removed.unwrap_or_default();
-        }
-        self.lattice_sigma_px = sigma;
-        self.lattice_estimator = self.estimator;
-        self.learned_at_refresh = self.samples_learned;
-        self.lattice_has_data = self.stats.iter().any(|a| a.s0 > 0.0);
-    }
-
     /// Covariate kernel weight of bin `bin` for a query (Gaussian in scaled covariate space).
     fn covariate_weight(&self, bin: usize, p: &Covariates, sigma: f64) -> f64 {
         let scales = self.config.scale.as_array();
@@ -1060,6 +989,9 @@ impl OnlineGrnn {
         match self.lattice_estimator {
             LiveEstimator::LocalLinear if !self.plane.is_empty() => self
                 .plane_estimate(x_px, y_px, p)
+                .or_else(|| self.direct_estimate(x_px, y_px, p)),
+            LiveEstimator::LatticeGp if !self.gp_mean.is_empty() => self
+                .gp_estimate(x_px, y_px, p)
                 .or_else(|| self.direct_estimate(x_px, y_px, p)),
             _ => {
                 let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p);
