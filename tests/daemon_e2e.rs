@@ -327,20 +327,39 @@ fn slcan_pty_learning_removes_the_distortion() {
     run_learning_scenario("slcan", true);
 }
 
-/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`).
-#[test]
-fn uart_pty_learning_with_the_lattice_gp() {
+/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`), held to the
+/// issue 11 bar: at most 0.7 of the GRNN's residual above (0.7 x 0.0087 px = 0.0061 px at
+/// 0.0712 px of distortion).
+fn run_lattice_gp_scenario(name: &str, slcan: bool) {
     let extra = [
         "--set".to_string(),
         "model.estimator=\"lattice-gp\"".to_string(),
     ];
-    let r = learn_over_pty("uart-lattice-gp", false, 900, &[], &extra);
+    let r = learn_over_pty(name, slcan, 900, &[], &extra);
+    // Measured here (uart and slcan): 0.0712 px of distortion, 0.0049-0.0053 px left (13-14.5x);
+    // 1.563-1.564" attitude (2.134" uncorrected).
     assert!(
-        r.rms_r <= r.rms_d / 5.0,
-        "lattice-gp: residual {:.4} px vs distortion {:.4} px",
+        r.rms_r <= 0.7 * (0.0087 / 0.0712) * r.rms_d,
+        "{name}: residual {:.4} px vs distortion {:.4} px",
         r.rms_r,
         r.rms_d
     );
+    assert!(
+        r.att_cor <= 0.92 * r.att_unc,
+        "{name}: corrected attitude {:.3}\" vs uncorrected {:.3}\"",
+        r.att_cor,
+        r.att_unc
+    );
+}
+
+#[test]
+fn uart_pty_learning_with_the_lattice_gp() {
+    run_lattice_gp_scenario("uart-lattice-gp", false);
+}
+
+#[test]
+fn slcan_pty_learning_with_the_lattice_gp() {
+    run_lattice_gp_scenario("slcan-lattice-gp", true);
 }
 
 #[test]

@@ -26,7 +26,7 @@ use stu_hil::catalog::Catalog;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::geometry::attitude_from_boresight;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig};
 use stu_hil::grnn::phase::PhaseModel;
 use stu_hil::pipeline::{LearningSource, NoiseModel, Pipeline, PipelineSettings};
 use stu_hil::rng::SimRng;
@@ -292,6 +292,11 @@ fn exposure(
 /// The pipeline in process: learn from the true attitude on 1 500 exposures, then score 300
 /// fresh ones (the same seeds for every model, so models differ only in what they learned).
 fn in_process(s_curve_px: f64, phase: Option<PhaseModel>) -> Scored {
+    in_process_with(s_curve_px, phase, LiveEstimator::Grnn)
+}
+
+/// [`in_process`] with the live model serving `estimator`.
+fn in_process_with(s_curve_px: f64, phase: Option<PhaseModel>, estimator: LiveEstimator) -> Scored {
     let catalog = Arc::new(Catalog::hipparcos().unwrap());
     let d = Detector::default();
     let settings = PipelineSettings {
@@ -303,7 +308,8 @@ fn in_process(s_curve_px: f64, phase: Option<PhaseModel>) -> Scored {
         max_learn_error_px: 2.0,
         refresh_every_samples: 300,
     };
-    let model = OnlineGrnn::new(OnlineGrnnConfig::new(d), 15.0).unwrap();
+    let mut model = OnlineGrnn::new(OnlineGrnnConfig::new(d), 15.0).unwrap();
+    model.set_estimator(estimator);
     let mut p =
         Pipeline::new(catalog.clone(), settings, model, LearningSource::External).with_phase(phase);
     let field = ShapeField::new(Shape::Paper, &d, 0.1);
@@ -359,6 +365,31 @@ fn the_phase_term_is_harmless_without_an_s_curve() {
     for a in scurve_on.harmonic_px {
         assert!(a <= 0.2 * S_CURVE_PX, "{a} px left");
     }
+}
+
+/// The phase term learned jointly with the live lattice GP (issue 11): it still removes the
+/// S-curve, and the smooth map it leaves is no worse than the GRNN's.
+#[test]
+fn the_phase_term_works_with_the_live_lattice_gp() {
+    let grnn = in_process(S_CURVE_PX, Some(PhaseModel::new(3).unwrap()));
+    let gp = in_process_with(
+        S_CURVE_PX,
+        Some(PhaseModel::new(3).unwrap()),
+        LiveEstimator::LatticeGp,
+    );
+    eprintln!(
+        "S-curve {S_CURVE_PX} px with the lattice GP: left {:.5} px (GRNN {:.5} px); harmonic {:.5}/{:.5} px",
+        gp.rms_r, grnn.rms_r, gp.harmonic_px[0], gp.harmonic_px[1]
+    );
+    for a in gp.harmonic_px {
+        assert!(a <= 0.2 * S_CURVE_PX, "{a} px left");
+    }
+    assert!(
+        gp.rms_r <= grnn.rms_r,
+        "{:.5} px vs {:.5} px",
+        gp.rms_r,
+        grnn.rms_r
+    );
 }
 
 fn stu_hil(args: &[&str]) -> std::process::Output {
