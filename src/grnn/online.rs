@@ -36,7 +36,7 @@
 //! The lattice GP ([`LiveEstimator::LatticeGp`], beyond the paper): the Gaussian-process
 //! posterior mean at every node from the same statistics (count `S0`, sum `E`, squares `Q`),
 //! solved by conjugate gradients on the Kronecker-structured kernel ([`super::lattice_gp`];
-//! the refresh in [`refresh`]); an estimate interpolates the node means bilinearly.
+//! the live solve in [`refresh`]); an estimate interpolates the node means bilinearly.
 //!
 //! A refresh can run off the caller's thread: [`OnlineGrnn::refresh_job`] snapshots what it
 //! reads, [`RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
@@ -58,7 +58,7 @@ use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
 
-mod refresh;
+pub mod refresh;
 pub use refresh::{Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_REFIT_FACTOR};
 
 /// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see

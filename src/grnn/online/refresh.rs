@@ -185,7 +185,7 @@ impl RefreshJob {
         };
         let mut gauge_removed = vec![RigidMotion::default(); bins];
         let geometry = (side, origin_px, step_px);
-        for bin in 0..bins {
+        for (bin, bin_removed) in gauge_removed.iter_mut().enumerate() {
             let range = bin * area..(bin + 1) * area;
             let stats = &self.stats[range.clone()];
             let moments = &mut moments[range.clone()];
@@ -257,7 +257,7 @@ impl RefreshJob {
                     }
                 }
             };
-            gauge_removed[bin] = removed.unwrap_or_default();
+            *bin_removed = removed.unwrap_or_default();
         }
         let has_data = self.stats.iter().any(|a| a.s0 > 0.0);
         let gp = self
@@ -307,7 +307,7 @@ impl RefreshJob {
         let mut weights = Vec::with_capacity(bins);
         let mut removed = vec![RigidMotion::default(); bins];
         let mut iterations = [0; 2];
-        for bin in 0..bins {
+        for (bin, bin_removed) in removed.iter_mut().enumerate() {
             let range = bin * area..(bin + 1) * area;
             let stats = &self.stats[range.clone()];
             if !stats.iter().any(|a| a.s0 > 0.0) {
@@ -334,13 +334,13 @@ impl RefreshJob {
                     solution.iterations, solution.residual
                 ));
             }
-            for a in 0..2 {
-                iterations[a] = iterations[a].max(solution.iterations[a]);
+            for (most, now) in iterations.iter_mut().zip(solution.iterations) {
+                *most = (*most).max(now);
             }
             let out = &mut mean[range.clone()];
             out.copy_from_slice(&solution.mean_px);
             if gauge == Gauge::RigidFree {
-                removed[bin] = project_means(out, &moments[range], (side, origin_px, step_px))
+                *bin_removed = project_means(out, &moments[range], (side, origin_px, step_px))
                     .unwrap_or_default();
             }
             weights.push(solution.weights);
