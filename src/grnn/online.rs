@@ -59,7 +59,9 @@ use crate::distortion::Covariates;
 use thiserror::Error;
 
 pub mod refresh;
-pub use refresh::{Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_REFIT_FACTOR};
+pub use refresh::{
+    Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_MIN_FIT_SAMPLES, GP_REFIT_FACTOR,
+};
 
 /// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
 /// [`OnlineGrnn::set_shrink_n_eff`] and the measurement in its test).

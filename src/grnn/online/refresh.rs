@@ -15,8 +15,9 @@
 //! [`OnlineGrnn::set_gp_hyper`] when set; otherwise the model fits its own with
 //! [`fit_hyper`] (approximate marginal likelihood, R&W eq 2.30) with the noise from the
 //! within-node spread ([`noise_from_spread`]), on the statistics summed over the covariate
-//! bins, at the first solve and again whenever the samples learned have grown by
-//! [`GP_REFIT_FACTOR`] since the last fit (not every refresh). CG starts from the previous
+//! bins, first once [`GP_MIN_FIT_SAMPLES`] are learned (the GRNN serves until then) and again
+//! whenever the samples learned have grown by [`GP_REFIT_FACTOR`] since the last fit (not every
+//! refresh). CG starts from the previous
 //! solution's representer weights (warm start). In the rigid-free gauge (section 3.2 of the
 //! paper) the rigid motion of the node means, fitted with equal weight over the nodes with data
 //! in reach, is subtracted from them, as [`super::super::gauge`] does for the GRNN lattice.
@@ -40,6 +41,11 @@ use crate::grnn::lattice_gp::{
 /// The model refits its own GP hyperparameters when the samples learned have grown by this
 /// factor since the last fit (and at the first GP solve).
 pub const GP_REFIT_FACTOR: u64 = 2;
+
+/// Samples learned before the model fits its own GP hyperparameters the first time (until then,
+/// without hyperparameters handed in, the GRNN lattice serves and says so): below this a fit on
+/// sparse counts took seconds in the daemon (CG on nearly empty nodes) and chose poorly.
+pub const GP_MIN_FIT_SAMPLES: u64 = 1_000;
 
 /// Most nodes per side of the lattice the model fits its own GP hyperparameters on.
 pub const FIT_SIDE: usize = 17;
@@ -442,7 +448,10 @@ impl OnlineGrnn {
     }
 
     fn gp_inputs(&self) -> Option<GpInputs> {
-        (self.estimator == LiveEstimator::LatticeGp).then(|| {
+        let waiting = self.gp_hyper.is_none()
+            && self.gp_fitted.is_none()
+            && self.samples_learned < GP_MIN_FIT_SAMPLES;
+        (self.estimator == LiveEstimator::LatticeGp && !waiting).then(|| {
             let hyper = match (self.gp_hyper, self.gp_fitted) {
                 (Some(h), _) => HyperSource::Given(h),
                 (None, Some((h, at)))
@@ -521,7 +530,11 @@ impl OnlineGrnn {
             None => {
                 self.gp_mean = Vec::new();
                 self.gauge_removed = gauge_removed;
-                self.lattice_estimator = key.estimator;
+                // The lattice GP waiting for its first hyperparameter fit: the GRNN serves.
+                self.lattice_estimator = match key.estimator {
+                    LiveEstimator::LatticeGp => LiveEstimator::Grnn,
+                    e => e,
+                };
                 self.refresh_counters.gp_hyper = None;
             }
             Some(Ok(gp)) => {
