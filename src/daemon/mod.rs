@@ -1109,9 +1109,7 @@ pub async fn run_with_signals(
                     if is_replay {
                         pipeline.model_mut().refresh();
                     } else {
-                        // At most one such start a second: a busy link refreshes by count.
                         refresher.start(pipeline.model_mut());
-                        last_refresh = now;
                     }
                 }
                 if pipeline.model().pending_samples() == 0 {
