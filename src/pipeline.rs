@@ -199,6 +199,9 @@ pub struct Pipeline {
     phase: Option<PhaseModel>,
     /// How `self` builds each star's reference ([`crate::loo_reference`]).
     self_reference: SelfReferenceSettings,
+    /// When true a due refresh is left to the caller (the daemon refreshes in a background
+    /// thread, [`crate::daemon`]); when false `learn` refreshes the model itself.
+    defer_refresh: bool,
 }
 
 impl Pipeline {
@@ -218,6 +221,7 @@ impl Pipeline {
             bootstrap: Bootstrap::new(BootstrapSettings::default()),
             phase: None,
             self_reference: SelfReferenceSettings::default(),
+            defer_refresh: false,
         }
     }
 
@@ -226,6 +230,12 @@ impl Pipeline {
     pub fn with_self_reference(mut self, settings: SelfReferenceSettings) -> Self {
         self.self_reference = settings;
         self
+    }
+
+    /// Leave due refreshes to the caller (true: the daemon's background refresher) or refresh
+    /// the model in `learn` (false, the default).
+    pub fn set_defer_refresh(&mut self, defer: bool) {
+        self.defer_refresh = defer;
     }
 
     /// Correct and learn the pixel-phase (S-curve) term after the smooth map
@@ -459,7 +469,9 @@ impl Pipeline {
             }
         }
         if self.model.pending_samples() >= self.settings.refresh_every_samples {
-            self.model.refresh();
+            if !self.defer_refresh {
+                self.model.refresh();
+            }
             if let Some(phase) = &mut self.phase {
                 phase.refit();
             }
