@@ -317,11 +317,30 @@ impl KernelSmoother {
             let ui = u(i);
             m += wi * ui * ui.transpose();
         }
-        let ridge = 1e-9 * m[(0, 0)];
-        m[(1, 1)] += ridge;
-        m[(2, 2)] += ridge;
-        let row = m.try_inverse()?.row(0).transpose();
-        let h: Vec<(u32, f64)> = w.iter().map(|&(i, wi)| (i, wi * row.dot(&u(i)))).collect();
+        let ridge = crate::grnn::local_linear::slope_ridge(
+            [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                m[(1, 1)],
+                m[(1, 2)],
+                m[(2, 2)],
+            ],
+            1.0,
+        );
+        m[(1, 1)] += ridge[0];
+        m[(1, 2)] += ridge[1];
+        m[(2, 1)] += ridge[1];
+        m[(2, 2)] += ridge[2];
+        let inverse = m.try_inverse()?;
+        let row = inverse.row(0).transpose();
+        // The estimator's leverage guard: the plane's weights blended with the GRNN's.
+        let t = crate::grnn::local_linear::plane_trust(m[(0, 0)] * inverse[(0, 0)]);
+        let total: f64 = w.iter().map(|&(_, wi)| wi).sum();
+        let h: Vec<(u32, f64)> = w
+            .iter()
+            .map(|&(i, wi)| (i, t * wi * row.dot(&u(i)) + (1.0 - t) * wi / total))
+            .collect();
         h.iter().all(|(_, v)| v.is_finite()).then_some(h)
     }
 

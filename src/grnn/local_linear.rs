@@ -6,6 +6,19 @@
 //! data does not remove. Fitting a plane instead, `Y ~ a + b . (X_i - X)` by weighted least
 //! squares with the same weights `gamma_i` of eq 21, cancels that first-order term; `a` is the
 //! estimate. The weights, the sigma and the input scaling are the GRNN's own.
+//!
+//! Where the data do not span a plane the fit is guarded (local-linear variance is unbounded
+//! in sparse designs: Seifert and Gasser 1996). A ridge `eps^2 M00 C^-1` on the slope terms,
+//! with `C` the weighted covariance of the offsets and `eps` = [`SPREAD_FLOOR`] (both in units
+//! of sigma^2), shrinks the slope along an eigendirection of spread `lambda` by
+//! `lambda^2 / (lambda^2 + eps^2)`: nothing where the samples spread over the kernel (at a
+//! corner of the field `lambda` is about 0.36, a shrink below 0.1%), all along one star's
+//! track (`lambda` about 1e-4). And where the intercept is an extrapolation, its leverage
+//! `h = M00 (M^-1)_00 = 1 + vbar^T C^-1 vbar` (`vbar` the weighted mean offset) above
+//! [`MAX_LEVERAGE`], the plane is blended toward the GRNN's value with weight
+//! `MAX_LEVERAGE / h` ([`plane_trust`]); inside the data `h` is about 1, at a straight edge of
+//! the field about 3. Measured on the live model of a pty run whose slew left thin strips,
+//! the unguarded planes corrected stars by up to 60 px ([`slope_ridge`]).
 
 use super::exact::{lanes, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
@@ -15,6 +28,44 @@ use super::sigma::{
 use super::ErrorEstimator;
 use crate::distortion::Covariates;
 use nalgebra::{Matrix3, Vector3};
+
+/// The spread (in units of sigma^2) below which a direction gets no slope (module doc).
+pub const SPREAD_FLOOR: f64 = 1e-2;
+
+/// The ridge `eps^2 M00 C^-1` to add to the slope block `[xx, xy, yy]` of the normal equations
+/// from the weighted moments `[M00, M0x, M0y, Mxx, Mxy, Myy]` (offsets in any unit; `unit_sq`
+/// is sigma^2 in that unit, so `eps = SPREAD_FLOOR unit_sq`). A design with no spread at all
+/// gets a ridge that zeroes both slopes (`1e300`).
+pub fn slope_ridge(m: [f64; 6], unit_sq: f64) -> [f64; 3] {
+    let eps = SPREAD_FLOOR * unit_sq;
+    let (mx, my) = (m[1] / m[0], m[2] / m[0]);
+    let (cxx, cxy, cyy) = (
+        m[3] / m[0] - mx * mx,
+        m[4] / m[0] - mx * my,
+        m[5] / m[0] - my * my,
+    );
+    let det = cxx * cyy - cxy * cxy;
+    let scale = eps * eps * m[0];
+    if !(det > 0.0 && det.is_finite()) || scale / det > 1e300 {
+        return [1e300 * m[0], 0.0, 1e300 * m[0]];
+    }
+    [scale * cyy / det, -scale * cxy / det, scale * cxx / det]
+}
+
+/// The leverage of the plane's intercept above which it is blended toward the GRNN's value
+/// (module doc).
+pub const MAX_LEVERAGE: f64 = 8.0;
+
+/// The weight of the plane against the GRNN's value for an intercept of leverage
+/// `h = M00 (M^-1)_00`: 1 up to [`MAX_LEVERAGE`], `MAX_LEVERAGE / h` above (0 for a leverage
+/// that is not finite).
+pub fn plane_trust(leverage: f64) -> f64 {
+    if leverage.is_finite() && leverage > 0.0 {
+        (MAX_LEVERAGE / leverage).min(1.0)
+    } else {
+        0.0
+    }
+}
 
 /// Local-linear regression with the GRNN kernel over the samples of an [`ExactGrnn`].
 #[derive(Debug, Clone)]
@@ -77,14 +128,27 @@ impl LocalLinearGrnn {
             }
         }
         let nadaraya_watson = [rhs[0][0] / m[(0, 0)], rhs[1][0] / m[(0, 0)]];
-        // A small ridge on the slope terms: a plane is only trusted where the data span it.
-        let ridge = 1e-9 * m[(0, 0)];
-        m[(1, 1)] += ridge;
-        m[(2, 2)] += ridge;
+        // The ridge on the slope terms: a plane is only trusted where the data span it.
+        let ridge = slope_ridge(
+            [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                m[(1, 1)],
+                m[(1, 2)],
+                m[(2, 2)],
+            ],
+            1.0,
+        );
+        m[(1, 1)] += ridge[0];
+        m[(1, 2)] += ridge[1];
+        m[(2, 1)] += ridge[1];
+        m[(2, 2)] += ridge[2];
         let Some(inverse) = m.try_inverse() else {
             return Some(nadaraya_watson);
         };
-        let a = [(inverse * rhs[0])[0], (inverse * rhs[1])[0]];
+        let t = plane_trust(m[(0, 0)] * inverse[(0, 0)]);
+        let a = [0, 1].map(|k| t * (inverse * rhs[k])[0] + (1.0 - t) * nadaraya_watson[k]);
         if a.iter().all(|v| v.is_finite()) {
             Some(a)
         } else {
@@ -295,24 +359,25 @@ fn solve_plane(m: &[f64], sigma_px: f64) -> Option<[f64; 2]> {
     if m[0] <= 0.0 {
         return None;
     }
-    let ridge = 1e-9 * m[0] * sigma_px * sigma_px;
+    let ridge = slope_ridge([m[0], m[1], m[2], m[3], m[4], m[5]], sigma_px * sigma_px);
     let a = Matrix3::new(
         m[0],
         m[1],
         m[2],
         m[1],
-        m[3] + ridge,
-        m[4],
+        m[3] + ridge[0],
+        m[4] + ridge[1],
         m[2],
-        m[4],
-        m[5] + ridge,
+        m[4] + ridge[1],
+        m[5] + ridge[2],
     );
     let nw = [m[6] / m[0], m[9] / m[0]];
     let Some(inverse) = a.try_inverse() else {
         return Some(nw);
     };
-    let p1 = (inverse * Vector3::new(m[6], m[7], m[8]))[0];
-    let p2 = (inverse * Vector3::new(m[9], m[10], m[11]))[0];
+    let t = plane_trust(m[0] * inverse[(0, 0)]);
+    let p1 = t * (inverse * Vector3::new(m[6], m[7], m[8]))[0] + (1.0 - t) * nw[0];
+    let p2 = t * (inverse * Vector3::new(m[9], m[10], m[11]))[0] + (1.0 - t) * nw[1];
     if p1.is_finite() && p2.is_finite() {
         Some([p1, p2])
     } else {

@@ -546,15 +546,16 @@ fn convolve<const I: usize, const O: usize>(
 /// The local-linear fit at a node from its kernel sums ([`LL_TERMS`]): the weighted
 /// least-squares plane `e ~ a + b . v` over the samples in reach, whose normal equations are
 /// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]` per output axis
-/// (eq 21's weights; offsets in units of sigma, with the ridge of [`super::local_linear`] on the
-/// slope terms), solved by the cofactor inverse. Returns `[a1, b1x, b1y, a2, b2x, b2y]` (slopes
+/// (eq 21's weights; offsets in units of sigma, with the ridge and the leverage guard of
+/// [`super::local_linear`]), solved by the cofactor inverse. Returns `[a1, b1x, b1y, a2, b2x, b2y]` (slopes
 /// per px). Where the plane is not determined (determinant below `1e-12 M00^3`: fewer than three
 /// well-spread centres in reach) the slopes are 0 and `a = R0 / M00`, the GRNN's value.
 fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
     let s = 1.0 / sigma;
-    let ridge = 1e-9 * m[0];
     let (m00, m01, m02) = (m[0], m[1] * s, m[2] * s);
-    let (m11, m12, m22) = (m[3] * s * s + ridge, m[4] * s * s, m[5] * s * s + ridge);
+    let (m11, m12, m22) = (m[3] * s * s, m[4] * s * s, m[5] * s * s);
+    let ridge = super::local_linear::slope_ridge([m00, m01, m02, m11, m12, m22], 1.0);
+    let (m11, m12, m22) = (m11 + ridge[0], m12 + ridge[1], m22 + ridge[2]);
     // Cofactors of the symmetric matrix (its inverse times the determinant).
     let c00 = m11 * m22 - m12 * m12;
     let c01 = m02 * m12 - m01 * m22;
@@ -575,6 +576,13 @@ fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
             if fit.iter().all(|v| v.is_finite()) {
                 out[3 * a..3 * a + 3].copy_from_slice(&fit);
             }
+        }
+        // The guards of [`super::local_linear`]: an extrapolated intercept leans on the GRNN.
+        let t = super::local_linear::plane_trust(m00 * c00 / det);
+        for a in 0..2 {
+            out[3 * a] = t * out[3 * a] + (1.0 - t) * m[6 + 3 * a] / m00;
+            out[3 * a + 1] *= t;
+            out[3 * a + 2] *= t;
         }
     }
     out
@@ -1387,14 +1395,34 @@ mod tests {
                     }
                 }
             }
+            // The estimator's guards as documented in local_linear.rs: the slope ridge, and
+            // the blend toward the weighted mean above the leverage bound.
+            let ridge = crate::grnn::local_linear::slope_ridge(
+                [
+                    m[(0, 0)],
+                    m[(0, 1)],
+                    m[(0, 2)],
+                    m[(1, 1)],
+                    m[(1, 2)],
+                    m[(2, 2)],
+                ],
+                1.0,
+            );
+            m[(1, 1)] += ridge[0];
+            m[(1, 2)] += ridge[1];
+            m[(2, 1)] += ridge[1];
+            m[(2, 2)] += ridge[2];
             let inv = m.try_inverse().unwrap();
+            let h = m[(0, 0)] * inv[(0, 0)];
+            let t = if h > 8.0 { 8.0 / h } else { 1.0 };
             let got = bounded.estimate(qx, qy, &p).unwrap();
             for a in 0..2 {
-                worst = worst.max(((inv * r[a])[0] - got[a]).abs());
+                let want = t * (inv * r[a])[0] + (1.0 - t) * r[a][0] / m[(0, 0)];
+                worst = worst.max((want - got[a]).abs());
             }
         }
-        // fp tolerance: the 1e-9 ridge on the slopes and the fast exp leave ~1e-10 px at the
-        // corner nodes, where the plane is least determined.
+        // fp tolerance: the fast exp leaves ~1e-10 px at the corner nodes, where the plane is
+        // least determined.
         assert!(worst < 1e-9, "worst difference {worst}");
     }
 
@@ -1609,12 +1637,14 @@ mod tests {
                 worst = worst.max((ea[0] - eb[0]).abs()).max((ea[1] - eb[1]).abs());
             }
         }
+        // Exact but for the slope ridge of local_linear.rs, which shrinks a slope by under 0.1%
+        // at the corners (measured 2.3e-6 px of this 0.05 px motion).
         assert!(
-            worst < 1e-9,
+            worst < 1e-5,
             "rigid-free local-linear estimates differ by {worst} px"
         );
         let removed = b.gauge_removed().roll_rad - a.gauge_removed().roll_rad;
-        assert!((removed - 2e-4).abs() < 1e-9, "{removed}");
+        assert!((removed - 2e-4).abs() < 1e-8, "{removed}");
     }
 
     /// RMS over both axes of `estimate - truth` at points `step` px apart in the square
@@ -1713,12 +1743,13 @@ mod tests {
                 );
             }
             let (corner_on, whole_on) = (corner(DEFAULT_SHRINK_N_EFF), whole(DEFAULT_SHRINK_N_EFF));
-            // Shrinking toward zero helps where the estimate is wild (the local-linear fit
-            // extrapolating a plane from three stars, both shapes) or where the truth is small
-            // (the paper shape vanishes at the corners). Where the GRNN's flat extrapolation is
-            // already tame and the truth is large (radial, 0.1 px at the corner) it costs
-            // (measured 0.034 -> 0.049 px): the trade of shrinking toward zero without a prior.
-            if estimator == LiveEstimator::LocalLinear || matches!(shape, Shape::Paper) {
+            // Shrinking toward zero helps where the truth is small (the paper shape vanishes at
+            // the corners). Where the extrapolation is already tame and the truth is large
+            // (radial, 0.1 px at the corner) it costs (measured 0.034 -> 0.049 px for the GRNN):
+            // the trade of shrinking toward zero without a prior. The local-linear plane from
+            // three stars no longer extrapolates wildly (the leverage guard of local_linear.rs
+            // leans it on the GRNN: radial corner 0.051 px unshrunk, 0.045 px shrunk).
+            if matches!(shape, Shape::Paper) {
                 let factor = if estimator == LiveEstimator::LocalLinear {
                     0.5
                 } else {
