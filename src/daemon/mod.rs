@@ -152,6 +152,28 @@ struct Ranking {
 }
 
 impl Ranking {
+    /// Rank the candidates marked in `which` (`[grnn, local-linear]`) on `samples`: each at
+    /// its own leave-one-out sigma between `floor_px` and 200 px, on `threads` threads.
+    fn rank(
+        samples: &[Sample],
+        scale: crate::grnn::InputScale,
+        floor_px: f64,
+        which: [bool; 2],
+        threads: usize,
+    ) -> Self {
+        let exact = ExactGrnn::from_samples(samples, scale, 1.0);
+        Self {
+            grnn: which[0]
+                .then(|| cross_validate_on(&exact, floor_px, 200.0, threads).map(|r| r.best))
+                .flatten(),
+            local_linear: which[1]
+                .then(|| {
+                    cross_validate_local_linear(&exact, floor_px, 200.0, threads).map(|r| r.best)
+                })
+                .flatten(),
+        }
+    }
+
     fn of(&self, estimator: LiveEstimator) -> Option<CvPoint> {
         match estimator {
             LiveEstimator::Grnn => self.grnn,
@@ -353,17 +375,7 @@ impl SigmaTuner {
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
-                    Ranking {
-                        grnn: grnn
-                            .then(|| cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best))
-                            .flatten(),
-                        local_linear: local_linear
-                            .then(|| {
-                                cross_validate_local_linear(&exact, floor, 200.0, 1).map(|r| r.best)
-                            })
-                            .flatten(),
-                    }
+                    Ranking::rank(&samples, scale, floor, [grnn, local_linear], 1)
                 });
             match spawned {
                 Ok(handle) => self.search = Some(handle),
@@ -1363,6 +1375,115 @@ mod tests {
             Ranking::default().choose(E::LocalLinear, 0.03),
             E::LocalLinear
         );
+    }
+
+    /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
+    /// per axis.
+    fn field_samples(
+        field: &dyn crate::distortion::DistortionField,
+        n: usize,
+        noise_px: f64,
+        seed: u64,
+    ) -> Vec<Sample> {
+        let mut rng = SimRng::new(seed);
+        let p = Covariates::default();
+        (0..n)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                let d = field.offset_px(x, y, &p);
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: p,
+                    error_px: [
+                        d[0] + noise_px * rng.normal(),
+                        d[1] + noise_px * rng.normal(),
+                    ],
+                }
+            })
+            .collect()
+    }
+
+    /// RMS against the field itself (the oracle) over a 41 x 41 grid inset 16 px, of the
+    /// exact estimator `estimator` on `samples` at its ranked sigma.
+    fn truth_rms(
+        field: &dyn crate::distortion::DistortionField,
+        samples: &[Sample],
+        estimator: LiveEstimator,
+        sigma_px: f64,
+    ) -> f64 {
+        use crate::grnn::ErrorEstimator;
+        let exact =
+            ExactGrnn::from_samples(samples, crate::grnn::InputScale::POSITION_ONLY, sigma_px);
+        let ll = crate::grnn::local_linear::LocalLinearGrnn::new(exact.clone());
+        let p = Covariates::default();
+        let mut total = 0.0;
+        for iy in 0..41 {
+            for ix in 0..41 {
+                let (x, y) = (-240.0 + 12.0 * ix as f64, -240.0 + 12.0 * iy as f64);
+                let e = match estimator {
+                    LiveEstimator::LocalLinear => ll.estimate(x, y, &p),
+                    _ => exact.estimate(x, y, &p),
+                }
+                .unwrap();
+                let d = field.offset_px(x, y, &p);
+                total += (d[0] - e[0]).powi(2) + (d[1] - e[1]).powi(2);
+            }
+        }
+        (total / (2.0 * 41.0 * 41.0)).sqrt()
+    }
+
+    #[test]
+    fn auto_picks_what_the_truth_prefers_and_does_not_flip_flop_within_the_margin() {
+        use crate::distortion::{Shape, ShapeField};
+        use LiveEstimator as E;
+        let detector = crate::detector::Detector::default();
+        let margin = crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN;
+        let rank = |samples: &[Sample]| {
+            Ranking::rank(
+                samples,
+                crate::grnn::InputScale::POSITION_ONLY,
+                2.0,
+                [true, true],
+                2,
+            )
+        };
+        // A distortion that grows steeply to the edges, measured with little noise: the GRNN's
+        // edge bias (sigma |grad F|) dominates its error, which the plane removes.
+        let steep = ShapeField::new(Shape::Radial, &detector, 0.3);
+        let samples = field_samples(&steep, 2000, 0.002, 1);
+        let r = rank(&samples);
+        let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
+        let (tg, tl) = (
+            truth_rms(&steep, &samples, E::Grnn, g.sigma_px),
+            truth_rms(&steep, &samples, E::LocalLinear, l.sigma_px),
+        );
+        eprintln!(
+            "steep, low noise: leave-one-out grnn {:.5} px, local-linear {:.5} px; against the truth {tg:.5} and {tl:.5} px",
+            g.loo_rms_px, l.loo_rms_px
+        );
+        // The oracle (the field itself) prefers local-linear by more than the margin, and so
+        // does the ranking.
+        assert!(tl < (1.0 - margin) * tg, "truth: {tl} vs {tg}");
+        assert_eq!(r.choose(E::Grnn, margin), E::LocalLinear);
+        // Noise-dominated: a 0.005 px signal under 0.07 px of noise. Whatever the two scores,
+        // within the margin the current estimator is kept, from either side, on every one of
+        // several independent reservoirs (no flip-flop); the GRNN is what auto starts with.
+        let faint = ShapeField::new(Shape::Paper, &detector, 0.005);
+        for seed in 2..5 {
+            let r = rank(&field_samples(&faint, 2000, 0.07, seed));
+            let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
+            eprintln!(
+                "noise-dominated, seed {seed}: grnn {:.5} px, local-linear {:.5} px",
+                g.loo_rms_px, l.loo_rms_px
+            );
+            assert!(
+                (g.loo_rms_px - l.loo_rms_px).abs() < margin * g.loo_rms_px,
+                "{g:?} {l:?}"
+            );
+            assert_eq!(r.choose(E::Grnn, margin), E::Grnn);
+            assert_eq!(r.choose(E::LocalLinear, margin), E::LocalLinear);
+        }
     }
 
     #[test]
