@@ -153,9 +153,10 @@ pub struct ModelFile {
     pub s_curve: bool,
     /// Harmonics per axis of the S-curve series (1 ..= 8).
     pub s_curve_harmonics: usize,
-    /// Which estimate the live model serves: `grnn` (the default), `local-linear`, `lattice-gp`
-    /// (the GP posterior mean on the model lattice), or `auto`
-    /// (ranked by leave-one-out on the reservoir, switching only past `estimator_margin`).
+    /// Which estimate the live model serves: `auto` (the default: the GRNN until the reservoir
+    /// ranks the candidates by leave-one-out, then the best, switching only past
+    /// `estimator_margin`), or a fixed `grnn`, `local-linear` or `lattice-gp` (the GP posterior
+    /// mean on the model lattice).
     pub estimator: String,
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
     /// fraction (hysteresis).
@@ -234,7 +235,7 @@ impl Default for ModelFile {
             optics_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.optics_px_per_c),
             s_curve: false,
             s_curve_harmonics: crate::grnn::phase::DEFAULT_HARMONICS,
-            estimator: "grnn".into(),
+            estimator: "auto".into(),
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
         }
@@ -1328,9 +1329,9 @@ mod silent_failure_tests {
     fn estimator_keys_resolve_and_bad_values_name_the_key() {
         let base = "[input]\ndevice = \"x\"\n[model]\n";
         let s = settings(base).unwrap();
-        assert_eq!(s.estimator, EstimatorMode::Fixed(LiveEstimator::Grnn));
-        let auto = settings(&format!("{base}estimator = \"auto\"\n")).unwrap();
-        assert_eq!(auto.estimator, EstimatorMode::Auto);
+        assert_eq!(s.estimator, EstimatorMode::Auto);
+        let grnn = settings(&format!("{base}estimator = \"grnn\"\n")).unwrap();
+        assert_eq!(grnn.estimator, EstimatorMode::Fixed(LiveEstimator::Grnn));
         assert_eq!(
             s.model_file.shrink_n_eff,
             crate::grnn::online::DEFAULT_SHRINK_N_EFF

@@ -135,6 +135,10 @@ struct SigmaTuner {
     next_search_at: u64,
     every: u64,
     search: Option<std::thread::JoinHandle<Ranking>>,
+    /// Under `auto`, the running search's score of the estimator served when it started, sent
+    /// before the other candidates are ranked, so the sigma follows as soon as with a fixed
+    /// estimator (ranking both took twice as long, and under load the sigma came too late).
+    early: Option<std::sync::mpsc::Receiver<Ranking>>,
     floor_px: f64,
     sigma0_px: f64,
     n0: f64,
@@ -240,6 +244,7 @@ impl SigmaTuner {
             next_search_at: m.cv_every_samples.min(1_500),
             every: m.cv_every_samples,
             search: None,
+            early: None,
             floor_px: m.sigma_floor_steps * grid_step_px,
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
@@ -318,6 +323,17 @@ impl SigmaTuner {
         if !self.searches() {
             return change;
         }
+        if let Some(early) = &self.early {
+            if let Ok(first) = early.try_recv() {
+                self.early = None;
+                if let Some(s) = first
+                    .of(model.estimator())
+                    .and_then(|best| self.sigma_for(best, model))
+                {
+                    change.sigma_px = Some(s);
+                }
+            }
+        }
         if let Some(handle) = &self.search {
             if !handle.is_finished() {
                 return change;
@@ -348,12 +364,9 @@ impl SigmaTuner {
                 if chosen != current {
                     change.estimator = Some(chosen);
                 }
-                if let (SigmaMode::Auto, Some(best)) = (self.mode, ranking.of(chosen)) {
-                    // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
-                    let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
-                    let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
-                        .max(self.floor_px);
-                    change.sigma_px = ((s - model.sigma_px()).abs() > 1e-9).then_some(s);
+                self.early = None;
+                if let Some(best) = ranking.of(chosen) {
+                    change.sigma_px = self.sigma_for(best, model).or(change.sigma_px);
                 }
                 return change;
             }
@@ -371,18 +384,54 @@ impl SigmaTuner {
                     (e == LiveEstimator::Grnn, e == LiveEstimator::LocalLinear)
                 }
             };
+            // The served estimator first (its score is sent at once, for the sigma), then the
+            // others.
+            let served = model.estimator();
+            let first = [
+                grnn && served == LiveEstimator::Grnn,
+                local_linear && served == LiveEstimator::LocalLinear,
+            ];
+            let rest = [grnn && !first[0], local_linear && !first[1]];
+            let (tx, rx) = std::sync::mpsc::channel();
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    Ranking::rank(&samples, scale, floor, [grnn, local_linear], 1)
+                    let early = Ranking::rank(&samples, scale, floor, first, 1);
+                    if first.contains(&true) && rest.contains(&true) {
+                        // The receiver is gone only if the daemon stopped.
+                        let _ = tx.send(early);
+                    }
+                    let others = Ranking::rank(&samples, scale, floor, rest, 1);
+                    Ranking {
+                        grnn: early.grnn.or(others.grnn),
+                        local_linear: early.local_linear.or(others.local_linear),
+                    }
                 });
             match spawned {
-                Ok(handle) => self.search = Some(handle),
+                Ok(handle) => {
+                    self.search = Some(handle);
+                    self.early = Some(rx);
+                }
                 Err(e) => tracing::warn!("sigma search not started: {e}"),
             }
         }
         change
+    }
+}
+
+impl SigmaTuner {
+    /// Under `sigma = auto`, the model's sigma for a candidate's best reservoir point, scaled
+    /// to the number learned; `None` when it is the sigma already in use (or not `auto`).
+    fn sigma_for(&self, best: CvPoint, model: &OnlineGrnn) -> Option<f64> {
+        if self.mode != SigmaMode::Auto {
+            return None;
+        }
+        let dimension = model.config().scale.dimension();
+        // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
+        let ratio = (model.samples_learned() as f64 / self.reservoir.len().max(1) as f64).max(1.0);
+        let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0))).max(self.floor_px);
+        ((s - model.sigma_px()).abs() > 1e-9).then_some(s)
     }
 }
 
