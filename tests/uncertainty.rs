@@ -6,6 +6,7 @@
 //! within 2 se of the truth is near 95% where the bias is small.
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use std::ops::AddAssign;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::grnn::exact::ExactGrnn;
@@ -84,11 +85,21 @@ fn weights(
     for (s, wi) in samples.iter().zip(&w) {
         m += *wi * u(s) * u(s).transpose();
     }
+    // The estimator's guards (src/grnn/local_linear.rs module doc), written out: the ridge
+    // 0.01^2 M00 C^-1 on the slopes (C the weighted covariance of the offsets), and the blend
+    // toward the weighted mean with weight 8 / h where the leverage h = M00 (M^-1)_00 exceeds 8.
+    let m00 = m[(0, 0)];
+    let mean = nalgebra::Vector2::new(m[(0, 1)] / m00, m[(0, 2)] / m00);
+    let c = nalgebra::Matrix2::new(m[(1, 1)], m[(1, 2)], m[(2, 1)], m[(2, 2)]) / m00
+        - mean * mean.transpose();
+    let ridge = 1e-4 * m00 * c.try_inverse().unwrap();
+    m.fixed_view_mut::<2, 2>(1, 1).add_assign(&ridge);
     let inv = m.try_inverse().unwrap();
+    let t = (8.0 / (m00 * inv[(0, 0)])).min(1.0);
     samples
         .iter()
         .zip(&w)
-        .map(|(s, wi)| wi * (inv * u(s))[0])
+        .map(|(s, wi)| t * wi * (inv * u(s))[0] + (1.0 - t) * wi / total)
         .collect()
 }
 
