@@ -136,6 +136,10 @@ struct SigmaTuner {
     next_search_at: u64,
     every: u64,
     search: Option<std::thread::JoinHandle<Ranking>>,
+    /// Under `auto`, the running search's score of the estimator served when it started, sent
+    /// before the other candidates are ranked, so the sigma follows as soon as with a fixed
+    /// estimator (ranking both took twice as long, and under load the sigma came too late).
+    early: Option<std::sync::mpsc::Receiver<Ranking>>,
     floor_px: f64,
     sigma0_px: f64,
     n0: f64,
@@ -153,6 +157,28 @@ struct Ranking {
 }
 
 impl Ranking {
+    /// Rank the candidates marked in `which` (`[grnn, local-linear]`) on `samples`: each at
+    /// its own leave-one-out sigma between `floor_px` and 200 px, on `threads` threads.
+    fn rank(
+        samples: &[Sample],
+        scale: crate::grnn::InputScale,
+        floor_px: f64,
+        which: [bool; 2],
+        threads: usize,
+    ) -> Self {
+        let exact = ExactGrnn::from_samples(samples, scale, 1.0);
+        Self {
+            grnn: which[0]
+                .then(|| cross_validate_on(&exact, floor_px, 200.0, threads).map(|r| r.best))
+                .flatten(),
+            local_linear: which[1]
+                .then(|| {
+                    cross_validate_local_linear(&exact, floor_px, 200.0, threads).map(|r| r.best)
+                })
+                .flatten(),
+        }
+    }
+
     fn of(&self, estimator: LiveEstimator) -> Option<CvPoint> {
         match estimator {
             LiveEstimator::Grnn => self.grnn,
@@ -219,6 +245,7 @@ impl SigmaTuner {
             next_search_at: m.cv_every_samples.min(1_500),
             every: m.cv_every_samples,
             search: None,
+            early: None,
             floor_px: m.sigma_floor_steps * grid_step_px,
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
@@ -297,6 +324,17 @@ impl SigmaTuner {
         if !self.searches() {
             return change;
         }
+        if let Some(early) = &self.early {
+            if let Ok(first) = early.try_recv() {
+                self.early = None;
+                if let Some(s) = first
+                    .of(model.estimator())
+                    .and_then(|best| self.sigma_for(best, model))
+                {
+                    change.sigma_px = Some(s);
+                }
+            }
+        }
         if let Some(handle) = &self.search {
             if !handle.is_finished() {
                 return change;
@@ -327,12 +365,9 @@ impl SigmaTuner {
                 if chosen != current {
                     change.estimator = Some(chosen);
                 }
-                if let (SigmaMode::Auto, Some(best)) = (self.mode, ranking.of(chosen)) {
-                    // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
-                    let ratio = (n as f64 / self.reservoir.len().max(1) as f64).max(1.0);
-                    let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0)))
-                        .max(self.floor_px);
-                    change.sigma_px = ((s - model.sigma_px()).abs() > 1e-9).then_some(s);
+                self.early = None;
+                if let Some(best) = ranking.of(chosen) {
+                    change.sigma_px = self.sigma_for(best, model).or(change.sigma_px);
                 }
                 return change;
             }
@@ -350,28 +385,54 @@ impl SigmaTuner {
                     (e == LiveEstimator::Grnn, e == LiveEstimator::LocalLinear)
                 }
             };
+            // The served estimator first (its score is sent at once, for the sigma), then the
+            // others.
+            let served = model.estimator();
+            let first = [
+                grnn && served == LiveEstimator::Grnn,
+                local_linear && served == LiveEstimator::LocalLinear,
+            ];
+            let rest = [grnn && !first[0], local_linear && !first[1]];
+            let (tx, rx) = std::sync::mpsc::channel();
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    let exact = ExactGrnn::from_samples(&samples, scale, 1.0);
+                    let early = Ranking::rank(&samples, scale, floor, first, 1);
+                    if first.contains(&true) && rest.contains(&true) {
+                        // The receiver is gone only if the daemon stopped.
+                        let _ = tx.send(early);
+                    }
+                    let others = Ranking::rank(&samples, scale, floor, rest, 1);
                     Ranking {
-                        grnn: grnn
-                            .then(|| cross_validate_on(&exact, floor, 200.0, 1).map(|r| r.best))
-                            .flatten(),
-                        local_linear: local_linear
-                            .then(|| {
-                                cross_validate_local_linear(&exact, floor, 200.0, 1).map(|r| r.best)
-                            })
-                            .flatten(),
+                        grnn: early.grnn.or(others.grnn),
+                        local_linear: early.local_linear.or(others.local_linear),
                     }
                 });
             match spawned {
-                Ok(handle) => self.search = Some(handle),
+                Ok(handle) => {
+                    self.search = Some(handle);
+                    self.early = Some(rx);
+                }
                 Err(e) => tracing::warn!("sigma search not started: {e}"),
             }
         }
         change
+    }
+}
+
+impl SigmaTuner {
+    /// Under `sigma = auto`, the model's sigma for a candidate's best reservoir point, scaled
+    /// to the number learned; `None` when it is the sigma already in use (or not `auto`).
+    fn sigma_for(&self, best: CvPoint, model: &OnlineGrnn) -> Option<f64> {
+        if self.mode != SigmaMode::Auto {
+            return None;
+        }
+        let dimension = model.config().scale.dimension();
+        // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
+        let ratio = (model.samples_learned() as f64 / self.reservoir.len().max(1) as f64).max(1.0);
+        let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0))).max(self.floor_px);
+        ((s - model.sigma_px()).abs() > 1e-9).then_some(s)
     }
 }
 
@@ -1404,6 +1465,115 @@ mod tests {
             Ranking::default().choose(E::LocalLinear, 0.03),
             E::LocalLinear
         );
+    }
+
+    /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
+    /// per axis.
+    fn field_samples(
+        field: &dyn crate::distortion::DistortionField,
+        n: usize,
+        noise_px: f64,
+        seed: u64,
+    ) -> Vec<Sample> {
+        let mut rng = SimRng::new(seed);
+        let p = Covariates::default();
+        (0..n)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                let d = field.offset_px(x, y, &p);
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: p,
+                    error_px: [
+                        d[0] + noise_px * rng.normal(),
+                        d[1] + noise_px * rng.normal(),
+                    ],
+                }
+            })
+            .collect()
+    }
+
+    /// RMS against the field itself (the oracle) over a 41 x 41 grid inset 16 px, of the
+    /// exact estimator `estimator` on `samples` at its ranked sigma.
+    fn truth_rms(
+        field: &dyn crate::distortion::DistortionField,
+        samples: &[Sample],
+        estimator: LiveEstimator,
+        sigma_px: f64,
+    ) -> f64 {
+        use crate::grnn::ErrorEstimator;
+        let exact =
+            ExactGrnn::from_samples(samples, crate::grnn::InputScale::POSITION_ONLY, sigma_px);
+        let ll = crate::grnn::local_linear::LocalLinearGrnn::new(exact.clone());
+        let p = Covariates::default();
+        let mut total = 0.0;
+        for iy in 0..41 {
+            for ix in 0..41 {
+                let (x, y) = (-240.0 + 12.0 * ix as f64, -240.0 + 12.0 * iy as f64);
+                let e = match estimator {
+                    LiveEstimator::LocalLinear => ll.estimate(x, y, &p),
+                    _ => exact.estimate(x, y, &p),
+                }
+                .unwrap();
+                let d = field.offset_px(x, y, &p);
+                total += (d[0] - e[0]).powi(2) + (d[1] - e[1]).powi(2);
+            }
+        }
+        (total / (2.0 * 41.0 * 41.0)).sqrt()
+    }
+
+    #[test]
+    fn auto_picks_what_the_truth_prefers_and_does_not_flip_flop_within_the_margin() {
+        use crate::distortion::{Shape, ShapeField};
+        use LiveEstimator as E;
+        let detector = crate::detector::Detector::default();
+        let margin = crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN;
+        let rank = |samples: &[Sample]| {
+            Ranking::rank(
+                samples,
+                crate::grnn::InputScale::POSITION_ONLY,
+                2.0,
+                [true, true],
+                2,
+            )
+        };
+        // A distortion that grows steeply to the edges, measured with little noise: the GRNN's
+        // edge bias (sigma |grad F|) dominates its error, which the plane removes.
+        let steep = ShapeField::new(Shape::Radial, &detector, 0.3);
+        let samples = field_samples(&steep, 2000, 0.002, 1);
+        let r = rank(&samples);
+        let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
+        let (tg, tl) = (
+            truth_rms(&steep, &samples, E::Grnn, g.sigma_px),
+            truth_rms(&steep, &samples, E::LocalLinear, l.sigma_px),
+        );
+        eprintln!(
+            "steep, low noise: leave-one-out grnn {:.5} px, local-linear {:.5} px; against the truth {tg:.5} and {tl:.5} px",
+            g.loo_rms_px, l.loo_rms_px
+        );
+        // The oracle (the field itself) prefers local-linear by more than the margin, and so
+        // does the ranking.
+        assert!(tl < (1.0 - margin) * tg, "truth: {tl} vs {tg}");
+        assert_eq!(r.choose(E::Grnn, margin), E::LocalLinear);
+        // Noise-dominated: a 0.005 px signal under 0.07 px of noise. Whatever the two scores,
+        // within the margin the current estimator is kept, from either side, on every one of
+        // several independent reservoirs (no flip-flop); the GRNN is what auto starts with.
+        let faint = ShapeField::new(Shape::Paper, &detector, 0.005);
+        for seed in 2..5 {
+            let r = rank(&field_samples(&faint, 2000, 0.07, seed));
+            let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
+            eprintln!(
+                "noise-dominated, seed {seed}: grnn {:.5} px, local-linear {:.5} px",
+                g.loo_rms_px, l.loo_rms_px
+            );
+            assert!(
+                (g.loo_rms_px - l.loo_rms_px).abs() < margin * g.loo_rms_px,
+                "{g:?} {l:?}"
+            );
+            assert_eq!(r.choose(E::Grnn, margin), E::Grnn);
+            assert_eq!(r.choose(E::LocalLinear, margin), E::LocalLinear);
+        }
     }
 
     #[test]
