@@ -11,7 +11,7 @@ use std::path::Path;
 use std::process::Command;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, DEFAULT_SHRINK_N_EFF};
+use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn};
 use stu_hil::grnn::{ErrorEstimator, Sample};
 
 /// Run the emulator to a recording and its truth CSV.
@@ -144,9 +144,10 @@ fn with_prior(base: &OnlineGrnn, prior: &ShapeField, weight: f64) -> OnlineGrnn 
 }
 
 #[test]
-fn shrinkage_tames_the_local_linear_fit_in_a_nearly_empty_corner() {
+fn shrinkage_toward_a_prior_beats_zero_in_a_nearly_empty_corner_and_spares_dense_data() {
     let dir = scratch("shrink");
-    let n0 = DEFAULT_SHRINK_N_EFF;
+    // The scale studied (the default is off: README "Uncertainty").
+    let n0 = 1.0;
     let edge = 100.0; // the obscured corner: x, y > 256 - 156 px
     for distortion in ["paper", "legendre:7"] {
         // The learning run: the default slew, the corner reported at 0.3% (a few stars); a
@@ -200,8 +201,9 @@ fn shrinkage_tames_the_local_linear_fit_in_a_nearly_empty_corner() {
                  (dense run {dense_off:.5} -> {dense_on:.5} px); GRNN {g_off:.4} -> {g_on:.4} px if shrunk; \
                  light prior: local-linear toward zero {p_zero:.4}, toward the prior {p_prior:.4} px, GRNN toward the prior {g_prior:.4} px"
             );
-            // Bars from the measured runs (README "Uncertainty").
-            assert!(on < 0.7 * off, "{distortion} {sigma}: {on} vs {off}");
+            // Bars from the measured runs (README "Uncertainty"). With the local-linear guard the
+            // corner is tame unshrunk, and shrinking toward zero measured 0.93-1.62x unshrunk
+            // (so the default is off): what holds is the prior as the target.
             assert!(
                 dense_on <= 1.005 * dense_off,
                 "{distortion} {sigma}: {dense_on} vs {dense_off}"
@@ -209,6 +211,10 @@ fn shrinkage_tames_the_local_linear_fit_in_a_nearly_empty_corner() {
             assert!(
                 p_prior < 0.8 * p_zero,
                 "{distortion} {sigma}: {p_prior} vs {p_zero}"
+            );
+            assert!(
+                p_prior <= 1.02 * p_off,
+                "{distortion} {sigma}: toward the prior {p_prior} vs unshrunk {p_off}"
             );
         }
     }

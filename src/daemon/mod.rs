@@ -154,17 +154,30 @@ struct SigmaTuner {
 struct Ranking {
     grnn: Option<CvPoint>,
     local_linear: Option<CvPoint>,
+    /// The lattice GP's 10-fold score ([`crate::grnn::lattice_gp::cross_validated_rms`]) in the
+    /// same units; its sigma field is unused (the GP has its own length scale).
+    lattice_gp: Option<CvPoint>,
 }
 
+/// The candidates in ranking order.
+const CANDIDATES: [LiveEstimator; 3] = [
+    LiveEstimator::Grnn,
+    LiveEstimator::LocalLinear,
+    LiveEstimator::LatticeGp,
+];
+
 impl Ranking {
-    /// Rank the candidates marked in `which` (`[grnn, local-linear]`) on `samples`: each at
-    /// its own leave-one-out sigma between `floor_px` and 200 px, on `threads` threads.
+    /// Rank the candidates marked in `which` (`[grnn, local-linear, lattice-gp]`) on
+    /// `samples`: the kernel estimators each at its own leave-one-out sigma between `floor_px`
+    /// and 200 px, on `threads` threads; the lattice GP by 10-fold cross-validation on the
+    /// model's lattice (`detector`, `step_px`).
     fn rank(
         samples: &[Sample],
         scale: crate::grnn::InputScale,
         floor_px: f64,
-        which: [bool; 2],
+        which: [bool; 3],
         threads: usize,
+        (detector, step_px): (crate::detector::Detector, f64),
     ) -> Self {
         let exact = ExactGrnn::from_samples(samples, scale, 1.0);
         Self {
@@ -176,15 +189,53 @@ impl Ranking {
                     cross_validate_local_linear(&exact, floor_px, 200.0, threads).map(|r| r.best)
                 })
                 .flatten(),
+            lattice_gp: which[2]
+                .then(|| {
+                    match crate::grnn::lattice_gp::cross_validated_rms(
+                        samples,
+                        &detector,
+                        step_px,
+                        crate::grnn::lattice_gp::CV_FOLDS,
+                    ) {
+                        Ok((rms, _)) => Some(CvPoint {
+                            sigma_px: f64::NAN,
+                            loo_rms_px: rms,
+                        }),
+                        Err(e) => {
+                            tracing::warn!("lattice-gp not ranked on the reservoir: {e}");
+                            None
+                        }
+                    }
+                })
+                .flatten(),
         }
     }
 
+    /// A candidate's score.
     fn of(&self, estimator: LiveEstimator) -> Option<CvPoint> {
         match estimator {
             LiveEstimator::Grnn => self.grnn,
             LiveEstimator::LocalLinear => self.local_linear,
-            // Not ranked on the reservoir yet (contract 2 adds it).
-            LiveEstimator::LatticeGp => None,
+            LiveEstimator::LatticeGp => self.lattice_gp,
+        }
+    }
+
+    /// The reservoir point the model's sigma follows when `estimator` serves: its own, or the
+    /// GRNN's for the lattice GP (whose GRNN sums still give n_eff, the uncertainty and the
+    /// fallback where the GP has not been solved yet).
+    fn sigma_point(&self, estimator: LiveEstimator) -> Option<CvPoint> {
+        match estimator {
+            LiveEstimator::LatticeGp => self.grnn,
+            e => self.of(e),
+        }
+    }
+
+    /// Each field from `self`, else from `other`.
+    fn or(self, other: Self) -> Self {
+        Self {
+            grnn: self.grnn.or(other.grnn),
+            local_linear: self.local_linear.or(other.local_linear),
+            lattice_gp: self.lattice_gp.or(other.lattice_gp),
         }
     }
 
@@ -192,13 +243,13 @@ impl Ranking {
     /// more than `margin` (a fraction of the current one's).
     fn choose(&self, current: LiveEstimator, margin: f64) -> LiveEstimator {
         let Some(now) = self.of(current) else {
-            return [LiveEstimator::Grnn, LiveEstimator::LocalLinear]
+            return CANDIDATES
                 .into_iter()
                 .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
                 .min_by(|a, b| a.1.total_cmp(&b.1))
                 .map_or(current, |(e, _)| e);
         };
-        [LiveEstimator::Grnn, LiveEstimator::LocalLinear]
+        CANDIDATES
             .into_iter()
             .filter(|e| *e != current)
             .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
@@ -209,16 +260,18 @@ impl Ranking {
 
     fn describe(&self) -> String {
         let one = |name: &str, p: Option<CvPoint>| match p {
-            Some(p) => format!(
+            Some(p) if p.sigma_px.is_finite() => format!(
                 "{name} {:.4} px at sigma {:.1} px",
                 p.loo_rms_px, p.sigma_px
             ),
+            Some(p) => format!("{name} {:.4} px (10-fold)", p.loo_rms_px),
             None => format!("{name} not ranked"),
         };
         format!(
-            "{}, {}",
+            "{}, {}, {}",
             one("grnn", self.grnn),
-            one("local-linear", self.local_linear)
+            one("local-linear", self.local_linear),
+            one("lattice-gp", self.lattice_gp)
         )
     }
 }
@@ -328,7 +381,7 @@ impl SigmaTuner {
             if let Ok(first) = early.try_recv() {
                 self.early = None;
                 if let Some(s) = first
-                    .of(model.estimator())
+                    .sigma_point(model.estimator())
                     .and_then(|best| self.sigma_for(best, model))
                 {
                     change.sigma_px = Some(s);
@@ -366,7 +419,7 @@ impl SigmaTuner {
                     change.estimator = Some(chosen);
                 }
                 self.early = None;
-                if let Some(best) = ranking.of(chosen) {
+                if let Some(best) = ranking.sigma_point(chosen) {
                     change.sigma_px = self.sigma_for(best, model).or(change.sigma_px);
                 }
                 return change;
@@ -378,36 +431,32 @@ impl SigmaTuner {
             let scale = model.config().scale;
             let floor = self.floor_px.max(2.0);
             // Which candidates need a search: every one under `auto`, else the configured one
-            // (for its sigma).
-            let (grnn, local_linear) = match self.estimator_mode {
-                EstimatorMode::Auto => (true, true),
-                EstimatorMode::Fixed(e) => {
-                    (e == LiveEstimator::Grnn, e == LiveEstimator::LocalLinear)
-                }
+            // (the GRNN for the lattice GP's sigma).
+            let wanted = |e: LiveEstimator| match self.estimator_mode {
+                EstimatorMode::Auto => true,
+                EstimatorMode::Fixed(LiveEstimator::LatticeGp) => e == LiveEstimator::Grnn,
+                EstimatorMode::Fixed(fixed) => e == fixed,
             };
-            // The served estimator first (its score is sent at once, for the sigma), then the
-            // others.
-            let served = model.estimator();
-            let first = [
-                grnn && served == LiveEstimator::Grnn,
-                local_linear && served == LiveEstimator::LocalLinear,
-            ];
-            let rest = [grnn && !first[0], local_linear && !first[1]];
+            // The one the served estimator's sigma follows first (its score is sent at once),
+            // then the others.
+            let sigma_source = match model.estimator() {
+                LiveEstimator::LatticeGp => LiveEstimator::Grnn,
+                e => e,
+            };
+            let first = CANDIDATES.map(|e| wanted(e) && e == sigma_source);
+            let rest = CANDIDATES.map(|e| wanted(e) && e != sigma_source);
+            let geometry = (model.config().detector, model.grid_step_px());
             let (tx, rx) = std::sync::mpsc::channel();
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    let early = Ranking::rank(&samples, scale, floor, first, 1);
+                    let early = Ranking::rank(&samples, scale, floor, first, 1, geometry);
                     if first.contains(&true) && rest.contains(&true) {
                         // The receiver is gone only if the daemon stopped.
                         let _ = tx.send(early);
                     }
-                    let others = Ranking::rank(&samples, scale, floor, rest, 1);
-                    Ranking {
-                        grnn: early.grnn.or(others.grnn),
-                        local_linear: early.local_linear.or(others.local_linear),
-                    }
+                    early.or(Ranking::rank(&samples, scale, floor, rest, 1, geometry))
                 });
             match spawned {
                 Ok(handle) => {
@@ -1434,6 +1483,7 @@ mod tests {
         let ranking = |g: f64, l: f64| Ranking {
             grnn: point(g),
             local_linear: point(l),
+            lattice_gp: None,
         };
         // 2% better is within a 3% margin: keep; 4% better: switch; and back only past it.
         assert_eq!(ranking(0.0100, 0.0098).choose(E::Grnn, 0.03), E::Grnn);
@@ -1458,6 +1508,7 @@ mod tests {
         let only_grnn = Ranking {
             grnn: point(0.02),
             local_linear: None,
+            lattice_gp: None,
         };
         assert_eq!(only_grnn.choose(E::Grnn, 0.03), E::Grnn);
         assert_eq!(only_grnn.choose(E::LocalLinear, 0.03), E::Grnn);
@@ -1534,8 +1585,9 @@ mod tests {
                 samples,
                 crate::grnn::InputScale::POSITION_ONLY,
                 2.0,
-                [true, true],
+                [true, true, false],
                 2,
+                (detector, 8.0),
             )
         };
         // A distortion that grows steeply to the edges, measured with little noise: the GRNN's
@@ -1574,6 +1626,52 @@ mod tests {
             assert_eq!(r.choose(E::Grnn, margin), E::Grnn);
             assert_eq!(r.choose(E::LocalLinear, margin), E::LocalLinear);
         }
+    }
+
+    /// The GP family in the ranking: on the paper shape at the noise (0.1 px, 0.02 px,
+    /// 4 000 samples) the truth prefers the lattice GP to the GRNN by more than the margin, and
+    /// the reservoir ranking picks it.
+    #[test]
+    fn auto_ranks_the_lattice_gp_and_picks_it_where_the_truth_prefers_it() {
+        use crate::distortion::{Shape, ShapeField};
+        use crate::distortion::DistortionField;
+        use crate::grnn::lattice_gp::{cross_validated_rms, LatticeGp, LatticeStats, CV_FOLDS};
+        use crate::grnn::ErrorEstimator;
+        use LiveEstimator as E;
+        let detector = crate::detector::Detector::default();
+        let margin = crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN;
+        let paper = ShapeField::new(Shape::Paper, &detector, 0.1);
+        let samples = field_samples(&paper, 4000, 0.02, 7);
+        let r = Ranking::rank(
+            &samples,
+            crate::grnn::InputScale::POSITION_ONLY,
+            2.0,
+            [true, false, true],
+            2,
+            (detector, 8.0),
+        );
+        let (g, gp) = (r.grnn.unwrap(), r.lattice_gp.unwrap());
+        let (_, hyper) = cross_validated_rms(&samples, &detector, 8.0, CV_FOLDS).unwrap();
+        let stats = LatticeStats::from_samples(&detector, 8.0, &samples).unwrap();
+        let fitted = LatticeGp::fit(&stats, Some(hyper)).unwrap();
+        let p = Covariates::default();
+        let mut total = 0.0_f64;
+        for iy in 0..41 {
+            for ix in 0..41 {
+                let (x, y) = (-240.0 + 12.0 * ix as f64, -240.0 + 12.0 * iy as f64);
+                let e = fitted.estimate(x, y, &p).unwrap();
+                let d = paper.offset_px(x, y, &p);
+                total += (d[0] - e[0]).powi(2) + (d[1] - e[1]).powi(2);
+            }
+        }
+        let truth_gp = (total / (2.0 * 41.0 * 41.0)).sqrt();
+        let truth_grnn = truth_rms(&paper, &samples, E::Grnn, g.sigma_px);
+        eprintln!(
+            "paper, 0.02 px noise: grnn {:.5} px (leave-one-out), lattice-gp {:.5} px (10-fold); against the truth {truth_grnn:.5} and {truth_gp:.5} px",
+            g.loo_rms_px, gp.loo_rms_px
+        );
+        assert!(truth_gp < (1.0 - margin) * truth_grnn, "truth: {truth_gp} vs {truth_grnn}");
+        assert_eq!(r.choose(E::Grnn, margin), E::LatticeGp);
     }
 
     #[test]

@@ -913,6 +913,85 @@ impl ErrorEstimator for LatticeGp {
     }
 }
 
+/// Folds of [`cross_validated_rms`] (the daemon's reservoir ranking).
+pub const CV_FOLDS: usize = 10;
+
+/// Nodes per side of the coarse lattice [`cross_validated_rms`] fits the hyperparameters on.
+const CV_FIT_SIDE: u32 = 17;
+
+/// The lattice GP's cross-validated error on `samples`, in the units of the kernel estimators'
+/// leave-one-out score (`sigma::CvPoint::loo_rms_px`: RMS over samples and both axes), so the
+/// daemon can rank it beside them on its reservoir. The hyperparameters come from [`fit_hyper`]
+/// on all the samples binned to a coarse lattice of [`CV_FIT_SIDE`] nodes per side (a few
+/// samples per node where the model's 8 px lattice would hold about one; the noise from
+/// [`noise_from_spread`] there), then for each of `folds` folds (sample index modulo `folds`)
+/// the posterior mean on the `max_step_px` lattice (R&W eq 2.25, [`posterior_mean_on_lattice`])
+/// is solved from the other folds and interpolated bilinearly at the held-out samples. Each
+/// prediction rests on `(folds - 1) / folds` of the data where leave-one-out rests on all but
+/// one, so the score errs slightly against the GP: a switch to it is earned. Non-finite samples
+/// are left out. Returns the score and the hyperparameters used.
+pub fn cross_validated_rms(
+    samples: &[Sample],
+    detector: &Detector,
+    max_step_px: f64,
+    folds: usize,
+) -> Result<(f64, LatticeGpHyper), LatticeGpError> {
+    let finite: Vec<&Sample> = samples.iter().filter(|s| s.is_finite()).collect();
+    if folds < 2 || finite.len() < folds {
+        return Err(LatticeGpError::NoData);
+    }
+    let coarse_step = f64::from(detector.pixels) / f64::from(CV_FIT_SIDE - 1);
+    let mut coarse = LatticeStats::new(detector, coarse_step)?;
+    finite.iter().for_each(|s| coarse.add(s));
+    let noise = noise_from_spread(&coarse.counts, &coarse.sums, &coarse.sum_squares);
+    let hyper = fit_hyper(
+        coarse.side,
+        coarse.step_px,
+        &coarse.counts,
+        &coarse.sums,
+        noise,
+    )?
+    .hyper;
+    let mut warm: Option<Vec<[f64; 2]>> = None;
+    let (mut squared, mut held_out) = (0.0, 0usize);
+    for fold in 0..folds {
+        let mut train = LatticeStats::new(detector, max_step_px)?;
+        for (i, s) in finite.iter().enumerate() {
+            if i % folds != fold {
+                train.add(s);
+            }
+        }
+        let solution = posterior_mean_on_lattice(
+            train.side,
+            train.step_px,
+            &train.counts,
+            &train.sums,
+            &hyper,
+            DEFAULT_TOLERANCE,
+            warm.as_deref(),
+        )?;
+        if !solution.is_converged() {
+            return Err(LatticeGpError::NotConverged {
+                iterations: solution.iterations,
+                residual: solution.residual,
+            });
+        }
+        for s in finite.iter().skip(fold).step_by(folds) {
+            let (ix, tx) = train.locate(s.x_meas_px);
+            let (iy, ty) = train.locate(s.y_meas_px);
+            let (base, side, m) = (iy * train.side + ix, train.side, &solution.mean_px);
+            for (a, e) in s.error_px.iter().enumerate() {
+                let predicted = (1.0 - ty) * ((1.0 - tx) * m[base][a] + tx * m[base + 1][a])
+                    + ty * ((1.0 - tx) * m[base + side][a] + tx * m[base + side + 1][a]);
+                squared += (e - predicted).powi(2);
+            }
+            held_out += 1;
+        }
+        warm = Some(solution.weights);
+    }
+    Ok(((squared / (2 * held_out) as f64).sqrt(), hyper))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1090,6 +1169,59 @@ mod tests {
         }
         let rel = relative_error(&got, &want, lattice.solution().prior_mean_px);
         assert!(rel < 1e-7, "relative error {rel:e}");
+    }
+
+    /// Oracle: with every sample on a node (binning exact), each fold of
+    /// [`cross_validated_rms`] is the exact GP ([`crate::grnn::gp`]) fitted on the other folds
+    /// with the same hyperparameters, so the score equals that computed by brute force.
+    #[test]
+    fn cross_validated_rms_equals_k_fold_of_the_exact_gp() {
+        let detector = Detector::new(128, 8.0).unwrap();
+        let mut rng = SimRng::new(11);
+        let mut samples = Vec::new();
+        for _ in 0..600 {
+            let (ix, iy) = (rng.below(SIDE as u64), rng.below(SIDE as u64));
+            let (x, y) = (-64.0 + STEP * ix as f64, -64.0 + STEP * iy as f64);
+            samples.push(Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: Covariates::default(),
+                error_px: [
+                    0.05 * (x / 40.0).sin() + 0.02 * rng.normal(),
+                    0.03 * (y / 25.0).cos() + 0.02 * rng.normal(),
+                ],
+            });
+        }
+        let folds = 5;
+        let (score, h) = cross_validated_rms(&samples, &detector, 8.0, folds).unwrap();
+        let per_axis = |a: usize| GpHyper {
+            signal_var_px2: h.signal_var_px2[a],
+            length_px: h.length_px,
+            noise_var_px2: h.noise_var_px2[a],
+        };
+        let options = GpOptions {
+            hyper: Some([per_axis(0), per_axis(1)]),
+            ..GpOptions::default()
+        };
+        let p = Covariates::default();
+        let mut squared = 0.0;
+        for fold in 0..folds {
+            let train: Vec<Sample> = samples
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| i % folds != fold)
+                .map(|(_, s)| *s)
+                .collect();
+            let exact = GaussianProcess::fit(&train, InputScale::POSITION_ONLY, &options).unwrap();
+            for s in samples.iter().skip(fold).step_by(folds) {
+                let e = exact.estimate(s.x_meas_px, s.y_meas_px, &p).unwrap();
+                squared += (s.error_px[0] - e[0]).powi(2) + (s.error_px[1] - e[1]).powi(2);
+            }
+        }
+        let want = (squared / (2 * samples.len()) as f64).sqrt();
+        assert!((score - want).abs() < 1e-6 * want, "{score} vs {want}");
+        // Noise 0.02 px: the held-out error cannot be below it, and a sane fit is near it.
+        assert!(score > 0.019 && score < 0.03, "{score}");
     }
 
     /// Oracle (c): the reported residual is the true one (recomputed densely here), an

@@ -64,10 +64,13 @@ pub use refresh::{
 };
 
 /// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
-/// [`OnlineGrnn::set_shrink_n_eff`]): chosen on the emulator runs of `tests/shrink.rs`
-/// (nearly-empty corners, three shapes, sigma 10 and 15 px), where 1 was best or near it for the
-/// local-linear estimate and larger scales cost on shapes that are large in the corners.
-pub const DEFAULT_SHRINK_N_EFF: f64 = 1.0;
+/// [`OnlineGrnn::set_shrink_n_eff`]): off. On the emulator runs of `tests/shrink.rs`
+/// (nearly-empty corners, sigma 10 and 15 px) a scale of 1 halved the unguarded local-linear
+/// error there, but once the plane is guarded where the data do not span it
+/// ([`super::local_linear`]) the corner is already tame and shrinking toward zero cost 6-62% on
+/// three of four runs (0.93x on the fourth); toward a prior map it is neutral. So it is a tool
+/// for a user with a trusted prior, not a default.
+pub const DEFAULT_SHRINK_N_EFF: f64 = 0.0;
 
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
@@ -361,11 +364,17 @@ pub enum EstimatorMode {
 }
 
 /// The default hysteresis of `model.estimator = auto`: a candidate must beat the current
-/// estimator's leave-one-out RMS by 3%. The RMS over a 4 000-sample reservoir has a relative
-/// standard error of about `1 / sqrt(2 n)` = 1.1% per estimator, and two estimators scored on
-/// the same samples differ by less than that, so 3% is about three standard errors: a switch
-/// is not noise, and two estimators that tie do not alternate.
-pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.03;
+/// estimator's score by 1%. The scores are RMS prediction errors on the same reservoir samples,
+/// each the noise plus the estimator's own error, and what decides is their paired difference:
+/// per sample `e_a^2 - e_b^2 = (e_a - e_b)(e_a + e_b)`, with predictions a few thousandths of a
+/// px apart and `e_a + e_b` about twice the noise, its standard error over a 4 000-sample
+/// reservoir is about 0.2% of the RMS (0.02 px noise, predictions 0.003 px apart), so 1% is
+/// about five standard errors: a switch is not noise, and two estimators that tie (the GRNN and
+/// the guarded local-linear on the pty runs differ by 0.01-0.1%) do not alternate. An unpaired
+/// bound (1 / sqrt(2 n) = 1.1% per score, the 3% this was before) hid real gains: on the paper
+/// shape at 0.02 px noise the lattice GP halves the error against the truth (0.0035 -> 0.0017
+/// px) for a 1.8% lower score.
+pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.01;
 
 /// The bounded online GRNN.
 #[derive(Debug, Clone)]
@@ -1735,7 +1744,7 @@ mod tests {
         let build = |target: bool, estimator: LiveEstimator, grnn: bool| {
             let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), sigma).unwrap();
             m.set_estimator(estimator);
-            m.set_shrink_n_eff(DEFAULT_SHRINK_N_EFF);
+            m.set_shrink_n_eff(1.0);
             m.set_shrink_grnn(grnn);
             if target {
                 m.set_shrink_target(Some(&|x, y| prior(x, y)));
