@@ -1633,8 +1633,8 @@ mod tests {
     /// the reservoir ranking picks it.
     #[test]
     fn auto_ranks_the_lattice_gp_and_picks_it_where_the_truth_prefers_it() {
-        use crate::distortion::{Shape, ShapeField};
         use crate::distortion::DistortionField;
+        use crate::distortion::{Shape, ShapeField};
         use crate::grnn::lattice_gp::{cross_validated_rms, LatticeGp, LatticeStats, CV_FOLDS};
         use crate::grnn::ErrorEstimator;
         use LiveEstimator as E;
@@ -1670,7 +1670,10 @@ mod tests {
             "paper, 0.02 px noise: grnn {:.5} px (leave-one-out), lattice-gp {:.5} px (10-fold); against the truth {truth_grnn:.5} and {truth_gp:.5} px",
             g.loo_rms_px, gp.loo_rms_px
         );
-        assert!(truth_gp < (1.0 - margin) * truth_grnn, "truth: {truth_gp} vs {truth_grnn}");
+        assert!(
+            truth_gp < (1.0 - margin) * truth_grnn,
+            "truth: {truth_gp} vs {truth_grnn}"
+        );
         assert_eq!(r.choose(E::Grnn, margin), E::LatticeGp);
     }
 
