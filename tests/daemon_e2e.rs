@@ -452,7 +452,13 @@ fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
             )
         })
         .collect();
-    let mut compared = 0;
+    // The valid flag travels as the daemon set it on the ground link (ICD-OUT 3.4): the
+    // residual test has a 1e-3 false-alarm rate per exposure (`learning.residual_alpha`), so
+    // over 300 exposures one invalid attitude is an ordinary outcome (4 of 8 runs of this file
+    // had one here), and what must hold is that inline says what the ground packet says.
+    let valid_on_ground: HashMap<u32, bool> =
+        packets.iter().map(|a| (a.counter, a.valid)).collect();
+    let (mut compared, mut flags_compared, mut invalid) = (0, 0, 0);
     for e in &exposures {
         for s in &e.stars {
             if let Some((x, y)) = logged.get(&(u64::from(e.counter), u64::from(s.hip))) {
@@ -460,12 +466,21 @@ fn inline_forwarding_re_emits_corrected_exposures_in_the_input_protocol() {
                 compared += 1;
             }
         }
-        assert!(
-            e.attitude.is_some_and(|a| a.valid),
-            "the corrected attitude travels inline"
-        );
+        let inline = e.attitude.expect("the corrected attitude travels inline");
+        if let Some(ground) = valid_on_ground.get(&e.counter) {
+            assert_eq!(
+                inline.valid, *ground,
+                "exposure {}: inline valid flag vs the ground packet's",
+                e.counter
+            );
+            flags_compared += 1;
+        }
+        invalid += usize::from(!inline.valid);
     }
     assert!(compared > 2000, "{compared}");
+    assert!(flags_compared > 250, "{flags_compared}");
+    // Expected 0.3 false alarms in 300; more than 3 would say the noise model is off.
+    assert!(invalid <= 3, "{invalid} inline attitudes invalid");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -54,8 +54,10 @@ pub struct Metrics<'a> {
     pub samples_rejected: Vec<(&'static str, u64)>,
     pub frozen: bool,
     pub sigma_px: f64,
-    /// The estimator the live correction comes from (`grnn`, `local-linear`).
+    /// The estimator the live correction comes from (`grnn`, `local-linear`, `lattice-gp`).
     pub estimator: &'static str,
+    /// Lattice GP solves that failed or did not converge (the last good lattice kept serving).
+    pub gp_failures: u64,
     /// Attitudes sent with valid = 0, by reason code name (ICD-OUT §3.4).
     pub attitudes_invalid: Vec<(&'static str, u64)>,
     pub references: u64,
@@ -89,7 +91,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -109,6 +111,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         reasons(&m.samples_rejected),
         m.sigma_px,
         m.estimator,
+        m.gp_failures,
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
@@ -270,6 +273,12 @@ pub fn render(m: &Metrics<'_>) -> String {
         "exposures whose reference never came",
         "counter",
         m.unmatched.to_string(),
+    );
+    gauge(
+        "lattice_gp_failures_total",
+        "lattice GP solves that failed or did not converge (the last good lattice kept serving)",
+        "counter",
+        m.gp_failures.to_string(),
     );
     gauge(
         "checkpoints_total",

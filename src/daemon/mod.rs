@@ -1276,6 +1276,7 @@ pub async fn run_with_signals(
                         frozen: pipeline.model().is_frozen(),
                         sigma_px: pipeline.model().lattice_sigma_px(),
                         estimator: pipeline.model().lattice_estimator().name(),
+                        gp_failures: pipeline.model().refresh_counters().gp_failures,
                         references: references_received,
                         references_rejected: references_rejected.iter().map(|(k, v)| (*k, *v)).collect(),
                         unmatched,
