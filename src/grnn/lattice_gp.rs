@@ -922,7 +922,7 @@ const CV_FIT_SIDE: u32 = 17;
 /// The lattice GP's cross-validated error on `samples`, in the units of the kernel estimators'
 /// leave-one-out score (`sigma::CvPoint::loo_rms_px`: RMS over samples and both axes), so the
 /// daemon can rank it beside them on its reservoir. The hyperparameters come from [`fit_hyper`]
-/// on all the samples binned to a coarse lattice of [`CV_FIT_SIDE`] nodes per side (a few
+/// on all the samples binned to a coarse lattice of 17 nodes per side (a few
 /// samples per node where the model's 8 px lattice would hold about one; the noise from
 /// [`noise_from_spread`] there), then for each of `folds` folds (sample index modulo `folds`)
 /// the posterior mean on the `max_step_px` lattice (R&W eq 2.25, [`posterior_mean_on_lattice`])
