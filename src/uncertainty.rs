@@ -319,21 +319,7 @@ impl KernelSmoother {
             let ui = u(i);
             m += wi * ui * ui.transpose();
         }
-        let ridge = crate::grnn::local_linear::slope_ridge(
-            [
-                m[(0, 0)],
-                m[(0, 1)],
-                m[(0, 2)],
-                m[(1, 1)],
-                m[(1, 2)],
-                m[(2, 2)],
-            ],
-            1.0,
-        );
-        m[(1, 1)] += ridge[0];
-        m[(1, 2)] += ridge[1];
-        m[(2, 1)] += ridge[1];
-        m[(2, 2)] += ridge[2];
+        crate::grnn::local_linear::add_slope_ridge(&mut m);
         let inverse = m.try_inverse()?;
         let row = inverse.row(0).transpose();
         // The estimator's leverage guard: the plane's weights blended with the GRNN's.

@@ -52,6 +52,26 @@ pub fn slope_ridge(m: [f64; 6], unit_sq: f64) -> [f64; 3] {
     [scale * cyy / det, -scale * cxy / det, scale * cxx / det]
 }
 
+/// Add [`slope_ridge`] (unit sigma^2 = 1) to the slope block of the normal matrix `m` of a
+/// plane in offsets scaled by sigma.
+pub fn add_slope_ridge(m: &mut Matrix3<f64>) {
+    let ridge = slope_ridge(
+        [
+            m[(0, 0)],
+            m[(0, 1)],
+            m[(0, 2)],
+            m[(1, 1)],
+            m[(1, 2)],
+            m[(2, 2)],
+        ],
+        1.0,
+    );
+    m[(1, 1)] += ridge[0];
+    m[(1, 2)] += ridge[1];
+    m[(2, 1)] += ridge[1];
+    m[(2, 2)] += ridge[2];
+}
+
 /// The leverage of the plane's intercept above which it is blended toward the GRNN's value
 /// (module doc).
 pub const MAX_LEVERAGE: f64 = 8.0;
@@ -129,21 +149,7 @@ impl LocalLinearGrnn {
         }
         let nadaraya_watson = [rhs[0][0] / m[(0, 0)], rhs[1][0] / m[(0, 0)]];
         // The ridge on the slope terms: a plane is only trusted where the data span it.
-        let ridge = slope_ridge(
-            [
-                m[(0, 0)],
-                m[(0, 1)],
-                m[(0, 2)],
-                m[(1, 1)],
-                m[(1, 2)],
-                m[(2, 2)],
-            ],
-            1.0,
-        );
-        m[(1, 1)] += ridge[0];
-        m[(1, 2)] += ridge[1];
-        m[(2, 1)] += ridge[1];
-        m[(2, 2)] += ridge[2];
+        add_slope_ridge(&mut m);
         let Some(inverse) = m.try_inverse() else {
             return Some(nadaraya_watson);
         };

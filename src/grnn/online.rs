@@ -1427,21 +1427,7 @@ mod tests {
             }
             // The estimator's guards as documented in local_linear.rs: the slope ridge, and
             // the blend toward the weighted mean above the leverage bound.
-            let ridge = crate::grnn::local_linear::slope_ridge(
-                [
-                    m[(0, 0)],
-                    m[(0, 1)],
-                    m[(0, 2)],
-                    m[(1, 1)],
-                    m[(1, 2)],
-                    m[(2, 2)],
-                ],
-                1.0,
-            );
-            m[(1, 1)] += ridge[0];
-            m[(1, 2)] += ridge[1];
-            m[(2, 1)] += ridge[1];
-            m[(2, 2)] += ridge[2];
+            crate::grnn::local_linear::add_slope_ridge(&mut m);
             let inv = m.try_inverse().unwrap();
             let h = m[(0, 0)] * inv[(0, 0)];
             let t = if h > 8.0 { 8.0 / h } else { 1.0 };
