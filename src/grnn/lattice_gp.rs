@@ -1120,6 +1120,19 @@ mod tests {
     /// Oracle (b): samples placed exactly on nodes (several per node, some nodes empty) make the
     /// binned model the exact GP; the exact GP of `gp.rs` on the raw samples at the same
     /// hyperparameters gives the same map at every node, empty ones included.
+    /// The exact GP ([`crate::grnn::gp`]) with the lattice GP's hyperparameters, per axis.
+    fn exact_gp_options(h: &LatticeGpHyper) -> GpOptions {
+        let per_axis = |a: usize| GpHyper {
+            signal_var_px2: h.signal_var_px2[a],
+            length_px: h.length_px,
+            noise_var_px2: h.noise_var_px2[a],
+        };
+        GpOptions {
+            hyper: Some([per_axis(0), per_axis(1)]),
+            ..GpOptions::default()
+        }
+    }
+
     #[test]
     fn binned_model_equals_the_exact_gp_on_samples_at_the_nodes() {
         let detector = Detector::new(128, 8.0).unwrap();
@@ -1147,15 +1160,7 @@ mod tests {
         assert_eq!((stats.side, stats.step_px), (SIDE, STEP));
         assert!(stats.counts.contains(&0.0));
         let lattice = LatticeGp::fit(&stats, Some(h)).unwrap();
-        let per_axis = |a: usize| GpHyper {
-            signal_var_px2: h.signal_var_px2[a],
-            length_px: h.length_px,
-            noise_var_px2: h.noise_var_px2[a],
-        };
-        let options = GpOptions {
-            hyper: Some([per_axis(0), per_axis(1)]),
-            ..GpOptions::default()
-        };
+        let options = exact_gp_options(&h);
         let exact = GaussianProcess::fit(&samples, InputScale::POSITION_ONLY, &options).unwrap();
         let p = Covariates::default();
         let mut want = Vec::new();
@@ -1194,15 +1199,7 @@ mod tests {
         }
         let folds = 5;
         let (score, h) = cross_validated_rms(&samples, &detector, 8.0, folds).unwrap();
-        let per_axis = |a: usize| GpHyper {
-            signal_var_px2: h.signal_var_px2[a],
-            length_px: h.length_px,
-            noise_var_px2: h.noise_var_px2[a],
-        };
-        let options = GpOptions {
-            hyper: Some([per_axis(0), per_axis(1)]),
-            ..GpOptions::default()
-        };
+        let options = exact_gp_options(&h);
         let p = Covariates::default();
         let mut squared = 0.0;
         for fold in 0..folds {
