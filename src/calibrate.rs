@@ -586,7 +586,7 @@ pub fn selection_path(grid: &Path) -> PathBuf {
 }
 
 /// Per-covariate medians over the samples for the covariates present (0 for absent ones).
-fn median_covariates(samples: &[Sample], present: &[bool; 3]) -> Covariates {
+pub(crate) fn median_covariates(samples: &[Sample], present: &[bool; 3]) -> Covariates {
     let median = |k: usize| -> f64 {
         if !present[k] || samples.is_empty() {
             return 0.0;

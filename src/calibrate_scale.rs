@@ -55,8 +55,12 @@ use crate::distortion::{Covariates, DistortionField, DistortionGrid};
 use crate::estimator_select::{self, gp_parameters, Candidate, Fitted, Selection};
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::gp::{GaussianProcess, GpOptions};
+use crate::grnn::lattice_gp::{
+    fit_hyper, noise_from_spread, LatticeGp, LatticeGpError, LatticeStats,
+};
 use crate::grnn::local_linear::{cross_validate_local_linear, LocalLinearGrnn};
-use crate::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use crate::grnn::online::{CovariateAxis, OnlineGrnn, OnlineGrnnConfig};
+use crate::grnn::phase::PhaseModel;
 use crate::grnn::sigma::{cross_validate, cv_grid, CvPoint, CvResult};
 use crate::grnn::{ErrorEstimator, InputScale, Sample};
 use crate::rng::SimRng;
@@ -79,6 +83,8 @@ pub const GP_EXACT_AT_SCALE: usize = 2_000;
 pub const GP_HYPERFIT_AT_SCALE: usize = 600;
 /// Most rows the bounded model's leave-one-out error is averaged over.
 pub const LOO_EVAL_MAX: usize = 1_000_000;
+/// The same with covariate bins (each row's leave-one-out then reads every bin).
+pub const LOO_EVAL_MAX_COVARIATES: usize = 200_000;
 /// Rows outside the reservoir on which every candidate is scored (the ranking).
 pub const VALIDATION_ROWS: usize = 20_000;
 /// Kernel tails below `exp(-45)` of the peak are left out of the lattice sums (as the bounded
@@ -160,8 +166,6 @@ pub enum ScaleError {
     NothingKept,
     #[error("the candidate fitting thread failed")]
     CandidateThread,
-    #[error("--estimator {0} is not available above --stream-above (it needs every sample in memory); raise --stream-above, or use auto, online, exact, local-linear or gp")]
-    NotStreamed(&'static str),
 }
 
 /// The sample files named by `--samples` (files, or directories of `*.csv` in name order).
@@ -254,7 +258,7 @@ pub fn read_all(files: &[PathBuf], detector: &Detector) -> Result<SamplesFile, C
 }
 
 fn covariate_names(present: &[bool; 3]) -> Vec<&'static str> {
-    ["b_v", "ccd_temp_c", "optics_temp_c"]
+    COVARIATE_COLUMNS
         .into_iter()
         .zip(present)
         .filter(|(_, p)| **p)
@@ -266,7 +270,7 @@ fn covariate_names(present: &[bool; 3]) -> Vec<&'static str> {
 /// bandwidth falls as `n^(-1/(d+4))` with `d = 2`; the step follows so that the sigma floor of
 /// 1.5 steps stays below it.
 pub fn lattice_step_for(n: usize) -> f64 {
-    (4.0 * (1e5 / n.max(1) as f64).powf(1.0 / 6.0)).clamp(2.0, 8.0)
+    lattice_step_for_dimension(n, 2)
 }
 
 /// The bounded model's layout for a lattice step (position only).
@@ -345,30 +349,60 @@ struct RowPlace {
     line: usize,
 }
 
-/// Read every row of every file as a stream, calling `f` with each sample (covariates left at
-/// zero: the streaming path is position only). Returns the columns that were not used.
+/// The covariate columns of a samples file, in the order of [`Covariates::as_array`].
+const COVARIATE_COLUMNS: [&str; 3] = ["b_v", "ccd_temp_c", "optics_temp_c"];
+
+/// What the streamed files carry besides the required columns.
+#[derive(Debug, Clone, PartialEq, Default)]
+struct Columns {
+    /// Which of `b_v, ccd_temp_c, optics_temp_c` the files carry (all files alike).
+    covariates: [bool; 3],
+    /// Columns that calibration does not use.
+    unused: Vec<String>,
+}
+
+/// Read every row of every file as a stream, calling `f` with each sample (with the covariates
+/// the files carry; every file must carry the same ones, as [`read_all`] requires).
 fn for_each_sample(
     files: &[PathBuf],
     detector: &Detector,
     progress: &mut Progress,
     stage: &str,
     mut f: impl FnMut(Sample, RowPlace),
-) -> Result<Vec<String>, CalibrateError> {
+) -> Result<Columns, CalibrateError> {
     let total: u64 = files
         .iter()
         .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
         .sum();
     let mut done_before = 0u64;
-    let mut unused: Vec<String> = Vec::new();
+    let mut columns: Option<Columns> = None;
     let limit = detector.half_extent_px() + 1.0;
     for (index, path) in files.iter().enumerate() {
         let mut stream = CsvStream::open(path)?;
         let [xm, ym, xr, yr] =
             ["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"].map(|c| stream.require_column(c));
         let (xm, ym, xr, yr) = (xm?, ym?, xr?, yr?);
-        for c in stream.unknown_columns(&["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"]) {
-            if !unused.contains(&c) {
-                unused.push(c);
+        let cov = COVARIATE_COLUMNS.map(|c| stream.column(c));
+        let present = cov.map(|c| c.is_some());
+        let mut known = vec!["x_meas_px", "y_meas_px", "x_ref_px", "y_ref_px"];
+        known.extend(COVARIATE_COLUMNS);
+        let seen = columns.get_or_insert_with(|| Columns {
+            covariates: present,
+            unused: Vec::new(),
+        });
+        if seen.covariates != present {
+            let names = |p: &[bool; 3]| covariate_names(p).join(",");
+            return Err(ScaleError::CovariateMismatch {
+                first: files[0].clone(),
+                other: path.clone(),
+                first_cols: names(&seen.covariates),
+                other_cols: names(&present),
+            }
+            .into());
+        }
+        for c in stream.unknown_columns(&known) {
+            if !seen.unused.contains(&c) {
+                seen.unused.push(c);
             }
         }
         let mut rows = 0usize;
@@ -382,9 +416,20 @@ fn for_each_sample(
                     ))
                     .into());
             }
+            let mut p = [0.0; 3];
+            for (slot, c) in p.iter_mut().zip(cov) {
+                if let Some(c) = c {
+                    *slot = stream.number(c)?;
+                }
+            }
+            let covariates = Covariates {
+                b_v: p[0],
+                ccd_temp_c: p[1],
+                optics_temp_c: p[2],
+            };
             rows += 1;
             f(
-                Sample::from_positions(meas, reference, Covariates::default()),
+                Sample::from_positions(meas, reference, covariates),
                 RowPlace {
                     file: index,
                     line: stream.line(),
@@ -401,7 +446,7 @@ fn for_each_sample(
         progress.update(stage, done_before, total, "bytes");
     }
     progress.finish();
-    Ok(unused)
+    Ok(columns.unwrap_or_default())
 }
 
 /// A uniform random subsample of a stream of unknown length (Vitter's algorithm R).
@@ -436,34 +481,49 @@ impl<T> Reservoir<T> {
 }
 
 /// The bounded model's lattice read back for leave-one-out: kernel sums at the nodes from its
-/// accumulators (the separable convolution of the model's refresh, with the exact exponential).
+/// accumulators (the separable convolution of the model's refresh, with the exact exponential),
+/// one spatial lattice per covariate bin.
+///
+/// With covariate bins (eq 22) a sample is also shared linearly between the bins `b` around
+/// its covariates (weights `v_b`), and an estimate at covariates `p` sums the bins' lattices
+/// weighted by the Gaussian of the scaled distance from `p` to each bin's centre, `G_b(p)`.
+/// The sample's own term in the estimate at its own position and covariates is therefore
+/// `s g e` in the numerator and `s g` in the denominator, with `s` the spatial factor of the
+/// module docs and `g = sum_b v_b G_b(p)`; removing them is again exact and O(bins) per sample.
 pub struct LatticeLoo {
     accumulators: Vec<[f64; 3]>,
     side: usize,
     origin_px: f64,
     step_px: f64,
+    /// The model's covariate axes and scales (px per unit), for the bins' centres and weights.
+    axes: [CovariateAxis; 3],
+    scale: [f64; 3],
+    bins: usize,
 }
 
 impl LatticeLoo {
-    /// The lattice of a position-only model; `None` with covariate bins.
+    /// The lattice of a bounded model (with or without covariate bins).
     pub fn new(model: &OnlineGrnn) -> Option<Self> {
         let accumulators = model.accumulators();
-        let side = (accumulators.len() as f64).sqrt().round() as usize;
-        if side < 2 || side * side != accumulators.len() {
+        let (side, origin_px, step_px, bins) = model.lattice_geometry();
+        if side < 2 || bins == 0 || bins * side * side != accumulators.len() {
             return None;
         }
-        let half = model.config().detector.half_extent_px();
         Some(Self {
             accumulators,
             side,
-            origin_px: -half,
-            step_px: model.grid_step_px(),
+            origin_px,
+            step_px,
+            axes: model.config().covariate_axes,
+            scale: model.config().scale.as_array(),
+            bins,
         })
     }
 
-    /// Kernel sums `[sum K A1, sum K A2, sum K B]` at every node for `sigma_px`.
+    /// Kernel sums `[sum K A1, sum K A2, sum K B]` at every node of every bin for `sigma_px`.
     fn sums(&self, sigma_px: f64) -> Vec<[f64; 3]> {
         let side = self.side;
+        let area = side * side;
         let reach =
             ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma_px / self.step_px).ceil() as usize;
         let width = reach.min(side - 1);
@@ -475,7 +535,7 @@ impl LatticeLoo {
             .collect();
         let convolve = |input: &[[f64; 3]], stride: usize, step: usize| {
             // Along one axis: `stride` between lines, `step` between nodes of a line.
-            let mut out = vec![[0.0; 3]; side * side];
+            let mut out = vec![[0.0; 3]; area];
             for line in 0..side {
                 for q in 0..side {
                     let (lo, hi) = (q.saturating_sub(width), (q + width).min(side - 1));
@@ -492,8 +552,12 @@ impl LatticeLoo {
             }
             out
         };
-        let along_x = convolve(&self.accumulators, side, 1);
-        convolve(&along_x, 1, side)
+        let mut all = Vec::with_capacity(self.accumulators.len());
+        for bin in self.accumulators.chunks(area) {
+            let along_x = convolve(bin, side, 1);
+            all.extend(convolve(&along_x, 1, side));
+        }
+        all
     }
 
     /// Cell and bilinear fraction along one axis (as the model splats).
@@ -503,16 +567,69 @@ impl LatticeLoo {
         (lower, g - lower as f64)
     }
 
-    /// The estimate at a learned sample's position without the sample's own contribution;
-    /// `None` where no other data is within the kernel's reach.
+    /// The kernel weight `G_b(p)` of every bin for covariates `p` at `sigma_px` (1 without bins).
+    fn bin_weights(&self, p: &Covariates, sigma_px: f64, out: &mut Vec<f64>) {
+        out.clear();
+        if self.bins == 1 {
+            out.push(1.0);
+            return;
+        }
+        let values = p.as_array();
+        for bin in 0..self.bins {
+            let mut stride = self.bins;
+            let mut exponent = 0.0;
+            for (k, axis) in self.axes.iter().enumerate() {
+                stride /= axis.nodes;
+                if axis.nodes <= 1 {
+                    continue;
+                }
+                let node = (bin / stride) % axis.nodes;
+                let step = (axis.max - axis.min) / (axis.nodes - 1) as f64;
+                let d = (values[k] - (axis.min + node as f64 * step)) * self.scale[k];
+                exponent += d * d;
+            }
+            out.push((-exponent / (2.0 * sigma_px * sigma_px)).exp());
+        }
+    }
+
+    /// The bins a sample is shared between and its linear weights there (as the model splats).
+    fn sample_bins(&self, p: &Covariates) -> Vec<(usize, f64)> {
+        let mut corners = vec![(0usize, 1.0f64)];
+        let mut stride = self.bins;
+        for (axis, value) in self.axes.iter().zip(p.as_array()) {
+            stride /= axis.nodes;
+            if axis.nodes <= 1 {
+                continue;
+            }
+            let step = (axis.max - axis.min) / (axis.nodes - 1) as f64;
+            let g = ((value - axis.min) / step).clamp(0.0, (axis.nodes - 1) as f64);
+            let lower = (g.floor() as usize).min(axis.nodes - 2);
+            let t = g - lower as f64;
+            corners = corners
+                .iter()
+                .flat_map(|&(bin, w)| {
+                    [
+                        (bin + lower * stride, w * (1.0 - t)),
+                        (bin + (lower + 1) * stride, w * t),
+                    ]
+                })
+                .collect();
+        }
+        corners
+    }
+
+    /// The estimate at a learned sample's position and covariates without the sample's own
+    /// contribution; `None` where no other data is within the kernel's reach.
     fn leave_one_out_at(
         &self,
         lattice: &[[f64; 3]],
-        k1: f64,
-        sample: &[f64; 4],
+        (sigma_px, k1): (f64, f64),
+        sample: &Sample,
+        weights: &mut Vec<f64>,
     ) -> Option<[f64; 2]> {
-        let (ix, tx) = self.locate(sample[0]);
-        let (iy, ty) = self.locate(sample[1]);
+        let (ix, tx) = self.locate(sample.x_meas_px);
+        let (iy, ty) = self.locate(sample.y_meas_px);
+        let area = self.side * self.side;
         let base = iy * self.side + ix;
         // Corners (dx, dy) with their bilinear weights.
         let corners = [
@@ -521,23 +638,39 @@ impl LatticeLoo {
             (0, 1, (1.0 - tx) * ty),
             (1, 1, tx * ty),
         ];
+        self.bin_weights(&sample.covariates, sigma_px, weights);
         let mut sums = [0.0; 3];
-        for &(dx, dy, w) in &corners {
-            let l = lattice[base + dy * self.side + dx];
-            sums[0] += w * l[0];
-            sums[1] += w * l[1];
-            sums[2] += w * l[2];
+        for (bin, &g) in weights.iter().enumerate() {
+            if g == 0.0 {
+                continue;
+            }
+            for &(dx, dy, w) in &corners {
+                let l = lattice[bin * area + base + dy * self.side + dx];
+                sums[0] += g * w * l[0];
+                sums[1] += g * w * l[1];
+                sums[2] += g * w * l[2];
+            }
         }
         // The sample's own weight: sum over corner pairs of w_a w_b K(c_a - c_b), where the
-        // kernel between corners one step apart is k1 and diagonal ones k1^2.
-        let mut own = 0.0;
+        // kernel between corners one step apart is k1 and diagonal ones k1^2, times its
+        // bins' covariate weights.
+        let mut spatial = 0.0;
         for &(ax, ay, wa) in &corners {
             for &(bx, by, wb) in &corners {
                 let steps = ax.abs_diff(bx) + ay.abs_diff(by);
-                own += wa * wb * k1.powi(steps as i32);
+                spatial += wa * wb * k1.powi(steps as i32);
             }
         }
-        let e = [sample[2], sample[3]];
+        let covariate: f64 = if self.bins == 1 {
+            1.0
+        } else {
+            self.sample_bins(&sample.covariates)
+                .iter()
+                .map(|&(bin, v)| v * weights[bin])
+                .sum()
+        };
+        let own = spatial * covariate;
+        let e = sample.error_px;
         // What is left once the sample's own weight is removed; a remainder at rounding level
         // means no other sample is within reach.
         let left = sums[2] - own;
@@ -547,24 +680,25 @@ impl LatticeLoo {
         Some([(sums[0] - own * e[0]) / left, (sums[1] - own * e[1]) / left])
     }
 
-    /// Leave-one-out estimates `Y_hat_(-i)(X_i)` at `sigma_px` for samples `[x, y, e1, e2]`
-    /// that the model learned; `None` for a sample with no other data within reach.
-    pub fn leave_one_out(&self, sigma_px: f64, samples: &[[f64; 4]]) -> Vec<Option<[f64; 2]>> {
+    /// Leave-one-out estimates `Y_hat_(-i)(X_i)` at `sigma_px` for samples that the model
+    /// learned; `None` for a sample with no other data within reach.
+    pub fn leave_one_out(&self, sigma_px: f64, samples: &[Sample]) -> Vec<Option<[f64; 2]>> {
         let lattice = self.sums(sigma_px);
         let k1 = (-self.step_px * self.step_px / (2.0 * sigma_px * sigma_px)).exp();
+        let mut weights = Vec::with_capacity(self.bins);
         samples
             .iter()
-            .map(|s| self.leave_one_out_at(&lattice, k1, s))
+            .map(|s| self.leave_one_out_at(&lattice, (sigma_px, k1), s, &mut weights))
             .collect()
     }
 
     /// Leave-one-out RMS over samples and both axes (samples without other data in reach are
     /// left out, as they carry no evidence); `None` if none is left.
-    pub fn loo_rms(&self, sigma_px: f64, samples: &[[f64; 4]]) -> Option<f64> {
+    pub fn loo_rms(&self, sigma_px: f64, samples: &[Sample]) -> Option<f64> {
         let (mut sum, mut count) = (0.0, 0usize);
         for (s, loo) in samples.iter().zip(self.leave_one_out(sigma_px, samples)) {
             if let Some(l) = loo {
-                sum += (s[2] - l[0]).powi(2) + (s[3] - l[1]).powi(2);
+                sum += (s.error_px[0] - l[0]).powi(2) + (s.error_px[1] - l[1]).powi(2);
                 count += 2;
             }
         }
@@ -574,7 +708,7 @@ impl LatticeLoo {
 
 /// The bounded model's sigma by exact leave-one-out over `grid` (values below 1.5 lattice
 /// steps left out, at least the largest kept).
-fn online_cv(model: &OnlineGrnn, grid: &[f64], eval: &[[f64; 4]]) -> Option<CvResult> {
+fn online_cv(model: &OnlineGrnn, grid: &[f64], eval: &[Sample]) -> Option<CvResult> {
     let lattice = LatticeLoo::new(model)?;
     let floor = 1.5 * model.grid_step_px();
     let mut curve = Vec::new();
@@ -596,12 +730,11 @@ fn online_cv(model: &OnlineGrnn, grid: &[f64], eval: &[[f64; 4]]) -> Option<CvRe
 }
 
 /// RMS over rows and both axes of `Y - Y_hat(X)` on rows the estimator was not fitted on.
-fn held_out_rms(estimator: &dyn ErrorEstimator, rows: &[[f64; 4]]) -> Option<f64> {
-    let p = Covariates::default();
+fn held_out_rms(estimator: &dyn ErrorEstimator, rows: &[Sample]) -> Option<f64> {
     let (mut sum, mut count) = (0.0, 0usize);
     for r in rows {
-        if let Some(e) = estimator.estimate(r[0], r[1], &p) {
-            sum += (r[2] - e[0]).powi(2) + (r[3] - e[1]).powi(2);
+        if let Some(e) = estimator.estimate(r.x_meas_px, r.y_meas_px, &r.covariates) {
+            sum += (r.error_px[0] - e[0]).powi(2) + (r.error_px[1] - e[1]).powi(2);
             count += 2;
         }
     }
@@ -674,6 +807,77 @@ pub struct StreamSummary {
     /// The bounded model's lattice step, px, and the rows its leave-one-out averaged over.
     pub lattice_step_px: f64,
     pub loo_rows: usize,
+    /// Nodes of the bounded model along each covariate `[b_v, ccd, optics]` (1: not used).
+    pub covariate_nodes: [usize; 3],
+}
+
+/// Most bytes of the bounded model's storage when it carries covariate bins (the memory bound
+/// of [`streaming_layout`]).
+pub const COVARIATE_MODEL_BYTES: usize = 128 << 20;
+/// Most nodes along one covariate (the bounded model's limit).
+const MAX_COVARIATE_NODES: usize = 64;
+/// Lattice step of the node statistics the lattice GP's hyperparameters are fitted on, px (the
+/// daemon's lattice: a few samples per node already at 10^5 rows).
+const GP_HYPER_STEP_PX: f64 = 8.0;
+
+/// The lattice step for `n` rows in `d` input dimensions (2 plus the covariates used):
+/// `4 px (10^5 / n)^(1/(d+4))` within 2..8 px, the bandwidth rate of eq 19's form.
+pub fn lattice_step_for_dimension(n: usize, d: usize) -> f64 {
+    (4.0 * (1e5 / n.max(1) as f64).powf(1.0 / (d as f64 + 4.0))).clamp(2.0, 8.0)
+}
+
+/// The bounded model's layout on the streaming path: `step_px` on the focal plane and, along
+/// each covariate with a positive scale and a spread (`ranges`: min and max of its values),
+/// nodes over the range spaced by the same step in scaled units (eq 16: the kernel is
+/// isotropic there), at most 64. Where that would take more than [`COVARIATE_MODEL_BYTES`],
+/// step and spacing grow together (10% at a time) until it fits. Position only when no
+/// covariate takes part.
+pub fn streaming_layout(
+    detector: Detector,
+    step_px: f64,
+    scale: InputScale,
+    ranges: [(f64, f64); 3],
+) -> OnlineGrnnConfig {
+    let scales = scale.as_array();
+    let active: [bool; 3] = std::array::from_fn(|k| scales[k] > 0.0 && ranges[k].1 > ranges[k].0);
+    let mut step = step_px;
+    loop {
+        let mut config = model_config(detector, step);
+        config.scale = InputScale {
+            b_v_px_per_mag: if active[0] { scales[0] } else { 0.0 },
+            ccd_px_per_c: if active[1] { scales[1] } else { 0.0 },
+            optics_px_per_c: if active[2] { scales[2] } else { 0.0 },
+        };
+        for k in (0..3).filter(|&k| active[k]) {
+            let (min, max) = ranges[k];
+            let span_px = (max - min) * scales[k];
+            let nodes = ((span_px / step).ceil() as usize + 1).clamp(2, MAX_COVARIATE_NODES);
+            config.covariate_axes[k] = CovariateAxis { min, max, nodes };
+        }
+        if config.memory_bytes() <= COVARIATE_MODEL_BYTES
+            || step >= f64::from(detector.pixels) / 2.0
+        {
+            return config;
+        }
+        step *= 1.1;
+    }
+}
+
+/// Min and max of each covariate over samples (`(0, 0)` for one that is absent).
+fn covariate_ranges(samples: &[Sample], present: &[bool; 3]) -> [(f64, f64); 3] {
+    std::array::from_fn(|k| {
+        if !present[k] {
+            return (0.0, 0.0);
+        }
+        let values = samples.iter().map(|s| s.covariates.as_array()[k]);
+        let min = values.clone().fold(f64::INFINITY, f64::min);
+        let max = values.fold(f64::NEG_INFINITY, f64::max);
+        if min.is_finite() && max.is_finite() {
+            (min, max)
+        } else {
+            (0.0, 0.0)
+        }
+    })
 }
 
 /// The streaming calibration (module docs): two passes, the candidates ranked, outputs written.
@@ -682,14 +886,7 @@ pub fn run_streaming(
     files: &[PathBuf],
     mut warn: impl FnMut(&str),
 ) -> Result<CalibrateReport, CalibrateError> {
-    if options.estimator == EstimatorKind::LatticeGp {
-        return Err(ScaleError::NotStreamed("lattice-gp").into());
-    }
     let mut progress = Progress::new(options.large.progress);
-    let query = match &options.query {
-        Some(path) => Some(read_query(path, &options.detector, &[false; 3])?),
-        None => None,
-    };
     if let SigmaChoice::Fixed(s) = options.sigma {
         if !(s.is_finite() && s > 0.0) {
             return Err(CalibrateError::Sigma(s));
@@ -697,37 +894,47 @@ pub fn run_streaming(
     }
     // Pass 1: validate, count, reservoir.
     let mut reservoir = Reservoir::new(RESERVOIR, 0x5CA1E);
-    let unused = for_each_sample(
+    let columns = for_each_sample(
         files,
         &options.detector,
         &mut progress,
         "pass 1/2: read, check",
         |s, _| reservoir.offer((reservoir.seen, s)),
     )?;
+    let present = columns.covariates;
+    // Every input is checked before the fit: a bad query file fails in seconds.
+    let query = match &options.query {
+        Some(path) => Some(read_query(path, &options.detector, &present)?),
+        None => None,
+    };
     let rows = reservoir.seen;
     let mut in_reservoir: Vec<u64> = reservoir.items.iter().map(|(i, _)| *i).collect();
     in_reservoir.sort_unstable();
     let reservoir_samples: Vec<Sample> = reservoir.items.into_iter().map(|(_, s)| s).collect();
-    let covariates: Vec<&String> = unused
-        .iter()
-        .filter(|c| ["b_v", "ccd_temp_c", "optics_temp_c"].contains(&c.as_str()))
-        .collect();
-    if !covariates.is_empty() {
-        warn(&format!(
-            "{rows} rows: above {} rows calibrate streams and fits position only; the covariate columns {} are not used",
-            options.large.stream_above,
-            covariates.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(",")
-        ));
+    if !columns.unused.is_empty() {
+        warn(&format!("ignoring columns {}", columns.unused.join(",")));
     }
-    let others: Vec<&str> = unused
-        .iter()
-        .map(String::as_str)
-        .filter(|c| !["b_v", "ccd_temp_c", "optics_temp_c"].contains(c))
-        .collect();
-    if !others.is_empty() {
-        warn(&format!("ignoring columns {}", others.join(",")));
+    let covariates_used = covariate_names(&present);
+    // Covariates take part only where the samples carry them; `auto` scales are chosen on
+    // the reservoir, as the in-memory path chooses them on all its samples.
+    let full = options.scale.as_array();
+    let scale = InputScale {
+        b_v_px_per_mag: if present[0] { full[0] } else { 0.0 },
+        ccd_px_per_c: if present[1] { full[1] } else { 0.0 },
+        optics_px_per_c: if present[2] { full[2] } else { 0.0 },
+    };
+    let covariate_scales = crate::covariate_scales::choose_for_calibrate(
+        &reservoir_samples,
+        scale,
+        options.scale_auto,
+        options.sigma,
+    );
+    let scale = covariate_scales.map_or(scale, |c| c.scale);
+    if options.estimator == EstimatorKind::LatticeGp && scale.uses_covariates() {
+        warn(
+            "--estimator lattice-gp models position only; the covariate columns are not used by it",
+        );
     }
-    let scale = InputScale::POSITION_ONLY;
     let (min_px, max_px) = match options.sigma {
         SigmaChoice::Fixed(s) => (s, s),
         SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
@@ -741,10 +948,42 @@ pub fn run_streaming(
     let gated = gate_once(gated, scale, reference_cv.best.sigma_px);
     let reservoir_dropped = sample_count - gated.len();
     let reference_sigma = reference_cv.best.sigma_px;
+    // `--s-curve`: backfit on the reservoir first (as in memory); pass 2 then takes the
+    // reservoir's phase term out of every row for the smooth map and learns the phase term
+    // anew from every row's smooth residual (module docs).
+    let (reservoir_phase, gated) = match options.s_curve_harmonics {
+        Some(h) => {
+            let (fit, adjusted) = crate::grnn::phase::backfit_samples(
+                &gated,
+                scale,
+                reference_sigma,
+                h,
+                &options.detector,
+            )
+            .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
+            (Some(fit), adjusted)
+        }
+        None => (None, gated),
+    };
     let spread = robust_spread(&loo_residuals(&gated, scale, reference_sigma));
-    let step = checked_step(options, lattice_step_for(rows as usize))?;
-    let config = model_config(options.detector, step);
-    let mut reference = OnlineGrnn::new(config, reference_sigma.max(1.5 * step))?;
+    let ranges = covariate_ranges(&gated, &present);
+    let step = checked_step(
+        options,
+        lattice_step_for_dimension(rows as usize, scale.dimension()),
+    )?;
+    let config = streaming_layout(options.detector, step, scale, ranges);
+    let step = config.max_grid_step_px;
+    // The gate's reference: the same layout, or with covariate bins a coarser one (it only
+    // gates; memory stays that of one model).
+    let reference_config = if scale.uses_covariates() {
+        streaming_layout(options.detector, step.max(8.0), scale, ranges)
+    } else {
+        config
+    };
+    let mut reference = OnlineGrnn::new(
+        reference_config,
+        reference_sigma.max(1.5 * reference_config.max_grid_step_px),
+    )?;
     for s in &gated {
         reference.learn(s);
     }
@@ -757,27 +996,37 @@ pub fn run_streaming(
         subset.swap(i, shuffle.below(i as u64 + 1) as usize);
     }
     subset.truncate(KERNEL_SUBSAMPLE);
+    let with_lattice_gp = matches!(
+        options.estimator,
+        EstimatorKind::Auto | EstimatorKind::LatticeGp
+    );
+    let setup = PassTwoSetup {
+        config,
+        sigma_px: reference_sigma.max(1.5 * step),
+        reference: &reference,
+        spread,
+        in_reservoir: &in_reservoir,
+        reservoir_phase: reservoir_phase.as_ref().map(|f| &f.model),
+        harmonics: options.s_curve_harmonics,
+        gp_hyper_stats: with_lattice_gp,
+        eval_max: if config.covariate_axes.iter().any(|a| a.nodes > 1) {
+            LOO_EVAL_MAX_COVARIATES
+        } else {
+            LOO_EVAL_MAX
+        },
+    };
     let (kernel, pass2) = std::thread::scope(|scope| {
         let kernel = scope.spawn(|| {
             kernel_candidates(
                 options.estimator,
                 &subset,
+                scale,
                 (min_px, max_px),
                 reference_cv.best,
                 &options.gp,
             )
         });
-        let pass2 = pass_two(
-            files,
-            options,
-            &mut progress,
-            config,
-            reference_sigma.max(1.5 * step),
-            &reference,
-            spread,
-            &in_reservoir,
-        )
-        .and_then(|mut pass| {
+        let pass2 = pass_two(files, options, &mut progress, &setup).and_then(|mut pass| {
             // The bounded model's sigma by exact leave-one-out on all the kept rows (or a
             // uniform subsample of them).
             progress.update("sigma: bounded model", 0, 1, "");
@@ -798,6 +1047,8 @@ pub fn run_streaming(
             validation,
             dropped,
             first_dropped,
+            phase,
+            gp_hyper_stats,
         },
         online,
     ) = pass2?;
@@ -815,17 +1066,6 @@ pub fn run_streaming(
             places.join(", ")
         ));
     }
-    let online_candidate = Candidate {
-        name: "online",
-        loo_rms_px: online.best.loo_rms_px,
-        parameters: format!(
-            "sigma_px={:.3};step_px={:.3};n={};n_loo={}",
-            online.best.sigma_px,
-            model.grid_step_px(),
-            model.samples_learned(),
-            eval.len()
-        ),
-    };
     progress.finish();
     // The ranking: every candidate scored on the same rows, which the kernel candidates never
     // saw (held out of the reservoir) and from which the bounded model leaves each row out.
@@ -842,16 +1082,31 @@ pub fn run_streaming(
     let online_scored = LatticeLoo::new(&model)
         .and_then(|l| l.loo_rms(online.best.sigma_px, held_out))
         .unwrap_or(f64::INFINITY);
+    let covariate_nodes = config.covariate_axes.map(|a| a.nodes);
     let online_candidate = Candidate {
+        name: "online",
         loo_rms_px: online_scored,
         parameters: format!(
-            "{};loo_on_all_px={:.6};scored_on={}",
-            online_candidate.parameters,
+            "sigma_px={:.3};step_px={:.3};n={};n_loo={};covariate_nodes={}x{}x{};loo_on_all_px={:.6};scored_on={}",
+            online.best.sigma_px,
+            model.grid_step_px(),
+            model.samples_learned(),
+            eval.len(),
+            covariate_nodes[0],
+            covariate_nodes[1],
+            covariate_nodes[2],
             online.best.loo_rms_px,
             held_out.len()
         ),
-        ..online_candidate
     };
+    // The lattice GP on the bounded model's node statistics (all kept rows), scored on the
+    // same rows held out of its statistics (subtracted exactly: they are sums).
+    if let Some(coarse) = &gp_hyper_stats {
+        progress.update("lattice GP", 0, 1, "");
+        let (candidate, gp) = lattice_gp_candidate(&model, coarse, held_out, &options.detector)?;
+        candidates.push(candidate);
+        fitted.push(Box::new(gp));
+    }
     candidates.push(online_candidate);
     let model_file = options
         .large
@@ -871,9 +1126,24 @@ pub fn run_streaming(
     } else {
         reference_sigma
     };
-    // Every output built first, then written.
+    // The phase term from every kept row, reported as the in-memory backfit is.
+    let s_curve = match (phase, reservoir_phase) {
+        (Some(mut model), Some(first)) => {
+            model.refit();
+            Some(crate::grnn::phase::Backfit {
+                model,
+                smooth_targets: Vec::new(),
+                sweeps: first.sweeps + 1,
+                converged: first.converged,
+            })
+        }
+        _ => None,
+    };
+    // Every output built first, then written. A grid is a 2-D map: with covariates it is
+    // drawn at their medians over the (gated) reservoir, a uniform sample of the rows.
+    let grid_covariates = crate::calibrate::median_covariates(&gated, &present);
     let grid = options.export_grid.as_ref().map(|path| {
-        let p = Covariates::default();
+        let p = grid_covariates;
         let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
             estimator.estimate(x, y, &p).unwrap_or([0.0, 0.0])
         });
@@ -890,7 +1160,18 @@ pub fn run_streaming(
     let predictions = match (&query, &options.predictions) {
         (Some(query), Some(out)) => Some((
             out,
-            predict_query(query, |x, y, p| estimator.estimate(x, y, p)),
+            match &s_curve {
+                Some(fit) => predict_query(query, |x, y, p| {
+                    crate::grnn::phase::estimate_with_smooth(
+                        estimator.as_ref(),
+                        &fit.model,
+                        x,
+                        y,
+                        p,
+                    )
+                }),
+                None => predict_query(query, |x, y, p| estimator.estimate(x, y, p)),
+            },
         )),
         _ => None,
     };
@@ -905,15 +1186,15 @@ pub fn run_streaming(
         rows_dropped: (dropped as usize, 0),
         sigma_px,
         cv: matches!(options.sigma, SigmaChoice::Auto { .. }).then_some(online),
-        covariates_used: Vec::new(),
-        ignored_columns: unused,
+        covariates_used,
+        ignored_columns: columns.unused,
         grid_nodes: None,
-        grid_covariates: Covariates::default(),
+        grid_covariates,
         predictions_written: None,
         selection: Some(selection),
         selection_file: None,
-        covariate_scales: None,
-        s_curve: None,
+        covariate_scales,
+        s_curve,
         stream: Some(StreamSummary {
             rows,
             dropped,
@@ -921,6 +1202,7 @@ pub fn run_streaming(
             reservoir_dropped,
             lattice_step_px: step,
             loo_rows: eval.len(),
+            covariate_nodes,
         }),
     };
     if let Some((path, grid)) = grid {
@@ -929,6 +1211,12 @@ pub fn run_streaming(
             let side = selection_path(path);
             write(&side, selection.to_csv().as_bytes())?;
             report.selection_file = Some(side);
+        }
+        if let Some(fit) = &report.s_curve {
+            write(
+                &crate::grnn::phase::s_curve_path(path),
+                fit.model.to_csv().as_bytes(),
+            )?;
         }
         let (nx, ny) = grid.dimensions();
         report.grid_nodes = Some(nx * ny);
@@ -943,31 +1231,136 @@ pub fn run_streaming(
     Ok(report)
 }
 
-/// What pass 2 gives: the bounded model of the kept rows, the rows its leave-one-out runs over,
-/// the held-out rows every candidate is scored on, and the gate's count.
-struct PassTwo {
-    model: OnlineGrnn,
-    eval: Vec<[f64; 4]>,
-    validation: Vec<[f64; 4]>,
-    dropped: u64,
-    first_dropped: Vec<RowPlace>,
+/// The lattice GP candidate ([`LatticeGp`], beyond the paper): hyperparameters from the
+/// marginal likelihood on `coarse` (the kept rows binned at [`GP_HYPER_STEP_PX`], the noise
+/// from the within-node spread), the posterior mean solved on the bounded model's own lattice
+/// from its node statistics summed over the covariate bins (position only). Scored on
+/// `held_out` with those rows subtracted from both sets of statistics; the GP delivered is then
+/// solved on all of them. Cost: a few solves on a fixed lattice, whatever the rows.
+fn lattice_gp_candidate(
+    model: &OnlineGrnn,
+    coarse: &LatticeStats,
+    held_out: &[Sample],
+    detector: &Detector,
+) -> Result<(Candidate, LatticeGp), CalibrateError> {
+    let (side, _, _, bins) = model.lattice_geometry();
+    let mut all = LatticeStats::new(detector, model.config().max_grid_step_px)?;
+    let area = side * side;
+    if all.side != side {
+        return Err(LatticeGpError::Geometry {
+            side: all.side,
+            step_px: all.step_px,
+        }
+        .into());
+    }
+    let stats = model.node_stats();
+    for bin in 0..bins {
+        for k in 0..area {
+            let n = &stats[bin * area + k];
+            all.counts[k] += n.s0;
+            for a in 0..2 {
+                all.sums[k][a] += n.e[a];
+                all.sum_squares[k][a] += n.q[a];
+            }
+        }
+    }
+    all.samples = model.samples_learned() as usize;
+    let (mut coarse_rest, mut rest) = (coarse.clone(), all.clone());
+    for s in held_out {
+        coarse_rest.subtract(s);
+        rest.subtract(s);
+    }
+    let noise = noise_from_spread(
+        &coarse_rest.counts,
+        &coarse_rest.sums,
+        &coarse_rest.sum_squares,
+    );
+    let hyper = fit_hyper(
+        coarse_rest.side,
+        coarse_rest.step_px,
+        &coarse_rest.counts,
+        &coarse_rest.sums,
+        noise,
+    )?
+    .hyper;
+    let scored = held_out_rms(&LatticeGp::fit(&rest, Some(hyper))?, held_out);
+    let gp = LatticeGp::fit(&all, Some(hyper))?;
+    let h = gp.hyper();
+    let candidate = Candidate {
+        name: "lattice-gp",
+        loo_rms_px: scored.unwrap_or(f64::INFINITY),
+        parameters: format!(
+            "length_px={:.3};signal_sd_x_px={:.5};signal_sd_y_px={:.5};noise_sd_x_px={:.5};noise_sd_y_px={:.5};step_px={:.3};hyper_step_px={:.3};noise_from_spread={};n={};scored_on={}",
+            h.length_px,
+            h.signal_var_px2[0].sqrt(),
+            h.signal_var_px2[1].sqrt(),
+            h.noise_var_px2[0].sqrt(),
+            h.noise_var_px2[1].sqrt(),
+            all.step_px,
+            coarse.step_px,
+            noise.is_some(),
+            all.samples,
+            held_out.len()
+        ),
+    };
+    Ok((candidate, gp))
 }
 
-/// Pass 2 (module docs): every row gated against `reference` (residual median and robust sigma
-/// per axis in `spread`), the kept ones learned.
-#[allow(clippy::too_many_arguments)]
+/// What pass 2 needs: the model's layout and starting sigma, the gate (reference and residual
+/// spread), which rows are in the reservoir, the reservoir's phase term (`--s-curve`) and
+/// what else to accumulate.
+struct PassTwoSetup<'a> {
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    reference: &'a OnlineGrnn,
+    /// Residual median and robust sigma per axis.
+    spread: [(f64, f64); 2],
+    in_reservoir: &'a [u64],
+    /// The reservoir's backfitted phase term, taken out of every row for the smooth map.
+    reservoir_phase: Option<&'a PhaseModel>,
+    /// `--s-curve` harmonics: the phase term learned from every row's smooth residual.
+    harmonics: Option<usize>,
+    /// Whether to bin the kept rows at [`GP_HYPER_STEP_PX`] for the lattice GP.
+    gp_hyper_stats: bool,
+    /// Most rows of the bounded model's leave-one-out.
+    eval_max: usize,
+}
+
+/// What pass 2 gives: the bounded model of the kept rows, the rows its leave-one-out runs over,
+/// the held-out rows every candidate is scored on, the gate's count, and the phase term and
+/// lattice-GP statistics when asked for.
+struct PassTwo {
+    model: OnlineGrnn,
+    eval: Vec<Sample>,
+    validation: Vec<Sample>,
+    dropped: u64,
+    first_dropped: Vec<RowPlace>,
+    phase: Option<PhaseModel>,
+    gp_hyper_stats: Option<LatticeStats>,
+}
+
+/// Pass 2 (module docs): every row gated against the reference, the kept ones learned. With a
+/// reservoir phase term `s0`, a row's smooth target is `e - s0(phi(x_ref))` (what the gate and
+/// the smooth model see) and the phase term learns `e - m_ref(X)`, the reference's smooth
+/// residual, at the reference position's phase.
 fn pass_two(
     files: &[PathBuf],
     options: &CalibrateOptions,
     progress: &mut Progress,
-    config: OnlineGrnnConfig,
-    sigma_px: f64,
-    reference: &OnlineGrnn,
-    spread: [(f64, f64); 2],
-    in_reservoir: &[u64],
+    setup: &PassTwoSetup,
 ) -> Result<PassTwo, CalibrateError> {
-    let mut model = OnlineGrnn::new(config, sigma_px)?;
-    let mut eval = Reservoir::new(LOO_EVAL_MAX, 0xE7A1);
+    let mut model = OnlineGrnn::new(setup.config, setup.sigma_px)?;
+    let mut phase = setup
+        .harmonics
+        .map(PhaseModel::new)
+        .transpose()
+        .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
+    let mut gp_hyper_stats = if setup.gp_hyper_stats {
+        Some(LatticeStats::new(&options.detector, GP_HYPER_STEP_PX)?)
+    } else {
+        None
+    };
+    let mut eval = Reservoir::new(setup.eval_max, 0xE7A1);
     let mut validation = Reservoir::new(VALIDATION_ROWS, 0x7A11D);
     let mut row = 0u64;
     let mut dropped = 0u64;
@@ -977,12 +1370,19 @@ fn pass_two(
         &options.detector,
         progress,
         "pass 2/2: gate, accumulate",
-        |s, place| {
-            let fit = reference
+        |mut s, place| {
+            let raw = s.error_px;
+            let truth_side = (s.x_meas_px - raw[0], s.y_meas_px - raw[1]);
+            if let Some(s0) = setup.reservoir_phase {
+                let c = s0.estimate(truth_side.0, truth_side.1);
+                s.error_px = [raw[0] - c[0], raw[1] - c[1]];
+            }
+            let fit = setup
+                .reference
                 .estimate(s.x_meas_px, s.y_meas_px, &s.covariates)
                 .unwrap_or([0.0, 0.0]);
             let out = (0..2).any(|k| {
-                let (median, sigma) = spread[k];
+                let (median, sigma) = setup.spread[k];
                 sigma > 0.0 && ((s.error_px[k] - fit[k]) - median).abs() > OUTLIER_MADS * sigma
             });
             if out {
@@ -992,10 +1392,19 @@ fn pass_two(
                 }
             } else {
                 model.learn(&s);
-                let point = [s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]];
-                eval.offer(point);
-                if in_reservoir.binary_search(&row).is_err() {
-                    validation.offer(point);
+                if let Some(phase) = &mut phase {
+                    phase.learn(
+                        truth_side.0,
+                        truth_side.1,
+                        [raw[0] - fit[0], raw[1] - fit[1]],
+                    );
+                }
+                if let Some(stats) = &mut gp_hyper_stats {
+                    stats.add(&s);
+                }
+                eval.offer(s);
+                if setup.in_reservoir.binary_search(&row).is_err() {
+                    validation.offer(s);
                 }
             }
             row += 1;
@@ -1007,19 +1416,22 @@ fn pass_two(
         validation: validation.items,
         dropped,
         first_dropped,
+        phase,
+        gp_hyper_stats,
     })
 }
 
 /// The kernel candidates fitted on the gated reservoir (all of them for `auto`, the one asked
-/// for otherwise, none for `online`), each with its leave-one-out RMS on the reservoir.
+/// for otherwise, none for `online` and `lattice-gp`), each with its leave-one-out RMS on the
+/// reservoir, in the input space of `scale` (eq 16, 22).
 fn kernel_candidates(
     estimator: EstimatorKind,
     gated: &[Sample],
+    scale: InputScale,
     (min_px, max_px): (f64, f64),
     reference_cv: CvPoint,
     gp: &GpOptions,
 ) -> Result<(Vec<Candidate>, Vec<Fitted>), CalibrateError> {
-    let scale = InputScale::POSITION_ONLY;
     let gp_options = GpOptions {
         fit_subsample: gp.fit_subsample.min(GP_HYPERFIT_AT_SCALE),
         max_exact: gp.max_exact.min(GP_EXACT_AT_SCALE),
@@ -1080,8 +1492,7 @@ fn kernel_candidates(
             };
             (vec![subsample(c)], vec![Box::new(gp) as Fitted])
         }
-        EstimatorKind::Online => (Vec::new(), Vec::new()),
-        EstimatorKind::LatticeGp => return Err(ScaleError::NotStreamed("lattice-gp").into()),
+        EstimatorKind::Online | EstimatorKind::LatticeGp => (Vec::new(), Vec::new()),
     };
     Ok(kernel)
 }
@@ -1301,11 +1712,7 @@ mod tests {
         let (step, sigma) = (8.0, 14.0);
         let all = model_of(&samples, step, sigma);
         let lattice = LatticeLoo::new(&all).unwrap();
-        let points: Vec<[f64; 4]> = samples
-            .iter()
-            .map(|s| [s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]])
-            .collect();
-        let loo = lattice.leave_one_out(sigma, &points);
+        let loo = lattice.leave_one_out(sigma, &samples);
         let p = Covariates::default();
         let mut worst: f64 = 0.0;
         for i in (0..samples.len()).step_by(37) {
@@ -1330,6 +1737,97 @@ mod tests {
             worst < 1e-10,
             "leave-one-out differs from refitting by {worst} px"
         );
+    }
+
+    #[test]
+    fn lattice_leave_one_out_with_covariate_bins_equals_refitting_without_the_sample() {
+        // Oracle: the bounded model with CCD-temperature bins rebuilt without sample i, asked
+        // at X_i and its own temperature.
+        let d = Detector::default();
+        let field = ShapeField::new(Shape::Paper, &d, 0.1);
+        let mut rng = SimRng::new(17);
+        let samples: Vec<Sample> = SimulatedSamples::new(&field, &d, 500, 0.02, 6)
+            .map(|mut s| {
+                s.covariates.ccd_temp_c = rng.uniform_in(-15.0, 5.0);
+                s.error_px[0] += 0.004 * (s.covariates.ccd_temp_c + 5.0);
+                s
+            })
+            .collect();
+        let ranges = covariate_ranges(&samples, &[false, true, false]);
+        let scale = InputScale {
+            ccd_px_per_c: 10.0,
+            ..InputScale::POSITION_ONLY
+        };
+        let config = streaming_layout(d, 16.0, scale, ranges);
+        assert!(config.covariate_axes[1].nodes > 2, "{config:?}");
+        let sigma = 25.0;
+        let fit = |data: &[Sample]| {
+            let mut m = OnlineGrnn::new(config, sigma).unwrap();
+            data.iter().for_each(|s| {
+                m.learn(s);
+            });
+            m.refresh();
+            m
+        };
+        let lattice = LatticeLoo::new(&fit(&samples)).unwrap();
+        let loo = lattice.leave_one_out(sigma, &samples);
+        let mut worst: f64 = 0.0;
+        for i in (0..samples.len()).step_by(41) {
+            let mut rest = samples.clone();
+            let s = rest.remove(i);
+            let want = fit(&rest)
+                .estimate(s.x_meas_px, s.y_meas_px, &s.covariates)
+                .unwrap();
+            let got = loo[i].unwrap();
+            worst = worst
+                .max((want[0] - got[0]).abs())
+                .max((want[1] - got[1]).abs());
+        }
+        assert!(
+            worst < 1e-10,
+            "leave-one-out differs from refitting by {worst} px"
+        );
+    }
+
+    #[test]
+    fn the_covariate_layout_stays_within_its_memory_bound() {
+        // Two temperatures over 40 C at 10 px/C on a 2 px lattice would need 2.6 GB; the step
+        // grows until the model fits the bound.
+        let scale = InputScale {
+            ccd_px_per_c: 10.0,
+            optics_px_per_c: 10.0,
+            ..InputScale::POSITION_ONLY
+        };
+        let ranges = [(0.0, 0.0), (-25.0, 15.0), (0.0, 40.0)];
+        let config = streaming_layout(Detector::default(), 2.0, scale, ranges);
+        assert!(config.memory_bytes() <= COVARIATE_MODEL_BYTES);
+        assert!(config.max_grid_step_px > 2.0);
+        let nodes = config.covariate_axes.map(|a| a.nodes);
+        assert_eq!(nodes[0], 1);
+        // The covariate spacing in px (scaled) is at most the spatial step.
+        let spacing = 400.0 / (nodes[1] - 1) as f64;
+        assert!(spacing <= config.max_grid_step_px + 1e-9, "{config:?}");
+        // Position only: the plain layout.
+        let plain = streaming_layout(Detector::default(), 2.0, InputScale::POSITION_ONLY, ranges);
+        assert_eq!(plain, model_config(Detector::default(), 2.0));
+    }
+
+    #[test]
+    fn subtracting_held_out_rows_equals_binning_without_them() {
+        let d = Detector::default();
+        let field = ShapeField::new(Shape::Radial, &d, 0.1);
+        let samples: Vec<Sample> = SimulatedSamples::new(&field, &d, 3_000, 0.02, 8).collect();
+        let mut all = LatticeStats::from_samples(&d, 8.0, &samples).unwrap();
+        let kept = LatticeStats::from_samples(&d, 8.0, &samples[1_000..]).unwrap();
+        samples[..1_000].iter().for_each(|s| all.subtract(s));
+        assert_eq!(all.samples, kept.samples);
+        for k in 0..kept.counts.len() {
+            assert!((all.counts[k] - kept.counts[k]).abs() < 1e-9);
+            for a in 0..2 {
+                assert!((all.sums[k][a] - kept.sums[k][a]).abs() < 1e-9);
+                assert!((all.sum_squares[k][a] - kept.sum_squares[k][a]).abs() < 1e-9);
+            }
+        }
     }
 
     #[test]

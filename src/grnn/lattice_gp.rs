@@ -793,6 +793,32 @@ impl LatticeStats {
         self.samples += 1;
     }
 
+    /// Take out a sample that [`Self::add`] binned (the statistics are sums, so this is exact
+    /// up to rounding): the streaming calibrate's held-out rows. A non-finite sample is ignored.
+    pub fn subtract(&mut self, sample: &Sample) {
+        if !sample.is_finite() {
+            return;
+        }
+        let (ix, tx) = self.locate(sample.x_meas_px);
+        let (iy, ty) = self.locate(sample.y_meas_px);
+        let base = iy * self.side + ix;
+        let e = sample.error_px;
+        for (offset, w) in [
+            (0, (1.0 - tx) * (1.0 - ty)),
+            (1, tx * (1.0 - ty)),
+            (self.side, (1.0 - tx) * ty),
+            (self.side + 1, tx * ty),
+        ] {
+            let k = base + offset;
+            self.counts[k] = (self.counts[k] - w).max(0.0);
+            for (a, v) in e.iter().enumerate() {
+                self.sums[k][a] -= w * v;
+                self.sum_squares[k][a] = (self.sum_squares[k][a] - w * v * v).max(0.0);
+            }
+        }
+        self.samples = self.samples.saturating_sub(1);
+    }
+
     /// Bin every sample.
     pub fn from_samples(
         detector: &Detector,
