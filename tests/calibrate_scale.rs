@@ -9,7 +9,7 @@ use calibrate_support::{stu_hil, write_truth_query};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
+use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::grnn::ErrorEstimator;
 use stu_hil::rng::SimRng;
 
@@ -187,7 +187,14 @@ fn streaming_auto_gates_outliers_and_meets_the_accuracy_bar() {
         .collect();
     assert_eq!(
         names,
-        ["exact", "local-linear", "gp", "gp-trend", "online"],
+        [
+            "exact",
+            "local-linear",
+            "gp",
+            "gp-trend",
+            "lattice-gp",
+            "online"
+        ],
         "{table}"
     );
     assert!(table.contains("scored_on=20000"), "{table}");
@@ -232,5 +239,246 @@ fn streamed_errors_name_file_and_line_and_progress_can_be_forced() {
         "{err}"
     );
     assert!(err.contains("pass 1/2"), "no progress bar: {err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// stu-sim's thermal terms at its default coefficients (`--ccd-shift-px-per-c 0.004,-0.003`,
+/// `--plate-scale-ppm-per-c 10`, `sim/truth.rs`) over 10 deg C orbital swings with the optics
+/// lagging by a ninth of the orbit, on top of the paper shape (0.1 px): the truth of the
+/// thermal runs (as tests/covariate_scales.rs).
+struct Thermal {
+    base: ShapeField,
+}
+
+impl Thermal {
+    const CCD_MEAN_C: f64 = -5.0;
+    const OPTICS_MEAN_C: f64 = 20.0;
+    const SWING_C: f64 = 10.0;
+
+    fn new() -> Self {
+        Self {
+            base: ShapeField::new(Shape::Paper, &Detector::default(), 0.1),
+        }
+    }
+
+    fn offset(&self, x: f64, y: f64, p: &Covariates) -> [f64; 2] {
+        let b = self.base.offset_px(x, y, p);
+        let dt = p.ccd_temp_c - Self::CCD_MEAN_C;
+        let k = 10e-6 * (p.optics_temp_c - Self::OPTICS_MEAN_C);
+        [b[0] + 0.004 * dt + k * x, b[1] - 0.003 * dt + k * y]
+    }
+
+    /// The temperatures at an orbital phase in [0, 1).
+    fn state(phase: f64) -> Covariates {
+        let tau = std::f64::consts::TAU;
+        Covariates {
+            b_v: 0.0,
+            ccd_temp_c: Self::CCD_MEAN_C + Self::SWING_C * (tau * phase).sin(),
+            optics_temp_c: Self::OPTICS_MEAN_C + Self::SWING_C * (tau * (phase - 1.0 / 9.0)).sin(),
+        }
+    }
+
+    /// `n` samples at random positions and orbital phases, 0.02 px noise per axis.
+    fn write_samples(&self, path: &Path, n: usize, seed: u64) {
+        let mut rng = SimRng::new(seed);
+        let mut text =
+            String::from("x_meas_px,y_meas_px,x_ref_px,y_ref_px,ccd_temp_c,optics_temp_c\n");
+        for _ in 0..n {
+            let p = Self::state(rng.uniform());
+            let (x, y) = (rng.uniform_in(-255.0, 255.0), rng.uniform_in(-255.0, 255.0));
+            let f = self.offset(x, y, &p);
+            let (xm, ym) = (
+                x + f[0] + 0.02 * rng.normal(),
+                y + f[1] + 0.02 * rng.normal(),
+            );
+            text.push_str(&format!(
+                "{xm:.6},{ym:.6},{x:.6},{y:.6},{:.4},{:.4}\n",
+                p.ccd_temp_c, p.optics_temp_c
+            ));
+        }
+        std::fs::write(path, text).unwrap();
+    }
+
+    /// Query points at the measured positions of a 15 x 15 grid (inset 24 px) at 8 orbital
+    /// phases; returns the truth offset at each.
+    fn write_query(&self, path: &Path) -> Vec<[f64; 2]> {
+        let mut text = String::from("x_meas_px,y_meas_px,ccd_temp_c,optics_temp_c\n");
+        let mut truth = Vec::new();
+        for phase in 0..8 {
+            let p = Self::state(phase as f64 / 8.0 + 0.03);
+            for iy in 0..15 {
+                for ix in 0..15 {
+                    let (x, y) = (-231.0 + 33.0 * ix as f64, -231.0 + 33.0 * iy as f64);
+                    let f = self.offset(x, y, &p);
+                    text.push_str(&format!(
+                        "{:.9},{:.9},{:.4},{:.4}\n",
+                        x + f[0],
+                        y + f[1],
+                        p.ccd_temp_c,
+                        p.optics_temp_c
+                    ));
+                    truth.push(f);
+                }
+            }
+        }
+        std::fs::write(path, text).unwrap();
+        truth
+    }
+}
+
+/// `calibrate` on `samples` with `args`; returns stderr and the RMS over both axes of the
+/// predictions at `query` against `truth`.
+fn calibrate_scored(
+    dir: &Path,
+    name: &str,
+    samples: &[PathBuf],
+    args: &[&str],
+    query: &Path,
+    truth: &[[f64; 2]],
+) -> (String, f64) {
+    let pred = dir.join(format!("{name}-pred.csv"));
+    let (out, err) = run(stu_hil()
+        .args(["calibrate", "--progress", "never"])
+        .args(args)
+        .arg("--samples")
+        .args(samples)
+        .arg("--export-grid")
+        .arg(dir.join(format!("{name}-grid.csv")))
+        .arg("--query")
+        .arg(query)
+        .arg("--predictions")
+        .arg(&pred));
+    assert!(out.status.success(), "{name}: {err}");
+    let (_, rms) = calibrate_support::score_predictions(&pred, truth);
+    eprintln!("--- {name}: RMS {rms:.5} px against the truth\n{err}");
+    (err, rms)
+}
+
+/// Two files of the thermal run (10 000 rows each) and the query with its truth.
+fn thermal_run(dir: &Path) -> (Vec<PathBuf>, PathBuf, Vec<[f64; 2]>) {
+    let thermal = Thermal::new();
+    let files: Vec<PathBuf> = (0..2).map(|k| dir.join(format!("orbit{k}.csv"))).collect();
+    for (k, f) in files.iter().enumerate() {
+        thermal.write_samples(f, 10_000, 70 + k as u64);
+    }
+    let query = dir.join("query.csv");
+    let truth = thermal.write_query(&query);
+    (files, query, truth)
+}
+
+/// Covariates on the streaming path (eq 22), fixed scales (the documented 10 px/C): a thermal
+/// run of 20 000 rows streamed with the default `auto` (the bounded model with CCD and optics
+/// temperature bins among the candidates), scored against the truth field over the detector
+/// and the orbit; the same data in memory (the exact GRNN of eq 20-21 on every row, the
+/// reference); and the stream without the covariates (scales 0; the bounded model alone, as
+/// every position-only candidate leaves the same thermal part). The oracle is the simulated
+/// truth.
+#[test]
+fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() {
+    let dir = scratch("thermal");
+    let (files, query, truth) = thermal_run(&dir);
+    let (err, stream_rms) = calibrate_scored(
+        &dir,
+        "stream",
+        &files,
+        &["--stream-above", "0"],
+        &query,
+        &truth,
+    );
+    assert!(err.contains("streamed 20000 rows"), "{err}");
+    assert!(
+        err.contains("covariates: ccd_temp_c,optics_temp_c"),
+        "{err}"
+    );
+    assert!(!err.contains("position only"), "{err}");
+    let table = std::fs::read_to_string(dir.join("stream-grid.estimator.csv")).unwrap();
+    let online = table.lines().find(|l| l.starts_with("online,")).unwrap();
+    assert!(!online.contains("covariate_nodes=1x1x1"), "{online}");
+    let (_, memory_rms) = calibrate_scored(
+        &dir,
+        "memory",
+        &files,
+        &["--estimator", "exact"],
+        &query,
+        &truth,
+    );
+    let (_, plain_rms) = calibrate_scored(
+        &dir,
+        "position-only",
+        &files,
+        &[
+            "--stream-above",
+            "0",
+            "--estimator",
+            "online",
+            "--ccd-scale",
+            "0",
+            "--optics-scale",
+            "0",
+        ],
+        &query,
+        &truth,
+    );
+    eprintln!(
+        "thermal, 20 000 rows: streamed {stream_rms:.5} px, in memory (exact) {memory_rms:.5} px, streamed position only {plain_rms:.5} px"
+    );
+    // The stream is within 20% of the in-memory fit (or better: its candidates include the
+    // GP), and the covariates take out the thermal part that position alone cannot
+    // (0.04 px of CCD shift and 0.026 px of plate scale over the orbit).
+    assert!(
+        stream_rms <= 1.2 * memory_rms,
+        "streamed {stream_rms} vs in memory {memory_rms}"
+    );
+    assert!(
+        stream_rms < 0.25 * plain_rms,
+        "streamed {stream_rms} vs position only {plain_rms}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--covariate-scales auto` on the stream: the scales chosen on the reservoir and reported as
+/// the in-memory path reports them, against the in-memory choice on the same data (both with
+/// the exact GRNN's own sigma, scored against the truth).
+#[test]
+fn streamed_auto_covariate_scales_are_chosen_on_the_reservoir_and_match_in_memory() {
+    let dir = scratch("thermal-auto");
+    let (files, query, truth) = thermal_run(&dir);
+    let auto = ["--covariate-scales", "auto", "--estimator", "exact"];
+    let streamed: Vec<&str> = ["--stream-above", "0"]
+        .iter()
+        .chain(&auto)
+        .copied()
+        .collect();
+    let (stream_err, stream_rms) =
+        calibrate_scored(&dir, "stream", &files, &streamed, &query, &truth);
+    let (memory_err, memory_rms) = calibrate_scored(&dir, "memory", &files, &auto, &query, &truth);
+    let scales = |err: &str| -> (f64, f64) {
+        let line = err
+            .lines()
+            .find(|l| l.contains("covariate scales by leave-one-out"))
+            .unwrap_or_else(|| panic!("no scales reported: {err}"));
+        let value = |key: &str| -> f64 {
+            line.split(key)
+                .nth(1)
+                .unwrap()
+                .split_whitespace()
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
+        (value("ccd "), value("optics "))
+    };
+    let (stream_ccd, stream_optics) = scales(&stream_err);
+    let (memory_ccd, memory_optics) = scales(&memory_err);
+    eprintln!(
+        "auto scales: streamed ccd {stream_ccd} optics {stream_optics} px/C, RMS {stream_rms:.5} px; in memory ccd {memory_ccd} optics {memory_optics} px/C, RMS {memory_rms:.5} px"
+    );
+    // Both temperatures matter, so both scales are kept (0 would leave 0.027 px).
+    assert!(stream_ccd > 0.0 && stream_optics > 0.0);
+    assert!(
+        stream_rms <= 1.2 * memory_rms,
+        "streamed {stream_rms} vs in memory {memory_rms}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
