@@ -482,3 +482,96 @@ fn streamed_auto_covariate_scales_are_chosen_on_the_reservoir_and_match_in_memor
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The S-curve on the streaming path (`--s-curve`): `simulate-samples --s-curve-px 0.03`
+/// injects `0.03 sin(2 pi phi)` per axis at the true position's phase; the streamed fit
+/// recovers that amplitude (the oracle: the injected series), writes `GRID.s-curve.csv` and
+/// reports it as the in-memory backfit does.
+#[test]
+fn streamed_s_curve_recovers_the_injected_amplitude() {
+    let dir = scratch("s-curve");
+    let samples = dir.join("s.csv");
+    let out = stu_hil()
+        .args(["simulate-samples", "--shape", "paper", "--noise", "0.02"])
+        .args(["--count", "40000", "--seed", "81", "--s-curve-px", "0.03"])
+        .arg("--out")
+        .arg(&samples)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let grid = dir.join("grid.csv");
+    let (out, err) = run(stu_hil()
+        .args(["calibrate", "--progress", "never", "--stream-above", "0"])
+        .args(["--estimator", "online", "--s-curve", "--samples"])
+        .arg(&samples)
+        .arg("--export-grid")
+        .arg(&grid));
+    eprintln!("{err}");
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("streamed 40000 rows"), "{err}");
+    assert!(
+        err.contains("s-curve (3 harmonics): first harmonic"),
+        "{err}"
+    );
+    let text = std::fs::read_to_string(dir.join("grid.s-curve.csv")).unwrap();
+    let coefficient = |axis: &str, harmonic: &str, column: usize| -> f64 {
+        text.lines()
+            .map(|l| l.split(',').collect::<Vec<_>>())
+            .find(|f| f[0] == axis && f[1] == harmonic)
+            .map_or(0.0, |f| f[column].parse().unwrap())
+    };
+    for axis in ["x", "y"] {
+        let (sin, cos) = (coefficient(axis, "1", 2), coefficient(axis, "1", 3));
+        eprintln!("streamed s-curve {axis}: sin {sin:.5} px, cos {cos:.5} px (injected 0.03, 0)");
+        // The coefficients' noise is 0.02 sqrt(2 / 40 000) = 0.00014 px; the bar is 10 of it.
+        assert!((sin - 0.03).abs() < 0.0015, "{axis}: sin {sin}");
+        assert!(cos.abs() < 0.0015, "{axis}: cos {cos}");
+        for h in ["2", "3"] {
+            let a = coefficient(axis, h, 2).hypot(coefficient(axis, h, 3));
+            assert!(a < 0.0015, "{axis}: harmonic {h} has {a} px");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--estimator lattice-gp` on the streaming path (refused there before): the GP on the
+/// bounded model's node statistics of all the rows, ranked beside the bounded GRNN on the same
+/// held-out rows, and its correction scored against the truth field.
+#[test]
+fn streamed_lattice_gp_is_ranked_on_held_out_rows_and_meets_the_truth() {
+    let dir = scratch("lattice-gp");
+    let samples = dir.join("s.csv");
+    simulate(&samples, 30_000, 91);
+    let detector = Detector::default();
+    let field = ShapeField::new(Shape::Paper, &detector, 0.1);
+    let query = dir.join("query.csv");
+    let truth = write_truth_query(&query, &field, &detector);
+    let (err, rms) = calibrate_scored(
+        &dir,
+        "lattice-gp",
+        std::slice::from_ref(&samples),
+        &["--stream-above", "0", "--estimator", "lattice-gp"],
+        &query,
+        &truth,
+    );
+    assert!(err.contains("streamed 30000 rows"), "{err}");
+    let table = std::fs::read_to_string(dir.join("lattice-gp-grid.estimator.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = table
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    let names: Vec<&str> = rows.iter().map(|r| r[0]).collect();
+    assert_eq!(names, ["lattice-gp", "online"], "{table}");
+    assert!(
+        rows.iter().all(|r| r[3].contains("scored_on=20000")),
+        "{table}"
+    );
+    // The chosen one has the lowest held-out score.
+    let score = |r: &Vec<&str>| r[1].parse::<f64>().unwrap();
+    let chosen = rows.iter().find(|r| r[2] == "1").unwrap();
+    assert!(rows.iter().all(|r| score(chosen) <= score(r)), "{table}");
+    // Issue 2's bar at n = 4 500 is RMS 0.005 px (per axis here); 30 000 rows do far better.
+    assert!(rms < 0.0015, "RMS {rms} px against the truth");
+    let _ = std::fs::remove_dir_all(&dir);
+}
