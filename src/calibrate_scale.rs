@@ -38,10 +38,41 @@
 //! bounded one on all `n` rows. The kernel candidates are fitted on a second thread while
 //! pass 2 reads.
 //!
-//! Covariates are not used at this size (the bounded model is position only here, as
-//! `--estimator online` is); a warning says so. `--save-model` writes the bounded model in the
-//! checkpoint format; models of the same layout merge exactly ([`merge_models`]): the
-//! accumulators are sums over samples.
+//! **Lattice GP** (`lattice-gp`, with `auto` and `--estimator lattice-gp`; beyond the paper,
+//! [`crate::grnn::lattice_gp`]): the GP posterior mean on the bounded model's own lattice from
+//! its node statistics (count, sums, squares, summed over any covariate bins: position only),
+//! with hyperparameters from the marginal likelihood on the kept rows binned at 8 px
+//! ([`GP_HYPER_STEP_PX`]). The statistics are sums, so the held-out rows are subtracted from
+//! both exactly and the GP is scored on them as the kernel candidates are; the one delivered is
+//! solved on all the rows. Its cost is a few solves on a fixed lattice, whatever `n`.
+//!
+//! **Covariates** (eq 22: B-V, CCD and optics temperature as further inputs, scaled to px by
+//! eq 16): the files' covariate columns are read on both passes (all files must carry the
+//! same). A scale set to `auto` is chosen on the reservoir ([`crate::covariate_scales`], as the
+//! in-memory path chooses it on its samples); the kernel candidates use the scales; the
+//! bounded model carries covariate bins as the daemon's live model does: nodes over the
+//! reservoir's range of each covariate with a positive scale, spaced by the lattice step in
+//! scaled units (the kernel of eq 16 is isotropic there; [`streaming_layout`]). The step
+//! follows the bandwidth rate in `d = 2 + covariates` dimensions,
+//! `4 px (10^5 / n)^(1/(d+4))` ([`lattice_step_for_dimension`]); where the bins would take more
+//! than [`COVARIATE_MODEL_BYTES`], step and spacing grow together until they fit, so memory
+//! stays bounded (the sigma floor of 1.5 steps then rises). The exact leave-one-out above
+//! extends to the bins ([`LatticeLoo`]). The exported grid is drawn at the covariates' medians
+//! over the gated reservoir (a uniform sample of the rows; the in-memory path takes the
+//! medians of all its samples).
+//!
+//! **S-curve** (`--s-curve`, [`crate::grnn::phase`]): the gated reservoir is backfitted as in
+//! memory (phase term and smooth map alternated to convergence). Pass 2 then takes that phase
+//! term `s0` out of every row (the smooth targets `e - s0(phi)` that the gate and the bounded
+//! model see) and learns the phase term anew from every kept row's smooth residual against the
+//! reference `e - m_ref(X)` (O(1) normal-equation accumulators), at the reference position's
+//! phase: one more backfitting sweep, over all the rows. The smooth map cannot see a 1 px
+//! period, so the two parts are nearly orthogonal and one sweep suffices (measured in
+//! tests/calibrate_scale.rs against the injected series).
+//!
+//! `--save-model` writes the bounded model in the checkpoint format (with its covariate axes);
+//! models of the same layout merge exactly ([`merge_models`]): the accumulators are sums over
+//! samples.
 
 use crate::atomic_file::write_atomic;
 use crate::calibrate::{
@@ -81,10 +112,12 @@ pub const KERNEL_SUBSAMPLE: usize = 3_000;
 pub const GP_EXACT_AT_SCALE: usize = 2_000;
 /// Most samples of the GP's hyperparameter search at scale.
 pub const GP_HYPERFIT_AT_SCALE: usize = 600;
-/// Most rows the bounded model's leave-one-out error is averaged over.
-pub const LOO_EVAL_MAX: usize = 1_000_000;
+/// Most rows the bounded model's leave-one-out error is averaged over (a uniform subsample:
+/// every sigma is scored on the same rows, so their noise is common to the comparison; the
+/// RMS itself is known to 0.1% there).
+pub const LOO_EVAL_MAX: usize = 250_000;
 /// The same with covariate bins (each row's leave-one-out then reads every bin).
-pub const LOO_EVAL_MAX_COVARIATES: usize = 200_000;
+pub const LOO_EVAL_MAX_COVARIATES: usize = 100_000;
 /// Rows outside the reservoir on which every candidate is scored (the ranking).
 pub const VALIDATION_ROWS: usize = 20_000;
 /// Kernel tails below `exp(-45)` of the peak are left out of the lattice sums (as the bounded

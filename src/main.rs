@@ -199,7 +199,9 @@ struct CalibrateArgs {
     /// Progress bar on stderr: auto (when stderr is a terminal), always or never.
     #[arg(long, default_value = "auto")]
     progress: String,
-    /// Stream the inputs (two passes, bounded memory) above this many rows.
+    /// Stream the inputs (two passes, bounded memory) above this many rows; covariates (with
+    /// fixed or auto scales), --s-curve and every estimator work there too, the lattice GP
+    /// and the bounded model (with covariate bins) on all the rows.
     #[arg(long, default_value_t = stu_hil::calibrate_scale::STREAM_ABOVE_ROWS)]
     stream_above: usize,
     /// Kernel width in px (0.1 to 10000), or `auto`: leave-one-out over 23 values from 200 px
@@ -209,7 +211,8 @@ struct CalibrateArgs {
     /// auto (every candidate ranked by leave-one-out error, the best used), exact (eq 20-21,
     /// the reference), local-linear, gp (Gaussian process), gp-trend (the GP with a Legendre
     /// trend), online (the daemon's model) or lattice-gp (a Gaussian process on the daemon's
-    /// 8 px lattice, any n).
+    /// 8 px lattice, any n; position only). Above --stream-above, auto also ranks online and
+    /// lattice-gp, fitted on all the rows, on the same held-out rows.
     #[arg(long, default_value = "auto")]
     estimator: String,
     /// gp/auto: most samples the GP hyperparameter search uses (a random subsample above).
@@ -550,8 +553,26 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     }
     if let Some(s) = &report.stream {
         eprintln!(
-            "calibrate: streamed {} rows in two passes; gate dropped {} (reservoir of {}: {} dropped); bounded model lattice {:.3} px, leave-one-out over {} rows",
-            s.rows, s.dropped, s.reservoir, s.reservoir_dropped, s.lattice_step_px, s.loo_rows
+            "calibrate: streamed {} rows in two passes; gate dropped {} (reservoir of {}: {} dropped); bounded model lattice {:.3} px{}, leave-one-out over {} rows{}",
+            s.rows,
+            s.dropped,
+            s.reservoir,
+            s.reservoir_dropped,
+            s.lattice_step_px,
+            if s.covariate_nodes.iter().any(|n| *n > 1) {
+                format!(
+                    " x covariate nodes b_v {} ccd {} optics {}",
+                    s.covariate_nodes[0], s.covariate_nodes[1], s.covariate_nodes[2]
+                )
+            } else {
+                String::new()
+            },
+            s.loo_rows,
+            if report.s_curve.is_some() {
+                "; s-curve: backfitted on the reservoir, then learned from every kept row"
+            } else {
+                ""
+            }
         );
     }
     if let Some(path) = &args.save_model {

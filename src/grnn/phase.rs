@@ -556,7 +556,8 @@ impl PhaseModel {
 pub struct Backfit {
     /// The phase term fitted on the last smooth residuals.
     pub model: PhaseModel,
-    /// The smooth map's targets `e_i - s(phi_i)` (px) of the last sweep, for its final fit.
+    /// The smooth map's targets `e_i - s(phi_i)` (px) of the last sweep, for its final fit
+    /// (empty from the streaming calibrate, which never holds the rows).
     pub smooth_targets: Vec<[f64; 2]>,
     /// Sweeps run.
     pub sweeps: usize,
