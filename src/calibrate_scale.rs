@@ -851,7 +851,7 @@ pub const COVARIATE_MODEL_BYTES: usize = 128 << 20;
 const MAX_COVARIATE_NODES: usize = 64;
 /// Lattice step of the node statistics the lattice GP's hyperparameters are fitted on, px (the
 /// daemon's lattice: a few samples per node already at 10^5 rows).
-const GP_HYPER_STEP_PX: f64 = 8.0;
+pub const GP_HYPER_STEP_PX: f64 = 8.0;
 
 /// The lattice step for `n` rows in `d` input dimensions (2 plus the covariates used):
 /// `4 px (10^5 / n)^(1/(d+4))` within 2..8 px, the bandwidth rate of eq 19's form.
