@@ -377,15 +377,39 @@ fn thermal_run(dir: &Path) -> (Vec<PathBuf>, PathBuf, Vec<[f64; 2]>) {
 fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() {
     let dir = scratch("thermal");
     let (files, query, truth) = thermal_run(&dir);
+    let saved = dir.join("stream.ckpt");
+    let save = saved.display().to_string();
     let (err, stream_rms) = calibrate_scored(
         &dir,
         "stream",
         &files,
-        &["--stream-above", "0"],
+        &["--stream-above", "0", "--save-model", &save],
         &query,
         &truth,
     );
     assert!(err.contains("streamed 20000 rows"), "{err}");
+    // `--save-model` keeps the covariate bins (the checkpoint carries the axes): the bounded
+    // model alone, read back, corrects at any temperature of the orbit.
+    let model = load(&saved);
+    let axes = model.config().covariate_axes;
+    assert!(
+        axes[0].nodes == 1 && axes[1].nodes > 2 && axes[2].nodes > 2,
+        "{axes:?}"
+    );
+    let text = std::fs::read_to_string(&query).unwrap();
+    let mut sum = 0.0;
+    for (line, t) in text.lines().skip(1).zip(&truth) {
+        let f: Vec<f64> = line.split(',').map(|v| v.parse().unwrap()).collect();
+        let p = Covariates {
+            b_v: 0.0,
+            ccd_temp_c: f[2],
+            optics_temp_c: f[3],
+        };
+        let e = model.estimate(f[0], f[1], &p).unwrap();
+        sum += (t[0] - e[0]).powi(2) + (t[1] - e[1]).powi(2);
+    }
+    let saved_rms = (sum / (2 * truth.len()) as f64).sqrt();
+    eprintln!("saved bounded model with covariate bins: RMS {saved_rms:.5} px against the truth");
     assert!(
         err.contains("covariates: ccd_temp_c,optics_temp_c"),
         "{err}"
@@ -432,6 +456,10 @@ fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() 
     assert!(
         stream_rms < 0.25 * plain_rms,
         "streamed {stream_rms} vs position only {plain_rms}"
+    );
+    assert!(
+        saved_rms < 0.25 * plain_rms,
+        "saved model {saved_rms} vs position only {plain_rms}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
