@@ -1006,10 +1006,11 @@ pub fn run_streaming(
     )?;
     let config = streaming_layout(options.detector, step, scale, ranges);
     let step = config.max_grid_step_px;
-    // The gate's reference: the same layout, or with covariate bins a coarser one (it only
-    // gates; memory stays that of one model).
+    // The gate's reference: the same layout, or with covariate bins one whose step is its
+    // own sigma's floor (it only gates, at the reservoir's sigma; fewer bins to read per row).
     let reference_config = if scale.uses_covariates() {
-        streaming_layout(options.detector, step.max(8.0), scale, ranges)
+        let coarse = step.max(8.0).max(reference_sigma / 1.5);
+        streaming_layout(options.detector, coarse, scale, ranges)
     } else {
         config
     };
