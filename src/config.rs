@@ -169,6 +169,10 @@ pub struct ModelFile {
     /// Shrink the GRNN's correction too (off: measured worse than not in most nearly-empty
     /// corners, README "Uncertainty").
     pub shrink_grnn: bool,
+    /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
+    /// ([`crate::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a
+    /// prior map is configured, and then in place of `shrink_n_eff`): README "Uncertainty".
+    pub shrink_auto: bool,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -244,6 +248,7 @@ impl Default for ModelFile {
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
             shrink_grnn: false,
+            shrink_auto: true,
         }
     }
 }
@@ -1381,6 +1386,13 @@ mod silent_failure_tests {
             crate::grnn::online::DEFAULT_SHRINK_N_EFF
         );
         assert!(!s.model_file.shrink_grnn);
+        assert!(s.model_file.shrink_auto);
+        assert!(
+            !settings(&format!("{base}shrink_auto = false\n"))
+                .unwrap()
+                .model_file
+                .shrink_auto
+        );
         assert!(
             settings(&format!("{base}shrink_grnn = true\n"))
                 .unwrap()

@@ -1,8 +1,10 @@
 //! Shrinkage of the live correction where the samples are few (issue 11, "Uncertainty that a user
-//! can see"): an emulator run whose corner is obscured (`stu-sim --obscured-corner-px`), learned
-//! through the daemon's pipeline (`stu-hil calibrate-record`, external references from the
-//! truth CSV) into the bounded model, then scored in that corner against the truth CSV of a
-//! second emulator run that sees the corner fully, with and without `model.shrink_n_eff`.
+//! can see"): an emulator run whose corner is obscured (`stu-sim --obscured-corner-px`, 3-4
+//! stars left there), learned through the daemon's pipeline (`stu-hil calibrate-record`,
+//! external references from the truth CSV) into the bounded model, then scored in that corner
+//! against the truth CSV of another emulator run that sees the corner fully, with and without
+//! the empirical-Bayes shrinkage (`model.shrink_auto`); and a run that sees everything, scored
+//! over the whole detector, for what it costs where data are dense.
 
 mod sim_support;
 
@@ -12,7 +14,7 @@ use std::process::Command;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn};
-use stu_hil::grnn::{ErrorEstimator, Sample};
+use stu_hil::grnn::ErrorEstimator;
 
 /// Run the emulator to a recording and its truth CSV.
 fn emulate(dir: &Path, name: &str, distortion: &str, seed: u64, exposures: u64, extra: &[&str]) {
@@ -98,124 +100,101 @@ fn truth_points(path: &Path) -> Vec<(f64, f64, [f64; 2])> {
         .collect()
 }
 
-/// The shrinkage's settings on a copy of a learned model, rebuilt.
+/// A copy of a learned model serving `estimator`, with the empirical-Bayes shrinkage on or off
+/// toward `prior` (or zero), rebuilt.
 fn configured(
     base: &OnlineGrnn,
     estimator: LiveEstimator,
-    n0: f64,
-    grnn: bool,
+    auto: bool,
     prior: Option<&ShapeField>,
 ) -> OnlineGrnn {
     let mut m = base.clone();
     m.set_estimator(estimator);
-    m.set_shrink_n_eff(n0);
-    m.set_shrink_grnn(grnn);
+    let p = Covariates::default();
     match prior {
-        Some(f) => {
-            let p = Covariates::default();
-            m.set_shrink_target(Some(&|x, y| f.offset_px(x, y, &p)));
-        }
+        Some(f) => m.set_shrink_target(Some(&|x, y| f.offset_px(x, y, &p))),
         None => m.set_shrink_target(None),
     }
+    m.set_shrink_auto(auto);
     m.refresh();
     m
 }
 
-/// Seed a model with a prior map on the 8 px lattice, as the daemon does with
-/// `model.prior_grid` (`learn_prior` at `model.prior_weight` per node).
-fn with_prior(base: &OnlineGrnn, prior: &ShapeField, weight: f64) -> OnlineGrnn {
-    let mut m = base.clone();
-    let p = Covariates::default();
-    for i in 0..=64 {
-        for j in 0..=64 {
-            let (x, y) = (-256.0 + 8.0 * i as f64, -256.0 + 8.0 * j as f64);
-            m.learn_prior(
-                &Sample {
-                    x_meas_px: x,
-                    y_meas_px: y,
-                    covariates: p,
-                    error_px: prior.offset_px(x, y, &p),
-                },
-                weight,
-            );
-        }
-    }
-    m
-}
-
 #[test]
-fn shrinkage_toward_a_prior_beats_zero_in_a_nearly_empty_corner_and_spares_dense_data() {
+fn empirical_bayes_shrinkage_toward_a_prior_fixes_a_corner_seen_by_three_stars_and_spares_dense_data(
+) {
     let dir = scratch("shrink");
-    // The scale studied (the default is off: README "Uncertainty").
-    let n0 = 1.0;
     let edge = 100.0; // the obscured corner: x, y > 256 - 156 px
+    let sigma = 10.0;
     for distortion in ["paper", "legendre:7"] {
-        // The learning run: the default slew, the corner reported at 0.3% (a few stars); a
-        // run that sees everything for the cost where data are dense; a third, other seed,
-        // whose truth CSV scores the corner.
-        let obscured = ["--obscured-corner-px", "156", "--obscured-keep", "0.003"];
-        emulate(&dir, "learn", distortion, 4, 3000, &obscured);
-        emulate(&dir, "dense", distortion, 4, 3000, &[]);
-        emulate(&dir, "score", distortion, 11, 1500, &[]);
-        let seen = truth_points(&dir.join("learn.csv"))
-            .iter()
-            .filter(|(x, y, _)| *x > edge && *y > edge)
-            .count();
-        let truth = truth_points(&dir.join("score.csv"));
         let shape = match distortion {
             "paper" => Shape::Paper,
             _ => Shape::parse(distortion).unwrap(),
         };
+        // A prior map 80% of the truth (a ground calibration that is off by a fifth).
         let prior = ShapeField::new(shape, &Detector::default(), 0.08);
-        for sigma in [10.0, 15.0] {
+        for seed in [5, 6] {
+            // The learning run: the default slew, the corner reported at 0.13% (3-4 stars); a
+            // run that sees everything for the cost where data are dense; a third, other seed,
+            // whose truth CSV scores.
+            let obscured = ["--obscured-corner-px", "156", "--obscured-keep", "0.0013"];
+            emulate(&dir, "learn", distortion, seed, 3000, &obscured);
+            emulate(&dir, "dense", distortion, seed, 3000, &[]);
+            emulate(&dir, "score", distortion, seed + 100, 1500, &[]);
+            let seen = truth_points(&dir.join("learn.csv"))
+                .iter()
+                .filter(|(x, y, _)| *x > edge && *y > edge)
+                .count();
+            assert!((1..=6).contains(&seen), "{distortion} {seed}: {seen} stars");
+            let truth = truth_points(&dir.join("score.csv"));
             let (base, dense) = (learn(&dir, "learn", sigma), learn(&dir, "dense", sigma));
-            let ll = LiveEstimator::LocalLinear;
             let corner = |m: &OnlineGrnn| corner_rms(m, &truth, edge).0;
             let whole = |m: &OnlineGrnn| corner_rms(m, &truth, -256.0).0;
-            let (off, on) = (
-                corner(&configured(&base, ll, 0.0, false, None)),
-                corner(&configured(&base, ll, n0, false, None)),
-            );
-            let (dense_off, dense_on) = (
-                whole(&configured(&dense, ll, 0.0, false, None)),
-                whole(&configured(&dense, ll, n0, false, None)),
-            );
-            let g = LiveEstimator::Grnn;
-            let (g_off, g_on) = (
-                corner(&configured(&base, g, n0, false, None)),
-                corner(&configured(&base, g, n0, true, None)),
-            );
-            // A light prior (0.01 samples per 8 px node) that is 80% of the truth: toward it,
-            // not toward zero.
-            let seeded = with_prior(&base, &prior, 0.01);
-            let (p_zero, p_prior) = (
-                corner(&configured(&seeded, ll, n0, false, None)),
-                corner(&configured(&seeded, ll, n0, false, Some(&prior))),
-            );
-            let g_prior = corner(&configured(&seeded, g, n0, true, Some(&prior)));
-            let g_prior_off = corner(&configured(&seeded, g, 0.0, false, None));
-            let p_off = corner(&configured(&seeded, ll, 0.0, false, None));
-            eprintln!("  with the prior, unshrunk: local-linear {p_off:.4}, GRNN {g_prior_off:.4}");
+            for estimator in [LiveEstimator::Grnn, LiveEstimator::LocalLinear] {
+                let name = estimator.name();
+                let off = corner(&configured(&base, estimator, false, None));
+                let shrunk = configured(&base, estimator, true, Some(&prior));
+                let on = corner(&shrunk);
+                let zero = configured(&base, estimator, true, None);
+                let to_zero = corner(&zero);
+                let dense_off = whole(&configured(&dense, estimator, false, None));
+                let dense_prior = whole(&configured(&dense, estimator, true, Some(&prior)));
+                let dense_zero = whole(&configured(&dense, estimator, true, None));
+                eprintln!(
+                    "{distortion} seed {seed}, {seen} stars in the corner, {name}: corner {off:.4} -> \
+                     {on:.4} px toward the prior (n0 {:.1}, {:.2}x), {to_zero:.4} px toward zero \
+                     (n0 {:.1}, {:.2}x); dense run {dense_off:.5} -> {dense_prior:.5} (prior, \
+                     {:.4}x) / {dense_zero:.5} px (zero, {:.4}x)",
+                    shrunk.shrink_auto_n0(),
+                    on / off,
+                    zero.shrink_auto_n0(),
+                    to_zero / off,
+                    dense_prior / dense_off,
+                    dense_zero / dense_off,
+                );
+                // Bars from the measured runs (README "Uncertainty"): toward the prior the
+                // corner's error measured 0.10-0.24x unshrunk; the dense runs 0.997-1.000x.
+                // Toward zero (no prior) it measured 0.41-0.90x here but 1.03-1.28x on seed 4,
+                // so it is shown, not held, and not the default.
+                assert!(on < 0.5 * off, "{distortion} {seed} {name}: {on} vs {off}");
+                assert!(
+                    dense_prior <= 1.02 * dense_off && dense_zero <= 1.02 * dense_off,
+                    "{distortion} {seed} {name}: dense {dense_prior} / {dense_zero} vs {dense_off}"
+                );
+            }
+            // The lattice GP's posterior mean already reverts to its mean where no stars are:
+            // the shrinkage leaves it alone (where its solve failed, the GRNN serves, shrunk).
+            let gp_off = configured(&base, LiveEstimator::LatticeGp, false, None);
+            let gp_on = configured(&base, LiveEstimator::LatticeGp, true, Some(&prior));
             eprintln!(
-                "{distortion}, sigma {sigma} px, {seen} samples in the corner: local-linear {off:.4} -> {on:.4} px \
-                 (dense run {dense_off:.5} -> {dense_on:.5} px); GRNN {g_off:.4} -> {g_on:.4} px if shrunk; \
-                 light prior: local-linear toward zero {p_zero:.4}, toward the prior {p_prior:.4} px, GRNN toward the prior {g_prior:.4} px"
+                "  lattice GP (serving {}): corner {:.4} px unshrunk, {:.4} px with the shrinkage on",
+                gp_on.lattice_estimator().name(),
+                corner(&gp_off),
+                corner(&gp_on)
             );
-            // Bars from the measured runs (README "Uncertainty"). With the local-linear guard the
-            // corner is tame unshrunk, and shrinking toward zero measured 0.93-1.62x unshrunk
-            // (so the default is off): what holds is the prior as the target.
-            assert!(
-                dense_on <= 1.005 * dense_off,
-                "{distortion} {sigma}: {dense_on} vs {dense_off}"
-            );
-            assert!(
-                p_prior < 0.8 * p_zero,
-                "{distortion} {sigma}: {p_prior} vs {p_zero}"
-            );
-            assert!(
-                p_prior <= 1.02 * p_off,
-                "{distortion} {sigma}: toward the prior {p_prior} vs unshrunk {p_off}"
-            );
+            if gp_on.lattice_estimator() == LiveEstimator::LatticeGp {
+                assert_eq!(corner(&gp_on), corner(&gp_off));
+            }
         }
     }
     let _ = std::fs::remove_dir_all(&dir);

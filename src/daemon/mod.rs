@@ -577,22 +577,25 @@ fn initial_model(
 const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
 
 /// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`, toward the
-/// prior map `model.prior_grid` when one is configured, else toward zero).
+/// or the GRNN until the reservoir ranks the candidates; with a prior map `model.prior_grid`,
+/// the empirical-Bayes shrinkage toward it (`model.shrink_auto`, the default), else
+/// `model.shrink_n_eff` toward the prior map or zero).
 fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
     model.set_estimator(match settings.estimator {
         EstimatorMode::Fixed(e) => e,
         EstimatorMode::Auto => LiveEstimator::Grnn,
     });
-    model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
-    model.set_shrink_grnn(settings.model_file.shrink_grnn);
-    match &settings.model_file.prior_grid {
-        Some(path) if settings.model_file.shrink_n_eff > 0.0 => {
+    let m = &settings.model_file;
+    model.set_shrink_n_eff(m.shrink_n_eff);
+    model.set_shrink_grnn(m.shrink_grnn);
+    match &m.prior_grid {
+        Some(path) if m.shrink_n_eff > 0.0 || m.shrink_auto => {
             let grid = DistortionGrid::read_csv(path)?;
             model.set_shrink_target(Some(&|x, y| grid.interpolate(x, y)));
         }
         _ => model.set_shrink_target(None),
     }
+    model.set_shrink_auto(m.shrink_auto && m.prior_grid.is_some());
     Ok(())
 }
 

@@ -72,6 +72,16 @@ pub use refresh::{
 /// for a user with a trusted prior, not a default.
 pub const DEFAULT_SHRINK_N_EFF: f64 = 0.0;
 
+/// Nodes holding at least this many samples (weight) estimate the noise and the signal of the
+/// empirical-Bayes shrinkage ([`OnlineGrnn::set_shrink_auto`]).
+const SHRINK_DENSE_NODE: f64 = 4.0;
+/// Lattice nodes whose GRNN estimate rests on at least this many effective samples estimate the
+/// learned map's scatter about the shrinkage target ([`OnlineGrnn::set_shrink_auto`]).
+const SHRINK_DENSE_N_EFF: f64 = 20.0;
+/// Largest `n0` the empirical-Bayes shrinkage uses (where the learned map is indistinguishable
+/// from its target).
+const SHRINK_MAX_N0: f64 = 1000.0;
+
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
 /// Denominators below this are treated as "no data within reach" and answered exactly.
@@ -420,6 +430,10 @@ pub struct OnlineGrnn {
     shrink_target: Vec<[f64; 2]>,
     /// Whether the GRNN (a weighted mean) is shrunk too ([`OnlineGrnn::set_shrink_grnn`]).
     shrink_grnn: bool,
+    /// Whether the empirical-Bayes shrinkage of [`OnlineGrnn::set_shrink_auto`] is on, and the
+    /// scale `n0 = s^2 / tau^2` the last refresh estimated for it (0 before one).
+    shrink_auto: bool,
+    shrink_auto_n0: f64,
     /// Hyperparameters handed to the lattice GP ([`OnlineGrnn::set_gp_hyper`]); `None`: the
     /// model fits its own.
     gp_hyper: Option<LatticeGpHyper>,
@@ -659,6 +673,8 @@ impl OnlineGrnn {
             shrink_n_eff: 0.0,
             shrink_target: Vec::new(),
             shrink_grnn: false,
+            shrink_auto: false,
+            shrink_auto_n0: 0.0,
             gp_hyper: None,
             gp_mean: Vec::new(),
             gp_weights: Vec::new(),
@@ -780,6 +796,86 @@ impl OnlineGrnn {
         self.shrink_grnn = on;
     }
 
+    /// The empirical-Bayes shrinkage (`model.shrink_n_eff = "auto"`), for the GRNN and the
+    /// local-linear estimate (not the lattice GP, whose posterior mean already reverts to its
+    /// prior mean with hyperparameters fitted by marginal likelihood). The estimate `e` at a
+    /// query is a weighted mean of about `n` noisy samples (`n = min(n_eff, 2 sum K)`, as
+    /// [`Self::set_shrink_n_eff`] counts it); with per-sample noise variance `s^2` and the truth
+    /// scattered about the target `t` (the prior map of [`Self::set_shrink_target`], else zero)
+    /// with variance `tau^2`, the posterior mean is `t + n / (n + n0) (e - t)` with
+    /// `n0 = s^2 / tau^2`. Both variances are estimated from the node statistics at every
+    /// refresh ([`Self::shrink_auto_n0`]): `s^2` from the spread of the samples within the
+    /// nodes, `tau^2` from the node means against the target where nodes are well filled (less
+    /// their own noise). Where a corner holds a few stars, the correction near each is pulled
+    /// toward the target by its noise, and away from them it goes to the target instead of
+    /// carrying a lone star's value across the empty region. Overrides the fixed scale while on.
+    pub fn set_shrink_auto(&mut self, on: bool) {
+        self.shrink_auto = on;
+        self.update_shrink_auto_n0();
+    }
+
+    /// The scale `n0 = s^2 / tau^2` of [`Self::set_shrink_auto`] as the last refresh estimated
+    /// it (0 while off or before any data).
+    pub fn shrink_auto_n0(&self) -> f64 {
+        if self.shrink_auto {
+            self.shrink_auto_n0
+        } else {
+            0.0
+        }
+    }
+
+    /// Estimate `n0 = s^2 / tau^2` for [`Self::set_shrink_auto`] from the node statistics:
+    /// `s^2 = sum (Q - E^2 / S0) / sum (S0 - 1)` pooled over both axes and the nodes holding at
+    /// least [`SHRINK_DENSE_NODE`] samples, and `tau^2` the mean over those nodes of
+    /// `(E / S0 - t)^2 - s^2 / S0` (the node mean's scatter about the target less its noise),
+    /// floored at `s^2 / SHRINK_MAX_N0`. Cost: one pass over the nodes.
+    fn update_shrink_auto_n0(&mut self) {
+        if !self.shrink_auto {
+            return;
+        }
+        let area = self.side * self.side;
+        let dense = || {
+            self.stats
+                .iter()
+                .enumerate()
+                .filter(|(_, n)| n.s0 >= SHRINK_DENSE_NODE)
+        };
+        let (mut spread, mut dof) = (0.0, 0.0);
+        for (_, n) in dense() {
+            for a in 0..2 {
+                spread += (n.q[a] - n.e[a] * n.e[a] / n.s0).max(0.0);
+            }
+            dof += 2.0 * (n.s0 - 1.0);
+        }
+        if dof <= 0.0 {
+            self.shrink_auto_n0 = 0.0;
+            return;
+        }
+        let s2 = spread / dof;
+        let (mut scatter, mut nodes) = (0.0, 0.0);
+        for (k, (l, m)) in self.lattice.iter().zip(&self.moments).enumerate() {
+            let n_eff = if m[5] > 0.0 { m[0] * m[0] / m[5] } else { 0.0 };
+            if n_eff < SHRINK_DENSE_N_EFF || l[2] <= TINY_DENOMINATOR {
+                continue;
+            }
+            let t = self
+                .shrink_target
+                .get(k % area)
+                .copied()
+                .unwrap_or([0.0; 2]);
+            for (a, ta) in t.iter().enumerate() {
+                scatter += (l[a] / l[2] - ta).powi(2) - s2 / n_eff;
+            }
+            nodes += 2.0;
+        }
+        if nodes == 0.0 {
+            self.shrink_auto_n0 = 0.0;
+            return;
+        }
+        let tau2 = (scatter / nodes).max(s2 / SHRINK_MAX_N0);
+        self.shrink_auto_n0 = if s2 > 0.0 { s2 / tau2 } else { 0.0 };
+    }
+
     /// What [`Self::set_shrink_n_eff`] shrinks toward: `Some(prior)` samples the prior map (a
     /// function of the focal-plane position, px, as the daemon's `model.prior_grid` gives) at
     /// the lattice nodes and shrinks toward its bilinear interpolation; `None` shrinks toward
@@ -794,6 +890,7 @@ impl OnlineGrnn {
                 .collect(),
             None => Vec::new(),
         };
+        self.update_shrink_auto_n0();
     }
 
     /// The shrinkage target at a query: the prior map's bilinear interpolation on the lattice,
@@ -996,6 +1093,16 @@ impl OnlineGrnn {
         exp_nonpositive(-exponent / (2.0 * sigma * sigma))
     }
 
+    /// The weight of covariate bin `bin` at a query: 1 when the covariates are off (one bin),
+    /// else [`Self::covariate_weight`] at the lattice's sigma.
+    fn bin_weight(&self, bin: usize, p: &Covariates) -> f64 {
+        if self.bins == 1 {
+            1.0
+        } else {
+            self.covariate_weight(bin, p, self.lattice_sigma_px)
+        }
+    }
+
     /// Bilinear interpolation of a lattice at a query, summed over the covariate bins with
     /// their kernel weights.
     fn interpolate<const N: usize>(
@@ -1011,11 +1118,7 @@ impl OnlineGrnn {
         let area = side * side;
         let mut total = [0.0; N];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             let l = lattice;
             for k in 0..N {
@@ -1041,11 +1144,7 @@ impl OnlineGrnn {
         let step = self.step_px;
         let mut total = [0.0; 3];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             for (offset, w, ox, oy) in [
                 (0, (1.0 - tx) * (1.0 - ty), dx, dy),
@@ -1125,11 +1224,7 @@ impl OnlineGrnn {
             (side + 1, tx * ty),
         ];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             for (offset, w) in corners {
                 let m = &self.moments[base + offset];
@@ -1234,6 +1329,16 @@ impl ErrorEstimator for OnlineGrnn {
             return None;
         }
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
+        if self.shrink_auto {
+            if self.lattice_estimator == LiveEstimator::LatticeGp || self.shrink_auto_n0 <= 0.0 {
+                return Some(e);
+            }
+            let n = self.shrink_count(x_meas_px, y_meas_px, p);
+            let n0 = self.shrink_auto_n0;
+            let keep = n * n / (n * n + n0 * n0);
+            let t = self.shrink_target_at(x_meas_px, y_meas_px);
+            return Some([t[0] + keep * (e[0] - t[0]), t[1] + keep * (e[1] - t[1])]);
+        }
         let shrunk = self.lattice_estimator == LiveEstimator::LocalLinear || self.shrink_grnn;
         if self.shrink_n_eff > 0.0 && shrunk {
             let n = self.shrink_count(x_meas_px, y_meas_px, p);

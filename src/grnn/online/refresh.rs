@@ -526,6 +526,7 @@ impl OnlineGrnn {
         self.lattice_has_data = has_data;
         self.refresh_requested = false;
         self.refresh_counters.installed += 1;
+        self.update_shrink_auto_n0();
         match gp {
             None => {
                 self.gp_mean = Vec::new();
@@ -633,7 +634,7 @@ impl OnlineGrnn {
             if self.bins == 1 {
                 return (mass > TINY_DENOMINATOR).then_some(m);
             }
-            let wc = self.covariate_weight(bin, p, self.lattice_sigma_px) * mass;
+            let wc = self.bin_weight(bin, p) * mass;
             total[0] += wc * m[0];
             total[1] += wc * m[1];
             weight += wc;
