@@ -162,12 +162,13 @@ pub struct ModelFile {
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
     /// fraction (hysteresis).
     pub estimator_margin: f64,
-    /// Shrink the live local-linear correction toward the prior map (or zero) where the
-    /// effective sample count falls below about this many samples; 0 switches it off
-    /// ([`crate::grnn::online::OnlineGrnn::set_shrink_n_eff`]).
+    /// A fixed shrinkage scale: the live local-linear correction is shrunk toward the prior map
+    /// (or zero) where the effective sample count falls below about this many samples; 0
+    /// switches it off ([`crate::grnn::online::OnlineGrnn::set_shrink_n_eff`]). Not used while
+    /// `shrink_auto` acts (a prior map configured).
     pub shrink_n_eff: f64,
-    /// Shrink the GRNN's correction too (off: measured worse than not in most nearly-empty
-    /// corners, README "Uncertainty").
+    /// Apply the fixed scale `shrink_n_eff` to the GRNN's correction too (off: toward zero it
+    /// is not a robust gain, README "The live model beyond the GRNN").
     pub shrink_grnn: bool,
     /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
     /// ([`crate::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a

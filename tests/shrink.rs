@@ -14,7 +14,7 @@ use std::process::Command;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
 use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn};
-use stu_hil::grnn::ErrorEstimator;
+use stu_hil::grnn::{ErrorEstimator, Sample};
 
 /// Run the emulator to a recording and its truth CSV.
 fn emulate(dir: &Path, name: &str, distortion: &str, seed: u64, exposures: u64, extra: &[&str]) {
@@ -120,6 +120,26 @@ fn configured(
     m
 }
 
+/// Seed a model with a prior map on the 8 px lattice, as the daemon does with
+/// `model.prior_grid` (`learn_prior` at `model.prior_weight` per node).
+fn with_prior(base: &OnlineGrnn, prior: &ShapeField, weight: f64) -> OnlineGrnn {
+    let mut m = base.clone();
+    let p = Covariates::default();
+    for i in 0..=64 {
+        for j in 0..=64 {
+            let (x, y) = (-256.0 + 8.0 * i as f64, -256.0 + 8.0 * j as f64);
+            let sample = Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: prior.offset_px(x, y, &p),
+            };
+            m.learn_prior(&sample, weight);
+        }
+    }
+    m
+}
+
 #[test]
 fn empirical_bayes_shrinkage_toward_a_prior_fixes_a_corner_seen_by_three_stars_and_spares_dense_data(
 ) {
@@ -180,6 +200,34 @@ fn empirical_bayes_shrinkage_toward_a_prior_fixes_a_corner_seen_by_three_stars_a
                 assert!(
                     dense_prior <= 1.02 * dense_off && dense_zero <= 1.02 * dense_off,
                     "{distortion} {seed} {name}: dense {dense_prior} / {dense_zero} vs {dense_off}"
+                );
+            }
+            // As the daemon does it: the prior also seeded as pseudo-samples (`model.prior_weight`
+            // 1 per node, the default, and a light 0.01).
+            for (weight, bar) in [(1.0, 0.95), (0.01, 0.8)] {
+                let seeded = with_prior(&base, &prior, weight);
+                let g = LiveEstimator::Grnn;
+                let off = corner(&configured(&seeded, g, false, None));
+                let shrunk = configured(&seeded, g, true, Some(&prior));
+                let on = corner(&shrunk);
+                let dense_seeded = with_prior(&dense, &prior, weight);
+                let dense_off = whole(&configured(&dense_seeded, g, false, None));
+                let dense_on = whole(&configured(&dense_seeded, g, true, Some(&prior)));
+                eprintln!(
+                    "  prior seeded at {weight} per node, grnn: corner {off:.4} -> {on:.4} px (n0 {:.1}, \
+                     {:.2}x); dense run {dense_off:.5} -> {dense_on:.5} px ({:.4}x)",
+                    shrunk.shrink_auto_n0(),
+                    on / off,
+                    dense_on / dense_off
+                );
+                // Measured 0.72-0.92x at 1 per node, 0.55-0.68x at 0.01.
+                assert!(
+                    on < bar * off,
+                    "{distortion} {seed} seeded {weight}: {on} vs {off}"
+                );
+                assert!(
+                    dense_on <= 1.02 * dense_off,
+                    "{distortion} {seed} seeded {weight}: dense {dense_on} vs {dense_off}"
                 );
             }
             // The lattice GP's posterior mean already reverts to its mean where no stars are:

@@ -63,13 +63,11 @@ pub use refresh::{
     Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_MIN_FIT_SAMPLES, GP_REFIT_FACTOR,
 };
 
-/// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
-/// [`OnlineGrnn::set_shrink_n_eff`]): off. On the emulator runs of `tests/shrink.rs`
-/// (nearly-empty corners, sigma 10 and 15 px) a scale of 1 halved the unguarded local-linear
-/// error there, but once the plane is guarded where the data do not span it
-/// ([`super::local_linear`]) the corner is already tame and shrinking toward zero cost 6-62% on
-/// three of four runs (0.93x on the fourth); toward a prior map it is neutral. So it is a tool
-/// for a user with a trusted prior, not a default.
+/// The default fixed shrinkage scale in effective samples (`model.shrink_n_eff`; see
+/// [`OnlineGrnn::set_shrink_n_eff`]): off. Once the local-linear plane is guarded where the
+/// data do not span it ([`super::local_linear`]), a fixed scale toward zero cost 6-62% on three
+/// of four nearly-empty-corner runs of `tests/shrink.rs` (0.93x on the fourth). The daemon's
+/// default with a prior map is the empirical-Bayes scale of [`OnlineGrnn::set_shrink_auto`].
 pub const DEFAULT_SHRINK_N_EFF: f64 = 0.0;
 
 /// Nodes holding at least this many samples (weight) estimate the noise and the signal of the
@@ -1823,6 +1821,66 @@ mod tests {
             });
         }
         out
+    }
+
+    #[test]
+    fn empirical_bayes_scale_is_the_known_noise_over_the_known_signal_variance() {
+        // Samples of a smooth field with Gaussian noise of known variance: n0 = s^2 / tau^2,
+        // tau^2 the field's mean square over the detector (target zero) or the mean square of
+        // its difference from a prior that is 80% of it.
+        use crate::distortion::{DistortionField, Shape, ShapeField};
+        let field = ShapeField::new(Shape::Paper, &Detector::default(), 0.1);
+        let p = Covariates::default();
+        let noise = 0.05;
+        let mut rng = SimRng::new(3);
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 10.0).unwrap();
+        for _ in 0..200_000 {
+            let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+            let f = field.offset_px(x, y, &p);
+            m.learn(&Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: [f[0] + noise * rng.normal(), f[1] + noise * rng.normal()],
+            });
+        }
+        m.refresh();
+        assert_eq!(m.shrink_auto_n0(), 0.0, "off by default");
+        let mean_square = |scale: f64| {
+            let (mut s, mut n) = (0.0, 0.0);
+            for i in 0..=64 {
+                for j in 0..=64 {
+                    let (x, y) = (-256.0 + 8.0 * i as f64, -256.0 + 8.0 * j as f64);
+                    let f = field.offset_px(x, y, &p);
+                    s += (scale * f[0]).powi(2) + (scale * f[1]).powi(2);
+                    n += 2.0;
+                }
+            }
+            s / n
+        };
+        m.set_shrink_auto(true);
+        let want = noise * noise / mean_square(1.0);
+        let got = m.shrink_auto_n0();
+        assert!(
+            (got / want - 1.0).abs() < 0.05,
+            "toward zero: {got} vs {want}"
+        );
+        m.set_shrink_target(Some(&|x, y| field.offset_px(x, y, &p).map(|v| 0.8 * v)));
+        let want = noise * noise / mean_square(0.2);
+        let got = m.shrink_auto_n0();
+        assert!(
+            (got / want - 1.0).abs() < 0.1,
+            "toward the prior: {got} vs {want}"
+        );
+        // The lattice GP is not shrunk (its posterior mean reverts to its own mean).
+        m.set_shrink_target(None);
+        m.set_estimator(LiveEstimator::LatticeGp);
+        m.refresh();
+        if m.lattice_estimator() == LiveEstimator::LatticeGp {
+            let mut off = m.clone();
+            off.set_shrink_auto(false);
+            assert_eq!(m.estimate(10.0, 20.0, &p), off.estimate(10.0, 20.0, &p));
+        }
     }
 
     #[test]
