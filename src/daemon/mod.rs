@@ -1476,6 +1476,45 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_prior_map_turns_the_empirical_bayes_shrinkage_on_unless_switched_off() {
+        // `model.shrink_auto` (default on) acts with `model.prior_grid`, not without one.
+        let dir = std::env::temp_dir().join(format!("stu-hil-shrink-auto-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let grid = dir.join("prior.csv");
+        let nodes = vec![[0.01, -0.02]; 9];
+        std::fs::write(
+            &grid,
+            DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, nodes).to_csv(),
+        )
+        .unwrap();
+        let field = crate::distortion::ShapeField::new(
+            crate::distortion::Shape::Paper,
+            &crate::detector::Detector::default(),
+            0.1,
+        );
+        let samples = field_samples(&field, 20_000, 0.05, 2);
+        let n0 = |model_lines: &str| {
+            let text = format!("[input]\ndevice = \"x\"\n[model]\n{model_lines}");
+            let settings = crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
+                .unwrap()
+                .validate()
+                .unwrap();
+            let mut model = OnlineGrnn::new(settings.model, 10.0).unwrap();
+            configure_live_model(&settings, &mut model).unwrap();
+            samples.iter().for_each(|s| {
+                model.learn(s);
+            });
+            model.refresh();
+            model.shrink_auto_n0()
+        };
+        let prior = format!("prior_grid = \"{}\"\n", grid.display());
+        assert!(n0(&prior) > 0.0);
+        assert_eq!(n0(&format!("{prior}shrink_auto = false\n")), 0.0);
+        assert_eq!(n0(""), 0.0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn the_estimator_switches_only_past_the_margin() {
         use LiveEstimator as E;
         let point = |rms: f64| {
