@@ -172,7 +172,7 @@ pub struct ModelFile {
     pub shrink_grnn: bool,
     /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
     /// ([`crate::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a
-    /// prior map is configured, and then in place of `shrink_n_eff`): README "Uncertainty".
+    /// prior map is configured, and then in place of `shrink_n_eff`): README "The live model beyond the GRNN".
     pub shrink_auto: bool,
 }
 

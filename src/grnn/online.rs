@@ -775,10 +775,11 @@ impl OnlineGrnn {
     /// query (the effective sample count of [`Self::uncertainty`], capped by twice the kernel
     /// mass in reach, which unlike `n_eff` falls inside an empty region) and `n0` this scale: a factor near 1 where many samples are in reach,
     /// falling smoothly to 0 where almost none are. The local-linear plane fitted to a few
-    /// samples, or extrapolated from a corner's edge into it, is what goes wild; the GRNN is a
-    /// weighted mean that never leaves the range of its samples, and shrinking it toward zero
-    /// measured worse than not in most nearly-empty corners (README "Uncertainty";
-    /// `tests/shrink.rs`), so it is left alone by default. A prior seeded with
+    /// samples, or extrapolated from a corner's edge into it, was what went wild before its guard;
+    /// the GRNN is a weighted mean that never leaves the range of its samples, and shrinking it
+    /// toward zero with a fixed scale measured worse than not on corners holding 7 stars, so it
+    /// is left alone by default (with 3-5 stars it carries a lone star's noisy value across the
+    /// corner: [`Self::set_shrink_auto`], README "The live model beyond the GRNN"). A prior seeded with
     /// [`Self::learn_prior`] counts toward `n` with its weight (it is part of what the estimate
     /// rests on): a prior of a few samples' weight per node keeps the factor near 1 and is
     /// itself the shrinkage, while a light prior leaves the factor small where no stars were
@@ -794,19 +795,22 @@ impl OnlineGrnn {
         self.shrink_grnn = on;
     }
 
-    /// The empirical-Bayes shrinkage (`model.shrink_n_eff = "auto"`), for the GRNN and the
-    /// local-linear estimate (not the lattice GP, whose posterior mean already reverts to its
-    /// prior mean with hyperparameters fitted by marginal likelihood). The estimate `e` at a
-    /// query is a weighted mean of about `n` noisy samples (`n = min(n_eff, 2 sum K)`, as
-    /// [`Self::set_shrink_n_eff`] counts it); with per-sample noise variance `s^2` and the truth
-    /// scattered about the target `t` (the prior map of [`Self::set_shrink_target`], else zero)
-    /// with variance `tau^2`, the posterior mean is `t + n / (n + n0) (e - t)` with
-    /// `n0 = s^2 / tau^2`. Both variances are estimated from the node statistics at every
-    /// refresh ([`Self::shrink_auto_n0`]): `s^2` from the spread of the samples within the
-    /// nodes, `tau^2` from the node means against the target where nodes are well filled (less
-    /// their own noise). Where a corner holds a few stars, the correction near each is pulled
-    /// toward the target by its noise, and away from them it goes to the target instead of
-    /// carrying a lone star's value across the empty region. Overrides the fixed scale while on.
+    /// The empirical-Bayes shrinkage (`model.shrink_auto`), for the GRNN and the local-linear
+    /// estimate (not the lattice GP, whose posterior mean already reverts to its prior mean
+    /// with hyperparameters fitted by marginal likelihood). The estimate `e` at a query rests
+    /// on about `n` noisy samples (`n = min(n_eff, 2 sum K)`, as [`Self::set_shrink_n_eff`]
+    /// counts it); with per-sample noise variance `s^2` and the truth scattered about the
+    /// target `t` (the prior map of [`Self::set_shrink_target`], else zero) with variance
+    /// `tau^2`, the posterior mean of a mean of `n` samples is `t + n / (n + n0) (e - t)` with
+    /// `n0 = s^2 / tau^2`. Both variances are estimated at every refresh
+    /// ([`Self::shrink_auto_n0`]); the factor applied is `n^2 / (n^2 + n0^2)`, equal to the
+    /// posterior's at `n = n0` and closer to 1 where `n` is well above `n0` (the exact
+    /// posterior weight cost up to 7% where the data are dense on `tests/shrink.rs`'s
+    /// `legendre:7` runs, `n0` near 27, since the GRNN's error there is not the noise of `n`
+    /// independent samples). Where a corner holds a few stars, the correction near each is
+    /// pulled toward the target by its noise, and away from them it goes to the target instead
+    /// of carrying a lone star's value across the empty region. Overrides the fixed scale while
+    /// on.
     pub fn set_shrink_auto(&mut self, on: bool) {
         self.shrink_auto = on;
         self.update_shrink_auto_n0();
@@ -822,11 +826,13 @@ impl OnlineGrnn {
         }
     }
 
-    /// Estimate `n0 = s^2 / tau^2` for [`Self::set_shrink_auto`] from the node statistics:
-    /// `s^2 = sum (Q - E^2 / S0) / sum (S0 - 1)` pooled over both axes and the nodes holding at
-    /// least [`SHRINK_DENSE_NODE`] samples, and `tau^2` the mean over those nodes of
-    /// `(E / S0 - t)^2 - s^2 / S0` (the node mean's scatter about the target less its noise),
-    /// floored at `s^2 / SHRINK_MAX_N0`. Cost: one pass over the nodes.
+    /// Estimate `n0 = s^2 / tau^2` for [`Self::set_shrink_auto`]: `s^2 = sum (Q - E^2 / S0) /
+    /// sum (S0 - 1)`, the spread within the nodes holding at least [`SHRINK_DENSE_NODE`]
+    /// samples, pooled over both axes (it includes the signal's variation across a node, small
+    /// at the lattice step); `tau^2` the mean over the lattice nodes whose GRNN estimate `g`
+    /// rests on at least [`SHRINK_DENSE_N_EFF`] effective samples of `(g - t)^2 - s^2 / n_eff`
+    /// (the learned map's scatter about the target less its noise), floored at
+    /// `s^2 / SHRINK_MAX_N0`. One pass over the nodes, at every installed refresh.
     fn update_shrink_auto_n0(&mut self) {
         if !self.shrink_auto {
             return;
