@@ -162,13 +162,18 @@ pub struct ModelFile {
     /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
     /// fraction (hysteresis).
     pub estimator_margin: f64,
-    /// Shrink the live local-linear correction toward the prior map (or zero) where the
-    /// effective sample count falls below about this many samples; 0 switches it off
-    /// ([`crate::grnn::online::OnlineGrnn::set_shrink_n_eff`]).
+    /// A fixed shrinkage scale: the live local-linear correction is shrunk toward the prior map
+    /// (or zero) where the effective sample count falls below about this many samples; 0
+    /// switches it off ([`crate::grnn::online::OnlineGrnn::set_shrink_n_eff`]). Not used while
+    /// `shrink_auto` acts (a prior map configured).
     pub shrink_n_eff: f64,
-    /// Shrink the GRNN's correction too (off: measured worse than not in most nearly-empty
-    /// corners, README "Uncertainty").
+    /// Apply the fixed scale `shrink_n_eff` to the GRNN's correction too (off: toward zero it
+    /// is not a robust gain, README "The live model beyond the GRNN").
     pub shrink_grnn: bool,
+    /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
+    /// ([`crate::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a
+    /// prior map is configured, and then in place of `shrink_n_eff`): README "The live model beyond the GRNN".
+    pub shrink_auto: bool,
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -244,6 +249,7 @@ impl Default for ModelFile {
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
             shrink_grnn: false,
+            shrink_auto: true,
         }
     }
 }
@@ -1381,6 +1387,13 @@ mod silent_failure_tests {
             crate::grnn::online::DEFAULT_SHRINK_N_EFF
         );
         assert!(!s.model_file.shrink_grnn);
+        assert!(s.model_file.shrink_auto);
+        assert!(
+            !settings(&format!("{base}shrink_auto = false\n"))
+                .unwrap()
+                .model_file
+                .shrink_auto
+        );
         assert!(
             settings(&format!("{base}shrink_grnn = true\n"))
                 .unwrap()

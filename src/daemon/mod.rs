@@ -577,22 +577,25 @@ fn initial_model(
 const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
 
 /// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`, toward the
-/// prior map `model.prior_grid` when one is configured, else toward zero).
+/// or the GRNN until the reservoir ranks the candidates; with a prior map `model.prior_grid`,
+/// the empirical-Bayes shrinkage toward it (`model.shrink_auto`, the default), else
+/// `model.shrink_n_eff` toward the prior map or zero).
 fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
     model.set_estimator(match settings.estimator {
         EstimatorMode::Fixed(e) => e,
         EstimatorMode::Auto => LiveEstimator::Grnn,
     });
-    model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
-    model.set_shrink_grnn(settings.model_file.shrink_grnn);
-    match &settings.model_file.prior_grid {
-        Some(path) if settings.model_file.shrink_n_eff > 0.0 => {
+    let m = &settings.model_file;
+    model.set_shrink_n_eff(m.shrink_n_eff);
+    model.set_shrink_grnn(m.shrink_grnn);
+    match &m.prior_grid {
+        Some(path) if m.shrink_n_eff > 0.0 || m.shrink_auto => {
             let grid = DistortionGrid::read_csv(path)?;
             model.set_shrink_target(Some(&|x, y| grid.interpolate(x, y)));
         }
         _ => model.set_shrink_target(None),
     }
+    model.set_shrink_auto(m.shrink_auto && m.prior_grid.is_some());
     Ok(())
 }
 
@@ -1471,6 +1474,45 @@ pub async fn run_with_signals(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_prior_map_turns_the_empirical_bayes_shrinkage_on_unless_switched_off() {
+        // `model.shrink_auto` (default on) acts with `model.prior_grid`, not without one.
+        let dir = std::env::temp_dir().join(format!("stu-hil-shrink-auto-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let grid = dir.join("prior.csv");
+        let nodes = vec![[0.01, -0.02]; 9];
+        std::fs::write(
+            &grid,
+            DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, nodes).to_csv(),
+        )
+        .unwrap();
+        let field = crate::distortion::ShapeField::new(
+            crate::distortion::Shape::Paper,
+            &crate::detector::Detector::default(),
+            0.1,
+        );
+        let samples = field_samples(&field, 20_000, 0.05, 2);
+        let n0 = |model_lines: &str| {
+            let text = format!("[input]\ndevice = \"x\"\n[model]\n{model_lines}");
+            let settings = crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
+                .unwrap()
+                .validate()
+                .unwrap();
+            let mut model = OnlineGrnn::new(settings.model, 10.0).unwrap();
+            configure_live_model(&settings, &mut model).unwrap();
+            samples.iter().for_each(|s| {
+                model.learn(s);
+            });
+            model.refresh();
+            model.shrink_auto_n0()
+        };
+        let prior = format!("prior_grid = \"{}\"\n", grid.display());
+        assert!(n0(&prior) > 0.0);
+        assert_eq!(n0(&format!("{prior}shrink_auto = false\n")), 0.0);
+        assert_eq!(n0(""), 0.0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn the_estimator_switches_only_past_the_margin() {

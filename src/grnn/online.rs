@@ -63,14 +63,22 @@ pub use refresh::{
     Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_MIN_FIT_SAMPLES, GP_REFIT_FACTOR,
 };
 
-/// The default shrinkage scale in effective samples (`model.shrink_n_eff`; see
-/// [`OnlineGrnn::set_shrink_n_eff`]): off. On the emulator runs of `tests/shrink.rs`
-/// (nearly-empty corners, sigma 10 and 15 px) a scale of 1 halved the unguarded local-linear
-/// error there, but once the plane is guarded where the data do not span it
-/// ([`super::local_linear`]) the corner is already tame and shrinking toward zero cost 6-62% on
-/// three of four runs (0.93x on the fourth); toward a prior map it is neutral. So it is a tool
-/// for a user with a trusted prior, not a default.
+/// The default fixed shrinkage scale in effective samples (`model.shrink_n_eff`; see
+/// [`OnlineGrnn::set_shrink_n_eff`]): off. Once the local-linear plane is guarded where the
+/// data do not span it ([`super::local_linear`]), a fixed scale toward zero cost 6-62% on three
+/// of four nearly-empty-corner runs of `tests/shrink.rs` (0.93x on the fourth). The daemon's
+/// default with a prior map is the empirical-Bayes scale of [`OnlineGrnn::set_shrink_auto`].
 pub const DEFAULT_SHRINK_N_EFF: f64 = 0.0;
+
+/// Nodes holding at least this many samples (weight) estimate the noise and the signal of the
+/// empirical-Bayes shrinkage ([`OnlineGrnn::set_shrink_auto`]).
+const SHRINK_DENSE_NODE: f64 = 4.0;
+/// Lattice nodes whose GRNN estimate rests on at least this many effective samples estimate the
+/// learned map's scatter about the shrinkage target ([`OnlineGrnn::set_shrink_auto`]).
+const SHRINK_DENSE_N_EFF: f64 = 20.0;
+/// Largest `n0` the empirical-Bayes shrinkage uses (where the learned map is indistinguishable
+/// from its target).
+const SHRINK_MAX_N0: f64 = 1000.0;
 
 /// Kernel tails below `exp(-45)` (3e-20) of the peak are left out of the lattice sums.
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
@@ -420,6 +428,10 @@ pub struct OnlineGrnn {
     shrink_target: Vec<[f64; 2]>,
     /// Whether the GRNN (a weighted mean) is shrunk too ([`OnlineGrnn::set_shrink_grnn`]).
     shrink_grnn: bool,
+    /// Whether the empirical-Bayes shrinkage of [`OnlineGrnn::set_shrink_auto`] is on, and the
+    /// scale `n0 = s^2 / tau^2` the last refresh estimated for it (0 before one).
+    shrink_auto: bool,
+    shrink_auto_n0: f64,
     /// Hyperparameters handed to the lattice GP ([`OnlineGrnn::set_gp_hyper`]); `None`: the
     /// model fits its own.
     gp_hyper: Option<LatticeGpHyper>,
@@ -659,6 +671,8 @@ impl OnlineGrnn {
             shrink_n_eff: 0.0,
             shrink_target: Vec::new(),
             shrink_grnn: false,
+            shrink_auto: false,
+            shrink_auto_n0: 0.0,
             gp_hyper: None,
             gp_mean: Vec::new(),
             gp_weights: Vec::new(),
@@ -761,10 +775,11 @@ impl OnlineGrnn {
     /// query (the effective sample count of [`Self::uncertainty`], capped by twice the kernel
     /// mass in reach, which unlike `n_eff` falls inside an empty region) and `n0` this scale: a factor near 1 where many samples are in reach,
     /// falling smoothly to 0 where almost none are. The local-linear plane fitted to a few
-    /// samples, or extrapolated from a corner's edge into it, is what goes wild; the GRNN is a
-    /// weighted mean that never leaves the range of its samples, and shrinking it toward zero
-    /// measured worse than not in most nearly-empty corners (README "Uncertainty";
-    /// `tests/shrink.rs`), so it is left alone by default. A prior seeded with
+    /// samples, or extrapolated from a corner's edge into it, was what went wild before its guard;
+    /// the GRNN is a weighted mean that never leaves the range of its samples, and shrinking it
+    /// toward zero with a fixed scale measured worse than not on corners holding 7 stars, so it
+    /// is left alone by default (with 3-5 stars it carries a lone star's noisy value across the
+    /// corner: [`Self::set_shrink_auto`], README "The live model beyond the GRNN"). A prior seeded with
     /// [`Self::learn_prior`] counts toward `n` with its weight (it is part of what the estimate
     /// rests on): a prior of a few samples' weight per node keeps the factor near 1 and is
     /// itself the shrinkage, while a light prior leaves the factor small where no stars were
@@ -778,6 +793,91 @@ impl OnlineGrnn {
     /// default: see there).
     pub fn set_shrink_grnn(&mut self, on: bool) {
         self.shrink_grnn = on;
+    }
+
+    /// The empirical-Bayes shrinkage (`model.shrink_auto`), for the GRNN and the local-linear
+    /// estimate (not the lattice GP, whose posterior mean already reverts to its prior mean
+    /// with hyperparameters fitted by marginal likelihood). The estimate `e` at a query rests
+    /// on about `n` noisy samples (`n = min(n_eff, 2 sum K)`, as [`Self::set_shrink_n_eff`]
+    /// counts it); with per-sample noise variance `s^2` and the truth scattered about the
+    /// target `t` (the prior map of [`Self::set_shrink_target`], else zero) with variance
+    /// `tau^2`, the posterior mean of a mean of `n` samples is `t + n / (n + n0) (e - t)` with
+    /// `n0 = s^2 / tau^2`. Both variances are estimated at every refresh
+    /// ([`Self::shrink_auto_n0`]); the factor applied is `n^2 / (n^2 + n0^2)`, equal to the
+    /// posterior's at `n = n0` and closer to 1 where `n` is well above `n0` (the exact
+    /// posterior weight cost up to 7% where the data are dense on `tests/shrink.rs`'s
+    /// `legendre:7` runs, `n0` near 27, since the GRNN's error there is not the noise of `n`
+    /// independent samples). Where a corner holds a few stars, the correction near each is
+    /// pulled toward the target by its noise, and away from them it goes to the target instead
+    /// of carrying a lone star's value across the empty region. Overrides the fixed scale while
+    /// on.
+    pub fn set_shrink_auto(&mut self, on: bool) {
+        self.shrink_auto = on;
+        self.update_shrink_auto_n0();
+    }
+
+    /// The scale `n0 = s^2 / tau^2` of [`Self::set_shrink_auto`] as the last refresh estimated
+    /// it (0 while off or before any data).
+    pub fn shrink_auto_n0(&self) -> f64 {
+        if self.shrink_auto {
+            self.shrink_auto_n0
+        } else {
+            0.0
+        }
+    }
+
+    /// Estimate `n0 = s^2 / tau^2` for [`Self::set_shrink_auto`]: `s^2 = sum (Q - E^2 / S0) /
+    /// sum (S0 - 1)`, the spread within the nodes holding at least [`SHRINK_DENSE_NODE`]
+    /// samples, pooled over both axes (it includes the signal's variation across a node, small
+    /// at the lattice step); `tau^2` the mean over the lattice nodes whose GRNN estimate `g`
+    /// rests on at least [`SHRINK_DENSE_N_EFF`] effective samples of `(g - t)^2 - s^2 / n_eff`
+    /// (the learned map's scatter about the target less its noise), floored at
+    /// `s^2 / SHRINK_MAX_N0`. One pass over the nodes, at every installed refresh.
+    fn update_shrink_auto_n0(&mut self) {
+        if !self.shrink_auto {
+            return;
+        }
+        let area = self.side * self.side;
+        let dense = || {
+            self.stats
+                .iter()
+                .enumerate()
+                .filter(|(_, n)| n.s0 >= SHRINK_DENSE_NODE)
+        };
+        let (mut spread, mut dof) = (0.0, 0.0);
+        for (_, n) in dense() {
+            for a in 0..2 {
+                spread += (n.q[a] - n.e[a] * n.e[a] / n.s0).max(0.0);
+            }
+            dof += 2.0 * (n.s0 - 1.0);
+        }
+        if dof <= 0.0 {
+            self.shrink_auto_n0 = 0.0;
+            return;
+        }
+        let s2 = spread / dof;
+        let (mut scatter, mut nodes) = (0.0, 0.0);
+        for (k, (l, m)) in self.lattice.iter().zip(&self.moments).enumerate() {
+            let n_eff = if m[5] > 0.0 { m[0] * m[0] / m[5] } else { 0.0 };
+            if n_eff < SHRINK_DENSE_N_EFF || l[2] <= TINY_DENOMINATOR {
+                continue;
+            }
+            let t = self
+                .shrink_target
+                .get(k % area)
+                .copied()
+                .unwrap_or([0.0; 2]);
+            for (a, ta) in t.iter().enumerate() {
+                scatter += (l[a] / l[2] - ta).powi(2) - s2 / n_eff;
+            }
+            nodes += 2.0;
+        }
+        if nodes == 0.0 {
+            self.shrink_auto_n0 = 0.0;
+            return;
+        }
+        let tau2 = (scatter / nodes).max(s2 / SHRINK_MAX_N0);
+        self.shrink_auto_n0 = if s2 > 0.0 { s2 / tau2 } else { 0.0 };
     }
 
     /// What [`Self::set_shrink_n_eff`] shrinks toward: `Some(prior)` samples the prior map (a
@@ -794,6 +894,7 @@ impl OnlineGrnn {
                 .collect(),
             None => Vec::new(),
         };
+        self.update_shrink_auto_n0();
     }
 
     /// The shrinkage target at a query: the prior map's bilinear interpolation on the lattice,
@@ -996,6 +1097,16 @@ impl OnlineGrnn {
         exp_nonpositive(-exponent / (2.0 * sigma * sigma))
     }
 
+    /// The weight of covariate bin `bin` at a query: 1 when the covariates are off (one bin),
+    /// else [`Self::covariate_weight`] at the lattice's sigma.
+    fn bin_weight(&self, bin: usize, p: &Covariates) -> f64 {
+        if self.bins == 1 {
+            1.0
+        } else {
+            self.covariate_weight(bin, p, self.lattice_sigma_px)
+        }
+    }
+
     /// Bilinear interpolation of a lattice at a query, summed over the covariate bins with
     /// their kernel weights.
     fn interpolate<const N: usize>(
@@ -1011,11 +1122,7 @@ impl OnlineGrnn {
         let area = side * side;
         let mut total = [0.0; N];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             let l = lattice;
             for k in 0..N {
@@ -1041,11 +1148,7 @@ impl OnlineGrnn {
         let step = self.step_px;
         let mut total = [0.0; 3];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             for (offset, w, ox, oy) in [
                 (0, (1.0 - tx) * (1.0 - ty), dx, dy),
@@ -1125,11 +1228,7 @@ impl OnlineGrnn {
             (side + 1, tx * ty),
         ];
         for bin in 0..self.bins {
-            let wc = if self.bins == 1 {
-                1.0
-            } else {
-                self.covariate_weight(bin, p, self.lattice_sigma_px)
-            };
+            let wc = self.bin_weight(bin, p);
             let base = bin * area + iy * side + ix;
             for (offset, w) in corners {
                 let m = &self.moments[base + offset];
@@ -1234,6 +1333,16 @@ impl ErrorEstimator for OnlineGrnn {
             return None;
         }
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
+        if self.shrink_auto {
+            if self.lattice_estimator == LiveEstimator::LatticeGp || self.shrink_auto_n0 <= 0.0 {
+                return Some(e);
+            }
+            let n = self.shrink_count(x_meas_px, y_meas_px, p);
+            let n0 = self.shrink_auto_n0;
+            let keep = n * n / (n * n + n0 * n0);
+            let t = self.shrink_target_at(x_meas_px, y_meas_px);
+            return Some([t[0] + keep * (e[0] - t[0]), t[1] + keep * (e[1] - t[1])]);
+        }
         let shrunk = self.lattice_estimator == LiveEstimator::LocalLinear || self.shrink_grnn;
         if self.shrink_n_eff > 0.0 && shrunk {
             let n = self.shrink_count(x_meas_px, y_meas_px, p);
@@ -1718,6 +1827,66 @@ mod tests {
             });
         }
         out
+    }
+
+    #[test]
+    fn empirical_bayes_scale_is_the_known_noise_over_the_known_signal_variance() {
+        // Samples of a smooth field with Gaussian noise of known variance: n0 = s^2 / tau^2,
+        // tau^2 the field's mean square over the detector (target zero) or the mean square of
+        // its difference from a prior that is 80% of it.
+        use crate::distortion::{DistortionField, Shape, ShapeField};
+        let field = ShapeField::new(Shape::Paper, &Detector::default(), 0.1);
+        let p = Covariates::default();
+        let noise = 0.05;
+        let mut rng = SimRng::new(3);
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 10.0).unwrap();
+        for _ in 0..200_000 {
+            let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+            let f = field.offset_px(x, y, &p);
+            m.learn(&Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: [f[0] + noise * rng.normal(), f[1] + noise * rng.normal()],
+            });
+        }
+        m.refresh();
+        assert_eq!(m.shrink_auto_n0(), 0.0, "off by default");
+        let mean_square = |scale: f64| {
+            let (mut s, mut n) = (0.0, 0.0);
+            for i in 0..=64 {
+                for j in 0..=64 {
+                    let (x, y) = (-256.0 + 8.0 * i as f64, -256.0 + 8.0 * j as f64);
+                    let f = field.offset_px(x, y, &p);
+                    s += (scale * f[0]).powi(2) + (scale * f[1]).powi(2);
+                    n += 2.0;
+                }
+            }
+            s / n
+        };
+        m.set_shrink_auto(true);
+        let want = noise * noise / mean_square(1.0);
+        let got = m.shrink_auto_n0();
+        assert!(
+            (got / want - 1.0).abs() < 0.05,
+            "toward zero: {got} vs {want}"
+        );
+        m.set_shrink_target(Some(&|x, y| field.offset_px(x, y, &p).map(|v| 0.8 * v)));
+        let want = noise * noise / mean_square(0.2);
+        let got = m.shrink_auto_n0();
+        assert!(
+            (got / want - 1.0).abs() < 0.1,
+            "toward the prior: {got} vs {want}"
+        );
+        // The lattice GP is not shrunk (its posterior mean reverts to its own mean).
+        m.set_shrink_target(None);
+        m.set_estimator(LiveEstimator::LatticeGp);
+        m.refresh();
+        if m.lattice_estimator() == LiveEstimator::LatticeGp {
+            let mut off = m.clone();
+            off.set_shrink_auto(false);
+            assert_eq!(m.estimate(10.0, 20.0, &p), off.estimate(10.0, 20.0, &p));
+        }
     }
 
     #[test]
