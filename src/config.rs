@@ -155,12 +155,15 @@ pub struct ModelFile {
     /// Harmonics per axis of the S-curve series (1 ..= 8).
     pub s_curve_harmonics: usize,
     /// Which estimate the live model serves: `auto` (the default: the GRNN until the reservoir
-    /// ranks the candidates by leave-one-out, then the best, switching only past
-    /// `estimator_margin`), or a fixed `grnn`, `local-linear` or `lattice-gp` (the GP posterior
-    /// mean on the model lattice).
+    /// ranks the candidates by their cross-validated errors, then a better one where the
+    /// evidence reaches `estimator_switch_z` and `estimator_margin`), or a fixed `grnn`,
+    /// `local-linear` or `lattice-gp` (the GP posterior mean on the model lattice).
     pub estimator: String,
-    /// `auto` switches estimator only when another's leave-one-out RMS is lower by this
-    /// fraction (hysteresis).
+    /// `auto` switches estimator only when another's paired gain in cross-validated squared
+    /// error over the current one is at least this many standard errors (hysteresis:
+    /// [`crate::daemon::ranking`]).
+    pub estimator_switch_z: f64,
+    /// ... and its cross-validated RMS is also lower by this fraction (0: the `z` rule alone).
     pub estimator_margin: f64,
     /// Shrink the live local-linear correction toward the prior map (or zero) where the
     /// effective sample count falls below about this many samples; 0 switches it off
@@ -241,6 +244,7 @@ impl Default for ModelFile {
             s_curve: false,
             s_curve_harmonics: crate::grnn::phase::DEFAULT_HARMONICS,
             estimator: "auto".into(),
+            estimator_switch_z: crate::grnn::online::DEFAULT_ESTIMATOR_SWITCH_Z,
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
             shrink_grnn: false,
@@ -916,6 +920,15 @@ impl ConfigFile {
                 ),
             ));
         }
+        if !(m.estimator_switch_z.is_finite() && m.estimator_switch_z >= 0.0) {
+            return Err(key_error(
+                "model.estimator_switch_z",
+                format!(
+                    "{} must be a non-negative number of standard errors",
+                    m.estimator_switch_z
+                ),
+            ));
+        }
         if !(m.shrink_n_eff.is_finite() && m.shrink_n_eff >= 0.0) {
             return Err(key_error(
                 "model.shrink_n_eff",
@@ -1400,6 +1413,8 @@ mod silent_failure_tests {
             ("estimator_margin = 1.0", "model.estimator_margin:"),
             ("estimator_margin = -0.1", "model.estimator_margin:"),
             ("estimator_margin = nan", "model.estimator_margin:"),
+            ("estimator_switch_z = -1", "model.estimator_switch_z:"),
+            ("estimator_switch_z = inf", "model.estimator_switch_z:"),
             ("shrink_n_eff = -1", "model.shrink_n_eff:"),
             ("shrink_n_eff = inf", "model.shrink_n_eff:"),
         ] {
@@ -1407,6 +1422,17 @@ mod silent_failure_tests {
             assert!(err.starts_with(key), "{line}: {err}");
         }
         assert!(settings(&format!("{base}shrink_n_eff = 0\nestimator_margin = 0\n")).is_ok());
+        let s = settings(&format!(
+            "{base}estimator_switch_z = 0\nestimator_margin = 0.02\n"
+        ))
+        .unwrap();
+        assert_eq!(
+            (
+                s.model_file.estimator_switch_z,
+                s.model_file.estimator_margin
+            ),
+            (0.0, 0.02)
+        );
     }
 
     #[test]

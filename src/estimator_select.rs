@@ -10,6 +10,9 @@
 //!   the trend's degree by PRESS, its leave-one-out residuals in closed form (Dubrule 1983).
 //!
 //! The candidate with the lowest leave-one-out RMS is used.
+//!
+//! [`paired_gain`] compares two candidates sample by sample on the same data, with a standard
+//! error (the daemon's `model.estimator = auto` switches on it: [`crate::daemon`]).
 
 use crate::grnn::exact::ExactGrnn;
 use crate::grnn::gp::{GaussianProcess, GpError, GpOptions};
@@ -183,4 +186,102 @@ pub fn select(
         selection: all.selection,
         grnn_cv: all.grnn_cv,
     }))
+}
+
+/// How much better a candidate estimator predicts than the current one on the same samples:
+/// the paired difference of their cross-validated squared errors. Two scores on the same noisy
+/// targets share the noise, so their difference is far better determined than either score
+/// (the noise variance cancels in `e_a^2 - e_b^2` but not in `e_a^2`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairedGain {
+    /// Mean over samples of `|e_current|^2 - |e_candidate|^2` (both axes summed), px^2:
+    /// positive where the candidate predicts the held-out targets better.
+    pub mean_px2: f64,
+    /// The mean's standard error, px^2, robust to correlation within each cluster of every
+    /// clustering given (multiway clustering, Cameron, Gelbach and Miller 2011).
+    pub se_px2: f64,
+    /// Samples paired (both errors finite).
+    pub samples: usize,
+}
+
+impl PairedGain {
+    /// The gain in standard errors; with a standard error of 0 (errors that differ by a
+    /// constant), infinite of the gain's sign, or 0 for identical errors.
+    pub fn z(&self) -> f64 {
+        if self.se_px2 > 0.0 {
+            self.mean_px2 / self.se_px2
+        } else if self.mean_px2 == 0.0 {
+            0.0
+        } else {
+            f64::INFINITY.copysign(self.mean_px2)
+        }
+    }
+}
+
+/// The paired gain of `candidate` over `current` (per-sample squared errors, same samples in
+/// the same order), with a standard error that allows any correlation inside a cluster of each
+/// clustering in `clusterings` (one key per sample each, e.g. the exposure a sample came from and
+/// the detector block it lies in: errors of one exposure share its reference attitude's error, and
+/// cross-validated errors of neighbouring samples share the noise of the samples both predictions
+/// rest on). Without clusterings the samples are taken as independent. The variance is the
+/// inclusion-exclusion over the clusterings of the one-way cluster-robust variances (clusters by
+/// the tuple of keys of each subset of the clusterings), each with the small-sample factor
+/// `G / (G - 1)`; where that sum is not positive, the largest one-way variance. `None` with fewer
+/// than 2 paired samples.
+pub fn paired_gain(
+    current: &[f64],
+    candidate: &[f64],
+    clusterings: &[&[u64]],
+) -> Option<PairedGain> {
+    let paired: Vec<usize> = (0..current.len().min(candidate.len()))
+        .filter(|&i| current[i].is_finite() && candidate[i].is_finite())
+        .collect();
+    let n = paired.len();
+    if n < 2 {
+        return None;
+    }
+    let d: Vec<f64> = paired.iter().map(|&i| current[i] - candidate[i]).collect();
+    let mean = d.iter().sum::<f64>() / n as f64;
+    // The variance of the mean with clusters keyed by `key(k)` (k indexes `paired`).
+    let clustered = |key: &dyn Fn(usize) -> Vec<u64>| -> f64 {
+        let mut sums: std::collections::HashMap<Vec<u64>, f64> = std::collections::HashMap::new();
+        for (k, dk) in d.iter().enumerate() {
+            *sums.entry(key(k)).or_insert(0.0) += dk - mean;
+        }
+        let g = sums.len() as f64;
+        if g < 2.0 {
+            return f64::NAN;
+        }
+        g / (g - 1.0) * sums.values().map(|s| s * s).sum::<f64>() / (n * n) as f64
+    };
+    let ways = clusterings.len().min(16);
+    let variance = if ways == 0 {
+        clustered(&|k| vec![k as u64])
+    } else {
+        let mut total = 0.0;
+        let mut one_way_max = f64::NAN;
+        for subset in 1u32..(1 << ways) {
+            let members: Vec<usize> = (0..ways).filter(|w| subset & (1 << w) != 0).collect();
+            let v = clustered(&|k| {
+                members
+                    .iter()
+                    .map(|&w| clusterings[w].get(paired[k]).copied().unwrap_or(u64::MAX))
+                    .collect()
+            });
+            if members.len() == 1 {
+                one_way_max = one_way_max.max(v);
+            }
+            total += if members.len() % 2 == 1 { v } else { -v };
+        }
+        if total > 0.0 {
+            total
+        } else {
+            one_way_max
+        }
+    };
+    Some(PairedGain {
+        mean_px2: mean,
+        se_px2: variance.max(0.0).sqrt(),
+        samples: n,
+    })
 }

@@ -176,7 +176,8 @@ fn learn_over_pty(
         dir.join("model.ckpt").display().to_string(),
     ];
     daemon_args.extend(daemon_extra.iter().cloned());
-    let mut daemon = Daemon::run(&daemon_args, None);
+    let log = dir.join("daemon.log");
+    let mut daemon = Daemon::run(&daemon_args, Some(&log));
     let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
         p.last()
             .is_some_and(|a| u64::from(a.counter) + 1 >= exposures)
@@ -197,6 +198,11 @@ fn learn_over_pty(
     let (rms_d, rms_r, att_unc, att_cor) =
         score(&truth, &dir.join("corrected.csv"), &packets, exposures / 2);
     eprintln!("{name}: distortion RMS {rms_d:.4} px -> residual {rms_r:.4} px; cross-boresight attitude {att_unc:.3}\" -> {att_cor:.3}\"");
+    // Which estimator `auto` chose, and on what evidence (the daemon's log).
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    for line in log_text.lines().filter(|l| l.contains("estimator:")) {
+        eprintln!("{name}: {}", line.split("INFO ").nth(1).unwrap_or(line));
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Learned {
         rms_d,

@@ -20,6 +20,7 @@ mod background_refresh;
 pub mod input;
 pub mod metrics;
 pub mod output;
+pub(crate) mod ranking;
 pub mod signals;
 mod telecommand;
 
@@ -29,11 +30,9 @@ use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
-use crate::grnn::exact::ExactGrnn;
-use crate::grnn::local_linear::cross_validate_local_linear;
 use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn};
 use crate::grnn::phase::{s_curve_path, PhaseModel};
-use crate::grnn::sigma::{cross_validate_on, scheduled_sigma, CvPoint};
+use crate::grnn::sigma::{scheduled_sigma, CvPoint};
 use crate::grnn::Sample;
 use crate::pipeline::{
     CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
@@ -45,6 +44,7 @@ use output::{
     attitude_packet, attitude_v2_packet, centroids_packet, corrected_exposure_message,
     CorrectedLog, InlineItem, LearningState, RelayCounters, UdpForwarder,
 };
+use ranking::{Ranking, SwitchRule, CANDIDATES};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
 use std::sync::Arc;
@@ -124,156 +124,34 @@ pub struct RunSummary {
 
 /// Chooses sigma as samples accumulate: fixed, the eq 19 schedule, or leave-one-out on a
 /// reservoir of learned samples, scaled to the number learned; and, with `model.estimator =
-/// auto`, the estimator the live model serves, ranked by the same leave-one-out error.
+/// auto`, the estimator the live model serves, ranked on the same reservoir ([`ranking`]).
 struct SigmaTuner {
     mode: SigmaMode,
     estimator_mode: EstimatorMode,
-    /// Hysteresis of the estimator choice (`model.estimator_margin`).
-    margin: f64,
+    /// When `auto` switches estimator (`model.estimator_switch_z`, `model.estimator_margin`).
+    rule: SwitchRule,
     reservoir: Vec<Sample>,
+    /// The exposure each reservoir sample came from (counted by [`SigmaTuner::observe`]).
+    reservoir_exposures: Vec<u64>,
     seen: u64,
+    exposures_seen: u64,
     rng: SimRng,
     next_search_at: u64,
     every: u64,
     search: Option<std::thread::JoinHandle<Ranking>>,
-    /// Under `auto`, the running search's score of the estimator served when it started, sent
-    /// before the other candidates are ranked, so the sigma follows as soon as with a fixed
-    /// estimator (ranking both took twice as long, and under load the sigma came too late).
-    early: Option<std::sync::mpsc::Receiver<Ranking>>,
+    /// The running search's ranking so far, sent after each candidate is scored: the served
+    /// estimator's sigma source first, so the sigma follows as soon as with a fixed estimator,
+    /// then the cheapest (the lattice GP), so a switch does not wait for the dearest (the
+    /// local-linear search).
+    partial: Option<std::sync::mpsc::Receiver<Ranking>>,
+    /// The reservoir point the sigma last followed from the running search's partial rankings.
+    followed: Option<CvPoint>,
     floor_px: f64,
     sigma0_px: f64,
     n0: f64,
     q: f64,
     /// `auto` covariate scales, chosen on the reservoir ([`crate::covariate_scales`]).
     scales: crate::covariate_scales::LiveScaleSearch,
-}
-
-/// Each candidate's best leave-one-out point on the reservoir (`None`: not searched or too few
-/// samples). Room for more candidates (`lattice-gp`) as further fields.
-#[derive(Debug, Clone, Copy, Default)]
-struct Ranking {
-    grnn: Option<CvPoint>,
-    local_linear: Option<CvPoint>,
-    /// The lattice GP's 10-fold score ([`crate::grnn::lattice_gp::cross_validated_rms`]) in the
-    /// same units; its sigma field is unused (the GP has its own length scale).
-    lattice_gp: Option<CvPoint>,
-}
-
-/// The candidates in ranking order.
-const CANDIDATES: [LiveEstimator; 3] = [
-    LiveEstimator::Grnn,
-    LiveEstimator::LocalLinear,
-    LiveEstimator::LatticeGp,
-];
-
-impl Ranking {
-    /// Rank the candidates marked in `which` (`[grnn, local-linear, lattice-gp]`) on
-    /// `samples`: the kernel estimators each at its own leave-one-out sigma between `floor_px`
-    /// and 200 px, on `threads` threads; the lattice GP by 10-fold cross-validation on the
-    /// model's lattice (`detector`, `step_px`).
-    fn rank(
-        samples: &[Sample],
-        scale: crate::grnn::InputScale,
-        floor_px: f64,
-        which: [bool; 3],
-        threads: usize,
-        (detector, step_px): (crate::detector::Detector, f64),
-    ) -> Self {
-        let exact = ExactGrnn::from_samples(samples, scale, 1.0);
-        Self {
-            grnn: which[0]
-                .then(|| cross_validate_on(&exact, floor_px, 200.0, threads).map(|r| r.best))
-                .flatten(),
-            local_linear: which[1]
-                .then(|| {
-                    cross_validate_local_linear(&exact, floor_px, 200.0, threads).map(|r| r.best)
-                })
-                .flatten(),
-            lattice_gp: which[2]
-                .then(|| {
-                    match crate::grnn::lattice_gp::cross_validated_rms(
-                        samples,
-                        &detector,
-                        step_px,
-                        crate::grnn::lattice_gp::CV_FOLDS,
-                    ) {
-                        Ok((rms, _)) => Some(CvPoint {
-                            sigma_px: f64::NAN,
-                            loo_rms_px: rms,
-                        }),
-                        Err(e) => {
-                            tracing::warn!("lattice-gp not ranked on the reservoir: {e}");
-                            None
-                        }
-                    }
-                })
-                .flatten(),
-        }
-    }
-
-    /// A candidate's score.
-    fn of(&self, estimator: LiveEstimator) -> Option<CvPoint> {
-        match estimator {
-            LiveEstimator::Grnn => self.grnn,
-            LiveEstimator::LocalLinear => self.local_linear,
-            LiveEstimator::LatticeGp => self.lattice_gp,
-        }
-    }
-
-    /// The reservoir point the model's sigma follows when `estimator` serves: its own, or the
-    /// GRNN's for the lattice GP (whose GRNN sums still give n_eff, the uncertainty and the
-    /// fallback where the GP has not been solved yet).
-    fn sigma_point(&self, estimator: LiveEstimator) -> Option<CvPoint> {
-        match estimator {
-            LiveEstimator::LatticeGp => self.grnn,
-            e => self.of(e),
-        }
-    }
-
-    /// Each field from `self`, else from `other`.
-    fn or(self, other: Self) -> Self {
-        Self {
-            grnn: self.grnn.or(other.grnn),
-            local_linear: self.local_linear.or(other.local_linear),
-            lattice_gp: self.lattice_gp.or(other.lattice_gp),
-        }
-    }
-
-    /// The estimator to serve: the current one unless another's leave-one-out RMS is lower by
-    /// more than `margin` (a fraction of the current one's).
-    fn choose(&self, current: LiveEstimator, margin: f64) -> LiveEstimator {
-        let Some(now) = self.of(current) else {
-            return CANDIDATES
-                .into_iter()
-                .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map_or(current, |(e, _)| e);
-        };
-        CANDIDATES
-            .into_iter()
-            .filter(|e| *e != current)
-            .filter_map(|e| self.of(e).map(|p| (e, p.loo_rms_px)))
-            .filter(|(_, rms)| *rms < now.loo_rms_px * (1.0 - margin))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map_or(current, |(e, _)| e)
-    }
-
-    fn describe(&self) -> String {
-        let one = |name: &str, p: Option<CvPoint>| match p {
-            Some(p) if p.sigma_px.is_finite() => format!(
-                "{name} {:.4} px at sigma {:.1} px",
-                p.loo_rms_px, p.sigma_px
-            ),
-            Some(p) => format!("{name} {:.4} px (10-fold)", p.loo_rms_px),
-            None => format!("{name} not ranked"),
-        };
-        format!(
-            "{}, {}, {}",
-            one("grnn", self.grnn),
-            one("local-linear", self.local_linear),
-            one("lattice-gp", self.lattice_gp)
-        )
-    }
 }
 
 /// What the tuner wants changed on the model.
@@ -291,14 +169,20 @@ impl SigmaTuner {
         Self {
             mode: settings.sigma,
             estimator_mode: settings.estimator,
-            margin: m.estimator_margin,
+            rule: SwitchRule {
+                z: m.estimator_switch_z,
+                margin: m.estimator_margin,
+            },
             reservoir: Vec::with_capacity(RESERVOIR),
+            reservoir_exposures: Vec::with_capacity(RESERVOIR),
             seen: 0,
+            exposures_seen: 0,
             rng: SimRng::new(0x5167),
             next_search_at: m.cv_every_samples.min(1_500),
             every: m.cv_every_samples,
             search: None,
-            early: None,
+            partial: None,
+            followed: None,
             floor_px: m.sigma_floor_steps * grid_step_px,
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
@@ -318,16 +202,27 @@ impl SigmaTuner {
         }
     }
 
-    /// Reservoir sampling (Vitter's algorithm R) of every learned sample.
+    /// Reservoir sampling (Vitter's algorithm R) of every learned sample; `samples` are one
+    /// exposure's.
     fn observe(&mut self, samples: &[Sample]) {
+        if samples.is_empty() {
+            return;
+        }
+        let exposure = self.exposures_seen;
+        self.exposures_seen += 1;
         for s in samples {
             self.seen += 1;
             if self.reservoir.len() < RESERVOIR {
                 self.reservoir.push(*s);
+                self.reservoir_exposures.push(exposure);
             } else {
                 let j = self.rng.below(self.seen) as usize;
-                if let Some(slot) = self.reservoir.get_mut(j) {
+                if let (Some(slot), Some(e)) = (
+                    self.reservoir.get_mut(j),
+                    self.reservoir_exposures.get_mut(j),
+                ) {
                     *slot = *s;
+                    *e = exposure;
                 }
             }
         }
@@ -365,6 +260,55 @@ impl SigmaTuner {
         self.mode == SigmaMode::Auto || self.estimator_mode == EstimatorMode::Auto
     }
 
+    /// Take a ranking (partial while the search runs, `finished` at its end) into `change`:
+    /// under `auto` the estimator it chooses (logged when it switches, and at the end of every
+    /// search), and the sigma of the estimator then served (from a partial ranking only when
+    /// its point is new).
+    fn consider(
+        &mut self,
+        ranking: &Ranking,
+        finished: bool,
+        model: &OnlineGrnn,
+        change: &mut Change,
+    ) {
+        let current = change.estimator.unwrap_or(model.estimator());
+        let chosen = match self.estimator_mode {
+            EstimatorMode::Fixed(e) => e,
+            // A partial ranking decides only once the current estimator is scored in it.
+            EstimatorMode::Auto if finished || ranking.of(current).is_some() => {
+                ranking.choose(current, self.rule)
+            }
+            EstimatorMode::Auto => current,
+        };
+        if self.estimator_mode == EstimatorMode::Auto && (finished || chosen != current) {
+            let verdict = if chosen == current {
+                "keeps"
+            } else {
+                "switches to"
+            };
+            tracing::info!(
+                "estimator: cross-validated on {} reservoir samples: {}; {verdict} {} (switch at z >= {:.1}, margin {:.0}%)",
+                ranking.samples,
+                ranking.describe(current),
+                chosen.name(),
+                self.rule.z,
+                100.0 * self.rule.margin
+            );
+        }
+        if chosen != model.estimator() {
+            change.estimator = Some(chosen);
+        } else {
+            change.estimator = None;
+        }
+        let point = ranking.sigma_point(chosen);
+        if finished || point != self.followed {
+            self.followed = if finished { None } else { point };
+            if let Some(s) = point.and_then(|best| self.sigma_for(best, model)) {
+                change.sigma_px = Some(s);
+            }
+        }
+    }
+
     /// The sigma and estimator to use now, where they changed.
     fn update(&mut self, model: &OnlineGrnn) -> Change {
         let n = model.samples_learned();
@@ -377,16 +321,13 @@ impl SigmaTuner {
         if !self.searches() {
             return change;
         }
-        if let Some(early) = &self.early {
-            if let Ok(first) = early.try_recv() {
-                self.early = None;
-                if let Some(s) = first
-                    .sigma_point(model.estimator())
-                    .and_then(|best| self.sigma_for(best, model))
-                {
-                    change.sigma_px = Some(s);
-                }
-            }
+        let partial: Vec<Ranking> = self
+            .partial
+            .as_ref()
+            .map(|rx| rx.try_iter().collect())
+            .unwrap_or_default();
+        for ranking in &partial {
+            self.consider(ranking, false, model, &mut change);
         }
         if let Some(handle) = &self.search {
             if !handle.is_finished() {
@@ -394,40 +335,20 @@ impl SigmaTuner {
             }
         }
         if let Some(handle) = self.search.take() {
+            self.partial = None;
+            self.followed = None;
             // Finished: joining does not block.
             if let Ok(ranking) = handle.join() {
-                let current = model.estimator();
-                let chosen = match self.estimator_mode {
-                    EstimatorMode::Fixed(e) => e,
-                    EstimatorMode::Auto => ranking.choose(current, self.margin),
-                };
-                if self.estimator_mode == EstimatorMode::Auto {
-                    let verdict = if chosen == current {
-                        "keeps"
-                    } else {
-                        "switches to"
-                    };
-                    tracing::info!(
-                        "estimator: leave-one-out on {} reservoir samples: {}; {verdict} {} (margin {:.0}%)",
-                        self.reservoir.len(),
-                        ranking.describe(),
-                        chosen.name(),
-                        100.0 * self.margin
-                    );
-                }
-                if chosen != current {
-                    change.estimator = Some(chosen);
-                }
-                self.early = None;
-                if let Some(best) = ranking.sigma_point(chosen) {
-                    change.sigma_px = self.sigma_for(best, model).or(change.sigma_px);
-                }
+                self.consider(&ranking, true, model, &mut change);
                 return change;
             }
         }
         if n >= self.next_search_at && self.reservoir.len() >= 200 {
             self.next_search_at = n + self.every;
-            let samples = self.reservoir.clone();
+            let reservoir = ranking::Reservoir {
+                samples: self.reservoir.clone(),
+                exposures: self.reservoir_exposures.clone(),
+            };
             let scale = model.config().scale;
             let floor = self.floor_px.max(2.0);
             // Which candidates need a search: every one under `auto`, else the configured one
@@ -437,31 +358,39 @@ impl SigmaTuner {
                 EstimatorMode::Fixed(LiveEstimator::LatticeGp) => e == LiveEstimator::Grnn,
                 EstimatorMode::Fixed(fixed) => e == fixed,
             };
-            // The one the served estimator's sigma follows first (its score is sent at once),
-            // then the others.
+            // The one the served estimator's sigma follows first, then the lattice GP (cheap),
+            // then the rest.
             let sigma_source = match model.estimator() {
                 LiveEstimator::LatticeGp => LiveEstimator::Grnn,
                 e => e,
             };
-            let first = CANDIDATES.map(|e| wanted(e) && e == sigma_source);
-            let rest = CANDIDATES.map(|e| wanted(e) && e != sigma_source);
+            let mut order = vec![sigma_source];
+            for e in [LiveEstimator::LatticeGp].into_iter().chain(CANDIDATES) {
+                if !order.contains(&e) {
+                    order.push(e);
+                }
+            }
+            order.retain(|e| wanted(*e));
             let geometry = (model.config().detector, model.grid_step_px());
             let (tx, rx) = std::sync::mpsc::channel();
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    let early = Ranking::rank(&samples, scale, floor, first, 1, geometry);
-                    if first.contains(&true) && rest.contains(&true) {
-                        // The receiver is gone only if the daemon stopped.
-                        let _ = tx.send(early);
+                    let mut ranking = Ranking::of_reservoir(&reservoir, &geometry.0);
+                    for (k, e) in order.iter().enumerate() {
+                        ranking.score(*e, &reservoir.samples, scale, floor, 1, geometry);
+                        if k + 1 < order.len() {
+                            // The receiver is gone only if the daemon stopped.
+                            let _ = tx.send(ranking.clone());
+                        }
                     }
-                    early.or(Ranking::rank(&samples, scale, floor, rest, 1, geometry))
+                    ranking
                 });
             match spawned {
                 Ok(handle) => {
                     self.search = Some(handle);
-                    self.early = Some(rx);
+                    self.partial = Some(rx);
                 }
                 Err(e) => tracing::warn!("sigma search not started: {e}"),
             }
@@ -1471,212 +1400,6 @@ pub async fn run_with_signals(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_estimator_switches_only_past_the_margin() {
-        use LiveEstimator as E;
-        let point = |rms: f64| {
-            Some(CvPoint {
-                sigma_px: 20.0,
-                loo_rms_px: rms,
-            })
-        };
-        let ranking = |g: f64, l: f64| Ranking {
-            grnn: point(g),
-            local_linear: point(l),
-            lattice_gp: None,
-        };
-        // 2% better is within a 3% margin: keep; 4% better: switch; and back only past it.
-        assert_eq!(ranking(0.0100, 0.0098).choose(E::Grnn, 0.03), E::Grnn);
-        assert_eq!(
-            ranking(0.0100, 0.0096).choose(E::Grnn, 0.03),
-            E::LocalLinear
-        );
-        assert_eq!(
-            ranking(0.0099, 0.0100).choose(E::LocalLinear, 0.03),
-            E::LocalLinear
-        );
-        assert_eq!(
-            ranking(0.0096, 0.0100).choose(E::LocalLinear, 0.03),
-            E::Grnn
-        );
-        // Margin 0: the better one, a tie keeps the current one.
-        assert_eq!(
-            ranking(0.0100, 0.0100).choose(E::LocalLinear, 0.0),
-            E::LocalLinear
-        );
-        // A candidate not ranked is never chosen; without a score for the current one, the best.
-        let only_grnn = Ranking {
-            grnn: point(0.02),
-            local_linear: None,
-            lattice_gp: None,
-        };
-        assert_eq!(only_grnn.choose(E::Grnn, 0.03), E::Grnn);
-        assert_eq!(only_grnn.choose(E::LocalLinear, 0.03), E::Grnn);
-        assert_eq!(
-            Ranking::default().choose(E::LocalLinear, 0.03),
-            E::LocalLinear
-        );
-    }
-
-    /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
-    /// per axis.
-    fn field_samples(
-        field: &dyn crate::distortion::DistortionField,
-        n: usize,
-        noise_px: f64,
-        seed: u64,
-    ) -> Vec<Sample> {
-        let mut rng = SimRng::new(seed);
-        let p = Covariates::default();
-        (0..n)
-            .map(|_| {
-                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
-                let d = field.offset_px(x, y, &p);
-                Sample {
-                    x_meas_px: x,
-                    y_meas_px: y,
-                    covariates: p,
-                    error_px: [
-                        d[0] + noise_px * rng.normal(),
-                        d[1] + noise_px * rng.normal(),
-                    ],
-                }
-            })
-            .collect()
-    }
-
-    /// RMS against the field itself (the oracle) over a 41 x 41 grid inset 16 px, of the
-    /// exact estimator `estimator` on `samples` at its ranked sigma.
-    fn truth_rms(
-        field: &dyn crate::distortion::DistortionField,
-        samples: &[Sample],
-        estimator: LiveEstimator,
-        sigma_px: f64,
-    ) -> f64 {
-        use crate::grnn::ErrorEstimator;
-        let exact =
-            ExactGrnn::from_samples(samples, crate::grnn::InputScale::POSITION_ONLY, sigma_px);
-        let ll = crate::grnn::local_linear::LocalLinearGrnn::new(exact.clone());
-        let p = Covariates::default();
-        let mut total = 0.0;
-        for iy in 0..41 {
-            for ix in 0..41 {
-                let (x, y) = (-240.0 + 12.0 * ix as f64, -240.0 + 12.0 * iy as f64);
-                let e = match estimator {
-                    LiveEstimator::LocalLinear => ll.estimate(x, y, &p),
-                    _ => exact.estimate(x, y, &p),
-                }
-                .unwrap();
-                let d = field.offset_px(x, y, &p);
-                total += (d[0] - e[0]).powi(2) + (d[1] - e[1]).powi(2);
-            }
-        }
-        (total / (2.0 * 41.0 * 41.0)).sqrt()
-    }
-
-    #[test]
-    fn auto_picks_what_the_truth_prefers_and_does_not_flip_flop_within_the_margin() {
-        use crate::distortion::{Shape, ShapeField};
-        use LiveEstimator as E;
-        let detector = crate::detector::Detector::default();
-        let margin = crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN;
-        let rank = |samples: &[Sample]| {
-            Ranking::rank(
-                samples,
-                crate::grnn::InputScale::POSITION_ONLY,
-                2.0,
-                [true, true, false],
-                2,
-                (detector, 8.0),
-            )
-        };
-        // A distortion that grows steeply to the edges, measured with little noise: the GRNN's
-        // edge bias (sigma |grad F|) dominates its error, which the plane removes.
-        let steep = ShapeField::new(Shape::Radial, &detector, 0.3);
-        let samples = field_samples(&steep, 2000, 0.002, 1);
-        let r = rank(&samples);
-        let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
-        let (tg, tl) = (
-            truth_rms(&steep, &samples, E::Grnn, g.sigma_px),
-            truth_rms(&steep, &samples, E::LocalLinear, l.sigma_px),
-        );
-        eprintln!(
-            "steep, low noise: leave-one-out grnn {:.5} px, local-linear {:.5} px; against the truth {tg:.5} and {tl:.5} px",
-            g.loo_rms_px, l.loo_rms_px
-        );
-        // The oracle (the field itself) prefers local-linear by more than the margin, and so
-        // does the ranking.
-        assert!(tl < (1.0 - margin) * tg, "truth: {tl} vs {tg}");
-        assert_eq!(r.choose(E::Grnn, margin), E::LocalLinear);
-        // Noise-dominated: a 0.005 px signal under 0.07 px of noise. Whatever the two scores,
-        // within the margin the current estimator is kept, from either side, on every one of
-        // several independent reservoirs (no flip-flop); the GRNN is what auto starts with.
-        let faint = ShapeField::new(Shape::Paper, &detector, 0.005);
-        for seed in 2..5 {
-            let r = rank(&field_samples(&faint, 2000, 0.07, seed));
-            let (g, l) = (r.grnn.unwrap(), r.local_linear.unwrap());
-            eprintln!(
-                "noise-dominated, seed {seed}: grnn {:.5} px, local-linear {:.5} px",
-                g.loo_rms_px, l.loo_rms_px
-            );
-            assert!(
-                (g.loo_rms_px - l.loo_rms_px).abs() < margin * g.loo_rms_px,
-                "{g:?} {l:?}"
-            );
-            assert_eq!(r.choose(E::Grnn, margin), E::Grnn);
-            assert_eq!(r.choose(E::LocalLinear, margin), E::LocalLinear);
-        }
-    }
-
-    /// The GP family in the ranking: on the paper shape at the noise (0.1 px, 0.02 px,
-    /// 4 000 samples) the truth prefers the lattice GP to the GRNN by more than the margin, and
-    /// the reservoir ranking picks it.
-    #[test]
-    fn auto_ranks_the_lattice_gp_and_picks_it_where_the_truth_prefers_it() {
-        use crate::distortion::DistortionField;
-        use crate::distortion::{Shape, ShapeField};
-        use crate::grnn::lattice_gp::{cross_validated_rms, LatticeGp, LatticeStats, CV_FOLDS};
-        use crate::grnn::ErrorEstimator;
-        use LiveEstimator as E;
-        let detector = crate::detector::Detector::default();
-        let margin = crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN;
-        let paper = ShapeField::new(Shape::Paper, &detector, 0.1);
-        let samples = field_samples(&paper, 4000, 0.02, 7);
-        let r = Ranking::rank(
-            &samples,
-            crate::grnn::InputScale::POSITION_ONLY,
-            2.0,
-            [true, false, true],
-            2,
-            (detector, 8.0),
-        );
-        let (g, gp) = (r.grnn.unwrap(), r.lattice_gp.unwrap());
-        let (_, hyper) = cross_validated_rms(&samples, &detector, 8.0, CV_FOLDS).unwrap();
-        let stats = LatticeStats::from_samples(&detector, 8.0, &samples).unwrap();
-        let fitted = LatticeGp::fit(&stats, Some(hyper)).unwrap();
-        let p = Covariates::default();
-        let mut total = 0.0_f64;
-        for iy in 0..41 {
-            for ix in 0..41 {
-                let (x, y) = (-240.0 + 12.0 * ix as f64, -240.0 + 12.0 * iy as f64);
-                let e = fitted.estimate(x, y, &p).unwrap();
-                let d = paper.offset_px(x, y, &p);
-                total += (d[0] - e[0]).powi(2) + (d[1] - e[1]).powi(2);
-            }
-        }
-        let truth_gp = (total / (2.0 * 41.0 * 41.0)).sqrt();
-        let truth_grnn = truth_rms(&paper, &samples, E::Grnn, g.sigma_px);
-        eprintln!(
-            "paper, 0.02 px noise: grnn {:.5} px (leave-one-out), lattice-gp {:.5} px (10-fold); against the truth {truth_grnn:.5} and {truth_gp:.5} px",
-            g.loo_rms_px, gp.loo_rms_px
-        );
-        assert!(
-            truth_gp < (1.0 - margin) * truth_grnn,
-            "truth: {truth_gp} vs {truth_grnn}"
-        );
-        assert_eq!(r.choose(E::Grnn, margin), E::LatticeGp);
-    }
 
     #[test]
     fn a_prior_beyond_the_bound_is_refused_naming_file_and_node() {

@@ -936,13 +936,35 @@ pub fn cross_validated_rms(
     max_step_px: f64,
     folds: usize,
 ) -> Result<(f64, LatticeGpHyper), LatticeGpError> {
-    let finite: Vec<&Sample> = samples.iter().filter(|s| s.is_finite()).collect();
+    let (errors, hyper) = cross_validated_errors(samples, detector, max_step_px, folds)?;
+    let finite: Vec<f64> = errors.into_iter().filter(|e| e.is_finite()).collect();
+    Ok((
+        (finite.iter().sum::<f64>() / (2 * finite.len()) as f64).sqrt(),
+        hyper,
+    ))
+}
+
+/// [`cross_validated_rms`] sample by sample: each sample's held-out squared error summed over
+/// both axes, in the order of `samples` (NaN for a sample that is not finite, which is left
+/// out of the fit), for a paired comparison with the kernel estimators' leave-one-out errors
+/// on the same samples. The folds are the finite samples' indices modulo `folds`.
+pub fn cross_validated_errors(
+    samples: &[Sample],
+    detector: &Detector,
+    max_step_px: f64,
+    folds: usize,
+) -> Result<(Vec<f64>, LatticeGpHyper), LatticeGpError> {
+    let finite: Vec<(usize, &Sample)> = samples
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.is_finite())
+        .collect();
     if folds < 2 || finite.len() < folds {
         return Err(LatticeGpError::NoData);
     }
     let coarse_step = f64::from(detector.pixels) / f64::from(CV_FIT_SIDE - 1);
     let mut coarse = LatticeStats::new(detector, coarse_step)?;
-    finite.iter().for_each(|s| coarse.add(s));
+    finite.iter().for_each(|(_, s)| coarse.add(s));
     let noise = noise_from_spread(&coarse.counts, &coarse.sums, &coarse.sum_squares);
     let hyper = fit_hyper(
         coarse.side,
@@ -953,10 +975,10 @@ pub fn cross_validated_rms(
     )?
     .hyper;
     let mut warm: Option<Vec<[f64; 2]>> = None;
-    let (mut squared, mut held_out) = (0.0, 0usize);
+    let mut errors = vec![f64::NAN; samples.len()];
     for fold in 0..folds {
         let mut train = LatticeStats::new(detector, max_step_px)?;
-        for (i, s) in finite.iter().enumerate() {
+        for (i, (_, s)) in finite.iter().enumerate() {
             if i % folds != fold {
                 train.add(s);
             }
@@ -976,20 +998,21 @@ pub fn cross_validated_rms(
                 residual: solution.residual,
             });
         }
-        for s in finite.iter().skip(fold).step_by(folds) {
+        for (k, s) in finite.iter().skip(fold).step_by(folds) {
             let (ix, tx) = train.locate(s.x_meas_px);
             let (iy, ty) = train.locate(s.y_meas_px);
             let (base, side, m) = (iy * train.side + ix, train.side, &solution.mean_px);
+            let mut squared = 0.0;
             for (a, e) in s.error_px.iter().enumerate() {
                 let predicted = (1.0 - ty) * ((1.0 - tx) * m[base][a] + tx * m[base + 1][a])
                     + ty * ((1.0 - tx) * m[base + side][a] + tx * m[base + side + 1][a]);
                 squared += (e - predicted).powi(2);
             }
-            held_out += 1;
+            errors[*k] = squared;
         }
         warm = Some(solution.weights);
     }
-    Ok(((squared / (2 * held_out) as f64).sqrt(), hyper))
+    Ok((errors, hyper))
 }
 
 #[cfg(test)]
@@ -1199,6 +1222,7 @@ mod tests {
         }
         let folds = 5;
         let (score, h) = cross_validated_rms(&samples, &detector, 8.0, folds).unwrap();
+        let (per_sample, _) = cross_validated_errors(&samples, &detector, 8.0, folds).unwrap();
         let options = exact_gp_options(&h);
         let p = Covariates::default();
         let mut squared = 0.0;
@@ -1210,9 +1234,15 @@ mod tests {
                 .map(|(_, s)| *s)
                 .collect();
             let exact = GaussianProcess::fit(&train, InputScale::POSITION_ONLY, &options).unwrap();
-            for s in samples.iter().skip(fold).step_by(folds) {
+            for (i, s) in samples.iter().enumerate().skip(fold).step_by(folds) {
                 let e = exact.estimate(s.x_meas_px, s.y_meas_px, &p).unwrap();
-                squared += (s.error_px[0] - e[0]).powi(2) + (s.error_px[1] - e[1]).powi(2);
+                let own = (s.error_px[0] - e[0]).powi(2) + (s.error_px[1] - e[1]).powi(2);
+                assert!(
+                    (per_sample[i] - own).abs() < 1e-6 * own.max(1e-8),
+                    "sample {i}: {} vs {own}",
+                    per_sample[i]
+                );
+                squared += own;
             }
         }
         let want = (squared / (2 * samples.len()) as f64).sqrt();

@@ -23,7 +23,7 @@
 use super::exact::{lanes, ExactGrnn, LANES};
 use super::fastexp::exp_nonpositive;
 use super::sigma::{
-    loo_search, power_chain, square_floored, times, CvResult, LooSetup, PaddedColumns,
+    loo_search, per_sample, power_chain, square_floored, times, CvResult, LooSetup, PaddedColumns,
 };
 use super::ErrorEstimator;
 use crate::distortion::Covariates;
@@ -223,7 +223,8 @@ mod tests {
         let result = cross_validate_local_linear(&model, 20.0, 200.0, 2).unwrap();
         for point in &result.curve {
             let mut total = 0.0;
-            for i in 0..samples.len() {
+            let per_sample = loo_sample_errors_local_linear(&model, point.sigma_px, 2).unwrap();
+            for (i, got) in per_sample.iter().enumerate() {
                 let mut others = samples.clone();
                 let out = others.remove(i);
                 let ll = LocalLinearGrnn::new(ExactGrnn::from_samples(
@@ -234,7 +235,14 @@ mod tests {
                 let y = ll
                     .estimate(out.x_meas_px, out.y_meas_px, &out.covariates)
                     .unwrap();
-                total += (out.error_px[0] - y[0]).powi(2) + (out.error_px[1] - y[1]).powi(2);
+                let own = (out.error_px[0] - y[0]).powi(2) + (out.error_px[1] - y[1]).powi(2);
+                assert!(
+                    (got - own).abs() <= 1e-6 * own.max(1e-10),
+                    "sigma {} sample {i}: {} vs {own}",
+                    point.sigma_px,
+                    *got
+                );
+                total += own;
             }
             let want = (total / (2 * samples.len()) as f64).sqrt();
             assert!(
@@ -269,6 +277,24 @@ pub fn cross_validate_local_linear(
     let k = grid.len();
     loo_search(n, &grid, threads, |rows| {
         ll_loo_rows(&padded, dims, inv, k, &grid, rows)
+    })
+}
+
+/// Each sample's own leave-one-out squared error of the local-linear variant at one sigma,
+/// summed over both axes, in the model's sample order, on up to `threads` threads (the
+/// per-sample form of [`cross_validate_local_linear`]'s score, for a paired comparison of two
+/// estimators on the same data). `None` with fewer than 4 samples or a sigma that is not
+/// positive.
+pub fn loo_sample_errors_local_linear(
+    model: &ExactGrnn,
+    sigma_px: f64,
+    threads: usize,
+) -> Option<Vec<f64>> {
+    let LooSetup { cols, n, dims, .. } = LooSetup::new(model, sigma_px, sigma_px, 4)?;
+    let padded = PaddedColumns::new(cols, dims);
+    let inv = 1.0 / (2.0 * sigma_px * sigma_px);
+    per_sample(n, threads, |i| {
+        ll_loo_rows(&padded, dims, inv, 1, &[sigma_px], i..i + 1)[0]
     })
 }
 

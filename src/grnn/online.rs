@@ -363,18 +363,18 @@ pub enum EstimatorMode {
     Fixed(LiveEstimator),
 }
 
-/// The default hysteresis of `model.estimator = auto`: a candidate must beat the current
-/// estimator's score by 1%. The scores are RMS prediction errors on the same reservoir samples,
-/// each the noise plus the estimator's own error, and what decides is their paired difference:
-/// per sample `e_a^2 - e_b^2 = (e_a - e_b)(e_a + e_b)`, with predictions a few thousandths of a
-/// px apart and `e_a + e_b` about twice the noise, its standard error over a 4 000-sample
-/// reservoir is about 0.2% of the RMS (0.02 px noise, predictions 0.003 px apart), so 1% is
-/// about five standard errors: a switch is not noise, and two estimators that tie (the GRNN and
-/// the guarded local-linear on the pty runs differ by 0.01-0.1%) do not alternate. An unpaired
-/// bound (1 / sqrt(2 n) = 1.1% per score, the 3% this was before) hid real gains: on the paper
-/// shape at 0.02 px noise the lattice GP halves the error against the truth (0.0035 -> 0.0017
-/// px) for a 1.8% lower score.
-pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.01;
+/// The default evidence `model.estimator = auto` needs to switch: a candidate's paired gain in
+/// cross-validated squared error over the current estimator of at least 3 standard errors
+/// (`crate::daemon::ranking`). A null difference passes it once in about 700 rankings, and
+/// leaving again needs as much evidence the other way, so a tie does not alternate; on the pty
+/// runs the lattice GP's gain over the GRNN is 3-5 standard errors on the 4 000-sample
+/// reservoir.
+pub const DEFAULT_ESTIMATOR_SWITCH_Z: f64 = 3.0;
+
+/// The default extra margin of `model.estimator = auto`: none. A fractional margin on the
+/// scores cannot tell a real gain from noise (on the pty runs the lattice GP's 40% lower error
+/// against the truth is 0.3-0.45% of score, inside the 1% this was); the paired `z` rule does.
+pub const DEFAULT_ESTIMATOR_MARGIN: f64 = 0.0;
 
 /// The bounded online GRNN.
 #[derive(Debug, Clone)]

@@ -103,9 +103,46 @@ pub fn cross_validate_on(
     } = LooSetup::new(model, min_px, max_px, 2)?;
     let inv_two_sigma_max_sq = 1.0 / (2.0 * max_px * max_px);
     let k = grid.len();
+    let padded = PaddedColumns::new(cols, dims);
     loo_search(n, &grid, threads, |rows| {
-        loo_squared_errors(cols, dims, inv_two_sigma_max_sq, k, rows)
+        loo_squared_errors(&padded, dims, inv_two_sigma_max_sq, k, rows)
     })
+}
+
+/// Each sample's own leave-one-out squared error of the exact GRNN at one sigma, summed over
+/// both axes: `|Y_i - Y_hat_(-i)(X_i)|^2` (eq 20-21 without the `j = i` term), in the model's
+/// sample order, on up to `threads` threads. Their mean over samples and axes is the square of
+/// the [`cross_validate`] curve's point at `sigma_px`; one by one they let two estimators be
+/// compared sample by sample on the same data (paired). `None` with fewer than 2 samples or a
+/// sigma that is not positive.
+pub fn loo_sample_errors(model: &ExactGrnn, sigma_px: f64, threads: usize) -> Option<Vec<f64>> {
+    let LooSetup { cols, n, dims, .. } = LooSetup::new(model, sigma_px, sigma_px, 2)?;
+    let padded = PaddedColumns::new(cols, dims);
+    let inv = 1.0 / (2.0 * sigma_px * sigma_px);
+    per_sample(n, threads, |i| {
+        loo_squared_errors(&padded, dims, inv, 1, i..i + 1)[0]
+    })
+}
+
+/// `error(i)` for every sample `i < n`, split across up to `threads` threads, in order.
+pub(crate) fn per_sample(
+    n: usize,
+    threads: usize,
+    error: impl Fn(usize) -> f64 + Sync,
+) -> Option<Vec<f64>> {
+    let threads = threads.clamp(1, n.max(1));
+    let chunk = n.div_ceil(threads);
+    let error = &error;
+    let parts: Vec<Vec<f64>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let rows = (t * chunk)..((t + 1) * chunk).min(n);
+                scope.spawn(move || rows.map(error).collect::<Vec<f64>>())
+            })
+            .collect();
+        handles.into_iter().filter_map(|h| h.join().ok()).collect()
+    });
+    (parts.len() == threads).then(|| parts.concat())
 }
 
 /// What every leave-one-out search starts from: the samples, the sigma grid and the input
@@ -189,22 +226,21 @@ const POWER_FLOOR: f64 = 1e-150;
 
 /// Sum over `rows` of the squared leave-one-out errors (both axes) for each of the `k` sigmas.
 fn loo_squared_errors(
-    cols: &Columns,
+    padded: &PaddedColumns,
     dims: usize,
     inv_two_sigma_max_sq: f64,
     k: usize,
     rows: std::ops::Range<usize>,
 ) -> Vec<f64> {
-    let padded = PaddedColumns::new(cols, dims);
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports the features the function is compiled for.
             return unsafe {
                 if dims == 2 {
-                    loo_avx512::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+                    loo_avx512::<2>(padded, inv_two_sigma_max_sq, k, rows)
                 } else {
-                    loo_avx512::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+                    loo_avx512::<5>(padded, inv_two_sigma_max_sq, k, rows)
                 }
             };
         }
@@ -213,17 +249,17 @@ fn loo_squared_errors(
             // SAFETY: the CPU supports the features the function is compiled for.
             return unsafe {
                 if dims == 2 {
-                    loo_avx2::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+                    loo_avx2::<2>(padded, inv_two_sigma_max_sq, k, rows)
                 } else {
-                    loo_avx2::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+                    loo_avx2::<5>(padded, inv_two_sigma_max_sq, k, rows)
                 }
             };
         }
     }
     if dims == 2 {
-        loo_portable::<2>(&padded, inv_two_sigma_max_sq, k, rows)
+        loo_portable::<2>(padded, inv_two_sigma_max_sq, k, rows)
     } else {
-        loo_portable::<5>(&padded, inv_two_sigma_max_sq, k, rows)
+        loo_portable::<5>(padded, inv_two_sigma_max_sq, k, rows)
     }
 }
 
@@ -468,7 +504,8 @@ mod tests {
         for point in &result.curve {
             // Brute force: refit without sample i and predict at X_i, eq 20-21 directly.
             let mut total = 0.0;
-            for i in 0..samples.len() {
+            let per_sample = loo_sample_errors(&model, point.sigma_px, 2).unwrap();
+            for (i, got) in per_sample.iter().enumerate() {
                 let mut others = samples.clone();
                 let left_out = others.remove(i);
                 let m = ExactGrnn::from_samples(&others, InputScale::POSITION_ONLY, point.sigma_px);
@@ -480,8 +517,15 @@ mod tests {
                         point.sigma_px,
                     )
                     .unwrap();
-                total +=
+                let own =
                     (left_out.error_px[0] - y[0]).powi(2) + (left_out.error_px[1] - y[1]).powi(2);
+                assert!(
+                    (got - own).abs() <= 1e-9 * own.max(1e-12),
+                    "sigma {} sample {i}: {} vs {own}",
+                    point.sigma_px,
+                    *got
+                );
+                total += own;
             }
             let want = (total / (2 * samples.len()) as f64).sqrt();
             assert!(
