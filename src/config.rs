@@ -161,7 +161,7 @@ pub struct ModelFile {
     pub estimator: String,
     /// `auto` switches estimator only when another's paired gain in cross-validated squared
     /// error over the current one is at least this many standard errors (hysteresis:
-    /// [`crate::daemon::ranking`]).
+    /// the daemon's `ranking` module).
     pub estimator_switch_z: f64,
     /// ... and its cross-validated RMS is also lower by this fraction (0: the `z` rule alone).
     pub estimator_margin: f64,

@@ -214,12 +214,12 @@ fn learn_over_pty(
 
 fn run_learning_scenario(name: &str, slcan: bool) {
     let r = learn_over_pty(name, slcan, 900, &[], &[]);
-    // Under the default `model.estimator = auto`, served by the GRNN until the reservoir
-    // ranking switches to the lattice GP (paired gain z 3.0-4.4 on the first, 1 500-sample
-    // ranking): measured here 0.0712 px of distortion, 0.0049-0.0053 px left (uart and slcan, 14
-    // of 16 runs with the tests one at a time at load 7.5; the other two 0.0065 and 0.0073 px,
-    // where the nice-19 ranking came late: at 11 800 and 12 500 samples learned); with the GRNN
-    // it was 0.0087-0.0088 px. Held to the issue 11 bar: 0.7 of that (0.0061 px at 0.0712 px).
+    // Under the default `model.estimator = auto`: the GRNN until the reservoir ranking switches
+    // to the lattice GP (paired gain z 3.0-4.4 on the first ranking, ~1 530 samples). Measured
+    // here one test at a time at load 7 (other jobs building on the 2 cores): 0.0712 px of
+    // distortion, 0.0049-0.0053 px left in 8 of 10 runs (as `lattice-gp` set by hand); in the
+    // other two the nice-19 ranking got its CPU too late (0.0070 px, 0.0087 px). With the GRNN
+    // it was 0.0087-0.0088 px: held to the issue 11 bar, 0.7 of that (0.0061 px at 0.0712 px).
     assert!(
         r.rms_r <= 0.7 * (0.0087 / 0.0712) * r.rms_d,
         "{name}: residual {:.4} px vs distortion {:.4} px",
