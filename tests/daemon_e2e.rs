@@ -176,7 +176,8 @@ fn learn_over_pty(
         dir.join("model.ckpt").display().to_string(),
     ];
     daemon_args.extend(daemon_extra.iter().cloned());
-    let mut daemon = Daemon::run(&daemon_args, None);
+    let log = dir.join("daemon.log");
+    let mut daemon = Daemon::run(&daemon_args, Some(&log));
     let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
         p.last()
             .is_some_and(|a| u64::from(a.counter) + 1 >= exposures)
@@ -197,6 +198,11 @@ fn learn_over_pty(
     let (rms_d, rms_r, att_unc, att_cor) =
         score(&truth, &dir.join("corrected.csv"), &packets, exposures / 2);
     eprintln!("{name}: distortion RMS {rms_d:.4} px -> residual {rms_r:.4} px; cross-boresight attitude {att_unc:.3}\" -> {att_cor:.3}\"");
+    // Which estimator `auto` chose, and on what evidence (the daemon's log).
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    for line in log_text.lines().filter(|l| l.contains("estimator:")) {
+        eprintln!("{name}: {}", line.split("INFO ").nth(1).unwrap_or(line));
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Learned {
         rms_d,
@@ -208,9 +214,14 @@ fn learn_over_pty(
 
 fn run_learning_scenario(name: &str, slcan: bool) {
     let r = learn_over_pty(name, slcan, 900, &[], &[]);
-    // Measured here: 0.0712 px of distortion, 0.0087-0.0088 px left (8x).
+    // Under the default `model.estimator = auto`: the GRNN until the reservoir ranking switches
+    // to the lattice GP (paired gain z 3.0-4.4 on the first ranking, ~1 530 samples). Measured
+    // here one test at a time at load 7 (other jobs building on the 2 cores): 0.0712 px of
+    // distortion, 0.0049-0.0053 px left in 8 of 10 runs (as `lattice-gp` set by hand); in the
+    // other two the nice-19 ranking got its CPU too late (0.0070 px, 0.0087 px). With the GRNN
+    // it was 0.0087-0.0088 px: held to the issue 11 bar, 0.7 of that (0.0061 px at 0.0712 px).
     assert!(
-        r.rms_r <= r.rms_d / 5.0,
+        r.rms_r <= 0.7 * (0.0087 / 0.0712) * r.rms_d,
         "{name}: residual {:.4} px vs distortion {:.4} px",
         r.rms_r,
         r.rms_d
