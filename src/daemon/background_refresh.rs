@@ -6,52 +6,142 @@
 //! sigma, estimator or gauge no longer matches the model is discarded (counted by the model) and
 //! a new job is asked for. Samples learned while a job runs stay in the statistics (they are
 //! the model's state, and what checkpoints hold) and go into the next job.
+//!
+//! Jobs are throttled to a duty cycle: after a job that took `t`, the next one starts no sooner
+//! than [`IDLE_PER_BUSY`] x `t` after it ended (so refreshes take at most a tenth of one core),
+//! but never later than [`MAX_IDLE`] after it, so a sample waits at most that plus two jobs
+//! before it serves. A requested refresh (sigma or the estimator changed, or the last result was
+//! stale) is not held back: the lattices serving are then for other settings. On a steady link
+//! the lattice GP's job (20-50 ms) would otherwise run on every turn of the loop.
 
 use crate::grnn::online::{Lattices, OnlineGrnn};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Idle time asked after each job, per unit of the job's own run time: jobs take at most
+/// `1 / (1 + IDLE_PER_BUSY)` of one core (a tenth).
+pub const IDLE_PER_BUSY: u32 = 9;
+
+/// The longest idle time between two jobs, whatever the last one took (a lattice GP job that
+/// fits its hyperparameters takes one to three seconds here).
+pub const MAX_IDLE: Duration = Duration::from_millis(500);
+
+/// A job on its thread, and when it was started.
+#[derive(Debug)]
+struct Running {
+    handle: JoinHandle<(Lattices, Duration)>,
+    started: Instant,
+}
 
 /// The one background refresh job and what became of the jobs so far.
 #[derive(Debug, Default)]
 pub struct BackgroundRefresh {
-    running: Option<JoinHandle<Lattices>>,
+    running: Option<Running>,
+    /// Not before this instant may the next job start (the duty-cycle throttle).
+    next_start: Option<Instant>,
+    /// Whether a due job is being held back by the throttle now.
+    holding: bool,
+    /// When lattices were last installed.
+    installed_at: Option<Instant>,
     /// Jobs whose thread could not be started (the refresh then ran on the loop) or panicked.
     pub failures: u64,
+    /// Jobs that ran to the end (installed or not).
+    pub jobs: u64,
+    /// Their summed run time in the background thread.
+    pub busy: Duration,
+    /// The longest of them.
+    pub longest: Duration,
+    /// Jobs that were due and held back by the throttle (each counted once, however long held).
+    pub throttled: u64,
 }
 
 impl BackgroundRefresh {
     /// Install a finished job's lattices (never blocks), then start a new job if one is due:
-    /// `due_every` samples pending, or a refresh was requested ([`OnlineGrnn::request_refresh`]).
-    /// Returns whether lattices were installed.
-    pub fn step(&mut self, model: &mut OnlineGrnn, due_every: u64) -> bool {
-        let installed = if self.running.as_ref().is_some_and(JoinHandle::is_finished) {
-            self.collect(model)
-        } else {
-            false
-        };
+    /// `due_every` samples pending, or a refresh was requested ([`OnlineGrnn::request_refresh`]),
+    /// and the throttle allows it at `now`. Returns whether lattices were installed.
+    pub fn step(&mut self, model: &mut OnlineGrnn, due_every: u64, now: Instant) -> bool {
+        let installed = self.collect_finished(model);
         let due = model.pending_samples() >= due_every.max(1) || model.refresh_requested();
-        if due && self.running.is_none() {
-            self.start(model);
+        if due {
+            self.start(model, now);
         }
         installed
     }
 
-    /// Start a job now unless one is running (the quiet-link refresh).
-    pub fn start(&mut self, model: &mut OnlineGrnn) {
+    /// Install a finished job's lattices, if one finished (never blocks). Returns whether
+    /// lattices were installed.
+    fn collect_finished(&mut self, model: &mut OnlineGrnn) -> bool {
+        if self
+            .running
+            .as_ref()
+            .is_some_and(|r| r.handle.is_finished())
+        {
+            self.collect(model)
+        } else {
+            false
+        }
+    }
+
+    /// Start a job now unless one is running or the throttle holds it back at `now` (also the
+    /// quiet-link refresh).
+    pub fn start(&mut self, model: &mut OnlineGrnn, now: Instant) {
         if self.running.is_some() {
             return;
         }
+        if self.next_start.is_some_and(|at| now < at) && !model.refresh_requested() {
+            if !self.holding {
+                self.holding = true;
+                self.throttled += 1;
+            }
+            return;
+        }
+        self.holding = false;
         let job = model.refresh_job();
         match std::thread::Builder::new()
             .name("lattice-refresh".into())
-            .spawn(move || job.run())
-        {
-            Ok(handle) => self.running = Some(handle),
+            .spawn(move || {
+                let started = Instant::now();
+                let lattices = job.run();
+                (lattices, started.elapsed())
+            }) {
+            Ok(handle) => {
+                self.running = Some(Running {
+                    handle,
+                    started: now,
+                })
+            }
             Err(e) => {
                 self.failures += 1;
                 tracing::warn!("background refresh: no thread ({e}); refreshing on the loop");
                 model.refresh();
             }
         }
+    }
+
+    /// The earliest instant the next job may start (`None` before the first job ended).
+    #[cfg(test)]
+    fn next_start(&self) -> Option<Instant> {
+        self.next_start
+    }
+
+    /// When a job's lattices were last installed (`None` before the first).
+    pub fn installed_at(&self) -> Option<Instant> {
+        self.installed_at
+    }
+
+    /// One line on the jobs so far over a run of `over`: how many, how often, and the share of
+    /// one core they took (the shutdown log).
+    pub fn summary(&self, over: Duration) -> String {
+        let secs = over.as_secs_f64().max(1e-9);
+        let mean_ms = self.busy.as_secs_f64() * 1e3 / self.jobs.max(1) as f64;
+        format!(
+            "background refresh: {} jobs in {secs:.1} s ({:.2}/s), {mean_ms:.1} ms mean, {:.1} ms longest, {:.1}% of a core; {} held back by the throttle",
+            self.jobs,
+            self.jobs as f64 / secs,
+            self.longest.as_secs_f64() * 1e3,
+            100.0 * self.busy.as_secs_f64() / secs,
+            self.throttled,
+        )
     }
 
     /// Wait for the running job, if any, and install it (shutdown; a job is tens of ms).
@@ -62,18 +152,32 @@ impl BackgroundRefresh {
     }
 
     fn collect(&mut self, model: &mut OnlineGrnn) -> bool {
-        let Some(handle) = self.running.take() else {
+        let Some(Running { handle, started }) = self.running.take() else {
             return false;
         };
         match handle.join() {
-            Ok(lattices) => match model.install(lattices) {
-                Ok(()) => true,
-                Err(stale) => {
-                    tracing::debug!("background refresh: {stale}");
-                    model.request_refresh();
-                    false
+            Ok((lattices, took)) => {
+                self.jobs += 1;
+                self.busy += took;
+                self.longest = self.longest.max(took);
+                self.next_start = Some(started + took + (took * IDLE_PER_BUSY).min(MAX_IDLE));
+                tracing::debug!(
+                    "background refresh: job {} took {:.1} ms",
+                    self.jobs,
+                    took.as_secs_f64() * 1e3
+                );
+                match model.install(lattices) {
+                    Ok(()) => {
+                        self.installed_at = Some(Instant::now());
+                        true
+                    }
+                    Err(stale) => {
+                        tracing::debug!("background refresh: {stale}");
+                        model.request_refresh();
+                        false
+                    }
                 }
-            },
+            }
             Err(_) => {
                 self.failures += 1;
                 tracing::error!(
@@ -83,5 +187,85 @@ impl BackgroundRefresh {
                 false
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::detector::Detector;
+    use crate::distortion::Covariates;
+    use crate::grnn::online::OnlineGrnnConfig;
+    use crate::grnn::Sample;
+
+    fn model() -> OnlineGrnn {
+        let config = OnlineGrnnConfig {
+            max_grid_step_px: 32.0,
+            ..OnlineGrnnConfig::new(Detector::default())
+        };
+        OnlineGrnn::new(config, 40.0).unwrap()
+    }
+
+    fn learn(m: &mut OnlineGrnn, n: usize) {
+        for i in 0..n {
+            m.learn(&Sample {
+                x_meas_px: 100.0 + 7.0 * i as f64,
+                y_meas_px: 300.0,
+                covariates: Covariates::default(),
+                error_px: [0.01, -0.02],
+            });
+        }
+    }
+
+    /// Run the started job to its end and install it (bounded wait: a coarse GRNN refresh).
+    fn finish_started(r: &mut BackgroundRefresh, m: &mut OnlineGrnn) {
+        assert!(r.running.is_some(), "no job was started");
+        r.finish(m);
+        assert!(r.installed_at().is_some());
+    }
+
+    #[test]
+    fn a_due_job_waits_out_the_duty_cycle_and_is_counted_once() {
+        let (mut m, mut r) = (model(), BackgroundRefresh::default());
+        learn(&mut m, 10);
+        let t0 = Instant::now();
+        r.step(&mut m, 5, t0);
+        finish_started(&mut r, &mut m);
+        assert_eq!(m.pending_samples(), 0);
+        let next = r.next_start().expect("a job ended");
+        // Idle at least 9x the job's run time after it (or MAX_IDLE): refreshes take at most a
+        // tenth of a core.
+        let cycle = next.duration_since(t0);
+        assert!(
+            r.busy.as_secs_f64() <= 0.1 * cycle.as_secs_f64() + 1e-9 || cycle >= MAX_IDLE,
+            "busy {:?} in a cycle of {cycle:?}",
+            r.busy
+        );
+        learn(&mut m, 10);
+        let early = next - Duration::from_nanos(1);
+        r.step(&mut m, 5, early);
+        r.step(&mut m, 5, early);
+        assert!(r.running.is_none(), "started inside the idle time");
+        assert_eq!(r.throttled, 1, "one held job, counted once");
+        r.step(&mut m, 5, next);
+        finish_started(&mut r, &mut m);
+        assert_eq!((r.jobs, r.throttled, m.pending_samples()), (2, 1, 0));
+    }
+
+    #[test]
+    fn a_requested_refresh_is_not_held_back() {
+        let (mut m, mut r) = (model(), BackgroundRefresh::default());
+        learn(&mut m, 10);
+        let t0 = Instant::now();
+        r.step(&mut m, 5, t0);
+        finish_started(&mut r, &mut m);
+        let next = r.next_start().expect("a job ended");
+        m.set_sigma_px(25.0);
+        m.request_refresh();
+        r.step(&mut m, u64::MAX, next - Duration::from_nanos(1));
+        finish_started(&mut r, &mut m);
+        assert_eq!((r.jobs, r.throttled), (2, 0));
+        assert!(!m.refresh_requested());
+        assert!((m.lattice_sigma_px() - 25.0).abs() < 1e-12);
     }
 }

@@ -927,6 +927,7 @@ pub async fn run_with_signals(
     let is_replay = matches!(settings.input, InputSource::Replay { .. });
     pipeline.set_defer_refresh(!is_replay);
     let mut refresher = background_refresh::BackgroundRefresh::default();
+    let refresher_since = Instant::now();
     let refresh_every = settings.model_file.refresh_every_samples;
 
     // Every output destination and the input file are checked before any link is opened.
@@ -1055,7 +1056,7 @@ pub async fn run_with_signals(
         tuner.observe(learned_now);
         tuner.apply(pipeline.model_mut());
         if !is_replay {
-            refresher.step(pipeline.model_mut(), refresh_every);
+            refresher.step(pipeline.model_mut(), refresh_every, Instant::now());
         }
     };
 
@@ -1223,14 +1224,17 @@ pub async fn run_with_signals(
                 early_order.retain(|c| early_refs.contains_key(c));
                 tuner.apply(pipeline.model_mut());
                 if !is_replay {
-                    refresher.step(pipeline.model_mut(), refresh_every);
+                    refresher.step(pipeline.model_mut(), refresh_every, now);
                 }
-                // Samples that have waited a second for a refresh are folded in on a quiet link too.
-                if pipeline.model().pending_samples() > 0 && now.duration_since(last_refresh) >= Duration::from_secs(1) {
+                // Samples that have waited a second since the last refresh are folded in on a
+                // quiet link too (the clock restarts at each refresh installed, so on a steady
+                // link this asks for at most one job a second, not one every tick).
+                let since = refresher.installed_at().map_or(last_refresh, |at| at.max(last_refresh));
+                if pipeline.model().pending_samples() > 0 && now.duration_since(since) >= Duration::from_secs(1) {
                     if is_replay {
                         pipeline.model_mut().refresh();
                     } else {
-                        refresher.start(pipeline.model_mut());
+                        refresher.start(pipeline.model_mut(), now);
                     }
                 }
                 if pipeline.model().pending_samples() == 0 {
@@ -1414,6 +1418,9 @@ pub async fn run_with_signals(
     // A job still running is waited for (tens of ms); the final refresh then folds in every
     // sample learned, and the checkpoint holds the statistics, so nothing learned is lost.
     refresher.finish(pipeline.model_mut());
+    if !is_replay {
+        tracing::info!("{}", refresher.summary(refresher_since.elapsed()));
+    }
     pipeline.model_mut().refresh();
     let c = pipeline.model().refresh_counters();
     if c.discarded + c.gp_failures + refresher.failures > 0 {
