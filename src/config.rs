@@ -169,6 +169,34 @@ pub struct ModelFile {
     /// Shrink the GRNN's correction too (off: measured worse than not in most nearly-empty
     /// corners, README "Uncertainty").
     pub shrink_grnn: bool,
+    /// The lattice GP's hyperparameters, known from a ground run (the daemon's log line
+    /// `lattice GP: hyperparameters fitted ...`): the RBF length scale (px), and per axis the
+    /// signal and noise variances (px^2). All three or none; unset, the model fits its own
+    /// ([`crate::grnn::online::OnlineGrnn::set_gp_hyper`]).
+    pub gp_length_px: Option<f64>,
+    pub gp_signal_var_px2: Option<[f64; 2]>,
+    pub gp_noise_var_px2: Option<[f64; 2]>,
+}
+
+impl ModelFile {
+    /// The lattice GP hyperparameters `gp_length_px`, `gp_signal_var_px2` and
+    /// `gp_noise_var_px2` give (`None` unless all three are set; validation refuses one or two).
+    pub fn gp_hyper(&self) -> Option<crate::grnn::lattice_gp::LatticeGpHyper> {
+        match (
+            self.gp_length_px,
+            self.gp_signal_var_px2,
+            self.gp_noise_var_px2,
+        ) {
+            (Some(length_px), Some(signal_var_px2), Some(noise_var_px2)) => {
+                Some(crate::grnn::lattice_gp::LatticeGpHyper {
+                    length_px,
+                    signal_var_px2,
+                    noise_var_px2,
+                })
+            }
+            _ => None,
+        }
+    }
 }
 
 /// `model.sigma` as written: a number, or text (`auto`, `schedule`, or a number in quotes, as
@@ -244,6 +272,9 @@ impl Default for ModelFile {
             estimator_margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
             shrink_n_eff: crate::grnn::online::DEFAULT_SHRINK_N_EFF,
             shrink_grnn: false,
+            gp_length_px: None,
+            gp_signal_var_px2: None,
+            gp_noise_var_px2: None,
         }
     }
 }
@@ -916,6 +947,28 @@ impl ConfigFile {
                 ),
             ));
         }
+        let gp_keys = [
+            m.gp_length_px.is_some(),
+            m.gp_signal_var_px2.is_some(),
+            m.gp_noise_var_px2.is_some(),
+        ];
+        if gp_keys.contains(&true) {
+            match m.gp_hyper() {
+                None => {
+                    return Err(key_error(
+                        "model.gp_length_px",
+                        "gp_length_px, gp_signal_var_px2 and gp_noise_var_px2 go together",
+                    ))
+                }
+                Some(h) if !h.is_valid() => {
+                    return Err(key_error(
+                        "model.gp_length_px",
+                        "the lattice GP hyperparameters must be positive finite numbers",
+                    ))
+                }
+                Some(_) => {}
+            }
+        }
         if !(m.shrink_n_eff.is_finite() && m.shrink_n_eff >= 0.0) {
             return Err(key_error(
                 "model.shrink_n_eff",
@@ -1366,6 +1419,32 @@ mod silent_failure_tests {
         ] {
             let s = settings(&format!("{base}sigma = {value}\n")).unwrap();
             assert_eq!(s.sigma, expected, "sigma = {value}");
+        }
+    }
+
+    #[test]
+    fn lattice_gp_hyperparameters_come_all_three_and_positive() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        assert_eq!(settings(base).unwrap().model_file.gp_hyper(), None);
+        let keys = "gp_length_px = 131.5\ngp_signal_var_px2 = [2e-3, 2.5e-3]\ngp_noise_var_px2 = [4e-3, 4.5e-3]\n";
+        let h = settings(&format!("{base}{keys}"))
+            .unwrap()
+            .model_file
+            .gp_hyper()
+            .unwrap();
+        assert_eq!(
+            (h.length_px, h.signal_var_px2, h.noise_var_px2),
+            (131.5, [2e-3, 2.5e-3], [4e-3, 4.5e-3])
+        );
+        for bad in [
+            "gp_length_px = 131.5\n",
+            "gp_length_px = 131.5\ngp_signal_var_px2 = [2e-3, 2e-3]\n",
+            "gp_length_px = 0\ngp_signal_var_px2 = [2e-3, 2e-3]\ngp_noise_var_px2 = [4e-3, 4e-3]\n",
+            "gp_length_px = 100\ngp_signal_var_px2 = [2e-3, -1]\ngp_noise_var_px2 = [4e-3, 4e-3]\n",
+            "gp_length_px = 100\ngp_signal_var_px2 = [2e-3, 2e-3]\ngp_noise_var_px2 = [4e-3, nan]\n",
+        ] {
+            let e = settings(&format!("{base}{bad}")).unwrap_err();
+            assert!(e.contains("model.gp_length_px"), "{bad}: {e}");
         }
     }
 

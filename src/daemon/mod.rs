@@ -577,13 +577,15 @@ fn initial_model(
 const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
 
 /// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; `model.shrink_n_eff`, toward the
+/// or the GRNN until the reservoir ranks the candidates; `model.gp_length_px` etc.: the lattice
+/// GP's hyperparameters, if known; `model.shrink_n_eff`, toward the
 /// prior map `model.prior_grid` when one is configured, else toward zero).
 fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
     model.set_estimator(match settings.estimator {
         EstimatorMode::Fixed(e) => e,
         EstimatorMode::Auto => LiveEstimator::Grnn,
     });
+    model.set_gp_hyper(settings.model_file.gp_hyper());
     model.set_shrink_n_eff(settings.model_file.shrink_n_eff);
     model.set_shrink_grnn(settings.model_file.shrink_grnn);
     match &settings.model_file.prior_grid {
@@ -1701,5 +1703,59 @@ mod tests {
             "{err}"
         );
         assert!(check_prior_bound(&grid, path, 600.0).is_ok());
+    }
+
+    /// `model.gp_length_px`, `model.gp_signal_var_px2` and `model.gp_noise_var_px2` reach the
+    /// live model, fresh or resumed: its GP solves with them from the first refresh, before the
+    /// 1 000 samples its own fit would wait for, and it never refits.
+    #[test]
+    fn configured_lattice_gp_hyperparameters_serve_from_the_first_refresh() {
+        let dir = std::env::temp_dir().join(format!("stu-hil-gp-keys-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("model.ckpt");
+        let keys = "gp_length_px = 120.0\ngp_signal_var_px2 = [3e-3, 4e-3]\ngp_noise_var_px2 = [4e-4, 5e-4]\n";
+        let settings = |with_keys: bool| {
+            let text = format!(
+                "[checkpoint]\npath = {:?}\n[input]\ndevice = \"x\"\n[model]\nestimator = \"lattice-gp\"\n{}",
+                ckpt.display().to_string(),
+                if with_keys { keys } else { "" }
+            );
+            crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
+                .unwrap()
+                .validate()
+                .unwrap()
+        };
+        let detector = crate::detector::Detector::default();
+        let field =
+            crate::distortion::ShapeField::new(crate::distortion::Shape::Radial, &detector, 0.1);
+        let samples = field_samples(&field, 300, 0.02, 3);
+        let served = |settings: &Settings, learn: bool| {
+            let tuner = SigmaTuner::new(settings, 0.0);
+            let (mut model, _) = initial_model(settings, &tuner).unwrap();
+            if learn {
+                for s in &samples {
+                    model.learn(s);
+                }
+            }
+            model.refresh();
+            (model.lattice_estimator(), model.refresh_counters(), model)
+        };
+        let given = settings(true);
+        let want = given.model_file.gp_hyper().unwrap();
+        let (estimator, counters, model) = served(&given, true);
+        assert_eq!(estimator, LiveEstimator::LatticeGp);
+        assert_eq!(counters.gp_hyper, Some(want));
+        assert_eq!(counters.gp_refits, 0);
+        checkpoint::save_with(&ckpt, &model, &[]).unwrap();
+        // Resumed from that checkpoint: the keys apply again (hyperparameters are settings).
+        let (estimator, counters, _) = served(&given, false);
+        assert_eq!(estimator, LiveEstimator::LatticeGp);
+        assert_eq!(counters.gp_hyper, Some(want));
+        std::fs::remove_file(&ckpt).unwrap();
+        // Without the keys the same 300 samples are too few for the model's own fit.
+        let (estimator, counters, _) = served(&settings(false), true);
+        assert_eq!(estimator, LiveEstimator::Grnn);
+        assert_eq!(counters.gp_hyper, None);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -816,7 +816,10 @@ impl OnlineGrnn {
 
     /// Hyperparameters the lattice GP uses from now on (`None`: the model chooses its own with
     /// [`super::lattice_gp::fit_hyper`] on its node statistics). Takes effect at the next GP
-    /// solve; hyperparameters that are not positive and finite are refused (`None` kept).
+    /// solve; hyperparameters that are not positive and finite are refused (`None` kept). The
+    /// daemon sets them from `model.gp_length_px`, `model.gp_signal_var_px2` and
+    /// `model.gp_noise_var_px2`: known from a ground run, they let the GP serve from the first
+    /// refresh and spare the live model its refits.
     pub fn set_gp_hyper(&mut self, hyper: Option<LatticeGpHyper>) {
         self.gp_hyper = hyper.filter(LatticeGpHyper::is_valid);
     }

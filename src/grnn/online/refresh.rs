@@ -545,8 +545,13 @@ impl OnlineGrnn {
                     self.gp_fitted = Some(fitted);
                     self.refresh_counters.gp_refits += 1;
                     tracing::info!(
-                        "lattice GP: hyperparameters fitted at {} samples: length {:.1} px, signal {:.2e}/{:.2e} px^2, noise {:.2e}/{:.2e} px^2",
+                        "lattice GP: hyperparameters fitted at {} samples: length {:.1} px, signal {:.2e}/{:.2e} px^2, noise {:.2e}/{:.2e} px^2 (to fix them: [model] gp_length_px = {:.1}, gp_signal_var_px2 = [{:.3e}, {:.3e}], gp_noise_var_px2 = [{:.3e}, {:.3e}])",
                         fitted.1,
+                        fitted.0.length_px,
+                        fitted.0.signal_var_px2[0],
+                        fitted.0.signal_var_px2[1],
+                        fitted.0.noise_var_px2[0],
+                        fitted.0.noise_var_px2[1],
                         fitted.0.length_px,
                         fitted.0.signal_var_px2[0],
                         fitted.0.signal_var_px2[1],
