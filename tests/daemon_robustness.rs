@@ -6,96 +6,64 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{collect_attitude, free_port, rms, star_residuals, Daemon};
+use daemon_support::{collect_attitude, path, record, rms, s, star_residuals, Daemon, UartRig};
 
 use sim_support::*;
 use std::io::Read;
 use std::net::UdpSocket;
-use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
-
-fn s(v: &str) -> String {
-    v.to_string()
-}
-
-fn path(p: &Path) -> String {
-    p.display().to_string()
-}
 
 #[test]
 fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost() {
     let dir = scratch("robust-faults");
-    let (link, truth, log) = (
-        dir.join("stu0"),
-        dir.join("truth.csv"),
-        dir.join("daemon.log"),
-    );
-    let ref_port = free_port().to_string();
-    let sim = Sim::spawn(&[
-        "--uart",
-        "pty",
-        "--link",
-        link.to_str().unwrap(),
-        "--rate",
-        "100",
-        "--exposure-interval",
-        "0.1",
-        "--exposures",
-        "700",
-        "--slew-rate",
-        "0.5",
-        "--seed",
-        "9",
-        "--ref-udp",
-        &ref_port,
-        "--truth",
-        truth.to_str().unwrap(),
-        "--plate-scale-ppm-per-c",
-        "0",
-        "--ccd-shift-px-per-c",
-        "0,0",
-        "--corrupt-rate",
-        "0.0005",
-        "--garbage-rate",
-        "0.05",
-        "--truncate-rate",
-        "0.02",
-        "--drop-rate",
-        "0.02",
-        "--misid-rate",
-        "0.03",
-        "--reopen-every",
-        "2.5",
-        "--reopen-gap",
-        "0.3",
-    ]);
-    sim.wait_line("stu-sim: link", Duration::from_secs(20));
-    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let checkpoint = dir.join("model.ckpt");
-    let mut daemon = Daemon::run(
+    let (truth, log) = (dir.join("truth.csv"), dir.join("daemon.log"));
+    let rig = UartRig::start(
+        &dir,
+        &truth,
         &[
-            s("--device"),
-            path(&link),
-            s("--reference-listen"),
-            format!("127.0.0.1:{ref_port}"),
-            s("--udp"),
-            ground.local_addr().unwrap().to_string(),
-            s("--checkpoint"),
-            path(&checkpoint),
-            s("--checkpoint-every"),
-            s("1"),
-            s("--status-every"),
-            s("1"),
-            s("--log-dir"),
-            path(&dir),
+            "--rate",
+            "100",
+            "--exposure-interval",
+            "0.1",
+            "--exposures",
+            "700",
+            "--slew-rate",
+            "0.5",
+            "--seed",
+            "9",
+            "--plate-scale-ppm-per-c",
+            "0",
+            "--ccd-shift-px-per-c",
+            "0,0",
+            "--corrupt-rate",
+            "0.0005",
+            "--garbage-rate",
+            "0.05",
+            "--truncate-rate",
+            "0.02",
+            "--drop-rate",
+            "0.02",
+            "--misid-rate",
+            "0.03",
+            "--reopen-every",
+            "2.5",
+            "--reopen-gap",
+            "0.3",
         ],
-        Some(&log),
     );
-    let packets = collect_attitude(&ground, Duration::from_secs(60), |p| {
+    let checkpoint = dir.join("model.ckpt");
+    let mut daemon = rig
+        .daemon()
+        .path_arg("--checkpoint", &checkpoint)
+        .args(&["--checkpoint-every", "1", "--status-every", "1"])
+        .path_arg("--log-dir", &dir)
+        .log(&log, "info")
+        .spawn();
+    let packets = collect_attitude(&rig.ground, Duration::from_secs(60), |p| {
         p.last().is_some_and(|a| a.counter >= 690)
     });
-    assert!(sim.wait(Duration::from_secs(30)));
+    assert!(rig.sim.wait(Duration::from_secs(30)));
     daemon.signal(libc::SIGTERM);
     assert!(
         daemon.wait(Duration::from_secs(10)),
@@ -144,43 +112,22 @@ fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost(
 #[test]
 fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
     let dir = scratch("robust-freeze");
-    let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
-    let ref_port = free_port().to_string();
-    let sim = Sim::spawn(&[
-        "--uart",
-        "pty",
-        "--link",
-        link.to_str().unwrap(),
-        "--rate",
-        "50",
-        "--exposures",
-        "600",
-        "--ref-udp",
-        &ref_port,
-        "--truth",
-        truth.to_str().unwrap(),
-    ]);
-    sim.wait_line("stu-sim: link", Duration::from_secs(20));
-    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let mut daemon = Daemon::run(
-        &[
-            s("--device"),
-            path(&link),
-            s("--reference-listen"),
-            format!("127.0.0.1:{ref_port}"),
-            s("--udp"),
-            ground.local_addr().unwrap().to_string(),
-            s("--checkpoint"),
-            path(&dir.join("m.ckpt")),
-        ],
-        None,
+    let rig = UartRig::start(
+        &dir,
+        &dir.join("truth.csv"),
+        &["--rate", "50", "--exposures", "600"],
     );
-    let warm = collect_attitude(&ground, Duration::from_secs(20), |p| {
+    let ground = &rig.ground;
+    let mut daemon = rig
+        .daemon()
+        .path_arg("--checkpoint", &dir.join("m.ckpt"))
+        .spawn();
+    let warm = collect_attitude(ground, Duration::from_secs(20), |p| {
         p.last().is_some_and(|a| a.samples_learned > 500)
     });
     assert!(!warm.last().unwrap().frozen);
     daemon.signal(libc::SIGUSR1);
-    let frozen = collect_attitude(&ground, Duration::from_secs(20), |p| {
+    let frozen = collect_attitude(ground, Duration::from_secs(20), |p| {
         p.iter().filter(|a| a.frozen).count() > 40
     });
     let frozen: Vec<_> = frozen.into_iter().filter(|a| a.frozen).collect();
@@ -191,7 +138,7 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
         "learning went on while frozen"
     );
     daemon.signal(libc::SIGUSR2);
-    let thawed = collect_attitude(&ground, Duration::from_secs(20), |p| {
+    let thawed = collect_attitude(ground, Duration::from_secs(20), |p| {
         p.last()
             .is_some_and(|a| !a.frozen && a.samples_learned > first + 200)
     });
@@ -200,7 +147,7 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
         .is_some_and(|a| !a.frozen && a.samples_learned > first));
     daemon.signal(libc::SIGTERM);
     assert!(daemon.wait(Duration::from_secs(10)));
-    drop(sim);
+    drop(rig);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -209,19 +156,17 @@ fn sigusr1_freezes_and_sigusr2_unfreezes_learning() {
 fn replay_then_model_inspect_export_and_merge() {
     let dir = scratch("robust-replay");
     let (file, truth) = (dir.join("capture.bin"), dir.join("truth.csv"));
-    let sim = Sim::spawn(&[
-        "--out-file",
-        file.to_str().unwrap(),
-        "--rate",
-        "0",
-        "--exposures",
-        "1500",
-        "--truth",
-        truth.to_str().unwrap(),
-        "--seed",
-        "4",
-    ]);
-    assert!(sim.wait(Duration::from_secs(60)));
+    record(
+        &file,
+        &[
+            "--exposures",
+            "1500",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--seed",
+            "4",
+        ],
+    );
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let checkpoint = dir.join("replay.ckpt");
     let mut daemon = Daemon::run(
@@ -318,17 +263,10 @@ fn replay_at_the_recorded_pace_follows_the_time_tags() {
     let dir = scratch("robust-paced");
     let file = dir.join("capture.bin");
     // 60 exposures 25 ms apart in tracker time: 1.475 s from the first to the last.
-    let sim = Sim::spawn(&[
-        "--out-file",
-        file.to_str().unwrap(),
-        "--rate",
-        "0",
-        "--exposure-interval",
-        "0.025",
-        "--exposures",
-        "60",
-    ]);
-    assert!(sim.wait(Duration::from_secs(60)));
+    record(
+        &file,
+        &["--exposure-interval", "0.025", "--exposures", "60"],
+    );
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let start = Instant::now();
     let mut daemon = Daemon::run(
@@ -372,21 +310,19 @@ fn a_prior_map_corrects_from_the_first_exposure() {
     });
     std::fs::write(&prior, grid.to_csv()).unwrap();
     let (file, truth) = (dir.join("capture.bin"), dir.join("truth.csv"));
-    let sim = Sim::spawn(&[
-        "--out-file",
-        file.to_str().unwrap(),
-        "--rate",
-        "0",
-        "--exposures",
-        "50",
-        "--truth",
-        truth.to_str().unwrap(),
-        "--plate-scale-ppm-per-c",
-        "0",
-        "--ccd-shift-px-per-c",
-        "0,0",
-    ]);
-    assert!(sim.wait(Duration::from_secs(60)));
+    record(
+        &file,
+        &[
+            "--exposures",
+            "50",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--plate-scale-ppm-per-c",
+            "0",
+            "--ccd-shift-px-per-c",
+            "0,0",
+        ],
+    );
     let mut daemon = Daemon::run(
         &[
             s("--input"),

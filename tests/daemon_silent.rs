@@ -8,7 +8,7 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{free_port, Daemon};
+use daemon_support::{free_port, path, s, Daemon, UartRig};
 use sim_support::scratch;
 use std::fs::File;
 use std::io::{Read, Write};
@@ -20,14 +20,6 @@ use std::sync::mpsc::{channel, Receiver};
 use std::time::{Duration, Instant};
 use stu_protocols::ccsds::{decode_packet, CcsdsEncoder, Packet, ReferenceAttitudePacket};
 use stu_protocols::Exposure;
-
-fn s(v: &str) -> String {
-    v.to_string()
-}
-
-fn path(p: &Path) -> String {
-    p.display().to_string()
-}
 
 /// `stu-hil ARGS` to completion (bounded by the commands themselves: each fails at start or
 /// replays a short file).
@@ -816,52 +808,32 @@ fn count_after(status: &str, label: &str) -> u64 {
 #[test]
 fn samples_the_learning_gate_rejects_are_shown_and_match_the_misidentified_stars() {
     let dir = scratch("silent-gate");
-    let (link, truth, log) = (
-        dir.join("stu0"),
-        dir.join("truth.csv"),
-        dir.join("daemon.log"),
-    );
-    let ref_port = free_port().to_string();
-    let sim = sim_support::Sim::spawn(&[
-        "--uart",
-        "pty",
-        "--link",
-        link.to_str().unwrap(),
-        "--rate",
-        "100",
-        "--exposure-interval",
-        "0.1",
-        "--exposures",
-        "200",
-        "--seed",
-        "5",
-        "--misid-rate",
-        "0.1",
-        "--ref-udp",
-        &ref_port,
-        "--truth",
-        truth.to_str().unwrap(),
-    ]);
-    sim.wait_line("stu-sim: link", Duration::from_secs(20));
-    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let mut daemon = Daemon::run(
+    let (truth, log) = (dir.join("truth.csv"), dir.join("daemon.log"));
+    let rig = UartRig::start(
+        &dir,
+        &truth,
         &[
-            s("--device"),
-            path(&link),
-            s("--reference-listen"),
-            format!("127.0.0.1:{ref_port}"),
-            s("--udp"),
-            ground.local_addr().unwrap().to_string(),
-            s("--no-checkpoint"),
-            s("--status-every"),
-            s("0.2"),
+            "--rate",
+            "100",
+            "--exposure-interval",
+            "0.1",
+            "--exposures",
+            "200",
+            "--seed",
+            "5",
+            "--misid-rate",
+            "0.1",
         ],
-        Some(&log),
     );
-    let packets = daemon_support::collect_attitude(&ground, Duration::from_secs(60), |p| {
+    let mut daemon = rig
+        .daemon()
+        .args(&["--no-checkpoint", "--status-every", "0.2"])
+        .log(&log, "info")
+        .spawn();
+    let packets = daemon_support::collect_attitude(&rig.ground, Duration::from_secs(60), |p| {
         p.last().is_some_and(|a| a.counter >= 199)
     });
-    assert!(sim.wait(Duration::from_secs(30)));
+    assert!(rig.sim.wait(Duration::from_secs(30)));
     // Let the last references arrive and a status line report them.
     std::thread::sleep(Duration::from_millis(1_200));
     daemon.signal(libc::SIGTERM);

@@ -7,34 +7,20 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{collect_attitude, Daemon};
+use daemon_support::{collect_attitude, path, record, s, Daemon, DaemonBuilder};
 use sim_support::{reader, scratch, Sim};
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-fn s(v: &str) -> String {
-    v.to_string()
-}
-
-fn path(p: &Path) -> String {
-    p.display().to_string()
-}
 
 /// `stu-hil run ARGS` in `cwd`, its log (at `level`) to `log`.
 fn spawn_daemon(args: &[String], cwd: &Path, level: &str, log: &Path) -> Daemon {
-    let child = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-        .arg("run")
+    DaemonBuilder::default()
         .args(args)
-        .current_dir(cwd)
-        .env("STU_HIL_LOG", level)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::from(std::fs::File::create(log).unwrap()))
+        .cwd(cwd)
+        .log(log, level)
         .spawn()
-        .unwrap();
-    Daemon(child)
 }
 
 /// The log so far, without colour codes.
@@ -101,19 +87,17 @@ fn inspect(checkpoint: &Path) -> Result<(u64, bool), String> {
 /// A recording of `exposures` exposures `interval_s` apart (stu-sim `--out-file`).
 fn recording(dir: &Path, exposures: u32, interval_s: f64, seed: u32) -> PathBuf {
     let file = dir.join("capture.bin");
-    let sim = Sim::spawn(&[
-        "--out-file",
-        file.to_str().unwrap(),
-        "--rate",
-        "0",
-        "--exposures",
-        &exposures.to_string(),
-        "--exposure-interval",
-        &interval_s.to_string(),
-        "--seed",
-        &seed.to_string(),
-    ]);
-    assert!(sim.wait(Duration::from_secs(60)));
+    record(
+        &file,
+        &[
+            "--exposures",
+            &exposures.to_string(),
+            "--exposure-interval",
+            &interval_s.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ],
+    );
     file
 }
 
@@ -279,14 +263,10 @@ fn signals_sent_while_it_starts_are_acted_on_not_fatal() {
     for round in 0..20 {
         let checkpoint = dir.join(format!("model-{round}.ckpt"));
         let log = dir.join(format!("daemon-{round}.log"));
-        let mut command = Command::new(env!("CARGO_BIN_EXE_stu-hil"));
-        command
-            .arg("run")
-            .args(replay_args(&file, &ground, &checkpoint, "100000"))
-            .env("STU_HIL_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::from(std::fs::File::create(&log).unwrap()));
+        let mut command = DaemonBuilder::default()
+            .args(&replay_args(&file, &ground, &checkpoint, "100000"))
+            .log(&log, "info")
+            .command();
         // SAFETY: between fork and exec only sigprocmask, which is async-signal-safe.
         unsafe {
             command.pre_exec(|| {
@@ -643,21 +623,19 @@ fn checkpoint_failures_shown(status_line: &str) -> u64 {
 fn a_restart_resumes_the_s_curve_term_from_the_checkpoint() {
     let dir = scratch("state-s-curve");
     let file = dir.join("capture.bin");
-    let sim = Sim::spawn(&[
-        "--out-file",
-        file.to_str().unwrap(),
-        "--rate",
-        "0",
-        "--exposures",
-        "1500",
-        "--exposure-interval",
-        "0.01",
-        "--seed",
-        "8",
-        "--s-curve-px",
-        "0.03",
-    ]);
-    assert!(sim.wait(Duration::from_secs(60)));
+    record(
+        &file,
+        &[
+            "--exposures",
+            "1500",
+            "--exposure-interval",
+            "0.01",
+            "--seed",
+            "8",
+            "--s-curve-px",
+            "0.03",
+        ],
+    );
     let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
     let checkpoint = dir.join("model.ckpt");
     let mut args = replay_args(&file, &ground, &checkpoint, "100000");

@@ -1,9 +1,11 @@
-//! Helpers shared by the daemon's end-to-end tests: a `stu-hil run` child process, free
+//! Helpers shared by the daemon's end-to-end tests: a `stu-hil run` child process (and a
+//! builder for one), an emulator on a UART pty with its reference feed, a recording, free
 //! loopback ports, and collecting CCSDS attitude packets on a 127.0.0.1 listener.
 #![allow(dead_code)]
 
+use crate::sim_support::Sim;
 use std::net::UdpSocket;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use stu_protocols::ccsds::{decode_packet, AttitudePacket, Packet};
@@ -20,23 +22,89 @@ pub fn free_port() -> u16 {
 /// A running `stu-hil run`; killed when dropped.
 pub struct Daemon(pub Child);
 
-impl Daemon {
-    /// `stu-hil run ARGS`; its log goes to `log` (at info level) or to the test's stderr (warn).
-    pub fn run(args: &[String], log: Option<&Path>) -> Daemon {
-        let (stderr, level) = match log {
-            Some(p) => (Stdio::from(std::fs::File::create(p).unwrap()), "info"),
+/// `s("--flag")`: an argument as the daemon's argument lists take it.
+pub fn s(v: &str) -> String {
+    v.to_string()
+}
+
+/// A path as an argument.
+pub fn path(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// A `stu-hil run` to start: its arguments, its log (a file at a level, else the test's stderr
+/// at `warn`) and its working directory.
+#[derive(Default)]
+pub struct DaemonBuilder {
+    args: Vec<String>,
+    log: Option<(PathBuf, String)>,
+    cwd: Option<PathBuf>,
+}
+
+impl DaemonBuilder {
+    /// Append arguments.
+    pub fn args<S: AsRef<str>>(mut self, args: &[S]) -> Self {
+        self.args
+            .extend(args.iter().map(|a| a.as_ref().to_string()));
+        self
+    }
+
+    /// Append `flag PATH`.
+    pub fn path_arg(mut self, flag: &str, p: &Path) -> Self {
+        self.args.extend([s(flag), path(p)]);
+        self
+    }
+
+    /// The log to `file` at `level`.
+    pub fn log(mut self, file: &Path, level: &str) -> Self {
+        self.log = Some((file.to_path_buf(), level.to_string()));
+        self
+    }
+
+    /// Run in `dir`.
+    pub fn cwd(mut self, dir: &Path) -> Self {
+        self.cwd = Some(dir.to_path_buf());
+        self
+    }
+
+    /// The command, for a caller that sets more on it before spawning (the log file is
+    /// created now).
+    pub fn command(&self) -> Command {
+        let (stderr, level) = match &self.log {
+            Some((p, level)) => (
+                Stdio::from(std::fs::File::create(p).unwrap()),
+                level.as_str(),
+            ),
             None => (Stdio::inherit(), "warn"),
         };
-        let child = Command::new(env!("CARGO_BIN_EXE_stu-hil"))
-            .arg("run")
-            .args(args)
+        let mut command = Command::new(env!("CARGO_BIN_EXE_stu-hil"));
+        command.arg("run").args(&self.args);
+        if let Some(dir) = &self.cwd {
+            command.current_dir(dir);
+        }
+        command
             .env("STU_HIL_LOG", level)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(stderr)
-            .spawn()
-            .unwrap();
-        Daemon(child)
+            .stderr(stderr);
+        command
+    }
+
+    /// Start it.
+    pub fn spawn(&self) -> Daemon {
+        Daemon(self.command().spawn().unwrap())
+    }
+}
+
+impl Daemon {
+    /// `stu-hil run ARGS`; its log goes to `log` (at info level) or to the test's stderr (warn).
+    pub fn run(args: &[String], log: Option<&Path>) -> Daemon {
+        let builder = DaemonBuilder::default().args(args);
+        match log {
+            Some(p) => builder.log(p, "info"),
+            None => builder,
+        }
+        .spawn()
     }
 
     /// Send a signal.
@@ -65,6 +133,64 @@ impl Drop for Daemon {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// An emulator on a UART pty (`DIR/stu0`) feeding reference attitudes to a free loopback port,
+/// and a ground listener on 127.0.0.1 for a daemon's attitude packets.
+pub struct UartRig {
+    pub sim: Sim,
+    pub link: PathBuf,
+    pub ref_port: String,
+    pub ground: UdpSocket,
+}
+
+impl UartRig {
+    /// `stu-sim --uart pty --link DIR/stu0 --ref-udp PORT --truth TRUTH ARGS`, once its link is
+    /// up (bounded wait).
+    pub fn start(dir: &Path, truth: &Path, args: &[&str]) -> UartRig {
+        let link = dir.join("stu0");
+        let ref_port = free_port().to_string();
+        let mut all = vec![
+            "--uart",
+            "pty",
+            "--link",
+            link.to_str().unwrap(),
+            "--ref-udp",
+            &ref_port,
+            "--truth",
+            truth.to_str().unwrap(),
+        ];
+        all.extend(args);
+        let sim = Sim::spawn(&all);
+        sim.wait_line("stu-sim: link", Duration::from_secs(20));
+        let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+        UartRig {
+            sim,
+            link,
+            ref_port,
+            ground,
+        }
+    }
+
+    /// A daemon on this link: `--device LINK --reference-listen 127.0.0.1:PORT --udp GROUND`.
+    pub fn daemon(&self) -> DaemonBuilder {
+        DaemonBuilder::default().args(&[
+            s("--device"),
+            path(&self.link),
+            s("--reference-listen"),
+            format!("127.0.0.1:{}", self.ref_port),
+            s("--udp"),
+            self.ground.local_addr().unwrap().to_string(),
+        ])
+    }
+}
+
+/// Record an emulator run to `file` (`stu-sim --out-file FILE --rate 0 ARGS`), waiting (bounded)
+/// for it to finish.
+pub fn record(file: &Path, args: &[&str]) {
+    let mut all = vec!["--out-file", file.to_str().unwrap(), "--rate", "0"];
+    all.extend(args);
+    assert!(Sim::spawn(&all).wait(Duration::from_secs(60)));
 }
 
 /// Collect CCSDS attitude packets on a listener until `done` says stop (bounded by `timeout`).
