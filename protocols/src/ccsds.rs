@@ -185,6 +185,23 @@ impl AttitudeV2Packet {
     pub fn valid(&self) -> bool {
         self.reason == ValidityReason::Valid
     }
+
+    /// The version-1 packet it carries unchanged in its first 88 octets (ICD-OUT §3.4: offsets
+    /// 0-87 as §3.1), the valid flag derived from `reason`.
+    pub fn v1(&self) -> AttitudePacket {
+        AttitudePacket {
+            counter: self.counter,
+            time_us: self.time_us,
+            valid: self.valid(),
+            stars_used: self.stars_used,
+            q_stu_icrs: self.q_stu_icrs,
+            q_body_icrs: self.q_body_icrs,
+            residual_rms_arcsec: self.residual_rms_arcsec,
+            samples_learned: self.samples_learned,
+            frozen: self.frozen,
+            mode: self.mode,
+        }
+    }
 }
 
 /// One star's measured and corrected centroid (ICD-OUT §3.2).
@@ -340,28 +357,24 @@ fn put_f64s(out: &mut Vec<u8>, v: &[f64]) {
     }
 }
 
+/// The user data of APID 0x100 (ICD-OUT §3.1), 88 octets; also the first 88 of APID 0x102.
+fn put_attitude(out: &mut Vec<u8>, a: &AttitudePacket) {
+    out.extend_from_slice(&a.counter.to_be_bytes());
+    out.push(u8::from(a.valid) | (u8::from(a.frozen) << 1));
+    out.push(a.mode.code());
+    out.extend_from_slice(&a.stars_used.to_be_bytes());
+    put_f64s(out, &a.q_stu_icrs);
+    put_f64s(out, &a.q_body_icrs);
+    put_f64s(out, &[a.residual_rms_arcsec]);
+    out.extend_from_slice(&a.samples_learned.to_be_bytes());
+}
+
 fn user_data(p: &Packet, out: &mut Vec<u8>) -> Result<(), EncodeError> {
     match p {
-        Packet::Attitude(a) => {
-            out.extend_from_slice(&a.counter.to_be_bytes());
-            out.push(u8::from(a.valid) | (u8::from(a.frozen) << 1));
-            out.push(a.mode.code());
-            out.extend_from_slice(&a.stars_used.to_be_bytes());
-            put_f64s(out, &a.q_stu_icrs);
-            put_f64s(out, &a.q_body_icrs);
-            put_f64s(out, &[a.residual_rms_arcsec]);
-            out.extend_from_slice(&a.samples_learned.to_be_bytes());
-        }
+        Packet::Attitude(a) => put_attitude(out, a),
         Packet::AttitudeV2(a) => {
             // ICD-OUT §3.4, offsets 0-87 as §3.1, then the validity fields from 88.
-            out.extend_from_slice(&a.counter.to_be_bytes());
-            out.push(u8::from(a.valid()) | (u8::from(a.frozen) << 1));
-            out.push(a.mode.code());
-            out.extend_from_slice(&a.stars_used.to_be_bytes());
-            put_f64s(out, &a.q_stu_icrs);
-            put_f64s(out, &a.q_body_icrs);
-            put_f64s(out, &[a.residual_rms_arcsec]);
-            out.extend_from_slice(&a.samples_learned.to_be_bytes());
+            put_attitude(out, &a.v1());
             out.push(a.reason.code());
             out.push(0); // reserved
             out.extend_from_slice(&a.stars_offered.to_be_bytes());
@@ -477,12 +490,14 @@ fn f64x3(r: &mut Reader<'_>) -> Option<[f64; 3]> {
     Some([r.f64()?, r.f64()?, r.f64()?])
 }
 
-/// User data of APID 0x102 (ICD-OUT §3.4) with the receiver checks of §4.
-fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Packet, CcsdsError> {
-    let short = CcsdsError::TooShort {
-        found: r.remaining(),
-        expected: ATTITUDE_V2_LEN,
-    };
+/// User data of APID 0x100 (ICD-OUT §3.1), also the first 88 octets of APID 0x102 (§3.4),
+/// with the receiver checks of §4 on the flags and the learning mode. `short` is the error for
+/// running out of bytes.
+fn read_attitude(
+    r: &mut Reader<'_>,
+    time_us: u64,
+    short: CcsdsError,
+) -> Result<AttitudePacket, CcsdsError> {
     let counter = r.uint(4).ok_or(short)? as u32;
     let flags = r.u8().ok_or(short)?;
     if flags & !0b11 != 0 {
@@ -495,12 +510,33 @@ fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Pack
     let q_body_icrs = f64x4(r).ok_or(short)?;
     let residual_rms_arcsec = r.f64().ok_or(short)?;
     let samples_learned = r.uint(8).ok_or(short)?;
+    Ok(AttitudePacket {
+        counter,
+        time_us,
+        valid: flags & 1 != 0,
+        stars_used,
+        q_stu_icrs,
+        q_body_icrs,
+        residual_rms_arcsec,
+        samples_learned,
+        frozen: flags & 2 != 0,
+        mode,
+    })
+}
+
+/// User data of APID 0x102 (ICD-OUT §3.4) with the receiver checks of §4.
+fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Packet, CcsdsError> {
+    let short = CcsdsError::TooShort {
+        found: r.remaining(),
+        expected: ATTITUDE_V2_LEN,
+    };
+    let head = read_attitude(r, time_us, short)?;
     let reason = ValidityReason::from_code(r.u8().ok_or(short)?)
         .ok_or(CcsdsError::InvalidField("reason code"))?;
     if r.u8().ok_or(short)? != 0 {
         return Err(CcsdsError::InvalidField("reserved byte"));
     }
-    if (flags & 1 != 0) != (reason == ValidityReason::Valid) {
+    if head.valid != (reason == ValidityReason::Valid) {
         return Err(CcsdsError::InvalidField(
             "valid flag disagrees with reason code",
         ));
@@ -510,15 +546,15 @@ fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Pack
     let correlations = f64x3(r).ok_or(short)?;
     let statistic = r.f64().ok_or(short)?;
     Ok(AttitudeV2Packet {
-        counter,
+        counter: head.counter,
         time_us,
-        frozen: flags & 2 != 0,
-        mode,
-        stars_used,
-        q_stu_icrs,
-        q_body_icrs,
-        residual_rms_arcsec,
-        samples_learned,
+        frozen: head.frozen,
+        mode: head.mode,
+        stars_used: head.stars_used,
+        q_stu_icrs: head.q_stu_icrs,
+        q_body_icrs: head.q_body_icrs,
+        residual_rms_arcsec: head.residual_rms_arcsec,
+        samples_learned: head.samples_learned,
         reason,
         stars_offered,
         sigma_arcsec,
@@ -619,30 +655,7 @@ pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
             if n != ATTITUDE_LEN {
                 return Err(mismatch(ATTITUDE_LEN));
             }
-            let counter = r.uint(4).ok_or(short)? as u32;
-            let flags = r.u8().ok_or(short)?;
-            if flags & !0b11 != 0 {
-                return Err(CcsdsError::InvalidField("attitude flags"));
-            }
-            let mode = LearningMode::from_code(r.u8().ok_or(short)?)
-                .ok_or(CcsdsError::InvalidField("learning mode"))?;
-            let stars_used = r.uint(2).ok_or(short)? as u16;
-            let q_stu_icrs = f64x4(&mut r).ok_or(short)?;
-            let q_body_icrs = f64x4(&mut r).ok_or(short)?;
-            let residual_rms_arcsec = r.f64().ok_or(short)?;
-            let samples_learned = r.uint(8).ok_or(short)?;
-            Packet::Attitude(AttitudePacket {
-                counter,
-                time_us,
-                valid: flags & 1 != 0,
-                stars_used,
-                q_stu_icrs,
-                q_body_icrs,
-                residual_rms_arcsec,
-                samples_learned,
-                frozen: flags & 2 != 0,
-                mode,
-            })
+            Packet::Attitude(read_attitude(&mut r, time_us, short)?)
         }
         APID_ATTITUDE_V2 => {
             if n != ATTITUDE_V2_LEN {

@@ -211,18 +211,7 @@ pub fn collect_attitude(
         if let Ok(n) = socket.recv(&mut buf) {
             match decode_packet(&buf[..n]) {
                 Ok((Packet::Attitude(a), _)) => packets.push(a),
-                Ok((Packet::AttitudeV2(a), _)) => packets.push(AttitudePacket {
-                    counter: a.counter,
-                    time_us: a.time_us,
-                    valid: a.valid(),
-                    stars_used: a.stars_used,
-                    q_stu_icrs: a.q_stu_icrs,
-                    q_body_icrs: a.q_body_icrs,
-                    residual_rms_arcsec: a.residual_rms_arcsec,
-                    samples_learned: a.samples_learned,
-                    frozen: a.frozen,
-                    mode: a.mode,
-                }),
+                Ok((Packet::AttitudeV2(a), _)) => packets.push(a.v1()),
                 _ => {}
             }
         }
