@@ -58,6 +58,11 @@ pub struct Metrics<'a> {
     pub estimator: &'static str,
     /// Lattice GP solves that failed or did not converge (the last good lattice kept serving).
     pub gp_failures: u64,
+    /// Background lattice refresh jobs run, their summed run time (s), and jobs the duty-cycle
+    /// throttle held back ([`super::background_refresh`]).
+    pub refresh_jobs: u64,
+    pub refresh_busy_s: f64,
+    pub refresh_throttled: u64,
     /// Attitudes sent with valid = 0, by reason code name (ICD-OUT §3.4).
     pub attitudes_invalid: Vec<(&'static str, u64)>,
     pub references: u64,
@@ -91,7 +96,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -112,6 +117,8 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.sigma_px,
         m.estimator,
         m.gp_failures,
+        m.refresh_jobs,
+        m.refresh_throttled,
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
@@ -281,6 +288,24 @@ pub fn render(m: &Metrics<'_>) -> String {
         m.gp_failures.to_string(),
     );
     gauge(
+        "refresh_jobs_total",
+        "background lattice refresh jobs run",
+        "counter",
+        m.refresh_jobs.to_string(),
+    );
+    gauge(
+        "refresh_busy_seconds_total",
+        "time the background refresh jobs ran (its rate is their share of one core)",
+        "counter",
+        m.refresh_busy_s.to_string(),
+    );
+    gauge(
+        "refresh_throttled_total",
+        "refresh jobs held back by the duty-cycle throttle",
+        "counter",
+        m.refresh_throttled.to_string(),
+    );
+    gauge(
         "checkpoints_total",
         "checkpoints written",
         "counter",
@@ -404,5 +429,16 @@ mod tests {
             ..Metrics::default()
         })
         .contains("| estimator grnn |"));
+        let refresh = Metrics {
+            refresh_jobs: 12,
+            refresh_busy_s: 0.25,
+            refresh_throttled: 5,
+            ..Metrics::default()
+        };
+        let text = render(&refresh);
+        assert!(text.contains("stu_hil_refresh_jobs_total 12\n"));
+        assert!(text.contains("stu_hil_refresh_busy_seconds_total 0.25\n"));
+        assert!(text.contains("stu_hil_refresh_throttled_total 5\n"));
+        assert!(status_line(&refresh).contains("| refresh jobs 12 throttled 5 |"));
     }
 }
