@@ -59,7 +59,7 @@ pub struct Metrics<'a> {
     /// Lattice GP solves that failed or did not converge (the last good lattice kept serving).
     pub gp_failures: u64,
     /// Background lattice refresh jobs run, their summed run time (s), and jobs the duty-cycle
-    /// throttle held back ([`super::background_refresh`]).
+    /// throttle held back (the daemon's `background_refresh` module).
     pub refresh_jobs: u64,
     pub refresh_busy_s: f64,
     pub refresh_throttled: u64,
