@@ -506,15 +506,17 @@ fn initial_model(
 const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
 
 /// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; with a prior map `model.prior_grid`,
-/// the empirical-Bayes shrinkage toward it (`model.shrink_auto`, the default), else
-/// `model.shrink_n_eff` toward the prior map or zero).
+/// or the GRNN until the reservoir ranks the candidates; `model.gp_length_px` etc.: the lattice
+/// GP's hyperparameters, if known; with a prior map `model.prior_grid`, the empirical-Bayes
+/// shrinkage toward it (`model.shrink_auto`, the default), else `model.shrink_n_eff` toward the
+/// prior map or zero).
 fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
     model.set_estimator(match settings.estimator {
         EstimatorMode::Fixed(e) => e,
         EstimatorMode::Auto => LiveEstimator::Grnn,
     });
     let m = &settings.model_file;
+    model.set_gp_hyper(m.gp_hyper());
     model.set_shrink_n_eff(m.shrink_n_eff);
     model.set_shrink_grnn(m.shrink_grnn);
     match &m.prior_grid {
@@ -859,6 +861,7 @@ pub async fn run_with_signals(
     let is_replay = matches!(settings.input, InputSource::Replay { .. });
     pipeline.set_defer_refresh(!is_replay);
     let mut refresher = background_refresh::BackgroundRefresh::default();
+    let refresher_since = Instant::now();
     let refresh_every = settings.model_file.refresh_every_samples;
 
     // Every output destination and the input file are checked before any link is opened.
@@ -987,7 +990,7 @@ pub async fn run_with_signals(
         tuner.observe(learned_now);
         tuner.apply(pipeline.model_mut());
         if !is_replay {
-            refresher.step(pipeline.model_mut(), refresh_every);
+            refresher.step(pipeline.model_mut(), refresh_every, Instant::now());
         }
     };
 
@@ -1155,14 +1158,17 @@ pub async fn run_with_signals(
                 early_order.retain(|c| early_refs.contains_key(c));
                 tuner.apply(pipeline.model_mut());
                 if !is_replay {
-                    refresher.step(pipeline.model_mut(), refresh_every);
+                    refresher.step(pipeline.model_mut(), refresh_every, now);
                 }
-                // Samples that have waited a second for a refresh are folded in on a quiet link too.
-                if pipeline.model().pending_samples() > 0 && now.duration_since(last_refresh) >= Duration::from_secs(1) {
+                // Samples that have waited a second since the last refresh are folded in on a
+                // quiet link too (the clock restarts at each refresh installed, so on a steady
+                // link this asks for at most one job a second, not one every tick).
+                let since = refresher.installed_at().map_or(last_refresh, |at| at.max(last_refresh));
+                if pipeline.model().pending_samples() > 0 && now.duration_since(since) >= Duration::from_secs(1) {
                     if is_replay {
                         pipeline.model_mut().refresh();
                     } else {
-                        refresher.start(pipeline.model_mut());
+                        refresher.start(pipeline.model_mut(), now);
                     }
                 }
                 if pipeline.model().pending_samples() == 0 {
@@ -1209,6 +1215,9 @@ pub async fn run_with_signals(
                         sigma_px: pipeline.model().lattice_sigma_px(),
                         estimator: pipeline.model().lattice_estimator().name(),
                         gp_failures: pipeline.model().refresh_counters().gp_failures,
+                        refresh_jobs: refresher.jobs,
+                        refresh_busy_s: refresher.busy.as_secs_f64(),
+                        refresh_throttled: refresher.throttled,
                         references: references_received,
                         references_rejected: references_rejected.iter().map(|(k, v)| (*k, *v)).collect(),
                         unmatched,
@@ -1346,6 +1355,9 @@ pub async fn run_with_signals(
     // A job still running is waited for (tens of ms); the final refresh then folds in every
     // sample learned, and the checkpoint holds the statistics, so nothing learned is lost.
     refresher.finish(pipeline.model_mut());
+    if !is_replay {
+        tracing::info!("{}", refresher.summary(refresher_since.elapsed()));
+    }
     pipeline.model_mut().refresh();
     let c = pipeline.model().refresh_counters();
     if c.discarded + c.gp_failures + refresher.failures > 0 {
@@ -1404,6 +1416,33 @@ pub async fn run_with_signals(
 mod tests {
     use super::*;
 
+    /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
+    /// per axis.
+    fn field_samples(
+        field: &dyn crate::distortion::DistortionField,
+        n: usize,
+        noise_px: f64,
+        seed: u64,
+    ) -> Vec<Sample> {
+        let mut rng = SimRng::new(seed);
+        let p = Covariates::default();
+        (0..n)
+            .map(|_| {
+                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
+                let d = field.offset_px(x, y, &p);
+                Sample {
+                    x_meas_px: x,
+                    y_meas_px: y,
+                    covariates: p,
+                    error_px: [
+                        d[0] + noise_px * rng.normal(),
+                        d[1] + noise_px * rng.normal(),
+                    ],
+                }
+            })
+            .collect()
+    }
+
     #[test]
     fn a_prior_map_turns_the_empirical_bayes_shrinkage_on_unless_switched_off() {
         // `model.shrink_auto` (default on) acts with `model.prior_grid`, not without one.
@@ -1421,21 +1460,7 @@ mod tests {
             &crate::detector::Detector::default(),
             0.1,
         );
-        use crate::distortion::DistortionField;
-        let mut rng = SimRng::new(2);
-        let p = Covariates::default();
-        let samples: Vec<Sample> = (0..20_000)
-            .map(|_| {
-                let (x, y) = (rng.uniform_in(-256.0, 256.0), rng.uniform_in(-256.0, 256.0));
-                let d = field.offset_px(x, y, &p);
-                Sample {
-                    x_meas_px: x,
-                    y_meas_px: y,
-                    covariates: p,
-                    error_px: [d[0] + 0.05 * rng.normal(), d[1] + 0.05 * rng.normal()],
-                }
-            })
-            .collect();
+        let samples = field_samples(&field, 20_000, 0.05, 2);
         let n0 = |model_lines: &str| {
             let text = format!("[input]\ndevice = \"x\"\n[model]\n{model_lines}");
             let settings = crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
@@ -1473,5 +1498,59 @@ mod tests {
             "{err}"
         );
         assert!(check_prior_bound(&grid, path, 600.0).is_ok());
+    }
+
+    /// `model.gp_length_px`, `model.gp_signal_var_px2` and `model.gp_noise_var_px2` reach the
+    /// live model, fresh or resumed: its GP solves with them from the first refresh, before the
+    /// 1 000 samples its own fit would wait for, and it never refits.
+    #[test]
+    fn configured_lattice_gp_hyperparameters_serve_from_the_first_refresh() {
+        let dir = std::env::temp_dir().join(format!("stu-hil-gp-keys-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("model.ckpt");
+        let keys = "gp_length_px = 120.0\ngp_signal_var_px2 = [3e-3, 4e-3]\ngp_noise_var_px2 = [4e-4, 5e-4]\n";
+        let settings = |with_keys: bool| {
+            let text = format!(
+                "[checkpoint]\npath = {:?}\n[input]\ndevice = \"x\"\n[model]\nestimator = \"lattice-gp\"\n{}",
+                ckpt.display().to_string(),
+                if with_keys { keys } else { "" }
+            );
+            crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
+                .unwrap()
+                .validate()
+                .unwrap()
+        };
+        let detector = crate::detector::Detector::default();
+        let field =
+            crate::distortion::ShapeField::new(crate::distortion::Shape::Radial, &detector, 0.1);
+        let samples = field_samples(&field, 300, 0.02, 3);
+        let served = |settings: &Settings, learn: bool| {
+            let tuner = SigmaTuner::new(settings, 0.0);
+            let (mut model, _) = initial_model(settings, &tuner).unwrap();
+            if learn {
+                for s in &samples {
+                    model.learn(s);
+                }
+            }
+            model.refresh();
+            (model.lattice_estimator(), model.refresh_counters(), model)
+        };
+        let given = settings(true);
+        let want = given.model_file.gp_hyper().unwrap();
+        let (estimator, counters, model) = served(&given, true);
+        assert_eq!(estimator, LiveEstimator::LatticeGp);
+        assert_eq!(counters.gp_hyper, Some(want));
+        assert_eq!(counters.gp_refits, 0);
+        checkpoint::save_with(&ckpt, &model, &[]).unwrap();
+        // Resumed from that checkpoint: the keys apply again (hyperparameters are settings).
+        let (estimator, counters, _) = served(&given, false);
+        assert_eq!(estimator, LiveEstimator::LatticeGp);
+        assert_eq!(counters.gp_hyper, Some(want));
+        std::fs::remove_file(&ckpt).unwrap();
+        // Without the keys the same 300 samples are too few for the model's own fit.
+        let (estimator, counters, _) = served(&settings(false), true);
+        assert_eq!(estimator, LiveEstimator::Grnn);
+        assert_eq!(counters.gp_hyper, None);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
