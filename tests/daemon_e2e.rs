@@ -212,8 +212,16 @@ fn learn_over_pty(
     }
 }
 
+/// The emulator's pace for the runs whose bar depends on background work finishing in time:
+/// exposures per second, of 0.1 s of simulated time each (a 10 Hz tracker played 4x fast).
+/// The lattice GP's first hyperparameter fit (at about 1 400 samples learned, the 95th
+/// exposure) and the `auto` ranking are one to three seconds each of a nice-19 thread; at the
+/// 150/s of the other runs the scored second half started 3 s into the run, before they had
+/// finished on a busy machine (measured: the fit ended 3.5 s in, 0.0136 px left).
+const LEARNING_RATE: &str = "40";
+
 fn run_learning_scenario(name: &str, slcan: bool) {
-    let r = learn_over_pty(name, slcan, 900, &[], &[]);
+    let r = learn_over_pty(name, slcan, 900, &["--rate", LEARNING_RATE], &[]);
     // Under the default `model.estimator = auto`: the GRNN until the reservoir ranking switches
     // to the lattice GP (paired gain z 3.0-4.4 on the first ranking, ~1 530 samples). Measured
     // here one test at a time at load 7 (other jobs building on the 2 cores): 0.0712 px of
@@ -346,7 +354,7 @@ fn run_lattice_gp_scenario(name: &str, slcan: bool) {
         "--set".to_string(),
         "model.estimator=\"lattice-gp\"".to_string(),
     ];
-    let r = learn_over_pty(name, slcan, 900, &[], &extra);
+    let r = learn_over_pty(name, slcan, 900, &["--rate", LEARNING_RATE], &extra);
     // Measured here (uart and slcan): 0.0712 px of distortion, 0.0049-0.0053 px left (13-14.5x);
     // 1.563-1.564" attitude (2.134" uncorrected).
     assert!(
