@@ -152,6 +152,11 @@ struct SigmaTuner {
     q: f64,
     /// `auto` covariate scales, chosen on the reservoir ([`crate::covariate_scales`]).
     scales: crate::covariate_scales::LiveScaleSearch,
+    /// A replay rebuilds the model's estimate in step when sigma or the estimator changes (its
+    /// output does not depend on thread timing); a live link asks the background refresh for
+    /// it, so the event loop never runs a refresh (a switch to the lattice GP fits its
+    /// hyperparameters: one to three seconds).
+    refresh_in_step: bool,
 }
 
 /// What the tuner wants changed on the model.
@@ -188,6 +193,7 @@ impl SigmaTuner {
             n0: m.schedule_n0,
             q: m.schedule_q,
             scales: LiveScaleSearch::new(crate::covariate_scales::auto_in(m), m.cv_every_samples),
+            refresh_in_step: matches!(settings.input, InputSource::Replay { .. }),
         }
     }
 
@@ -229,7 +235,7 @@ impl SigmaTuner {
     }
 
     /// Move the model to the sigma and estimator the rules want now, if they changed, and
-    /// rebuild its estimate.
+    /// rebuild its estimate (in step in a replay, else by the background refresh).
     fn apply(&mut self, model: &mut OnlineGrnn) {
         self.scales.poll(model, &self.reservoir, self.floor_px);
         let change = self.update(model);
@@ -251,7 +257,11 @@ impl SigmaTuner {
             model.set_estimator(estimator);
         }
         if change.sigma_px.is_some() || change.estimator.is_some() {
-            model.refresh();
+            if self.refresh_in_step {
+                model.refresh();
+            } else {
+                model.request_refresh();
+            }
         }
     }
 
