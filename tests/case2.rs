@@ -467,7 +467,9 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
                 );
             }
         };
-        let deadline = Instant::now() + Duration::from_secs(60);
+        // A bound on a hang, not a speed target: under `auto` the lattice GP serves and a replay
+        // refreshes in step (36 s per mode alone here, over 60 s beside another test).
+        let deadline = Instant::now() + Duration::from_secs(240);
         let ended = loop {
             if let Ok(Some(status)) = daemon.0.try_wait() {
                 break status.success();

@@ -116,6 +116,13 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
     .map(|s| s.to_string())
     .chain([
         format!("status.metrics_listen=\"127.0.0.1:{port}\""),
+        // The GRNN pinned: under the default `auto` the ranking picks the lattice GP on this
+        // run, and a replay refreshes in step (every 300 samples, 20-40 ms of conjugate
+        // gradients each), so the day's 1.5e7 samples would take tens of minutes of refreshes
+        // (measured: 577 000 of the 864 000 exposures in the 300 s deadline). Memory is what is held here,
+        // and the lattice GP's state is the lattice's size whatever was learned.
+        "--set".to_string(),
+        "model.estimator=\"grnn\"".to_string(),
         "--udp".to_string(),
         sink.local_addr().unwrap().to_string(),
     ])
