@@ -382,6 +382,7 @@ impl SigmaTuner {
             }
             order.retain(|e| wanted(*e));
             let geometry = (model.config().detector, model.grid_step_px());
+            let gp_hyper = model.gp_hyper();
             let (tx, rx) = std::sync::mpsc::channel();
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
@@ -389,7 +390,7 @@ impl SigmaTuner {
                     lower_thread_priority();
                     let mut ranking = Ranking::of_reservoir(&reservoir, &geometry.0);
                     for (k, e) in order.iter().enumerate() {
-                        ranking.score(*e, &reservoir.samples, scale, floor, 1, geometry);
+                        ranking.score(*e, &reservoir.samples, scale, floor, 1, geometry, gp_hyper);
                         if k + 1 < order.len() {
                             // The receiver is gone only if the daemon stopped.
                             let _ = tx.send(ranking.clone());

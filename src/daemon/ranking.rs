@@ -20,7 +20,7 @@ use std::sync::Arc;
 use crate::detector::Detector;
 use crate::estimator_select::{paired_gain, PairedGain};
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::lattice_gp::{cross_validated_errors, CV_FOLDS};
+use crate::grnn::lattice_gp::{cross_validated_errors, LatticeGpHyper, CV_FOLDS};
 use crate::grnn::local_linear::{cross_validate_local_linear, loo_sample_errors_local_linear};
 use crate::grnn::online::LiveEstimator;
 use crate::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint};
@@ -119,7 +119,9 @@ impl Ranking {
     /// Score `estimator` on `samples` (the reservoir this ranking was made for): a kernel
     /// estimator at its own leave-one-out sigma between `floor_px` and 200 px, on `threads`
     /// threads, then its per-sample errors at that sigma; the lattice GP by 10-fold
-    /// cross-validation on the model's lattice (`detector`, `step_px`).
+    /// cross-validation on the model's lattice (`detector`, `step_px`), with the live model's
+    /// configured hyperparameters `gp_hyper` if it has them (else fitted to the samples).
+    #[allow(clippy::too_many_arguments)]
     pub fn score(
         &mut self,
         estimator: LiveEstimator,
@@ -128,6 +130,7 @@ impl Ranking {
         floor_px: f64,
         threads: usize,
         (detector, step_px): (Detector, f64),
+        gp_hyper: Option<LatticeGpHyper>,
     ) {
         let kernel = || ExactGrnn::from_samples(samples, scale, 1.0);
         match estimator {
@@ -151,7 +154,7 @@ impl Ranking {
             }
             LiveEstimator::LatticeGp => {
                 self.lattice_gp =
-                    match cross_validated_errors(samples, &detector, step_px, CV_FOLDS) {
+                    match cross_validated_errors(samples, &detector, step_px, CV_FOLDS, gp_hyper) {
                         Ok((errors, _)) => Scored::new(f64::NAN, errors),
                         Err(e) => {
                             tracing::warn!("lattice-gp not ranked on the reservoir: {e}");
@@ -306,6 +309,7 @@ mod tests {
                 12.0,
                 2,
                 (detector, 8.0),
+                None,
             );
         }
         r
@@ -322,7 +326,7 @@ mod tests {
             InputScale::POSITION_ONLY,
             sigma(E::LocalLinear),
         ));
-        let (_, hyper) = cross_validated_errors(samples, &detector, 8.0, CV_FOLDS).unwrap();
+        let (_, hyper) = cross_validated_errors(samples, &detector, 8.0, CV_FOLDS, None).unwrap();
         let stats = LatticeStats::from_samples(&detector, 8.0, samples).unwrap();
         let gp = LatticeGp::fit(&stats, Some(hyper)).unwrap();
         let p = Covariates::default();

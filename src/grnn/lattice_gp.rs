@@ -962,7 +962,7 @@ pub fn cross_validated_rms(
     max_step_px: f64,
     folds: usize,
 ) -> Result<(f64, LatticeGpHyper), LatticeGpError> {
-    let (errors, hyper) = cross_validated_errors(samples, detector, max_step_px, folds)?;
+    let (errors, hyper) = cross_validated_errors(samples, detector, max_step_px, folds, None)?;
     let finite: Vec<f64> = errors.into_iter().filter(|e| e.is_finite()).collect();
     Ok((
         (finite.iter().sum::<f64>() / (2 * finite.len()) as f64).sqrt(),
@@ -973,12 +973,15 @@ pub fn cross_validated_rms(
 /// [`cross_validated_rms`] sample by sample: each sample's held-out squared error summed over
 /// both axes, in the order of `samples` (NaN for a sample that is not finite, which is left
 /// out of the fit), for a paired comparison with the kernel estimators' leave-one-out errors
-/// on the same samples. The folds are the finite samples' indices modulo `folds`.
+/// on the same samples. The folds are the finite samples' indices modulo `folds`. With `fixed`
+/// hyperparameters (the live model's `model.gp_length_px` etc.) they are used as given, so the
+/// GP scored is the one that would serve; otherwise they are fitted to the samples.
 pub fn cross_validated_errors(
     samples: &[Sample],
     detector: &Detector,
     max_step_px: f64,
     folds: usize,
+    fixed: Option<LatticeGpHyper>,
 ) -> Result<(Vec<f64>, LatticeGpHyper), LatticeGpError> {
     let finite: Vec<(usize, &Sample)> = samples
         .iter()
@@ -988,18 +991,23 @@ pub fn cross_validated_errors(
     if folds < 2 || finite.len() < folds {
         return Err(LatticeGpError::NoData);
     }
-    let coarse_step = f64::from(detector.pixels) / f64::from(CV_FIT_SIDE - 1);
-    let mut coarse = LatticeStats::new(detector, coarse_step)?;
-    finite.iter().for_each(|(_, s)| coarse.add(s));
-    let noise = noise_from_spread(&coarse.counts, &coarse.sums, &coarse.sum_squares);
-    let hyper = fit_hyper(
-        coarse.side,
-        coarse.step_px,
-        &coarse.counts,
-        &coarse.sums,
-        noise,
-    )?
-    .hyper;
+    let hyper = match fixed {
+        Some(hyper) => hyper,
+        None => {
+            let coarse_step = f64::from(detector.pixels) / f64::from(CV_FIT_SIDE - 1);
+            let mut coarse = LatticeStats::new(detector, coarse_step)?;
+            finite.iter().for_each(|(_, s)| coarse.add(s));
+            let noise = noise_from_spread(&coarse.counts, &coarse.sums, &coarse.sum_squares);
+            fit_hyper(
+                coarse.side,
+                coarse.step_px,
+                &coarse.counts,
+                &coarse.sums,
+                noise,
+            )?
+            .hyper
+        }
+    };
     let mut warm: Option<Vec<[f64; 2]>> = None;
     let mut errors = vec![f64::NAN; samples.len()];
     for fold in 0..folds {
@@ -1248,29 +1256,42 @@ mod tests {
         }
         let folds = 5;
         let (score, h) = cross_validated_rms(&samples, &detector, 8.0, folds).unwrap();
-        let (per_sample, _) = cross_validated_errors(&samples, &detector, 8.0, folds).unwrap();
-        let options = exact_gp_options(&h);
         let p = Covariates::default();
-        let mut squared = 0.0;
-        for fold in 0..folds {
-            let train: Vec<Sample> = samples
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| i % folds != fold)
-                .map(|(_, s)| *s)
-                .collect();
-            let exact = GaussianProcess::fit(&train, InputScale::POSITION_ONLY, &options).unwrap();
-            for (i, s) in samples.iter().enumerate().skip(fold).step_by(folds) {
-                let e = exact.estimate(s.x_meas_px, s.y_meas_px, &p).unwrap();
-                let own = (s.error_px[0] - e[0]).powi(2) + (s.error_px[1] - e[1]).powi(2);
-                assert!(
-                    (per_sample[i] - own).abs() < 1e-6 * own.max(1e-8),
-                    "sample {i}: {} vs {own}",
-                    per_sample[i]
-                );
-                squared += own;
+        // Each sample's held-out squared error of the exact GP with hyperparameters `hyper`.
+        let brute_force = |hyper: &LatticeGpHyper| -> Vec<f64> {
+            let options = exact_gp_options(hyper);
+            let mut own = vec![0.0; samples.len()];
+            for fold in 0..folds {
+                let train: Vec<Sample> = samples
+                    .iter()
+                    .enumerate()
+                    .filter(|(i, _)| i % folds != fold)
+                    .map(|(_, s)| *s)
+                    .collect();
+                let exact =
+                    GaussianProcess::fit(&train, InputScale::POSITION_ONLY, &options).unwrap();
+                for (i, s) in samples.iter().enumerate().skip(fold).step_by(folds) {
+                    let e = exact.estimate(s.x_meas_px, s.y_meas_px, &p).unwrap();
+                    own[i] = (s.error_px[0] - e[0]).powi(2) + (s.error_px[1] - e[1]).powi(2);
+                }
+            }
+            own
+        };
+        // Hyperparameters fitted, and given (a length scale twice the fitted one).
+        let given = LatticeGpHyper {
+            length_px: 2.0 * h.length_px,
+            ..h
+        };
+        for fixed in [None, Some(given)] {
+            let (per_sample, used) =
+                cross_validated_errors(&samples, &detector, 8.0, folds, fixed).unwrap();
+            assert_eq!(used, fixed.unwrap_or(h));
+            let own = brute_force(&used);
+            for (i, (a, b)) in per_sample.iter().zip(&own).enumerate() {
+                assert!((a - b).abs() < 1e-6 * b.max(1e-8), "sample {i}: {a} vs {b}");
             }
         }
+        let squared: f64 = brute_force(&h).iter().sum();
         let want = (squared / (2 * samples.len()) as f64).sqrt();
         assert!((score - want).abs() < 1e-6 * want, "{score} vs {want}");
         // Noise 0.02 px: the held-out error cannot be below it, and a sane fit is near it.
