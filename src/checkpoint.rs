@@ -17,8 +17,15 @@
 //!
 //! Sections ([`Section`]) let other parts of the daemon persist state without another version
 //! bump. Known tags: `PHAS` (S-curve state), `CSCL` (chosen covariate scales), `ESEL` (the live
-//! estimator choice). A section with a tag this build does not know is kept in
-//! [`Loaded::sections`] and logged, never dropped silently.
+//! estimator choice), `LINC` (the linear covariates of the model's layout and their moments,
+//! [`crate::grnn::online::linear_covariates`]: which covariates 3 x u8, their learned range
+//! 3 x (min f64, max f64), moment count u64, moments count x 26 x f64 in
+//! `CovariateMoments::to_array` order; written by [`encode_with`] whenever the model has one,
+//! read by [`decode_with`] into the model and not returned with the other sections). A file
+//! without `LINC` (any older one) has no linear covariates; [`load_compatible`] lets a
+//! configuration add them to it (what it learned counts as taken at the reference covariates).
+//! A section with a tag this build does not know is kept in [`Loaded::sections`] and logged,
+//! never dropped silently.
 //!
 //! Versions: [`FORMAT_VERSION`] is written; every version from 1 up to it is read, each by its
 //! own payload parser ([`decode`]), so a checkpoint written by an older build always loads. A
@@ -41,6 +48,7 @@
 
 use crate::atomic_file::{self, write_atomic};
 use crate::detector::Detector;
+use crate::grnn::online::linear_covariates::{CovariateMoments, CovariateRange, MOMENT_VALUES};
 use crate::grnn::online::{
     CovariateAxis, NodeStats, OnlineConfigError, OnlineGrnn, OnlineGrnnConfig,
 };
@@ -117,7 +125,59 @@ pub struct Section {
 }
 
 /// Section tags this build knows (module docs); others are kept and logged.
-pub const KNOWN_TAGS: [[u8; 4]; 3] = [*b"PHAS", *b"CSCL", *b"ESEL"];
+pub const KNOWN_TAGS: [[u8; 4]; 4] = [*b"PHAS", *b"CSCL", *b"ESEL", LINEAR_TAG];
+
+/// The section of the model's linear covariates (module docs).
+const LINEAR_TAG: [u8; 4] = *b"LINC";
+
+/// The `LINC` section of a model with linear covariates (module docs).
+fn linear_section(model: &OnlineGrnn) -> Option<Section> {
+    let (moments, range) = model.linear_state()?;
+    let mut bytes = Vec::with_capacity(60 + moments.len() * 8 * MOMENT_VALUES);
+    bytes.extend(model.config().linear_covariates.map(u8::from));
+    for [lo, hi] in range {
+        bytes.extend(lo.to_le_bytes());
+        bytes.extend(hi.to_le_bytes());
+    }
+    bytes.extend((moments.len() as u64).to_le_bytes());
+    for m in moments {
+        for v in m.to_array() {
+            bytes.extend(v.to_le_bytes());
+        }
+    }
+    Some(Section {
+        tag: LINEAR_TAG,
+        bytes,
+    })
+}
+
+/// Parse a `LINC` section; `None` when it is truncated or malformed.
+fn parse_linear_section(
+    bytes: &[u8],
+) -> Option<([bool; 3], CovariateRange, Vec<CovariateMoments>)> {
+    let mut r = Reader { bytes };
+    let flags = r.take::<3>()?;
+    if flags.iter().any(|&f| f > 1) {
+        return None;
+    }
+    let mut range = [[0.0; 2]; 3];
+    for slot in &mut range {
+        *slot = [r.f64()?, r.f64()?];
+    }
+    let count = r.u64()?;
+    if count.checked_mul(8 * MOMENT_VALUES as u64) != Some(r.bytes.len() as u64) {
+        return None;
+    }
+    let mut moments = Vec::with_capacity(count as usize);
+    for _ in 0..count {
+        let mut v = [0.0; MOMENT_VALUES];
+        for x in &mut v {
+            *x = r.f64()?;
+        }
+        moments.push(CovariateMoments::from_array(v));
+    }
+    Some((flags.map(|f| f == 1), range, moments))
+}
 
 /// Serialise a model (no sections).
 pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
@@ -126,6 +186,9 @@ pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
 
 /// Serialise a model and sections in the current format (module docs).
 pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
+    let own = linear_section(model);
+    let kept = sections.iter().filter(|s| s.tag != LINEAR_TAG);
+    let sections: Vec<&Section> = own.iter().chain(kept).collect();
     let c = model.config();
     let nodes = model.node_stats();
     let mut p = Vec::with_capacity(
@@ -152,7 +215,7 @@ pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
         }
     }
     p.extend((sections.len() as u32).to_le_bytes());
-    for section in sections {
+    for section in &sections {
         p.extend(section.tag);
         p.extend((section.bytes.len() as u64).to_le_bytes());
         p.extend(&section.bytes);
@@ -282,7 +345,24 @@ pub fn decode_with(
         source,
     })?
     .ok_or_else(malformed)?;
-    Ok((model, parts.sections))
+    let (linear, sections): (Vec<Section>, Vec<Section>) = parts
+        .sections
+        .into_iter()
+        .partition(|s| s.tag == LINEAR_TAG);
+    let mut model = model;
+    if let Some(section) = linear.first() {
+        let (flags, range, moments) = parse_linear_section(&section.bytes).ok_or_else(malformed)?;
+        model
+            .add_linear_covariates(flags)
+            .map_err(|source| CheckpointError::Layout {
+                path: path_buf(),
+                source,
+            })?;
+        if !model.restore_linear_state(moments, range) {
+            return Err(malformed());
+        }
+    }
+    Ok((model, sections))
 }
 
 /// What a payload holds, whatever its version.
@@ -326,6 +406,8 @@ fn payload_head(r: &mut Reader) -> Option<Head> {
         max_grid_step_px,
         scale,
         covariate_axes: axes,
+        // Written in the `LINC` section when on (module docs).
+        linear_covariates: [false; 3],
     };
     let sigma_px = r.f64().filter(|s| s.is_finite() && *s > 0.0)?;
     let samples_learned = r.u64()?;
@@ -594,12 +676,30 @@ pub fn load_compatible(
         found == *expected
     };
     let check = |p: &Path| -> Result<(OnlineGrnn, Vec<Section>), CheckpointError> {
-        let (model, sections) = load_one(p)?;
-        if !compatible(model.config()) {
+        let (mut model, sections) = load_one(p)?;
+        // A configuration may make covariates linear that the file learned without.
+        let (found, wanted) = (model.config().linear_covariates, expected.linear_covariates);
+        let added = (0..3).all(|k| wanted[k] || !found[k]);
+        let mut same_linear = *model.config();
+        same_linear.linear_covariates = wanted;
+        if !(added && compatible(&same_linear)) {
             return Err(CheckpointError::Incompatible {
                 path: p.to_path_buf(),
                 detail: format!("file {:?}, configured {:?}", model.config(), expected),
             });
+        }
+        if found != wanted {
+            model
+                .add_linear_covariates(wanted)
+                .map_err(|source| CheckpointError::Layout {
+                    path: p.to_path_buf(),
+                    source,
+                })?;
+            tracing::info!(
+                "{}: linear covariates {wanted:?} added to a model learned with {found:?}: its \
+                 samples count as taken at the reference covariates",
+                p.display()
+            );
         }
         Ok((model, sections))
     };

@@ -149,6 +149,10 @@ pub struct ModelFile {
     pub b_v_px_per_mag: ScaleValue,
     pub ccd_px_per_c: ScaleValue,
     pub optics_px_per_c: ScaleValue,
+    /// Covariates that enter as a term linear in the covariate, with a sensitivity affine
+    /// across the detector (`"b_v"`, `"ccd_temp"`, `"optics_temp"`;
+    /// [`crate::grnn::online::linear_covariates`]), instead of an axis of nodes.
+    pub linear_covariates: Vec<String>,
     /// Learn and correct the pixel-phase (S-curve) error after the smooth map
     /// ([`crate::grnn::phase`]).
     pub s_curve: bool,
@@ -274,6 +278,7 @@ impl Default for ModelFile {
             b_v_px_per_mag: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.b_v_px_per_mag),
             ccd_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.ccd_px_per_c),
             optics_px_per_c: ScaleValue::Px(crate::grnn::InputScale::DEFAULT.optics_px_per_c),
+            linear_covariates: Vec::new(),
             s_curve: false,
             s_curve_harmonics: crate::grnn::phase::DEFAULT_HARMONICS,
             estimator: "auto".into(),
@@ -1031,9 +1036,22 @@ impl ConfigFile {
                 crate::grnn::online::CovariateAxis::OFF
             };
         }
+        for name in &m.linear_covariates {
+            let k = ["b_v", "ccd_temp", "optics_temp"]
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| {
+                    key_error(
+                        "model.linear_covariates",
+                        format!("`{name}`: expected b_v, ccd_temp or optics_temp"),
+                    )
+                })?;
+            model.linear_covariates[k] = true;
+        }
         model.validate().map_err(|e| {
             use crate::grnn::online::OnlineConfigError as E;
             let key = match &e {
+                E::LinearAndBinned(_) => "model.linear_covariates",
                 E::Axis("b_v") => "model.b_v_axis",
                 E::Axis("ccd_temp") => "model.ccd_temp_axis",
                 E::Axis(_) => "model.optics_temp_axis",
@@ -1309,6 +1327,26 @@ mod tests {
         ] {
             let e = parse(extra).unwrap().validate().unwrap_err().to_string();
             assert!(e.contains(key), "{e}");
+        }
+    }
+
+    #[test]
+    fn linear_covariates_are_named_and_not_also_binned() {
+        let base = "[input]\ndevice = \"x\"\n[model]\n";
+        let parse = |extra: &str| {
+            ConfigFile::parse(Path::new("c.toml"), &format!("{base}{extra}"))
+                .unwrap()
+                .validate()
+        };
+        let s = parse("linear_covariates = [\"ccd_temp\", \"b_v\"]\n").unwrap();
+        assert_eq!(s.model.linear_covariates, [true, true, false]);
+        assert_eq!(parse("").unwrap().model.linear_covariates, [false; 3]);
+        for extra in [
+            "linear_covariates = [\"ccd\"]\n",
+            "linear_covariates = [\"ccd_temp\"]\nccd_temp_axis = { min = -10.0, max = 0.0, nodes = 6 }\n",
+        ] {
+            let e = parse(extra).unwrap_err().to_string();
+            assert!(e.contains("model.linear_covariates"), "{e}");
         }
     }
 

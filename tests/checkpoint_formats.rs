@@ -1,14 +1,15 @@
 //! Checkpoint formats written by older builds keep loading (src/checkpoint.rs module docs):
 //! format 1 is migrated to node statistics exactly as contract 1 of the wave-3 spec says, and
 //! the format-2 fixture (written by the build that defined format 2) reads back to the
-//! statistics of the samples it was made from, sections included.
+//! statistics of the samples it was made from, sections included; a configuration that adds a
+//! linear covariate (the `LINC` section) loads it too.
 
 use std::path::Path;
 use stu_hil::checkpoint::{self, Section};
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Covariates;
 use stu_hil::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::Sample;
+use stu_hil::grnn::{ErrorEstimator, Sample};
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -171,4 +172,96 @@ fn write_the_format_2_fixture() {
     }
     let path = fixtures().join("checkpoint-v2/model-v2.ckpt");
     std::fs::write(path, checkpoint::encode_with(&model, &fixture_sections())).unwrap();
+}
+
+/// Samples with a CCD temperature that moves the outputs (for the linear covariate term).
+fn thermal_samples() -> Vec<Sample> {
+    fixture_samples()
+        .into_iter()
+        .enumerate()
+        .map(|(i, mut s)| {
+            let c = -5.0 + 4.0 * (0.1 * i as f64).sin();
+            s.covariates.ccd_temp_c = c;
+            s.error_px[0] += 0.02 * (c + 5.0);
+            s.error_px[1] -= 0.015 * (c + 5.0);
+            s
+        })
+        .collect()
+}
+
+fn linear_config() -> OnlineGrnnConfig {
+    let mut config = fixture_config();
+    config.linear_covariates = [false, true, false];
+    config
+}
+
+#[test]
+fn linear_covariate_moments_survive_a_checkpoint_exactly() {
+    let mut model = OnlineGrnn::new(linear_config(), 40.0).unwrap();
+    for s in thermal_samples() {
+        model.learn(&s);
+    }
+    model.refresh();
+    let path = Path::new("linear.ckpt");
+    let bytes = checkpoint::encode_with(&model, &fixture_sections());
+    let (back, sections) = checkpoint::decode_with(path, &bytes).unwrap();
+    // The model's own section is read into the model, the others come back as written.
+    assert_eq!(sections, fixture_sections());
+    assert_eq!(back.config(), &linear_config());
+    let (m0, r0) = model.linear_state().unwrap();
+    let (m1, r1) = back.linear_state().unwrap();
+    assert_eq!((m0, r0), (m1, r1));
+    assert_eq!(back.linear_term(), model.linear_term());
+    let p = Covariates {
+        ccd_temp_c: -2.0,
+        ..Covariates::default()
+    };
+    assert_eq!(
+        back.estimate(30.0, -40.0, &p),
+        model.estimate(30.0, -40.0, &p)
+    );
+    // Written again from what was read: the same bytes.
+    assert_eq!(checkpoint::encode_with(&back, &sections), bytes);
+}
+
+#[test]
+fn a_format_2_checkpoint_loads_under_a_configuration_that_adds_a_linear_covariate() {
+    let dir = std::env::temp_dir().join(format!("stu-hil-linear-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.ckpt");
+    std::fs::copy(fixtures().join("checkpoint-v2/model-v2.ckpt"), &path).unwrap();
+    let loaded = checkpoint::load(&path, &linear_config()).unwrap().unwrap();
+    let mut model = loaded.model;
+    assert_eq!(model.config(), &linear_config());
+    // What the file learned is kept as it was: the statistics of its samples.
+    let (side, origin, step, _) = model.lattice_geometry();
+    let want = brute_force_stats(&fixture_samples(), side, origin, step);
+    for (got, want) in model.node_stats().iter().zip(&want) {
+        for (g, w) in got.to_array().iter().zip(want.to_array()) {
+            assert!((g - w).abs() <= 1e-9 * (1.0 + w.abs()));
+        }
+    }
+    // Its samples carry no temperature: no term until samples with one are learned.
+    assert!(model.linear_term().is_none());
+    for s in thermal_samples() {
+        model.learn(&s);
+    }
+    model.refresh();
+    let term = model.linear_term().expect("a term from the new samples");
+    let slope = term.slope_at(0.0, 0.0, 1);
+    assert!(
+        (slope[0] - 0.02).abs() < 0.004 && (slope[1] + 0.015).abs() < 0.004,
+        "{slope:?}"
+    );
+    // Saved with the term, it does not load under a configuration that drops it.
+    checkpoint::save(&path, &model).unwrap();
+    let dropped = checkpoint::load(&path, &fixture_config());
+    assert!(
+        matches!(
+            dropped,
+            Err(checkpoint::CheckpointError::Incompatible { .. })
+        ),
+        "{dropped:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }

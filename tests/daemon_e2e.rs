@@ -254,7 +254,7 @@ fn assert_near_stated(what: &str, value: f64, stated: f64, margin: f64) {
 
 /// A focal-plane shift that follows the CCD temperature over a (short) orbit: a position-only
 /// model can only learn its average; with a CCD-temperature covariate axis (eq 22) the daemon
-/// follows it.
+/// follows it, and with the temperature as a linear term it follows it more closely.
 #[test]
 fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     let thermal = [
@@ -307,6 +307,43 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
         "left with a CCD-temperature axis, px",
         with_axis.rms_r,
         0.0273,
+        0.10,
+    );
+    // The same temperature as a linear term (`model.linear_covariates`, src/grnn/online/
+    // linear_covariates.rs): every sample informs the slope instead of one temperature bin's
+    // share. The GRNN pinned, as the runs above (the lattice GP's first fit lands at a time
+    // that depends on load). Measured here: 0.0120-0.0122 px, 1.653-1.655"; held to +-10% and
+    // to the issue 11 bar, 0.7 of the 0.0273 px the binned axis left when it was filed.
+    let linear = learn_over_pty(
+        "thermal-linear",
+        false,
+        1200,
+        &thermal,
+        &[
+            sigma[0].clone(),
+            sigma[1].clone(),
+            "--set".into(),
+            "model.linear_covariates=[\"ccd_temp\"]".into(),
+            "--set".into(),
+            "model.estimator=\"grnn\"".into(),
+        ],
+    );
+    assert_near_stated(
+        "left with a linear CCD term, px",
+        linear.rms_r,
+        0.0121,
+        0.10,
+    );
+    assert!(
+        linear.rms_r <= 0.7 * 0.0273,
+        "linear CCD term {:.4} px vs the bar {:.4} px",
+        linear.rms_r,
+        0.7 * 0.0273
+    );
+    assert_near_stated(
+        "cross-boresight, linear CCD term, arcsec",
+        linear.att_cor,
+        1.654,
         0.10,
     );
     assert_near_stated(

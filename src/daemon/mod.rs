@@ -355,8 +355,14 @@ impl SigmaTuner {
         }
         if n >= self.next_search_at && self.reservoir.len() >= 200 {
             self.next_search_at = n + self.every;
+            // Ranked on what the position map has to explain: the linear covariate term (if
+            // any) taken out.
             let reservoir = ranking::Reservoir {
-                samples: self.reservoir.clone(),
+                samples: self
+                    .reservoir
+                    .iter()
+                    .map(|s| model.without_linear_term(s))
+                    .collect(),
                 exposures: self.reservoir_exposures.clone(),
             };
             let scale = model.config().scale;

@@ -38,6 +38,11 @@
 //! solved by conjugate gradients on the Kronecker-structured kernel ([`super::lattice_gp`];
 //! the live solve in [`refresh`]); an estimate interpolates the node means bilinearly.
 //!
+//! Covariates listed in `OnlineGrnnConfig::linear_covariates` enter instead as a term linear in
+//! the covariate with a sensitivity affine across the detector ([`linear_covariates`]): the
+//! refresh fits it from per-node covariate moments, the estimators above serve the map of the
+//! outputs with it taken out, and an estimate adds it back.
+//!
 //! A refresh can run off the caller's thread: [`OnlineGrnn::refresh_job`] snapshots what it
 //! reads, [`RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
 //!
@@ -58,7 +63,9 @@ use crate::detector::Detector;
 use crate::distortion::Covariates;
 use thiserror::Error;
 
+pub mod linear_covariates;
 pub mod refresh;
+use linear_covariates::{CovariateMoments, CovariateRange, LinearTerm, EMPTY_RANGE};
 pub use refresh::{
     Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_MIN_FIT_SAMPLES, GP_REFIT_FACTOR,
 };
@@ -131,6 +138,9 @@ pub struct OnlineGrnnConfig {
     pub scale: InputScale,
     /// Covariate nodes `[B-V, CCD temperature, optics temperature]`.
     pub covariate_axes: [CovariateAxis; 3],
+    /// Covariates that enter as a term linear in the covariate instead
+    /// ([`linear_covariates`]; `model.linear_covariates`), same order.
+    pub linear_covariates: [bool; 3],
 }
 
 impl OnlineGrnnConfig {
@@ -141,6 +151,7 @@ impl OnlineGrnnConfig {
             max_grid_step_px: 8.0,
             scale: InputScale::POSITION_ONLY,
             covariate_axes: [CovariateAxis::OFF; 3],
+            linear_covariates: [false; 3],
         }
     }
 
@@ -153,8 +164,14 @@ impl OnlineGrnnConfig {
     pub fn memory_bytes(&self) -> usize {
         let g = self.nodes_per_side();
         let bins: usize = self.covariate_axes.iter().map(|a| a.nodes.max(1)).product();
-        // Node statistics plus the three lattices (kernel sums, moment sums, local-linear sums).
-        bins * g * g * BYTES_PER_NODE
+        // Node statistics plus the three lattices (kernel sums, moment sums, local-linear sums),
+        // and the linear covariates' moments when there are any.
+        let linear = if self.linear_covariates.contains(&true) {
+            std::mem::size_of::<CovariateMoments>()
+        } else {
+            0
+        };
+        bins * g * g * (BYTES_PER_NODE + linear)
     }
 
     /// Check the layout, naming the first setting that is wrong.
@@ -178,6 +195,15 @@ impl OnlineGrnnConfig {
                     && axis.max.partial_cmp(&axis.min) != Some(std::cmp::Ordering::Greater))
             {
                 return Err(OnlineConfigError::Axis(name));
+            }
+        }
+        for ((axis, linear), name) in self.covariate_axes.iter().zip(self.linear_covariates).zip([
+            "b_v",
+            "ccd_temp",
+            "optics_temp",
+        ]) {
+            if linear && axis.nodes > 1 {
+                return Err(OnlineConfigError::LinearAndBinned(name));
             }
         }
         let bytes = self.memory_bytes();
@@ -206,6 +232,8 @@ pub enum OnlineConfigError {
     Scale,
     #[error("covariate axis {0}: nodes must be 1..=64 and, with 2 or more, max > min")]
     Axis(&'static str),
+    #[error("covariate {0} is both linear and binned on an axis: choose one")]
+    LinearAndBinned(&'static str),
     #[error("the model would need {0} bytes, more than the 512 MiB limit: use fewer covariate nodes or a coarser grid")]
     TooLarge(usize),
     #[error("models with different layouts cannot be merged")]
@@ -444,6 +472,15 @@ pub struct OnlineGrnn {
     /// Set by [`OnlineGrnn::request_refresh`], cleared by an installed refresh.
     refresh_requested: bool,
     refresh_counters: RefreshCounters,
+    /// Per centre, the moments of the linear covariate term ([`linear_covariates`]); empty
+    /// when no covariate is linear.
+    linear_moments: Vec<CovariateMoments>,
+    /// The range the learned samples' linear covariates spanned.
+    linear_range: CovariateRange,
+    /// The linear term the last refresh fitted (added to every estimate).
+    linear_term: Option<LinearTerm>,
+    /// Samples learned when the term was last logged (it is logged as they double).
+    linear_logged_at: u64,
 }
 
 /// Kernel shapes along one axis, as functions of the signed offset `u = node - query` (px).
@@ -679,6 +716,14 @@ impl OnlineGrnn {
             gp_fitted: None,
             refresh_requested: false,
             refresh_counters: RefreshCounters::default(),
+            linear_moments: if config.linear_covariates.contains(&true) {
+                vec![CovariateMoments::default(); bins * side * side]
+            } else {
+                Vec::new()
+            },
+            linear_range: EMPTY_RANGE,
+            linear_term: None,
+            linear_logged_at: 0,
         })
     }
 
@@ -947,12 +992,81 @@ impl OnlineGrnn {
         self.gauge_removed.first().copied().unwrap_or_default()
     }
 
+    /// The linear covariate term the last refresh fitted ([`linear_covariates`]), if any.
+    pub fn linear_term(&self) -> Option<&LinearTerm> {
+        self.linear_term.as_ref()
+    }
+
+    /// A sample with the fitted linear covariate term taken out of its output (what the
+    /// position map has to explain); unchanged without one.
+    pub fn without_linear_term(&self, sample: &Sample) -> Sample {
+        let mut out = *sample;
+        if let Some(term) = &self.linear_term {
+            let t = term.at(
+                sample.x_meas_px,
+                sample.y_meas_px,
+                sample.covariates.as_array(),
+            );
+            out.error_px = [out.error_px[0] - t[0], out.error_px[1] - t[1]];
+        }
+        out
+    }
+
+    /// The linear covariates' moments per centre and the range they spanned (checkpoints);
+    /// `None` when no covariate is linear.
+    pub fn linear_state(&self) -> Option<(&[CovariateMoments], CovariateRange)> {
+        (!self.linear_moments.is_empty()).then_some((&self.linear_moments[..], self.linear_range))
+    }
+
+    /// Put checkpointed linear-covariate moments back (same layout as the node statistics) and
+    /// refresh; `false` (nothing changed) when the count does not fit or a value is not finite.
+    pub fn restore_linear_state(
+        &mut self,
+        moments: Vec<CovariateMoments>,
+        range: CovariateRange,
+    ) -> bool {
+        let finite = moments
+            .iter()
+            .all(|m| m.to_array().iter().all(|v| v.is_finite()));
+        if moments.len() != self.linear_moments.len() || !finite {
+            return false;
+        }
+        self.linear_moments = moments;
+        self.linear_range = range;
+        self.refresh();
+        true
+    }
+
+    /// Make more covariates linear ([`linear_covariates`]) on a model that learned without
+    /// them (an older checkpoint): what it learned counts as taken at the reference covariates,
+    /// as a prior does. Turning one off is refused ([`OnlineConfigError::LayoutMismatch`]):
+    /// its slopes would be thrown away.
+    pub fn add_linear_covariates(&mut self, linear: [bool; 3]) -> Result<(), OnlineConfigError> {
+        let current = self.config.linear_covariates;
+        if (0..3).any(|k| current[k] && !linear[k]) {
+            return Err(OnlineConfigError::LayoutMismatch);
+        }
+        if current == linear {
+            return Ok(());
+        }
+        let mut config = self.config;
+        config.linear_covariates = linear;
+        config.validate()?;
+        self.config = config;
+        if self.linear_moments.is_empty() {
+            self.linear_moments = vec![CovariateMoments::default(); self.stats.len()];
+        }
+        self.refresh();
+        Ok(())
+    }
+
     /// Bytes held by the model's storage.
     pub fn memory_bytes(&self) -> usize {
         self.stats.capacity() * std::mem::size_of::<NodeStats>()
             + self.lattice.capacity() * std::mem::size_of::<[f64; 3]>()
             + self.moments.capacity() * std::mem::size_of::<[f64; 6]>()
             + self.plane.capacity() * std::mem::size_of::<[f64; 7]>()
+            + self.linear_moments.capacity() * std::mem::size_of::<CovariateMoments>()
             + self.gp_mean.capacity() * std::mem::size_of::<[f64; 2]>()
             + self
                 .gp_weights
@@ -1028,7 +1142,7 @@ impl OnlineGrnn {
             self.samples_rejected += 1;
             return LearnOutcome::Rejected;
         }
-        self.splat(sample, 1.0);
+        self.splat(sample, 1.0, true);
         self.samples_learned += 1;
         LearnOutcome::Learned
     }
@@ -1040,12 +1154,25 @@ impl OnlineGrnn {
             self.samples_rejected += 1;
             return;
         }
-        self.splat(sample, weight);
+        self.splat(sample, weight, false);
     }
 
     /// Share `weight` of a sample between its neighbouring centres (bilinear in position, linear
-    /// along each enabled covariate axis) and add it to their statistics.
-    fn splat(&mut self, sample: &Sample, weight: f64) {
+    /// along each enabled covariate axis) and add it to their statistics; a learned sample
+    /// (`with_moments`) also to the moments of the linear covariates, a prior counts as taken
+    /// at the reference covariates ([`linear_covariates`]).
+    fn splat(&mut self, sample: &Sample, weight: f64, with_moments: bool) {
+        let linear = with_moments && !self.linear_moments.is_empty();
+        let mut c = [0.0; 3];
+        if linear {
+            let values = sample.covariates.as_array();
+            for k in (0..3).filter(|&k| self.config.linear_covariates[k]) {
+                c[k] = values[k];
+                let r = &mut self.linear_range[k];
+                r[0] = r[0].min(values[k]);
+                r[1] = r[1].max(values[k]);
+            }
+        }
         let (ix, tx) = self.spatial_locate(sample.x_meas_px);
         let (iy, ty) = self.spatial_locate(sample.y_meas_px);
         let (corners, count) = self.covariate_corners(&sample.covariates);
@@ -1063,6 +1190,9 @@ impl OnlineGrnn {
                 (self.side + 1, tx * ty, [dx - step, dy - step]),
             ] {
                 self.stats[base + offset].add(w * wc * weight, d, sample.error_px);
+                if linear {
+                    self.linear_moments[base + offset].add(w * wc * weight, d, sample.error_px, c);
+                }
             }
         }
     }
@@ -1074,6 +1204,12 @@ impl OnlineGrnn {
         }
         for (a, b) in self.stats.iter_mut().zip(&other.stats) {
             a.absorb(b);
+        }
+        for (a, b) in self.linear_moments.iter_mut().zip(&other.linear_moments) {
+            a.absorb(b);
+        }
+        for (a, b) in self.linear_range.iter_mut().zip(&other.linear_range) {
+            *a = [a[0].min(b[0]), a[1].max(b[1])];
         }
         self.samples_learned = self.samples_learned.saturating_add(other.samples_learned);
         self.refresh();
@@ -1335,6 +1471,26 @@ impl ErrorEstimator for OnlineGrnn {
         if !self.lattice_has_data || !x_meas_px.is_finite() || !y_meas_px.is_finite() {
             return None;
         }
+        let position = self.position_estimate(x_meas_px, y_meas_px, p)?;
+        Some(match &self.linear_term {
+            Some(term) => {
+                let t = term.at(x_meas_px, y_meas_px, p.as_array());
+                [position[0] + t[0], position[1] + t[1]]
+            }
+            None => position,
+        })
+    }
+}
+
+impl OnlineGrnn {
+    /// The estimate of the position map (shrunk as configured), without the linear covariate
+    /// term.
+    fn position_estimate(
+        &self,
+        x_meas_px: f64,
+        y_meas_px: f64,
+        p: &Covariates,
+    ) -> Option<[f64; 2]> {
         let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
         if self.shrink_auto {
             if self.lattice_estimator == LiveEstimator::LatticeGp || self.shrink_auto_n0 <= 0.0 {

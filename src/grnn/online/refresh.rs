@@ -28,6 +28,7 @@
 //! are always built: they give the effective sample count, the standard error, the mass that
 //! blends covariate bins, and the fallback where no data are in reach.
 
+use super::linear_covariates::{self, CovariateMoments, CovariateRange, Geometry, LinearTerm};
 use super::{
     convolve, moment_inputs, node_position, plane_fit, rigid_part_of_planes, LiveEstimator,
     NodeStats, OnlineGrnn, Taps, KERNEL_CUTOFF_EXPONENT, LL_CHANNELS, LL_TERMS, MOMENT_CHANNELS,
@@ -88,6 +89,16 @@ pub struct RefreshJob {
     stats: Vec<NodeStats>,
     samples_learned: u64,
     gp: Option<GpInputs>,
+    linear: Option<LinearInputs>,
+}
+
+/// What the linear covariate term's fit reads ([`super::linear_covariates`]).
+#[derive(Debug, Clone, PartialEq)]
+struct LinearInputs {
+    active: [bool; 3],
+    moments: Vec<CovariateMoments>,
+    range: CovariateRange,
+    geometry: Geometry,
 }
 
 /// The GP part of a refresh's result.
@@ -117,6 +128,8 @@ pub struct Lattices {
     samples_learned: u64,
     has_data: bool,
     gp: Option<Result<GpLattice, String>>,
+    /// The linear covariate term fitted, if the model has one.
+    linear: Option<LinearTerm>,
 }
 
 impl Lattices {
@@ -161,7 +174,78 @@ impl RefreshJob {
         self.build()
     }
 
+    /// With linear covariates: fit their term, then build the position map's lattices from
+    /// the statistics with the term taken out ([`super::linear_covariates`]).
     fn build(&self) -> Lattices {
+        let Some(linear) = &self.linear else {
+            return self.build_position_map();
+        };
+        let term = linear_covariates::fit(
+            &self.stats,
+            &linear.moments,
+            linear.active,
+            linear.range,
+            linear.geometry,
+            self.key.gauge == Gauge::RigidFree,
+            |stats| self.pilot_map(stats),
+        );
+        let mut lattices = match &term {
+            Some(term) => {
+                let mut detrended = RefreshJob {
+                    key: self.key,
+                    stats: self.stats.clone(),
+                    samples_learned: self.samples_learned,
+                    gp: self.gp.clone(),
+                    linear: None,
+                };
+                linear_covariates::detrend(
+                    &mut detrended.stats,
+                    &linear.moments,
+                    term,
+                    linear.geometry,
+                );
+                detrended.build_position_map()
+            }
+            None => self.build_position_map(),
+        };
+        lattices.linear = term;
+        lattices
+    }
+
+    /// The kernel taps at the job's sigma.
+    fn taps(&self) -> Taps {
+        let sigma = self.key.sigma_px.max(1e-9);
+        let reach = ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma / self.key.step_px).ceil();
+        Taps::new(
+            sigma,
+            self.key.step_px,
+            (reach as usize).min(self.key.side - 1),
+        )
+    }
+
+    /// The GRNN (eq 20-21) at every node of `stats` at the job's sigma, `None` where no data
+    /// are in reach: the position map of the linear term's backfitting.
+    fn pilot_map(&self, stats: &[NodeStats]) -> Vec<Option<[f64; 2]>> {
+        let area = self.key.side * self.key.side;
+        let taps = self.taps();
+        let mut sums = vec![[0.0; 6]; stats.len()];
+        for (bin_stats, bin_sums) in stats.chunks(area).zip(sums.chunks_mut(area)) {
+            convolve(
+                bin_stats,
+                self.key.side,
+                &taps,
+                moment_inputs,
+                &MOMENT_CHANNELS,
+                &MOMENT_TERMS,
+                bin_sums,
+            );
+        }
+        sums.iter()
+            .map(|m| (m[0] > TINY_DENOMINATOR).then(|| [m[1] / m[0], m[2] / m[0]]))
+            .collect()
+    }
+
+    fn build_position_map(&self) -> Lattices {
         let RefreshKey {
             side,
             origin_px,
@@ -173,8 +257,7 @@ impl RefreshJob {
         } = self.key;
         let n = self.stats.len();
         let sigma = sigma_px.max(1e-9);
-        let reach = ((2.0 * KERNEL_CUTOFF_EXPONENT).sqrt() * sigma / step_px).ceil() as usize;
-        let taps = Taps::new(sigma, step_px, reach.min(side - 1));
+        let taps = self.taps();
         let area = side * side;
         let local_linear = estimator == LiveEstimator::LocalLinear;
         let mut sums = if local_linear {
@@ -280,6 +363,7 @@ impl RefreshJob {
             samples_learned: self.samples_learned,
             has_data,
             gp,
+            linear: None,
         }
     }
 
@@ -476,7 +560,23 @@ impl OnlineGrnn {
             stats: self.stats.clone(),
             samples_learned: self.samples_learned,
             gp: self.gp_inputs(),
+            linear: self.linear_inputs(),
         }
+    }
+
+    fn linear_inputs(&self) -> Option<LinearInputs> {
+        (!self.linear_moments.is_empty()).then(|| LinearInputs {
+            active: self.config.linear_covariates,
+            moments: self.linear_moments.clone(),
+            range: self.linear_range,
+            geometry: Geometry {
+                side: self.side,
+                origin_px: self.origin_px,
+                step_px: self.step_px,
+                centre_px: 0.0,
+                half_px: self.config.detector.half_extent_px(),
+            },
+        })
     }
 
     /// Rebuild the lattices from the node statistics at the current sigma, for the current
@@ -490,6 +590,7 @@ impl OnlineGrnn {
             stats: std::mem::take(&mut self.stats),
             samples_learned: self.samples_learned,
             gp: self.gp_inputs(),
+            linear: self.linear_inputs(),
         };
         let lattices = job.build();
         self.stats = job.stats;
@@ -516,8 +617,16 @@ impl OnlineGrnn {
             samples_learned,
             has_data,
             gp,
+            linear,
             ..
         } = lattices;
+        if let Some(term) = &linear {
+            if samples_learned >= self.linear_logged_at.max(1).saturating_mul(2) {
+                self.linear_logged_at = samples_learned;
+                tracing::info!("{} (at {samples_learned} samples)", term.describe());
+            }
+        }
+        self.linear_term = linear;
         self.lattice = lattice;
         self.moments = moments;
         self.plane = plane;
