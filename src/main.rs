@@ -829,6 +829,9 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
                 "covariate scales b_v {} px/mag, ccd {} px/C, optics {} px/C",
                 c.scale.b_v_px_per_mag, c.scale.ccd_px_per_c, c.scale.optics_px_per_c
             );
+            if let Some(term) = m.linear_term() {
+                println!("{}", term.describe());
+            }
             println!("sigma            {:.2} px", m.sigma_px());
             println!(
                 "samples learned  {} (accumulated weight {:.1}, priors included)",
@@ -841,7 +844,7 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             );
             println!("memory           {} bytes", m.memory_bytes());
             if let Some(dir) = figures {
-                let p = stu_hil::distortion::Covariates::default();
+                let p = m.reference_covariates(stu_hil::distortion::Covariates::default());
                 // A format-1 checkpoint kept no squared outputs (its migrated ones carry no
                 // spread), so its map shows the coverage without standard errors.
                 let squares: Option<Vec<[f64; 2]>> =
@@ -872,7 +875,8 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             if !(grid_step.is_finite() && grid_step >= 0.5) {
                 return Err(format!("--grid-step {grid_step} px must be at least 0.5"));
             }
-            let p = stu_hil::distortion::Covariates::default();
+            // A linear covariate at its reference value: the grid is the position map.
+            let p = m.reference_covariates(stu_hil::distortion::Covariates::default());
             let grid = stu_hil::distortion::DistortionGrid::sample(
                 &m.config().detector,
                 grid_step,

@@ -997,6 +997,23 @@ impl OnlineGrnn {
         self.linear_term.as_ref()
     }
 
+    /// `base` with each linear covariate set to the fitted term's reference value (where the
+    /// term is zero, so an estimate there is the position map alone).
+    pub fn reference_covariates(&self, base: Covariates) -> Covariates {
+        let Some(term) = &self.linear_term else {
+            return base;
+        };
+        let mut values = base.as_array();
+        for k in (0..3).filter(|&k| term.active[k]) {
+            values[k] = term.c_ref[k];
+        }
+        Covariates {
+            b_v: values[0],
+            ccd_temp_c: values[1],
+            optics_temp_c: values[2],
+        }
+    }
+
     /// A sample with the fitted linear covariate term taken out of its output (what the
     /// position map has to explain); unchanged without one.
     pub fn without_linear_term(&self, sample: &Sample) -> Sample {

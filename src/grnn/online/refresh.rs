@@ -626,7 +626,7 @@ impl OnlineGrnn {
                 tracing::info!("{} (at {samples_learned} samples)", term.describe());
             }
         }
-        self.linear_term = linear;
+        let previous_linear = std::mem::replace(&mut self.linear_term, linear);
         self.lattice = lattice;
         self.moments = moments;
         self.plane = plane;
@@ -686,7 +686,11 @@ impl OnlineGrnn {
                         "the GRNN lattice serves until a GP solve succeeds"
                     }
                 );
-                if !keep {
+                if keep {
+                    // The kept GP lattice was solved with the outputs less the term of its
+                    // own refresh: that term stays with it.
+                    self.linear_term = previous_linear;
+                } else {
                     self.gp_mean = Vec::new();
                     self.gauge_removed = gauge_removed;
                     self.lattice_estimator = LiveEstimator::Grnn;
