@@ -15,7 +15,7 @@
 //! error (the daemon's `model.estimator = auto` switches on it: [`crate::daemon`]).
 
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::gp::{GaussianProcess, GpError, GpOptions};
+use crate::grnn::gp::{GaussianProcess, GpError, GpHyper, GpOptions};
 use crate::grnn::local_linear::{cross_validate_local_linear, LocalLinearGrnn};
 use crate::grnn::sigma::{cross_validate, CvResult};
 use crate::grnn::{ErrorEstimator, Sample};
@@ -99,6 +99,8 @@ pub struct AllCandidates {
     pub fitted: Vec<Fitted>,
     pub selection: Selection,
     pub grnn_cv: CvResult,
+    /// The hyperparameters per axis the `gp` and the `gp-trend` candidate used.
+    pub gp_hyper: [[GpHyper; 2]; 2],
 }
 
 /// Fit every candidate on `model`'s samples and rank them by leave-one-out RMS. The sigma
@@ -112,6 +114,26 @@ pub fn fit_candidates(
     max_px: f64,
     gp_options: &GpOptions,
 ) -> Result<Option<AllCandidates>, GpError> {
+    fit_candidates_with(
+        model,
+        samples,
+        min_px,
+        max_px,
+        &gp_options.without_trend(),
+        &gp_options.with_trend(),
+    )
+}
+
+/// [`fit_candidates`] with the options of the `gp` and the `gp-trend` candidate given apart
+/// (for example each with its own fixed hyperparameters).
+pub fn fit_candidates_with(
+    model: &ExactGrnn,
+    samples: &[Sample],
+    min_px: f64,
+    max_px: f64,
+    gp_options: &GpOptions,
+    gp_trend_options: &GpOptions,
+) -> Result<Option<AllCandidates>, GpError> {
     let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
     let Some(grnn_cv) = cross_validate(model, min_px, max_px) else {
         return Ok(None);
@@ -119,8 +141,12 @@ pub fn fit_candidates(
     let Some(ll_cv) = cross_validate_local_linear(model, min_px, max_px, threads) else {
         return Ok(None);
     };
-    let gp = GaussianProcess::fit(samples, model.scale(), &gp_options.without_trend())?;
-    let gp_trend = GaussianProcess::fit(samples, model.scale(), &gp_options.with_trend())?;
+    let gp = GaussianProcess::fit(samples, model.scale(), gp_options)?;
+    let gp_trend = GaussianProcess::fit(samples, model.scale(), gp_trend_options)?;
+    let gp_hyper = [
+        [gp.hyper(0), gp.hyper(1)],
+        [gp_trend.hyper(0), gp_trend.hyper(1)],
+    ];
     let candidates = vec![
         Candidate {
             name: "exact",
@@ -161,6 +187,7 @@ pub fn fit_candidates(
         ],
         selection: Selection { candidates, chosen },
         grnn_cv,
+        gp_hyper,
     }))
 }
 

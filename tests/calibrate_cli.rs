@@ -7,6 +7,7 @@ use calibrate_support::{read_column, score_predictions, stu_hil, write_truth_que
 use std::path::PathBuf;
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, Shape, ShapeField};
+use stu_hil::grnn::gp::{GpHyper, GpOptions};
 use stu_hil::scoring::ScoreGrid;
 
 fn scratch(name: &str) -> PathBuf {
@@ -165,6 +166,202 @@ fn bad_input_is_named_precisely_and_writes_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Per shape of the issue 11 test: the seed of its samples and the hyperparameters per axis
+/// that `calibrate`'s marginal-likelihood searches found for the `gp` and the `gp-trend`
+/// candidate on them (printed by a run with `STU_HIL_GP_SEARCH=1`).
+type ShapeHyper = (&'static str, u64, [[GpHyper; 2]; 2]);
+
+const fn hyper(length_px: f64, signal_var_px2: f64, noise_var_px2: f64) -> GpHyper {
+    GpHyper {
+        signal_var_px2,
+        length_px,
+        noise_var_px2,
+    }
+}
+
+const SEARCHED_HYPER: [ShapeHyper; 6] = [
+    (
+        "paper",
+        11,
+        [
+            [
+                hyper(
+                    165.09007189281547,
+                    0.004062222362920392,
+                    0.0003957647223826531,
+                ),
+                hyper(
+                    172.378184051533,
+                    0.004642519588373304,
+                    0.0003921079248513615,
+                ),
+            ],
+            [
+                hyper(
+                    1896.2043048533951,
+                    3.969675960554599e-6,
+                    0.0003949204962560104,
+                ),
+                hyper(
+                    9.187304471976402,
+                    1.9626167734101773e-5,
+                    0.00037737178035763164,
+                ),
+            ],
+        ],
+    ),
+    (
+        "radial",
+        12,
+        [
+            [
+                hyper(
+                    92.41928922364322,
+                    0.003540991151226532,
+                    0.0004115514297104058,
+                ),
+                hyper(
+                    93.09707258571939,
+                    0.004213247187921433,
+                    0.0004156854510174378,
+                ),
+            ],
+            [
+                hyper(
+                    1891.9005090777644,
+                    4.075135939890906e-6,
+                    0.00040541211012789537,
+                ),
+                hyper(
+                    386.6626090826207,
+                    4.089777309472294e-6,
+                    0.0004068686967607603,
+                ),
+            ],
+        ],
+    ),
+    (
+        "legendre:1",
+        13,
+        [
+            [
+                hyper(
+                    224.9699243233616,
+                    0.018440136539471293,
+                    0.0004007791177136541,
+                ),
+                hyper(
+                    240.34084830122464,
+                    0.06737361253197177,
+                    0.00040303801837169407,
+                ),
+            ],
+            [
+                hyper(
+                    211.09429338889794,
+                    4.021066488845989e-6,
+                    0.00040003304779355676,
+                ),
+                hyper(
+                    1578.8730721245527,
+                    4.027611197064716e-6,
+                    0.0004006841436117729,
+                ),
+            ],
+        ],
+    ),
+    (
+        "legendre:2",
+        14,
+        [
+            [
+                hyper(
+                    200.04183463419852,
+                    0.003719020611301038,
+                    0.00038896841377833127,
+                ),
+                hyper(
+                    178.75148856125662,
+                    0.0018904359230946719,
+                    0.00041327049674045203,
+                ),
+            ],
+            [
+                hyper(
+                    1598.6335899624257,
+                    3.905293261418059e-6,
+                    0.00038851542749323117,
+                ),
+                hyper(
+                    51.60383451874296,
+                    4.122432800109163e-6,
+                    0.0004101174058987209,
+                ),
+            ],
+        ],
+    ),
+    (
+        "legendre:4242",
+        15,
+        [
+            [
+                hyper(
+                    159.44188094913952,
+                    0.00509906824188141,
+                    0.00040632327445224586,
+                ),
+                hyper(
+                    223.38788256124488,
+                    0.014578988466328442,
+                    0.0003963913290985925,
+                ),
+            ],
+            [
+                hyper(
+                    13.872599714807123,
+                    4.052984936900687e-6,
+                    0.00040320843275463096,
+                ),
+                hyper(
+                    1452.5244737116082,
+                    3.972467469892836e-6,
+                    0.000395198207652133,
+                ),
+            ],
+        ],
+    ),
+    (
+        "legendre:5077",
+        16,
+        [
+            [
+                hyper(
+                    231.59559530406707,
+                    0.007532738080152312,
+                    0.0004026006671386911,
+                ),
+                hyper(
+                    200.3779270348364,
+                    0.004619987422077271,
+                    0.00040441400917153795,
+                ),
+            ],
+            [
+                hyper(
+                    3209.6547336012663,
+                    4.020727121777366e-6,
+                    0.0003999992860929834,
+                ),
+                hyper(
+                    2118.0727543077583,
+                    4.0592945920900685e-6,
+                    0.0004038361444830832,
+                ),
+            ],
+        ],
+    ),
+];
+
 /// Issue 11 "Estimator chosen by the data": n = 4 500, 0.02 px noise, the four built-in 0.1 px
 /// shapes and two random ones (legendre:4242 and legendre:5077, seeds fixed before any tuning),
 /// scored against the truth field on the 101 x 101 grid inset 6 px and edge to edge. What `auto`
@@ -172,25 +369,28 @@ fn bad_input_is_named_precisely_and_writes_nothing() {
 /// default options) leaves worst <= 0.010 px and RMS <= 0.0022 px inset 6 px (the issue's bars
 /// without its scikit-learn escape), edge to edge worst <= 0.02 px, and is never more than 5%
 /// worse than the best single candidate, in worst case and in RMS.
+///
+/// The GP candidates' marginal-likelihood searches are 80% of this test's time (about 75 s of
+/// CPU per shape here), so by default it runs them at the hyperparameters those searches found
+/// ([`SEARCHED_HYPER`], as the issue allows: "CI runs it on one shape or at fixed
+/// hyperparameters"): the fits, the leave-one-out ranking and the scores are then exactly those
+/// of `calibrate`'s defaults. The search itself is tested on the paper shape in
+/// `tests/calibrate_gp.rs` (against scikit-learn's likelihood, and `auto` end to end). With
+/// `STU_HIL_GP_SEARCH=1` this test searches on every shape and checks that the table is still
+/// what the searches find.
 #[test]
 fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
-    use stu_hil::estimator_select::fit_candidates;
+    use stu_hil::estimator_select::fit_candidates_with;
     use stu_hil::grnn::exact::ExactGrnn;
-    use stu_hil::grnn::gp::GpOptions;
     use stu_hil::grnn::InputScale;
     use stu_hil::scoring::{residual_field, summarize};
 
     let detector = Detector::default();
     let p = Covariates::default();
     let dir = scratch("issue11");
-    for (shape, seed) in [
-        ("paper", 11),
-        ("radial", 12),
-        ("legendre:1", 13),
-        ("legendre:2", 14),
-        ("legendre:4242", 15),
-        ("legendre:5077", 16),
-    ] {
+    let search = std::env::var_os("STU_HIL_GP_SEARCH").is_some();
+    let mut stale = Vec::new();
+    for (shape, seed, searched) in SEARCHED_HYPER {
         let path = dir.join(format!("{}.samples.csv", shape.replace(':', "-")));
         let status = stu_hil()
             .args(["simulate-samples", "--shape", shape, "--noise", "0.02"])
@@ -205,9 +405,34 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
         let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);
         let model = ExactGrnn::from_samples(&samples, InputScale::POSITION_ONLY, 1.0);
         // calibrate's default sigma search range.
-        let all = fit_candidates(&model, &samples, 4.0, 200.0, &GpOptions::default())
-            .unwrap()
-            .unwrap();
+        let fixed = |hyper: [GpHyper; 2]| GpOptions {
+            hyper: (!search).then_some(hyper),
+            ..GpOptions::default()
+        };
+        let all = fit_candidates_with(
+            &model,
+            &samples,
+            4.0,
+            200.0,
+            &fixed(searched[0]).without_trend(),
+            &fixed(searched[1]).with_trend(),
+        )
+        .unwrap()
+        .unwrap();
+        eprintln!("{shape}: GP hyperparameters {:?}", all.gp_hyper);
+        if search {
+            for (found, table) in all.gp_hyper.iter().flatten().zip(searched.iter().flatten()) {
+                for (f, t) in [
+                    (found.length_px, table.length_px),
+                    (found.signal_var_px2, table.signal_var_px2),
+                    (found.noise_var_px2, table.noise_var_px2),
+                ] {
+                    if (f - t).abs() > 1e-6 * t {
+                        stale.push(format!("{shape}: searched {found:?}, table {table:?}"));
+                    }
+                }
+            }
+        }
         let scores: Vec<(f64, f64, f64)> = all
             .fitted
             .iter()
@@ -256,5 +481,10 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
             "{shape}: auto ({name}) {auto:?}, best worst {best_worst:.5} RMS {best_rms:.5}"
         );
     }
+    assert!(
+        stale.is_empty(),
+        "SEARCHED_HYPER is stale:\n{}",
+        stale.join("\n")
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
