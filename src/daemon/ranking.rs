@@ -23,7 +23,7 @@ use crate::grnn::exact::ExactGrnn;
 use crate::grnn::lattice_gp::{cross_validated_errors, LatticeGpHyper, CV_FOLDS};
 use crate::grnn::local_linear::{cross_validate_local_linear, loo_sample_errors_local_linear};
 use crate::grnn::online::LiveEstimator;
-use crate::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint};
+use crate::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint, CvResult};
 use crate::grnn::{InputScale, Sample};
 
 /// Blocks per side of the detector for the spatial clustering of the paired standard error
@@ -94,6 +94,11 @@ pub(crate) const CANDIDATES: [LiveEstimator; 3] = [
     LiveEstimator::LatticeGp,
 ];
 
+/// A kernel estimator's leave-one-out sigma search over `min..max` px on `threads`.
+type KernelSearch = fn(&ExactGrnn, f64, f64, usize) -> Option<CvResult>;
+/// A kernel estimator's leave-one-out errors per sample at a sigma.
+type KernelErrors = fn(&ExactGrnn, f64, usize) -> Option<Vec<f64>>;
+
 impl Ranking {
     /// An empty ranking of `reservoir` (on `detector`), to be filled by [`Ranking::score`].
     pub fn of_reservoir(reservoir: &Reservoir, detector: &Detector) -> Self {
@@ -132,25 +137,20 @@ impl Ranking {
         (detector, step_px): (Detector, f64),
         gp_hyper: Option<LatticeGpHyper>,
     ) {
-        let kernel = || ExactGrnn::from_samples(samples, scale, 1.0);
+        // A kernel estimator: its sigma by the leave-one-out search, then its per-sample errors
+        // at that sigma.
+        let kernel_scored = |search: KernelSearch, errors: KernelErrors| {
+            let exact = ExactGrnn::from_samples(samples, scale, 1.0);
+            let sigma = search(&exact, floor_px, 200.0, threads)?.best.sigma_px;
+            Scored::new(sigma, errors(&exact, sigma, threads)?)
+        };
         match estimator {
             LiveEstimator::Grnn => {
-                let exact = kernel();
-                self.grnn = cross_validate_on(&exact, floor_px, 200.0, threads)
-                    .and_then(|r| {
-                        let sigma = r.best.sigma_px;
-                        loo_sample_errors(&exact, sigma, threads).map(|e| (sigma, e))
-                    })
-                    .and_then(|(sigma, e)| Scored::new(sigma, e));
+                self.grnn = kernel_scored(cross_validate_on, loo_sample_errors);
             }
             LiveEstimator::LocalLinear => {
-                let exact = kernel();
-                self.local_linear = cross_validate_local_linear(&exact, floor_px, 200.0, threads)
-                    .and_then(|r| {
-                        let sigma = r.best.sigma_px;
-                        loo_sample_errors_local_linear(&exact, sigma, threads).map(|e| (sigma, e))
-                    })
-                    .and_then(|(sigma, e)| Scored::new(sigma, e));
+                self.local_linear =
+                    kernel_scored(cross_validate_local_linear, loo_sample_errors_local_linear);
             }
             LiveEstimator::LatticeGp => {
                 self.lattice_gp =

@@ -1322,21 +1322,25 @@ impl OnlineGrnn {
         (total[2] > TINY_DENOMINATOR).then(|| [total[0] / total[2], total[1] / total[2]])
     }
 
-    /// The estimate before shrinkage.
-    fn raw_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<[f64; 2]> {
+    /// The estimate before shrinkage, and whether the lattice GP gave it (the GRNN's exact
+    /// slow path answers where the GP's lattice has no mass in reach).
+    fn raw_estimate(&self, x_px: f64, y_px: f64, p: &Covariates) -> Option<([f64; 2], bool)> {
+        let fallback = || self.direct_estimate(x_px, y_px, p).map(|e| (e, false));
         match self.lattice_estimator {
             LiveEstimator::LocalLinear if !self.plane.is_empty() => self
                 .plane_estimate(x_px, y_px, p)
-                .or_else(|| self.direct_estimate(x_px, y_px, p)),
+                .map(|e| (e, false))
+                .or_else(fallback),
             LiveEstimator::LatticeGp if !self.gp_mean.is_empty() => self
                 .gp_estimate(x_px, y_px, p)
-                .or_else(|| self.direct_estimate(x_px, y_px, p)),
+                .map(|e| (e, true))
+                .or_else(fallback),
             _ => {
                 let [n1, n2, d] = self.interpolate(&self.lattice, x_px, y_px, p);
                 if d > TINY_DENOMINATOR {
-                    Some([n1 / d, n2 / d])
+                    Some(([n1 / d, n2 / d], false))
                 } else {
-                    self.direct_estimate(x_px, y_px, p)
+                    fallback()
                 }
             }
         }
@@ -1508,9 +1512,10 @@ impl OnlineGrnn {
         y_meas_px: f64,
         p: &Covariates,
     ) -> Option<[f64; 2]> {
-        let e = self.raw_estimate(x_meas_px, y_meas_px, p)?;
+        let (e, from_gp) = self.raw_estimate(x_meas_px, y_meas_px, p)?;
         if self.shrink_auto {
-            if self.lattice_estimator == LiveEstimator::LatticeGp || self.shrink_auto_n0 <= 0.0 {
+            // The GP's posterior mean reverts to its mean by itself; its fallback does not.
+            if from_gp || self.shrink_auto_n0 <= 0.0 {
                 return Some(e);
             }
             let n = self.shrink_count(x_meas_px, y_meas_px, p);
@@ -2063,6 +2068,57 @@ mod tests {
             off.set_shrink_auto(false);
             assert_eq!(m.estimate(10.0, 20.0, &p), off.estimate(10.0, 20.0, &p));
         }
+    }
+
+    #[test]
+    fn under_the_lattice_gp_the_fallback_beyond_its_reach_is_shrunk_to_the_prior() {
+        use crate::distortion::{DistortionField, Shape, ShapeField};
+        let field = ShapeField::new(Shape::Radial, &Detector::default(), 0.1);
+        let p = Covariates::default();
+        let mut rng = SimRng::new(4);
+        let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 10.0).unwrap();
+        // Data on the left half only: the right edge is out of every kernel's reach.
+        for _ in 0..100_000 {
+            let (x, y) = (rng.uniform_in(-256.0, -20.0), rng.uniform_in(-256.0, 256.0));
+            let f = field.offset_px(x, y, &p);
+            m.learn(&Sample {
+                x_meas_px: x,
+                y_meas_px: y,
+                covariates: p,
+                error_px: [f[0] + 0.05 * rng.normal(), f[1] + 0.05 * rng.normal()],
+            });
+        }
+        let prior = |x: f64, y: f64| field.offset_px(x, y, &p).map(|v| 0.8 * v);
+        m.set_shrink_target(Some(&prior));
+        m.set_shrink_auto(true);
+        m.set_estimator(LiveEstimator::LatticeGp);
+        m.set_gp_hyper(Some(LatticeGpHyper {
+            length_px: 20.0,
+            signal_var_px2: [2e-3; 2],
+            noise_var_px2: [2.5e-3; 2],
+        }));
+        m.refresh();
+        assert_eq!(m.lattice_estimator(), LiveEstimator::LatticeGp);
+        assert!(m.shrink_auto_n0() > 0.0);
+        // A lattice node, where the shrinkage target (the prior sampled at the nodes) is exact.
+        let (far_x, far_y) = (248.0, 16.0);
+        assert_eq!(
+            m.gp_estimate(far_x, far_y, &p),
+            None,
+            "beyond the GP's reach"
+        );
+        // There the GRNN's slow path answers, and with no mass in reach it is shrunk all the
+        // way to the prior.
+        let e = m.estimate(far_x, far_y, &p).unwrap();
+        let t = prior(far_x, far_y);
+        assert!(
+            (e[0] - t[0]).abs() < 1e-9 && (e[1] - t[1]).abs() < 1e-9,
+            "{e:?} vs {t:?}"
+        );
+        // Among the data the GP's own mean serves, unshrunk.
+        let mut off = m.clone();
+        off.set_shrink_auto(false);
+        assert_eq!(m.estimate(-100.0, 20.0, &p), off.estimate(-100.0, 20.0, &p));
     }
 
     #[test]
