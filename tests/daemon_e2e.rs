@@ -271,19 +271,18 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     ];
     // A fixed sigma (the 12 px floor that `auto` reaches on this run when the machine is idle):
     // with `auto` the figures depend on when the background search finishes, i.e. on load.
-    let sigma = ["--sigma".to_string(), "12".to_string()];
-    let plain = learn_over_pty("thermal-plain", false, 1200, &thermal, &sigma);
-    let with_axis = learn_over_pty(
+    // Each run: that sigma and the given `--set` overrides.
+    let run = |name: &str, sets: &[&str]| {
+        let mut extra = vec!["--sigma".to_string(), "12".to_string()];
+        for set in sets {
+            extra.extend(["--set".to_string(), set.to_string()]);
+        }
+        learn_over_pty(name, false, 1200, &thermal, &extra)
+    };
+    let plain = run("thermal-plain", &[]);
+    let with_axis = run(
         "thermal-covariate",
-        false,
-        1200,
-        &thermal,
-        &[
-            sigma[0].clone(),
-            sigma[1].clone(),
-            "--set".into(),
-            "model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }".into(),
-        ],
+        &["model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }"],
     );
     // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded
     // and sigma fixed, so what varies between runs is only which frames and references the pty
@@ -314,18 +313,11 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     // share. The GRNN pinned, as the runs above (the lattice GP's first fit lands at a time
     // that depends on load). Measured here: 0.0120-0.0122 px, 1.653-1.655"; held to +-10% and
     // to the issue 11 bar, 0.7 of the 0.0273 px the binned axis left when it was filed.
-    let linear = learn_over_pty(
+    let linear = run(
         "thermal-linear",
-        false,
-        1200,
-        &thermal,
         &[
-            sigma[0].clone(),
-            sigma[1].clone(),
-            "--set".into(),
-            "model.linear_covariates=[\"ccd_temp\"]".into(),
-            "--set".into(),
-            "model.estimator=\"grnn\"".into(),
+            "model.linear_covariates=[\"ccd_temp\"]",
+            "model.estimator=\"grnn\"",
         ],
     );
     assert_near_stated(
