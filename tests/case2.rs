@@ -248,7 +248,13 @@ fn score(run: &PtyRun) -> Scored {
 
 /// Off, external, bootstrap (default and raw) and self on one distortion, concurrently; each
 /// scored.
+/// Held by each pty comparison and by the 100k-exposure replay, so that the pty runs, whose
+/// `self` figures depend on the daemon getting its CPU in time, never share the 2 cores with
+/// the replay (measured: `self` / external 1.17 alone, 1.26 beside the replay in a CI run).
+static CPU_HEAVY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
+    let _alone = CPU_HEAVY.lock().unwrap_or_else(|e| e.into_inner());
     let modes: [(&str, &str, &[&str]); 5] = [
         ("off", "off", &[]),
         ("external", "external", &[]),
@@ -384,6 +390,7 @@ fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::grnn::online::OnlineGrn
 
 #[test]
 fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
+    let _alone = CPU_HEAVY.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("case2-replay");
     let raw = dir.join("raw.bin");
     let sim = Sim::spawn(&[
