@@ -131,6 +131,10 @@ pub struct ModelFile {
     pub refresh_every_samples: u64,
     /// Samples between two leave-one-out sigma searches (`auto`).
     pub cv_every_samples: u64,
+    /// Longest a background job (lattice refresh, sigma and estimator search, covariate-scale
+    /// search) or a refresh on the event loop may run, s: past it the job is cancelled and
+    /// counted, and what was served before keeps serving.
+    pub job_budget_s: f64,
     /// A distortion grid CSV to start from (a ground calibration or `stu-hil calibrate` output).
     pub prior_grid: Option<PathBuf>,
     /// Weight of the prior map in equivalent samples per grid node.
@@ -225,6 +229,11 @@ pub enum SigmaValue {
 /// outside both the kernel arithmetic under- or overflows.
 pub const SIGMA_RANGE_PX: std::ops::RangeInclusive<f64> = 0.1..=10_000.0;
 
+/// The default `model.job_budget_s`: well above a normal job (a lattice GP hyperparameter fit
+/// takes one to three seconds unloaded, more on a loaded machine), well below a systemd stop
+/// timeout.
+pub const DEFAULT_JOB_BUDGET_S: f64 = 60.0;
+
 /// Check a sigma against [`SIGMA_RANGE_PX`]; callers put the key or flag in front of the message.
 pub fn check_sigma_px(sigma_px: f64) -> Result<f64, String> {
     if SIGMA_RANGE_PX.contains(&sigma_px) {
@@ -269,6 +278,7 @@ impl Default for ModelFile {
             grid_step_px: 8.0,
             refresh_every_samples: 300,
             cv_every_samples: 3_000,
+            job_budget_s: DEFAULT_JOB_BUDGET_S,
             prior_grid: None,
             prior_weight: 1.0,
             prior_max_offset_px: 5.0,
@@ -930,6 +940,7 @@ impl ConfigFile {
         positive("model.schedule_q", m.schedule_q)?;
         positive("model.prior_weight", m.prior_weight)?;
         positive("model.prior_max_offset_px", m.prior_max_offset_px)?;
+        positive("model.job_budget_s", m.job_budget_s)?;
         if !(m.sigma_floor_steps.is_finite() && m.sigma_floor_steps >= 0.0) {
             return Err(key_error(
                 "model.sigma_floor_steps",

@@ -21,10 +21,13 @@
 //! *value* (its covariate axes are in degrees C and magnitudes), so they do not depend on the
 //! scale, which enters only the kernel distance along the covariate axes when the lattice is
 //! read ([`crate::grnn::online`]); the model is rebuilt from its accumulators with the new
-//! scale in its layout and its estimate refreshed.
+//! scale in its layout and its estimate refreshed. Each search runs under
+//! [`LiveScaleSearch::limit`] ([`crate::budget`]), checked before every trial: a stopped search
+//! changes nothing and is counted.
 
+use crate::budget::{self, Budget, Stop};
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::online::OnlineGrnn;
+use crate::grnn::online::{OnlineGrnn, RefreshLimit};
 use crate::grnn::sigma::cross_validate_on;
 use crate::grnn::{InputScale, Sample};
 use crate::rng::SimRng;
@@ -214,6 +217,8 @@ pub fn choose(
     };
     let mut evaluations = 0;
     let mut eval = |scale: InputScale| -> Option<(f64, f64)> {
+        // A stopped budget ends the search at its next trial.
+        budget::check().ok()?;
         evaluations += 1;
         let model = ExactGrnn::from_samples(&search, scale, 1.0);
         cross_validate_on(&model, min_px, max_px, threads)
@@ -303,6 +308,7 @@ pub fn rescaled(model: &OnlineGrnn, scale: InputScale) -> Option<OnlineGrnn> {
     );
     let mut rebuilt = rebuilt.ok().flatten()?;
     rebuilt.set_gauge(model.gauge());
+    rebuilt.set_refresh_limit(model.refresh_limit().clone());
     rebuilt.refresh();
     Some(rebuilt)
 }
@@ -313,9 +319,13 @@ pub struct LiveScaleSearch {
     auto: AutoScales,
     every: u64,
     next_at: u64,
-    search: Option<std::thread::JoinHandle<Option<ChosenScales>>>,
+    search: Option<std::thread::JoinHandle<(Option<ChosenScales>, Option<Stop>)>>,
     /// The last choice (for checkpoint section `CSCL`).
     pub chosen: Option<ChosenScales>,
+    /// What bounds each search ([`crate::budget`]; none by default).
+    pub limit: RefreshLimit,
+    /// Searches stopped by their budget or cancelled (nothing changed).
+    pub cancelled: u64,
 }
 
 impl LiveScaleSearch {
@@ -327,6 +337,8 @@ impl LiveScaleSearch {
             next_at: every.clamp(1, 1_500),
             search: None,
             chosen: None,
+            limit: RefreshLimit::default(),
+            cancelled: 0,
         }
     }
 
@@ -340,12 +352,19 @@ impl LiveScaleSearch {
             return;
         }
         if let Some(handle) = self.search.take() {
-            if let Ok(Some(chosen)) = handle.join() {
-                tracing::info!("{} (reservoir)", describe(&chosen));
-                if let Some(rebuilt) = rescaled(model, chosen.scale) {
-                    *model = rebuilt;
+            match handle.join() {
+                Ok((_, Some(stop))) => {
+                    self.cancelled += 1;
+                    tracing::warn!("covariate scale search {stop}: the scales are kept");
                 }
-                self.chosen = Some(chosen);
+                Ok((Some(chosen), None)) => {
+                    tracing::info!("{} (reservoir)", describe(&chosen));
+                    if let Some(rebuilt) = rescaled(model, chosen.scale) {
+                        *model = rebuilt;
+                    }
+                    self.chosen = Some(chosen);
+                }
+                Ok((None, None)) | Err(_) => {}
             }
         }
         let n = model.samples_learned();
@@ -356,9 +375,15 @@ impl LiveScaleSearch {
             self.next_at = n + self.every;
             let (samples, start) = (reservoir.to_vec(), model.config().scale);
             let range = (floor_px.max(2.0), 200.0);
+            let budget = Budget::new(&self.limit.cancel, self.limit.time);
             let spawned = std::thread::Builder::new()
                 .name("scale-search".into())
-                .spawn(move || choose(&samples, start, auto, range, 1));
+                .spawn(move || {
+                    budget.run(|| {
+                        let chosen = choose(&samples, start, auto, range, 1);
+                        (chosen, budget::check().err())
+                    })
+                });
             match spawned {
                 Ok(handle) => self.search = Some(handle),
                 Err(e) => tracing::warn!("covariate scale search not started: {e}"),

@@ -22,12 +22,14 @@
 //! - [`figures`]: PNG/SVG maps of distortion, estimate and residual.
 //! - [`covariate_scales`]: eq 16's covariate scales chosen by leave-one-out (`auto`).
 //! - [`uncertainty`]: effective sample count and standard error of a learned map.
+//! - [`budget`]: cancellation and time limits that long loops check themselves.
 //! - [`csvio`], [`atomic_file`], [`rng`]: CSV with precise errors, atomic writes, seeded randomness.
 
 pub mod atomic_file;
 pub mod attitude;
 pub mod bench;
 pub mod bootstrap;
+pub mod budget;
 pub mod calibrate;
 pub mod calibrate_record;
 pub mod calibrate_scale;

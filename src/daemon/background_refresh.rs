@@ -13,6 +13,14 @@
 //! before it serves. A requested refresh (sigma or the estimator changed, or the last result was
 //! stale) is not held back: the lattices serving are then for other settings. On a steady link
 //! the lattice GP's job (20-50 ms) would otherwise run on every turn of the loop.
+//!
+//! Every job runs under the model's [`RefreshLimit`](crate::grnn::online::RefreshLimit): its
+//! lattice GP stops at the time budget (`model.job_budget_s`) or when the daemon cancels it.
+//! A stopped job is counted ([`BackgroundRefresh::cancelled`]) and logged, its GRNN part is
+//! installed and the last good GP lattice keeps serving; the throttle then holds the next job
+//! back for the full duty cycle, so a job that keeps running over budget still takes at most a
+//! tenth of a core. At shutdown [`BackgroundRefresh::finish`] waits a bounded time for the
+//! cancelled job and leaves it behind if it has not ended.
 
 use crate::grnn::online::{Lattices, OnlineGrnn};
 use std::thread::JoinHandle;
@@ -47,6 +55,12 @@ pub struct BackgroundRefresh {
     pub failures: u64,
     /// Jobs that ran to the end (installed or not).
     pub jobs: u64,
+    /// Jobs whose lattices were installed.
+    pub installs: u64,
+    /// Jobs whose GP part was stopped by the budget or cancelled.
+    pub cancelled: u64,
+    /// Jobs still running when shutdown stopped waiting for them (left behind).
+    pub abandoned: u64,
     /// Their summed run time in the background thread.
     pub busy: Duration,
     /// The longest of them.
@@ -144,10 +158,26 @@ impl BackgroundRefresh {
         )
     }
 
-    /// Wait for the running job, if any, and install it (shutdown; a job is tens of ms).
-    pub fn finish(&mut self, model: &mut OnlineGrnn) {
-        if self.running.is_some() {
+    /// Wait at most `wait` for the running job, if any (shutdown: the daemon has cancelled it,
+    /// and its loops stop at their next check), and install it; one still running then is left
+    /// behind, counted and logged (the process exits without it).
+    pub fn finish(&mut self, model: &mut OnlineGrnn, wait: Duration) {
+        let Some(running) = &self.running else {
+            return;
+        };
+        let until = Instant::now() + wait;
+        while !running.handle.is_finished() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        if running.handle.is_finished() {
             self.collect(model);
+        } else {
+            self.abandoned += 1;
+            tracing::error!(
+                "background refresh: the job did not stop within {:.1} s of its cancellation; left behind (the last installed lattices are kept)",
+                wait.as_secs_f64()
+            );
+            self.running = None;
         }
     }
 
@@ -160,7 +190,16 @@ impl BackgroundRefresh {
                 self.jobs += 1;
                 self.busy += took;
                 self.longest = self.longest.max(took);
-                self.next_start = Some(started + took + (took * IDLE_PER_BUSY).min(MAX_IDLE));
+                let idle = took * IDLE_PER_BUSY;
+                // A stopped job (the model logs it at install) waits out the full duty cycle,
+                // so jobs that keep running over budget still take a tenth of a core.
+                let idle = if lattices.stopped().is_some() {
+                    self.cancelled += 1;
+                    idle
+                } else {
+                    idle.min(MAX_IDLE)
+                };
+                self.next_start = Some(started + took + idle);
                 tracing::debug!(
                     "background refresh: job {} took {:.1} ms",
                     self.jobs,
@@ -168,6 +207,7 @@ impl BackgroundRefresh {
                 );
                 match model.install(lattices) {
                     Ok(()) => {
+                        self.installs += 1;
                         self.installed_at = Some(Instant::now());
                         true
                     }
@@ -220,7 +260,7 @@ mod tests {
     /// Run the started job to its end and install it (bounded wait: a coarse GRNN refresh).
     fn finish_started(r: &mut BackgroundRefresh, m: &mut OnlineGrnn) {
         assert!(r.running.is_some(), "no job was started");
-        r.finish(m);
+        r.finish(m, Duration::from_secs(600));
         assert!(r.installed_at().is_some());
     }
 

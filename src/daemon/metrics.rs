@@ -58,6 +58,16 @@ pub struct Metrics<'a> {
     pub estimator: &'static str,
     /// Lattice GP solves that failed or did not converge (the last good lattice kept serving).
     pub gp_failures: u64,
+    /// Lattices installed (refreshes on the loop and background jobs), and the seconds since
+    /// the last one (`None` before the first).
+    pub lattice_installs: u64,
+    pub lattice_age_s: Option<f64>,
+    /// Background work stopped by its time budget or cancelled, by kind (`refresh`: the lattice
+    /// GP of a refresh; `search`: the sigma and estimator search; `scales`: the covariate
+    /// scale search).
+    pub jobs_cancelled: Vec<(&'static str, u64)>,
+    /// Background jobs still running when shutdown stopped waiting for them.
+    pub jobs_abandoned: u64,
     /// Background lattice refresh jobs run, their summed run time (s), and jobs the duty-cycle
     /// throttle held back (the daemon's `background_refresh` module).
     pub refresh_jobs: u64,
@@ -73,8 +83,8 @@ pub struct Metrics<'a> {
     pub replay_bytes: Option<u64>,
     pub checkpoints: u64,
     pub checkpoint_failures: u64,
-    /// Over the last status interval (status line only).
-    pub residual_rms_arcsec: f64,
+    /// Over the last status interval (status line only; `None` without a valid attitude).
+    pub residual_rms_arcsec: Option<f64>,
     pub latency_p50_us: u64,
     pub latency_p99_us: u64,
     /// Telecommands by outcome: `accepted`, a rejection reason, or a `dropped_*` case.
@@ -88,60 +98,91 @@ fn reasons(list: &[(&str, u64)]) -> String {
     items.join(", ")
 }
 
-/// The status line (without its `status: ` prefix): every counter, failures included.
+/// The status line (without its `status: ` prefix): the state, then every failure counter
+/// that is not zero (a counter that is zero is left out, so the line stays readable; the
+/// metrics endpoint has them all).
 pub fn status_line(m: &Metrics<'_>) -> String {
-    let r = &m.relay;
-    let replay = match m.replay_bytes {
-        Some(b) => format!(" | replay {:.1} MiB read", b as f64 / 1048576.0),
-        None => String::new(),
-    };
-    format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
+    let mut line = format!(
+        "link {} | exposures in {} out {} ({:.1}/s) | attitudes invalid [{}] | learned {}{} | samples rejected [{}] | sigma {} px | estimator {} | lattice installs {} age {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | checkpoints {} failed {}{} | residual RMS {} | latency p50 {} us p99 {} us",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
         m.exposures_out_per_s,
-        m.encode_failures,
-        m.udp_send_errors,
-        m.inline_dropped,
-        reasons(&m.bad_frames),
-        m.garbage_bytes,
         reasons(&m.attitudes_invalid),
-        value(&m.stars_dropped, "unknown_id"),
-        value(&m.stars_dropped, "non_finite"),
-        value(&m.stars_dropped, "off_detector"),
-        value(&m.stars_dropped, "gated"),
         m.samples_learned,
         if m.frozen { " (frozen)" } else { "" },
         reasons(&m.samples_rejected),
-        m.sigma_px,
+        short(m.sigma_px),
         m.estimator,
-        m.gp_failures,
+        m.lattice_installs,
+        m.lattice_age_s
+            .map_or("-".to_string(), |a| format!("{a:.1} s")),
         m.refresh_jobs,
         m.refresh_throttled,
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
-        r.messages_in,
-        r.to_fc_written,
-        r.messages_dropped,
-        r.commands_from_fc,
-        r.commands_to_tracker,
-        r.commands_dropped,
-        r.from_fc_rejected,
-        r.adapter_errors,
         m.checkpoints,
         m.checkpoint_failures,
-        replay,
-        m.residual_rms_arcsec,
+        match m.replay_bytes {
+            Some(b) => format!(" | replay {:.1} MiB read", b as f64 / 1048576.0),
+            None => String::new(),
+        },
+        m.residual_rms_arcsec.map_or(
+            "- (no valid attitude)".to_string(),
+            |r| format!("{r:.2}\" (valid)")
+        ),
         m.latency_p50_us,
         m.latency_p99_us,
-        m.telecommand_status,
-    )
+    );
+    let faults = faults(m);
+    if !faults.is_empty() {
+        let _ = write!(line, " | faults: {}", faults.join(", "));
+    }
+    line.push_str(&m.telecommand_status);
+    line
 }
 
-fn value(list: &[(&str, u64)], key: &str) -> u64 {
-    list.iter().find(|(k, _)| *k == key).map_or(0, |(_, v)| *v)
+/// Every failure counter that is not zero, as `name value` (or `name [reason value, ...]`).
+fn faults(m: &Metrics<'_>) -> Vec<String> {
+    let r = &m.relay;
+    let mut out: Vec<String> = [
+        ("encode failures", m.encode_failures),
+        ("udp send errors", m.udp_send_errors),
+        ("inline dropped", m.inline_dropped),
+        ("garbage bytes", m.garbage_bytes),
+        ("lattice GP failures", m.gp_failures),
+        ("background jobs abandoned", m.jobs_abandoned),
+        ("relay tracker messages dropped", r.messages_dropped),
+        ("relay fc commands dropped", r.commands_dropped),
+        ("relay fc frames rejected", r.from_fc_rejected),
+        ("relay adapter errors", r.adapter_errors),
+    ]
+    .into_iter()
+    .filter(|(_, v)| *v > 0)
+    .map(|(k, v)| format!("{k} {v}"))
+    .collect();
+    for (name, list) in [
+        ("bad frames", &m.bad_frames),
+        ("stars dropped", &m.stars_dropped),
+        ("background jobs cancelled", &m.jobs_cancelled),
+    ] {
+        let nonzero: Vec<(&str, u64)> = list.iter().copied().filter(|(_, v)| *v > 0).collect();
+        if !nonzero.is_empty() {
+            out.push(format!("{name} [{}]", reasons(&nonzero)));
+        }
+    }
+    out
+}
+
+/// A value to a precision a reader can take in: 4 significant digits, scientific beyond 1e6
+/// or below 1e-3.
+fn short(v: f64) -> String {
+    if v != 0.0 && !(1e-3..1e6).contains(&v.abs()) {
+        format!("{v:.3e}")
+    } else {
+        format!("{v:.1}")
+    }
 }
 
 /// A labelled counter family: name (after `stu_hil_`), help text, label name, values by label.
@@ -288,6 +329,26 @@ pub fn render(m: &Metrics<'_>) -> String {
         m.gp_failures.to_string(),
     );
     gauge(
+        "lattice_installs_total",
+        "lattices installed (refreshes on the event loop and background jobs)",
+        "counter",
+        m.lattice_installs.to_string(),
+    );
+    if let Some(age) = m.lattice_age_s {
+        gauge(
+            "lattice_age_seconds",
+            "seconds since the served lattice was installed",
+            "gauge",
+            format!("{age:.3}"),
+        );
+    }
+    gauge(
+        "background_jobs_abandoned_total",
+        "background jobs still running when shutdown stopped waiting for them",
+        "counter",
+        m.jobs_abandoned.to_string(),
+    );
+    gauge(
         "refresh_jobs_total",
         "background lattice refresh jobs run",
         "counter",
@@ -317,7 +378,13 @@ pub fn render(m: &Metrics<'_>) -> String {
         "counter",
         m.checkpoint_failures.to_string(),
     );
-    let families: [LabelledFamily<'_>; 6] = [
+    let families: [LabelledFamily<'_>; 7] = [
+        (
+            "background_jobs_cancelled_total",
+            "background work stopped by its time budget or cancelled, by kind",
+            "kind",
+            &m.jobs_cancelled,
+        ),
         (
             "bad_frames_total",
             "frames rejected by the decoder, by reason",
@@ -440,5 +507,44 @@ mod tests {
         assert!(text.contains("stu_hil_refresh_busy_seconds_total 0.25\n"));
         assert!(text.contains("stu_hil_refresh_throttled_total 5\n"));
         assert!(status_line(&refresh).contains("| refresh jobs 12 throttled 5 |"));
+    }
+
+    #[test]
+    fn the_status_line_shows_lattice_age_and_only_the_failures_that_happened() {
+        let quiet = status_line(&Metrics {
+            estimator: "grnn",
+            sigma_px: 12.25,
+            stars_dropped: vec![("unknown_id", 0), ("gated", 0)],
+            ..Metrics::default()
+        });
+        assert!(!quiet.contains("faults"), "{quiet}");
+        assert!(quiet.contains("| lattice installs 0 age - |"), "{quiet}");
+        assert!(
+            quiet.contains("residual RMS - (no valid attitude)"),
+            "{quiet}"
+        );
+        assert!(quiet.contains("| sigma 12.2 px |") || quiet.contains("| sigma 12.3 px |"));
+        let busy = Metrics {
+            lattice_installs: 40,
+            lattice_age_s: Some(0.75),
+            residual_rms_arcsec: Some(5.5),
+            udp_send_errors: 3,
+            jobs_cancelled: vec![("refresh", 2), ("search", 0)],
+            sigma_px: 1e308,
+            ..Metrics::default()
+        };
+        let line = status_line(&busy);
+        assert!(line.contains("| lattice installs 40 age 0.8 s |"), "{line}");
+        assert!(line.contains("residual RMS 5.50\" (valid)"), "{line}");
+        assert!(
+            line.contains("| faults: udp send errors 3, background jobs cancelled [refresh 2]"),
+            "{line}"
+        );
+        assert!(line.contains("| sigma 1.000e308 px |"), "{line}");
+        let text = render(&busy);
+        assert!(text.contains("stu_hil_lattice_installs_total 40\n"));
+        assert!(text.contains("stu_hil_lattice_age_seconds 0.750\n"));
+        assert!(text.contains("stu_hil_background_jobs_cancelled_total{kind=\"refresh\"} 2\n"));
+        assert!(text.contains("stu_hil_background_jobs_cancelled_total{kind=\"search\"} 0\n"));
     }
 }

@@ -24,13 +24,16 @@ pub(crate) mod ranking;
 pub mod signals;
 mod telecommand;
 
+use crate::budget::{self, Budget, Cancel, Stop};
 use crate::catalog::Catalog;
 use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::distortion::{Covariates, DistortionGrid};
 use crate::geometry::quat_from_wxyz;
-use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn};
+use crate::grnn::online::{
+    EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn, RefreshLimit,
+};
 use crate::grnn::phase::{s_curve_path, PhaseModel};
 use crate::grnn::sigma::{scheduled_sigma, CvPoint};
 use crate::grnn::Sample;
@@ -138,7 +141,7 @@ struct SigmaTuner {
     rng: SimRng,
     next_search_at: u64,
     every: u64,
-    search: Option<std::thread::JoinHandle<Ranking>>,
+    search: Option<std::thread::JoinHandle<(Ranking, Option<Stop>)>>,
     /// The running search's ranking so far, sent after each candidate is scored: the served
     /// estimator's sigma source first, so the sigma follows as soon as with a fixed estimator,
     /// then the cheapest (the lattice GP), so a switch does not wait for the dearest (the
@@ -157,6 +160,10 @@ struct SigmaTuner {
     /// it, so the event loop never runs a refresh (a switch to the lattice GP fits its
     /// hyperparameters: one to three seconds).
     refresh_in_step: bool,
+    /// What bounds each search ([`crate::budget`]); the daemon's cancellation flag stops them.
+    jobs: RefreshLimit,
+    /// Searches stopped by their budget or cancelled (their rankings were not used).
+    cancelled_searches: u64,
 }
 
 /// What the tuner wants changed on the model.
@@ -194,7 +201,15 @@ impl SigmaTuner {
             q: m.schedule_q,
             scales: LiveScaleSearch::new(crate::covariate_scales::auto_in(m), m.cv_every_samples),
             refresh_in_step: matches!(settings.input, InputSource::Replay { .. }),
+            jobs: RefreshLimit::default(),
+            cancelled_searches: 0,
         }
+    }
+
+    /// Bound every search from now on (the sigma and estimator search, the covariate scales).
+    fn set_limit(&mut self, limit: RefreshLimit) {
+        self.scales.limit = limit.clone();
+        self.jobs = limit;
     }
 
     fn initial(&self, samples_learned: u64, dimension: usize) -> f64 {
@@ -348,9 +363,20 @@ impl SigmaTuner {
             self.partial = None;
             self.followed = None;
             // Finished: joining does not block.
-            if let Ok(ranking) = handle.join() {
-                self.consider(&ranking, true, model, &mut change);
-                return change;
+            match handle.join() {
+                Ok((_, Some(stop))) => {
+                    self.cancelled_searches += 1;
+                    tracing::warn!(
+                        "sigma and estimator search {stop}: the served sigma and estimator are kept ({} searches stopped)",
+                        self.cancelled_searches
+                    );
+                    return change;
+                }
+                Ok((ranking, None)) => {
+                    self.consider(&ranking, true, model, &mut change);
+                    return change;
+                }
+                Err(_) => tracing::error!("sigma and estimator search: the thread panicked"),
             }
         }
         if n >= self.next_search_at && self.reservoir.len() >= 200 {
@@ -390,19 +416,35 @@ impl SigmaTuner {
             let geometry = (model.config().detector, model.grid_step_px());
             let gp_hyper = model.gp_hyper();
             let (tx, rx) = std::sync::mpsc::channel();
+            let budget = Budget::new(&self.jobs.cancel, self.jobs.time);
             let spawned = std::thread::Builder::new()
                 .name("sigma-search".into())
                 .spawn(move || {
                     lower_thread_priority();
-                    let mut ranking = Ranking::of_reservoir(&reservoir, &geometry.0);
-                    for (k, e) in order.iter().enumerate() {
-                        ranking.score(*e, &reservoir.samples, scale, floor, 1, geometry, gp_hyper);
-                        if k + 1 < order.len() {
-                            // The receiver is gone only if the daemon stopped.
-                            let _ = tx.send(ranking.clone());
+                    budget.run(|| {
+                        let mut ranking = Ranking::of_reservoir(&reservoir, &geometry.0);
+                        for (k, e) in order.iter().enumerate() {
+                            ranking.score(
+                                *e,
+                                &reservoir.samples,
+                                scale,
+                                floor,
+                                1,
+                                geometry,
+                                gp_hyper,
+                            );
+                            // A stopped search is not ranked (a candidate it cut short would
+                            // lose unfairly).
+                            if let Err(stop) = budget::check() {
+                                return (ranking, Some(stop));
+                            }
+                            if k + 1 < order.len() {
+                                // The receiver is gone only if the daemon stopped.
+                                let _ = tx.send(ranking.clone());
+                            }
                         }
-                    }
-                    ranking
+                        (ranking, None)
+                    })
                 });
             match spawned {
                 Ok(handle) => {
@@ -816,6 +858,18 @@ pub async fn run(
     run_with_signals(settings, catalog, shutdown, None, progress).await
 }
 
+/// How long shutdown waits for a cancelled background job to end (its loops check the flag
+/// at every iteration; one still running then is left behind).
+const SHUTDOWN_JOB_WAIT: Duration = Duration::from_millis(500);
+
+/// The bound of the refresh on the way out (after it the GP part keeps its last lattice).
+const FINAL_REFRESH_BUDGET: Duration = Duration::from_secs(1);
+
+/// `model.job_budget_s` as a duration (one too long to represent: no limit).
+fn job_budget(settings: &Settings) -> Duration {
+    Duration::try_from_secs_f64(settings.model_file.job_budget_s).unwrap_or(Duration::MAX)
+}
+
 /// Latencies and residuals kept for one status interval at the most (a real-time link at 10 Hz
 /// fills 100 per 10 s status line; a fast replay would fill megabytes).
 const INTERVAL_STATS_CAP: usize = 10_000;
@@ -838,6 +892,14 @@ pub async fn run_with_signals(
     let mut tuner = SigmaTuner::new(&settings, 0.0);
     let (mut model, kept_sections) = initial_model(&settings, &tuner)?;
     tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
+    // Every refresh and background job is bounded by the job budget; shutdown cancels them.
+    let jobs_cancel = Cancel::new();
+    let jobs = RefreshLimit {
+        cancel: jobs_cancel.clone(),
+        time: job_budget(&settings),
+    };
+    model.set_refresh_limit(jobs.clone());
+    tuner.set_limit(jobs);
     model.set_gauge(settings.gauge);
     model.refresh();
     if settings.start_frozen {
@@ -988,6 +1050,10 @@ pub async fn run_with_signals(
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut last_status = Instant::now();
     let mut last_refresh = Instant::now();
+    // When the served lattices were last installed, on the loop or by a job (the installs
+    // counter moved).
+    let mut installs_seen = pipeline.model().refresh_counters().installed;
+    let mut installed_at = Instant::now();
     let mut exposures_at_status = 0u64;
     let mut link_up = false;
     let mut down_reported = false;
@@ -1191,6 +1257,11 @@ pub async fn run_with_signals(
                 if pipeline.model().pending_samples() == 0 {
                     last_refresh = now;
                 }
+                let installs = pipeline.model().refresh_counters().installed;
+                if installs != installs_seen {
+                    installs_seen = installs;
+                    installed_at = refresher.installed_at().filter(|_| !is_replay).unwrap_or(now);
+                }
                 if settings.status_every_s <= 0.0 || latencies.len() > INTERVAL_STATS_CAP {
                     // Nobody reads the interval statistics, or a fast replay fills them between two
                     // status lines: keep them small so memory stays flat in every mode.
@@ -1203,9 +1274,10 @@ pub async fn run_with_signals(
                     let c = pipeline.counters();
                     let interval = now.duration_since(last_status).as_secs_f64();
                     latencies.sort_unstable();
-                    let rms = if residuals_arcsec.is_empty() { 0.0 } else {
+                    let rms = (!residuals_arcsec.is_empty()).then(|| {
                         (residuals_arcsec.iter().map(|r| r * r).sum::<f64>() / residuals_arcsec.len() as f64).sqrt()
-                    };
+                    });
+                    let refreshes = pipeline.model().refresh_counters();
                     let load = |counter: &std::sync::atomic::AtomicU64| counter.load(std::sync::atomic::Ordering::Relaxed);
                     let view = metrics::Metrics {
                         link_up,
@@ -1231,7 +1303,15 @@ pub async fn run_with_signals(
                         frozen: pipeline.model().is_frozen(),
                         sigma_px: pipeline.model().lattice_sigma_px(),
                         estimator: pipeline.model().lattice_estimator().name(),
-                        gp_failures: pipeline.model().refresh_counters().gp_failures,
+                        gp_failures: refreshes.gp_failures,
+                        lattice_installs: refreshes.installed,
+                        lattice_age_s: Some(now.duration_since(installed_at).as_secs_f64()),
+                        jobs_cancelled: vec![
+                            ("refresh", refreshes.gp_stopped),
+                            ("search", tuner.cancelled_searches),
+                            ("scales", tuner.scales.cancelled),
+                        ],
+                        jobs_abandoned: refresher.abandoned,
                         refresh_jobs: refresher.jobs,
                         refresh_busy_s: refresher.busy.as_secs_f64(),
                         refresh_throttled: refresher.throttled,
@@ -1347,6 +1427,8 @@ pub async fn run_with_signals(
             },
         }
     }
+    // Stop every background job and refresh now: their loops check the flag.
+    jobs_cancel.cancel();
     input_task.abort();
     if checkpoint_job.is_some() {
         // Let an in-flight checkpoint finish before the final one replaces it.
@@ -1369,21 +1451,28 @@ pub async fn run_with_signals(
             tracing::error!("corrected log: flush failed: {e}");
         }
     }
-    // A job still running is waited for (tens of ms); the final refresh then folds in every
-    // sample learned, and the checkpoint holds the statistics, so nothing learned is lost.
-    refresher.finish(pipeline.model_mut());
+    // A job still running has been cancelled and is waited for a bounded time; the final
+    // refresh then folds in every sample learned within its own bound (the checkpoint holds
+    // the statistics, not the lattices, so nothing learned depends on it).
+    refresher.finish(pipeline.model_mut(), SHUTDOWN_JOB_WAIT);
     if !is_replay {
         tracing::info!("{}", refresher.summary(refresher_since.elapsed()));
     }
+    pipeline.model_mut().set_refresh_limit(RefreshLimit {
+        cancel: Cancel::new(),
+        time: FINAL_REFRESH_BUDGET,
+    });
     pipeline.model_mut().refresh();
     let c = pipeline.model().refresh_counters();
-    if c.discarded + c.gp_failures + refresher.failures > 0 {
+    if c.discarded + c.gp_failures + c.gp_stopped + refresher.failures + refresher.abandoned > 0 {
         tracing::info!(
-            "refreshes: {} installed, {} discarded as stale, {} lattice GP solves failed, {} background jobs failed",
+            "refreshes: {} installed, {} discarded as stale, {} lattice GP solves failed, {} stopped by their budget or cancelled, {} background jobs failed, {} left behind at shutdown",
             c.installed,
             c.discarded,
             c.gp_failures,
-            refresher.failures
+            c.gp_stopped,
+            refresher.failures,
+            refresher.abandoned
         );
     }
     let mut final_checkpoint_error = None;

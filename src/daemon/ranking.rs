@@ -20,7 +20,7 @@ use std::sync::Arc;
 use crate::detector::Detector;
 use crate::estimator_select::{paired_gain, PairedGain};
 use crate::grnn::exact::ExactGrnn;
-use crate::grnn::lattice_gp::{cross_validated_errors, LatticeGpHyper, CV_FOLDS};
+use crate::grnn::lattice_gp::{cross_validated_errors, LatticeGpError, LatticeGpHyper, CV_FOLDS};
 use crate::grnn::local_linear::{cross_validate_local_linear, loo_sample_errors_local_linear};
 use crate::grnn::online::LiveEstimator;
 use crate::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint, CvResult};
@@ -156,6 +156,8 @@ impl Ranking {
                 self.lattice_gp =
                     match cross_validated_errors(samples, &detector, step_px, CV_FOLDS, gp_hyper) {
                         Ok((errors, _)) => Scored::new(f64::NAN, errors),
+                        // The search's budget stopped it: the search reports that.
+                        Err(LatticeGpError::Stopped(_)) => None,
                         Err(e) => {
                             tracing::warn!("lattice-gp not ranked on the reservoir: {e}");
                             None

@@ -55,7 +55,10 @@
 //!
 //! CG stops at a relative residual `|r| / |rhs|` below the tolerance, checked on the true
 //! residual `rhs - A b` (recomputed, not the recursion's), restarting from it if the two drifted
-//! apart, and gives up after [`MAX_ITERATIONS`]; the outcome is returned per axis, never hidden.
+//! apart, and gives up after [`MAX_ITERATIONS`] (restarts count) or at a breakdown (an
+//! indefinite or degenerate system); the outcome is returned per axis, never hidden. Every
+//! iteration checks the thread's [`crate::budget`]: a cancelled or spent budget ends the solve
+//! and the hyperparameter search with [`LatticeGpError::Stopped`].
 //!
 //! # Hyperparameters
 //! [`noise_from_spread`] estimates `sigma^2` from the within-node spread
@@ -80,6 +83,7 @@
 //! few thousand samples the exact GP's hyperparameters ([`super::gp`]) are the better choice.
 
 use super::{ErrorEstimator, Sample};
+use crate::budget::{self, Stop};
 use crate::detector::Detector;
 use crate::distortion::Covariates;
 use nalgebra::{DMatrix, SymmetricEigen};
@@ -157,7 +161,7 @@ pub enum LatticeGpError {
     Hyper(LatticeGpHyper),
     #[error("CG tolerance {0} must be in (0, 1)")]
     Tolerance(f64),
-    #[error("the eigendecomposition of the 1-D kernel did not converge")]
+    #[error("the eigendecomposition of the 1-D kernel did not converge or was not finite")]
     Eigen,
     #[error("no sample on the lattice")]
     NoData,
@@ -166,6 +170,9 @@ pub enum LatticeGpError {
         iterations: [usize; 2],
         residual: [f64; 2],
     },
+    /// The thread's budget ended the computation ([`crate::budget`]).
+    #[error("stopped: {0}")]
+    Stopped(Stop),
 }
 
 /// Unit-variance RBF kernel matrix between the nodes of one lattice axis.
@@ -199,8 +206,21 @@ fn separable_fit(m: &DMatrix<f64>) -> (Vec<f64>, Vec<f64>) {
             *y = (0..side).map(|i| m[(i, j)] * dx[i]).sum::<f64>() / nx;
         }
     }
+    // Rows and columns the data leave empty converge to zero only geometrically: flush what is
+    // left of them (below 1e-12 of the largest), or the eigensolver of the preconditioner meets
+    // entries 90 decades apart (seen: NaN eigenvectors from a few stars that repeat at the same
+    // pixels).
+    for d in [&mut dx, &mut dy] {
+        let largest = d.iter().fold(0.0f64, |a, v| a.max(*v));
+        d.iter_mut()
+            .filter(|v| **v < SEPARABLE_FLUSH * largest)
+            .for_each(|v| *v = 0.0);
+    }
     (dx, dy)
 }
+
+/// Entries of the separable fit below this fraction of its largest are set to zero.
+const SEPARABLE_FLUSH: f64 = 1e-12;
 
 /// `(Dx K1 Dx) (x) (Dy K1 Dy) + g I` through the eigendecompositions of its two factors.
 struct Preconditioner {
@@ -218,6 +238,10 @@ impl Preconditioner {
             let side = d.len();
             let b = DMatrix::from_fn(side, side, |i, j| d[i] * kernel[(i, j)] * d[j]);
             let eig = SymmetricEigen::try_new(b, 1e-15, 100_000).ok_or(LatticeGpError::Eigen)?;
+            // A decomposition that is not finite would turn every residual into NaN.
+            if !(eig.eigenvectors.iter().chain(eig.eigenvalues.iter())).all(|v| v.is_finite()) {
+                return Err(LatticeGpError::Eigen);
+            }
             let values = eig.eigenvalues.iter().map(|v| v.max(0.0)).collect();
             Ok((eig.eigenvectors, values))
         };
@@ -260,6 +284,8 @@ struct CgOutcome {
     iterations: usize,
     residual: f64,
     converged: bool,
+    /// Why the thread's budget ended the solve early, if it did.
+    stopped: Option<Stop>,
 }
 
 fn dot(a: &DMatrix<f64>, b: &DMatrix<f64>) -> f64 {
@@ -351,6 +377,12 @@ impl LatticeSystem {
     }
 
     /// Preconditioned CG on `A b = rhs` from `start`, to a true relative residual `tolerance`.
+    /// The system is solved for `rhs` scaled by a power of two to unit size (exact: the answer
+    /// is the same to the bit, and data of any magnitude neither underflows nor overflows the
+    /// recursion). Every path counts: each iteration, and each restart from the true residual,
+    /// moves toward [`MAX_ITERATIONS`]; a breakdown (`p^T A p <= 0` or `r^T z` not positive and
+    /// finite: an indefinite or degenerate system) ends the solve with `converged` false, as does
+    /// a stop of the thread's budget ([`budget::check`], once per iteration).
     fn solve(
         &mut self,
         rhs: &DMatrix<f64>,
@@ -360,37 +392,53 @@ impl LatticeSystem {
     ) -> CgOutcome {
         let side = self.side;
         let norm_rhs = dot(rhs, rhs).sqrt();
-        if norm_rhs == 0.0 {
+        if norm_rhs == 0.0 || !norm_rhs.is_finite() {
+            let converged = norm_rhs == 0.0;
             return CgOutcome {
                 solution: DMatrix::zeros(side, side),
                 iterations: 0,
-                residual: 0.0,
-                converged: true,
+                residual: if converged { 0.0 } else { f64::NAN },
+                converged,
+                stopped: None,
             };
         }
+        let exponent = norm_rhs.log2().round() as i32;
+        let (scale, unscale) = (2f64.powi(exponent), 2f64.powi(-exponent));
+        let rhs = rhs * unscale;
+        let norm_rhs = norm_rhs * unscale;
         let mut ap = DMatrix::zeros(side, side);
-        let mut x = start;
+        let mut x = start * unscale;
         let mut r = rhs.clone();
         if x.iter().any(|v| *v != 0.0) {
             self.apply_system(&x, g, &mut ap);
             r -= &ap;
-            // A warm start worse than none is dropped.
-            if dot(&r, &r).sqrt() > norm_rhs {
+            // A warm start worse than none (or not finite) is dropped.
+            let warm = dot(&r, &r).sqrt();
+            if warm > norm_rhs || !warm.is_finite() {
                 x.fill(0.0);
-                r.copy_from(rhs);
+                r.copy_from(&rhs);
             }
         }
         let mut z = DMatrix::zeros(side, side);
         let mut iterations = 0;
+        let mut stopped = None;
         loop {
             // One CG run from the current x and its true residual r.
+            let round_start = iterations;
+            let mut breakdown = false;
             self.apply_preconditioner(&r, g, &mut z);
             let mut p = z.clone();
             let mut rz = dot(&r, &z);
             while dot(&r, &r).sqrt() > tolerance * norm_rhs && iterations < MAX_ITERATIONS {
+                if let Err(stop) = budget::check() {
+                    stopped = Some(stop);
+                    break;
+                }
+                iterations += 1;
                 self.apply_system(&p, g, &mut ap);
                 let pap = dot(&p, &ap);
-                if !(pap > 0.0 && rz.is_finite()) {
+                if !(pap > 0.0 && pap.is_finite() && rz > 0.0 && rz.is_finite()) {
+                    breakdown = true;
                     break;
                 }
                 let alpha = rz / pap;
@@ -401,21 +449,29 @@ impl LatticeSystem {
                 let beta = rz_new / rz;
                 rz = rz_new;
                 axpy(&mut p, 1.0, &z, beta);
-                iterations += 1;
             }
             // The true residual decides; restart from it if the recursion drifted.
             self.apply_system(&x, g, &mut ap);
-            r = rhs - &ap;
+            r = &rhs - &ap;
             let residual = dot(&r, &r).sqrt() / norm_rhs;
             let converged = residual <= tolerance;
-            if converged || iterations >= MAX_ITERATIONS || !residual.is_finite() {
+            let ended = converged
+                || breakdown
+                || stopped.is_some()
+                || iterations >= MAX_ITERATIONS
+                || iterations == round_start
+                || !residual.is_finite();
+            if ended {
                 return CgOutcome {
-                    solution: x,
+                    solution: x * scale,
                     iterations,
                     residual,
                     converged,
+                    stopped,
                 };
             }
+            // A restart is an iteration too: no round can repeat without end.
+            iterations += 1;
         }
     }
 }
@@ -499,17 +555,11 @@ pub fn posterior_mean_on_lattice(
     }
     let (mu, rhs, _) = check_inputs(side, step_px, counts, sums)?;
     let mut system = LatticeSystem::new(side, step_px, hyper.length_px, counts)?;
-    Ok(solve_system(
-        &mut system,
-        mu,
-        &rhs,
-        hyper,
-        tolerance,
-        warm_start,
-    ))
+    solve_system(&mut system, mu, &rhs, hyper, tolerance, warm_start)
 }
 
-/// Both axes' solves on a prepared system, and the mean from their weights.
+/// Both axes' solves on a prepared system, and the mean from their weights; an error only when
+/// the thread's budget stopped a solve.
 fn solve_system(
     system: &mut LatticeSystem,
     mu: [f64; 2],
@@ -517,7 +567,7 @@ fn solve_system(
     hyper: &LatticeGpHyper,
     tolerance: f64,
     warm_start: Option<&[[f64; 2]]>,
-) -> LatticeGpSolution {
+) -> Result<LatticeGpSolution, LatticeGpError> {
     let side = system.side;
     let n = side * side;
     let warm = warm_start.filter(|w| w.len() == n && w.iter().flatten().all(|v| v.is_finite()));
@@ -547,6 +597,9 @@ fn solve_system(
             None => DMatrix::zeros(side, side),
         };
         let cg = system.solve(&rhs[axis], g, tolerance, start);
+        if let Some(stop) = cg.stopped {
+            return Err(LatticeGpError::Stopped(stop));
+        }
         let weights = cg.solution.component_mul(&system.root_counts);
         system.apply_kernel(&weights, &mut mean);
         for (k, (m, w)) in mean.as_slice().iter().zip(weights.as_slice()).enumerate() {
@@ -557,7 +610,7 @@ fn solve_system(
         out.residual[axis] = cg.residual;
         out.converged[axis] = cg.converged;
     }
-    out
+    Ok(out)
 }
 
 /// The per-sample noise variance per axis from the within-node spread (module doc), or `None`
@@ -625,11 +678,14 @@ pub fn fit_hyper(
                          axis: usize,
                          g: f64,
                          start: &mut DMatrix<f64>|
-     -> Option<(f64, f64)> {
+     -> Result<Option<(f64, f64)>, LatticeGpError> {
         evaluations += 1;
         let cg = system.solve(&rhs[axis], g, LIKELIHOOD_TOLERANCE, start.clone());
+        if let Some(stop) = cg.stopped {
+            return Err(LatticeGpError::Stopped(stop));
+        }
         if !cg.converged {
-            return None;
+            return Ok(None);
         }
         start.copy_from(&cg.solution);
         let quad = dot(&rhs[axis], &cg.solution);
@@ -644,7 +700,7 @@ pub fn fit_hyper(
                 (quad / s + s_count * s.ln() + log_det, s)
             }
         };
-        (value.is_finite() && signal > 0.0).then_some((value, signal))
+        Ok((value.is_finite() && signal > 0.0).then_some((value, signal)))
     };
     // Best (value, g, s) per axis at one length scale over a set of g.
     let mut at_length =
@@ -655,7 +711,7 @@ pub fn fit_hyper(
             let mut starts = [DMatrix::zeros(side, side), DMatrix::zeros(side, side)];
             for g in gs {
                 for (axis, start) in starts.iter_mut().enumerate() {
-                    if let Some((v, s)) = objective(&mut system, axis, g[axis], start) {
+                    if let Some((v, s)) = objective(&mut system, axis, g[axis], start)? {
                         if best[axis].is_none_or(|b| v < b.0) {
                             best[axis] = Some((v, g[axis], s));
                         }
@@ -1101,8 +1157,19 @@ mod tests {
         sums: &[[f64; 2]],
         h: &LatticeGpHyper,
     ) -> Vec<[f64; 2]> {
+        dense_posterior_mean_on(SIDE, STEP, counts, sums, h)
+    }
+
+    /// [`dense_posterior_mean`] on a lattice of `side` nodes per side `step` px apart.
+    fn dense_posterior_mean_on(
+        side: usize,
+        step: f64,
+        counts: &[f64],
+        sums: &[[f64; 2]],
+        h: &LatticeGpHyper,
+    ) -> Vec<[f64; 2]> {
         let n = counts.len();
-        let pos = |k: usize| ((k % SIDE) as f64 * STEP, (k / SIDE) as f64 * STEP);
+        let pos = |k: usize| ((k % side) as f64 * step, (k / side) as f64 * step);
         let occupied: Vec<usize> = (0..n).filter(|&k| counts[k] > 0.0).collect();
         let total: f64 = counts.iter().sum();
         let mut out = vec![[0.0; 2]; n];
@@ -1512,5 +1579,170 @@ mod tests {
             posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-10, Some(&[[1.0; 2]; 3]))
                 .unwrap();
         assert_eq!(cold, odd);
+    }
+
+    /// Run `f` on its own thread and wait at most `limit` for its answer: a solve that does not
+    /// return in time fails the test (its thread is left behind, spinning).
+    fn within<R: Send + 'static>(
+        limit: std::time::Duration,
+        f: impl FnOnce() -> R + Send + 'static,
+    ) -> R {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(f());
+        });
+        rx.recv_timeout(limit)
+            .expect("the solve did not return within its limit")
+    }
+
+    const LIMIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+    /// A preconditioner that maps every residual to zero: no direction to search along. The
+    /// solve ends, unconverged, within its iteration cap.
+    #[test]
+    fn a_zero_preconditioned_residual_ends_the_solve() {
+        let (counts, sums) = statistics(7, 50.0, 0.1);
+        let (converged, iterations) = within(LIMIT, move || {
+            let (_, rhs, _) = check_inputs(SIDE, STEP, &counts, &sums).unwrap();
+            let mut system = LatticeSystem::new(SIDE, STEP, 30.0, &counts).unwrap();
+            system.precond.lx = vec![f64::INFINITY; SIDE];
+            system.precond.ly = vec![f64::INFINITY; SIDE];
+            let cg = system.solve(&rhs[0], 0.1, 1e-8, DMatrix::zeros(SIDE, SIDE));
+            (cg.converged, cg.iterations)
+        });
+        assert!(!converged);
+        assert!((1..=MAX_ITERATIONS).contains(&iterations), "{iterations}");
+    }
+
+    /// An indefinite operator (a negative noise ratio: eigenvalues on both sides of zero), on
+    /// which CG has no guarantee: the solve ends within its cap, and does not claim to have
+    /// converged unless its true residual says so.
+    #[test]
+    fn an_indefinite_operator_ends_the_solve() {
+        for g in [-1.0, -1e-3, -50.0] {
+            let (counts, sums) = statistics(8, 20.0, 0.2);
+            let (converged, iterations, residual) = within(LIMIT, move || {
+                let (_, rhs, _) = check_inputs(SIDE, STEP, &counts, &sums).unwrap();
+                let mut system = LatticeSystem::new(SIDE, STEP, 30.0, &counts).unwrap();
+                let cg = system.solve(&rhs[1], g, 1e-10, DMatrix::zeros(SIDE, SIDE));
+                (cg.converged, cg.iterations, cg.residual)
+            });
+            assert!(iterations <= MAX_ITERATIONS, "g {g}: {iterations}");
+            assert!(!converged || residual <= 1e-10, "g {g}: {residual}");
+        }
+    }
+
+    /// A right side holding NaN: refused at the public entry, and the solver itself returns at
+    /// once, unconverged.
+    #[test]
+    fn nan_data_is_refused_and_never_iterated_on() {
+        let (counts, mut sums) = statistics(9, 50.0, 0.1);
+        sums[40][0] = f64::NAN;
+        assert_eq!(
+            posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &hyper(), 1e-8, None),
+            Err(LatticeGpError::BadStatistic(40))
+        );
+        let (converged, iterations) = within(LIMIT, move || {
+            let mut system = LatticeSystem::new(SIDE, STEP, 30.0, &counts).unwrap();
+            let mut rhs = DMatrix::from_element(SIDE, SIDE, 1e-3);
+            rhs[(3, 4)] = f64::NAN;
+            let cg = system.solve(&rhs, 0.1, 1e-8, DMatrix::zeros(SIDE, SIDE));
+            (cg.converged, cg.iterations)
+        });
+        assert!(!converged);
+        assert_eq!(iterations, 0);
+    }
+
+    /// The posterior mean is linear in the data (at given hyperparameters it depends on them
+    /// only through the length scale and `g`): sums scaled by `k` give the mean scaled by `k`.
+    /// At `k` = 1e-160 the squared residuals are below the smallest normal number, where an
+    /// unscaled recursion breaks down; at 1e150 they overflow.
+    #[test]
+    fn data_of_any_magnitude_gives_the_scaled_mean() {
+        let (counts, sums) = statistics(10, 30.0, 0.1);
+        let h = hyper();
+        let unit = posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-8, None).unwrap();
+        assert!(unit.is_converged());
+        for k in [1e-160, 1e-100, 1e100, 1e150] {
+            let (counts, sums) = (counts.clone(), sums.clone());
+            let scaled = within(LIMIT, move || {
+                let sums: Vec<[f64; 2]> = sums.iter().map(|s| [s[0] * k, s[1] * k]).collect();
+                posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &h, 1e-8, None)
+            });
+            let scaled = scaled.unwrap_or_else(|e| panic!("k {k}: {e}"));
+            assert!(scaled.is_converged(), "k {k}: {:?}", scaled.residual);
+            let back: Vec<[f64; 2]> = scaled
+                .mean_px
+                .iter()
+                .map(|m| [m[0] / k, m[1] / k])
+                .collect();
+            let err = relative_error(&back, &unit.mean_px, unit.prior_mean_px);
+            assert!(err < 1e-6, "k {k}: relative error {err}");
+        }
+    }
+
+    /// A solve or a hyperparameter search under a spent or cancelled budget stops and says so.
+    #[test]
+    fn a_stopped_budget_ends_solves_and_searches_with_its_reason() {
+        use crate::budget::{Budget, Cancel};
+        let (counts, sums) = statistics(11, 30.0, 0.1);
+        let spent = Budget::new(&Cancel::new(), std::time::Duration::ZERO);
+        let solved = spent
+            .run(|| posterior_mean_on_lattice(SIDE, STEP, &counts, &sums, &hyper(), 1e-8, None));
+        assert_eq!(
+            solved,
+            Err(LatticeGpError::Stopped(Stop::OverBudget(
+                std::time::Duration::ZERO
+            )))
+        );
+        let cancel = Cancel::new();
+        cancel.cancel();
+        let cancelled = Budget::new(&cancel, std::time::Duration::from_secs(3600));
+        let fitted = cancelled.run(|| fit_hyper(SIDE, STEP, &counts, &sums, None));
+        assert_eq!(
+            fitted.map(|f| f.hyper),
+            Err(LatticeGpError::Stopped(Stop::Cancelled))
+        );
+        // Outside the budget the same calls succeed.
+        assert!(fit_hyper(SIDE, STEP, &counts, &sums, None).is_ok());
+    }
+
+    /// Real node statistics where a few bright stars repeat at the same pixels (the fixture's
+    /// header): the separable fit of the counts leaves rows 47 decades below the rest, on which
+    /// the preconditioner's eigensolver returned NaN and CG broke down at its first step. The
+    /// solve converges and matches the textbook form (R&W eq 2.25) solved densely.
+    #[test]
+    fn repeated_stars_solve_and_match_the_dense_textbook_form() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/lattice-gp-repeated-stars.csv"
+        );
+        let (side, step) = (65, 8.0);
+        let mut counts = vec![0.0; side * side];
+        let mut sums = vec![[0.0; 2]; side * side];
+        for line in std::fs::read_to_string(path).unwrap().lines().skip(4) {
+            let v: Vec<f64> = line.split(',').map(|f| f.parse().unwrap()).collect();
+            counts[v[0] as usize] = v[1];
+            sums[v[0] as usize] = [v[2], v[3]];
+        }
+        let h = LatticeGpHyper {
+            length_px: 131.2,
+            signal_var_px2: [2.49e-3, 2.52e-3],
+            noise_var_px2: [1.40e-3, 1.42e-3],
+        };
+        let got = within(LIMIT, {
+            let (counts, sums) = (counts.clone(), sums.clone());
+            move || posterior_mean_on_lattice(side, step, &counts, &sums, &h, 1e-10, None)
+        })
+        .unwrap();
+        assert!(
+            got.is_converged(),
+            "{:?} {:?}",
+            got.iterations,
+            got.residual
+        );
+        let want = dense_posterior_mean_on(side, step, &counts, &sums, &h);
+        let rel = relative_error(&got.mean_px, &want, got.prior_mean_px);
+        assert!(rel < 1e-7, "relative error {rel:e}");
     }
 }

@@ -67,7 +67,8 @@ pub mod linear_covariates;
 pub mod refresh;
 use linear_covariates::{CovariateMoments, CovariateRange, LinearTerm, EMPTY_RANGE};
 pub use refresh::{
-    Lattices, RefreshCounters, RefreshJob, StaleRefresh, GP_MIN_FIT_SAMPLES, GP_REFIT_FACTOR,
+    Lattices, RefreshCounters, RefreshJob, RefreshLimit, StaleRefresh, GP_MIN_FIT_SAMPLES,
+    GP_REFIT_FACTOR,
 };
 
 /// The default fixed shrinkage scale in effective samples (`model.shrink_n_eff`; see
@@ -472,6 +473,8 @@ pub struct OnlineGrnn {
     /// Set by [`OnlineGrnn::request_refresh`], cleared by an installed refresh.
     refresh_requested: bool,
     refresh_counters: RefreshCounters,
+    /// What bounds each refresh, on the loop or in a job ([`OnlineGrnn::set_refresh_limit`]).
+    refresh_limit: RefreshLimit,
     /// Per centre, the moments of the linear covariate term ([`linear_covariates`]); empty
     /// when no covariate is linear.
     linear_moments: Vec<CovariateMoments>,
@@ -715,6 +718,7 @@ impl OnlineGrnn {
             gp_weights: Vec::new(),
             gp_fitted: None,
             refresh_requested: false,
+            refresh_limit: RefreshLimit::default(),
             refresh_counters: RefreshCounters::default(),
             linear_moments: if config.linear_covariates.contains(&true) {
                 vec![CovariateMoments::default(); bins * side * side]

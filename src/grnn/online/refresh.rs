@@ -22,6 +22,11 @@
 //! paper) the rigid motion of the node means, fitted with equal weight over the nodes with data
 //! in reach, is subtracted from them, as [`super::super::gauge`] does for the GRNN lattice.
 //!
+//! Every refresh runs under the model's [`RefreshLimit`] (a cancellation flag and a time
+//! budget, [`crate::budget`]): the lattice GP's solves and hyperparameter fit check it at every
+//! iteration, and a stopped GP part is reported ([`Lattices::stopped`], counted in
+//! [`RefreshCounters::gp_stopped`]), never taken for a solution.
+//!
 //! A solve that fails or does not converge is counted and logged ([`RefreshCounters`]); the
 //! last good GP lattice keeps serving, or, before there is one, the GRNN lattice of the same
 //! refresh (and [`OnlineGrnn::lattice_estimator`] says so). The GRNN sums (`moments`, eq 20-21)
@@ -34,10 +39,13 @@ use super::{
     NodeStats, OnlineGrnn, Taps, KERNEL_CUTOFF_EXPONENT, LL_CHANNELS, LL_TERMS, MOMENT_CHANNELS,
     MOMENT_TERMS, TINY_DENOMINATOR,
 };
+use crate::budget::{Budget, Cancel, Stop};
 use crate::grnn::gauge::{project_lattice, Gauge, RigidFit, RigidMotion};
 use crate::grnn::lattice_gp::{
-    fit_hyper, noise_from_spread, posterior_mean_on_lattice, LatticeGpHyper, DEFAULT_TOLERANCE,
+    fit_hyper, noise_from_spread, posterior_mean_on_lattice, LatticeGpError, LatticeGpHyper,
+    DEFAULT_TOLERANCE,
 };
+use std::time::Duration;
 
 /// The model refits its own GP hyperparameters when the samples learned have grown by this
 /// factor since the last fit (and at the first GP solve).
@@ -50,6 +58,40 @@ pub const GP_MIN_FIT_SAMPLES: u64 = 1_000;
 
 /// Most nodes per side of the lattice the model fits its own GP hyperparameters on.
 pub const FIT_SIDE: usize = 17;
+
+/// What bounds a refresh: the flag that cancels it and its time budget (none by default).
+#[derive(Debug, Clone)]
+pub struct RefreshLimit {
+    pub cancel: Cancel,
+    pub time: Duration,
+}
+
+impl Default for RefreshLimit {
+    fn default() -> Self {
+        Self {
+            cancel: Cancel::new(),
+            time: Duration::MAX,
+        }
+    }
+}
+
+/// Why a refresh has no GP lattice to install.
+#[derive(Debug, Clone, PartialEq)]
+enum GpFailure {
+    /// The refresh's budget stopped the solve or the fit.
+    Stopped(Stop),
+    /// The fit or a solve failed (the message).
+    Failed(String),
+}
+
+impl std::fmt::Display for GpFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Stopped(stop) => write!(f, "stopped: {stop}"),
+            Self::Failed(why) => f.write_str(why),
+        }
+    }
+}
 
 /// What a refresh's lattices depend on besides the statistics: a job whose key no longer
 /// matches the model's is stale.
@@ -83,13 +125,14 @@ struct GpInputs {
 }
 
 /// A snapshot of everything a refresh reads ([`OnlineGrnn::refresh_job`]); runs anywhere.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct RefreshJob {
     key: RefreshKey,
     stats: Vec<NodeStats>,
     samples_learned: u64,
     gp: Option<GpInputs>,
     linear: Option<LinearInputs>,
+    limit: RefreshLimit,
 }
 
 /// What the linear covariate term's fit reads ([`super::linear_covariates`]).
@@ -127,16 +170,24 @@ pub struct Lattices {
     gauge_removed: Vec<RigidMotion>,
     samples_learned: u64,
     has_data: bool,
-    gp: Option<Result<GpLattice, String>>,
+    gp: Option<Result<GpLattice, GpFailure>>,
     /// The linear covariate term fitted, if the model has one.
     linear: Option<LinearTerm>,
 }
 
 impl Lattices {
     /// The GP solve's failure, if this refresh had one (the message).
-    pub fn gp_failure(&self) -> Option<&str> {
+    pub fn gp_failure(&self) -> Option<String> {
         match &self.gp {
-            Some(Err(e)) => Some(e),
+            Some(Err(e)) => Some(e.to_string()),
+            _ => None,
+        }
+    }
+
+    /// Why the refresh's budget stopped its GP part, if it did.
+    pub fn stopped(&self) -> Option<Stop> {
+        match &self.gp {
+            Some(Err(GpFailure::Stopped(stop))) => Some(*stop),
             _ => None,
         }
     }
@@ -158,6 +209,8 @@ pub struct RefreshCounters {
     pub gp_solves: u64,
     /// GP solves that failed or did not converge (the last good lattice kept serving).
     pub gp_failures: u64,
+    /// GP solves or fits the refresh's budget stopped (the last good lattice kept serving).
+    pub gp_stopped: u64,
     /// GP hyperparameter fits by the model itself.
     pub gp_refits: u64,
     /// CG iterations of the last installed GP solve (most over the bins), per axis.
@@ -169,9 +222,9 @@ pub struct RefreshCounters {
 impl RefreshJob {
     /// Build the lattices (the expensive part of a refresh): the GRNN and uncertainty sums of
     /// eq 20-21 by separable convolution, the local-linear planes or the lattice GP when that
-    /// estimator is chosen.
+    /// estimator is chosen; under the model's [`RefreshLimit`], from now.
     pub fn run(self) -> Lattices {
-        self.build()
+        Budget::new(&self.limit.cancel, self.limit.time).run(|| self.build())
     }
 
     /// With linear covariates: fit their term, then build the position map's lattices from
@@ -197,6 +250,7 @@ impl RefreshJob {
                     samples_learned: self.samples_learned,
                     gp: self.gp.clone(),
                     linear: None,
+                    limit: self.limit.clone(),
                 };
                 linear_covariates::detrend(
                     &mut detrended.stats,
@@ -368,7 +422,7 @@ impl RefreshJob {
     }
 
     /// The GP posterior mean on every bin's lattice (module doc), or why there is none.
-    fn solve_gp(&self, inputs: &GpInputs, moments: &[[f64; 6]]) -> Result<GpLattice, String> {
+    fn solve_gp(&self, inputs: &GpInputs, moments: &[[f64; 6]]) -> Result<GpLattice, GpFailure> {
         let RefreshKey {
             side,
             origin_px,
@@ -383,12 +437,13 @@ impl RefreshJob {
             HyperSource::Refit(previous) => {
                 match self.fit_own_hyper() {
                     Ok(h) => (h, Some((h, self.samples_learned))),
+                    Err(LatticeGpError::Stopped(stop)) => return Err(GpFailure::Stopped(stop)),
                     Err(e) => match previous {
                         Some(h) => {
                             tracing::warn!("lattice GP: hyperparameter fit failed ({e}); the previous fit serves");
                             (h, Some((h, self.samples_learned)))
                         }
-                        None => return Err(format!("hyperparameter fit: {e}")),
+                        None => return Err(GpFailure::Failed(format!("hyperparameter fit: {e}"))),
                     },
                 }
             }
@@ -417,12 +472,15 @@ impl RefreshJob {
                 DEFAULT_TOLERANCE,
                 warm,
             )
-            .map_err(|e| format!("bin {bin}: {e}"))?;
+            .map_err(|e| match e {
+                LatticeGpError::Stopped(stop) => GpFailure::Stopped(stop),
+                e => GpFailure::Failed(format!("bin {bin}: {e}")),
+            })?;
             if !solution.is_converged() {
-                return Err(format!(
+                return Err(GpFailure::Failed(format!(
                     "bin {bin}: conjugate gradients did not converge ({:?} iterations, relative residual {:?})",
                     solution.iterations, solution.residual
-                ));
+                )));
             }
             for (most, now) in iterations.iter_mut().zip(solution.iterations) {
                 *most = (*most).max(now);
@@ -455,7 +513,7 @@ impl RefreshJob {
     /// coarse step, which adds the map's own variation there to the apparent noise (the fitted
     /// noise errs large, the mean then smooths a little more). Length scales much longer than
     /// the coarse step (the regime the lattice GP is for) are unaffected.
-    fn fit_own_hyper(&self) -> Result<LatticeGpHyper, String> {
+    fn fit_own_hyper(&self) -> Result<LatticeGpHyper, LatticeGpError> {
         let side = self.key.side;
         let area = side * side;
         let mut counts = vec![0.0; area];
@@ -490,7 +548,6 @@ impl RefreshJob {
             noise,
         )
         .map(|f| f.hyper)
-        .map_err(|e| e.to_string())
     }
 }
 
@@ -561,7 +618,19 @@ impl OnlineGrnn {
             samples_learned: self.samples_learned,
             gp: self.gp_inputs(),
             linear: self.linear_inputs(),
+            limit: self.refresh_limit.clone(),
         }
+    }
+
+    /// Bound every refresh from now on, on the caller's thread or in a job: `cancel` stops it
+    /// early, and it may take `time` (its GP part is then stopped: [`Lattices::stopped`]).
+    pub fn set_refresh_limit(&mut self, limit: RefreshLimit) {
+        self.refresh_limit = limit;
+    }
+
+    /// The bound every refresh runs under.
+    pub fn refresh_limit(&self) -> &RefreshLimit {
+        &self.refresh_limit
     }
 
     fn linear_inputs(&self) -> Option<LinearInputs> {
@@ -591,8 +660,9 @@ impl OnlineGrnn {
             samples_learned: self.samples_learned,
             gp: self.gp_inputs(),
             linear: self.linear_inputs(),
+            limit: self.refresh_limit.clone(),
         };
-        let lattices = job.build();
+        let lattices = Budget::new(&job.limit.cancel, job.limit.time).run(|| job.build());
         self.stats = job.stats;
         // Built from the model as it is: it cannot be stale.
         let installed = self.install(lattices);
@@ -675,17 +745,26 @@ impl OnlineGrnn {
                 self.refresh_counters.gp_hyper = Some(gp.hyper);
             }
             Some(Err(e)) => {
-                self.refresh_counters.gp_failures += 1;
+                match e {
+                    GpFailure::Stopped(_) => self.refresh_counters.gp_stopped += 1,
+                    GpFailure::Failed(_) => self.refresh_counters.gp_failures += 1,
+                }
                 let keep = self.lattice_estimator == LiveEstimator::LatticeGp
                     && self.gp_mean.len() == self.stats.len();
-                tracing::warn!(
-                    "lattice GP solve failed ({e}): {}",
-                    if keep {
-                        "the last good GP lattice keeps serving"
-                    } else {
-                        "the GRNN lattice serves until a GP solve succeeds"
+                let serves = if keep {
+                    "the last good GP lattice keeps serving"
+                } else {
+                    "the GRNN lattice serves until a GP solve succeeds"
+                };
+                match e {
+                    GpFailure::Stopped(stop) => tracing::warn!(
+                        "lattice GP {stop} ({} stopped so far): {serves}",
+                        self.refresh_counters.gp_stopped
+                    ),
+                    GpFailure::Failed(why) => {
+                        tracing::warn!("lattice GP solve failed ({why}): {serves}")
                     }
-                );
+                }
                 if keep {
                     // The kept GP lattice was solved with the outputs less the term of its
                     // own refresh: that term stays with it.
