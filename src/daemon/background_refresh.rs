@@ -3,8 +3,9 @@
 //! in one background thread on a snapshot of the node statistics ([`OnlineGrnn::refresh_job`]),
 //! and its result is installed on the loop when ready ([`OnlineGrnn::install`]); the installed
 //! lattices keep serving meanwhile. At most one job runs at a time. A result whose geometry,
-//! sigma, estimator or gauge no longer matches the model is discarded (counted by the model) and
-//! a new job is asked for. Samples learned while a job runs stay in the statistics (they are
+//! estimator or gauge no longer matches the model is discarded (counted by the model) and a new
+//! job is asked for; one built for an earlier sigma is installed and a job at the current sigma
+//! follows at once. Samples learned while a job runs stay in the statistics (they are
 //! the model's state, and what checkpoints hold) and go into the next job.
 //!
 //! Jobs are throttled to a duty cycle: after a job that took `t`, the next one starts no sooner

@@ -2,9 +2,11 @@
 //! daemon's event loop: [`OnlineGrnn::refresh_job`] takes a snapshot of the node statistics
 //! and of the settings the lattices depend on (a [`RefreshJob`], `Send`, owning everything it
 //! reads); [`RefreshJob::run`] builds the lattices from it on any thread; and
-//! [`OnlineGrnn::install`] puts them in place unless the model's geometry, sigma, estimator or
-//! gauge changed meanwhile (then the result is discarded and counted). The lattices already
-//! installed keep serving until then. [`OnlineGrnn::refresh`] is the same three steps in a row,
+//! [`OnlineGrnn::install`] puts them in place unless the model's geometry, estimator or gauge
+//! changed meanwhile (then the result is discarded and counted). A result for an earlier sigma
+//! is installed (the lattices record the sigma they were built at) and a refresh at the current
+//! sigma stays requested: a sigma that moves every few seconds while a job takes longer must not
+//! keep every result from serving. The lattices already installed keep serving until then. [`OnlineGrnn::refresh`] is the same three steps in a row,
 //! so a background refresh equals a synchronous one bit for bit.
 //!
 //! # The live lattice GP ([`LiveEstimator::LatticeGp`])
@@ -94,7 +96,7 @@ impl std::fmt::Display for GpFailure {
 }
 
 /// What a refresh's lattices depend on besides the statistics: a job whose key no longer
-/// matches the model's is stale.
+/// matches the model's but in sigma is stale.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct RefreshKey {
     side: usize,
@@ -193,9 +195,20 @@ impl Lattices {
     }
 }
 
+impl RefreshKey {
+    /// Whether lattices built for `self` can serve a model whose key is `now`: everything but
+    /// the sigma agrees.
+    fn serves(&self, now: &RefreshKey) -> bool {
+        RefreshKey {
+            sigma_px: now.sigma_px,
+            ..*self
+        } == *now
+    }
+}
+
 /// A refresh result built for settings the model no longer has (discarded, counted).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-#[error("the refresh was built for another geometry, sigma, estimator or gauge: discarded")]
+#[error("the refresh was built for another geometry, estimator or gauge: discarded")]
 pub struct StaleRefresh;
 
 /// How the model's refreshes went (status line, metrics).
@@ -205,6 +218,9 @@ pub struct RefreshCounters {
     pub installed: u64,
     /// Results discarded as stale ([`StaleRefresh`]).
     pub discarded: u64,
+    /// Results installed although built for an earlier sigma (a refresh at the current one
+    /// was then still requested).
+    pub installed_for_old_sigma: u64,
     /// GP lattices solved and installed.
     pub gp_solves: u64,
     /// GP solves that failed or did not converge (the last good lattice kept serving).
@@ -669,16 +685,20 @@ impl OnlineGrnn {
         debug_assert!(installed.is_ok());
     }
 
-    /// Put a refresh's lattices in place, unless they were built for another geometry, sigma,
-    /// estimator or gauge ([`StaleRefresh`], counted). A failed GP solve is counted and logged
+    /// Put a refresh's lattices in place, unless they were built for another geometry,
+    /// estimator or gauge ([`StaleRefresh`], counted); lattices for an earlier sigma are put in
+    /// place and a refresh at the current one stays requested. A failed GP solve is counted and logged
     /// and the last good GP lattice keeps serving (before the first, the GRNN lattice of this
     /// refresh serves, and [`Self::lattice_estimator`] says `grnn`).
     pub fn install(&mut self, lattices: Lattices) -> Result<(), StaleRefresh> {
-        let key = self.refresh_key();
-        if lattices.key != key || lattices.lattice.len() != self.stats.len() {
+        let now = self.refresh_key();
+        if !lattices.key.serves(&now) || lattices.lattice.len() != self.stats.len() {
             self.refresh_counters.discarded += 1;
             return Err(StaleRefresh);
         }
+        let key = lattices.key;
+        let for_old_sigma = key.sigma_px != now.sigma_px;
+        self.refresh_counters.installed_for_old_sigma += u64::from(for_old_sigma);
         let Lattices {
             lattice,
             moments,
@@ -703,7 +723,8 @@ impl OnlineGrnn {
         self.lattice_sigma_px = key.sigma_px;
         self.learned_at_refresh = samples_learned;
         self.lattice_has_data = has_data;
-        self.refresh_requested = false;
+        // Still wanted after lattices for an earlier sigma: those at the current one.
+        self.refresh_requested = for_old_sigma;
         self.refresh_counters.installed += 1;
         self.update_shrink_auto_n0();
         match gp {
@@ -1034,24 +1055,37 @@ mod tests {
     }
 
     #[test]
-    fn a_job_for_old_settings_is_discarded_and_counted() {
+    fn a_job_for_another_layout_is_discarded_and_one_for_an_earlier_sigma_serves() {
         let mut m = OnlineGrnn::new(OnlineGrnnConfig::new(Detector::default()), 20.0).unwrap();
         for s in &random_samples(2000, 4) {
             m.learn(s);
         }
         m.refresh();
         let before = bits_on_a_grid(&m);
-        for change in 0..3 {
+        for change in 0..2 {
             let job = m.refresh_job();
             match change {
-                0 => m.set_sigma_px(25.0),
-                1 => m.set_estimator(LiveEstimator::LatticeGp),
+                0 => m.set_estimator(LiveEstimator::LatticeGp),
                 _ => m.set_gauge(Gauge::RigidFree),
             }
             assert_eq!(m.install(job.run()), Err(StaleRefresh));
             assert_eq!(bits_on_a_grid(&m), before);
         }
-        assert_eq!(m.refresh_counters().discarded, 3);
+        assert_eq!(m.refresh_counters().discarded, 2);
+        // A job for an earlier sigma serves (it says which sigma), and the refresh at the new
+        // sigma is still wanted.
+        m.set_gauge(Gauge::Free);
+        m.set_estimator(LiveEstimator::Grnn);
+        m.refresh();
+        let job = m.refresh_job();
+        m.set_sigma_px(25.0);
+        m.install(job.run()).unwrap();
+        assert_eq!(m.lattice_sigma_px(), 20.0);
+        assert!(m.refresh_requested());
+        assert_eq!(m.refresh_counters().installed_for_old_sigma, 1);
+        m.refresh();
+        assert_eq!((m.lattice_sigma_px(), m.refresh_requested()), (25.0, false));
+        m.set_estimator(LiveEstimator::LatticeGp);
         // Samples learned while a job runs stay pending for the next one.
         let job = m.refresh_job();
         for s in &random_samples(10, 5) {
