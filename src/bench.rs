@@ -183,13 +183,14 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
         if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
-        master
-            .write_all(frame)
-            .map_err(|e| format!("pty write: {e}"))?;
+        // Stamped before the write: the daemon may answer before write_all returns.
         written
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(k as u32, Instant::now());
+        master
+            .write_all(frame)
+            .map_err(|e| format!("pty write: {e}"))?;
     }
     let _ = receiver.join();
     let _ = stop_tx.send(());
@@ -197,13 +198,18 @@ pub fn latency(catalog: Arc<Catalog>, count: u32, rate_hz: f64) -> Result<Vec<f6
     drop(slave);
     let w = written.lock().unwrap_or_else(|p| p.into_inner());
     let r = received.lock().unwrap_or_else(|p| p.into_inner());
-    let mut lat: Vec<f64> = w
-        .iter()
-        .filter_map(|(k, t0)| {
-            r.get(k)
-                .map(|t1| t1.saturating_duration_since(*t0).as_secs_f64() * 1e6)
-        })
-        .collect();
+    let mut lat: Vec<f64> = Vec::with_capacity(r.len());
+    for (k, t0) in w.iter() {
+        if let Some(t1) = r.get(k) {
+            // An answer before its question would be a broken clock, never a figure.
+            let Some(took) = t1.checked_duration_since(*t0) else {
+                return Err(format!(
+                    "exposure {k}: its attitude was received before its frame was written; no latency reported"
+                ));
+            };
+            lat.push(took.as_secs_f64() * 1e6);
+        }
+    }
     lat.sort_by(f64::total_cmp);
     Ok(lat)
 }

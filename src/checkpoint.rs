@@ -105,6 +105,12 @@ pub enum CheckpointError {
     },
     #[error("{path}: checksum mismatch (file is corrupt or truncated)")]
     Checksum { path: PathBuf },
+    /// Neither the checkpoint nor the previous one it keeps could be loaded.
+    #[error("{checkpoint}; and the previous checkpoint: {previous}")]
+    NeitherLoads {
+        checkpoint: Box<CheckpointError>,
+        previous: Box<CheckpointError>,
+    },
     #[error("{path}: truncated or malformed payload")]
     Malformed { path: PathBuf },
     #[error("{path}: the checkpoint's model layout differs from the configured one ({detail}); move it away or configure the same layout")]
@@ -735,7 +741,15 @@ pub fn load_compatible(
                     skipped: first_error,
                 }))
             }
-            Err(e) => return Err(first_error.unwrap_or(e)),
+            Err(e) => {
+                return Err(match first_error {
+                    Some(first) => CheckpointError::NeitherLoads {
+                        checkpoint: Box::new(first),
+                        previous: Box::new(e),
+                    },
+                    None => e,
+                })
+            }
         }
     }
     Err(first_error.unwrap_or(CheckpointError::Malformed {
@@ -822,6 +836,21 @@ mod tests {
             load_one(&previous_path(&path)).unwrap().0.samples_learned(),
             100
         );
+        // Both corrupt: the error names both files and why each failed.
+        for p in [path.clone(), previous_path(&path)] {
+            let mut bytes = std::fs::read(&p).unwrap();
+            let mid = bytes.len() / 2;
+            bytes[mid] ^= 0x40;
+            std::fs::write(&p, &bytes).unwrap();
+        }
+        let both = load(&path, &expected).unwrap_err().to_string();
+        let (current, previous) = (path.display().to_string(), previous_path(&path));
+        assert!(
+            both.contains(&format!("{current}: checksum mismatch"))
+                && both.contains(&format!("{}: checksum mismatch", previous.display())),
+            "{both}"
+        );
+        save(&path, &model(400)).unwrap();
         // Truncation, wrong version, other layout: clear errors.
         std::fs::write(&path, &encode(&model(5))[..40]).unwrap();
         assert!(matches!(

@@ -342,6 +342,12 @@ impl LiveScaleSearch {
         }
     }
 
+    /// After resuming a model that has learned `samples_learned` samples: the next search
+    /// waits for a full interval of new ones.
+    pub fn resumed(&mut self, samples_learned: u64) {
+        self.next_at = samples_learned.saturating_add(self.every);
+    }
+
     /// Apply a finished search to the model, start a due one; never blocks. `floor_px` bounds
     /// the sigma searched from below.
     pub fn poll(&mut self, model: &mut OnlineGrnn, reservoir: &[Sample], floor_px: f64) {

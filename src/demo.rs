@@ -486,15 +486,41 @@ fn write_maps(
     Ok(())
 }
 
-fn progress_bar(done: u64, total: u64, learned: u64) {
-    let width = 40;
-    let filled = ((done.min(total) as f64 / total.max(1) as f64) * width as f64) as usize;
-    eprint!(
-        "\r[{}{}] {done}/{total} exposures, {learned} samples learned",
-        "#".repeat(filled),
-        ".".repeat(width - filled)
-    );
-    let _ = std::io::stderr().flush();
+/// Progress on stderr: a bar redrawn in place on a terminal; elsewhere (a log file, a pipe)
+/// one plain line per tenth of the run, so no carriage returns pile up.
+struct ProgressReport {
+    terminal: bool,
+    tenths_shown: u64,
+}
+
+impl ProgressReport {
+    fn new() -> Self {
+        use std::io::IsTerminal;
+        Self {
+            terminal: std::io::stderr().is_terminal(),
+            tenths_shown: 0,
+        }
+    }
+
+    fn show(&mut self, done: u64, total: u64, learned: u64) {
+        let fraction = done.min(total) as f64 / total.max(1) as f64;
+        if self.terminal {
+            let width = 40;
+            let filled = (fraction * width as f64) as usize;
+            eprint!(
+                "\r[{}{}] {done}/{total} exposures, {learned} samples learned",
+                "#".repeat(filled),
+                ".".repeat(width - filled)
+            );
+            let _ = std::io::stderr().flush();
+        } else {
+            let tenths = (fraction * 10.0) as u64;
+            if tenths > self.tenths_shown {
+                self.tenths_shown = tenths;
+                eprintln!("{done}/{total} exposures, {learned} samples learned");
+            }
+        }
+    }
 }
 
 /// Run the demo.
@@ -580,10 +606,11 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
         let stop = async {
             let mut quiet_since = Instant::now();
             let mut last = Progress::default();
+            let mut report = ProgressReport::new();
             loop {
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 let p = *progress_rx.borrow_and_update();
-                progress_bar(p.exposures_out, total, p.samples_learned);
+                report.show(p.exposures_out, total, p.samples_learned);
                 if p != last {
                     last = p;
                     quiet_since = Instant::now();

@@ -772,7 +772,7 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
         })
         .map_err(|e| e.to_string())?;
     eprintln!(
-        "stu-hil: stopped after {} exposures in, {} out ({} not CCSDS-encodable, {} UDP send errors, {} inline dropped), {} samples learned, {} checkpoints ({} failed)",
+        "stu-hil: stopped after {} exposures in, {} out ({} not CCSDS-encodable, {} UDP send errors, {} inline dropped), {} samples learned, {} checkpoints written, {} failed",
         summary.pipeline.exposures,
         summary.exposures_out,
         summary.encode_failures,

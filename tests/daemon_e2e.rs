@@ -203,6 +203,12 @@ fn learn_over_pty(
     for line in log_text.lines().filter(|l| l.contains("estimator:")) {
         eprintln!("{name}: {}", line.split("INFO ").nth(1).unwrap_or(line));
     }
+    // A clean link carries no garbage (an slcan exposure spans many adapter lines, each of
+    // them progress although only the last completes an exposure).
+    assert!(
+        !log_text.contains("counting them as garbage") && !log_text.contains("garbage bytes"),
+        "{name}: garbage on a clean link"
+    );
     let _ = std::fs::remove_dir_all(&dir);
     Learned {
         rms_d,

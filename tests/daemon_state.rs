@@ -1,6 +1,7 @@
 //! Learned state that is never lost, with stu-hil (and stu-sim) as separate processes: the
 //! shipped example configurations' checkpoints, SIGHUP, signals from the first instant, two
-//! daemons on one checkpoint path, a checkpoint that cannot be written, 100 `kill -9` while the
+//! daemons on one checkpoint path, a checkpoint that cannot be written (a missing directory, a
+//! file-size limit), 100 `kill -9` while the
 //! daemon saves back to back, a format-1 checkpoint written by an older build, and the S-curve
 //! term that a restart resumes from its checkpoint section.
 
@@ -424,6 +425,75 @@ fn a_checkpoint_that_cannot_be_written_is_loud_and_fails_the_exit() {
         message.contains("cannot create the checkpoint directory"),
         "{message}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Under a file-size limit below the checkpoint's size (`ulimit -f 300`: 300 KiB), a write past
+/// it is an error the daemon reports (SIGXFSZ, whose default action kills the process with
+/// nothing logged, is ignored): every save fails loudly, no temporary file stays, the daemon
+/// runs on and the failed final save fails the exit.
+#[test]
+fn a_file_size_limit_fails_the_checkpoints_loudly_instead_of_killing_the_daemon() {
+    use std::os::unix::process::CommandExt;
+    let dir = scratch("state-fsize");
+    let file = recording(&dir, 3000, 0.01, 9);
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let checkpoint = dir.join("model.ckpt");
+    let log = dir.join("daemon.log");
+    let mut args = replay_args(&file, &ground, &checkpoint, "0.5");
+    args.extend([s("--status-every"), s("0.5")]);
+    let mut command = DaemonBuilder::default()
+        .args(&args)
+        .cwd(&dir)
+        .log(&log, "info")
+        .command();
+    // SAFETY: setrlimit is async-signal-safe; it only lowers this child's own limit.
+    unsafe {
+        command.pre_exec(|| {
+            let limit = libc::rlimit {
+                rlim_cur: 300 * 1024,
+                rlim_max: 300 * 1024,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+    let mut daemon = Daemon(command.spawn().unwrap());
+    let text = wait_for_log(
+        &log,
+        "checkpoint failed (1 so far)",
+        Duration::from_secs(20),
+    );
+    assert!(text.contains("File too large"), "{text}");
+    // Still running after the failed save, and saying so in its status line.
+    wait_for_log(
+        &log,
+        "checkpoint failed (2 so far)",
+        Duration::from_secs(20),
+    );
+    assert!(daemon.0.try_wait().unwrap().is_none(), "the daemon died");
+    assert!(
+        temporaries(&checkpoint).is_empty(),
+        "{:?}",
+        temporaries(&checkpoint)
+    );
+    daemon.signal(libc::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let status = loop {
+        if let Some(status) = daemon.0.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "no exit");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(status.signal(), None, "killed by a signal: {status:?}");
+    assert!(!status.success(), "exit 0 after a failed final checkpoint");
+    assert!(log_text(&log).contains("final checkpoint failed"));
+    assert!(temporaries(&checkpoint).is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

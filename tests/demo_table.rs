@@ -37,12 +37,17 @@ fn the_demo_table_shows_the_correction_working() {
         .arg(&dir)
         .env("STU_HIL_LOG", "warn")
         .stdin(Stdio::null())
-        .stderr(Stdio::inherit())
+        .stderr(Stdio::piped())
         .output()
         .unwrap();
     let table = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(out.status.success(), "demo failed:\n{table}");
+    let progress = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "demo failed:\n{table}\n{progress}");
     println!("{table}");
+    // stderr is not a terminal here: progress comes as plain lines, a few per run, no bar
+    // redrawn with carriage returns.
+    assert!(!progress.contains('\r'), "{progress:?}");
+    assert!(progress.lines().count() <= 20, "{progress}");
 
     let worst = row(&table, "centroid error vs truth, worst");
     let centroid = row(&table, "centroid error vs truth, RMS");

@@ -185,6 +185,13 @@ pub trait TelemetryDecoder {
 
     /// The bound on [`Self::buffered`].
     fn max_buffered(&self) -> usize;
+
+    /// Link-level units decoded so far that need not end in an event: the slcan lines of an
+    /// exposure still being reassembled (ICD-CAN §5.3). A caller that meters bytes between
+    /// events counts these as progress. Decoders whose every unit is an event report 0.
+    fn link_units(&self) -> u64 {
+        0
+    }
 }
 
 /// Exposures in, bytes for the same tracker link out: the inline re-emission path.

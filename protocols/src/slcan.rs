@@ -599,6 +599,12 @@ impl TelemetryDecoder for SlcanCanDecoder {
     fn max_buffered(&self) -> usize {
         MAX_LINE_LEN
     }
+
+    /// Every well-formed adapter line: frames and replies.
+    fn link_units(&self) -> u64 {
+        let s = &self.slcan_stats;
+        s.frames + s.ok + s.errors
+    }
 }
 
 /// [`TelemetryEncoder`] for CAN over slcan: an exposure becomes `T` lines (ICD-CAN §3, §5.3).

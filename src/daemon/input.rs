@@ -71,10 +71,11 @@ impl GarbageMeter {
         }
     }
 
-    /// Account for `n` bytes after which the decoder had produced `events` events; the bytes
-    /// newly known to be garbage.
-    pub fn push(&mut self, n: usize, events: usize) -> u64 {
-        if events > 0 {
+    /// Account for `n` bytes after which the decoder had made `progress` (events, or link units
+    /// such as slcan lines: [`TelemetryDecoder::link_units`]); the bytes newly known to be
+    /// garbage.
+    pub fn push(&mut self, n: usize, progress: usize) -> u64 {
+        if progress > 0 {
             self.run = 0;
             self.reported = 0;
             return 0;
@@ -278,8 +279,11 @@ async fn serial_loop(
                     break;
                 }
                 Ok(Ok(n)) => {
+                    let units = decoder.link_units();
                     decoder.push(&buf[..n], micros_since(start), &mut events);
-                    let bytes = garbage.push(n, events.len());
+                    let progress =
+                        events.len() + decoder.link_units().saturating_sub(units) as usize;
+                    let bytes = garbage.push(n, progress);
                     if bytes > 0 && tx.send(InputEvent::Garbage(bytes)).await.is_err() {
                         return;
                     }
@@ -472,8 +476,10 @@ async fn replay_stream(
             Err(e) => return Some(format!("read failed after {total} bytes: {e}")),
         };
         total += n as u64;
+        let units = decoder.link_units();
         decoder.push(&buf[..n], micros_since(start), &mut events);
-        let bytes = garbage.push(n, events.len());
+        let progress = events.len() + decoder.link_units().saturating_sub(units) as usize;
+        let bytes = garbage.push(n, progress);
         if bytes > 0 && tx.send(InputEvent::Garbage(bytes)).await.is_err() {
             return None;
         }

@@ -206,6 +206,16 @@ impl SigmaTuner {
         }
     }
 
+    /// After resuming a model that has learned `samples_learned` samples: its sigma, estimator
+    /// and scales were chosen on far more samples than a reservoir just started holds, so the
+    /// next searches wait for `model.cv_every_samples` new ones (not the first 200).
+    fn resumed(&mut self, samples_learned: u64) {
+        if samples_learned > 0 {
+            self.next_search_at = samples_learned.saturating_add(self.every);
+            self.scales.resumed(samples_learned);
+        }
+    }
+
     /// Bound every search from now on (the sigma and estimator search, the covariate scales).
     fn set_limit(&mut self, limit: RefreshLimit) {
         self.scales.limit = limit.clone();
@@ -900,6 +910,7 @@ pub async fn run_with_signals(
     };
     model.set_refresh_limit(jobs.clone());
     tuner.set_limit(jobs);
+    tuner.resumed(model.samples_learned());
     model.set_gauge(settings.gauge);
     model.refresh();
     if settings.start_frozen {
@@ -1586,6 +1597,46 @@ mod tests {
         assert_eq!(n0(&format!("{prior}shrink_auto = false\n")), 0.0);
         assert_eq!(n0(""), 0.0);
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A resumed model keeps the sigma it was tuned to until `model.cv_every_samples` new
+    /// samples are in the reservoir: no search on the first few hundred.
+    #[test]
+    fn a_resumed_model_is_not_retuned_on_a_few_hundred_samples() {
+        let text = "[input]\ndevice = \"x\"\n";
+        let settings = crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), text)
+            .unwrap()
+            .validate()
+            .unwrap();
+        let field = crate::distortion::ShapeField::new(
+            crate::distortion::Shape::Paper,
+            &crate::detector::Detector::default(),
+            0.1,
+        );
+        let samples = field_samples(&field, 4_000, 0.05, 7);
+        let mut model = OnlineGrnn::new(settings.model, 14.0).unwrap();
+        for s in &samples {
+            model.learn(s);
+        }
+        let mut tuner = SigmaTuner::new(&settings, 0.0);
+        tuner.resumed(model.samples_learned());
+        for chunk in samples.chunks(40).take(6) {
+            tuner.observe(chunk);
+        }
+        assert!(tuner.reservoir.len() >= 200);
+        tuner.update(&model);
+        assert!(
+            tuner.search.is_none(),
+            "a search on {} samples",
+            tuner.reservoir.len()
+        );
+        // A fresh model searches as soon as 200 samples are in.
+        let mut fresh = SigmaTuner::new(&settings, 0.0);
+        for chunk in samples.chunks(40).take(6) {
+            fresh.observe(chunk);
+        }
+        fresh.update(&model);
+        assert!(fresh.search.is_some());
     }
 
     #[test]

@@ -1,5 +1,7 @@
 //! The signals `stu-hil run` acts on: SIGTERM, SIGINT and SIGHUP stop it cleanly (final
-//! checkpoint, exit status from it), SIGUSR1 freezes learning and SIGUSR2 unfreezes it.
+//! checkpoint, exit status from it), SIGUSR1 freezes learning and SIGUSR2 unfreezes it; SIGXFSZ
+//! is ignored (a write over the file-size limit then fails, and is reported, instead of killing
+//! the process).
 //!
 //! [`install`] is the first thing `stu-hil run` does, before argument parsing, configuration,
 //! the catalogue or the runtime: from then on none of these signals can kill the daemon. The
@@ -112,6 +114,13 @@ pub fn install() -> io::Result<()> {
                 return Err(io::Error::last_os_error());
             }
         }
+    }
+    // A write past the file-size limit (`ulimit -f`) would kill the process by SIGXFSZ with
+    // nothing logged and a temporary file left; ignored, the write fails with EFBIG and the
+    // checkpoint's error path reports it.
+    // SAFETY: setting a signal's disposition to SIG_IGN has no preconditions.
+    if unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) } == libc::SIG_ERR {
+        return Err(io::Error::last_os_error());
     }
     // A parent may have started us with some of them blocked (the mask survives exec): the
     // daemon's controls must work whatever it inherited. One that came while blocked is
