@@ -9,9 +9,10 @@
 //! - no output holds a non-finite value: every number of `corrected.csv` and
 //!   `corrected_attitude.csv`, and of every attitude and centroid packet on the ground port.
 //!
-//! The default `cargo test` runs two corners of the matrix at 100 exposures/s; the whole
-//! matrix (32 runs of 1 500 exposures at 50/s, two at a time, about 8 minutes) is the full
-//! tier: `cargo test --release --test fault_matrix -- --ignored`.
+//! Each run plays 1 500 exposures at 100/s (the hang this guards against began near exposure
+//! 760). The default `cargo test` runs two corners of the matrix; the whole matrix (32 runs, one
+//! at a time, about 10 minutes) is the full tier:
+//! `cargo test --release --test fault_matrix -- --ignored`.
 
 mod daemon_support;
 mod sim_support;
@@ -278,7 +279,7 @@ fn two_corners_of_the_fault_matrix_stop_promptly_keep_refreshing_and_emit_only_f
 }
 
 #[test]
-#[ignore = "full tier: 32 runs of 1 500 exposures at 50/s, about 8 minutes"]
+#[ignore = "full tier: 32 runs of 1 500 exposures at 100/s, about 10 minutes"]
 fn the_whole_fault_matrix_stops_promptly_keeps_refreshing_and_emits_only_finite_values() {
     let mut cases = Vec::new();
     for seed in [1, 11] {
@@ -295,23 +296,8 @@ fn the_whole_fault_matrix_stops_promptly_keeps_refreshing_and_emits_only_finite_
             }
         }
     }
-    // Two runs at a time (each takes a fraction of a core at 50 exposures/s).
-    let outcomes: Vec<(Case, Outcome)> = cases
-        .chunks(2)
-        .flat_map(|pair| {
-            let handles: Vec<_> = pair
-                .iter()
-                .map(|c| {
-                    let c = *c;
-                    std::thread::spawn(move || (c, run(c, 50, 1500)))
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().unwrap())
-                .collect::<Vec<_>>()
-        })
-        .collect();
+    // One at a time: a lattice GP fit takes most of a core, and the lattice age is held.
+    let outcomes: Vec<(Case, Outcome)> = cases.iter().map(|c| (*c, run(*c, 100, 1500))).collect();
     for (case, out) in &outcomes {
         hold(*case, out);
     }

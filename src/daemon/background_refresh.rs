@@ -309,4 +309,67 @@ mod tests {
         assert!(!m.refresh_requested());
         assert!((m.lattice_sigma_px() - 25.0).abs() < 1e-12);
     }
+
+    /// A job whose budget is spent (or whose flag is raised) stops its lattice GP: counted, its
+    /// GRNN part installed and the last good GP lattice still serving.
+    #[test]
+    fn a_job_over_its_budget_is_cancelled_counted_and_the_last_gp_lattice_serves() {
+        use crate::budget::Cancel;
+        use crate::grnn::lattice_gp::LatticeGpHyper;
+        use crate::grnn::online::{LiveEstimator, RefreshLimit};
+        use crate::grnn::ErrorEstimator;
+        let (mut m, mut r) = (model(), BackgroundRefresh::default());
+        m.set_estimator(LiveEstimator::LatticeGp);
+        m.set_gp_hyper(Some(LatticeGpHyper {
+            length_px: 60.0,
+            signal_var_px2: [1e-3; 2],
+            noise_var_px2: [1e-4; 2],
+        }));
+        learn(&mut m, 40);
+        r.step(&mut m, 5, Instant::now());
+        finish_started(&mut r, &mut m);
+        assert_eq!(m.lattice_estimator(), LiveEstimator::LatticeGp);
+        let served = m.estimate(300.0, 300.0, &Covariates::default());
+        for (limit, stop) in [
+            (
+                RefreshLimit {
+                    cancel: Cancel::new(),
+                    time: Duration::ZERO,
+                },
+                "over budget",
+            ),
+            (
+                RefreshLimit {
+                    cancel: {
+                        let c = Cancel::new();
+                        c.cancel();
+                        c
+                    },
+                    time: Duration::from_secs(3600),
+                },
+                "cancelled",
+            ),
+        ] {
+            m.set_refresh_limit(limit);
+            learn(&mut m, 40);
+            m.request_refresh();
+            let before = r.cancelled;
+            r.step(&mut m, 5, Instant::now());
+            finish_started(&mut r, &mut m);
+            assert_eq!(r.cancelled, before + 1, "{stop}");
+            assert_eq!(m.lattice_estimator(), LiveEstimator::LatticeGp, "{stop}");
+            assert_eq!(
+                m.estimate(300.0, 300.0, &Covariates::default()),
+                served,
+                "{stop}"
+            );
+            assert_eq!(
+                m.pending_samples(),
+                0,
+                "{stop}: the GRNN part was installed"
+            );
+        }
+        assert_eq!(m.refresh_counters().gp_stopped, 2);
+        assert_eq!(m.refresh_counters().gp_failures, 0);
+    }
 }
