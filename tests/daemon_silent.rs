@@ -429,7 +429,9 @@ fn references_are_counted_by_why_they_were_rejected() {
         status.contains(
             "refs 0 rejected [bad_quaternion 23, flagged_invalid 5, not_reference 2, undecodable 3]"
         ) && status.contains("samples rejected [learning_gate 0, frozen 0]")
-            && status.contains("udp send errors 0 | inline dropped 0"),
+            // Failure counters appear only when not zero.
+            && !status.contains("udp send errors")
+            && !status.contains("inline dropped"),
         "{status}"
     );
     let _ = std::fs::remove_dir_all(&dir);

@@ -135,6 +135,31 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.latency_p50_us,
         m.latency_p99_us,
     );
+    let r = &m.relay;
+    let relayed = [
+        r.messages_in,
+        r.to_fc_written,
+        r.messages_dropped,
+        r.commands_from_fc,
+        r.commands_to_tracker,
+        r.commands_dropped,
+        r.from_fc_rejected,
+        r.adapter_errors,
+    ];
+    if relayed.iter().any(|v| *v > 0) {
+        let _ = write!(
+            line,
+            " | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {}",
+            r.messages_in,
+            r.to_fc_written,
+            r.messages_dropped,
+            r.commands_from_fc,
+            r.commands_to_tracker,
+            r.commands_dropped,
+            r.from_fc_rejected,
+            r.adapter_errors
+        );
+    }
     let faults = faults(m);
     if !faults.is_empty() {
         let _ = write!(line, " | faults: {}", faults.join(", "));
@@ -143,9 +168,9 @@ pub fn status_line(m: &Metrics<'_>) -> String {
     line
 }
 
-/// Every failure counter that is not zero, as `name value` (or `name [reason value, ...]`).
+/// Every failure counter that is not zero, as `name value` (or `name [reason value, ...]`); the
+/// inline relay's are in its own group, shown while it relays anything.
 fn faults(m: &Metrics<'_>) -> Vec<String> {
-    let r = &m.relay;
     let mut out: Vec<String> = [
         ("encode failures", m.encode_failures),
         ("udp send errors", m.udp_send_errors),
@@ -153,10 +178,6 @@ fn faults(m: &Metrics<'_>) -> Vec<String> {
         ("garbage bytes", m.garbage_bytes),
         ("lattice GP failures", m.gp_failures),
         ("background jobs abandoned", m.jobs_abandoned),
-        ("relay tracker messages dropped", r.messages_dropped),
-        ("relay fc commands dropped", r.commands_dropped),
-        ("relay fc frames rejected", r.from_fc_rejected),
-        ("relay adapter errors", r.adapter_errors),
     ]
     .into_iter()
     .filter(|(_, v)| *v > 0)
