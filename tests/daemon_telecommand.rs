@@ -9,7 +9,7 @@
 mod daemon_support;
 mod sim_support;
 
-use daemon_support::{free_port, Daemon};
+use daemon_support::{free_port, s, Daemon};
 use serde_json::Value;
 use sim_support::{scratch, Sim};
 use std::io::{Read, Write};
@@ -130,6 +130,20 @@ fn scrape(port: u16) -> String {
 fn metric(text: &str, name: &str) -> Option<f64> {
     text.lines()
         .find_map(|l| l.strip_prefix(name)?.trim().parse().ok())
+}
+
+/// (p50, p99) exposure latency, us, of every status line in a daemon log.
+fn latencies(log: &Path) -> Vec<(u64, u64)> {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| {
+            let rest = l.split("latency p50 ").nth(1)?;
+            let mut words = rest.split_whitespace();
+            let p50 = words.next()?.parse().ok()?;
+            let p99 = words.nth(2)?.parse().ok()?;
+            Some((p50, p99))
+        })
+        .collect()
 }
 
 fn samples_in(checkpoint: &Path) -> u64 {
@@ -296,4 +310,309 @@ fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
     assert!(daemon.wait(Duration::from_secs(10)));
     drop(sim);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An emulator on a pty at `rate` Hz and a daemon learning from it, with telecommands on a free
+/// port, metrics on another and its log at info level in `DIR/daemon.log`.
+struct Bench {
+    dir: std::path::PathBuf,
+    _sim: Sim,
+    daemon: Daemon,
+    ground: UdpSocket,
+    tc_port: u16,
+    metrics_port: u16,
+}
+
+impl Bench {
+    fn start(name: &str, rate: &str, extra: &[String]) -> Bench {
+        let dir = scratch(name);
+        let (link, truth) = (dir.join("stu0"), dir.join("truth.csv"));
+        let ref_port = free_port().to_string();
+        let sim = Sim::spawn(&[
+            "--uart",
+            "pty",
+            "--link",
+            link.to_str().unwrap(),
+            "--rate",
+            rate,
+            "--exposures",
+            "100000",
+            "--ref-udp",
+            &ref_port,
+            "--truth",
+            truth.to_str().unwrap(),
+        ]);
+        sim.wait_line("stu-sim: link", Duration::from_secs(20));
+        let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let (tc_port, metrics_port) = (free_port(), free_port());
+        let mut args = vec![
+            "--device".into(),
+            link.display().to_string(),
+            "--reference-listen".into(),
+            format!("127.0.0.1:{ref_port}"),
+            "--udp".into(),
+            ground.local_addr().unwrap().to_string(),
+            "--checkpoint".into(),
+            dir.join("m.ckpt").display().to_string(),
+            "--checkpoint-every".into(),
+            "3600".into(),
+            "--set".into(),
+            format!("telecommand.listen=\"127.0.0.1:{tc_port}\""),
+            "--set".into(),
+            format!("status.metrics_listen=\"127.0.0.1:{metrics_port}\""),
+        ];
+        args.extend_from_slice(extra);
+        let daemon = Daemon::run(&args, Some(&dir.join("daemon.log")));
+        Bench {
+            dir,
+            _sim: sim,
+            daemon,
+            ground,
+            tc_port,
+            metrics_port,
+        }
+    }
+
+    fn stop(mut self) {
+        self.daemon.signal(libc::SIGTERM);
+        assert!(self.daemon.wait(Duration::from_secs(20)), "no exit");
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// The golden `set_sigma_fixed` with another sigma (ICD-OUT §5.2: f64 big-endian at offset 2 of
+/// the command, §2.3's CRC-16 over every byte before the PEC) and sequence count.
+fn set_sigma_fixed(v: &Value, sigma_px: f64, seq: u16) -> Vec<u8> {
+    let mut p = golden(v, "set_sigma_fixed");
+    p[2..4].copy_from_slice(&(0xC000 | seq).to_be_bytes());
+    p[8..16].copy_from_slice(&sigma_px.to_be_bytes());
+    let n = p.len();
+    let pec = CRC16.checksum(&p[..n - 2]);
+    p[n - 2..].copy_from_slice(&pec.to_be_bytes());
+    p
+}
+
+#[test]
+fn three_resets_within_a_second_each_keep_their_own_loadable_backup() {
+    let v = vectors();
+    let bench = Bench::start("tc-resets", "50", &[]);
+    let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut g = Ground::default();
+    let wait = Duration::from_secs(20);
+    assert!(
+        g.until(&bench.ground, wait, |g| g.samples() > 500),
+        "no learning"
+    );
+    let before = g.samples();
+    for _ in 0..3 {
+        ops.send_to(&golden(&v, "reset_model"), ("127.0.0.1", bench.tc_port))
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+    }
+    let resets = |g: &Ground| g.acks.iter().filter(|a| a.command_code == 4).count();
+    assert!(
+        g.until(&bench.ground, wait, |g| resets(g) == 3),
+        "not 3 acks"
+    );
+    let accepted = g
+        .acks
+        .iter()
+        .filter(|a| a.command_code == 4 && a.rejected.is_none())
+        .count();
+    assert_eq!(accepted, 3, "{:?}", g.acks);
+    // Two periodic-size saves later nothing is overwritten: every backup still loads.
+    let backups: Vec<_> = std::fs::read_dir(&bench.dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            name.contains(".before-reset-") && !name.ends_with(".tmp")
+        })
+        .collect();
+    assert_eq!(backups.len(), 3, "{backups:?}");
+    let most = backups.iter().map(|b| samples_in(b)).max().unwrap();
+    assert!(
+        most >= before,
+        "the model learned before the resets is lost"
+    );
+    bench.stop();
+}
+
+#[test]
+fn set_sigma_outside_the_configured_range_is_rejected_and_sigma_kept() {
+    let v = vectors();
+    let bench = Bench::start("tc-sigma-range", "20", &[s("--sigma"), s("12.5")]);
+    let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut g = Ground::default();
+    let wait = Duration::from_secs(20);
+    assert!(
+        g.until(&bench.ground, wait, |g| g.samples() > 100),
+        "no learning"
+    );
+    // The configuration's range (`model.sigma`: 0.1 to 10 000 px) bounds the telecommand too.
+    let cases = [
+        (1e-9, false),
+        (1e-300, false),
+        (5e-324, false),
+        (0.099, false),
+        (10_000.5, false),
+        (1e9, false),
+        (1e308, false),
+        (10_000.0, true),
+        (0.1, true),
+    ];
+    for (i, (sigma, _)) in cases.iter().enumerate() {
+        let seq = 100 + i as u16;
+        ops.send_to(
+            &set_sigma_fixed(&v, *sigma, seq),
+            ("127.0.0.1", bench.tc_port),
+        )
+        .unwrap();
+        assert!(g.until(&bench.ground, wait, |g| g.ack_for(seq).is_some()));
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    for (i, (sigma, ok)) in cases.iter().enumerate() {
+        let ack = g.ack_for(100 + i as u16).unwrap();
+        let want = (!ok).then_some(TcReason::InvalidArgument);
+        assert_eq!(ack.rejected, want, "sigma {sigma:e} px");
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let text = scrape(bench.metrics_port);
+    assert_eq!(metric(&text, "stu_hil_sigma_px"), Some(0.1), "{text}");
+    bench.stop();
+}
+
+#[test]
+fn a_flood_of_bad_telecommands_starves_no_real_one_and_floods_neither_acks_nor_log() {
+    let v = vectors();
+    let bench = Bench::start("tc-flood", "20", &[]);
+    let mut g = Ground::default();
+    let wait = Duration::from_secs(20);
+    assert!(
+        g.until(&bench.ground, wait, |g| !g.attitude.is_empty()),
+        "no output"
+    );
+    let tc_port = bench.tc_port;
+    let flood = |from: &'static str, total: usize| {
+        let junk = golden(&v, "bad_crc");
+        std::thread::spawn(move || {
+            let socket = UdpSocket::bind(from).unwrap();
+            for i in 0..total {
+                let _ = socket.send_to(&junk, ("127.0.0.1", tc_port));
+                if i % 500 == 499 {
+                    std::thread::sleep(Duration::from_millis(25));
+                }
+            }
+        })
+    };
+    let allowed = flood("127.0.0.1:0", 50_000);
+    let stranger = flood("127.0.0.2:0", 20_000);
+    let unfreeze = golden(&v, "unfreeze");
+    let real = std::thread::spawn(move || {
+        let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
+        for _ in 0..8 {
+            std::thread::sleep(Duration::from_millis(300));
+            ops.send_to(&unfreeze, ("127.0.0.1", tc_port)).unwrap();
+        }
+    });
+    let executed = |g: &Ground| {
+        g.acks
+            .iter()
+            .filter(|a| a.command_code == 2 && a.rejected.is_none())
+            .count()
+    };
+    g.until(&bench.ground, Duration::from_secs(8), |g| executed(g) == 8);
+    real.join().unwrap();
+    allowed.join().unwrap();
+    stranger.join().unwrap();
+    assert_eq!(executed(&g), 8, "real commands starved by junk");
+    // Rejections are acknowledged a few per second, not one per datagram.
+    let rejections = g.acks.iter().filter(|a| a.rejected.is_some()).count();
+    assert!(rejections <= 200, "{rejections} rejection acknowledgements");
+    std::thread::sleep(Duration::from_millis(300));
+    let text = scrape(bench.metrics_port);
+    let bad_crc = metric(&text, "stu_hil_telecommands_total{outcome=\"bad_crc\"}");
+    assert!(bad_crc > Some(10_000.0), "junk not counted: {text}");
+    let log = std::fs::read_to_string(bench.dir.join("daemon.log")).unwrap();
+    let lines = log.lines().filter(|l| l.contains("telecommand")).count();
+    assert!(lines <= 100, "{lines} log lines about telecommands");
+    bench.stop();
+}
+
+#[test]
+fn checkpoint_now_at_the_rate_limit_does_not_stall_the_attitude_stream() {
+    let v = vectors();
+    // A model of 11 x 64 x 64 nodes: a checkpoint of about 5 MB, requested at 5/s (the limit).
+    let bench = Bench::start(
+        "tc-checkpoint-stall",
+        "50",
+        &[
+            s("--set"),
+            s("model.grid_step_px=8.0"),
+            s("--set"),
+            s("model.ccd_temp_axis={ min = -10.0, max = 10.0, nodes = 11 }"),
+            s("--set"),
+            s("model.ccd_px_per_c=10.0"),
+            s("--status-every"),
+            s("1"),
+        ],
+    );
+    let log = bench.dir.join("daemon.log");
+    let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut g = Ground::default();
+    let wait = Duration::from_secs(20);
+    assert!(
+        g.until(&bench.ground, wait, |g| g.attitude.len() > 20),
+        "no output"
+    );
+    bench
+        .ground
+        .set_read_timeout(Some(Duration::from_millis(20)))
+        .unwrap();
+    let mut arrivals = Vec::new();
+    let mut buf = [0u8; 65_536];
+    let status_before = latencies(&log).len();
+    let start = Instant::now();
+    let mut sent = 0;
+    while start.elapsed() < Duration::from_secs(5) {
+        if start.elapsed() >= Duration::from_millis(200 * sent) {
+            ops.send_to(&golden(&v, "checkpoint_now"), ("127.0.0.1", bench.tc_port))
+                .unwrap();
+            sent += 1;
+        }
+        if let Ok(n) = bench.ground.recv(&mut buf) {
+            if attitude(&buf[..n]).is_some() {
+                arrivals.push(Instant::now());
+            } else if let Ok((ack, _)) = decode_ack(&buf[..n]) {
+                g.acks.push(ack);
+            }
+        }
+    }
+    let gaps: Vec<Duration> = arrivals.windows(2).map(|w| w[1] - w[0]).collect();
+    let worst = gaps.iter().max().copied().unwrap_or_default();
+    // The status lines of whole seconds within the requests (the first may have begun before).
+    let during: Vec<(u64, u64)> = latencies(&log)
+        .into_iter()
+        .skip(status_before + 1)
+        .collect();
+    let size = std::fs::metadata(bench.dir.join("m.ckpt")).map_or(0, |m| m.len());
+    eprintln!(
+        "checkpoint {size} bytes; worst attitude gap {worst:?}; latency p50/p99 us {during:?}"
+    );
+    assert!(during.len() >= 3, "{during:?}");
+    let mut p99: Vec<u64> = during.iter().map(|l| l.1).collect();
+    p99.sort_unstable();
+    // An exposure goes out within a millisecond on an idle loop; generous for a loaded machine.
+    assert!(
+        p99[p99.len() / 2] < 5_000,
+        "exposure latency p99 {p99:?} us"
+    );
+    // 50 Hz: 20 ms apart.
+    assert!(worst < Duration::from_millis(150), "attitude gap {worst:?}");
+    let done = |g: &Ground| g.acks.iter().filter(|a| a.command_code == 3).count();
+    assert!(g.until(&bench.ground, wait, |g| done(g) as u64 == sent));
+    assert!(g.acks.iter().all(|a| a.rejected.is_none()), "{:?}", g.acks);
+    assert!(samples_in(&bench.dir.join("m.ckpt")) > 0);
+    bench.stop();
 }
