@@ -46,6 +46,43 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> io::Result<()> {
     result
 }
 
+/// Create `path` with `contents`, never replacing an existing file (`AlreadyExists` then): the
+/// contents are written and fsynced under the temporary name, then hard-linked to `path`, which
+/// fails if `path` exists, so `path` appears whole or not at all. Where the filesystem has no
+/// hard links, `path` is created exclusively (`O_EXCL`) and written in place.
+pub fn write_new(path: &Path, contents: &[u8]) -> io::Result<()> {
+    let dir = parent_dir(path);
+    let tmp_path = temp_path(path)?;
+    let linked = (|| {
+        let mut file = File::create(&tmp_path)?;
+        file.write_all(contents)?;
+        file.sync_all()?;
+        fs::hard_link(&tmp_path, path)
+    })();
+    let _ = fs::remove_file(&tmp_path);
+    match linked {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => return Err(e),
+        Err(_) => {
+            let written = (|| {
+                let mut file = fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .open(path)?;
+                file.write_all(contents)?;
+                file.sync_all()
+            })();
+            if let Err(e) = written {
+                if e.kind() != io::ErrorKind::AlreadyExists {
+                    let _ = fs::remove_file(path);
+                }
+                return Err(e);
+            }
+        }
+    }
+    File::open(&dir)?.sync_all()
+}
+
 /// Whether a process with this pid exists (`kill(pid, 0)`; EPERM means it exists).
 fn process_exists(pid: i32) -> bool {
     use nix::errno::Errno;
@@ -102,6 +139,24 @@ mod tests {
             .collect();
         assert!(leftovers.is_empty());
         assert!(write_atomic(&dir.join("missing-dir/x"), b"x").is_err());
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_new_file_is_created_whole_and_never_replaces_one() {
+        let dir = std::env::temp_dir().join(format!("stu-atomic-new-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let target = dir.join("backup.bin");
+        write_new(&target, b"first").unwrap();
+        let again = write_new(&target, b"second").unwrap_err();
+        assert_eq!(again.kind(), io::ErrorKind::AlreadyExists);
+        assert_eq!(fs::read(&target).unwrap(), b"first");
+        let names: Vec<_> = fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(names, ["backup.bin"]);
         fs::remove_dir_all(&dir).unwrap();
     }
 

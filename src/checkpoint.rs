@@ -133,8 +133,21 @@ const LINEAR_TAG: [u8; 4] = *b"LINC";
 /// The `LINC` section of a model with linear covariates (module docs).
 fn linear_section(model: &OnlineGrnn) -> Option<Section> {
     let (moments, range) = model.linear_state()?;
+    Some(linear_section_of(
+        model.config().linear_covariates,
+        moments,
+        range,
+    ))
+}
+
+/// The `LINC` section of these linear covariates, moments and range (module docs).
+fn linear_section_of(
+    covariates: [bool; 3],
+    moments: &[CovariateMoments],
+    range: CovariateRange,
+) -> Section {
     let mut bytes = Vec::with_capacity(60 + moments.len() * 8 * MOMENT_VALUES);
-    bytes.extend(model.config().linear_covariates.map(u8::from));
+    bytes.extend(covariates.map(u8::from));
     for [lo, hi] in range {
         bytes.extend(lo.to_le_bytes());
         bytes.extend(hi.to_le_bytes());
@@ -145,10 +158,10 @@ fn linear_section(model: &OnlineGrnn) -> Option<Section> {
             bytes.extend(v.to_le_bytes());
         }
     }
-    Some(Section {
+    Section {
         tag: LINEAR_TAG,
         bytes,
-    })
+    }
 }
 
 /// Parse a `LINC` section; `None` when it is truncated or malformed.
@@ -186,11 +199,83 @@ pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
 
 /// Serialise a model and sections in the current format (module docs).
 pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
-    let own = linear_section(model);
-    let kept = sections.iter().filter(|s| s.tag != LINEAR_TAG);
-    let sections: Vec<&Section> = own.iter().chain(kept).collect();
-    let c = model.config();
-    let nodes = model.node_stats();
+    encode_parts(&Fields {
+        config: model.config(),
+        sigma_px: model.sigma_px(),
+        samples_learned: model.samples_learned(),
+        frozen: model.is_frozen(),
+        nodes: model.node_stats(),
+        linear: linear_section(model),
+        sections,
+    })
+}
+
+/// What a checkpoint holds, copied out of a model: the node statistics and the linear
+/// covariates' moments, not the lattices the model serves from, so taking one costs a copy of
+/// about the checkpoint's size and its encoding and writing can run on another thread.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+    nodes: Vec<NodeStats>,
+    linear: Option<(Vec<CovariateMoments>, CovariateRange)>,
+    sections: Vec<Section>,
+}
+
+impl Snapshot {
+    /// The state of `model` and `sections` now.
+    pub fn of(model: &OnlineGrnn, sections: Vec<Section>) -> Self {
+        Self {
+            config: *model.config(),
+            sigma_px: model.sigma_px(),
+            samples_learned: model.samples_learned(),
+            frozen: model.is_frozen(),
+            nodes: model.node_stats().to_vec(),
+            linear: model.linear_state().map(|(m, r)| (m.to_vec(), r)),
+            sections,
+        }
+    }
+
+    /// Samples learned by the model this was taken of.
+    pub fn samples_learned(&self) -> u64 {
+        self.samples_learned
+    }
+
+    /// The checkpoint's bytes, exactly as [`encode_with`] writes the model it was taken of.
+    pub fn encode(&self) -> Vec<u8> {
+        encode_parts(&Fields {
+            config: &self.config,
+            sigma_px: self.sigma_px,
+            samples_learned: self.samples_learned,
+            frozen: self.frozen,
+            nodes: &self.nodes,
+            linear: self
+                .linear
+                .as_ref()
+                .map(|(m, r)| linear_section_of(self.config.linear_covariates, m, *r)),
+            sections: &self.sections,
+        })
+    }
+}
+
+/// The fields of a checkpoint, borrowed from a model or a [`Snapshot`].
+struct Fields<'a> {
+    config: &'a OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+    nodes: &'a [NodeStats],
+    linear: Option<Section>,
+    sections: &'a [Section],
+}
+
+fn encode_parts(parts: &Fields<'_>) -> Vec<u8> {
+    let kept = parts.sections.iter().filter(|s| s.tag != LINEAR_TAG);
+    let sections: Vec<&Section> = parts.linear.iter().chain(kept).collect();
+    let c = parts.config;
+    let nodes = parts.nodes;
     let mut p = Vec::with_capacity(
         160 + nodes.len() * 112 + sections.iter().map(|s| 12 + s.bytes.len()).sum::<usize>(),
     );
@@ -205,9 +290,9 @@ pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
         p.extend(a.max.to_le_bytes());
         p.extend((a.nodes as u32).to_le_bytes());
     }
-    p.extend(model.sigma_px().to_le_bytes());
-    p.extend(model.samples_learned().to_le_bytes());
-    p.push(u8::from(model.is_frozen()));
+    p.extend(parts.sigma_px.to_le_bytes());
+    p.extend(parts.samples_learned.to_le_bytes());
+    p.push(u8::from(parts.frozen));
     p.extend((nodes.len() as u64).to_le_bytes());
     for node in nodes {
         for v in node.to_array() {
@@ -515,6 +600,42 @@ pub fn save_with(
     keep_as_previous(path).map_err(write_err)?;
     write_atomic(path, &encode_with(model, sections)).map_err(write_err)
 }
+
+/// [`save_with`] from a [`Snapshot`] (for a writer off the event loop).
+pub fn save_snapshot(path: &Path, snapshot: &Snapshot) -> Result<(), CheckpointError> {
+    let write_err = |source| CheckpointError::Write {
+        path: path.to_path_buf(),
+        source,
+    };
+    keep_as_previous(path).map_err(write_err)?;
+    write_atomic(path, &snapshot.encode()).map_err(write_err)
+}
+
+/// Write a [`Snapshot`] to a new file `BASE-N`, the first `N` from 1 whose name is free,
+/// created exclusively and whole ([`atomic_file::write_new`]): an existing file is never
+/// replaced. Returns the path written.
+pub fn save_new(base: &Path, snapshot: &Snapshot) -> Result<PathBuf, CheckpointError> {
+    let bytes = snapshot.encode();
+    let mut last = None;
+    for n in 1..=MAX_NEW_NAMES {
+        let mut name = base.as_os_str().to_os_string();
+        name.push(format!("-{n}"));
+        let path = PathBuf::from(name);
+        match atomic_file::write_new(&path, &bytes) {
+            Ok(()) => return Ok(path),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = Some((path, e)),
+            Err(source) => return Err(CheckpointError::Write { path, source }),
+        }
+    }
+    let (path, source) = last.unwrap_or_else(|| {
+        let e = std::io::Error::from(std::io::ErrorKind::AlreadyExists);
+        (base.to_path_buf(), e)
+    });
+    Err(CheckpointError::Write { path, source })
+}
+
+/// How many names [`save_new`] tries before it gives up.
+const MAX_NEW_NAMES: u32 = 1_000;
 
 /// Make `PATH.prev` the current `PATH` without touching `PATH`: a hard link put in place by
 /// rename (a copy where the filesystem has no hard links). Only a checkpoint that is whole

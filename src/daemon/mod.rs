@@ -957,6 +957,7 @@ pub async fn run_with_signals(
         None => None,
     };
     let mut last_time_us = 0u64;
+    let mut tc_writes = telecommand::Writes::default();
 
     let mut summary_bad: BTreeMap<&'static str, u64> = BTreeMap::new();
     let (mut exposures_out, mut references_received, mut unmatched, mut inline_dropped) =
@@ -1298,7 +1299,7 @@ pub async fn run_with_signals(
                         pipeline: &mut pipeline,
                         tuner: &mut tuner,
                         settings: &settings,
-                        checkpoint_job: &mut checkpoint_job,
+                        writes: &mut tc_writes,
                         checkpoints_written: &mut checkpoints_written,
                         checkpoint_failures: &mut checkpoint_failures,
                         kept_sections: &kept_sections,
@@ -1306,16 +1307,31 @@ pub async fn run_with_signals(
                     }).await;
                 }
             }
-            // Checkpoints are written off the event loop; the loop only starts them and
-            // collects the outcome.
-            _ = tokio::time::sleep_until(next_checkpoint), if checkpoint_job.is_none() && settings.checkpoint.is_some() => {
+            // The writes telecommands ask for: started and collected here, never awaited.
+            event = tc_writes.next(), if checkpoint_job.is_none() => {
+                if let Some(tc) = &mut telecommands {
+                    tc.on_write(event, &mut telecommand::Target {
+                        pipeline: &mut pipeline,
+                        tuner: &mut tuner,
+                        settings: &settings,
+                        writes: &mut tc_writes,
+                        checkpoints_written: &mut checkpoints_written,
+                        checkpoint_failures: &mut checkpoint_failures,
+                        kept_sections: &kept_sections,
+                        last_time_us,
+                    }).await;
+                }
+            }
+            // Checkpoints are written off the event loop; the loop only starts them (from a
+            // snapshot: a copy of the node statistics) and collects the outcome.
+            _ = tokio::time::sleep_until(next_checkpoint), if checkpoint_job.is_none() && !tc_writes.busy() && settings.checkpoint.is_some() => {
                 if let Some(path) = &settings.checkpoint {
                     next_checkpoint = tokio::time::Instant::now() + checkpoint_every;
                     let path = path.clone();
-                    let model = pipeline.model().clone();
                     let sections = sections_to_save(&pipeline, &tuner, &kept_sections);
-                    checkpoint_job_samples = model.samples_learned();
-                    checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)));
+                    let snapshot = checkpoint::Snapshot::of(pipeline.model(), sections);
+                    checkpoint_job_samples = snapshot.samples_learned();
+                    checkpoint_job = Some(tokio::task::spawn_blocking(move || checkpoint::save_snapshot(&path, &snapshot)));
                 }
             }
             outcome = checkpoint_done(&mut checkpoint_job) => {
@@ -1357,6 +1373,19 @@ pub async fn run_with_signals(
                 tracing::error!("checkpoint failed: {e}");
             }
         }
+    }
+    if let Some(tc) = &mut telecommands {
+        tc.finish_writes(&mut telecommand::Target {
+            pipeline: &mut pipeline,
+            tuner: &mut tuner,
+            settings: &settings,
+            writes: &mut tc_writes,
+            checkpoints_written: &mut checkpoints_written,
+            checkpoint_failures: &mut checkpoint_failures,
+            kept_sections: &kept_sections,
+            last_time_us,
+        })
+        .await;
     }
     if let Some(h) = metrics_task {
         h.abort();

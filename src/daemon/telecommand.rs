@@ -3,127 +3,38 @@
 //! execution of each command on the event loop, and its acknowledgement (APID 0x120) to every
 //! `output.udp` destination -- not to the sender, whose ephemeral port no TM link listens on.
 //!
-//! The receiving task only filters and decodes; the event loop executes, so a command never
-//! races the pipeline. Every datagram has a counted and logged outcome: dropped (a source not on
-//! the allowlist, or a datagram too short to carry a header), or acknowledged as accepted or
-//! rejected with one of the reasons of §5.3.
+//! The receiving task ([`receiver`]) only filters, decodes and limits; the event loop executes,
+//! so a command never races the pipeline. The writes `CHECKPOINT_NOW` and `RESET_MODEL` ask
+//! for run off the loop ([`writes`]) and are acknowledged when they are over. Every datagram
+//! has a counted outcome: dropped (a source not on the allowlist, a datagram too short to carry
+//! a header), rejected with one of the reasons of §5.3 (acknowledged up to a budget, counted
+//! beyond it), or accepted.
 
-use super::{fresh_model, DaemonError, SigmaTuner};
-use crate::checkpoint::{self, CheckpointError};
-use crate::config::{Settings, SigmaMode, TelecommandSettings};
+mod receiver;
+mod writes;
+
+pub(super) use receiver::Received;
+pub(super) use writes::{WriteEvent, Writes};
+
+use super::{DaemonError, SigmaTuner};
+use crate::checkpoint;
+use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
 use crate::pipeline::Pipeline;
 use std::collections::BTreeMap;
-use std::net::{IpAddr, Ipv4Addr, SocketAddr};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::net::{Ipv4Addr, SocketAddr};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
-use stu_protocols::telecommand::{
-    decode_telecommand, encode_ack, SigmaRequest, TcAck, TcHeader, TcReason, TcRejected,
-    Telecommand,
-};
+use stu_protocols::telecommand::{encode_ack, SigmaRequest, TcAck, TcReason, Telecommand};
 use tokio::sync::mpsc;
-
-/// One telecommand as the receiving task saw it.
-#[derive(Debug)]
-pub(super) struct Received {
-    from: SocketAddr,
-    decoded: Result<(Telecommand, TcHeader), TcRejected>,
-}
-
-/// Token bucket: `rate` per second, bursts of `rate` (at least one).
-struct RateLimit {
-    rate: f64,
-    tokens: f64,
-    at: Instant,
-}
-
-impl RateLimit {
-    fn new(rate: f64) -> Self {
-        Self {
-            rate,
-            tokens: rate.max(1.0),
-            at: Instant::now(),
-        }
-    }
-
-    fn admit(&mut self, now: Instant) -> bool {
-        let elapsed = now.duration_since(self.at).as_secs_f64();
-        self.at = now;
-        self.tokens = (self.tokens + elapsed * self.rate).min(self.rate.max(1.0));
-        if self.tokens >= 1.0 {
-            self.tokens -= 1.0;
-            true
-        } else {
-            false
-        }
-    }
-}
-
-/// Counts the receiving task keeps (it runs beside the loop).
-#[derive(Debug, Default)]
-struct TaskCounters {
-    not_allowed: AtomicU64,
-    unreadable: AtomicU64,
-    overflow: AtomicU64,
-}
-
-async fn receive(
-    socket: tokio::net::UdpSocket,
-    allow: Vec<IpAddr>,
-    max_per_s: f64,
-    counters: Arc<TaskCounters>,
-    tx: mpsc::Sender<Received>,
-) {
-    let mut buf = vec![0u8; 2048];
-    let mut limit = RateLimit::new(max_per_s);
-    loop {
-        let Ok((n, from)) = socket.recv_from(&mut buf).await else {
-            // A socket error (e.g. out of descriptors): wait instead of spinning.
-            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-            continue;
-        };
-        if !allow.contains(&from.ip()) {
-            counters.not_allowed.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("telecommand from {from} dropped: not in telecommand.allow");
-            continue;
-        }
-        let mut decoded = decode_telecommand(buf.get(..n).unwrap_or(&[]));
-        if !limit.admit(Instant::now()) {
-            decoded = Err(TcRejected {
-                header: match &decoded {
-                    Ok((_, h)) => Some(*h),
-                    Err(e) => e.header,
-                },
-                command_code: match &decoded {
-                    Ok((c, _)) => c.code(),
-                    Err(e) => e.command_code,
-                },
-                reason: TcReason::RateLimited,
-            });
-        }
-        if matches!(&decoded, Err(e) if e.header.is_none()) {
-            counters.unreadable.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("telecommand from {from} dropped: {n} bytes, no header to acknowledge");
-            continue;
-        }
-        match tx.try_send(Received { from, decoded }) {
-            Ok(()) => {}
-            Err(mpsc::error::TrySendError::Full(_)) => {
-                counters.overflow.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(mpsc::error::TrySendError::Closed(_)) => return,
-        }
-    }
-}
+use writes::{Done, Kind, Waiter};
 
 /// What a command may touch on the event loop.
 pub(super) struct Target<'a> {
     pub pipeline: &'a mut Pipeline,
     pub tuner: &'a mut SigmaTuner,
     pub settings: &'a Settings,
-    /// The periodic checkpoint in flight, awaited before a command writes one.
-    pub checkpoint_job: &'a mut Option<tokio::task::JoinHandle<Result<(), CheckpointError>>>,
+    /// The writes commands asked for (the loop collects them in its own arm).
+    pub writes: &'a mut Writes,
     pub checkpoints_written: &'a mut u64,
     pub checkpoint_failures: &'a mut u64,
     /// Checkpoint sections kept from the file the run resumed from (written back at a save).
@@ -136,17 +47,27 @@ pub(super) struct Target<'a> {
 pub(super) struct Telecommands {
     rx: mpsc::Receiver<Received>,
     task: tokio::task::JoinHandle<()>,
-    task_counters: Arc<TaskCounters>,
+    task_counters: Arc<receiver::TaskCounters>,
     socket: tokio::net::UdpSocket,
     destinations: Vec<SocketAddr>,
     seq_count: u16,
     buffer: Vec<u8>,
     /// Commands executed.
     pub accepted: u64,
-    /// Commands rejected, by reason.
+    /// Valid commands rejected when executed, by reason (the receiving task counts the rest).
     pub rejected: BTreeMap<&'static str, u64>,
+    /// Write requests answered by a write queued for an earlier one.
+    pub coalesced: u64,
     /// Acknowledgements that could not be sent.
     pub ack_send_errors: u64,
+}
+
+/// What executing a command came to.
+enum Executed {
+    /// Done (or refused): acknowledge now.
+    Now(Result<(), TcReason>),
+    /// A write was queued: acknowledged when it is over.
+    Queued,
 }
 
 impl Telecommands {
@@ -170,11 +91,13 @@ impl Telecommands {
             .await
             .map_err(io("telecommand acknowledgement socket".into()))?;
         let (tx, rx) = mpsc::channel(64);
-        let task_counters = Arc::new(TaskCounters::default());
-        let task = tokio::spawn(receive(
+        let task_counters = Arc::new(receiver::TaskCounters::default());
+        let task = tokio::spawn(receiver::receive(
             socket,
-            config.allow.clone(),
-            config.max_per_s,
+            receiver::Config {
+                allow: config.allow.clone(),
+                max_per_s: config.max_per_s,
+            },
             task_counters.clone(),
             tx,
         ));
@@ -194,6 +117,7 @@ impl Telecommands {
             buffer: Vec::with_capacity(32),
             accepted: 0,
             rejected: BTreeMap::new(),
+            coalesced: 0,
             ack_send_errors: 0,
         })
     }
@@ -216,15 +140,31 @@ impl Telecommands {
         )
     }
 
+    /// Rejections by reason: the receiving task's and the loop's.
+    fn rejections(&self) -> BTreeMap<&'static str, u64> {
+        let mut all = self.rejected.clone();
+        for (reason, n) in self.task_counters.rejected() {
+            *all.entry(reason).or_default() += n;
+        }
+        all
+    }
+
+    /// Rejections not acknowledged (beyond the acknowledgement budget).
+    fn unacknowledged(&self) -> u64 {
+        self.task_counters.unacknowledged.load(Ordering::Relaxed)
+    }
+
     /// Outcome counts for the metrics endpoint.
     pub(super) fn metrics(&self) -> Vec<(&'static str, u64)> {
         let (not_allowed, unreadable, overflow) = self.dropped();
         let mut out = vec![("accepted", self.accepted)];
-        out.extend(self.rejected.iter().map(|(k, v)| (*k, *v)));
+        out.extend(self.rejections());
         out.extend([
             ("dropped_not_allowed", not_allowed),
             ("dropped_unreadable", unreadable),
             ("dropped_queue_full", overflow),
+            ("rejected_unacknowledged", self.unacknowledged()),
+            ("writes_coalesced", self.coalesced),
         ]);
         out
     }
@@ -233,44 +173,130 @@ impl Telecommands {
     pub(super) fn status(&self) -> String {
         let (not_allowed, unreadable, overflow) = self.dropped();
         let rejected: Vec<String> = self
-            .rejected
+            .rejections()
             .iter()
             .map(|(k, v)| format!("{k} {v}"))
             .collect();
         format!(
-            " | telecommands ok {} rejected [{}] dropped {} ack send errors {}",
+            " | telecommands ok {} rejected [{}] not acked {} dropped {} ack send errors {}",
             self.accepted,
             rejected.join(", "),
+            self.unacknowledged(),
             not_allowed + unreadable + overflow,
             self.ack_send_errors
         )
     }
 
-    /// Execute (or reject) one telecommand and acknowledge it.
-    pub(super) async fn handle(&mut self, received: Received, target: Target<'_>) {
+    /// Execute (or reject) one telecommand and acknowledge it, or queue the write it asks for.
+    pub(super) async fn handle(&mut self, received: Received, mut target: Target<'_>) {
         let time_us = target.last_time_us;
-        let (header, code, outcome, name) = match received.decoded {
+        match received.decoded {
             Ok((command, header)) => {
-                let outcome = execute(&command, target).await;
-                (header, command.code(), outcome, command_name(&command))
+                let waiter = Waiter {
+                    from: received.from,
+                    header,
+                    code: command.code(),
+                };
+                match self.execute(&command, waiter, &mut target) {
+                    Executed::Now(result) => {
+                        self.acknowledge(waiter, command_name(&command), result, time_us)
+                            .await
+                    }
+                    Executed::Queued => {}
+                }
             }
-            Err(e) => (
-                e.header.unwrap_or(TcHeader {
-                    apid: 0,
-                    seq_count: 0,
-                }),
-                e.command_code,
-                Err(e.reason),
-                "telecommand",
-            ),
+            // Counted and logged by the receiving task.
+            Err(e) => {
+                if let Some(header) = e.header {
+                    self.send_ack(header, e.command_code, Some(e.reason), time_us)
+                        .await;
+                }
+            }
+        }
+    }
+
+    /// Start the next queued write, or take the outcome of the one that finished and
+    /// acknowledge the commands it covered.
+    pub(super) async fn on_write(&mut self, event: WriteEvent, target: &mut Target<'_>) {
+        let done = match event {
+            WriteEvent::Start => {
+                let sections =
+                    super::sections_to_save(target.pipeline, target.tuner, target.kept_sections);
+                let mode = target.tuner.mode;
+                let model = target.pipeline.model_mut();
+                match target.writes.start(model, sections, target.settings, mode) {
+                    Ok(()) => return,
+                    Err(done) => done,
+                }
+            }
+            WriteEvent::Finished(outcome) => {
+                let Some(done) = target.writes.finish(outcome, target.pipeline, target.tuner)
+                else {
+                    return;
+                };
+                match done.result {
+                    Ok(()) => *target.checkpoints_written += 1,
+                    Err(_) => *target.checkpoint_failures += 1,
+                }
+                done
+            }
         };
-        match outcome {
+        self.answer(done, target.last_time_us).await;
+    }
+
+    /// At shutdown: the write in flight is waited for and acknowledged; requests not started
+    /// are refused (the final checkpoint follows).
+    pub(super) async fn finish_writes(&mut self, target: &mut Target<'_>) {
+        if target.writes.busy() {
+            let event = target.writes.next().await;
+            self.on_write(event, target).await;
+        }
+        self.refuse_queued(target.writes, target.last_time_us).await;
+    }
+
+    async fn refuse_queued(&mut self, writes: &mut Writes, time_us: u64) {
+        for (kind, waiters) in writes.drain_queued() {
+            tracing::warn!(
+                "{}: not started, the daemon is stopping ({} commands)",
+                kind.name(),
+                waiters.len()
+            );
+            self.answer(
+                Done {
+                    kind,
+                    waiters,
+                    result: Err(TcReason::ExecutionFailed),
+                },
+                time_us,
+            )
+            .await;
+        }
+    }
+
+    /// Acknowledge every command a write covered.
+    async fn answer(&mut self, done: Done, time_us: u64) {
+        for waiter in done.waiters {
+            self.acknowledge(waiter, done.kind.name(), done.result, time_us)
+                .await;
+        }
+    }
+
+    /// Count, log and acknowledge the outcome of a command the loop executed.
+    async fn acknowledge(
+        &mut self,
+        waiter: Waiter,
+        name: &str,
+        result: Result<(), TcReason>,
+        time_us: u64,
+    ) {
+        let header = waiter.header;
+        match result {
             Ok(()) => {
                 self.accepted += 1;
                 tracing::info!(
                     "{name} (seq {}) from {}: accepted",
                     header.seq_count,
-                    received.from
+                    waiter.from
                 );
             }
             Err(reason) => {
@@ -279,15 +305,26 @@ impl Telecommands {
                     "{name} (APID {:#05x}, seq {}) from {}: rejected, {reason}",
                     header.apid,
                     header.seq_count,
-                    received.from
+                    waiter.from
                 );
             }
         }
+        self.send_ack(header, waiter.code, result.err(), time_us)
+            .await;
+    }
+
+    async fn send_ack(
+        &mut self,
+        tc: stu_protocols::telecommand::TcHeader,
+        command_code: u8,
+        rejected: Option<TcReason>,
+        time_us: u64,
+    ) {
         let ack = TcAck {
             time_us,
-            tc: header,
-            command_code: code,
-            rejected: outcome.err(),
+            tc,
+            command_code,
+            rejected,
         };
         let seq = self.seq_count;
         self.seq_count = (seq + 1) % stu_protocols::ccsds::SEQ_COUNT_MODULO;
@@ -301,6 +338,84 @@ impl Telecommands {
             }
         }
     }
+
+    fn execute(
+        &mut self,
+        command: &Telecommand,
+        waiter: Waiter,
+        target: &mut Target<'_>,
+    ) -> Executed {
+        match command {
+            Telecommand::Freeze | Telecommand::Unfreeze => {
+                let frozen = matches!(command, Telecommand::Freeze);
+                let what = if frozen { "frozen" } else { "unfrozen" };
+                match target.writes.held_frozen() {
+                    Some(held) => {
+                        *held = frozen;
+                        tracing::info!(
+                            "learning {what} (telecommand) once the reset's backup is written"
+                        );
+                    }
+                    None => {
+                        target.pipeline.model_mut().set_frozen(frozen);
+                        tracing::info!("learning {what} (telecommand)");
+                    }
+                }
+                Executed::Now(Ok(()))
+            }
+            Telecommand::CheckpointNow | Telecommand::ResetModel => {
+                if target.settings.checkpoint.is_none() {
+                    return Executed::Now(Err(TcReason::NoCheckpoint));
+                }
+                let kind = match command {
+                    Telecommand::ResetModel => Kind::Reset,
+                    _ => Kind::Checkpoint,
+                };
+                if target.writes.request(kind, waiter) {
+                    self.coalesced += 1;
+                }
+                Executed::Queued
+            }
+            Telecommand::SetSigma(request) => Executed::Now(set_sigma(*request, target)),
+        }
+    }
+}
+
+/// `SET_SIGMA`: a fixed sigma within the range `model.sigma` takes ([`check_sigma_px`]), its
+/// estimate rebuilt like a sigma the tuner chose (by the background refresh on a live link, in
+/// step in a replay); or automatic selection again.
+fn set_sigma(request: SigmaRequest, target: &mut Target<'_>) -> Result<(), TcReason> {
+    let model = target.pipeline.model_mut();
+    match request {
+        SigmaRequest::Fixed(sigma) => {
+            if check_sigma_px(sigma).is_err() {
+                tracing::warn!(
+                    "SET_SIGMA fixed {sigma:e} px refused: outside {} ..= {} px, the range of model.sigma",
+                    SIGMA_RANGE_PX.start(),
+                    SIGMA_RANGE_PX.end()
+                );
+                return Err(TcReason::InvalidArgument);
+            }
+            target.tuner.mode = SigmaMode::Fixed(sigma);
+            tracing::info!(
+                "sigma {:.2} -> {sigma:.2} px, fixed (telecommand)",
+                model.sigma_px()
+            );
+            model.set_sigma_px(sigma);
+            if target.tuner.refresh_in_step {
+                model.refresh();
+            } else {
+                model.request_refresh();
+            }
+        }
+        SigmaRequest::Auto => {
+            target.tuner.mode = SigmaMode::Auto;
+            // Search again from the samples seen so far.
+            target.tuner.next_search_at = model.samples_learned();
+            tracing::info!("sigma automatic again (telecommand)");
+        }
+    }
+    Ok(())
 }
 
 impl Drop for Telecommands {
@@ -316,130 +431,5 @@ fn command_name(command: &Telecommand) -> &'static str {
         Telecommand::CheckpointNow => "CHECKPOINT_NOW",
         Telecommand::ResetModel => "RESET_MODEL",
         Telecommand::SetSigma(_) => "SET_SIGMA",
-    }
-}
-
-/// Where `RESET_MODEL` keeps the model it replaces: beside the checkpoint, named by the time.
-fn reset_backup_path(path: &Path) -> PathBuf {
-    let secs = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    let mut name = path.as_os_str().to_os_string();
-    name.push(format!(".before-reset-{secs}"));
-    PathBuf::from(name)
-}
-
-/// Write `model` to `path` off the event loop, after the periodic checkpoint in flight.
-async fn save(target: &mut Target<'_>, path: PathBuf) -> Result<(), TcReason> {
-    if let Some(job) = target.checkpoint_job.take() {
-        match job.await {
-            Ok(Ok(())) => *target.checkpoints_written += 1,
-            _ => *target.checkpoint_failures += 1,
-        }
-    }
-    let model = target.pipeline.model().clone();
-    let sections = super::sections_to_save(target.pipeline, target.tuner, target.kept_sections);
-    let shown = path.display().to_string();
-    match tokio::task::spawn_blocking(move || checkpoint::save_with(&path, &model, &sections)).await
-    {
-        Ok(Ok(())) => {
-            *target.checkpoints_written += 1;
-            tracing::info!("checkpoint written to {shown} (telecommand)");
-            Ok(())
-        }
-        Ok(Err(e)) => {
-            *target.checkpoint_failures += 1;
-            tracing::error!("checkpoint (telecommand) failed: {e}");
-            Err(TcReason::ExecutionFailed)
-        }
-        Err(e) => {
-            *target.checkpoint_failures += 1;
-            tracing::error!("checkpoint task (telecommand) failed: {e}");
-            Err(TcReason::ExecutionFailed)
-        }
-    }
-}
-
-async fn execute(command: &Telecommand, mut target: Target<'_>) -> Result<(), TcReason> {
-    match command {
-        Telecommand::Freeze | Telecommand::Unfreeze => {
-            let frozen = matches!(command, Telecommand::Freeze);
-            target.pipeline.model_mut().set_frozen(frozen);
-            tracing::info!(
-                "learning {} (telecommand)",
-                if frozen { "frozen" } else { "unfrozen" }
-            );
-            Ok(())
-        }
-        Telecommand::CheckpointNow => {
-            let path = target.settings.checkpoint.clone();
-            save(&mut target, path.ok_or(TcReason::NoCheckpoint)?).await
-        }
-        Telecommand::ResetModel => {
-            let path = target.settings.checkpoint.clone();
-            let backup = reset_backup_path(&path.ok_or(TcReason::NoCheckpoint)?);
-            // Nothing learned is lost: the old model is on disk before it is replaced.
-            save(&mut target, backup.clone()).await?;
-            let mode = target.tuner.mode;
-            let mut tuner = SigmaTuner::new(target.settings, 0.0);
-            tuner.mode = mode;
-            let mut model = fresh_model(target.settings, &tuner).map_err(|e| {
-                tracing::error!("reset: a fresh model could not be made: {e}");
-                TcReason::ExecutionFailed
-            })?;
-            let phase = super::phase_model(target.settings).map_err(|e| {
-                tracing::error!("reset: a fresh S-curve term could not be made: {e}");
-                TcReason::ExecutionFailed
-            })?;
-            tuner.floor_px = target.settings.model_file.sigma_floor_steps * model.grid_step_px();
-            model.set_frozen(target.pipeline.model().is_frozen());
-            let old = target.pipeline.model().samples_learned();
-            *target.pipeline.model_mut() = model;
-            target.pipeline.set_phase(phase);
-            *target.tuner = tuner;
-            tracing::warn!(
-                "model reset (telecommand): {old} samples learned kept in {}",
-                backup.display()
-            );
-            Ok(())
-        }
-        Telecommand::SetSigma(request) => {
-            let model = target.pipeline.model_mut();
-            match *request {
-                SigmaRequest::Fixed(sigma) => {
-                    target.tuner.mode = SigmaMode::Fixed(sigma);
-                    tracing::info!(
-                        "sigma {:.2} -> {sigma:.2} px, fixed (telecommand)",
-                        model.sigma_px()
-                    );
-                    model.set_sigma_px(sigma);
-                    model.refresh();
-                }
-                SigmaRequest::Auto => {
-                    target.tuner.mode = SigmaMode::Auto;
-                    // Search again from the samples seen so far.
-                    target.tuner.next_search_at = model.samples_learned();
-                    tracing::info!("sigma automatic again (telecommand)");
-                }
-            }
-            Ok(())
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::time::Duration;
-
-    #[test]
-    fn rate_limit_admits_bursts_of_the_rate_then_refills() {
-        let t0 = Instant::now();
-        let mut limit = RateLimit::new(3.0);
-        limit.at = t0;
-        let admitted = (0..5).filter(|_| limit.admit(t0)).count();
-        assert_eq!(admitted, 3);
-        assert!(!limit.admit(t0 + Duration::from_millis(100)));
-        assert!(limit.admit(t0 + Duration::from_millis(400)));
     }
 }
