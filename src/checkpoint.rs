@@ -1085,6 +1085,51 @@ mod tests {
     }
 
     #[test]
+    fn new_files_from_snapshots_take_the_next_free_name_and_never_replace_one() {
+        let dir = std::env::temp_dir().join(format!("stu-ckpt-new-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = dir.join("model.ckpt.before-reset-100");
+        let first = save_new(&base, &Snapshot::of(&model(10), Vec::new())).unwrap();
+        let second = save_new(&base, &Snapshot::of(&model(20), Vec::new())).unwrap();
+        assert_eq!(first, dir.join("model.ckpt.before-reset-100-1"));
+        assert_eq!(second, dir.join("model.ckpt.before-reset-100-2"));
+        let read = |p: &Path| {
+            decode(p, &std::fs::read(p).unwrap())
+                .unwrap()
+                .samples_learned()
+        };
+        assert_eq!((read(&first), read(&second)), (10, 20));
+        // A snapshot writes the same bytes as the model it was taken of.
+        let sections = vec![Section {
+            tag: *b"ESEL",
+            bytes: vec![1, 2, 3],
+        }];
+        let mut config = OnlineGrnnConfig::new(Detector::default());
+        config.linear_covariates = [false, true, false];
+        let mut linear = OnlineGrnn::new(config, 25.0).unwrap();
+        for i in 0..200 {
+            linear.learn(&Sample {
+                x_meas_px: (i % 50) as f64 * 9.0 - 220.0,
+                y_meas_px: (i % 23) as f64 * 19.0 - 210.0,
+                covariates: Covariates {
+                    ccd_temp_c: (i % 11) as f64 - 5.0,
+                    ..Covariates::default()
+                },
+                error_px: [0.01, -0.02],
+            });
+        }
+        assert!(linear.linear_state().is_some());
+        for m in [model(30), linear] {
+            assert_eq!(
+                Snapshot::of(&m, sections.clone()).encode(),
+                encode_with(&m, &sections)
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn save_keeps_the_previous_file_and_clears_stale_temporaries() {
         let dir = std::env::temp_dir().join(format!("stu-ckpt-prev-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);

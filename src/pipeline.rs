@@ -7,7 +7,7 @@
 //! Pure and synchronous: the daemon's tasks feed it decoded exposures and reference attitudes
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.
 
-use crate::attitude::{solve_validated, AttitudeSolution, Gate, Observation, Reason};
+use crate::attitude::{solve_validated, AttitudeSolution, Gate, Observation, Reason, Verdict};
 use crate::bootstrap::{Bootstrap, BootstrapCounters, BootstrapSettings};
 use crate::catalog::Catalog;
 use crate::detector::Detector;
@@ -140,6 +140,11 @@ pub struct PipelineCounters {
     pub samples_learned: u64,
     pub samples_outlier: u64,
     pub samples_frozen_out: u64,
+    /// Stars dropped because the model's correction of them was not finite.
+    pub corrections_non_finite: u64,
+    /// Solutions with a non-finite attitude, covariance or residual, sent as no solution
+    /// (reason 4).
+    pub attitudes_non_finite: u64,
 }
 
 /// One star after correction.
@@ -322,6 +327,11 @@ impl Pipeline {
                 optics_temp_c: exposure.optics_temp_c,
             };
             let (x_corr_px, y_corr_px) = self.model.correct(star.x_px, star.y_px, &covariates);
+            if !(x_corr_px.is_finite() && y_corr_px.is_finite()) {
+                // A last line: whatever the model's state, no non-finite centroid goes out.
+                self.counters.corrections_non_finite += 1;
+                continue;
+            }
             stars.push(CorrectedStar {
                 hip: star.hip,
                 x_meas_px: star.x_px,
@@ -359,6 +369,7 @@ impl Pipeline {
                 verdict = solve_validated(&observe(&stars), &self.settings.gate);
             }
         }
+        let verdict = finite_verdict(verdict, &mut self.counters);
         if let Some(solution) = &verdict.solution {
             for (star, used) in stars.iter_mut().zip(&solution.used) {
                 star.used = *used;
@@ -616,6 +627,28 @@ fn valid_solution(exposure: &CorrectedExposure) -> Option<&AttitudeSolution> {
         .filter(|a| exposure.is_valid() && a.stars_used() >= 4)
 }
 
+/// A solution with a non-finite attitude, covariance or residual is no solution (reason 4
+/// `no_solution`, ICD-OUT §3.1), counted: no non-finite attitude goes out, valid or not.
+fn finite_verdict(verdict: Verdict, counters: &mut PipelineCounters) -> Verdict {
+    let finite = |a: &AttitudeSolution| {
+        a.q_stu_icrs.coords.iter().all(|v| v.is_finite())
+            && a.covariance.iter().all(|v| v.is_finite())
+            && a.residual_rms_rad.is_finite()
+            && a.chi_square.is_finite()
+    };
+    match &verdict.solution {
+        Some(a) if !finite(a) => {
+            counters.attitudes_non_finite += 1;
+            Verdict {
+                solution: None,
+                reason: Reason::NoSolution,
+                ..verdict
+            }
+        }
+        _ => verdict,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -713,6 +746,83 @@ mod tests {
         assert!(cross_boresight < 5.0, "{cross_boresight} arcsec");
         let mahalanobis = (e.transpose() * a.covariance.try_inverse().unwrap() * e)[0];
         assert!(mahalanobis < 16.3, "{mahalanobis}");
+    }
+
+    #[test]
+    fn a_model_at_a_degenerate_sigma_emits_no_non_finite_centroid_or_attitude() {
+        let catalog = Arc::new(Catalog::hipparcos().unwrap());
+        let d = Detector::default();
+        let model = OnlineGrnn::new(OnlineGrnnConfig::new(d), 20.0).unwrap();
+        let mut p = Pipeline::new(catalog.clone(), settings(), model, LearningSource::External);
+        let field = ShapeField::new(Shape::Paper, &d, 0.1);
+        let mut rng = SimRng::new(4);
+        for k in 0..200 {
+            let (e, q) = exposure(&catalog, k, &mut rng, &field);
+            let out = p.correct(&e);
+            p.learn(&out, &q, &mut Vec::new());
+        }
+        // Far below any sigma a configuration or telecommand may set: the kernel underflows.
+        p.model_mut().set_sigma_px(1e-300);
+        p.model_mut().refresh();
+        let mut stars_in = 0;
+        for k in 300..340 {
+            let (e, _) = exposure(&catalog, k, &mut rng, &field);
+            stars_in += e.stars.len() as u64;
+            let out = p.correct(&e);
+            for s in &out.stars {
+                assert!(s.x_corr_px.is_finite() && s.y_corr_px.is_finite(), "{s:?}");
+            }
+            if let Some(a) = &out.attitude {
+                assert!(a.q_stu_icrs.coords.iter().all(|v| v.is_finite()), "{a:?}");
+            }
+        }
+        let c = p.counters();
+        assert!(c.corrections_non_finite > 0, "{c:?}");
+        assert!(c.corrections_non_finite <= stars_in);
+    }
+
+    #[test]
+    fn a_non_finite_solution_goes_out_as_no_solution_and_is_counted() {
+        let solution = AttitudeSolution {
+            q_stu_icrs: UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                f64::NAN,
+                0.0,
+                0.0,
+                0.0,
+            )),
+            covariance: nalgebra::Matrix3::identity(),
+            residual_rms_rad: 0.0,
+            used: vec![true; 5],
+            chi_square: 1.0,
+        };
+        let mut counters = PipelineCounters::default();
+        let verdict = finite_verdict(
+            Verdict {
+                solution: Some(solution.clone()),
+                offered: 5,
+                reason: Reason::Valid,
+            },
+            &mut counters,
+        );
+        assert_eq!(
+            (verdict.solution, verdict.reason),
+            (None, Reason::NoSolution)
+        );
+        assert_eq!(counters.attitudes_non_finite, 1);
+        let good = AttitudeSolution {
+            q_stu_icrs: UnitQuaternion::identity(),
+            ..solution
+        };
+        let verdict = finite_verdict(
+            Verdict {
+                solution: Some(good),
+                offered: 5,
+                reason: Reason::Valid,
+            },
+            &mut counters,
+        );
+        assert_eq!(verdict.reason, Reason::Valid);
+        assert_eq!(counters.attitudes_non_finite, 1);
     }
 
     #[test]

@@ -81,6 +81,9 @@ pub struct Metrics<'a> {
     pub telecommands: Vec<(&'a str, u64)>,
     /// The telecommand part of the status line (empty without a telecommand port).
     pub telecommand_status: String,
+    /// Estimates not emitted because they were not finite, by kind: `corrections` (the star
+    /// dropped) and `attitudes` (sent as no solution).
+    pub non_finite_estimates: Vec<(&'static str, u64)>,
 }
 
 fn reasons(list: &[(&str, u64)]) -> String {
@@ -95,7 +98,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         Some(b) => format!(" | replay {:.1} MiB read", b as f64 / 1048576.0),
         None => String::new(),
     };
-    format!(
+    let mut line = format!(
         "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
@@ -137,7 +140,13 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.latency_p50_us,
         m.latency_p99_us,
         m.telecommand_status,
-    )
+    );
+    let _ = write!(
+        line,
+        " | non-finite estimates [{}]",
+        reasons(&m.non_finite_estimates)
+    );
+    line
 }
 
 fn value(list: &[(&str, u64)], key: &str) -> u64 {
@@ -366,6 +375,16 @@ pub fn render(m: &Metrics<'_>) -> String {
     }
     let _ = writeln!(
         s,
+        "# HELP stu_hil_non_finite_estimates_total estimates not emitted because they were not finite, by kind\n# TYPE stu_hil_non_finite_estimates_total counter"
+    );
+    for (kind, n) in &m.non_finite_estimates {
+        let _ = writeln!(
+            s,
+            "stu_hil_non_finite_estimates_total{{kind=\"{kind}\"}} {n}"
+        );
+    }
+    let _ = writeln!(
+        s,
         "# HELP stu_hil_estimator the estimator the live correction comes from (1 for the one in use)\n# TYPE stu_hil_estimator gauge\nstu_hil_estimator{{estimator=\"{}\"}} 1",
         m.estimator
     );
@@ -440,5 +459,17 @@ mod tests {
         assert!(text.contains("stu_hil_refresh_busy_seconds_total 0.25\n"));
         assert!(text.contains("stu_hil_refresh_throttled_total 5\n"));
         assert!(status_line(&refresh).contains("| refresh jobs 12 throttled 5 |"));
+    }
+
+    #[test]
+    fn non_finite_estimates_are_in_the_status_line_and_the_metrics() {
+        let m = Metrics {
+            non_finite_estimates: vec![("corrections", 375), ("attitudes", 2)],
+            ..Metrics::default()
+        };
+        assert!(status_line(&m).ends_with(" | non-finite estimates [corrections 375, attitudes 2]"));
+        let text = render(&m);
+        assert!(text.contains("stu_hil_non_finite_estimates_total{kind=\"corrections\"} 375\n"));
+        assert!(text.contains("stu_hil_non_finite_estimates_total{kind=\"attitudes\"} 2\n"));
     }
 }

@@ -1255,6 +1255,7 @@ pub async fn run_with_signals(
                         attitudes_invalid: invalid_attitudes(pipeline.counters()),
                         telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
                         telecommand_status: telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
+                        non_finite_estimates: vec![("corrections", c.corrections_non_finite), ("attitudes", c.attitudes_non_finite)],
                         residual_rms_arcsec: rms,
                         latency_p50_us: percentile(&latencies, 0.5).as_micros() as u64,
                         latency_p99_us: percentile(&latencies, 0.99).as_micros() as u64,

@@ -19,6 +19,7 @@ pub(super) use writes::{WriteEvent, Writes};
 use super::{DaemonError, SigmaTuner};
 use crate::checkpoint;
 use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
+use crate::grnn::online::OnlineGrnn;
 use crate::pipeline::Pipeline;
 use std::collections::BTreeMap;
 use std::net::{Ipv4Addr, SocketAddr};
@@ -376,7 +377,11 @@ impl Telecommands {
                 }
                 Executed::Queued
             }
-            Telecommand::SetSigma(request) => Executed::Now(set_sigma(*request, target)),
+            Telecommand::SetSigma(request) => Executed::Now(set_sigma(
+                *request,
+                target.pipeline.model_mut(),
+                target.tuner,
+            )),
         }
     }
 }
@@ -384,8 +389,11 @@ impl Telecommands {
 /// `SET_SIGMA`: a fixed sigma within the range `model.sigma` takes ([`check_sigma_px`]), its
 /// estimate rebuilt like a sigma the tuner chose (by the background refresh on a live link, in
 /// step in a replay); or automatic selection again.
-fn set_sigma(request: SigmaRequest, target: &mut Target<'_>) -> Result<(), TcReason> {
-    let model = target.pipeline.model_mut();
+fn set_sigma(
+    request: SigmaRequest,
+    model: &mut OnlineGrnn,
+    tuner: &mut SigmaTuner,
+) -> Result<(), TcReason> {
     match request {
         SigmaRequest::Fixed(sigma) => {
             if check_sigma_px(sigma).is_err() {
@@ -396,22 +404,22 @@ fn set_sigma(request: SigmaRequest, target: &mut Target<'_>) -> Result<(), TcRea
                 );
                 return Err(TcReason::InvalidArgument);
             }
-            target.tuner.mode = SigmaMode::Fixed(sigma);
+            tuner.mode = SigmaMode::Fixed(sigma);
             tracing::info!(
                 "sigma {:.2} -> {sigma:.2} px, fixed (telecommand)",
                 model.sigma_px()
             );
             model.set_sigma_px(sigma);
-            if target.tuner.refresh_in_step {
+            if tuner.refresh_in_step {
                 model.refresh();
             } else {
                 model.request_refresh();
             }
         }
         SigmaRequest::Auto => {
-            target.tuner.mode = SigmaMode::Auto;
+            tuner.mode = SigmaMode::Auto;
             // Search again from the samples seen so far.
-            target.tuner.next_search_at = model.samples_learned();
+            tuner.next_search_at = model.samples_learned();
             tracing::info!("sigma automatic again (telecommand)");
         }
     }
@@ -431,5 +439,64 @@ fn command_name(command: &Telecommand) -> &'static str {
         Telecommand::CheckpointNow => "CHECKPOINT_NOW",
         Telecommand::ResetModel => "RESET_MODEL",
         Telecommand::SetSigma(_) => "SET_SIGMA",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grnn::Sample;
+
+    fn settings(input: &str) -> Settings {
+        let text = format!("[input]\n{input}\n");
+        crate::config::ConfigFile::parse(std::path::Path::new("c.toml"), &text)
+            .unwrap()
+            .validate()
+            .unwrap()
+    }
+
+    fn learned(settings: &Settings) -> OnlineGrnn {
+        let mut model = OnlineGrnn::new(settings.model, 20.0).unwrap();
+        for i in 0..500 {
+            model.learn(&Sample {
+                x_meas_px: (i % 41) as f64 * 12.0 - 240.0,
+                y_meas_px: (i % 37) as f64 * 13.0 - 240.0,
+                covariates: Default::default(),
+                error_px: [0.01, -0.02],
+            });
+        }
+        model.refresh();
+        model
+    }
+
+    #[test]
+    fn set_sigma_takes_only_the_configured_range_and_asks_the_background_refresh() {
+        let live = settings("device = \"x\"");
+        let mut tuner = SigmaTuner::new(&live, 0.0);
+        let mut model = learned(&live);
+        // Outside `SIGMA_RANGE_PX` (0.1 ..= 10 000 px, `model.sigma`): refused, nothing changed.
+        for sigma in [1e-300, 5e-324, 0.0999, 10_000.01, 1e308] {
+            let refused = set_sigma(SigmaRequest::Fixed(sigma), &mut model, &mut tuner);
+            assert_eq!(refused, Err(TcReason::InvalidArgument), "{sigma:e}");
+            assert_eq!((model.sigma_px(), tuner.mode), (20.0, SigmaMode::Auto));
+        }
+        // Within it, on a live link: the estimate is rebuilt by the background refresh, not on
+        // the event loop (the lattice still serves the old sigma until that refresh).
+        assert_eq!(
+            set_sigma(SigmaRequest::Fixed(0.1), &mut model, &mut tuner),
+            Ok(())
+        );
+        assert_eq!((model.sigma_px(), tuner.mode), (0.1, SigmaMode::Fixed(0.1)));
+        assert!(model.refresh_requested());
+        assert_eq!(model.lattice_sigma_px(), 20.0);
+        // A replay rebuilds in step.
+        let replay = settings("kind = \"replay\"\nfile = \"x.bin\"");
+        let mut tuner = SigmaTuner::new(&replay, 0.0);
+        let mut model = learned(&replay);
+        assert_eq!(
+            set_sigma(SigmaRequest::Fixed(10_000.0), &mut model, &mut tuner),
+            Ok(())
+        );
+        assert_eq!(model.lattice_sigma_px(), 10_000.0);
     }
 }

@@ -219,6 +219,77 @@ pub(super) async fn receive(
 mod tests {
     use super::*;
 
+    /// A telecommand of `protocols/vectors/tc.json` (from the independent generator).
+    fn golden(name: &str) -> Vec<u8> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/protocols/vectors/tc.json");
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let hex = v["telecommands"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["name"] == name)
+            .unwrap()["hex"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        (0..hex.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn junk_takes_no_rate_token_and_its_rejections_are_acknowledged_within_a_budget() {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        runtime.block_on(async {
+            let socket = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let to = socket.local_addr().unwrap();
+            let counters = Arc::new(TaskCounters::default());
+            let (tx, mut rx) = mpsc::channel(1024);
+            let config = Config {
+                allow: vec![IpAddr::from([127, 0, 0, 1])],
+                max_per_s: 2.0,
+            };
+            let task = tokio::spawn(receive(socket, config, counters.clone(), tx));
+            let sender = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            let junk = golden("bad_crc");
+            for _ in 0..10 {
+                for _ in 0..30 {
+                    sender.send_to(&junk, to).unwrap();
+                }
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            for _ in 0..2 {
+                sender.send_to(&golden("unfreeze"), to).unwrap();
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            let (mut commands, mut rejections) = (0, 0);
+            while let Ok(r) = rx.try_recv() {
+                match r.decoded {
+                    Ok((Telecommand::Unfreeze, _)) => commands += 1,
+                    Ok(other) => panic!("{other:?}"),
+                    Err(e) => {
+                        assert_eq!(e.reason, TcReason::BadCrc);
+                        rejections += 1;
+                    }
+                }
+            }
+            // Both real commands pass (the bucket holds 2); the 300 rejections are all counted
+            // and acknowledged only within the budget of 4 x 2 per second.
+            assert_eq!(commands, 2);
+            let bad_crc = usize::from(TcReason::BadCrc.code());
+            assert_eq!(counters.rejected[bad_crc].load(Ordering::Relaxed), 300);
+            assert!((8..=12).contains(&rejections), "{rejections}");
+            let unacked = counters.unacknowledged.load(Ordering::Relaxed);
+            assert_eq!(unacked, 300 - rejections);
+            task.abort();
+        });
+    }
+
     #[test]
     fn rate_limit_admits_bursts_of_the_rate_then_refills() {
         let t0 = Instant::now();
