@@ -1693,4 +1693,29 @@ mod example_tests {
             assert!(!settings.udp.is_empty(), "{name}");
         }
     }
+
+    #[test]
+    fn the_ground_segment_bounds_set_sigma_by_the_range_of_model_sigma() {
+        // `protocols/packets.json` (from which the Yamcs XTCE is generated): SET_SIGMA's
+        // sigma_px goes up to the end of `SIGMA_RANGE_PX`; 0 is AUTO's value, so the daemon
+        // checks the lower bound of a FIXED sigma itself.
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/protocols/packets.json");
+        let def: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let set_sigma = def["telecommands"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["name"] == "SET_SIGMA")
+            .unwrap();
+        let sigma = set_sigma["arguments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["name"] == "sigma_px")
+            .unwrap();
+        assert_eq!(sigma["maximum"].as_f64(), Some(*SIGMA_RANGE_PX.end()));
+        assert_eq!(sigma["minimum"].as_f64(), Some(0.0));
+        assert!(check_sigma_px(*SIGMA_RANGE_PX.start()).is_ok());
+    }
 }

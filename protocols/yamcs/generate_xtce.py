@@ -266,6 +266,7 @@ if (rcvdApid.value == {apid} && rcvdSeq.value == sentSeq.value) {{
                     name=a["name"],
                     bits=64,
                     minimum=a.get("minimum"),
+                    maximum=a.get("maximum"),
                     default=0.0,
                     units=a.get("unit"),
                     short_description=a["description"],

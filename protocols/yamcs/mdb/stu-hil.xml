@@ -164,7 +164,7 @@
         </UnitSet>
         <FloatDataEncoding sizeInBits="64" encoding="IEEE754_1985" byteOrder="mostSignificantByteFirst"/>
         <ValidRangeSet validRangeAppliesToCalibrated="true">
-          <ValidRange minInclusive="0.0"/>
+          <ValidRange minInclusive="0.0" maxInclusive="10000.0"/>
         </ValidRangeSet>
       </FloatArgumentType>
     </ArgumentTypeSet>
@@ -319,7 +319,7 @@
         <BaseMetaCommand metaCommandRef="ccsds_tc"/>
         <ArgumentList>
           <Argument name="mode" argumentTypeRef="SET_SIGMA__mode" shortDescription="AUTO or FIXED"/>
-          <Argument name="sigma_px" argumentTypeRef="SET_SIGMA__sigma_px" shortDescription="kernel width for FIXED (&gt; 0); 0 for AUTO"/>
+          <Argument name="sigma_px" argumentTypeRef="SET_SIGMA__sigma_px" shortDescription="kernel width for FIXED, 0.1 to 10000 (the range of model.sigma); 0 for AUTO"/>
         </ArgumentList>
         <CommandContainer name="SET_SIGMA">
           <EntryList>
