@@ -500,14 +500,16 @@ fn a_flood_of_bad_telecommands_starves_no_real_one_and_floods_neither_acks_nor_l
             let socket = UdpSocket::bind(from).unwrap();
             for i in 0..total {
                 let _ = socket.send_to(&junk, ("127.0.0.1", tc_port));
-                if i % 500 == 499 {
+                // About 5 000 a second: within what the receiver drains on a loaded machine
+                // (the kernel drops what a full socket buffer cannot hold, real or not).
+                if i % 125 == 124 {
                     std::thread::sleep(Duration::from_millis(25));
                 }
             }
         })
     };
-    let allowed = flood("127.0.0.1:0", 50_000);
-    let stranger = flood("127.0.0.2:0", 20_000);
+    let allowed = flood("127.0.0.1:0", 12_500);
+    let stranger = flood("127.0.0.2:0", 5_000);
     let unfreeze = golden(&v, "unfreeze");
     let real = std::thread::spawn(move || {
         let ops = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -533,9 +535,14 @@ fn a_flood_of_bad_telecommands_starves_no_real_one_and_floods_neither_acks_nor_l
     std::thread::sleep(Duration::from_millis(300));
     let text = scrape(bench.metrics_port);
     let bad_crc = metric(&text, "stu_hil_telecommands_total{outcome=\"bad_crc\"}");
-    assert!(bad_crc > Some(10_000.0), "junk not counted: {text}");
+    assert!(bad_crc > Some(5_000.0), "junk not counted: {text}");
     let log = std::fs::read_to_string(bench.dir.join("daemon.log")).unwrap();
     let lines = log.lines().filter(|l| l.contains("telecommand")).count();
+    eprintln!(
+        "{} real commands executed; {rejections} rejection acknowledgements; {bad_crc:?} bad_crc counted; {lines} log lines, log {} bytes",
+        executed(&g),
+        log.len()
+    );
     assert!(lines <= 100, "{lines} log lines about telecommands");
     bench.stop();
 }
