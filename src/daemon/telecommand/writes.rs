@@ -286,3 +286,196 @@ fn fresh(settings: &Settings, sigma_mode: crate::config::SigmaMode) -> Result<Fr
         tuner,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::catalog::Catalog;
+    use crate::grnn::Sample;
+    use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
+    use std::sync::Arc;
+
+    fn waiter(seq_count: u16) -> Waiter {
+        Waiter {
+            from: SocketAddr::from(([127, 0, 0, 1], 9)),
+            header: TcHeader {
+                apid: 0x180,
+                seq_count,
+            },
+            code: 3,
+        }
+    }
+
+    fn sample(i: u32) -> Sample {
+        Sample {
+            x_meas_px: f64::from(i % 41) * 12.0 - 240.0,
+            y_meas_px: f64::from(i % 37) * 13.0 - 240.0,
+            covariates: Default::default(),
+            error_px: [0.01, -0.02],
+        }
+    }
+
+    /// A live daemon's settings with its checkpoint in `dir`, and a pipeline whose model has
+    /// learned 300 samples.
+    fn bench(dir: &Path) -> (Settings, Pipeline, SigmaTuner) {
+        let text = format!(
+            "[input]\ndevice = \"x\"\n[checkpoint]\npath = \"{}\"\n",
+            dir.join("m.ckpt").display()
+        );
+        let settings = crate::config::ConfigFile::parse(Path::new("c.toml"), &text)
+            .unwrap()
+            .validate()
+            .unwrap();
+        let mut model = OnlineGrnn::new(settings.model, 20.0).unwrap();
+        (0..300).for_each(|i| {
+            model.learn(&sample(i));
+        });
+        let pipeline_settings = PipelineSettings {
+            detector: settings.detector,
+            q_stu_body: settings.q_stu_body,
+            epoch_jyear: settings.epoch_jyear,
+            noise: settings.noise,
+            gate: settings.gate,
+            max_learn_error_px: settings.max_learn_error_px,
+            refresh_every_samples: settings.model_file.refresh_every_samples,
+        };
+        let catalog = Arc::new(Catalog::hipparcos().unwrap());
+        let pipeline = Pipeline::new(catalog, pipeline_settings, model, LearningSource::External);
+        let tuner = SigmaTuner::new(&settings, 0.0);
+        (settings, pipeline, tuner)
+    }
+
+    /// Start the head of the queue and wait for its outcome.
+    async fn run_one(
+        writes: &mut Writes,
+        settings: &Settings,
+        pipeline: &mut Pipeline,
+        tuner: &mut SigmaTuner,
+        during: impl FnOnce(&mut Pipeline),
+    ) -> Option<Done> {
+        assert!(matches!(writes.next().await, WriteEvent::Start));
+        let started = writes.start(pipeline.model_mut(), Vec::new(), settings, tuner.mode);
+        assert!(started.is_ok());
+        during(pipeline);
+        match writes.next().await {
+            WriteEvent::Finished(outcome) => writes.finish(outcome, pipeline, tuner),
+            WriteEvent::Start => panic!("nothing was running"),
+        }
+    }
+
+    fn backups(dir: &Path) -> Vec<PathBuf> {
+        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().contains(".before-reset-"))
+            .collect();
+        found.sort();
+        found
+    }
+
+    fn samples_in(path: &Path) -> u64 {
+        checkpoint::decode(path, &std::fs::read(path).unwrap())
+            .unwrap()
+            .samples_learned()
+    }
+
+    #[test]
+    fn requests_of_a_kind_queued_together_are_served_by_one_write_in_order() {
+        let mut writes = Writes::default();
+        assert!(!writes.request(Kind::Checkpoint, waiter(1)));
+        assert!(writes.request(Kind::Checkpoint, waiter(2)));
+        assert!(!writes.request(Kind::Reset, waiter(3)));
+        assert!(!writes.request(Kind::Checkpoint, waiter(4)));
+        let queued: Vec<(Kind, Vec<u16>)> = writes
+            .drain_queued()
+            .into_iter()
+            .map(|(k, w)| (k, w.iter().map(|w| w.header.seq_count).collect()))
+            .collect();
+        assert_eq!(
+            queued,
+            [
+                (Kind::Checkpoint, vec![1, 2]),
+                (Kind::Reset, vec![3]),
+                (Kind::Checkpoint, vec![4])
+            ]
+        );
+    }
+
+    #[test]
+    fn a_reset_replaces_the_model_only_once_a_backup_holds_everything_it_learned() {
+        let dir = std::env::temp_dir().join(format!("stu-tc-writes-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let (settings, mut pipeline, mut tuner) = bench(&dir);
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        runtime.block_on(async {
+            let mut writes = Writes::default();
+            // Learning held during the backup: the model is frozen until it is written.
+            writes.request(Kind::Reset, waiter(1));
+            let done = run_one(&mut writes, &settings, &mut pipeline, &mut tuner, |p| {
+                assert!(p.model().is_frozen());
+            })
+            .await
+            .expect("done");
+            assert_eq!(done.result, Ok(()));
+            assert_eq!(pipeline.model().samples_learned(), 0);
+            assert!(!pipeline.model().is_frozen());
+            let first = backups(&dir);
+            assert_eq!(first.len(), 1);
+            assert_eq!(samples_in(&first[0]), 300);
+
+            // The model learns while its backup is written (unfrozen by a signal meanwhile):
+            // not replaced, backed up again first, then reset.
+            (0..50).for_each(|i| {
+                pipeline.model_mut().learn(&sample(i));
+            });
+            writes.request(Kind::Reset, waiter(2));
+            let again = run_one(&mut writes, &settings, &mut pipeline, &mut tuner, |p| {
+                p.model_mut().set_frozen(false);
+                p.model_mut().learn(&sample(7));
+            })
+            .await;
+            assert!(again.is_none());
+            assert_eq!(pipeline.model().samples_learned(), 51);
+            let done = run_one(&mut writes, &settings, &mut pipeline, &mut tuner, |_| {})
+                .await
+                .expect("done");
+            assert_eq!(done.result, Ok(()));
+            assert_eq!(done.waiters.len(), 1);
+            let all = backups(&dir);
+            assert_eq!(all.len(), 3, "{all:?}");
+            assert!(all.iter().any(|b| samples_in(b) == 51), "{all:?}");
+            assert_eq!(pipeline.model().samples_learned(), 0);
+        });
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_backup_that_cannot_be_written_leaves_the_model_and_fails_the_command() {
+        let dir = std::env::temp_dir().join(format!("stu-tc-writes-ro-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let (mut settings, mut pipeline, mut tuner) = bench(&dir);
+        // A checkpoint path in a directory that does not exist: the backup cannot be created.
+        settings.checkpoint = Some(dir.join("missing").join("m.ckpt"));
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        runtime.block_on(async {
+            let mut writes = Writes::default();
+            writes.request(Kind::Reset, waiter(1));
+            let done = run_one(&mut writes, &settings, &mut pipeline, &mut tuner, |_| {})
+                .await
+                .expect("done");
+            assert_eq!(done.result, Err(TcReason::ExecutionFailed));
+            assert_eq!(pipeline.model().samples_learned(), 300);
+            assert!(!pipeline.model().is_frozen());
+        });
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
