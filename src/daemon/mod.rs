@@ -1434,11 +1434,11 @@ pub async fn run_with_signals(
                     break;
                 }
                 signals::Signal::Freeze => {
-                    pipeline.model_mut().set_frozen(true);
+                    tc_writes.set_frozen(pipeline.model_mut(), true);
                     tracing::info!("learning frozen (SIGUSR1)");
                 }
                 signals::Signal::Unfreeze => {
-                    pipeline.model_mut().set_frozen(false);
+                    tc_writes.set_frozen(pipeline.model_mut(), false);
                     tracing::info!("learning unfrozen (SIGUSR2)");
                 }
             },

@@ -350,17 +350,15 @@ impl Telecommands {
             Telecommand::Freeze | Telecommand::Unfreeze => {
                 let frozen = matches!(command, Telecommand::Freeze);
                 let what = if frozen { "frozen" } else { "unfrozen" };
-                match target.writes.held_frozen() {
-                    Some(held) => {
-                        *held = frozen;
-                        tracing::info!(
-                            "learning {what} (telecommand) once the reset's backup is written"
-                        );
-                    }
-                    None => {
-                        target.pipeline.model_mut().set_frozen(frozen);
-                        tracing::info!("learning {what} (telecommand)");
-                    }
+                if target
+                    .writes
+                    .set_frozen(target.pipeline.model_mut(), frozen)
+                {
+                    tracing::info!(
+                        "learning {what} (telecommand) once the reset's backup is written"
+                    );
+                } else {
+                    tracing::info!("learning {what} (telecommand)");
                 }
                 Executed::Now(Ok(()))
             }

@@ -9,8 +9,9 @@
 //! never overlaps the periodic checkpoint: the loop starts one only while the other is idle.
 //!
 //! A reset replaces the model only once its backup is on disk: learning is held while the
-//! backup is written (so nothing learned after the snapshot would be thrown away), and if the
-//! model learned anyway (an unfreeze by signal meanwhile) the backup is taken again first.
+//! backup is written (so nothing learned after the snapshot would be thrown away; a FREEZE,
+//! UNFREEZE or signal meanwhile sets the state learning returns to), and if the model learned
+//! anyway the backup is taken again first.
 //! Backups are `<checkpoint.path>.before-reset-<unix seconds>-<n>`, created exclusively.
 
 use super::super::{fresh_model, phase_model, SigmaTuner};
@@ -111,13 +112,20 @@ impl Writes {
         }
     }
 
-    /// The frozen state a reset in flight gives back to learning, for FREEZE and UNFREEZE to
-    /// change instead of the model's.
-    pub(super) fn held_frozen(&mut self) -> Option<&mut bool> {
-        self.running
-            .as_mut()
-            .filter(|r| r.kind == Kind::Reset)
-            .map(|r| &mut r.frozen)
+    /// Freeze or unfreeze learning (a telecommand or a signal): the model's state, or while a
+    /// reset holds learning, the state it gives back (or the fresh model takes). Whether it was
+    /// held.
+    pub(in crate::daemon) fn set_frozen(&mut self, model: &mut OnlineGrnn, frozen: bool) -> bool {
+        match self.running.as_mut().filter(|r| r.kind == Kind::Reset) {
+            Some(running) => {
+                running.frozen = frozen;
+                true
+            }
+            None => {
+                model.set_frozen(frozen);
+                false
+            }
+        }
     }
 
     /// The next thing to do: collect the write in flight, or start the next request; pending
@@ -428,8 +436,8 @@ mod tests {
             assert_eq!(first.len(), 1);
             assert_eq!(samples_in(&first[0]), 300);
 
-            // The model learns while its backup is written (unfrozen by a signal meanwhile):
-            // not replaced, backed up again first, then reset.
+            // Were the model to learn while its backup is written (learning resumed by a path
+            // that bypasses the hold): not replaced, backed up again first, then reset.
             (0..50).for_each(|i| {
                 pipeline.model_mut().learn(&sample(i));
             });
