@@ -98,7 +98,21 @@ pub fn remove_stale_temps(path: &Path) -> io::Result<Vec<PathBuf>> {
     let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
         return Ok(Vec::new());
     };
-    let prefix = format!("{name}.");
+    remove_stale_temps_where(path, |target| target == name)
+}
+
+/// [`remove_stale_temps`] for every target beside `path` whose name starts with `prefix` (the
+/// files of a family, such as numbered backups).
+pub fn remove_stale_temps_of(path: &Path, prefix: &str) -> io::Result<Vec<PathBuf>> {
+    remove_stale_temps_where(path, |target| target.starts_with(prefix))
+}
+
+/// Remove the stale temporary files (`TARGET.PID.tmp`, [`remove_stale_temps`]) in the directory
+/// of `path` whose target name `wanted` accepts.
+fn remove_stale_temps_where(
+    path: &Path,
+    wanted: impl Fn(&str) -> bool,
+) -> io::Result<Vec<PathBuf>> {
     let own = std::process::id() as i32;
     let mut removed = Vec::new();
     for entry in fs::read_dir(parent_dir(path))? {
@@ -106,9 +120,10 @@ pub fn remove_stale_temps(path: &Path) -> io::Result<Vec<PathBuf>> {
         let file_name = entry.file_name();
         let Some(pid) = file_name
             .to_str()
-            .and_then(|n| n.strip_prefix(&prefix))
             .and_then(|n| n.strip_suffix(".tmp"))
-            .and_then(|n| n.parse::<i32>().ok())
+            .and_then(|n| n.rsplit_once('.'))
+            .filter(|(target, _)| wanted(target))
+            .and_then(|(_, pid)| pid.parse::<i32>().ok())
         else {
             continue;
         };

@@ -661,7 +661,11 @@ fn keep_as_previous(path: &Path) -> std::io::Result<()> {
     })
 }
 
-/// Remove the temporary files of `path` and of `PATH.prev` left by writers that were killed
+/// What the name of a backup beside a checkpoint continues with: `PATH.before-reset-...`.
+pub const BACKUP_INFIX: &str = ".before-reset-";
+
+/// Remove the temporary files of `path`, of `PATH.prev` and of its backups
+/// (`PATH.before-reset-...`) left by writers that were killed
 /// (see [`atomic_file::remove_stale_temps`]). Call it holding the [`CheckpointLock`].
 pub fn remove_stale_temps(path: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     let write_err = |source| CheckpointError::Write {
@@ -670,6 +674,11 @@ pub fn remove_stale_temps(path: &Path) -> Result<Vec<PathBuf>, CheckpointError> 
     };
     let mut removed = atomic_file::remove_stale_temps(path).map_err(write_err)?;
     removed.extend(atomic_file::remove_stale_temps(&previous_path(path)).map_err(write_err)?);
+    if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
+        // The files `save_new` writes beside it: the backups of a reset.
+        let prefix = format!("{name}{BACKUP_INFIX}");
+        removed.extend(atomic_file::remove_stale_temps_of(path, &prefix).map_err(write_err)?);
+    }
     Ok(removed)
 }
 
@@ -1151,6 +1160,7 @@ mod tests {
         child.wait().unwrap();
         let stale = [
             dir.join(format!("model.ckpt.{dead}.tmp")),
+            dir.join(format!("model.ckpt.before-reset-100-1.{dead}.tmp")),
             dir.join(format!("model.ckpt.prev.{dead}.tmp")),
         ];
         for f in &stale {

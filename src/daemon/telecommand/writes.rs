@@ -273,7 +273,7 @@ fn backup_base(path: &Path) -> PathBuf {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
     let mut name = path.as_os_str().to_os_string();
-    name.push(format!(".before-reset-{secs}"));
+    name.push(format!("{}{secs}", checkpoint::BACKUP_INFIX));
     PathBuf::from(name)
 }
 
