@@ -420,7 +420,7 @@ fn three_resets_within_a_second_each_keep_their_own_loadable_backup() {
         .filter(|a| a.command_code == 4 && a.rejected.is_none())
         .count();
     assert_eq!(accepted, 3, "{:?}", g.acks);
-    // Two periodic-size saves later nothing is overwritten: every backup still loads.
+    // Every reset kept its own backup, none overwritten, each loads with `model inspect`.
     let backups: Vec<_> = std::fs::read_dir(&bench.dir)
         .unwrap()
         .filter_map(|e| e.ok())
@@ -436,6 +436,14 @@ fn three_resets_within_a_second_each_keep_their_own_loadable_backup() {
         most >= before,
         "the model learned before the resets is lost"
     );
+    for b in &backups {
+        let inspect = std::process::Command::new(env!("CARGO_BIN_EXE_stu-hil"))
+            .args(["model", "inspect"])
+            .arg(b)
+            .output()
+            .unwrap();
+        assert!(inspect.status.success(), "model inspect {}", b.display());
+    }
     bench.stop();
 }
 
