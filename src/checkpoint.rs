@@ -139,8 +139,21 @@ const LINEAR_TAG: [u8; 4] = *b"LINC";
 /// The `LINC` section of a model with linear covariates (module docs).
 fn linear_section(model: &OnlineGrnn) -> Option<Section> {
     let (moments, range) = model.linear_state()?;
+    Some(linear_section_of(
+        model.config().linear_covariates,
+        moments,
+        range,
+    ))
+}
+
+/// The `LINC` section of these linear covariates, moments and range (module docs).
+fn linear_section_of(
+    covariates: [bool; 3],
+    moments: &[CovariateMoments],
+    range: CovariateRange,
+) -> Section {
     let mut bytes = Vec::with_capacity(60 + moments.len() * 8 * MOMENT_VALUES);
-    bytes.extend(model.config().linear_covariates.map(u8::from));
+    bytes.extend(covariates.map(u8::from));
     for [lo, hi] in range {
         bytes.extend(lo.to_le_bytes());
         bytes.extend(hi.to_le_bytes());
@@ -151,10 +164,10 @@ fn linear_section(model: &OnlineGrnn) -> Option<Section> {
             bytes.extend(v.to_le_bytes());
         }
     }
-    Some(Section {
+    Section {
         tag: LINEAR_TAG,
         bytes,
-    })
+    }
 }
 
 /// Parse a `LINC` section; `None` when it is truncated or malformed.
@@ -192,11 +205,83 @@ pub fn encode(model: &OnlineGrnn) -> Vec<u8> {
 
 /// Serialise a model and sections in the current format (module docs).
 pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
-    let own = linear_section(model);
-    let kept = sections.iter().filter(|s| s.tag != LINEAR_TAG);
-    let sections: Vec<&Section> = own.iter().chain(kept).collect();
-    let c = model.config();
-    let nodes = model.node_stats();
+    encode_parts(&Fields {
+        config: model.config(),
+        sigma_px: model.sigma_px(),
+        samples_learned: model.samples_learned(),
+        frozen: model.is_frozen(),
+        nodes: model.node_stats(),
+        linear: linear_section(model),
+        sections,
+    })
+}
+
+/// What a checkpoint holds, copied out of a model: the node statistics and the linear
+/// covariates' moments, not the lattices the model serves from, so taking one costs a copy of
+/// about the checkpoint's size and its encoding and writing can run on another thread.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    config: OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+    nodes: Vec<NodeStats>,
+    linear: Option<(Vec<CovariateMoments>, CovariateRange)>,
+    sections: Vec<Section>,
+}
+
+impl Snapshot {
+    /// The state of `model` and `sections` now.
+    pub fn of(model: &OnlineGrnn, sections: Vec<Section>) -> Self {
+        Self {
+            config: *model.config(),
+            sigma_px: model.sigma_px(),
+            samples_learned: model.samples_learned(),
+            frozen: model.is_frozen(),
+            nodes: model.node_stats().to_vec(),
+            linear: model.linear_state().map(|(m, r)| (m.to_vec(), r)),
+            sections,
+        }
+    }
+
+    /// Samples learned by the model this was taken of.
+    pub fn samples_learned(&self) -> u64 {
+        self.samples_learned
+    }
+
+    /// The checkpoint's bytes, exactly as [`encode_with`] writes the model it was taken of.
+    pub fn encode(&self) -> Vec<u8> {
+        encode_parts(&Fields {
+            config: &self.config,
+            sigma_px: self.sigma_px,
+            samples_learned: self.samples_learned,
+            frozen: self.frozen,
+            nodes: &self.nodes,
+            linear: self
+                .linear
+                .as_ref()
+                .map(|(m, r)| linear_section_of(self.config.linear_covariates, m, *r)),
+            sections: &self.sections,
+        })
+    }
+}
+
+/// The fields of a checkpoint, borrowed from a model or a [`Snapshot`].
+struct Fields<'a> {
+    config: &'a OnlineGrnnConfig,
+    sigma_px: f64,
+    samples_learned: u64,
+    frozen: bool,
+    nodes: &'a [NodeStats],
+    linear: Option<Section>,
+    sections: &'a [Section],
+}
+
+fn encode_parts(parts: &Fields<'_>) -> Vec<u8> {
+    let kept = parts.sections.iter().filter(|s| s.tag != LINEAR_TAG);
+    let sections: Vec<&Section> = parts.linear.iter().chain(kept).collect();
+    let c = parts.config;
+    let nodes = parts.nodes;
     let mut p = Vec::with_capacity(
         160 + nodes.len() * 112 + sections.iter().map(|s| 12 + s.bytes.len()).sum::<usize>(),
     );
@@ -211,9 +296,9 @@ pub fn encode_with(model: &OnlineGrnn, sections: &[Section]) -> Vec<u8> {
         p.extend(a.max.to_le_bytes());
         p.extend((a.nodes as u32).to_le_bytes());
     }
-    p.extend(model.sigma_px().to_le_bytes());
-    p.extend(model.samples_learned().to_le_bytes());
-    p.push(u8::from(model.is_frozen()));
+    p.extend(parts.sigma_px.to_le_bytes());
+    p.extend(parts.samples_learned.to_le_bytes());
+    p.push(u8::from(parts.frozen));
     p.extend((nodes.len() as u64).to_le_bytes());
     for node in nodes {
         for v in node.to_array() {
@@ -522,6 +607,42 @@ pub fn save_with(
     write_atomic(path, &encode_with(model, sections)).map_err(write_err)
 }
 
+/// [`save_with`] from a [`Snapshot`] (for a writer off the event loop).
+pub fn save_snapshot(path: &Path, snapshot: &Snapshot) -> Result<(), CheckpointError> {
+    let write_err = |source| CheckpointError::Write {
+        path: path.to_path_buf(),
+        source,
+    };
+    keep_as_previous(path).map_err(write_err)?;
+    write_atomic(path, &snapshot.encode()).map_err(write_err)
+}
+
+/// Write a [`Snapshot`] to a new file `BASE-N`, the first `N` from 1 whose name is free,
+/// created exclusively and whole ([`atomic_file::write_new`]): an existing file is never
+/// replaced. Returns the path written.
+pub fn save_new(base: &Path, snapshot: &Snapshot) -> Result<PathBuf, CheckpointError> {
+    let bytes = snapshot.encode();
+    let mut last = None;
+    for n in 1..=MAX_NEW_NAMES {
+        let mut name = base.as_os_str().to_os_string();
+        name.push(format!("-{n}"));
+        let path = PathBuf::from(name);
+        match atomic_file::write_new(&path, &bytes) {
+            Ok(()) => return Ok(path),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = Some((path, e)),
+            Err(source) => return Err(CheckpointError::Write { path, source }),
+        }
+    }
+    let (path, source) = last.unwrap_or_else(|| {
+        let e = std::io::Error::from(std::io::ErrorKind::AlreadyExists);
+        (base.to_path_buf(), e)
+    });
+    Err(CheckpointError::Write { path, source })
+}
+
+/// How many names [`save_new`] tries before it gives up.
+const MAX_NEW_NAMES: u32 = 1_000;
+
 /// Make `PATH.prev` the current `PATH` without touching `PATH`: a hard link put in place by
 /// rename (a copy where the filesystem has no hard links). Only a checkpoint that is whole
 /// (magic, version, checksum) is kept; a corrupt one is never promoted over a good `.prev`.
@@ -546,7 +667,11 @@ fn keep_as_previous(path: &Path) -> std::io::Result<()> {
     })
 }
 
-/// Remove the temporary files of `path` and of `PATH.prev` left by writers that were killed
+/// What the name of a backup beside a checkpoint continues with: `PATH.before-reset-...`.
+pub const BACKUP_INFIX: &str = ".before-reset-";
+
+/// Remove the temporary files of `path`, of `PATH.prev` and of its backups
+/// (`PATH.before-reset-...`) left by writers that were killed
 /// (see [`atomic_file::remove_stale_temps`]). Call it holding the [`CheckpointLock`].
 pub fn remove_stale_temps(path: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     let write_err = |source| CheckpointError::Write {
@@ -555,6 +680,11 @@ pub fn remove_stale_temps(path: &Path) -> Result<Vec<PathBuf>, CheckpointError> 
     };
     let mut removed = atomic_file::remove_stale_temps(path).map_err(write_err)?;
     removed.extend(atomic_file::remove_stale_temps(&previous_path(path)).map_err(write_err)?);
+    if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
+        // The files `save_new` writes beside it: the backups of a reset.
+        let prefix = format!("{name}{BACKUP_INFIX}");
+        removed.extend(atomic_file::remove_stale_temps_of(path, &prefix).map_err(write_err)?);
+    }
     Ok(removed)
 }
 
@@ -993,6 +1123,51 @@ mod tests {
     }
 
     #[test]
+    fn new_files_from_snapshots_take_the_next_free_name_and_never_replace_one() {
+        let dir = std::env::temp_dir().join(format!("stu-ckpt-new-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = dir.join("model.ckpt.before-reset-100");
+        let first = save_new(&base, &Snapshot::of(&model(10), Vec::new())).unwrap();
+        let second = save_new(&base, &Snapshot::of(&model(20), Vec::new())).unwrap();
+        assert_eq!(first, dir.join("model.ckpt.before-reset-100-1"));
+        assert_eq!(second, dir.join("model.ckpt.before-reset-100-2"));
+        let read = |p: &Path| {
+            decode(p, &std::fs::read(p).unwrap())
+                .unwrap()
+                .samples_learned()
+        };
+        assert_eq!((read(&first), read(&second)), (10, 20));
+        // A snapshot writes the same bytes as the model it was taken of.
+        let sections = vec![Section {
+            tag: *b"ESEL",
+            bytes: vec![1, 2, 3],
+        }];
+        let mut config = OnlineGrnnConfig::new(Detector::default());
+        config.linear_covariates = [false, true, false];
+        let mut linear = OnlineGrnn::new(config, 25.0).unwrap();
+        for i in 0..200 {
+            linear.learn(&Sample {
+                x_meas_px: (i % 50) as f64 * 9.0 - 220.0,
+                y_meas_px: (i % 23) as f64 * 19.0 - 210.0,
+                covariates: Covariates {
+                    ccd_temp_c: (i % 11) as f64 - 5.0,
+                    ..Covariates::default()
+                },
+                error_px: [0.01, -0.02],
+            });
+        }
+        assert!(linear.linear_state().is_some());
+        for m in [model(30), linear] {
+            assert_eq!(
+                Snapshot::of(&m, sections.clone()).encode(),
+                encode_with(&m, &sections)
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn save_keeps_the_previous_file_and_clears_stale_temporaries() {
         let dir = std::env::temp_dir().join(format!("stu-ckpt-prev-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -1014,6 +1189,7 @@ mod tests {
         child.wait().unwrap();
         let stale = [
             dir.join(format!("model.ckpt.{dead}.tmp")),
+            dir.join(format!("model.ckpt.before-reset-100-1.{dead}.tmp")),
             dir.join(format!("model.ckpt.prev.{dead}.tmp")),
         ];
         for f in &stale {

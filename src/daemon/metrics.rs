@@ -91,6 +91,9 @@ pub struct Metrics<'a> {
     pub telecommands: Vec<(&'a str, u64)>,
     /// The telecommand part of the status line (empty without a telecommand port).
     pub telecommand_status: String,
+    /// Estimates not emitted because they were not finite, by kind: `corrections` (the star
+    /// dropped) and `attitudes` (sent as no solution).
+    pub non_finite_estimates: Vec<(&'static str, u64)>,
 }
 
 fn reasons(list: &[(&str, u64)]) -> String {
@@ -187,6 +190,7 @@ fn faults(m: &Metrics<'_>) -> Vec<String> {
         ("bad frames", &m.bad_frames),
         ("stars dropped", &m.stars_dropped),
         ("background jobs cancelled", &m.jobs_cancelled),
+        ("non-finite estimates", &m.non_finite_estimates),
     ] {
         let nonzero: Vec<(&str, u64)> = list.iter().copied().filter(|(_, v)| *v > 0).collect();
         if !nonzero.is_empty() {
@@ -454,6 +458,16 @@ pub fn render(m: &Metrics<'_>) -> String {
     }
     let _ = writeln!(
         s,
+        "# HELP stu_hil_non_finite_estimates_total estimates not emitted because they were not finite, by kind\n# TYPE stu_hil_non_finite_estimates_total counter"
+    );
+    for (kind, n) in &m.non_finite_estimates {
+        let _ = writeln!(
+            s,
+            "stu_hil_non_finite_estimates_total{{kind=\"{kind}\"}} {n}"
+        );
+    }
+    let _ = writeln!(
+        s,
         "# HELP stu_hil_estimator the estimator the live correction comes from (1 for the one in use)\n# TYPE stu_hil_estimator gauge\nstu_hil_estimator{{estimator=\"{}\"}} 1",
         m.estimator
     );
@@ -528,6 +542,22 @@ mod tests {
         assert!(text.contains("stu_hil_refresh_busy_seconds_total 0.25\n"));
         assert!(text.contains("stu_hil_refresh_throttled_total 5\n"));
         assert!(status_line(&refresh).contains("| refresh jobs 12 throttled 5 |"));
+    }
+
+    #[test]
+    fn non_finite_estimates_are_in_the_status_line_and_the_metrics() {
+        let m = Metrics {
+            non_finite_estimates: vec![("corrections", 375), ("attitudes", 2)],
+            ..Metrics::default()
+        };
+        let line = status_line(&m);
+        assert!(
+            line.contains("| faults: non-finite estimates [corrections 375, attitudes 2]"),
+            "{line}"
+        );
+        let text = render(&m);
+        assert!(text.contains("stu_hil_non_finite_estimates_total{kind=\"corrections\"} 375\n"));
+        assert!(text.contains("stu_hil_non_finite_estimates_total{kind=\"attitudes\"} 2\n"));
     }
 
     #[test]
