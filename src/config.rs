@@ -319,6 +319,18 @@ pub struct LearningFile {
     pub reference_listen: String,
     /// How long an exposure waits for its reference before it is counted unmatched, ms.
     pub reference_wait_ms: u64,
+    /// Sources whose reference datagrams are heard, `"IP"` (any port) or `"IP:PORT"`; others
+    /// are dropped and counted. Loopback is shared by every program on the machine.
+    pub reference_allow: Vec<String>,
+    /// One-axis 1-sigma error of a reference attitude, arcsec (its share of the consistency
+    /// test against the exposure's own raw solution).
+    pub reference_sigma_arcsec: f64,
+    /// Bound on the rigid part (each of the two rotations across the boresight and the roll,
+    /// arcsec) learning may absorb from the reference: the expected mounting misalignment.
+    /// Beyond it learning from the reference pauses.
+    pub max_rigid_arcsec: f64,
+    /// Most the learned rigid part moves per reference, arcsec on each axis.
+    pub max_rigid_step_arcsec: f64,
     /// Start with learning frozen.
     pub frozen: bool,
     /// One-axis centroid noise of a star of magnitude `centroid_sigma_ref_mag`, px; it grows
@@ -362,6 +374,10 @@ impl Default for LearningFile {
             self_reference_weights: "map-count".into(),
             reference_listen: "127.0.0.1:10016".into(),
             reference_wait_ms: 500,
+            reference_allow: vec!["127.0.0.1".into(), "::1".into()],
+            reference_sigma_arcsec: 1.0,
+            max_rigid_arcsec: 300.0,
+            max_rigid_step_arcsec: 0.5,
             frozen: false,
             centroid_sigma_px: 0.05,
             centroid_sigma_ref_mag: 5.0,
@@ -375,6 +391,67 @@ impl Default for LearningFile {
             max_learn_error_px: 2.0,
             epoch_jyear: 2026.0,
         }
+    }
+}
+
+/// A source allowed to send reference datagrams: an address, on any port or on one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AllowedSource {
+    pub ip: std::net::IpAddr,
+    pub port: Option<u16>,
+}
+
+impl AllowedSource {
+    /// Whether a datagram from `from` is heard.
+    pub fn admits(&self, from: SocketAddr) -> bool {
+        self.ip == from.ip() && self.port.is_none_or(|p| p == from.port())
+    }
+}
+
+/// The validated reference keys of `[learning]`: who may send and how far a reference is
+/// believed (`crate::daemon` checks each one against the exposure's own stars).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceCheckSettings {
+    pub allow: Vec<AllowedSource>,
+    pub sigma_arcsec: f64,
+    pub max_rigid_arcsec: f64,
+    pub max_rigid_step_arcsec: f64,
+}
+
+impl LearningFile {
+    fn reference_check(&self) -> Result<ReferenceCheckSettings, ConfigError> {
+        let allow = self
+            .reference_allow
+            .iter()
+            .map(
+                |a| match (a.parse::<SocketAddr>(), a.parse::<std::net::IpAddr>()) {
+                    (Ok(s), _) => Ok(AllowedSource {
+                        ip: s.ip(),
+                        port: Some(s.port()),
+                    }),
+                    (_, Ok(ip)) => Ok(AllowedSource { ip, port: None }),
+                    _ => Err(key_error(
+                        "learning.reference_allow",
+                        format!("`{a}` is not an IP address or IP:PORT"),
+                    )),
+                },
+            )
+            .collect::<Result<Vec<_>, _>>()?;
+        if !(self.reference_sigma_arcsec.is_finite() && self.reference_sigma_arcsec >= 0.0) {
+            return Err(key_error(
+                "learning.reference_sigma_arcsec",
+                format!("{}: expected an angle >= 0", self.reference_sigma_arcsec),
+            ));
+        }
+        Ok(ReferenceCheckSettings {
+            allow,
+            sigma_arcsec: self.reference_sigma_arcsec,
+            max_rigid_arcsec: positive("learning.max_rigid_arcsec", self.max_rigid_arcsec)?,
+            max_rigid_step_arcsec: positive(
+                "learning.max_rigid_step_arcsec",
+                self.max_rigid_step_arcsec,
+            )?,
+        })
     }
 }
 
@@ -684,6 +761,8 @@ pub struct Settings {
     pub self_reference: SelfReferenceSettings,
     pub reference_listen: Option<SocketAddr>,
     pub reference_wait_ms: u64,
+    /// Who may send references and how far they are believed.
+    pub reference_check: ReferenceCheckSettings,
     pub start_frozen: bool,
     pub noise: NoiseModel,
     pub gate: Gate,
@@ -1122,6 +1201,7 @@ impl ConfigFile {
             }
             _ => None,
         };
+        let reference_check = l.reference_check()?;
         positive("learning.centroid_sigma_px", l.centroid_sigma_px)?;
         positive("learning.gate_sigma", l.gate_sigma)?;
         if !(l.model_sigma_px.is_finite() && l.model_sigma_px >= 0.0) {
@@ -1259,6 +1339,7 @@ impl ConfigFile {
             self_reference,
             reference_listen,
             reference_wait_ms: l.reference_wait_ms,
+            reference_check,
             start_frozen: l.frozen,
             noise: NoiseModel {
                 nea_px: l.centroid_sigma_px,

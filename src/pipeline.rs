@@ -19,7 +19,7 @@ use crate::grnn::{ErrorEstimator, Sample};
 use crate::loo_reference::{
     leave_out_predictions, ReferenceWeights, SelfReferenceSettings, SolvedStar,
 };
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use std::sync::Arc;
 use stu_protocols::Exposure;
 
@@ -122,6 +122,18 @@ impl NoiseModel {
             self.max_nea_px
         };
         nea.hypot(model_term_px)
+    }
+
+    /// The part of the model's uncertainty common to every star of an exposure, as attitude
+    /// covariance (rad², `focal_px` the focal length), after `samples_learned` samples: what
+    /// the map does not know yet includes a rigid motion of the whole field (a mounting
+    /// misalignment, the distortion's own rigid part), which moves every star alike and so does
+    /// not average down over the stars. Its 1-sigma is `model_px` before anything is learned
+    /// and falls as `1 / (1 + n / model_samples)`: the rigid part is one mean over every sample
+    /// learned, so it is known sooner than the map at any one place.
+    pub fn common_covariance(&self, samples_learned: u64, focal_px: f64) -> Matrix3<f64> {
+        let sigma_px = self.model_px / (1.0 + samples_learned as f64 / self.model_samples);
+        Matrix3::identity() * (sigma_px / focal_px).powi(2)
     }
 }
 
@@ -359,7 +371,11 @@ impl Pipeline {
                 verdict = solve_validated(&observe(&stars), &self.settings.gate);
             }
         }
-        if let Some(solution) = &verdict.solution {
+        if let Some(solution) = &mut verdict.solution {
+            solution.covariance += self
+                .settings
+                .noise
+                .common_covariance(self.model.samples_learned(), f);
             for (star, used) in stars.iter_mut().zip(&solution.used) {
                 star.used = *used;
             }

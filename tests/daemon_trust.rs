@@ -13,101 +13,14 @@
 mod daemon_support;
 mod sim_support;
 
+use daemon_support::score::{score, Score};
 use daemon_support::{free_port, Daemon};
-use nalgebra::Matrix3;
 use sim_support::*;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::net::UdpSocket;
-use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
-use stu_hil::attitude::error_vector;
-use stu_hil::geometry::quat_from_wxyz;
 use stu_protocols::ccsds::{decode_packet, AttitudeV2Packet, Packet};
-
-const ARCSEC: f64 = std::f64::consts::PI / 180.0 / 3600.0;
-
-/// What one run's attitudes amount to against the truth.
-#[derive(Debug, Default)]
-struct Score {
-    /// Exposures in both the log and the truth.
-    exposures: usize,
-    valid: usize,
-    /// Valid attitudes whose error exceeds 120 arcsec (the count).
-    valid_beyond_120_arcsec: usize,
-    /// Valid attitudes with `e^T P^-1 e > 25`.
-    valid_mahalanobis_over_25: usize,
-    /// Exposures with at least 5 correctly identified stars, and how many of them are valid.
-    five_good: usize,
-    five_good_valid: usize,
-    /// Mean `e^T P^-1 e` over the valid attitudes.
-    mean_mahalanobis: f64,
-    reasons: BTreeMap<String, usize>,
-}
-
-/// `P` from the log's sigmas (arcsec) and correlations.
-fn covariance(r: &Row) -> Matrix3<f64> {
-    let s = ["x", "y", "z"].map(|a| r.f(&format!("sigma_{a}_arcsec")) * ARCSEC);
-    let (xy, xz, yz) = (r.f("corr_xy"), r.f("corr_xz"), r.f("corr_yz"));
-    Matrix3::new(
-        s[0] * s[0],
-        xy * s[0] * s[1],
-        xz * s[0] * s[2],
-        xy * s[0] * s[1],
-        s[1] * s[1],
-        yz * s[1] * s[2],
-        xz * s[0] * s[2],
-        yz * s[1] * s[2],
-        s[2] * s[2],
-    )
-}
-
-fn score(truth: &Path, attitude_log: &Path) -> Score {
-    let (_, truth_rows) = read_truth(truth);
-    let mut q_true = HashMap::new();
-    let mut good: HashMap<u64, usize> = HashMap::new();
-    for r in &truth_rows {
-        let k = r.u("exposure");
-        q_true.insert(
-            k,
-            quat_from_wxyz(["w", "x", "y", "z"].map(|c| r.f(&format!("q_stu_icrs_{c}")))),
-        );
-        *good.entry(k).or_default() += usize::from(r.u("hip") == r.u("hip_reported"));
-    }
-    let (_, log) = read_truth(attitude_log);
-    let mut s = Score::default();
-    let mut sum_mahalanobis = 0.0;
-    for r in &log {
-        let k = r.u("exposure");
-        let Some(truth_q) = q_true.get(&k) else {
-            continue;
-        };
-        s.exposures += 1;
-        *s.reasons.entry(r.s("reason").to_string()).or_default() += 1;
-        let valid = r.u("valid") == 1;
-        assert_eq!(valid, r.s("reason") == "valid", "exposure {k}");
-        let five = good.get(&k).copied().unwrap_or(0) >= 5;
-        s.five_good += usize::from(five);
-        if !valid {
-            continue;
-        }
-        s.valid += 1;
-        s.five_good_valid += usize::from(five);
-        let q = quat_from_wxyz(["w", "x", "y", "z"].map(|c| r.f(&format!("q_stu_icrs_{c}"))));
-        let e = error_vector(&q, truth_q);
-        if e.norm() > 120.0 * ARCSEC {
-            s.valid_beyond_120_arcsec += 1;
-        }
-        let p_inv = covariance(r)
-            .try_inverse()
-            .unwrap_or_else(|| panic!("exposure {k}: a valid attitude with a singular P"));
-        let m = (e.transpose() * p_inv * e)[0];
-        sum_mahalanobis += m;
-        s.valid_mahalanobis_over_25 += usize::from(m > 25.0);
-    }
-    s.mean_mahalanobis = sum_mahalanobis / s.valid.max(1) as f64;
-    s
-}
 
 /// Record a run with `stu-sim --out-file` and replay it through the daemon as fast as it goes.
 fn replay_run(name: &str, sim_args: &[&str]) -> Score {

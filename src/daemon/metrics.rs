@@ -81,6 +81,10 @@ pub struct Metrics<'a> {
     pub telecommands: Vec<(&'a str, u64)>,
     /// The telecommand part of the status line (empty without a telecommand port).
     pub telecommand_status: String,
+    /// The reference check's part of the status line and its metrics `(name, help, type,
+    /// value)` (empty unless learning is external).
+    pub reference_status: String,
+    pub reference_metrics: Vec<(&'static str, &'static str, &'static str, String)>,
 }
 
 fn reasons(list: &[(&str, u64)]) -> String {
@@ -96,7 +100,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         None => String::new(),
     };
     format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
+        "link {} | exposures in {} out {} ({:.1}/s) | encode failures {} | udp send errors {} | inline dropped {} | bad frames [{}] garbage bytes {} | attitudes invalid [{}] | stars dropped: unknown id {}, non-finite {}, off detector {}, gated {} | learned {}{} | samples rejected [{}] | sigma {:.1} px | estimator {} | lattice GP failures {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {}{} | relay: tracker messages {} to fc {} dropped {}, fc commands {} to tracker {} dropped {}, fc frames rejected {}, adapter errors {} | checkpoints {} failed {}{} | residual RMS {:.2}\" (valid) | latency p50 {} us p99 {} us{}",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -122,6 +126,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
+        m.reference_status,
         r.messages_in,
         r.to_fc_written,
         r.messages_dropped,
@@ -198,6 +203,9 @@ pub fn render(m: &Metrics<'_>) -> String {
         "counter",
         m.garbage_bytes.to_string(),
     );
+    for (name, help, kind, value) in &m.reference_metrics {
+        gauge(name, help, kind, value.clone());
+    }
     let r = &m.relay;
     for (name, help, v) in [
         (

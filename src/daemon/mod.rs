@@ -21,6 +21,7 @@ pub mod input;
 pub mod metrics;
 pub mod output;
 pub(crate) mod ranking;
+mod reference;
 pub mod signals;
 mod telecommand;
 
@@ -29,7 +30,6 @@ use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::distortion::{Covariates, DistortionGrid};
-use crate::geometry::quat_from_wxyz;
 use crate::grnn::online::{EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn};
 use crate::grnn::phase::{s_curve_path, PhaseModel};
 use crate::grnn::sigma::{scheduled_sigma, CvPoint};
@@ -49,7 +49,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use stu_protocols::ccsds::{decode_packet, Packet};
+use stu_protocols::ccsds::Packet;
 use thiserror::Error;
 use tokio::sync::{mpsc, watch};
 
@@ -746,48 +746,6 @@ fn invalid_attitudes(c: &PipelineCounters) -> Vec<(&'static str, u64)> {
     .collect()
 }
 
-/// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
-type Reference = (u32, u64, UnitQuaternion<f64>);
-
-/// How far a reference quaternion's norm may be from 1 and still be normalised and used: a
-/// zero or garbage quaternion is rejected, not turned into some attitude.
-const REFERENCE_NORM_TOLERANCE: f64 = 1e-3;
-
-/// A reference datagram as usable, or why it is not (the reason names the status counter).
-fn parse_reference(datagram: &[u8]) -> Result<Reference, &'static str> {
-    match decode_packet(datagram) {
-        Ok((Packet::Reference(r), _)) => {
-            if !r.valid {
-                return Err("flagged_invalid");
-            }
-            let norm = r.q_stu_icrs.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if !(norm.is_finite() && (norm - 1.0).abs() <= REFERENCE_NORM_TOLERANCE) {
-                return Err("bad_quaternion");
-            }
-            Ok((r.counter, r.time_us, quat_from_wxyz(r.q_stu_icrs)))
-        }
-        Ok(_) => Err("not_reference"),
-        Err(_) => Err("undecodable"),
-    }
-}
-
-async fn reference_task(
-    socket: tokio::net::UdpSocket,
-    tx: mpsc::Sender<Result<Reference, &'static str>>,
-) {
-    let mut buf = vec![0u8; 2048];
-    loop {
-        let Ok((n, _)) = socket.recv_from(&mut buf).await else {
-            // A socket error (e.g. out of descriptors): wait instead of spinning.
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            continue;
-        };
-        if tx.send(parse_reference(&buf[..n])).await.is_err() {
-            return;
-        }
-    }
-}
-
 /// Most exposures kept waiting for their reference.
 const MAX_PENDING: usize = 4096;
 /// Most references kept waiting for their exposure.
@@ -907,7 +865,11 @@ pub async fn run_with_signals(
         let socket = tokio::net::UdpSocket::bind(addr)
             .await
             .map_err(io_error(format!("learning.reference_listen {addr}")))?;
-        reference_task_handle = Some(tokio::spawn(reference_task(socket, ref_tx)));
+        reference_task_handle = Some(tokio::spawn(reference::reference_task(
+            socket,
+            settings.reference_check.allow.clone(),
+            ref_tx,
+        )));
     }
     let relay = Arc::new(RelayCounters::default());
     // Messages are relayed unchanged only between two UART links (ICD-UART section 5).
@@ -962,6 +924,10 @@ pub async fn run_with_signals(
     let (mut exposures_out, mut references_received, mut unmatched, mut inline_dropped) =
         (0u64, 0u64, 0u64, 0u64);
     let mut references_rejected: BTreeMap<&'static str, u64> = BTreeMap::new();
+    let mut reference_check = reference::ReferenceCheck::new(
+        settings.reference_check.clone(),
+        source == LearningSource::External,
+    );
     let (mut messages_in, mut messages_dropped) = (0u64, 0u64);
     let (mut commands_to_tracker, mut commands_dropped) = (0u64, 0u64);
     let mut replay_bytes: Option<u64> = None;
@@ -1064,7 +1030,9 @@ pub async fn run_with_signals(
                         LearningSource::External => {
                             match early_refs.remove(&corrected.counter) {
                                 Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => {
-                                    learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
+                                    if reference_check.admit(&pipeline, &corrected, &q, &mut references_rejected) {
+                                        learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
+                                    }
                                 }
                                 Some(_) => *references_rejected.entry("time_mismatch").or_default() += 1,
                                 None => {
@@ -1139,10 +1107,10 @@ pub async fn run_with_signals(
                 if let Some(index) = pending.iter().position(|(e, _)| e.counter == counter) {
                     if let Some((exposure, _)) = pending.remove(index) {
                         // Counter and time tag must both agree (a tracker reboot reuses counters).
-                        if same_time(time_us, exposure.time_us) {
-                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
-                        } else {
+                        if !same_time(time_us, exposure.time_us) {
                             *references_rejected.entry("time_mismatch").or_default() += 1;
+                        } else if reference_check.admit(&pipeline, &exposure, &q, &mut references_rejected) {
+                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
                         }
                     }
                 } else {
@@ -1254,6 +1222,8 @@ pub async fn run_with_signals(
                         attitudes_invalid: invalid_attitudes(pipeline.counters()),
                         telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
                         telecommand_status: telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
+                        reference_status: reference_check.status(),
+                        reference_metrics: reference_check.metrics(),
                         residual_rms_arcsec: rms,
                         latency_p50_us: percentile(&latencies, 0.5).as_micros() as u64,
                         latency_p99_us: percentile(&latencies, 0.99).as_micros() as u64,

@@ -3,6 +3,8 @@
 //! loopback ports, and collecting CCSDS attitude packets on a 127.0.0.1 listener.
 #![allow(dead_code)]
 
+pub mod score;
+
 use crate::sim_support::Sim;
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};

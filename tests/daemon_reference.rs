@@ -1,0 +1,390 @@
+//! A reference feed that lies: external learning through a UDP proxy between the emulator's
+//! reference output and the daemon, which rotates each reference by a bias, random noise or a
+//! drift, while a second loopback socket (another program on the machine) sends copies of its
+//! own. Scored against the emulator's truth CSV: what is learned, what is flagged valid and how
+//! far the valid attitudes are from the truth under their own covariance.
+//!
+//! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
+//! `#[ignore = "full tier: ..."]`.
+
+mod daemon_support;
+mod sim_support;
+
+use daemon_support::score::{score, Score, ARCSEC};
+use daemon_support::{free_port, Daemon, DaemonBuilder};
+use nalgebra::{UnitQuaternion, Vector3};
+use sim_support::*;
+use std::net::UdpSocket;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use stu_hil::geometry::quat_from_wxyz;
+use stu_protocols::ccsds::{decode_packet, encode_packet, Packet};
+
+/// What the proxy does to the reference of exposure `k`: the rotation (rad, STU frame) it
+/// applies, `q' = R(delta) q`.
+#[derive(Clone, Copy, Debug)]
+enum Poison {
+    None,
+    /// A constant rotation, arcsec about x, y, z.
+    Bias([f64; 3]),
+    /// Independent normal noise of this 1-sigma on each axis, arcsec.
+    Noise(f64),
+    /// A rotation about x growing by this much per exposure, arcsec.
+    Drift(f64),
+}
+
+/// A small deterministic generator (xorshift64*) with Box-Muller normals.
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        ((self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let (u, v) = (self.uniform(), self.uniform());
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+impl Poison {
+    fn delta(&self, k: u32, rng: &mut Rng) -> Vector3<f64> {
+        let v = match *self {
+            Poison::None => [0.0; 3],
+            Poison::Bias(b) => b,
+            Poison::Noise(s) => [rng.normal() * s, rng.normal() * s, rng.normal() * s],
+            Poison::Drift(r) => [r * f64::from(k), 0.0, 0.0],
+        };
+        Vector3::from(v) * ARCSEC
+    }
+}
+
+/// The proxy: hears the emulator on `inbound`, forwards each reference (rotated) to `daemon`
+/// from `inbound` itself, and a copy rotated by a further 100" about y from `intruder`
+/// (another local socket). Returns the copies the intruder sent.
+fn spawn_proxy(
+    inbound: UdpSocket,
+    intruder: UdpSocket,
+    daemon: String,
+    poison: Poison,
+    stop: Arc<AtomicBool>,
+) -> (std::thread::JoinHandle<()>, Arc<AtomicU64>) {
+    let sent = Arc::new(AtomicU64::new(0));
+    let intruder_sent = sent.clone();
+    let handle = std::thread::spawn(move || {
+        inbound
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
+        let (mut buf, mut out) = ([0u8; 2048], Vec::new());
+        let mut seq = 0u16;
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+            let Ok(n) = inbound.recv(&mut buf) else {
+                continue;
+            };
+            let Ok((Packet::Reference(mut r), _)) = decode_packet(&buf[..n]) else {
+                continue;
+            };
+            let q = quat_from_wxyz(r.q_stu_icrs);
+            let rotate = |d: Vector3<f64>| {
+                let q2 = UnitQuaternion::from_scaled_axis(d) * q;
+                [q2.w, q2.i, q2.j, q2.k]
+            };
+            let original = r;
+            r.q_stu_icrs = rotate(poison.delta(r.counter, &mut rng));
+            encode_packet(&Packet::Reference(r), seq, &mut out).unwrap();
+            let _ = inbound.send_to(&out, &daemon);
+            let mut copy = original;
+            copy.q_stu_icrs = rotate(Vector3::new(0.0, 100.0, 0.0) * ARCSEC);
+            encode_packet(&Packet::Reference(copy), seq, &mut out).unwrap();
+            if intruder.send_to(&out, &daemon).is_ok() {
+                intruder_sent.fetch_add(1, Ordering::Relaxed);
+            }
+            seq = seq.wrapping_add(1);
+        }
+    });
+    (handle, sent)
+}
+
+/// One run's outcome: the score against the truth and what the last status line said.
+struct Run {
+    score: Score,
+    status: String,
+    intruder_sent: u64,
+}
+
+impl Run {
+    /// A counter of the status line's `refs ... rejected [...]` list (0 when absent).
+    fn rejected(&self, reason: &str) -> u64 {
+        let list = self
+            .status
+            .split("rejected [")
+            .nth(2)
+            .and_then(|s| s.split(']').next())
+            .unwrap_or("");
+        list.split(", ")
+            .filter_map(|item| item.strip_prefix(reason)?.trim().parse().ok())
+            .next()
+            .unwrap_or(0)
+    }
+
+    /// Every rejection except the intruder's `not_allowed`.
+    fn rejected_total(&self) -> u64 {
+        let list = self
+            .status
+            .split("rejected [")
+            .nth(2)
+            .and_then(|s| s.split(']').next())
+            .unwrap_or("");
+        list.split(", ")
+            .filter(|item| !item.starts_with("not_allowed"))
+            .filter_map(|item| item.rsplit(' ').next()?.parse::<u64>().ok())
+            .sum()
+    }
+
+    /// The rigid part the status line reports, arcsec (x, y, roll).
+    fn rigid_arcsec(&self) -> [f64; 3] {
+        let group = self.status.split("rigid x ").nth(1).unwrap_or_else(|| {
+            panic!("no rigid part in the status line: {}", self.status);
+        });
+        let mut v = [f64::NAN; 3];
+        for (slot, part) in v.iter_mut().zip(group.split('"').take(3)) {
+            let number = part.rsplit(' ').next().unwrap_or("");
+            *slot = number.parse().unwrap_or(f64::NAN);
+        }
+        v
+    }
+
+    fn paused(&self) -> bool {
+        self.status.contains("PAUSED at bound")
+    }
+}
+
+/// The emulator on a pty feeding the proxy, the daemon learning (external) from the proxy,
+/// allowing only the proxy's address and port; `extra` adds daemon flags.
+fn poisoned_run(
+    name: &str,
+    poison: Poison,
+    exposures: u64,
+    sim_extra: &[&str],
+    extra: &[&str],
+) -> Run {
+    let dir = scratch(&format!("reference-{name}"));
+    let (link, truth, log) = (dir.join("stu0"), dir.join("truth.csv"), dir.join("log"));
+    let inbound = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let proxy_addr = inbound.local_addr().unwrap();
+    let daemon_port = free_port();
+    let count = exposures.to_string();
+    let ref_port = proxy_addr.port().to_string();
+    let mut args = vec![
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--exposures",
+        &count,
+        "--ref-udp",
+        &ref_port,
+        "--truth",
+        truth.to_str().unwrap(),
+        "--rate",
+        "250",
+        "--exposure-interval",
+        "0.02",
+    ];
+    args.extend_from_slice(sim_extra);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (proxy, intruder_sent) = spawn_proxy(
+        inbound,
+        intruder,
+        format!("127.0.0.1:{daemon_port}"),
+        poison,
+        stop.clone(),
+    );
+    let sim = Sim::spawn(&args);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let allow = format!("learning.reference_allow=[\"{proxy_addr}\"]");
+    let mut daemon_args = vec![
+        "--input".to_string(),
+        "uart".into(),
+        "--device".into(),
+        link.display().to_string(),
+        "--learning".into(),
+        "external".into(),
+        "--reference-listen".into(),
+        format!("127.0.0.1:{daemon_port}"),
+        "--udp".into(),
+        "127.0.0.1:9".into(),
+        "--log-dir".into(),
+        dir.display().to_string(),
+        "--no-checkpoint".into(),
+        "--status-every".into(),
+        "0.5".into(),
+        "--set".into(),
+        allow,
+    ];
+    daemon_args.extend(extra.iter().map(|s| s.to_string()));
+    let mut daemon: Daemon = DaemonBuilder::default()
+        .args(&daemon_args)
+        .log(&log, "info")
+        .spawn();
+    assert!(sim.wait(Duration::from_secs(60)), "{name}: stu-sim");
+    // Two status lines after the last exposure.
+    std::thread::sleep(Duration::from_millis(1200));
+    stop.store(true, Ordering::Relaxed);
+    proxy.join().unwrap();
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(20)), "{name}: SIGTERM");
+    let status = last_status(&log);
+    let score = score(&truth, &dir.join("corrected_attitude.csv"));
+    eprintln!("{name}: {score:?}\n{name}: {status}");
+    let run = Run {
+        score,
+        status,
+        intruder_sent: intruder_sent.load(Ordering::Relaxed),
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    run
+}
+
+fn last_status(log: &Path) -> String {
+    let text = std::fs::read_to_string(log).unwrap();
+    text.lines()
+        .rfind(|l| l.contains("status: "))
+        .unwrap_or_else(|| panic!("no status line in {}", log.display()))
+        .to_string()
+}
+
+/// What every run holds: the intruder was never heard.
+fn check_intruder(name: &str, run: &Run) {
+    assert!(run.intruder_sent > 0, "{name}: the intruder sent nothing");
+    // Counted at the socket; a few may still be queued when the last status line was written.
+    let refused = run.rejected("not_allowed");
+    assert!(
+        refused + 20 >= run.intruder_sent,
+        "{name}: {refused} of {} intruder datagrams counted not_allowed",
+        run.intruder_sent
+    );
+}
+
+/// Valid attitudes whose error on some axis exceeds `bound_arcsec` plus 5 of its own sigma.
+fn beyond_bound(s: &Score, bound_arcsec: f64) -> usize {
+    s.valid_errors
+        .iter()
+        .filter(|(e, p)| {
+            (0..3).any(|i| e[i].abs() > bound_arcsec * ARCSEC + 5.0 * p[(i, i)].sqrt())
+        })
+        .count()
+}
+
+fn clean(exposures: u64) -> Run {
+    let run = poisoned_run("clean", Poison::None, exposures, &[], &[]);
+    let s = &run.score;
+    check_intruder("clean", &run);
+    assert_eq!(run.rejected_total(), 0, "clean: {}", run.status);
+    assert!(s.exposures as u64 >= exposures * 9 / 10, "clean: {s:?}");
+    assert!(
+        s.five_good > 0 && s.five_good_valid * 100 >= s.five_good * 95,
+        "clean: {s:?}"
+    );
+    assert!(
+        (1.5..=4.5).contains(&s.mean_mahalanobis),
+        "clean: mean e^T P^-1 e {:.2}",
+        s.mean_mahalanobis
+    );
+    assert!(!run.paused(), "clean: {}", run.status);
+    run
+}
+
+/// The same scene with the reference at the nominal mounting and the tracker misaligned by
+/// 20, -10, 60 arcsec (`stu-sim --misalign-arcsec`): learned as the rigid part, on top of what
+/// the clean run of the same scene learned (the distortion's own rigid part, which no gauge
+/// can tell from a misalignment).
+fn misaligned(exposures: u64, clean: &Run) {
+    let sim = [
+        "--ref-attitude",
+        "nominal",
+        "--misalign-arcsec",
+        "20,-10,60",
+    ];
+    let run = poisoned_run("misaligned", Poison::None, exposures, &sim, &[]);
+    check_intruder("misaligned", &run);
+    assert_eq!(run.rejected_total(), 0, "misaligned: {}", run.status);
+    assert!(!run.paused(), "misaligned: {}", run.status);
+    let (rigid, own) = (run.rigid_arcsec(), clean.rigid_arcsec());
+    for ((got, want), own) in rigid.iter().zip([20.0, -10.0, 60.0]).zip(own) {
+        assert!(
+            (got - own - want).abs() <= 2.0,
+            "misaligned: rigid part {rigid:?}, clean {own:?}, misalignment 20, -10, 60"
+        );
+    }
+}
+
+fn noisy(exposures: u64, clean_valid_fraction: f64) {
+    let run = poisoned_run("noise-60", Poison::Noise(60.0), exposures, &[], &[]);
+    let s = &run.score;
+    check_intruder("noise-60", &run);
+    assert_eq!(s.valid_mahalanobis_over_25, 0, "noise-60: {s:?}");
+    let fraction = s.valid as f64 / s.exposures.max(1) as f64;
+    assert!(
+        fraction >= clean_valid_fraction * 0.9,
+        "noise-60: valid fraction {fraction:.3}, clean {clean_valid_fraction:.3}"
+    );
+}
+
+fn bounded(name: &str, poison: Poison, exposures: u64) {
+    let run = poisoned_run(
+        name,
+        poison,
+        exposures,
+        &[],
+        &["--set", "learning.max_rigid_arcsec=60"],
+    );
+    check_intruder(name, &run);
+    assert!(run.paused(), "{name}: not paused: {}", run.status);
+    assert!(run.rejected("rigid_bound") > 0, "{name}: {}", run.status);
+    let rigid = run.rigid_arcsec();
+    assert!(
+        rigid.iter().all(|v| v.abs() <= 60.0 + 1e-6) && rigid.iter().any(|v| v.abs() >= 59.9),
+        "{name}: rigid part {rigid:?} not stopped at the bound"
+    );
+    let beyond = beyond_bound(&run.score, 60.0);
+    assert_eq!(
+        beyond, 0,
+        "{name}: {beyond} valid attitudes beyond the bound: {:?}",
+        run.score
+    );
+}
+
+fn valid_fraction(run: &Run) -> f64 {
+    run.score.valid as f64 / run.score.exposures.max(1) as f64
+}
+
+#[test]
+fn a_poisoned_reference_feed_is_not_learned_as_valid() {
+    let n = 600;
+    let clean_run = clean(n);
+    misaligned(n, &clean_run);
+    noisy(n, valid_fraction(&clean_run));
+    bounded("bias-x", Poison::Bias([100.0, 0.0, 0.0]), n);
+    bounded("drift", Poison::Drift(0.2), n);
+}
+
+#[test]
+#[ignore = "full tier: six 1500-exposure runs through the proxy, about 60 s of emulator time"]
+fn full_a_poisoned_reference_feed_over_1500_exposures() {
+    let n = 1500;
+    let clean_run = clean(n);
+    misaligned(n, &clean_run);
+    noisy(n, valid_fraction(&clean_run));
+    bounded("bias-x", Poison::Bias([100.0, 0.0, 0.0]), n);
+    bounded("bias-roll", Poison::Bias([0.0, 0.0, 100.0]), n);
+    bounded("drift", Poison::Drift(0.2), n);
+}
