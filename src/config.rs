@@ -1412,6 +1412,40 @@ mod tests {
     }
 
     #[test]
+    fn reference_sources_default_to_loopback_and_can_name_one_port() {
+        let base = "[input]\ndevice = \"x\"\n[learning]\n";
+        let parse = |extra: &str| ConfigFile::parse(Path::new("c.toml"), &format!("{base}{extra}"));
+        let s = parse("").unwrap().validate().unwrap().reference_check;
+        assert!(s
+            .allow
+            .iter()
+            .all(|a| a.ip.is_loopback() && a.port.is_none()));
+        assert_eq!((s.max_rigid_arcsec, s.max_rigid_step_arcsec), (300.0, 0.5));
+        let s = parse("reference_allow = [\"10.0.0.7:4000\", \"[::1]:5\"]\n")
+            .unwrap()
+            .validate()
+            .unwrap()
+            .reference_check;
+        assert_eq!(s.allow[0].port, Some(4000));
+        assert!(s.allow[1].ip.is_loopback() && s.allow[1].port == Some(5));
+        for (extra, key) in [
+            ("reference_allow = [\"x\"]", "learning.reference_allow"),
+            (
+                "reference_sigma_arcsec = -1",
+                "learning.reference_sigma_arcsec",
+            ),
+            ("max_rigid_arcsec = 0", "learning.max_rigid_arcsec"),
+            (
+                "max_rigid_step_arcsec = nan",
+                "learning.max_rigid_step_arcsec",
+            ),
+        ] {
+            let e = parse(extra).unwrap().validate().unwrap_err().to_string();
+            assert!(e.contains(key), "{e}");
+        }
+    }
+
+    #[test]
     fn linear_covariates_are_named_and_not_also_binned() {
         let base = "[input]\ndevice = \"x\"\n[model]\n";
         let parse = |extra: &str| {

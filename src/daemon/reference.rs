@@ -395,3 +395,127 @@ fn raw_solution(
         (a.q_stu_icrs, a.covariance + common)
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(max_rigid_arcsec: f64) -> ReferenceCheck {
+        ReferenceCheck::new(
+            ReferenceCheckSettings {
+                allow: Vec::new(),
+                sigma_arcsec: 1.0,
+                max_rigid_arcsec,
+                max_rigid_step_arcsec: 0.5,
+            },
+            true,
+        )
+    }
+
+    /// The raw solution's covariance of a typical field: 1" across the boresight, 10" in roll.
+    fn p() -> Matrix3<f64> {
+        Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 100.0)) * ARCSEC * ARCSEC
+    }
+
+    fn arcsec(v: [f64; 3]) -> Vector3<f64> {
+        Vector3::from(v) * ARCSEC
+    }
+
+    fn judge(c: &mut ReferenceCheck, d: [f64; 3]) -> Verdict {
+        let limit = chi_square_quantile(3.0, REFERENCE_ALPHA);
+        c.judge_disagreement(arcsec(d), p(), limit)
+    }
+
+    #[test]
+    fn a_steady_offset_settles_then_is_learned_as_the_rigid_part() {
+        let mut c = check(300.0);
+        for k in 0..SETTLE_REFERENCES {
+            let d = [20.0 + 0.3 * f64::from(k % 3), -10.0, 60.0];
+            assert_eq!(judge(&mut c, d), Verdict::Hold, "reference {k}");
+        }
+        assert!(c.settled && c.settling == u64::from(SETTLE_REFERENCES));
+        for _ in 0..50 {
+            assert_eq!(judge(&mut c, [20.0, -10.0, 60.0]), Verdict::Learn);
+        }
+        let r = c.rigid_arcsec();
+        assert!(
+            (r[0] - 20.0).abs() < 0.5 && (r[1] + 10.0).abs() < 0.1 && (r[2] - 60.0).abs() < 0.1
+        );
+        assert_eq!(c.pauses, 0);
+    }
+
+    #[test]
+    fn a_jump_is_rejected_and_the_rigid_part_moves_at_most_its_step() {
+        let mut c = check(300.0);
+        for _ in 0..SETTLE_REFERENCES {
+            judge(&mut c, [0.0; 3]);
+        }
+        for k in 0..20 {
+            assert_eq!(
+                judge(&mut c, [30.0, 0.0, 0.0]),
+                Verdict::Reject("disagrees")
+            );
+            let moved = c.rigid_arcsec()[0];
+            assert!(
+                moved <= 0.5 * f64::from(k + 1) + 1e-9,
+                "{moved}\" after {k}"
+            );
+        }
+    }
+
+    #[test]
+    fn references_that_disagree_with_each_other_never_settle() {
+        let mut c = check(300.0);
+        let mut rejected = 0;
+        for k in 0..200 {
+            let s = if k % 2 == 0 { 40.0 } else { -40.0 };
+            match judge(&mut c, [s, -s, 0.0]) {
+                Verdict::Learn => panic!("learned at {k}"),
+                Verdict::Reject(_) => rejected += 1,
+                Verdict::Hold => {}
+            }
+        }
+        assert!(!c.settled && rejected >= 199);
+    }
+
+    #[test]
+    fn a_rigid_part_beyond_its_bound_pauses_learning_at_the_bound() {
+        let mut c = check(60.0);
+        for _ in 0..SETTLE_REFERENCES {
+            judge(&mut c, [0.0, 0.0, 100.0]);
+        }
+        assert_eq!(c.rigid_arcsec()[2], 60.0);
+        assert!(c.paused && c.pauses == 1);
+        for _ in 0..100 {
+            assert_eq!(
+                judge(&mut c, [0.0, 0.0, 100.0]),
+                Verdict::Reject("rigid_bound")
+            );
+        }
+        assert_eq!(c.rigid_arcsec()[2], 60.0);
+        // The feed comes back inside the bound: the rigid part follows it, learning resumes.
+        let mut learned = false;
+        for _ in 0..400 {
+            learned |= judge(&mut c, [0.0, 0.0, 40.0]) == Verdict::Learn;
+        }
+        assert!(learned && !c.paused && c.pauses == 1);
+        assert!(c.status().contains("pauses 1") && !c.status().contains("PAUSED"));
+    }
+
+    #[test]
+    fn only_an_allowed_source_is_admitted() {
+        let any_port = AllowedSource {
+            ip: "127.0.0.1".parse().unwrap(),
+            port: None,
+        };
+        let one_port = AllowedSource {
+            ip: "127.0.0.1".parse().unwrap(),
+            port: Some(4000),
+        };
+        let from = |s: &str| s.parse::<std::net::SocketAddr>().unwrap();
+        assert!(any_port.admits(from("127.0.0.1:5")));
+        assert!(!any_port.admits(from("127.0.0.2:5")));
+        assert!(one_port.admits(from("127.0.0.1:4000")));
+        assert!(!one_port.admits(from("127.0.0.1:4001")));
+    }
+}
