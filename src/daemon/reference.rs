@@ -135,7 +135,6 @@ pub(super) struct ReferenceCheck {
     /// References judged since it settled (the running mean's count).
     since_settled: u32,
     paused: bool,
-    pub checked_raw: u64,
     pub checked_corrected: u64,
     pub settling: u64,
     pub unverified: u64,
@@ -155,7 +154,6 @@ impl ReferenceCheck {
             settled: false,
             since_settled: SETTLE_REFERENCES,
             paused: false,
-            checked_raw: 0,
             checked_corrected: 0,
             settling: 0,
             unverified: 0,
@@ -197,7 +195,6 @@ impl ReferenceCheck {
         let p_ref = Matrix3::identity() * (self.settings.sigma_arcsec * ARCSEC).powi(2);
         let limit = chi_square_quantile(3.0, REFERENCE_ALPHA);
         if let Some((q_raw, p_raw)) = raw_solution(pipeline, exposure) {
-            self.checked_raw += 1;
             let d = error_vector(q_ref, &q_raw);
             return self.judge_disagreement(d, p_raw + p_ref, limit);
         }
@@ -293,20 +290,30 @@ impl ReferenceCheck {
         format!("x {x:.1}\" y {y:.1}\" roll {z:.1}\"")
     }
 
-    /// The status-line group.
+    /// The status-line group: the rigid part, the pause, and the counts that are not zero.
     pub fn status(&self) -> String {
         if !self.enabled {
             return String::new();
         }
+        let counts: Vec<String> = [
+            ("settling", self.settling),
+            ("unverified", self.unverified),
+            ("checked corrected", self.checked_corrected),
+            ("pauses", self.pauses),
+        ]
+        .iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect();
         format!(
-            " | rigid {}{} (checked raw {} corrected {}, settling {}, unverified {}, pauses {})",
+            " | rigid {}{}{}",
             self.describe(),
             if self.paused { " PAUSED at bound" } else { "" },
-            self.checked_raw,
-            self.checked_corrected,
-            self.settling,
-            self.unverified,
-            self.pauses
+            if counts.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", counts.join(", "))
+            }
         )
     }
 
