@@ -262,10 +262,16 @@ impl ReferenceCheck {
         }
     }
 
-    /// Hold the rigid part inside its bound; pause (and say so) while it presses on it.
+    /// Hold the rigid part inside its bound; pause (and say so) once it presses on it, and
+    /// resume once it is back two steps inside (so a noisy axis at the bound does not flap).
     fn bound(&mut self) {
         let max = self.settings.max_rigid_arcsec * ARCSEC;
-        let pressing = self.rigid.iter().any(|v| v.abs() >= max);
+        let resume = max - 2.0 * self.settings.max_rigid_step_arcsec * ARCSEC;
+        let pressing = if self.paused {
+            self.rigid.iter().any(|v| v.abs() > resume)
+        } else {
+            self.rigid.iter().any(|v| v.abs() >= max)
+        };
         for v in self.rigid.iter_mut() {
             *v = v.clamp(-max, max);
         }
