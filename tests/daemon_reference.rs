@@ -175,7 +175,7 @@ fn poisoned_run(
     sim_extra: &[&str],
     extra: &[&str],
 ) -> Run {
-    let dir = scratch(&format!("reference-{name}"));
+    let dir = scratch(&format!("reference-{name}-{exposures}"));
     let (link, truth, log) = (dir.join("stu0"), dir.join("truth.csv"), dir.join("log"));
     let inbound = UdpSocket::bind("127.0.0.1:0").unwrap();
     let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -265,10 +265,11 @@ fn last_status(log: &Path) -> String {
 /// What every run holds: the intruder was never heard.
 fn check_intruder(name: &str, run: &Run) {
     assert!(run.intruder_sent > 0, "{name}: the intruder sent nothing");
-    // Counted at the socket; a few may still be queued when the last status line was written.
+    // Counted at the socket. Under load the kernel drops some datagrams of both senders before
+    // the daemon reads them (the pty loses exposures then too); what arrives is all refused.
     let refused = run.rejected("not_allowed");
     assert!(
-        refused + 20 >= run.intruder_sent,
+        refused * 10 >= run.intruder_sent * 9,
         "{name}: {refused} of {} intruder datagrams counted not_allowed",
         run.intruder_sent
     );
