@@ -17,7 +17,7 @@ pub struct Score {
     /// Exposures in both the log and the truth.
     pub exposures: usize,
     pub valid: usize,
-    /// Valid attitudes whose error exceeds 120 arcsec (the count).
+    /// Valid attitudes whose error exceeds 120 arcsec.
     pub valid_beyond_120_arcsec: usize,
     /// Valid attitudes with `e^T P^-1 e > 25`.
     pub valid_mahalanobis_over_25: usize,
