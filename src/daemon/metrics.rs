@@ -94,6 +94,10 @@ pub struct Metrics<'a> {
     /// Estimates not emitted because they were not finite, by kind: `corrections` (the star
     /// dropped) and `attitudes` (sent as no solution).
     pub non_finite_estimates: Vec<(&'static str, u64)>,
+    /// The reference check's part of the status line and its metrics `(name, help, type,
+    /// value)` (empty unless learning is external).
+    pub reference_status: String,
+    pub reference_metrics: Vec<(&'static str, &'static str, &'static str, String)>,
 }
 
 fn reasons(list: &[(&str, u64)]) -> String {
@@ -106,7 +110,7 @@ fn reasons(list: &[(&str, u64)]) -> String {
 /// metrics endpoint has them all).
 pub fn status_line(m: &Metrics<'_>) -> String {
     let mut line = format!(
-        "link {} | exposures in {} out {} ({:.1}/s) | attitudes invalid [{}] | learned {}{} | samples rejected [{}] | sigma {} px | estimator {} | lattice installs {} age {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {} | checkpoints {} failed {}{} | residual RMS {} | latency p50 {} us p99 {} us",
+        "link {} | exposures in {} out {} ({:.1}/s) | attitudes invalid [{}] | learned {}{} | samples rejected [{}] | sigma {} px | estimator {} | lattice installs {} age {} | refresh jobs {} throttled {} | refs {} rejected [{}] unmatched {}{} | checkpoints {} failed {}{} | residual RMS {} | latency p50 {} us p99 {} us",
         if m.link_up { "up" } else { "down" },
         m.exposures_in,
         m.exposures_out,
@@ -125,6 +129,7 @@ pub fn status_line(m: &Metrics<'_>) -> String {
         m.references,
         reasons(&m.references_rejected),
         m.unmatched,
+        m.reference_status,
         m.checkpoints,
         m.checkpoint_failures,
         match m.replay_bytes {
@@ -264,6 +269,9 @@ pub fn render(m: &Metrics<'_>) -> String {
         "counter",
         m.garbage_bytes.to_string(),
     );
+    for (name, help, kind, value) in &m.reference_metrics {
+        gauge(name, help, kind, value.clone());
+    }
     let r = &m.relay;
     for (name, help, v) in [
         (

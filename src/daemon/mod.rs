@@ -21,6 +21,7 @@ pub mod input;
 pub mod metrics;
 pub mod output;
 pub(crate) mod ranking;
+mod reference;
 pub mod signals;
 mod telecommand;
 
@@ -30,7 +31,6 @@ use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::distortion::{Covariates, DistortionGrid};
-use crate::geometry::quat_from_wxyz;
 use crate::grnn::online::{
     EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn, RefreshLimit,
 };
@@ -52,7 +52,7 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use stu_protocols::ccsds::{decode_packet, Packet};
+use stu_protocols::ccsds::Packet;
 use thiserror::Error;
 use tokio::sync::{mpsc, watch};
 
@@ -548,6 +548,7 @@ fn initial_model(
                 loaded.model.sigma_px()
             );
             let mut model = loaded.model;
+            model.set_refresh_limit(tuner.jobs.clone());
             configure_live_model(settings, &mut model)?;
             let (choice, kept): (Vec<_>, Vec<_>) = loaded
                 .sections
@@ -685,6 +686,8 @@ fn resume_sections(pipeline: &mut Pipeline, tuner: &mut SigmaTuner, kept: &[chec
 fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
     let dimension = settings.model.scale.dimension();
     let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
+    // Bounded like the tuner's jobs from its first refresh (the prior map's).
+    model.set_refresh_limit(tuner.jobs.clone());
     configure_live_model(settings, &mut model)?;
     if let Some(prior) = &settings.model_file.prior_grid {
         let grid = DistortionGrid::read_csv(prior)?;
@@ -798,48 +801,6 @@ fn invalid_attitudes(c: &PipelineCounters) -> Vec<(&'static str, u64)> {
     .collect()
 }
 
-/// A reference attitude as received: exposure counter, its time tag, `q_stu_icrs`.
-type Reference = (u32, u64, UnitQuaternion<f64>);
-
-/// How far a reference quaternion's norm may be from 1 and still be normalised and used: a
-/// zero or garbage quaternion is rejected, not turned into some attitude.
-const REFERENCE_NORM_TOLERANCE: f64 = 1e-3;
-
-/// A reference datagram as usable, or why it is not (the reason names the status counter).
-fn parse_reference(datagram: &[u8]) -> Result<Reference, &'static str> {
-    match decode_packet(datagram) {
-        Ok((Packet::Reference(r), _)) => {
-            if !r.valid {
-                return Err("flagged_invalid");
-            }
-            let norm = r.q_stu_icrs.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if !(norm.is_finite() && (norm - 1.0).abs() <= REFERENCE_NORM_TOLERANCE) {
-                return Err("bad_quaternion");
-            }
-            Ok((r.counter, r.time_us, quat_from_wxyz(r.q_stu_icrs)))
-        }
-        Ok(_) => Err("not_reference"),
-        Err(_) => Err("undecodable"),
-    }
-}
-
-async fn reference_task(
-    socket: tokio::net::UdpSocket,
-    tx: mpsc::Sender<Result<Reference, &'static str>>,
-) {
-    let mut buf = vec![0u8; 2048];
-    loop {
-        let Ok((n, _)) = socket.recv_from(&mut buf).await else {
-            // A socket error (e.g. out of descriptors): wait instead of spinning.
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            continue;
-        };
-        if tx.send(parse_reference(&buf[..n])).await.is_err() {
-            return;
-        }
-    }
-}
-
 /// Most exposures kept waiting for their reference.
 const MAX_PENDING: usize = 4096;
 /// Most references kept waiting for their exposure.
@@ -899,17 +860,15 @@ pub async fn run_with_signals(
         Some(path) => Some(claim_checkpoint(path)?),
         None => None,
     };
-    let mut tuner = SigmaTuner::new(&settings, 0.0);
-    let (mut model, kept_sections) = initial_model(&settings, &tuner)?;
-    tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
     // Every refresh and background job is bounded by the job budget; shutdown cancels them.
     let jobs_cancel = Cancel::new();
-    let jobs = RefreshLimit {
+    let mut tuner = SigmaTuner::new(&settings, 0.0);
+    tuner.set_limit(RefreshLimit {
         cancel: jobs_cancel.clone(),
         time: job_budget(&settings),
-    };
-    model.set_refresh_limit(jobs.clone());
-    tuner.set_limit(jobs);
+    });
+    let (mut model, kept_sections) = initial_model(&settings, &tuner)?;
+    tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
     tuner.resumed(model.samples_learned());
     model.set_gauge(settings.gauge);
     model.refresh();
@@ -980,7 +939,11 @@ pub async fn run_with_signals(
         let socket = tokio::net::UdpSocket::bind(addr)
             .await
             .map_err(io_error(format!("learning.reference_listen {addr}")))?;
-        reference_task_handle = Some(tokio::spawn(reference_task(socket, ref_tx)));
+        reference_task_handle = Some(tokio::spawn(reference::reference_task(
+            socket,
+            settings.reference_check.allow.clone(),
+            ref_tx,
+        )));
     }
     let relay = Arc::new(RelayCounters::default());
     // Messages are relayed unchanged only between two UART links (ICD-UART section 5).
@@ -1036,6 +999,10 @@ pub async fn run_with_signals(
     let (mut exposures_out, mut references_received, mut unmatched, mut inline_dropped) =
         (0u64, 0u64, 0u64, 0u64);
     let mut references_rejected: BTreeMap<&'static str, u64> = BTreeMap::new();
+    let mut reference_check = reference::ReferenceCheck::new(
+        settings.reference_check.clone(),
+        source == LearningSource::External,
+    );
     let (mut messages_in, mut messages_dropped) = (0u64, 0u64);
     let (mut commands_to_tracker, mut commands_dropped) = (0u64, 0u64);
     let mut replay_bytes: Option<u64> = None;
@@ -1142,7 +1109,9 @@ pub async fn run_with_signals(
                         LearningSource::External => {
                             match early_refs.remove(&corrected.counter) {
                                 Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => {
-                                    learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
+                                    if reference_check.admit(&pipeline, &corrected, &q, &mut references_rejected) {
+                                        learn(&mut pipeline, &corrected, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
+                                    }
                                 }
                                 Some(_) => *references_rejected.entry("time_mismatch").or_default() += 1,
                                 None => {
@@ -1217,10 +1186,10 @@ pub async fn run_with_signals(
                 if let Some(index) = pending.iter().position(|(e, _)| e.counter == counter) {
                     if let Some((exposure, _)) = pending.remove(index) {
                         // Counter and time tag must both agree (a tracker reboot reuses counters).
-                        if same_time(time_us, exposure.time_us) {
-                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
-                        } else {
+                        if !same_time(time_us, exposure.time_us) {
                             *references_rejected.entry("time_mismatch").or_default() += 1;
+                        } else if reference_check.admit(&pipeline, &exposure, &q, &mut references_rejected) {
+                            learn(&mut pipeline, &exposure, Some(&q), &mut tuner, &mut learned_now, &mut refresher);
                         }
                     }
                 } else {
@@ -1347,6 +1316,8 @@ pub async fn run_with_signals(
                         telecommands: telecommands.as_ref().map(|t| t.metrics()).unwrap_or_default(),
                         telecommand_status: telecommands.as_ref().map(|t| t.status()).unwrap_or_default(),
                         non_finite_estimates: vec![("corrections", c.corrections_non_finite), ("attitudes", c.attitudes_non_finite)],
+                        reference_status: reference_check.status(),
+                        reference_metrics: reference_check.metrics(),
                         residual_rms_arcsec: rms,
                         latency_p50_us: percentile(&latencies, 0.5).as_micros() as u64,
                         latency_p99_us: percentile(&latencies, 0.99).as_micros() as u64,

@@ -17,7 +17,7 @@
 use super::super::{fresh_model, phase_model, SigmaTuner};
 use crate::checkpoint::{self, CheckpointError, Snapshot};
 use crate::config::Settings;
-use crate::grnn::online::OnlineGrnn;
+use crate::grnn::online::{OnlineGrnn, RefreshLimit};
 use crate::grnn::phase::PhaseModel;
 use std::collections::VecDeque;
 use std::net::SocketAddr;
@@ -164,6 +164,7 @@ impl Writes {
             });
         };
         let frozen = model.is_frozen();
+        let limit = model.refresh_limit().clone();
         let snapshot = Snapshot::of(model, sections);
         let samples = snapshot.samples_learned();
         let job = match kind {
@@ -178,7 +179,7 @@ impl Writes {
                 tokio::task::spawn_blocking(move || {
                     let backup = checkpoint::save_new(&backup_base(&path), &snapshot)
                         .map_err(|e: CheckpointError| e.to_string())?;
-                    let fresh = fresh(&settings, sigma_mode)
+                    let fresh = fresh(&settings, sigma_mode, limit)
                         .map_err(|e| format!("{} written, but {e}", backup.display()))?;
                     Ok((backup, Some(Box::new(fresh))))
                 })
@@ -278,10 +279,15 @@ fn backup_base(path: &Path) -> PathBuf {
 }
 
 /// A model that has learned nothing, its S-curve term and a tuner in `sigma_mode` (kept across
-/// a reset).
-fn fresh(settings: &Settings, sigma_mode: crate::config::SigmaMode) -> Result<Fresh, String> {
+/// a reset), bounded by the daemon's `limit` (its cancellation flag and job budget).
+fn fresh(
+    settings: &Settings,
+    sigma_mode: crate::config::SigmaMode,
+    limit: RefreshLimit,
+) -> Result<Fresh, String> {
     let mut tuner = SigmaTuner::new(settings, 0.0);
     tuner.mode = sigma_mode;
+    tuner.set_limit(limit);
     let mut model = fresh_model(settings, &tuner)
         .map_err(|e| format!("a fresh model could not be made: {e}"))?;
     model.set_gauge(settings.gauge);
