@@ -102,9 +102,11 @@ fn systemd_unit_flags_and_paths_match_the_binary_and_the_example_config() {
     }
 }
 
-/// Every metric name the endpoint serves (labelled families with a sample label each).
+/// Every metric name the endpoint serves (labelled families with a sample label each; the
+/// lattice age, which the daemon always has, given).
 fn served() -> BTreeSet<String> {
     let text = render(&Metrics {
+        lattice_age_s: Some(1.0),
         bad_frames: vec![("bad_crc", 1)],
         stars_dropped: vec![("gated", 1)],
         telecommands: vec![("accepted", 1)],
