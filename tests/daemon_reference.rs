@@ -2,7 +2,9 @@
 //! reference output and the daemon, which rotates each reference by a bias, random noise or a
 //! drift, while a second loopback socket (another program on the machine) sends copies of its
 //! own. Scored against the emulator's truth CSV: what is learned, what is flagged valid and how
-//! far the valid attitudes are from the truth under their own covariance.
+//! far the valid attitudes are from the truth under their own covariance. The housekeeping
+//! packets (APID 0x130) heard on the ground socket carry the rigid part the status line shows and
+//! the pause at the bound.
 //!
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
@@ -20,7 +22,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use stu_hil::geometry::quat_from_wxyz;
-use stu_protocols::ccsds::{decode_packet, encode_packet, Packet};
+use stu_protocols::ccsds::{
+    decode_packet, encode_packet, HousekeepingPacket, LearningMode, Packet,
+};
 
 /// What the proxy does to the reference of exposure `k`: the rotation (rad, STU frame) it
 /// applies, `q' = R(delta) q`.
@@ -112,11 +116,35 @@ fn spawn_proxy(
     (handle, sent)
 }
 
-/// One run's outcome: the score against the truth and what the last status line said.
+/// The ground: every housekeeping packet the daemon sends to `ground`, until `stop`.
+fn spawn_ground(
+    ground: UdpSocket,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<Vec<HousekeepingPacket>> {
+    std::thread::spawn(move || {
+        ground
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let (mut buf, mut packets) = ([0u8; 65_536], Vec::new());
+        let deadline = Instant::now() + Duration::from_secs(180);
+        while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+            if let Ok(n) = ground.recv(&mut buf) {
+                if let Ok((Packet::Housekeeping(h), _)) = decode_packet(&buf[..n]) {
+                    packets.push(h);
+                }
+            }
+        }
+        packets
+    })
+}
+
+/// One run's outcome: the score against the truth, what the last status line said and the
+/// housekeeping packets the ground heard.
 struct Run {
     score: Score,
     status: String,
     intruder_sent: u64,
+    housekeeping: Vec<HousekeepingPacket>,
 }
 
 impl Run {
@@ -148,17 +176,31 @@ impl Run {
             .sum()
     }
 
-    /// The rigid part the status line reports, arcsec (x, y, roll).
-    fn rigid_arcsec(&self) -> [f64; 3] {
+    /// The rigid part the status line reports, as written there (x, y, roll, arcsec).
+    fn rigid_text(&self) -> [String; 3] {
         let group = self.status.split("rigid x ").nth(1).unwrap_or_else(|| {
             panic!("no rigid part in the status line: {}", self.status);
         });
-        let mut v = [f64::NAN; 3];
+        let mut v: [String; 3] = Default::default();
         for (slot, part) in v.iter_mut().zip(group.split('"').take(3)) {
-            let number = part.rsplit(' ').next().unwrap_or("");
-            *slot = number.parse().unwrap_or(f64::NAN);
+            *slot = part.rsplit(' ').next().unwrap_or("").to_string();
         }
         v
+    }
+
+    /// The rigid part the status line reports, arcsec (x, y, roll).
+    fn rigid_arcsec(&self) -> [f64; 3] {
+        self.rigid_text().map(|t| t.parse().unwrap_or(f64::NAN))
+    }
+
+    /// The status line's `refs N`.
+    fn references(&self) -> u64 {
+        self.status
+            .split("| refs ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no refs count in the status line: {}", self.status))
     }
 
     fn paused(&self) -> bool {
@@ -181,6 +223,8 @@ fn poisoned_run(
     let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
     let proxy_addr = inbound.local_addr().unwrap();
     let daemon_port = free_port();
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let ground_addr = ground.local_addr().unwrap();
     let count = exposures.to_string();
     let ref_port = proxy_addr.port().to_string();
     let mut args = vec![
@@ -201,6 +245,8 @@ fn poisoned_run(
     ];
     args.extend_from_slice(sim_extra);
     let stop = Arc::new(AtomicBool::new(false));
+    let heard = Arc::new(AtomicBool::new(false));
+    let listener = spawn_ground(ground, heard.clone());
     let (proxy, intruder_sent) = spawn_proxy(
         inbound,
         intruder,
@@ -221,7 +267,7 @@ fn poisoned_run(
         "--reference-listen".into(),
         format!("127.0.0.1:{daemon_port}"),
         "--udp".into(),
-        "127.0.0.1:9".into(),
+        ground_addr.to_string(),
         "--log-dir".into(),
         dir.display().to_string(),
         "--no-checkpoint".into(),
@@ -236,12 +282,14 @@ fn poisoned_run(
         .log(&log, "info")
         .spawn();
     assert!(sim.wait(Duration::from_secs(60)), "{name}: stu-sim");
-    // Two status lines after the last exposure.
-    std::thread::sleep(Duration::from_millis(1200));
+    // Two status lines and two housekeeping packets after the last exposure.
+    std::thread::sleep(Duration::from_millis(2200));
     stop.store(true, Ordering::Relaxed);
     proxy.join().unwrap();
     daemon.signal(libc::SIGTERM);
     assert!(daemon.wait(Duration::from_secs(20)), "{name}: SIGTERM");
+    heard.store(true, Ordering::Relaxed);
+    let housekeeping = listener.join().unwrap();
     let status = last_status(&log);
     let score = score(&truth, &dir.join("corrected_attitude.csv"));
     eprintln!("{name}: {score:?}\n{name}: {status}");
@@ -249,7 +297,9 @@ fn poisoned_run(
         score,
         status,
         intruder_sent: intruder_sent.load(Ordering::Relaxed),
+        housekeeping,
     };
+    check_housekeeping(name, &run);
     let _ = std::fs::remove_dir_all(&dir);
     run
 }
@@ -272,6 +322,60 @@ fn check_intruder(name: &str, run: &Run) {
         refused * 10 >= run.intruder_sent * 9,
         "{name}: {refused} of {} intruder datagrams counted not_allowed",
         run.intruder_sent
+    );
+}
+
+/// What every run's housekeeping holds: one packet a second; the reference check active; counts
+/// that never decrease; and the last packet (sent after the last reference, like the last status
+/// line) says what the status line says: the rigid part to its last digit, the pause and the
+/// references received.
+fn check_housekeeping(name: &str, run: &Run) {
+    let hk = &run.housekeeping;
+    assert!(hk.len() >= 3, "{name}: {} housekeeping packets", hk.len());
+    for h in hk {
+        assert!(
+            h.reference_check && h.mode == LearningMode::External,
+            "{name}: {h:?}"
+        );
+        assert!(
+            h.rigid_arcsec.iter().all(|v| v.is_finite()),
+            "{name}: {h:?}"
+        );
+    }
+    for w in hk.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        assert!(
+            b.references_received >= a.references_received
+                && b.references_rejected >= a.references_rejected
+                && b.lattice_installs >= a.lattice_installs
+                && b.jobs_cancelled >= a.jobs_cancelled,
+            "{name}: housekeeping counts went back: {a:?} then {b:?}"
+        );
+    }
+    let last = hk.last().unwrap();
+    let text = last.rigid_arcsec.map(|v| format!("{v:.1}"));
+    assert_eq!(
+        text,
+        run.rigid_text(),
+        "{name}: housekeeping rigid part {:?} vs the status line {}",
+        last.rigid_arcsec,
+        run.status
+    );
+    assert_eq!(
+        last.reference_paused,
+        run.paused(),
+        "{name}: {}",
+        run.status
+    );
+    assert_eq!(
+        last.references_received,
+        run.references(),
+        "{name}: {}",
+        run.status
+    );
+    assert!(
+        last.references_received > 0 && last.lattice_installs > 0,
+        "{name}: {last:?}"
     );
 }
 
@@ -356,6 +460,17 @@ fn bounded(name: &str, poison: Poison, exposures: u64) {
         rigid.iter().all(|v| v.abs() <= 60.0 + 1e-6) && rigid.iter().any(|v| v.abs() >= 59.9),
         "{name}: rigid part {rigid:?} not stopped at the bound"
     );
+    // The bias and the drift both turn about +x: the rigid part stops at +60" on x, and every
+    // housekeeping packet says paused exactly when some axis stands at the bound.
+    let last = run.housekeeping.last().unwrap();
+    assert!(
+        (last.rigid_arcsec[0] - 60.0).abs() < 1e-9,
+        "{name}: {last:?}"
+    );
+    for h in &run.housekeeping {
+        let at_bound = h.rigid_arcsec.iter().any(|v| v.abs() >= 60.0 - 1e-9);
+        assert_eq!(h.reference_paused, at_bound, "{name}: {h:?}");
+    }
     let beyond = beyond_bound(&run.score, 60.0);
     assert_eq!(
         beyond, 0,

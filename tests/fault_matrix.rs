@@ -84,7 +84,7 @@ fn check_csv(path: &Path, out: &mut Outcome) {
     }
 }
 
-/// Every number of an attitude or centroid packet must be finite.
+/// Every number of an attitude, centroid or housekeeping packet must be finite.
 fn check_packet(bytes: &[u8], out: &mut Outcome) {
     let numbers: Vec<f64> = match decode_packet(bytes) {
         Ok((Packet::AttitudeV2(a), _)) => a
@@ -102,6 +102,12 @@ fn check_packet(bytes: &[u8], out: &mut Outcome) {
             .chain(&a.q_body_icrs)
             .copied()
             .chain([a.residual_rms_arcsec])
+            .collect(),
+        Ok((Packet::Housekeeping(h), _)) => h
+            .rigid_arcsec
+            .iter()
+            .copied()
+            .chain([h.lattice_age_s])
             .collect(),
         Ok((Packet::Centroids(c), _)) => c
             .stars

@@ -18,6 +18,8 @@ pub const APID_ATTITUDE_V2: u16 = 0x102;
 pub const APID_CENTROIDS: u16 = 0x101;
 /// APID of the reference-attitude packet, the daemon's input (ICD-OUT §3.3).
 pub const APID_REFERENCE: u16 = 0x110;
+/// APID of the once-a-second housekeeping packet (ICD-OUT §3.5).
+pub const APID_HOUSEKEEPING: u16 = 0x130;
 /// Primary header length.
 pub const PRIMARY_HEADER_LEN: usize = 6;
 /// Secondary header (CUC) length: P-field, 4 coarse and 3 fine octets (ICD-OUT §2.2).
@@ -39,6 +41,7 @@ const ATTITUDE_LEN: usize = 88;
 const ATTITUDE_V2_LEN: usize = 148;
 const CENTROID_LEN: usize = 36;
 const REFERENCE_LEN: usize = 37;
+const HOUSEKEEPING_LEN: usize = 68;
 
 /// How the daemon currently learns (ICD-OUT §3.1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -243,6 +246,33 @@ pub struct ReferenceAttitudePacket {
     pub q_stu_icrs: [f64; 4],
 }
 
+/// The daemon's state once a second: the rigid part learned from the reference, the reference
+/// counts and the served lattices (ICD-OUT §3.5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HousekeepingPacket {
+    /// Time tag of the last exposure forwarded (0 before the first), us.
+    pub time_us: u64,
+    /// Whether the reference check is active (external learning): flags bit 0.
+    pub reference_check: bool,
+    /// Whether learning from the reference is paused at its bound: flags bit 1 (only with
+    /// `reference_check`).
+    pub reference_paused: bool,
+    /// Learning mode.
+    pub mode: LearningMode,
+    /// Learned rigid part, arcsec: rotation about STU x, about y, roll (0 when inactive).
+    pub rigid_arcsec: [f64; 3],
+    /// Reference attitudes received and readable since start.
+    pub references_received: u64,
+    /// References rejected since start, every reason.
+    pub references_rejected: u64,
+    /// Time since the served lattices were last installed, s.
+    pub lattice_age_s: f64,
+    /// Lattice installs since start.
+    pub lattice_installs: u64,
+    /// Background jobs stopped by their budget or cancelled since start, every kind.
+    pub jobs_cancelled: u64,
+}
+
 /// Any packet of ICD-OUT.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Packet {
@@ -254,6 +284,8 @@ pub enum Packet {
     Centroids(CentroidsPacket),
     /// APID [`APID_REFERENCE`].
     Reference(ReferenceAttitudePacket),
+    /// APID [`APID_HOUSEKEEPING`].
+    Housekeeping(HousekeepingPacket),
 }
 
 impl Packet {
@@ -264,6 +296,7 @@ impl Packet {
             Self::AttitudeV2(_) => APID_ATTITUDE_V2,
             Self::Centroids(_) => APID_CENTROIDS,
             Self::Reference(_) => APID_REFERENCE,
+            Self::Housekeeping(_) => APID_HOUSEKEEPING,
         }
     }
 
@@ -273,6 +306,7 @@ impl Packet {
             Self::AttitudeV2(p) => p.time_us,
             Self::Centroids(p) => p.time_us,
             Self::Reference(p) => p.time_us,
+            Self::Housekeeping(p) => p.time_us,
         }
     }
 }
@@ -401,6 +435,18 @@ fn user_data(p: &Packet, out: &mut Vec<u8>) -> Result<(), EncodeError> {
             out.push(u8::from(r.valid));
             put_f64s(out, &r.q_stu_icrs);
         }
+        Packet::Housekeeping(h) => {
+            // ICD-OUT §3.5.
+            out.push(u8::from(h.reference_check) | (u8::from(h.reference_paused) << 1));
+            out.push(h.mode.code());
+            out.extend_from_slice(&0u16.to_be_bytes()); // reserved
+            put_f64s(out, &h.rigid_arcsec);
+            out.extend_from_slice(&h.references_received.to_be_bytes());
+            out.extend_from_slice(&h.references_rejected.to_be_bytes());
+            put_f64s(out, &[h.lattice_age_s]);
+            out.extend_from_slice(&h.lattice_installs.to_be_bytes());
+            out.extend_from_slice(&h.jobs_cancelled.to_be_bytes());
+        }
     }
     Ok(())
 }
@@ -458,6 +504,7 @@ pub struct CcsdsEncoder {
     attitude_v2: u16,
     centroids: u16,
     reference: u16,
+    housekeeping: u16,
 }
 
 impl CcsdsEncoder {
@@ -474,6 +521,7 @@ impl CcsdsEncoder {
             Packet::AttitudeV2(_) => &mut self.attitude_v2,
             Packet::Centroids(_) => &mut self.centroids,
             Packet::Reference(_) => &mut self.reference,
+            Packet::Housekeeping(_) => &mut self.housekeeping,
         };
         let seq = *ctr;
         encode_packet(packet, seq, out)?;
@@ -560,6 +608,46 @@ fn decode_attitude_v2(r: &mut Reader<'_>, time_us: u64) -> Result<AttitudeV2Pack
         sigma_arcsec,
         correlations,
         statistic,
+    })
+}
+
+/// User data of APID 0x130 (ICD-OUT §3.5) with the receiver checks of §4.
+fn decode_housekeeping(r: &mut Reader<'_>, time_us: u64) -> Result<HousekeepingPacket, CcsdsError> {
+    let short = CcsdsError::TooShort {
+        found: r.remaining(),
+        expected: HOUSEKEEPING_LEN,
+    };
+    let flags = r.u8().ok_or(short)?;
+    if flags & !0b11 != 0 {
+        return Err(CcsdsError::InvalidField("housekeeping flags"));
+    }
+    if flags == 0b10 {
+        return Err(CcsdsError::InvalidField(
+            "reference paused without the reference check",
+        ));
+    }
+    let mode = LearningMode::from_code(r.u8().ok_or(short)?)
+        .ok_or(CcsdsError::InvalidField("learning mode"))?;
+    if r.uint(2).ok_or(short)? != 0 {
+        return Err(CcsdsError::InvalidField("reserved bytes"));
+    }
+    let rigid_arcsec = f64x3(r).ok_or(short)?;
+    let references_received = r.uint(8).ok_or(short)?;
+    let references_rejected = r.uint(8).ok_or(short)?;
+    let lattice_age_s = r.f64().ok_or(short)?;
+    let lattice_installs = r.uint(8).ok_or(short)?;
+    let jobs_cancelled = r.uint(8).ok_or(short)?;
+    Ok(HousekeepingPacket {
+        time_us,
+        reference_check: flags & 1 != 0,
+        reference_paused: flags & 2 != 0,
+        mode,
+        rigid_arcsec,
+        references_received,
+        references_rejected,
+        lattice_age_s,
+        lattice_installs,
+        jobs_cancelled,
     })
 }
 
@@ -706,6 +794,12 @@ pub fn decode_packet(bytes: &[u8]) -> Result<(Packet, PacketInfo), CcsdsError> {
                 valid: flags & 1 != 0,
                 q_stu_icrs,
             })
+        }
+        APID_HOUSEKEEPING => {
+            if n != HOUSEKEEPING_LEN {
+                return Err(mismatch(HOUSEKEEPING_LEN));
+            }
+            Packet::Housekeeping(decode_housekeeping(&mut r, time_us)?)
         }
         other => return Err(CcsdsError::UnknownApid(other)),
     };

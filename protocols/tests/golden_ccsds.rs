@@ -7,7 +7,8 @@ use common::{f, hex, load, quat, u};
 use serde_json::Value;
 use stu_protocols::ccsds::{
     decode_packet, encode_packet, AttitudePacket, AttitudeV2Packet, CcsdsError, CentroidsPacket,
-    CorrectedStar, LearningMode, Packet, ReferenceAttitudePacket, ValidityReason,
+    CorrectedStar, HousekeepingPacket, LearningMode, Packet, ReferenceAttitudePacket,
+    ValidityReason,
 };
 
 fn mode(s: &str) -> LearningMode {
@@ -92,6 +93,18 @@ fn packet(v: &Value) -> Packet {
             valid: b("valid"),
             q_stu_icrs: quat(&v["q_stu_icrs"]),
         }),
+        "housekeeping" => Packet::Housekeeping(HousekeepingPacket {
+            time_us: u(&v["time_us"]),
+            reference_check: b("reference_check"),
+            reference_paused: b("reference_paused"),
+            mode: mode(v["mode"].as_str().expect("mode")),
+            rigid_arcsec: f3(&v["rigid_arcsec"]),
+            references_received: u(&v["references_received"]),
+            references_rejected: u(&v["references_rejected"]),
+            lattice_age_s: f(&v["lattice_age_s"]),
+            lattice_installs: u(&v["lattice_installs"]),
+            jobs_cancelled: u(&v["jobs_cancelled"]),
+        }),
         other => panic!("type {other}"),
     }
 }
@@ -139,6 +152,29 @@ fn every_ccsds_vector() {
         v2_rejections >= 6,
         "{v2_rejections} rejection cases for APID 0x102"
     );
+    // APID 0x130 (§3.5): active, paused and inactive packets, and each receiver check.
+    let named = |prefix: &str, error: bool| {
+        cases
+            .iter()
+            .filter(|c| c["name"].as_str().is_some_and(|n| n.starts_with(prefix)))
+            .filter(|c| c.get("error").is_some() == error)
+            .count()
+    };
+    assert!(named("housekeeping", false) >= 3 && named("housekeeping", true) >= 5);
+    let flags: Vec<(bool, bool)> = cases
+        .iter()
+        .filter(|c| c["packet"]["type"] == "housekeeping")
+        .map(|c| {
+            let p = &c["packet"];
+            (p["reference_check"] == true, p["reference_paused"] == true)
+        })
+        .collect();
+    for want in [(true, false), (true, true), (false, false)] {
+        assert!(
+            flags.contains(&want),
+            "no housekeeping case with flags {want:?}"
+        );
+    }
     for case in cases {
         let name = case["name"].as_str().unwrap_or("?");
         let bytes = hex(&case["hex"]);
@@ -152,6 +188,10 @@ fn every_ccsds_vector() {
                 if let Packet::AttitudeV2(a) = &p {
                     assert_eq!(info.len, 6 + 8 + 148 + 2, "{name}");
                     assert_eq!(bytes[14 + 4] & 1 == 1, a.valid(), "{name}: flag vs reason");
+                }
+                if let Packet::Housekeeping(h) = &p {
+                    assert_eq!(info.len, 6 + 8 + 68 + 2, "{name}");
+                    assert_eq!(bytes[14] & 0b10 != 0, h.reference_paused, "{name}: flags");
                 }
                 let mut out = Vec::new();
                 encode_packet(&p, info.seq_count, &mut out).expect("encodable");

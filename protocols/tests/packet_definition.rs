@@ -8,7 +8,7 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use stu_protocols::ccsds::{
     self, decode_packet, encode_packet, AttitudePacket, CcsdsError, CentroidsPacket, CorrectedStar,
-    LearningMode, Packet, ReferenceAttitudePacket, CRC16,
+    HousekeepingPacket, LearningMode, Packet, ReferenceAttitudePacket, CRC16,
 };
 use stu_protocols::telecommand::{
     decode_ack, decode_telecommand, encode_ack, encode_telecommand, SigmaRequest, TcAck, TcHeader,
@@ -218,6 +218,7 @@ fn apids_and_lengths_match_the_rust_constants() {
         ("centroids", ccsds::APID_CENTROIDS),
         ("reference", ccsds::APID_REFERENCE),
         ("tc_ack", APID_TC_ACK),
+        ("housekeeping", ccsds::APID_HOUSEKEEPING),
     ] {
         assert_eq!(telemetry(&def, name)["apid"], apid, "{name}");
     }
@@ -334,6 +335,53 @@ fn reference_fields_sit_where_the_encoder_puts_them() {
     );
     let built = frame_tm(&def, 0x110, r.time_us, &build_user(p, &fields, &expected));
     assert_eq!(decode_packet(&built).unwrap().0, Packet::Reference(r));
+}
+
+#[test]
+fn housekeeping_fields_sit_where_the_encoder_puts_them() {
+    let def = definition();
+    let p = telemetry(&def, "housekeeping");
+    let fields = flat_fields(&p["fields"], 0);
+    for (active, paused) in [(true, true), (true, false), (false, false)] {
+        let h = HousekeepingPacket {
+            time_us: 31_000_000,
+            reference_check: active,
+            reference_paused: paused,
+            mode: LearningMode::Bootstrap,
+            rigid_arcsec: [1.5, -2.25, 59.875],
+            references_received: 0x0102_0304_0506_0708,
+            references_rejected: 0x1112_1314_1516_1718,
+            lattice_age_s: 0.8125,
+            lattice_installs: 0x2122_2324_2526_2728,
+            jobs_cancelled: 0x3132_3334_3536_3738,
+        };
+        let expected = exp(&[
+            ("reference_check", Val::U(active.into())),
+            ("reference_learning", Val::U(paused.into())),
+            ("learning_mode", Val::U(3)),
+            ("reserved", Val::U(0)),
+            ("rigid_x", Val::F(1.5)),
+            ("rigid_y", Val::F(-2.25)),
+            ("rigid_roll", Val::F(59.875)),
+            ("references_received", Val::U(0x0102_0304_0506_0708)),
+            ("references_rejected", Val::U(0x1112_1314_1516_1718)),
+            ("lattice_age", Val::F(0.8125)),
+            ("lattice_installs", Val::U(0x2122_2324_2526_2728)),
+            ("jobs_cancelled", Val::U(0x3132_3334_3536_3738)),
+        ]);
+        let mut bytes = Vec::new();
+        encode_packet(&Packet::Housekeeping(h), 4, &mut bytes).unwrap();
+        let user = user_data(&bytes, TM_HEADER);
+        assert_eq!(user.len() as u64, p["user_data_len"].as_u64().unwrap());
+        assert_fields("housekeeping", &fields, user, &expected);
+        let built = frame_tm(
+            &def,
+            ccsds::APID_HOUSEKEEPING,
+            h.time_us,
+            &build_user(p, &fields, &expected),
+        );
+        assert_eq!(decode_packet(&built).unwrap().0, Packet::Housekeeping(h));
+    }
 }
 
 #[test]

@@ -622,6 +622,7 @@ def slcan_vectors():
 # ICD-OUT: CCSDS Space Packets.
 
 APID_ATTITUDE, APID_ATTITUDE_V2, APID_CENTROIDS, APID_REFERENCE = 0x100, 0x102, 0x101, 0x110
+APID_HOUSEKEEPING = 0x130
 REASONS = {"valid": 0, "too_few_stars": 1, "residual_test_failed": 2,
            "inconsistent_identification": 3, "no_solution": 4, "poorly_conditioned": 5}
 
@@ -769,7 +770,56 @@ def ccsds_vectors():
         space_packet(APID_ATTITUDE_V2, 0, 0, att_user(att)), {"error": "length_mismatch"})
     add("attitude_v1_v2_length", "APID 0x100 with 148 bytes of version-2 user data.",
         space_packet(APID_ATTITUDE, 0, 0, att2_user(v2)), {"error": "length_mismatch"})
+    housekeeping_vectors(add, modes)
     return {"spec": "icd-output.md", "cases": cases}
+
+def housekeeping_vectors(add, modes):
+    """ICD-OUT §3.5: APID 0x130, 68 bytes: flags (bit 0 reference check active, bit 1 paused at
+    the bound, only with bit 0), learning mode, reserved u16, rigid part x, y, roll (f64 arcsec),
+    references received and rejected (u64), lattice age (f64 s), installs and jobs cancelled
+    (u64)."""
+    def hk_user(h, flags=None, mode=None, reserved=0):
+        f = (int(h["reference_check"]) | (int(h["reference_paused"]) << 1)) if flags is None \
+            else flags
+        u = (struct.pack(">BBH", f, modes[h["mode"]] if mode is None else mode, reserved)
+             + struct.pack(">3d", *h["rigid_arcsec"])
+             + struct.pack(">QQ", h["references_received"], h["references_rejected"])
+             + struct.pack(">dQQ", h["lattice_age_s"], h["lattice_installs"],
+                           h["jobs_cancelled"]))
+        assert len(u) == 68
+        return u
+    hk = {"type": "housekeeping", "time_us": 9_000_000_250, "reference_check": True,
+          "reference_paused": False, "mode": "external", "rigid_arcsec": [12.25, -3.5, 57.125],
+          "references_received": 1_500, "references_rejected": 7, "lattice_age_s": 0.375,
+          "lattice_installs": 42, "jobs_cancelled": 1}
+    add("housekeeping", "Housekeeping, external learning, reference check active, not paused.",
+        space_packet(APID_HOUSEKEEPING, 0, hk["time_us"], hk_user(hk)),
+        {"apid": APID_HOUSEKEEPING, "seq_count": 0, "packet": hk})
+    paused = dict(hk, reference_paused=True, rigid_arcsec=[60.0, -0.5, 1.0],
+                  references_rejected=2**40 + 3, jobs_cancelled=0)
+    add("housekeeping_paused", "Learning from the reference paused at a 60 arcsec bound.",
+        space_packet(APID_HOUSEKEEPING, 1, hk["time_us"], hk_user(paused)),
+        {"apid": APID_HOUSEKEEPING, "seq_count": 1, "packet": paused})
+    off = dict(hk, time_us=0, reference_check=False, mode="self_solution",
+               rigid_arcsec=[0.0] * 3, references_received=0, references_rejected=0,
+               lattice_age_s=3601.5, lattice_installs=0)
+    add("housekeeping_inactive", "Self learning: no reference check, rigid part 0, before the "
+        "first exposure (time 0), sequence count 16383.",
+        space_packet(APID_HOUSEKEEPING, 16383, 0, hk_user(off)),
+        {"apid": APID_HOUSEKEEPING, "seq_count": 16383, "packet": off})
+    add("housekeeping_paused_inactive", "Flags bit 1 (paused) without bit 0 (active).",
+        space_packet(APID_HOUSEKEEPING, 0, 0, hk_user(hk, flags=0b10)),
+        {"error": "invalid_field"})
+    add("housekeeping_reserved_flag", "Flags bit 2 set.",
+        space_packet(APID_HOUSEKEEPING, 0, 0, hk_user(hk, flags=0b101)),
+        {"error": "invalid_field"})
+    add("housekeeping_reserved", "Reserved bytes 2-3 nonzero.",
+        space_packet(APID_HOUSEKEEPING, 0, 0, hk_user(hk, reserved=0x0100)),
+        {"error": "invalid_field"})
+    add("housekeeping_invalid_mode", "Learning mode 4.",
+        space_packet(APID_HOUSEKEEPING, 0, 0, hk_user(hk, mode=4)), {"error": "invalid_field"})
+    add("housekeeping_length", "APID 0x130 one byte short of its layout.",
+        space_packet(APID_HOUSEKEEPING, 0, 0, hk_user(hk)[:-1]), {"error": "length_mismatch"})
 
 def main():
     for name, fn in [("uart", uart_vectors), ("can", can_vectors), ("slcan", slcan_vectors),

@@ -1027,6 +1027,7 @@ pub async fn run_with_signals(
     let mut residuals_arcsec: Vec<f64> = Vec::new();
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut housekeeping_due = output::EverySecond::new(Instant::now());
     let mut last_status = Instant::now();
     let mut last_refresh = Instant::now();
     // When the served lattices were last installed, on the loop or by a job (the installs
@@ -1251,7 +1252,8 @@ pub async fn run_with_signals(
                 }
                 let status_due = settings.status_every_s > 0.0
                     && now.duration_since(last_status).as_secs_f64() >= settings.status_every_s;
-                if metrics_task.is_some() || status_due {
+                let housekeeping = housekeeping_due.due(now);
+                if metrics_task.is_some() || status_due || housekeeping {
                     let c = pipeline.counters();
                     let interval = now.duration_since(last_status).as_secs_f64();
                     latencies.sort_unstable();
@@ -1329,6 +1331,10 @@ pub async fn run_with_signals(
                     }
                     if status_due {
                         tracing::info!("status: {}", metrics::status_line(&view));
+                    }
+                    if housekeeping {
+                        let packet = output::housekeeping_packet(&view, &reference_check, source, last_time_us);
+                        udp.send(&Packet::Housekeeping(packet)).await;
                     }
                 }
                 if status_due {

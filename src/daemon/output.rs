@@ -1,4 +1,5 @@
-//! Forwarders: CCSDS Space Packets over UDP (ICD-OUT), inline re-emission of corrected
+//! Forwarders: CCSDS Space Packets over UDP (ICD-OUT, the once-a-second housekeeping packet
+//! included), inline re-emission of corrected
 //! exposures in the tracker's own protocol on a second serial port, and the corrected CSV log
 //! (`protocols/csv-formats.md` section 6).
 //!
@@ -7,6 +8,8 @@
 //! counted. The inline UART output relays non-exposure messages in both directions unchanged
 //! (ICD-UART section 5, ICD-TM section 1).
 
+use super::metrics::Metrics;
+use super::reference::ReferenceCheck;
 use crate::attitude::Reason;
 use crate::config::SerialSettings;
 use crate::geometry::quat_to_wxyz;
@@ -17,10 +20,10 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use stu_protocols::ccsds::{
-    self, AttitudePacket, AttitudeV2Packet, CcsdsEncoder, CentroidsPacket, LearningMode, Packet,
-    ValidityReason,
+    self, AttitudePacket, AttitudeV2Packet, CcsdsEncoder, CentroidsPacket, HousekeepingPacket,
+    LearningMode, Packet, ValidityReason,
 };
 use stu_protocols::slcan::SlcanCanEncoder;
 use stu_protocols::uart::UartEncoder;
@@ -113,6 +116,59 @@ pub fn attitude_packet(v2: &AttitudeV2Packet) -> AttitudePacket {
         samples_learned: v2.samples_learned,
         frozen: v2.frozen,
         mode: v2.mode,
+    }
+}
+
+/// The housekeeping packet (ICD-OUT section 3.5): the rigid part and pause of `reference` (0 and
+/// clear when the reference check is not active), and the counts of the metrics view `m`, with
+/// the time tag `time_us` of the last exposure forwarded.
+pub(super) fn housekeeping_packet(
+    m: &Metrics<'_>,
+    reference: &ReferenceCheck,
+    source: LearningSource,
+    time_us: u64,
+) -> HousekeepingPacket {
+    let active = reference.active();
+    HousekeepingPacket {
+        time_us,
+        reference_check: active,
+        reference_paused: active && reference.paused(),
+        mode: wire_mode(source),
+        rigid_arcsec: if active {
+            reference.rigid_arcsec()
+        } else {
+            [0.0; 3]
+        },
+        references_received: m.references,
+        references_rejected: m.references_rejected.iter().map(|(_, n)| n).sum(),
+        lattice_age_s: m.lattice_age_s.unwrap_or(0.0),
+        lattice_installs: m.lattice_installs,
+        jobs_cancelled: m.jobs_cancelled.iter().map(|(_, n)| n).sum(),
+    }
+}
+
+/// When the housekeeping packet is due: on the first call at or after each full second since
+/// `start` (ICD-OUT section 3.5); seconds missed while the loop was busy are not made up.
+pub struct EverySecond {
+    next: Instant,
+}
+
+impl EverySecond {
+    pub fn new(start: Instant) -> Self {
+        Self {
+            next: start + Duration::from_secs(1),
+        }
+    }
+
+    /// Whether a packet is due at `now` (then the next one is the next full second).
+    pub fn due(&mut self, now: Instant) -> bool {
+        if now < self.next {
+            return false;
+        }
+        while self.next <= now {
+            self.next += Duration::from_secs(1);
+        }
+        true
     }
 }
 
@@ -796,5 +852,50 @@ mod tests {
         assert!(valid.valid() && attitude_packet(&valid).valid);
         let identity = UnitQuaternion::<f64>::identity();
         assert!(crate::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity) < 1e-9);
+    }
+
+    #[test]
+    fn housekeeping_sums_the_counts_and_zeroes_an_inactive_reference_check() {
+        let settings = crate::config::ReferenceCheckSettings {
+            allow: Vec::new(),
+            sigma_arcsec: 1.0,
+            max_rigid_arcsec: 60.0,
+            max_rigid_step_arcsec: 0.5,
+        };
+        let m = Metrics {
+            references: 12,
+            references_rejected: vec![("not_allowed", 3), ("disagrees", 4)],
+            lattice_age_s: Some(0.25),
+            lattice_installs: 9,
+            jobs_cancelled: vec![("refresh", 1), ("search", 2), ("scales", 0)],
+            ..Default::default()
+        };
+        for active in [false, true] {
+            let check = ReferenceCheck::new(settings.clone(), active);
+            let h = housekeeping_packet(&m, &check, LearningSource::External, 77);
+            assert_eq!(h.reference_check, active);
+            assert!(!h.reference_paused);
+            assert_eq!(h.rigid_arcsec, [0.0; 3]);
+            assert_eq!((h.references_received, h.references_rejected), (12, 7));
+            assert_eq!((h.lattice_installs, h.jobs_cancelled), (9, 3));
+            assert_eq!((h.lattice_age_s, h.time_us), (0.25, 77));
+            assert_eq!(h.mode, LearningMode::External);
+        }
+    }
+
+    #[test]
+    fn housekeeping_is_due_once_after_each_full_second() {
+        let start = Instant::now();
+        let mut every = EverySecond::new(start);
+        let at = |ms: u64| start + Duration::from_millis(ms);
+        let due: Vec<u64> = (0..=35)
+            .map(|t| t * 100)
+            .filter(|&ms| every.due(at(ms)))
+            .collect();
+        assert_eq!(due, [1000, 2000, 3000]);
+        // A loop stalled for 2.5 s sends one packet, then keeps to the full seconds.
+        assert!(every.due(at(6_500)));
+        assert!(!every.due(at(6_900)));
+        assert!(every.due(at(7_000)));
     }
 }

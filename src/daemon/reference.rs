@@ -161,6 +161,16 @@ impl ReferenceCheck {
         }
     }
 
+    /// Whether references are judged (external learning).
+    pub fn active(&self) -> bool {
+        self.enabled
+    }
+
+    /// Whether learning from the reference is paused at `learning.max_rigid_arcsec`.
+    pub fn paused(&self) -> bool {
+        self.paused
+    }
+
     /// The learned rigid part, arcsec: rotation about x, about y, roll.
     pub fn rigid_arcsec(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| self.rigid[i] / ARCSEC)

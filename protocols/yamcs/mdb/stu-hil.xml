@@ -1196,6 +1196,202 @@
     </TelemetryMetaData>
     <CommandMetaData/>
   </SpaceSystem>
+  <SpaceSystem name="housekeeping" shortDescription="housekeeping, once per second: learned rigid part, reference counts, lattice state">
+    <TelemetryMetaData>
+      <ParameterTypeSet>
+        <IntegerParameterType name="jobs_cancelled" signed="false" sizeInBits="64">
+          <IntegerDataEncoding sizeInBits="64" encoding="unsigned" byteOrder="mostSignificantByteFirst"/>
+        </IntegerParameterType>
+        <FloatParameterType name="lattice_age" sizeInBits="64">
+          <UnitSet>
+            <Unit form="calibrated">s</Unit>
+          </UnitSet>
+          <FloatDataEncoding sizeInBits="64" encoding="IEEE754_1985" byteOrder="mostSignificantByteFirst"/>
+        </FloatParameterType>
+        <IntegerParameterType name="lattice_installs" signed="false" sizeInBits="64">
+          <IntegerDataEncoding sizeInBits="64" encoding="unsigned" byteOrder="mostSignificantByteFirst"/>
+        </IntegerParameterType>
+        <EnumeratedParameterType name="learning_mode">
+          <IntegerDataEncoding sizeInBits="8" encoding="unsigned"/>
+          <EnumerationList>
+            <Enumeration value="0" label="OFF"/>
+            <Enumeration value="1" label="EXTERNAL"/>
+            <Enumeration value="2" label="SELF"/>
+            <Enumeration value="3" label="BOOTSTRAP"/>
+          </EnumerationList>
+        </EnumeratedParameterType>
+        <EnumeratedParameterType name="reference_check">
+          <IntegerDataEncoding sizeInBits="1" encoding="unsigned"/>
+          <EnumerationList>
+            <Enumeration value="0" label="INACTIVE"/>
+            <Enumeration value="1" label="ACTIVE"/>
+          </EnumerationList>
+        </EnumeratedParameterType>
+        <EnumeratedParameterType name="reference_learning">
+          <IntegerDataEncoding sizeInBits="1" encoding="unsigned"/>
+          <EnumerationList>
+            <Enumeration value="0" label="LEARNING"/>
+            <Enumeration value="1" label="PAUSED"/>
+          </EnumerationList>
+          <DefaultAlarm minViolations="1" defaultAlarmLevel="normal">
+            <EnumerationAlarmList>
+              <EnumerationAlarm alarmLevel="warning" enumerationLabel="PAUSED"/>
+            </EnumerationAlarmList>
+          </DefaultAlarm>
+        </EnumeratedParameterType>
+        <IntegerParameterType name="references_received" signed="false" sizeInBits="64">
+          <IntegerDataEncoding sizeInBits="64" encoding="unsigned" byteOrder="mostSignificantByteFirst"/>
+        </IntegerParameterType>
+        <IntegerParameterType name="references_rejected" signed="false" sizeInBits="64">
+          <IntegerDataEncoding sizeInBits="64" encoding="unsigned" byteOrder="mostSignificantByteFirst"/>
+        </IntegerParameterType>
+        <IntegerParameterType name="reserved" signed="false" sizeInBits="16">
+          <IntegerDataEncoding sizeInBits="16" encoding="unsigned" byteOrder="mostSignificantByteFirst"/>
+        </IntegerParameterType>
+        <FloatParameterType name="rigid_roll" sizeInBits="64">
+          <UnitSet>
+            <Unit form="calibrated">arcsec</Unit>
+          </UnitSet>
+          <FloatDataEncoding sizeInBits="64" encoding="IEEE754_1985" byteOrder="mostSignificantByteFirst"/>
+        </FloatParameterType>
+        <FloatParameterType name="rigid_x" sizeInBits="64">
+          <UnitSet>
+            <Unit form="calibrated">arcsec</Unit>
+          </UnitSet>
+          <FloatDataEncoding sizeInBits="64" encoding="IEEE754_1985" byteOrder="mostSignificantByteFirst"/>
+        </FloatParameterType>
+        <FloatParameterType name="rigid_y" sizeInBits="64">
+          <UnitSet>
+            <Unit form="calibrated">arcsec</Unit>
+          </UnitSet>
+          <FloatDataEncoding sizeInBits="64" encoding="IEEE754_1985" byteOrder="mostSignificantByteFirst"/>
+        </FloatParameterType>
+      </ParameterTypeSet>
+      <ParameterSet>
+        <Parameter name="jobs_cancelled" parameterTypeRef="jobs_cancelled" shortDescription="background jobs stopped by their time budget or cancelled since start, every kind">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="lattice_age" parameterTypeRef="lattice_age" shortDescription="time since the served lattices were last installed">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="lattice_installs" parameterTypeRef="lattice_installs" shortDescription="lattice installs since start">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="learning_mode" parameterTypeRef="learning_mode" shortDescription="learning mode">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="reference_check" parameterTypeRef="reference_check" shortDescription="reference check active (external learning): the rigid part below is learned from the reference">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="reference_learning" parameterTypeRef="reference_learning" shortDescription="learning from the reference paused at learning.max_rigid_arcsec">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="references_received" parameterTypeRef="references_received" shortDescription="reference attitudes received and readable since start (the status line's refs)">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="references_rejected" parameterTypeRef="references_rejected" shortDescription="references rejected since start, every reason">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="reserved" parameterTypeRef="reserved" shortDescription="reserved, zero">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="rigid_roll" parameterTypeRef="rigid_roll" shortDescription="learned rigid part: roll about the boresight (STU z)">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="rigid_x" parameterTypeRef="rigid_x" shortDescription="learned rigid part: rotation about STU x">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+        <Parameter name="rigid_y" parameterTypeRef="rigid_y" shortDescription="learned rigid part: rotation about STU y">
+          <ParameterProperties dataSource="telemetered" persistence="true"/>
+        </Parameter>
+      </ParameterSet>
+      <ContainerSet>
+        <SequenceContainer name="housekeeping" abstract="false" shortDescription="housekeeping, once per second: learned rigid part, reference counts, lattice state (icd-output.md 3.5, APID 0x130, daemon -&gt; ground)">
+          <EntryList>
+            <ParameterRefEntry parameterRef="reference_check">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>119</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="reference_learning">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>118</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="learning_mode">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>120</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="reserved">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>128</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="rigid_x">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>144</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="rigid_y">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>208</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="rigid_roll">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>272</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="references_received">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>336</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="references_rejected">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>400</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="lattice_age">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>464</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="lattice_installs">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>528</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+            <ParameterRefEntry parameterRef="jobs_cancelled">
+              <LocationInContainerInBits referenceLocation="containerStart">
+                <FixedValue>592</FixedValue>
+              </LocationInContainerInBits>
+            </ParameterRefEntry>
+          </EntryList>
+          <BaseContainer containerRef="../ccsds_tm">
+            <RestrictionCriteria>
+              <BooleanExpression>
+                <ANDedConditions>
+                  <Condition>
+                    <ParameterInstanceRef parameterRef="../ccsds_apid" useCalibratedValue="true"/>
+                    <ComparisonOperator>==</ComparisonOperator>
+                    <Value>304</Value>
+                  </Condition>
+                  <Condition>
+                    <ParameterInstanceRef parameterRef="../ccsds_type" useCalibratedValue="true"/>
+                    <ComparisonOperator>==</ComparisonOperator>
+                    <Value>0</Value>
+                  </Condition>
+                </ANDedConditions>
+              </BooleanExpression>
+            </RestrictionCriteria>
+          </BaseContainer>
+        </SequenceContainer>
+      </ContainerSet>
+    </TelemetryMetaData>
+    <CommandMetaData/>
+  </SpaceSystem>
   <SpaceSystem name="reference" shortDescription="reference attitude of one exposure (learning input)">
     <TelemetryMetaData>
       <ParameterTypeSet>
