@@ -6,6 +6,8 @@
 //! (b) the attitude Yamcs decodes (quaternions, stars used, samples learned, frozen flag, learning
 //!     mode) equals the daemon's `corrected_attitude.csv` for every one of >= 100 exposures, and a
 //!     64-star centroid packet equals `corrected.csv`,
+//! (d) the once-a-second housekeeping packet (APID 0x130) decodes: the reference check active,
+//!     a finite rigid part, references counted,
 //! (c) FREEZE sent through Yamcs completes (the daemon's acknowledgement), learning shows frozen
 //!     within 3 attitude packets and samples learned stop; UNFREEZE resumes them; a RESET_MODEL
 //!     without its confirmation fails with the daemon's reason.
@@ -22,7 +24,7 @@ use sim_support::{read_truth, scratch, Row, Sim};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const CHECK: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/yamcs_check.py");
 const YAMCS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/protocols/yamcs");
@@ -218,6 +220,7 @@ fn yamcs_decodes_and_commands_the_daemon() {
         truth.to_str().unwrap(),
     ]);
     sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let started = Instant::now();
     let mut daemon = Daemon::run(
         &[
             "--device".into(),
@@ -241,6 +244,7 @@ fn yamcs_decodes_and_commands_the_daemon() {
     assert!(python(&[&url, "session", session.to_str().unwrap()]));
     daemon.signal(libc::SIGTERM);
     assert!(daemon.wait(Duration::from_secs(10)));
+    let ran_s = started.elapsed().as_secs() as usize;
     drop(sim);
     std::thread::sleep(Duration::from_millis(300));
     let links = dir.join("links.json");
@@ -293,15 +297,39 @@ fn yamcs_decodes_and_commands_the_daemon() {
         }
     }
 
-    // (a) The link saw every datagram: two per exposure and one acknowledgement per command.
+    // (d) Housekeeping, once a second, as Yamcs decoded it.
+    let housekeeping = session["housekeeping"].as_array().unwrap();
+    assert!(
+        housekeeping.len() >= 5,
+        "{} housekeeping packets",
+        housekeeping.len()
+    );
+    for h in housekeeping {
+        assert_eq!(h["reference_check"], "ACTIVE", "{h}");
+        assert_eq!(h["learning_mode"], "EXTERNAL", "{h}");
+        for axis in ["rigid_x", "rigid_y", "rigid_roll"] {
+            assert!(h[axis].as_f64().is_some_and(f64::is_finite), "{h}");
+        }
+    }
+    let received = |h: &Value| h["references_received"].as_u64().unwrap();
+    assert!(received(housekeeping.last().unwrap()) > received(&housekeeping[0]));
+
+    // (a) The link saw every datagram: two per exposure, one acknowledgement per command and
+    // one housekeeping packet a second while the daemon ran (more than the session heard).
     let commands = session["commands"].as_array().unwrap();
     let kinds = usize::from(!v1.is_empty()) + usize::from(!v2.is_empty());
     let sent = (1 + kinds) * by_exposure.len() + commands.len();
     assert_eq!(links["extra"]["Invalid datagrams"], "0", "{links}");
-    assert_eq!(
-        links["extra"]["Valid datagrams"],
-        sent.to_string(),
-        "{links}"
+    let valid: usize = links["extra"]["Valid datagrams"]
+        .as_str()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{links}"));
+    let housekeeping_sent = valid.checked_sub(sent).unwrap_or_else(|| panic!("{links}"));
+    assert!(
+        (housekeeping.len()..=ran_s + 1).contains(&housekeeping_sent),
+        "{valid} valid datagrams: {sent} per exposure and command, {housekeeping_sent} more; \
+         {} housekeeping packets heard in a run of {ran_s} s",
+        housekeeping.len()
     );
     let corrupted: Vec<&Value> = links["events"]
         .as_array()
@@ -365,7 +393,7 @@ fn yamcs_decodes_and_commands_the_daemon() {
     eprintln!(
         "yamcs: {} attitude packets compared, {} datagrams valid, freeze held {held} samples over {} packets",
         attitude.len(),
-        sent,
+        valid,
         frozen.len()
     );
     let _ = std::fs::remove_dir_all(&dir);

@@ -23,6 +23,9 @@ ATTITUDE = ["exposure_counter", "solution_valid", "learning_frozen", "learning_m
             "q_body_y", "q_body_z", "residual_rms", "samples_learned"]
 CENTROIDS = ["exposure_counter", "star_count", "stars"]
 ACK = ["tc_apid", "tc_seq_count", "tc_command_code", "tc_result", "tc_reason"]
+HOUSEKEEPING = ["reference_check", "reference_learning", "learning_mode", "rigid_x", "rigid_y",
+                "rigid_roll", "references_received", "references_rejected", "lattice_age",
+                "lattice_installs", "jobs_cancelled"]
 HEADER = ["ccsds_apid", "tracker_time_coarse", "tracker_time_fine"]
 
 
@@ -47,12 +50,13 @@ def wait(url):
 
 
 class Recorder:
-    """Collects every attitude, centroids and acknowledgement packet Yamcs decodes (one delivery
-    per packet), each with its CUC time (the header parameters of /stu_hil)."""
+    """Collects every attitude, centroids, acknowledgement and housekeeping packet Yamcs decodes
+    (one delivery per packet), each with its CUC time (the header parameters of /stu_hil)."""
 
     def __init__(self):
         self.lock = threading.Lock()
         self.attitude, self.attitude_v2, self.centroids, self.acks = [], [], [], []
+        self.housekeeping = []
 
     def on_data(self, data):
         header, packets = {}, {}
@@ -68,7 +72,8 @@ class Recorder:
                 fields.update(header)
                 fields["received"] = time.time()
                 {"attitude": self.attitude, "attitude_v2": self.attitude_v2,
-                 "centroids": self.centroids, "tc_ack": self.acks}.get(packet, []).append(fields)
+                 "centroids": self.centroids, "tc_ack": self.acks,
+                 "housekeeping": self.housekeeping}.get(packet, []).append(fields)
 
     def packets(self):
         """The attitude packets: version 2 (APID 0x102) where the daemon sends them, else v1."""
@@ -122,7 +127,8 @@ def session(url, out):
         [f"/stu_hil/attitude/{n}" for n in ATTITUDE] + \
         [f"/stu_hil/attitude_v2/{n}" for n in ATTITUDE] + \
         [f"/stu_hil/centroids/{n}" for n in CENTROIDS] + \
-        [f"/stu_hil/tc_ack/{n}" for n in ACK]
+        [f"/stu_hil/tc_ack/{n}" for n in ACK] + \
+        [f"/stu_hil/housekeeping/{n}" for n in HOUSEKEEPING]
     sub = processor.create_parameter_subscription(names, on_data=rec.on_data,
                                                   send_from_cache=False)
     conn = processor.create_command_connection()
@@ -139,7 +145,7 @@ def session(url, out):
     with rec.lock:
         result = {"enough_packets": ok, "attitude": rec.attitude,
                   "attitude_v2": rec.attitude_v2, "centroids": rec.centroids,
-                  "acks": rec.acks, "commands": commands}
+                  "acks": rec.acks, "housekeeping": rec.housekeeping, "commands": commands}
     with open(out, "w") as f:
         json.dump(result, f)
     return 0
