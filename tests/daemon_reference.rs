@@ -504,3 +504,69 @@ fn full_a_poisoned_reference_feed_over_1500_exposures() {
     bounded("bias-roll", Poison::Bias([0.0, 0.0, 100.0]), n);
     bounded("drift", Poison::Drift(0.2), n);
 }
+
+/// Without external learning there is no reference check: every housekeeping packet says so,
+/// with a zero rigid part and no pause, once a second with consecutive sequence counts, while
+/// the lattices it reports keep being installed.
+#[test]
+fn housekeeping_without_external_learning_has_no_rigid_part() {
+    let dir = scratch("reference-housekeeping-self");
+    let link = dir.join("stu0");
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--exposures",
+        "500",
+        "--rate",
+        "100",
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    ground
+        .set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let mut daemon = DaemonBuilder::default()
+        .args(&[
+            "--device".to_string(),
+            link.display().to_string(),
+            "--learning".into(),
+            "self".into(),
+            "--udp".into(),
+            ground.local_addr().unwrap().to_string(),
+            "--log-dir".into(),
+            dir.display().to_string(),
+            "--no-checkpoint".into(),
+        ])
+        .spawn();
+    let (mut buf, mut heard) = ([0u8; 65_536], Vec::new());
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while heard.len() < 4 && Instant::now() < deadline {
+        if let Ok(n) = ground.recv(&mut buf) {
+            if let Ok((Packet::Housekeeping(h), info)) = decode_packet(&buf[..n]) {
+                heard.push((h, info.seq_count, Instant::now()));
+            }
+        }
+    }
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(20)), "SIGTERM");
+    drop(sim);
+    assert_eq!(heard.len(), 4, "housekeeping packets heard in 30 s");
+    for (i, (h, seq, _)) in heard.iter().enumerate() {
+        assert!(!h.reference_check && !h.reference_paused, "{h:?}");
+        assert_eq!(h.rigid_arcsec, [0.0; 3], "{h:?}");
+        assert_eq!(h.mode, LearningMode::SelfSolution, "{h:?}");
+        assert_eq!(
+            usize::from(*seq),
+            i,
+            "sequence counts from 0, one per packet"
+        );
+    }
+    // Once a second: three gaps of 1 s each, measured at the receiver (with room for a loaded
+    // machine; sent every tick or every other second would be far outside).
+    let span = heard[3].2.duration_since(heard[0].2).as_secs_f64();
+    assert!((2.0..=4.5).contains(&span), "3 gaps in {span:.2} s");
+    assert!(heard[3].0.lattice_installs > 0, "{:?}", heard[3].0);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -173,6 +173,12 @@ proptest! {
             Packet::Reference(ccsds::ReferenceAttitudePacket {
                 counter, time_us, valid: flags & 1 != 0, q_stu_icrs: [qs[0], qs[1], qs[2], qs[3]],
             }),
+            Packet::Housekeeping(ccsds::HousekeepingPacket {
+                time_us, reference_check: flags != 0, reference_paused: flags == 3, mode,
+                rigid_arcsec: [qs[0] * 300.0, qs[1] * 300.0, qs[2] * 300.0],
+                references_received: n, references_rejected: n / 3, lattice_age_s: rms,
+                lattice_installs: u64::from(counter), jobs_cancelled: u64::from(used),
+            }),
         ];
         for p in packets {
             let mut out = Vec::new();
