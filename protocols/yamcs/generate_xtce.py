@@ -44,8 +44,10 @@ INT_ENCODINGS = {
 INT_BITS = {"u8": 8, "u16": 16, "u24": 24, "u32": 32, "u64": 64}
 LEVELS = {level.name: level for level in m.AlarmLevel}
 # Seconds between attitude packets beyond which Yamcs marks their parameters expired (it
-# waits 1.9 times this): an operator sees "link down" when the daemon stops sending.
+# waits 1.9 times this): an operator sees "link down" when the daemon stops sending. The
+# housekeeping packet (once a second, whatever the input link does) expires the same way.
 EXPECTED_RATE_S = 2.0
+EXPECTED_RATE_PACKETS = ("attitude", "attitude_v2", "housekeeping")
 
 
 def choices(definition: dict, name: str) -> list[tuple[int, str]]:
@@ -201,7 +203,7 @@ def build(definition: dict) -> m.System:
             short_description=f"{packet['description']} ({packet['icd']}, APID "
                               f"{packet['apid']:#05x}, {packet['direction']})",
             entries=entries,
-            rate=EXPECTED_RATE_S if packet["name"].startswith("attitude") else None,
+            rate=EXPECTED_RATE_S if packet["name"] in EXPECTED_RATE_PACKETS else None,
         )
         if packet["name"] == "tc_ack":
             ack_params = scalars

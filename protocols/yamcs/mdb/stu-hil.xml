@@ -1307,6 +1307,7 @@
       </ParameterSet>
       <ContainerSet>
         <SequenceContainer name="housekeeping" abstract="false" shortDescription="housekeeping, once per second: learned rigid part, reference counts, lattice state (icd-output.md 3.5, APID 0x130, daemon -&gt; ground)">
+          <DefaultRateInStream minimumValue="0.5" basis="perSecond"/>
           <EntryList>
             <ParameterRefEntry parameterRef="reference_check">
               <LocationInContainerInBits referenceLocation="containerStart">
