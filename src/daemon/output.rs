@@ -1,7 +1,6 @@
 //! Forwarders: CCSDS Space Packets over UDP (ICD-OUT, the once-a-second housekeeping packet
-//! included), inline re-emission of corrected
-//! exposures in the tracker's own protocol on a second serial port, and the corrected CSV log
-//! (`protocols/csv-formats.md` section 6).
+//! included), inline re-emission of corrected exposures in the tracker's own protocol on a
+//! second serial port, and the corrected CSV log (`protocols/csv-formats.md` section 6).
 //!
 //! Every UDP destination is checked when the daemon starts (address family, broadcast only
 //! with `output.udp_broadcast`, reachable from the bound socket), and every later send error is
@@ -154,6 +153,7 @@ pub struct EverySecond {
 }
 
 impl EverySecond {
+    /// The first packet is due one second after `start`.
     pub fn new(start: Instant) -> Self {
         Self {
             next: start + Duration::from_secs(1),
