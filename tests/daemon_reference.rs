@@ -282,8 +282,10 @@ fn poisoned_run(
         .log(&log, "info")
         .spawn();
     assert!(sim.wait(Duration::from_secs(60)), "{name}: stu-sim");
-    // Two status lines and two housekeeping packets after the last exposure.
-    std::thread::sleep(Duration::from_millis(2200));
+    // Two status lines and a housekeeping packet after the last exposure (a window over a
+    // second and a tick wide), and stopped before a reference that came without its exposure
+    // expires (2 s), so the last of each says the same.
+    std::thread::sleep(Duration::from_millis(1500));
     stop.store(true, Ordering::Relaxed);
     proxy.join().unwrap();
     daemon.signal(libc::SIGTERM);
