@@ -462,11 +462,21 @@ fn bounded(name: &str, poison: Poison, exposures: u64) {
         rigid.iter().all(|v| v.abs() <= 60.0 + 1e-6) && rigid.iter().any(|v| v.abs() >= 59.9),
         "{name}: rigid part {rigid:?} not stopped at the bound"
     );
-    // The bias and the drift both turn about +x: the rigid part stops at +60" on x, and every
-    // housekeeping packet says paused exactly when some axis stands at the bound.
+    // The rigid part stops at the bound on the axis the proxy turns about, with its sign (the
+    // drift turns about +x), and every housekeeping packet says paused exactly when some axis
+    // stands at the bound.
+    let (axis, sign) = match poison {
+        Poison::Bias(b) => {
+            let i = (0..3)
+                .max_by(|&i, &j| b[i].abs().total_cmp(&b[j].abs()))
+                .unwrap_or(0);
+            (i, b[i].signum())
+        }
+        _ => (0, 1.0),
+    };
     let last = run.housekeeping.last().unwrap();
     assert!(
-        (last.rigid_arcsec[0] - 60.0).abs() < 1e-9,
+        (last.rigid_arcsec[axis] - sign * 60.0).abs() < 1e-9,
         "{name}: {last:?}"
     );
     for h in &run.housekeeping {
