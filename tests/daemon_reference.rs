@@ -2,7 +2,9 @@
 //! reference output and the daemon, which rotates each reference by a bias, random noise or a
 //! drift, while a second loopback socket (another program on the machine) sends copies of its
 //! own. Scored against the emulator's truth CSV: what is learned, what is flagged valid and how
-//! far the valid attitudes are from the truth under their own covariance.
+//! far the valid attitudes are from the truth under their own covariance. The housekeeping
+//! packets (APID 0x130) heard on the ground socket carry the rigid part the status line shows and
+//! the pause at the bound.
 //!
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
@@ -20,7 +22,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use stu_hil::geometry::quat_from_wxyz;
-use stu_protocols::ccsds::{decode_packet, encode_packet, Packet};
+use stu_protocols::ccsds::{
+    decode_packet, encode_packet, HousekeepingPacket, LearningMode, Packet,
+};
 
 /// What the proxy does to the reference of exposure `k`: the rotation (rad, STU frame) it
 /// applies, `q' = R(delta) q`.
@@ -112,11 +116,35 @@ fn spawn_proxy(
     (handle, sent)
 }
 
-/// One run's outcome: the score against the truth and what the last status line said.
+/// The ground: every housekeeping packet the daemon sends to `ground`, until `stop`.
+fn spawn_ground(
+    ground: UdpSocket,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<Vec<HousekeepingPacket>> {
+    std::thread::spawn(move || {
+        ground
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let (mut buf, mut packets) = ([0u8; 65_536], Vec::new());
+        let deadline = Instant::now() + Duration::from_secs(180);
+        while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+            if let Ok(n) = ground.recv(&mut buf) {
+                if let Ok((Packet::Housekeeping(h), _)) = decode_packet(&buf[..n]) {
+                    packets.push(h);
+                }
+            }
+        }
+        packets
+    })
+}
+
+/// One run's outcome: the score against the truth, what the last status line said and the
+/// housekeeping packets the ground heard.
 struct Run {
     score: Score,
     status: String,
     intruder_sent: u64,
+    housekeeping: Vec<HousekeepingPacket>,
 }
 
 impl Run {
@@ -148,17 +176,31 @@ impl Run {
             .sum()
     }
 
-    /// The rigid part the status line reports, arcsec (x, y, roll).
-    fn rigid_arcsec(&self) -> [f64; 3] {
+    /// The rigid part the status line reports, as written there (x, y, roll, arcsec).
+    fn rigid_text(&self) -> [String; 3] {
         let group = self.status.split("rigid x ").nth(1).unwrap_or_else(|| {
             panic!("no rigid part in the status line: {}", self.status);
         });
-        let mut v = [f64::NAN; 3];
+        let mut v: [String; 3] = Default::default();
         for (slot, part) in v.iter_mut().zip(group.split('"').take(3)) {
-            let number = part.rsplit(' ').next().unwrap_or("");
-            *slot = number.parse().unwrap_or(f64::NAN);
+            *slot = part.rsplit(' ').next().unwrap_or("").to_string();
         }
         v
+    }
+
+    /// The rigid part the status line reports, arcsec (x, y, roll).
+    fn rigid_arcsec(&self) -> [f64; 3] {
+        self.rigid_text().map(|t| t.parse().unwrap_or(f64::NAN))
+    }
+
+    /// The status line's `refs N`.
+    fn references(&self) -> u64 {
+        self.status
+            .split("| refs ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no refs count in the status line: {}", self.status))
     }
 
     fn paused(&self) -> bool {
@@ -181,6 +223,8 @@ fn poisoned_run(
     let intruder = UdpSocket::bind("127.0.0.1:0").unwrap();
     let proxy_addr = inbound.local_addr().unwrap();
     let daemon_port = free_port();
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let ground_addr = ground.local_addr().unwrap();
     let count = exposures.to_string();
     let ref_port = proxy_addr.port().to_string();
     let mut args = vec![
@@ -201,6 +245,8 @@ fn poisoned_run(
     ];
     args.extend_from_slice(sim_extra);
     let stop = Arc::new(AtomicBool::new(false));
+    let heard = Arc::new(AtomicBool::new(false));
+    let listener = spawn_ground(ground, heard.clone());
     let (proxy, intruder_sent) = spawn_proxy(
         inbound,
         intruder,
@@ -221,7 +267,7 @@ fn poisoned_run(
         "--reference-listen".into(),
         format!("127.0.0.1:{daemon_port}"),
         "--udp".into(),
-        "127.0.0.1:9".into(),
+        ground_addr.to_string(),
         "--log-dir".into(),
         dir.display().to_string(),
         "--no-checkpoint".into(),
@@ -236,12 +282,16 @@ fn poisoned_run(
         .log(&log, "info")
         .spawn();
     assert!(sim.wait(Duration::from_secs(60)), "{name}: stu-sim");
-    // Two status lines after the last exposure.
-    std::thread::sleep(Duration::from_millis(1200));
+    // Two status lines and a housekeeping packet after the last exposure (a window over a
+    // second and a tick wide), and stopped before a reference that came without its exposure
+    // expires (2 s), so the last of each says the same.
+    std::thread::sleep(Duration::from_millis(1500));
     stop.store(true, Ordering::Relaxed);
     proxy.join().unwrap();
     daemon.signal(libc::SIGTERM);
     assert!(daemon.wait(Duration::from_secs(20)), "{name}: SIGTERM");
+    heard.store(true, Ordering::Relaxed);
+    let housekeeping = listener.join().unwrap();
     let status = last_status(&log);
     let score = score(&truth, &dir.join("corrected_attitude.csv"));
     eprintln!("{name}: {score:?}\n{name}: {status}");
@@ -249,7 +299,9 @@ fn poisoned_run(
         score,
         status,
         intruder_sent: intruder_sent.load(Ordering::Relaxed),
+        housekeeping,
     };
+    check_housekeeping(name, &run);
     let _ = std::fs::remove_dir_all(&dir);
     run
 }
@@ -272,6 +324,60 @@ fn check_intruder(name: &str, run: &Run) {
         refused * 10 >= run.intruder_sent * 9,
         "{name}: {refused} of {} intruder datagrams counted not_allowed",
         run.intruder_sent
+    );
+}
+
+/// What every run's housekeeping holds: one packet a second; the reference check active; counts
+/// that never decrease; and the last packet (sent after the last reference, like the last status
+/// line) says what the status line says: the rigid part to its last digit, the pause and the
+/// references received.
+fn check_housekeeping(name: &str, run: &Run) {
+    let hk = &run.housekeeping;
+    assert!(hk.len() >= 3, "{name}: {} housekeeping packets", hk.len());
+    for h in hk {
+        assert!(
+            h.reference_check && h.mode == LearningMode::External,
+            "{name}: {h:?}"
+        );
+        assert!(
+            h.rigid_arcsec.iter().all(|v| v.is_finite()),
+            "{name}: {h:?}"
+        );
+    }
+    for w in hk.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        assert!(
+            b.references_received >= a.references_received
+                && b.references_rejected >= a.references_rejected
+                && b.lattice_installs >= a.lattice_installs
+                && b.jobs_cancelled >= a.jobs_cancelled,
+            "{name}: housekeeping counts went back: {a:?} then {b:?}"
+        );
+    }
+    let last = hk.last().unwrap();
+    let text = last.rigid_arcsec.map(|v| format!("{v:.1}"));
+    assert_eq!(
+        text,
+        run.rigid_text(),
+        "{name}: housekeeping rigid part {:?} vs the status line {}",
+        last.rigid_arcsec,
+        run.status
+    );
+    assert_eq!(
+        last.reference_paused,
+        run.paused(),
+        "{name}: {}",
+        run.status
+    );
+    assert_eq!(
+        last.references_received,
+        run.references(),
+        "{name}: {}",
+        run.status
+    );
+    assert!(
+        last.references_received > 0 && last.lattice_installs > 0,
+        "{name}: {last:?}"
     );
 }
 
@@ -356,6 +462,27 @@ fn bounded(name: &str, poison: Poison, exposures: u64) {
         rigid.iter().all(|v| v.abs() <= 60.0 + 1e-6) && rigid.iter().any(|v| v.abs() >= 59.9),
         "{name}: rigid part {rigid:?} not stopped at the bound"
     );
+    // The rigid part stops at the bound on the axis the proxy turns about, with its sign (the
+    // drift turns about +x), and every housekeeping packet says paused exactly when some axis
+    // stands at the bound.
+    let (axis, sign) = match poison {
+        Poison::Bias(b) => {
+            let i = (0..3)
+                .max_by(|&i, &j| b[i].abs().total_cmp(&b[j].abs()))
+                .unwrap_or(0);
+            (i, b[i].signum())
+        }
+        _ => (0, 1.0),
+    };
+    let last = run.housekeeping.last().unwrap();
+    assert!(
+        (last.rigid_arcsec[axis] - sign * 60.0).abs() < 1e-9,
+        "{name}: {last:?}"
+    );
+    for h in &run.housekeeping {
+        let at_bound = h.rigid_arcsec.iter().any(|v| v.abs() >= 60.0 - 1e-9);
+        assert_eq!(h.reference_paused, at_bound, "{name}: {h:?}");
+    }
     let beyond = beyond_bound(&run.score, 60.0);
     assert_eq!(
         beyond, 0,
@@ -388,4 +515,70 @@ fn full_a_poisoned_reference_feed_over_1500_exposures() {
     bounded("bias-x", Poison::Bias([100.0, 0.0, 0.0]), n);
     bounded("bias-roll", Poison::Bias([0.0, 0.0, 100.0]), n);
     bounded("drift", Poison::Drift(0.2), n);
+}
+
+/// Without external learning there is no reference check: every housekeeping packet says so,
+/// with a zero rigid part and no pause, once a second with consecutive sequence counts, while
+/// the lattices it reports keep being installed.
+#[test]
+fn housekeeping_without_external_learning_has_no_rigid_part() {
+    let dir = scratch("reference-housekeeping-self");
+    let link = dir.join("stu0");
+    let sim = Sim::spawn(&[
+        "--uart",
+        "pty",
+        "--link",
+        link.to_str().unwrap(),
+        "--exposures",
+        "500",
+        "--rate",
+        "100",
+    ]);
+    sim.wait_line("stu-sim: link", Duration::from_secs(20));
+    let ground = UdpSocket::bind("127.0.0.1:0").unwrap();
+    ground
+        .set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let mut daemon = DaemonBuilder::default()
+        .args(&[
+            "--device".to_string(),
+            link.display().to_string(),
+            "--learning".into(),
+            "self".into(),
+            "--udp".into(),
+            ground.local_addr().unwrap().to_string(),
+            "--log-dir".into(),
+            dir.display().to_string(),
+            "--no-checkpoint".into(),
+        ])
+        .spawn();
+    let (mut buf, mut heard) = ([0u8; 65_536], Vec::new());
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while heard.len() < 4 && Instant::now() < deadline {
+        if let Ok(n) = ground.recv(&mut buf) {
+            if let Ok((Packet::Housekeeping(h), info)) = decode_packet(&buf[..n]) {
+                heard.push((h, info.seq_count, Instant::now()));
+            }
+        }
+    }
+    daemon.signal(libc::SIGTERM);
+    assert!(daemon.wait(Duration::from_secs(20)), "SIGTERM");
+    drop(sim);
+    assert_eq!(heard.len(), 4, "housekeeping packets heard in 30 s");
+    for (i, (h, seq, _)) in heard.iter().enumerate() {
+        assert!(!h.reference_check && !h.reference_paused, "{h:?}");
+        assert_eq!(h.rigid_arcsec, [0.0; 3], "{h:?}");
+        assert_eq!(h.mode, LearningMode::SelfSolution, "{h:?}");
+        assert_eq!(
+            usize::from(*seq),
+            i,
+            "sequence counts from 0, one per packet"
+        );
+    }
+    // Once a second: three gaps of 1 s each, measured at the receiver (with room for a loaded
+    // machine; sent every tick or every other second would be far outside).
+    let span = heard[3].2.duration_since(heard[0].2).as_secs_f64();
+    assert!((2.0..=4.5).contains(&span), "3 gaps in {span:.2} s");
+    assert!(heard[3].0.lattice_installs > 0, "{:?}", heard[3].0);
+    let _ = std::fs::remove_dir_all(&dir);
 }
