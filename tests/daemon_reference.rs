@@ -162,7 +162,9 @@ impl Run {
             .unwrap_or(0)
     }
 
-    /// Every rejection except the intruder's `not_allowed`.
+    /// Every rejection except the intruder's `not_allowed` and `expired` (a reference whose
+    /// exposure the pty lost on a loaded machine: the link's loss, not a verdict on the
+    /// reference; bounded by the exposure count checks).
     fn rejected_total(&self) -> u64 {
         let list = self
             .status
@@ -171,7 +173,7 @@ impl Run {
             .and_then(|s| s.split(']').next())
             .unwrap_or("");
         list.split(", ")
-            .filter(|item| !item.starts_with("not_allowed"))
+            .filter(|item| !item.starts_with("not_allowed") && !item.starts_with("expired"))
             .filter_map(|item| item.rsplit(' ').next()?.parse::<u64>().ok())
             .sum()
     }

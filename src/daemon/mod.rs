@@ -829,6 +829,21 @@ pub async fn run(
     run_with_signals(settings, catalog, shutdown, None, progress).await
 }
 
+impl From<&Settings> for PipelineSettings {
+    /// The pipeline's part of the daemon's settings.
+    fn from(settings: &Settings) -> Self {
+        Self {
+            detector: settings.detector,
+            q_stu_body: settings.q_stu_body,
+            epoch_jyear: settings.epoch_jyear,
+            noise: settings.noise,
+            gate: settings.gate,
+            max_learn_error_px: settings.max_learn_error_px,
+            refresh_every_samples: settings.model_file.refresh_every_samples,
+        }
+    }
+}
+
 /// How long shutdown waits for a cancelled background job to end (its loops check the flag
 /// at every iteration; one still running then is left behind).
 const SHUTDOWN_JOB_WAIT: Duration = Duration::from_millis(500);
@@ -890,15 +905,7 @@ pub async fn run_with_signals(
             model.refresh();
         }
     }
-    let pipeline_settings = PipelineSettings {
-        detector: settings.detector,
-        q_stu_body: settings.q_stu_body,
-        epoch_jyear: settings.epoch_jyear,
-        noise: settings.noise,
-        gate: settings.gate,
-        max_learn_error_px: settings.max_learn_error_px,
-        refresh_every_samples: settings.model_file.refresh_every_samples,
-    };
+    let pipeline_settings = PipelineSettings::from(&settings);
     let source = settings.learning;
     let mut pipeline = Pipeline::new(catalog, pipeline_settings, model, source)
         .with_bootstrap(settings.bootstrap)
@@ -1038,6 +1045,21 @@ pub async fn run_with_signals(
     let mut link_up = false;
     let mut down_reported = false;
     tokio::pin!(shutdown);
+    // What a telecommand may touch, borrowed afresh in each arm that executes one.
+    macro_rules! tc_target {
+        () => {
+            telecommand::Target {
+                pipeline: &mut pipeline,
+                tuner: &mut tuner,
+                settings: &settings,
+                writes: &mut tc_writes,
+                checkpoints_written: &mut checkpoints_written,
+                checkpoint_failures: &mut checkpoint_failures,
+                kept_sections: &kept_sections,
+                last_time_us,
+            }
+        };
+    }
 
     let learn = |pipeline: &mut Pipeline,
                  exposure: &CorrectedExposure,
@@ -1364,31 +1386,13 @@ pub async fn run_with_signals(
             }
             Some(received) = telecommand::Telecommands::recv(&mut telecommands) => {
                 if let Some(tc) = &mut telecommands {
-                    tc.handle(received, telecommand::Target {
-                        pipeline: &mut pipeline,
-                        tuner: &mut tuner,
-                        settings: &settings,
-                        writes: &mut tc_writes,
-                        checkpoints_written: &mut checkpoints_written,
-                        checkpoint_failures: &mut checkpoint_failures,
-                        kept_sections: &kept_sections,
-                        last_time_us,
-                    }).await;
+                    tc.handle(received, tc_target!()).await;
                 }
             }
             // The writes telecommands ask for: started and collected here, never awaited.
             event = tc_writes.next(), if checkpoint_job.is_none() => {
                 if let Some(tc) = &mut telecommands {
-                    tc.on_write(event, &mut telecommand::Target {
-                        pipeline: &mut pipeline,
-                        tuner: &mut tuner,
-                        settings: &settings,
-                        writes: &mut tc_writes,
-                        checkpoints_written: &mut checkpoints_written,
-                        checkpoint_failures: &mut checkpoint_failures,
-                        kept_sections: &kept_sections,
-                        last_time_us,
-                    }).await;
+                    tc.on_write(event, &mut tc_target!()).await;
                 }
             }
             // Checkpoints are written off the event loop; the loop only starts them (from a

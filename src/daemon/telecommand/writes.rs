@@ -344,15 +344,7 @@ mod tests {
         (0..300).for_each(|i| {
             model.learn(&sample(i));
         });
-        let pipeline_settings = PipelineSettings {
-            detector: settings.detector,
-            q_stu_body: settings.q_stu_body,
-            epoch_jyear: settings.epoch_jyear,
-            noise: settings.noise,
-            gate: settings.gate,
-            max_learn_error_px: settings.max_learn_error_px,
-            refresh_every_samples: settings.model_file.refresh_every_samples,
-        };
+        let pipeline_settings = PipelineSettings::from(&settings);
         let catalog = Arc::new(Catalog::hipparcos().unwrap());
         let pipeline = Pipeline::new(catalog, pipeline_settings, model, LearningSource::External);
         let tuner = SigmaTuner::new(&settings, 0.0);
