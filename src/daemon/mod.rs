@@ -1450,17 +1450,7 @@ pub async fn run_with_signals(
         }
     }
     if let Some(tc) = &mut telecommands {
-        tc.finish_writes(&mut telecommand::Target {
-            pipeline: &mut pipeline,
-            tuner: &mut tuner,
-            settings: &settings,
-            writes: &mut tc_writes,
-            checkpoints_written: &mut checkpoints_written,
-            checkpoint_failures: &mut checkpoint_failures,
-            kept_sections: &kept_sections,
-            last_time_us,
-        })
-        .await;
+        tc.finish_writes(&mut tc_target!()).await;
     }
     if let Some(h) = metrics_task {
         h.abort();
