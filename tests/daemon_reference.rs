@@ -148,15 +148,19 @@ struct Run {
 }
 
 impl Run {
-    /// A counter of the status line's `refs ... rejected [...]` list (0 when absent).
-    fn rejected(&self, reason: &str) -> u64 {
-        let list = self
-            .status
+    /// The status line's `refs ... rejected [...]` items (`reason count`).
+    fn rejected_items(&self) -> impl Iterator<Item = &str> {
+        self.status
             .split("rejected [")
             .nth(2)
             .and_then(|s| s.split(']').next())
-            .unwrap_or("");
-        list.split(", ")
+            .unwrap_or("")
+            .split(", ")
+    }
+
+    /// A counter of the status line's `refs ... rejected [...]` list (0 when absent).
+    fn rejected(&self, reason: &str) -> u64 {
+        self.rejected_items()
             .filter_map(|item| item.strip_prefix(reason)?.trim().parse().ok())
             .next()
             .unwrap_or(0)
@@ -166,13 +170,7 @@ impl Run {
     /// exposure the pty lost on a loaded machine: the link's loss, not a verdict on the
     /// reference; bounded by the exposure count checks).
     fn rejected_total(&self) -> u64 {
-        let list = self
-            .status
-            .split("rejected [")
-            .nth(2)
-            .and_then(|s| s.split(']').next())
-            .unwrap_or("");
-        list.split(", ")
+        self.rejected_items()
             .filter(|item| !item.starts_with("not_allowed") && !item.starts_with("expired"))
             .filter_map(|item| item.rsplit(' ').next()?.parse::<u64>().ok())
             .sum()

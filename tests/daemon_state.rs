@@ -392,15 +392,7 @@ fn a_checkpoint_that_cannot_be_written_is_loud_and_fails_the_exit() {
         assert!(Instant::now() < deadline, "{}", log_text(&log));
         std::thread::sleep(Duration::from_millis(50));
     }
-    daemon.signal(libc::SIGTERM);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let status = loop {
-        if let Some(status) = daemon.0.try_wait().unwrap() {
-            break status;
-        }
-        assert!(Instant::now() < deadline, "no exit");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = stop(&mut daemon);
     let text = log_text(&log);
     assert!(
         !status.success(),
@@ -480,21 +472,26 @@ fn a_file_size_limit_fails_the_checkpoints_loudly_instead_of_killing_the_daemon(
         "{:?}",
         temporaries(&checkpoint)
     );
-    daemon.signal(libc::SIGTERM);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let status = loop {
-        if let Some(status) = daemon.0.try_wait().unwrap() {
-            break status;
-        }
-        assert!(Instant::now() < deadline, "no exit");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = stop(&mut daemon);
     use std::os::unix::process::ExitStatusExt;
     assert_eq!(status.signal(), None, "killed by a signal: {status:?}");
     assert!(!status.success(), "exit 0 after a failed final checkpoint");
     assert!(log_text(&log).contains("final checkpoint failed"));
     assert!(temporaries(&checkpoint).is_empty());
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGTERM, then the exit status (bounded wait).
+fn stop(daemon: &mut Daemon) -> std::process::ExitStatus {
+    daemon.signal(libc::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(status) = daemon.0.try_wait().unwrap() {
+            return status;
+        }
+        assert!(Instant::now() < deadline, "no exit");
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// Temporary files a killed writer left beside `checkpoint`.
