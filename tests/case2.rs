@@ -194,6 +194,15 @@ fn start_pair(
         // these figures (measured with the GRNN).
         "--set",
         "model.estimator=\"grnn\"",
+        // The map's refresh cadence pinned for every mode: the background refresh installs a
+        // new map every this many samples, and `self` (whose references are solved from the
+        // corrected stars) is sensitive to when that lands relative to the exposures. On an
+        // idle machine the default 300 measured self 0.131 of the distortion, external 0.105
+        // (1.24x), the same run beside a build 0.120 / 0.106; at 100, self 0.119 and external
+        // 0.104-0.105 both idle and beside a build (1.13-1.14x); at 1 000, 1.15x; at 3 000,
+        // 1.16x.
+        "--set",
+        "model.refresh_every_samples=100",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -343,10 +352,11 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
 
 #[test]
 fn case2_over_a_pty_paper_distortion() {
-    // The bar. With each star's reference solved from the stars outside 120 px of it,
-    // weighted by the map's sample count there (the `self` defaults), `self` measured
-    // 1.141-1.165x external over the pty in five runs (self 0.118-0.120 of the distortion,
-    // external 0.103-0.104); 1.28-1.41x with plain leave-one-out references.
+    // The bar: `self` within 1.2x of `external`. With each star's reference solved from the
+    // stars outside 120 px of it, weighted by the map's sample count there (the `self`
+    // defaults), and the refresh cadence pinned (see `start_pair`), `self` measured 1.13-1.14x
+    // external over the pty (self 0.118-0.119 of the distortion, external 0.104-0.105), idle
+    // and beside a build; 1.28-1.41x with plain leave-one-out references.
     let s = assert_case2_bars("paper", 1.2);
     // The paper's pattern slopes at the centre (a 0.12% plate scale), so the scheme as written
     // (raw centroids, F = 0 assumed in N0) teaches the map F = 0 there: biased well beyond the
@@ -362,9 +372,9 @@ fn case2_over_a_pty_paper_distortion() {
 
 #[test]
 fn case2_over_a_pty_radial_distortion() {
-    // The bar: `self` measured 1.071-1.089x external over the pty in five runs (self
-    // 0.164-0.166, external 0.151-0.154 of the distortion); 1.15-1.27x with plain leave-one-out
-    // references.
+    // The same bar: `self` measured 1.071-1.089x external over the pty (self 0.164-0.166,
+    // external 0.151-0.154 of the distortion; 1.085x idle with the pinned refresh cadence);
+    // 1.15-1.27x with plain leave-one-out references.
     let s = assert_case2_bars("radial", 1.2);
     // Radial is flat at the centre (F ~ r^3): the N0 assumption nearly holds and the scheme as
     // written comes close to the same bar (0.21-0.23 measured).

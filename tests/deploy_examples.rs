@@ -1,8 +1,10 @@
 //! The deployment examples against what they deploy: `examples/stu-hil.service` names only
 //! flags `stu-hil run` has, its paths match `examples/uart-tracker.toml` and its state
-//! directory, and `systemd-analyze verify` accepts it (where systemd-analyze exists);
+//! directory, and `systemd-analyze verify` accepts it (a missing systemd-analyze skips, and fails under CI);
 //! `examples/grafana-dashboard.json` queries only metrics the endpoint serves, and README.md
 //! documents every one of them.
+
+mod skip_support;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -98,7 +100,10 @@ fn systemd_unit_flags_and_paths_match_the_binary_and_the_example_config() {
                 String::from_utf8_lossy(&out.stderr)
             );
         }
-        _ => eprintln!("skipped systemd-analyze verify: not installed"),
+        _ => skip_support::missing(
+            "deploy_examples: systemd-analyze verify of the unit",
+            "systemd-analyze is not installed (Debian package systemd)",
+        ),
     }
 }
 

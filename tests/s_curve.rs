@@ -96,8 +96,9 @@ fn score(rows: &[StarRow]) -> Scored {
 
 /// stu-sim on a pty (UART), the paper distortion with `--s-curve-px s_curve_px`, 3 000
 /// exposures at 150 a second; `stu-hil run` learning from the reference feed with a fixed 15 px
-/// sigma (so the comparison does not depend on when a background sigma search finishes) and
-/// `model.s_curve = s_curve_on`. Scored on the second half of the exposures.
+/// sigma and the GRNN pinned (so the comparison does not depend on when a background sigma
+/// search or estimator ranking finishes) and `model.s_curve = s_curve_on`. Scored on the second
+/// half of the exposures.
 fn pty_run(name: &str, s_curve_px: f64, s_curve_on: bool) -> Scored {
     let exposures: u64 = 3000;
     let dir = scratch(&format!("s-curve-{name}"));
@@ -154,6 +155,8 @@ fn pty_run(name: &str, s_curve_px: f64, s_curve_on: bool) -> Scored {
         &dir.join("model.ckpt").display().to_string(),
         "--sigma",
         "15",
+        "--set",
+        "model.estimator=\"grnn\"",
         "--set",
         &format!("model.s_curve={s_curve_on}"),
     ]

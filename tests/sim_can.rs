@@ -3,8 +3,8 @@
 //! exists, the frames read back from the bus reassemble into exposures that agree with the truth.
 
 mod sim_support;
+mod skip_support;
 
-use std::io::Write;
 use std::time::{Duration, Instant};
 
 use sim_support::*;
@@ -19,13 +19,13 @@ fn can_frames_on_vcan_agree_with_truth_or_skip() {
     let bus = match socketcan::CanSocket::open(IFACE) {
         Ok(s) => s,
         Err(e) => {
-            // Written to the process's stderr directly so it shows even under the test
-            // harness's output capture.
-            let _ = writeln!(
-                std::io::stderr(),
-                "SKIP sim_can: cannot open SocketCAN interface {IFACE}: {e} (this kernel has no \
-                 SocketCAN/vcan; `ip link add dev vcan0 type vcan && ip link set up vcan0` where \
-                 it does)"
+            skip_support::impossible(
+                "sim_can::can_frames_on_vcan_agree_with_truth_or_skip",
+                &format!(
+                    "cannot open SocketCAN interface {IFACE}: {e} (this kernel has no \
+                     SocketCAN/vcan; `ip link add dev vcan0 type vcan && ip link set up vcan0` \
+                     where it does)"
+                ),
             );
             // The emulator must fail cleanly, with a message naming the interface.
             let out = std::process::Command::new(env!("CARGO_BIN_EXE_stu-sim"))

@@ -17,6 +17,7 @@
 
 mod daemon_support;
 mod sim_support;
+mod skip_support;
 
 use daemon_support::{free_port, Daemon};
 use serde_json::Value;
@@ -57,14 +58,11 @@ fn yamcs_lib() -> Result<String, String> {
 }
 
 /// `Some(lib)` to run; `None` (after saying why) to skip; a panic under CI.
-fn required() -> Option<String> {
+fn required(test: &str) -> Option<String> {
     match yamcs_lib() {
         Ok(lib) => Some(lib),
-        Err(why) if std::env::var("CI").as_deref() == Ok("true") => {
-            panic!("CI=true and Yamcs cannot run: {why}")
-        }
         Err(why) => {
-            eprintln!("skipped: {why}");
+            skip_support::missing(test, &format!("Yamcs cannot run: {why}"));
             None
         }
     }
@@ -173,7 +171,9 @@ fn assert_same(yamcs: &Value, row: &Row) {
 
 #[test]
 fn yamcs_decodes_and_commands_the_daemon() {
-    let Some(lib) = required() else { return };
+    let Some(lib) = required("yamcs::yamcs_decodes_and_commands_the_daemon") else {
+        return;
+    };
     let dir = scratch("yamcs");
     let (http, tm, tc) = (free_port(), free_port(), free_port());
     instance(&dir, http, tm, tc);
@@ -401,17 +401,17 @@ fn yamcs_decodes_and_commands_the_daemon() {
 
 #[test]
 fn the_committed_xtce_is_generated_from_packets_json() {
-    let Some(_) = required() else { return };
+    let Some(_) = required("yamcs::the_committed_xtce_is_generated_from_packets_json") else {
+        return;
+    };
     let pymdb = Command::new("python3")
         .args(["-c", "import yamcs.pymdb"])
         .status();
     if !pymdb.is_ok_and(|s| s.success()) {
-        assert_ne!(
-            std::env::var("CI").as_deref(),
-            Ok("true"),
-            "CI=true needs yamcs-pymdb"
+        skip_support::missing(
+            "yamcs::the_committed_xtce_is_generated_from_packets_json",
+            "python3 cannot import yamcs.pymdb (pip install yamcs-pymdb)",
         );
-        eprintln!("skipped: python3 cannot import yamcs.pymdb (pip install yamcs-pymdb)");
         return;
     }
     let script: PathBuf = Path::new(YAMCS_DIR).join("generate_xtce.py");
