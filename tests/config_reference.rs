@@ -404,14 +404,14 @@ fn every_documented_default_is_the_default_the_parser_gives() {
             panic!("{REFERENCE}:{}: `{key}`: the parser refuses {e}", row.line)
         });
         if cell.starts_with("unset") {
-            assert_ne!(
-                parsed, defaults,
+            assert!(
+                parsed != defaults,
                 "{REFERENCE}:{}: `{key} = {value}` (the example) did not change anything",
                 row.line
             );
         } else {
-            assert_eq!(
-                parsed, defaults,
+            assert!(
+                parsed == defaults,
                 "{REFERENCE}:{}: `{key} = {value}` is not the default",
                 row.line
             );
