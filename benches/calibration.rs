@@ -1,6 +1,6 @@
-//! Calibration-core benchmarks (issue 2): correcting a 15-star exposure and learning a sample
-//! with the exact GRNN (n = 4 500 and 100 000) and the bounded model (after 10^6 samples), the
-//! bounded model's refresh and memory, the same for its local-linear estimate (with and without
+//! Calibration-core benchmarks (docs/benchmarks.md): correcting a 15-star exposure and learning a
+//! sample with the exact GRNN (n = 4 500 and 100 000) and the bounded model (after 10^6 samples),
+//! the bounded model's refresh and memory, the same for its local-linear estimate (with and without
 //! shrinkage), and leave-one-out sigma selection at n = 4 500.
 //!
 //! Run: `cargo bench --bench calibration` (one core is used except by the CV benchmark, which
@@ -85,7 +85,7 @@ fn bounded(c: &mut Criterion) {
     c.bench_function("bounded GRNN: refresh lattice at CV sigma", |b| {
         b.iter(|| model.refresh())
     });
-    // The same model serving the local-linear fit from its moment lattices (issue 11: within 3x
+    // The same model serving the local-linear fit from its moment lattices (budget: within 3x
     // of the bounded GRNN's correction, still independent of the samples learned).
     model.set_estimator(LiveEstimator::LocalLinear);
     model.refresh();

@@ -1,9 +1,9 @@
-//! The cost of the Case 2 learning sources (issue 9): learning from one 15-star exposure with
-//! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
+//! The cost of the Case 2 learning sources (docs/benchmarks.md): learning from one 15-star exposure
+//! with `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone; and the references `self` learns against (`stu_hil::loo_reference`: each
-//! star without itself and its neighbours) alone. The difference of the first two is what the
-//! bootstrap adds per exposure.
+//! reference alone; and the references `self` learns against (`stu_hil::loo_reference`: each star
+//! without itself and its neighbours) alone. The difference of the first two is what the bootstrap
+//! adds per exposure.
 //!
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 

@@ -7,7 +7,8 @@
 //! shape scaled to the larger detector: length 340 px, signal 4e-3 px^2, noise 4e-4 px^2.
 //! Tolerance: [`DEFAULT_TOLERANCE`] (relative residual 1e-8).
 //!
-//! Run: `cargo bench --bench lattice_gp`. The budget (issue 11) is 50 ms per refresh at 10^8.
+//! Run: `cargo bench --bench lattice_gp`. The budget is 50 ms per refresh at 10^8
+//! (docs/benchmarks.md).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;

@@ -7,7 +7,8 @@
 //! learned double). Data: the paper shape (0.1 px) plus 0.02 px noise, stars uniform over the
 //! detector, every sample learned by the model. Hyperparameters: those of `benches/lattice_gp.rs`.
 //!
-//! Run: `cargo bench --bench live_lattice_gp`. The budget (issue 11) is 50 ms per refresh.
+//! Run: `cargo bench --bench live_lattice_gp`. The budget is 50 ms per refresh
+//! (docs/benchmarks.md).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use stu_hil::detector::Detector;

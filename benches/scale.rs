@@ -1,4 +1,5 @@
-//! The scale benchmark of issue 11: `calibrate` end to end on 10^5, 10^6 and 10^7 samples.
+//! The scale benchmark (docs/benchmarks.md, "Calibrate at scale"): `calibrate` end to end on 10^5,
+//! 10^6 and 10^7 samples.
 //!
 //! For each size it streams a samples CSV to a temporary directory with `stu-hil
 //! simulate-samples` (the paper shape, 0.1 px, 0.02 px noise), then times `stu-hil calibrate`

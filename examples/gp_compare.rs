@@ -1,4 +1,4 @@
-//! Measurements of the README section "Beyond the GRNN: a Gaussian process": every
+//! Measurements of docs/estimators.md, "Chosen by the data, offline": every
 //! `calibrate` candidate (GRNN at its leave-one-out sigma, local-linear at its own, the exact
 //! GP) and `auto` on n = 4 500 samples with 0.02 px noise, scored on the 101 x 101 grid inset
 //! 6 px and edge to edge (`stu_hil::scoring`). Also writes, per shape, the samples, the query

@@ -1,5 +1,5 @@
-//! The README's local-linear figures ("lowers the RMS by N% and the mean worst case by M% at
-//! 0.02 px noise"), computed at full precision from the same reproduction as the README's table
+//! The local-linear figures of docs/reproduce.md ("lowers the RMS by N% and the mean worst case
+//! by M% at 0.02 px noise"), computed at full precision from the same reproduction as its table
 //! (`stu-hil reproduce`: the paper's section 5 example, 5 seeds, pinned 0.1 px pattern).
 //!
 //! Run: `cargo run --release --example local-linear-gain` (about 20 s; `-- NOISE_PX` for

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """scikit-learn's Gaussian process on the samples that `examples/gp_compare.rs` wrote, scored on
-the same grids: the reference of the README section "Beyond the GRNN: a Gaussian process".
+the same grids: the reference of docs/estimators.md, "Against scikit-learn".
 
 Per shape and output axis: GaussianProcessRegressor with ConstantKernel * RBF + WhiteKernel on
 the centred outputs (the model of src/grnn/gp.rs), hyperparameters by maximising the marginal

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The README's statsmodels timing, for scale against `stu-hil calibrate --sigma auto`.
+"""The statsmodels timing of docs/benchmarks.md, for scale against `stu-hil calibrate --sigma auto`.
 
 Times statsmodels' KernelReg(reg_type="lc", bw="cv_ls") -- a Nadaraya-Watson (GRNN) estimator
 whose per-axis bandwidths are chosen by least-squares cross-validation, searched by Nelder-Mead --
@@ -8,7 +8,7 @@ on the paper's section 5 samples: `stu-hil simulate-samples --count N --noise 0.
 offset on the measured position. Prints the bandwidths found and the time of the fit: wall clock,
 and the process's CPU time (which a machine shared with other work inflates less).
 
-Needs statsmodels 0.14 (the version the README quotes) and its numpy/scipy:
+Needs statsmodels 0.14 (the version docs/benchmarks.md quotes) and its numpy/scipy:
     python3 -m pip install statsmodels==0.14.6
 Run from the repository root after `cargo build --release`:
     python3 scripts/statsmodels_bandwidth.py            # n = 1000 and 4500 (about 4 min)

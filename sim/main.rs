@@ -1,4 +1,4 @@
-//! `stu-sim`: the star tracker emulator (issue 4). Argument parsing and a call; the emulator
+//! `stu-sim`: the star tracker emulator. Argument parsing and a call; the emulator
 //! lives in the modules below. See sim/README.md for the truth CSV and how to connect.
 //!
 //! # Layout

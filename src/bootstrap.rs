@@ -108,8 +108,8 @@ pub struct BootstrapSettings {
 }
 
 impl Default for BootstrapSettings {
-    /// `gamma` = 100 px, the exposure's own solution as the prior, corrected centroids (see the
-    /// README's Case 2 section for the measurements behind each choice).
+    /// `gamma` = 100 px, the exposure's own solution as the prior, corrected centroids (see
+    /// docs/case2.md for the measurements behind each choice).
     fn default() -> Self {
         Self {
             n0_radius_px: DEFAULT_N0_RADIUS_PX,

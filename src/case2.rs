@@ -1,4 +1,4 @@
-//! Scoring calibration without a reference attitude the way a user is affected (issue 9).
+//! Scoring calibration without a reference attitude the way a user is affected.
 //!
 //! Case 2 (paper section 3.2) cannot recover the rigid part of the distortion: a rotation of the
 //! whole field (two shifts and a roll) is indistinguishable from an attitude error. So:

@@ -1,5 +1,5 @@
 //! `stu-hil case2`: the measured comparison of Case 1 (`external`) with the two Case 2 modes
-//! (`bootstrap`, `self`) behind the README's Case 2 tables (issue 9).
+//! (`bootstrap`, `self`) behind the tables of docs/case2.md.
 //!
 //! Each scenario is recorded once by the real emulator (`stu-sim --out-file --truth`, honest
 //! tracker, `--no-tracker-attitude` unless the tracker prior is measured), then every learning
@@ -51,7 +51,7 @@ pub struct Case2Args {
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
     /// Gauge of the self and bootstrap models: `rigid-free` (their default) or `free` (the map
-    /// keeps whatever rigid component the loop gives it: the behaviour before issue 9).
+    /// keeps whatever rigid component the loop gives it).
     #[arg(long, default_value = "rigid-free")]
     pub case2_gauge: String,
     /// `self`: stars this near the learned star are left out of its reference, px

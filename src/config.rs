@@ -179,11 +179,11 @@ pub struct ModelFile {
     /// `shrink_auto` acts (a prior map configured).
     pub shrink_n_eff: f64,
     /// Apply the fixed scale `shrink_n_eff` to the GRNN's correction too (off: toward zero it
-    /// is not a robust gain, README "The live model beyond the GRNN").
+    /// is not a robust gain, docs/estimators.md "Shrinkage").
     pub shrink_grnn: bool,
     /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
     /// ([`crate::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a
-    /// prior map is configured, and then in place of `shrink_n_eff`): README "The live model beyond the GRNN".
+    /// prior map is configured, and then in place of `shrink_n_eff`; docs/estimators.md).
     pub shrink_auto: bool,
     /// The lattice GP's hyperparameters, known from a ground run (the daemon's log line
     /// `lattice GP: hyperparameters fitted ...`): the RBF length scale (px), and per axis the
@@ -1579,7 +1579,7 @@ mod tests {
 
 #[cfg(test)]
 mod silent_failure_tests {
-    //! Values that used to be ignored or misread and are now taken or refused by name.
+    //! Values that must be taken or refused by name, never ignored or misread.
     use super::*;
     use std::path::Path;
 

@@ -1,4 +1,4 @@
-//! Covariates chosen, not guessed (issue 11): the scales of eq 16 and 22 (px per magnitude of
+//! Covariates chosen, not guessed: the scales of eq 16 and 22 (px per magnitude of
 //! B-V, px per degree C of CCD and optics temperature) chosen by leave-one-out when set to
 //! `auto`.
 //!

@@ -1,8 +1,8 @@
 //! The detector: pixel frame <-> normalised focal-plane coordinates (eq 10-11).
 //!
-//! Pixel frame (DESIGN.md): `x_px` grows with column index, `y_px` with row index, 0 at the
-//! detector centre (the optical axis); pixel centres at +-0.5 ... +-255.5 for 512 px. The
-//! estimator works at unit focal length, `x = x_px / f_px` with `f_px = (N/2) / tan(FOV/2)`
+//! Pixel frame (docs/design.md "Units and frames"): `x_px` grows with column index, `y_px` with row
+//! index, 0 at the detector centre (the optical axis); pixel centres at +-0.5 ... +-255.5 for 512
+//! px. The estimator works at unit focal length, `x = x_px / f_px` with `f_px = (N/2) / tan(FOV/2)`
 //! (3660.97 px for the default 8 deg, 512 px detector).
 
 use thiserror::Error;
@@ -93,7 +93,7 @@ mod tests {
     #[test]
     fn default_focal_length_matches_design() {
         let d = Detector::default();
-        // DESIGN.md: f_px = 256 / tan(4 deg) = 3660.97 px; the paper's sigma 0.042 = 153.8 px.
+        // docs/design.md: f_px = 256 / tan(4 deg) = 3660.97 px; the paper's sigma 0.042 = 153.8 px.
         assert!((d.focal_px() - 3660.97).abs() < 0.01, "{}", d.focal_px());
         assert!((d.length_to_px(0.042) - 153.8).abs() < 0.05);
         let (x, y) = d.to_normalised(256.0, -128.0);

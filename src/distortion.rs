@@ -1,8 +1,8 @@
 //! Truth distortion fields `F(x, y, p)` of eq 12-13, the covariate vector `p` (eq 22), and the
-//! distortion grid file of DESIGN.md.
+//! distortion grid file of docs/design.md ("File formats every tool shares").
 //!
-//! All lengths are pixels in the DESIGN.md pixel frame. A field returns `d = (F1, F2)`, what the
-//! tracker adds at a true position: `measured = true + d + noise`.
+//! All lengths are pixels in the pixel frame of docs/design.md. A field returns `d = (F1, F2)`,
+//! what the tracker adds at a true position: `measured = true + d + noise`.
 
 use crate::csvio::{CsvError, CsvTable, CsvWriter};
 use crate::detector::Detector;
@@ -44,7 +44,7 @@ pub trait DistortionField {
 /// `max(|F1|, |F2|)` over the detector is `amplitude_px`.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Shape {
-    /// The pinned reproduction pattern (issue 2): `F1 = A sin(pi u) cos(pi v / 2)`,
+    /// The pinned reproduction pattern (docs/reproduce.md): `F1 = A sin(pi u) cos(pi v / 2)`,
     /// `F2 = A sin(pi v) cos(pi u / 2)`, `u = x_px / half`, `v = y_px / half`.
     Paper,
     /// An oscillating radial polynomial, `dr = c (r^3 - 1.6 r^5 + 0.55 r^7)` along the radius
@@ -293,7 +293,7 @@ impl DistortionGrid {
         out
     }
 
-    /// Read a grid CSV (DESIGN.md format); the nodes must form a complete regular grid.
+    /// Read a grid CSV (docs/design.md format); the nodes must form a complete regular grid.
     pub fn read_csv(path: &Path) -> Result<Self, CsvError> {
         let table = CsvTable::read(path)?;
         Self::from_table(&table)

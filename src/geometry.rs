@@ -1,9 +1,10 @@
 //! Frames, rotations and the STU measurement model of paper section 2.
 //!
-//! Conventions (DESIGN.md "Units and frames", written down once in `protocols/csv-formats.md`):
-//! quaternions are Hamilton, scalar first `[w, x, y, z]`; `q_a_b` rotates vectors from frame b
-//! into frame a. The STU attitude is `q_stu_icrs`, the matrix `T A` of eq 2. STU +z is the
-//! boresight. Small error rotations use the paper's 1-2-3 Euler sequence (eq 3-6).
+//! Conventions (docs/design.md "Units and frames", written down once in
+//! `protocols/csv-formats.md`): quaternions are Hamilton, scalar first `[w, x, y, z]`; `q_a_b`
+//! rotates vectors from frame b into frame a. The STU attitude is `q_stu_icrs`, the matrix `T A` of
+//! eq 2. STU +z is the boresight. Small error rotations use the paper's 1-2-3 Euler sequence (eq
+//! 3-6).
 
 use nalgebra::{Matrix3, Quaternion, Rotation3, UnitQuaternion, Vector3};
 

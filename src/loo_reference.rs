@@ -1,4 +1,4 @@
-//! Leave-one-out learning references for the `self` source (issue 9, paper section 3.2).
+//! Leave-one-out learning references for the `self` source (paper section 3.2).
 //!
 //! In `self` the reference attitude of an exposure is its own Wahba solution, and each star's
 //! learning target is its error against that reference (eq 8 `z_hat = T A v`, eq 23-24
@@ -19,7 +19,7 @@
 //! re-solving Wahba without each star.
 //!
 //! Two refinements make the reference independent of the map's error near the star, the error
-//! `self` would otherwise feed back into the map (README "Case 2"): the stars within
+//! `self` would otherwise feed back into the map (docs/case2.md): the stars within
 //! `learning.self_exclusion_px` of the learned star are left out of its reference along with
 //! it (their map residual is correlated with its own), and with `learning.self_reference_weights
 //! = map-count` each remaining star is weighted by the effective sample count of the map where
@@ -29,7 +29,7 @@
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 /// Default `learning.self_exclusion_px`: the best of 0, 60, 120, 200 and 300 px on the 512 px
-/// detector (in-process replay, README "Case 2").
+/// detector (in-process replay, docs/case2.md).
 pub const DEFAULT_SELF_EXCLUSION_PX: f64 = 120.0;
 
 /// How the stars of a `self` reference are weighted (`learning.self_reference_weights`).

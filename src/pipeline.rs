@@ -1,4 +1,4 @@
-//! The per-exposure pipeline of DESIGN.md "Data flow": catalog lookup, covariates, live
+//! The per-exposure pipeline of docs/design.md "Data flow": catalog lookup, covariates, live
 //! correction with the bounded GRNN (eq 27-28), Wahba attitude from the corrected stars with
 //! outlier removal and the validity tests of `protocols/icd-output.md` section 3.1 (each star
 //! weighted by its expected noise, [`NoiseModel`]), and learning from a reference attitude
@@ -23,7 +23,7 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use std::sync::Arc;
 use stu_protocols::Exposure;
 
-/// Where the reference attitude for learning comes from (DESIGN.md "Reference attitude").
+/// Where the reference attitude for learning comes from (docs/design.md "Reference attitude").
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LearningSource {
     /// No learning: correct with what the model holds.

@@ -1,5 +1,5 @@
 //! Scoring a correction: the residual distortion after correction on a dense grid of true
-//! positions, `r = F(x) - E[Y | x + F(x)]` (issue 2 "Scoring, here and everywhere").
+//! positions, `r = F(x) - E[Y | x + F(x)]`, the one score every figure of the docs uses.
 //!
 //! The worst case is the largest `max(|r1|, |r2|)` over the grid; the RMS pools both axes.
 //! Noise is left out: it is what no estimator can remove.

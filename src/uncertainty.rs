@@ -1,4 +1,4 @@
-//! Uncertainty that a user can see (issue 11): at each node of an exported map, the effective
+//! Uncertainty that a user can see: at each node of an exported map, the effective
 //! sample count `n_eff` and an estimated standard error per axis of the estimate
 //! ([`Uncertainty`]; grid columns `n_eff,se_x_px,se_y_px`, `protocols/csv-formats.md` §3).
 //!

@@ -16,7 +16,7 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// Issue 2 "done when": `--sigma auto` on data like the reproduction's (n = 4500, noise 0.02 px,
+/// `--sigma auto` on data like the reproduction's (n = 4500, noise 0.02 px,
 /// smooth 0.1 px shapes) leaves worst < 0.025 px and RMS < 0.005 px on the 101x101 grid inset
 /// 6 px from the edge. The residual is `r = F(x) - E[Y | x + F(x)]`, F the truth field.
 #[test]
@@ -166,8 +166,8 @@ fn bad_input_is_named_precisely_and_writes_nothing() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Per shape of the issue 11 test: the seed of its samples and the hyperparameters per axis
-/// that `calibrate`'s marginal-likelihood searches found for the `gp` and the `gp-trend`
+/// Per shape of the six-shape `auto` test below: the seed of its samples and the hyperparameters
+/// per axis that `calibrate`'s marginal-likelihood searches found for the `gp` and the `gp-trend`
 /// candidate on them (printed by a run with `STU_HIL_GP_SEARCH=1`).
 type ShapeHyper = (&'static str, u64, [[GpHyper; 2]; 2]);
 
@@ -362,18 +362,17 @@ const SEARCHED_HYPER: [ShapeHyper; 6] = [
     ),
 ];
 
-/// Issue 11 "Estimator chosen by the data": n = 4 500, 0.02 px noise, the four built-in 0.1 px
+/// The estimator chosen by the data: n = 4 500, 0.02 px noise, the four built-in 0.1 px
 /// shapes and two random ones (legendre:4242 and legendre:5077, seeds fixed before any tuning),
 /// scored against the truth field on the 101 x 101 grid inset 6 px and edge to edge. What `auto`
 /// picks (every candidate fitted and ranked by leave-one-out RMS, as `calibrate` does, at its
-/// default options) leaves worst <= 0.010 px and RMS <= 0.0022 px inset 6 px (the issue's bars
-/// without its scikit-learn escape), edge to edge worst <= 0.02 px, and is never more than 5%
+/// default options) leaves worst <= 0.010 px and RMS <= 0.0022 px inset 6 px (no shape measured
+/// against scikit-learn's result instead), edge to edge worst <= 0.02 px, and is never more than 5%
 /// worse than the best single candidate, in worst case and in RMS.
 ///
 /// The GP candidates' marginal-likelihood searches are 80% of this test's time (about 75 s of
 /// CPU per shape here), so by default it runs them at the hyperparameters those searches found
-/// ([`SEARCHED_HYPER`], as the issue allows: "CI runs it on one shape or at fixed
-/// hyperparameters"): the fits, the leave-one-out ranking and the scores are then exactly those
+/// ([`SEARCHED_HYPER`]): the fits, the leave-one-out ranking and the scores are then exactly those
 /// of `calibrate`'s defaults. The search itself is tested on the paper shape in
 /// `tests/calibrate_gp.rs` (against scikit-learn's likelihood, and `auto` end to end). With
 /// `STU_HIL_GP_SEARCH=1` this test searches on every shape and checks that the table is still

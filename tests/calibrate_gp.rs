@@ -133,12 +133,12 @@ fn fitted_hyperparameters_reach_scikit_learns_marginal_likelihood() {
     }
 }
 
-/// Issue 11 on the paper shape (seed 1, n = 4 500, 0.02 px noise, 101 x 101 grid inset 6 px),
-/// scored against the truth field: the default `calibrate` (`--estimator auto`) ranks the four
-/// candidates, writes the ranking beside the grid, and what it picks is within 10% of the
-/// scikit-learn GP's 0.0111 px worst case on these samples (the issue's escape for this shape)
-/// with RMS <= 0.0022 px, and no more than 5% worse than the best single candidate, each of
-/// which is re-scored here at the parameters the ranking file states.
+/// The estimator chosen by the data on the paper shape (seed 1, n = 4 500, 0.02 px noise, 101 x 101
+/// grid inset 6 px), scored against the truth field: the default `calibrate` (`--estimator auto`)
+/// ranks the four candidates, writes the ranking beside the grid, and what it picks is within 10%
+/// of the scikit-learn GP's 0.0111 px worst case on these samples (the reference for this shape)
+/// with RMS <= 0.0022 px, and no more than 5% worse than the best single candidate, each of which
+/// is re-scored here at the parameters the ranking file states.
 #[test]
 fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
     use stu_hil::detector::Detector;

@@ -1,7 +1,7 @@
-//! `calibrate` at scale, end to end as a user runs it (issue 11, "Scale"): the streaming path
-//! at a small size (forced with `--stream-above`), several files and a directory, outlier
-//! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and
-//! `model merge` of N models against the all-at-once fit.
+//! `calibrate` at scale, end to end as a user runs it (docs/calibrate.md, "Scale"): the streaming
+//! path at a small size (forced with `--stream-above`), several files and a directory, outlier
+//! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and `model
+//! merge` of N models against the all-at-once fit.
 
 mod calibrate_support;
 
@@ -209,8 +209,8 @@ fn streaming_auto_gates_outliers_and_meets_the_accuracy_bar() {
     }
     let rms = (sum / truth.len() as f64).sqrt();
     eprintln!("60 000 rows streamed: worst {worst:.5} px, RMS {rms:.5} px");
-    // Issue 2's bars at n = 4 500 are worst 0.025 px and RMS 0.005 px; 13x the data does
-    // better than both by a margin.
+    // The in-memory bars at n = 4 500 (tests/calibrate_cli.rs) are worst 0.025 px and RMS
+    // 0.005 px; 13x the data does better than both by a margin.
     assert!(worst < 0.015 && rms < 0.003, "worst {worst}, RMS {rms}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -599,7 +599,7 @@ fn streamed_lattice_gp_is_ranked_on_held_out_rows_and_meets_the_truth() {
     let score = |r: &Vec<&str>| r[1].parse::<f64>().unwrap();
     let chosen = rows.iter().find(|r| r[2] == "1").unwrap();
     assert!(rows.iter().all(|r| score(chosen) <= score(r)), "{table}");
-    // Issue 2's bar at n = 4 500 is RMS 0.005 px (per axis here); 30 000 rows do far better.
+    // The in-memory bar at n = 4 500 is RMS 0.005 px (per axis here); 30 000 rows do far better.
     assert!(rms < 0.0015, "RMS {rms} px against the truth");
     let _ = std::fs::remove_dir_all(&dir);
 }

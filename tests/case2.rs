@@ -1,4 +1,4 @@
-//! Calibration without a reference attitude (issue 9, paper section 3.2), end to end.
+//! Calibration without a reference attitude (paper section 3.2, docs/case2.md), end to end.
 //!
 //! - The honest emulator: the tracker's own attitude is a Wahba solution on its distorted
 //!   centroids, so a known rigid shift of the whole field shows up in it exactly.
@@ -306,8 +306,8 @@ fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
     out
 }
 
-/// `self_bar`: the largest ratio of `self`'s residual to `external`'s the run must meet (the
-/// issue's bar, 1.2; the call sites say what is measured).
+/// `self_bar`: the largest ratio of `self`'s residual to `external`'s the run must meet (1.2;
+/// the call sites say what is measured).
 fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, Scored> {
     let s = compare_modes(distortion);
     let (off, ext, boot, own) = (s["off"], s["external"], s["bootstrap"], s["self"]);
@@ -327,7 +327,7 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
         own.residual_px,
         ext.residual_px
     );
-    // The issue's bar as written: cross-boresight and roll no worse than learning off on the
+    // Required: cross-boresight and roll no worse than learning off on the
     // same run (roll measured 8-9% below off with the `self` defaults).
     for (mode, m) in [("bootstrap", boot), ("self", own)] {
         assert!(
@@ -343,7 +343,7 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
 
 #[test]
 fn case2_over_a_pty_paper_distortion() {
-    // The issue's bar. With each star's reference solved from the stars outside 120 px of it,
+    // Required: 1.2. With each star's reference solved from the stars outside 120 px of it,
     // weighted by the map's sample count there (the `self` defaults), `self` measured
     // 1.141-1.165x external over the pty in five runs (self 0.118-0.120 of the distortion,
     // external 0.103-0.104); 1.28-1.41x with plain leave-one-out references.
@@ -362,7 +362,7 @@ fn case2_over_a_pty_paper_distortion() {
 
 #[test]
 fn case2_over_a_pty_radial_distortion() {
-    // The issue's bar: `self` measured 1.071-1.089x external over the pty in five runs (self
+    // Required: 1.2. `self` measured 1.071-1.089x external over the pty in five runs (self
     // 0.164-0.166, external 0.151-0.154 of the distortion); 1.15-1.27x with plain leave-one-out
     // references.
     let s = assert_case2_bars("radial", 1.2);

@@ -1,5 +1,5 @@
 //! Checkpoint formats written by older builds keep loading (src/checkpoint.rs module docs):
-//! format 1 is migrated to node statistics exactly as contract 1 of the wave-3 spec says, and
+//! format 1 is migrated to node statistics exactly as the module docs say, and
 //! the format-2 fixture (written by the build that defined format 2) reads back to the
 //! statistics of the samples it was made from, sections included; a configuration that adds a
 //! linear covariate (the `LINC` section) loads it too.
@@ -102,7 +102,7 @@ fn fixture_sections() -> Vec<Section> {
     ]
 }
 
-/// The statistics of contract 2 by brute force: every sample shared bilinearly between the
+/// The node statistics ([`NodeStats`]) by brute force: every sample shared bilinearly between the
 /// four nodes around it, each piece with its offset from its node.
 fn brute_force_stats(samples: &[Sample], side: usize, origin: f64, step: f64) -> Vec<NodeStats> {
     let mut out = vec![NodeStats::default(); side * side];

@@ -10,7 +10,9 @@
 //! - Every relative link in `README.md`, `CHANGELOG.md` and `docs/*.md` names a file that
 //!   exists, and a `#fragment` into a Markdown file names one of its headings.
 
-use serde::de::{self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor};
+use serde::de::{
+    self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,
+};
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -371,8 +373,9 @@ fn every_key_in_code_is_documented_and_every_documented_key_exists() {
         let (parent, field) = nested.rsplit_once('.').expect("a nested key");
         let row = &docs[parent];
         assert!(
-            row.cells.iter().any(|c| c.contains(&format!("{field} ="))
-                || c.contains(&format!("`{field}`"))),
+            row.cells
+                .iter()
+                .any(|c| c.contains(&format!("{field} =")) || c.contains(&format!("`{field}`"))),
             "{REFERENCE}:{}: `{parent}` does not name its field `{field}`",
             row.line
         );
@@ -508,7 +511,11 @@ fn every_relative_link_in_the_documentation_resolves() {
     let mut checked = 0;
     for file in &files {
         let text = std::fs::read_to_string(file).unwrap_or_else(|e| panic!("{file:?}: {e}"));
-        let name = file.strip_prefix(root).unwrap_or(file).display().to_string();
+        let name = file
+            .strip_prefix(root)
+            .unwrap_or(file)
+            .display()
+            .to_string();
         for (line, target) in link_targets(&text) {
             if target.contains("://") || target.starts_with("mailto:") {
                 continue;

@@ -233,7 +233,7 @@ fn run_learning_scenario(name: &str, slcan: bool) {
     // here one test at a time at load 7 (other jobs building on the 2 cores): 0.0712 px of
     // distortion, 0.0049-0.0053 px left in 8 of 10 runs (as `lattice-gp` set by hand); in the
     // other two the nice-19 ranking got its CPU too late (0.0070 px, 0.0087 px). With the GRNN
-    // it was 0.0087-0.0088 px: held to the issue 11 bar, 0.7 of that (0.0061 px at 0.0712 px).
+    // it was 0.0087-0.0088 px: the bar is 0.7 of that (0.0061 px at 0.0712 px).
     assert!(
         r.rms_r <= 0.7 * (0.0087 / 0.0712) * r.rms_d,
         "{name}: residual {:.4} px vs distortion {:.4} px",
@@ -249,11 +249,11 @@ fn run_learning_scenario(name: &str, slcan: bool) {
     );
 }
 
-/// `value` within `margin` (a fraction) of the README's `stated` figure.
+/// `value` within `margin` (a fraction) of the `stated` figure of docs/estimators.md.
 fn assert_near_stated(what: &str, value: f64, stated: f64, margin: f64) {
     assert!(
         (value - stated).abs() <= margin * stated,
-        "{what}: {value:.4} measured, the README states {stated} (+-{:.0}%)",
+        "{what}: {value:.4} measured, docs/estimators.md states {stated} (+-{:.0}%)",
         margin * 100.0
     );
 }
@@ -290,11 +290,11 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
         "thermal-covariate",
         &["model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }"],
     );
-    // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded
-    // and sigma fixed, so what varies between runs is only which frames and references the pty
-    // and UDP timing let through (measured spread, idle and at load 15 on 2 cores:
-    // 0.0762-0.0765 px, 0.0273-0.0277 px; the attitude figures as re-measured once the solver
-    // weighted stars by their magnitude-dependent noise (issue 8): 4.409", 1.848-1.855").
+    // The figures of docs/estimators.md ("Covariate axes"), each held to +-10%: the emulator is
+    // seeded and sigma fixed, so what varies between runs is only which frames and references the
+    // pty and UDP timing let through (measured spread, idle and at load 15 on 2 cores:
+    // 0.0762-0.0765 px, 0.0273-0.0277 px; the attitude figures with the solver weighting stars by
+    // their magnitude-dependent noise: 4.409", 1.848-1.855").
     assert_near_stated("distortion RMS, px", plain.rms_d, 0.0827, 0.02);
     assert_near_stated(
         "distortion RMS (covariate run), px",
@@ -318,7 +318,7 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     // linear_covariates.rs): every sample informs the slope instead of one temperature bin's
     // share. The GRNN pinned, as the runs above (the lattice GP's first fit lands at a time
     // that depends on load). Measured here: 0.0120-0.0122 px, 1.653-1.655"; held to +-10% and
-    // to the issue 11 bar, 0.7 of the 0.0273 px the binned axis left when it was filed.
+    // to at most 0.7 of the 0.0273 px the binned axis leaves.
     let linear = run(
         "thermal-linear",
         &[
@@ -381,9 +381,9 @@ fn slcan_pty_learning_removes_the_distortion() {
     run_learning_scenario("slcan", true);
 }
 
-/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`), held to the
-/// issue 11 bar: at most 0.7 of the GRNN's residual above (0.7 x 0.0087 px = 0.0061 px at
-/// 0.0712 px of distortion).
+/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`), held to at
+/// most 0.7 of the GRNN's residual above (0.7 x 0.0087 px = 0.0061 px at 0.0712 px of
+/// distortion; docs/estimators.md, "The lattice GP live").
 fn run_lattice_gp_scenario(name: &str, slcan: bool) {
     let extra = [
         "--set".to_string(),

@@ -1,9 +1,9 @@
-//! Failures that used to be silent, and documentation that disagreed with behaviour (issue 8):
-//! each test here fails on the code before the fix. UDP destinations checked at start, CCSDS
-//! encode failures not counted as sent, replay of missing, endless and time-jumping streams,
-//! references rejected by reason, the inline relay in both directions over ptys, calibrate
-//! refusing to overwrite its input, log colour, the demo passing stu-sim's error through, and
-//! the defaults the docs, `--help` and the code state.
+//! Failures that must not be silent, and documentation that must agree with behaviour: each
+//! test here fails on code that hides the failure or contradicts the docs. UDP destinations
+//! checked at start, CCSDS encode failures not counted as sent, replay of missing, endless and
+//! time-jumping streams, references rejected by reason, the inline relay in both directions
+//! over ptys, calibrate refusing to overwrite its input, log colour, the demo passing stu-sim's
+//! error through, and the defaults the docs, `--help` and the code state.
 
 mod daemon_support;
 mod sim_support;
@@ -763,15 +763,15 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
             .contains("[default: 115200]"),
         "{sim_help}"
     );
-    // The default checkpoint path: code, --help and README.
+    // The default checkpoint path: code, --help and docs/running.md.
     let default_ckpt = stu_hil::config::CheckpointFile::default().path.unwrap();
     let name = default_ckpt.display().to_string();
     assert!(
         run_help.contains(&format!("[default: {name}")),
         "{run_help}"
     );
-    assert!(repo_file("README.md").contains(&format!("`{name}`")));
-    // The calibrate --sigma auto range: what the search tries, --help and README.
+    assert!(repo_file("docs/running.md").contains(&format!("`{name}`")));
+    // The calibrate --sigma auto range: what the search tries, --help and docs/calibrate.md.
     let grid = stu_hil::grnn::sigma::cv_grid(4.0, 200.0);
     let (top, bottom) = (grid[0], *grid.last().unwrap());
     let phrase = format!(
@@ -788,8 +788,8 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
             .contains(&phrase),
         "{calibrate_help}"
     );
-    assert!(repo_file("README.md").contains(&phrase));
-    // The query file's format is documented where the README shows --query.
+    assert!(repo_file("docs/calibrate.md").contains(&phrase));
+    // The query file's format is documented where docs/calibrate.md shows --query.
     let csv = repo_file("protocols/csv-formats.md");
     assert!(
         csv.contains("calibrate --query"),

@@ -48,7 +48,7 @@ struct Attitude {
 }
 
 /// An attitude packet of either version: v1 (APID 0x100) through the Rust decoder; v2 (APID
-/// 0x102, where the daemon sends it) shares v1's first 88 user-data bytes (SPEC-attitude-v2.md),
+/// 0x102, where the daemon sends it) shares v1's first 88 user-data bytes (icd-output.md §3.4),
 /// read at those offsets once its length and PEC check.
 fn attitude(bytes: &[u8]) -> Option<Attitude> {
     if let Ok((Packet::Attitude(a), _)) = decode_packet(bytes) {

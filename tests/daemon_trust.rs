@@ -1,11 +1,11 @@
-//! Output a flight computer can trust (issue 8): no attitude is flagged valid that its own
+//! Output a flight computer can trust: no attitude is flagged valid that its own
 //! covariance does not vouch for, and honest exposures stay valid. Scored against the
 //! emulator's truth CSV: the error `e` of each attitude against the true `q_stu_icrs`, and its
 //! Mahalanobis distance `e^T P^-1 e` under the covariance `P` the daemon reported in its
 //! corrected log (`csv-formats.md` section 6; `icd-output.md` section 3.1 "Validity").
 //!
 //! The misidentification runs and the clean run go over a pty with external learning, as on the
-//! bench (the issue's scenes: `--exposure-interval 0.02` as at its 50 Hz, here sent at 250 Hz);
+//! bench (a 50 Hz tracker's scenes: `--exposure-interval 0.02`, here sent at 250 Hz);
 //! the clean run also holds the UDP packets to the log. The shifted-id and mirrored fields are
 //! recorded with `stu-sim --out-file` and replayed through `stu-hil run --replay ... fast`
 //! (replay has no reference feed, so those learn nothing: no attitude may be valid anyway).

@@ -1,8 +1,8 @@
 //! The deployment examples against what they deploy: `examples/stu-hil.service` names only
 //! flags `stu-hil run` has, its paths match `examples/uart-tracker.toml` and its state
 //! directory, and `systemd-analyze verify` accepts it (where systemd-analyze exists);
-//! `examples/grafana-dashboard.json` queries only metrics the endpoint serves, and README.md
-//! documents every one of them.
+//! `examples/grafana-dashboard.json` queries only metrics the endpoint serves, and the metrics
+//! table of docs/running.md documents every one of them.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -133,7 +133,7 @@ fn metric_names(text: &str) -> BTreeSet<String> {
 }
 
 #[test]
-fn grafana_queries_name_only_served_metrics_and_readme_documents_them_all() {
+fn grafana_queries_name_only_served_metrics_and_the_docs_document_them_all() {
     let served = served();
     assert!(served.len() >= 13, "{served:?}");
     let text =
@@ -152,11 +152,11 @@ fn grafana_queries_name_only_served_metrics_and_readme_documents_them_all() {
         }
     }
     assert_eq!(queried, served, "the dashboard shows every metric");
-    let readme = std::fs::read_to_string(Path::new(ROOT).join("README.md")).unwrap();
+    let docs = std::fs::read_to_string(Path::new(ROOT).join("docs/running.md")).unwrap();
     for n in &served {
         assert!(
-            readme.contains(&format!("`{n}")),
-            "README.md does not document {n}"
+            docs.contains(&format!("| `{n}")) || docs.contains(&format!(", `{n}")),
+            "docs/running.md does not document {n} in its metrics table"
         );
     }
 }

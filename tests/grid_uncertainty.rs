@@ -1,5 +1,5 @@
 //! Every path that writes a distortion grid CSV gives each node `n_eff,se_x_px,se_y_px`
-//! (protocols/csv-formats.md §3, issue 11 "Uncertainty that a user can see"), checked against
+//! (protocols/csv-formats.md §3, docs/estimators.md "Uncertainty"), checked against
 //! oracles independent of the code under test: the Kish count of eq 21's weights computed by
 //! brute force from the samples, the known noise of the samples (`se^2 n_eff` is the local
 //! noise variance), and the truth (posterior standard errors that cover it).

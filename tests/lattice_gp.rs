@@ -10,9 +10,9 @@ use stu_hil::detector::Detector;
 use stu_hil::distortion::{Shape, ShapeField};
 
 /// n = 4 500, 0.02 px noise, the paper shape: the lattice GP with its hyperparameters from the
-/// lattice likelihood meets the RMS bar (0.0022 px) and a worst case of 0.015 px (the
-/// marginal-likelihood GP of scikit-learn gives 0.0111 px on this shape; the bounded GRNN at
-/// its leave-one-out sigma 0.019 px worst, 0.0036 px RMS).
+/// lattice likelihood meets the offline estimators' RMS bar (0.0022 px) and a worst case of
+/// 0.015 px (the marginal-likelihood GP of scikit-learn gives 0.0111 px on this shape; the
+/// bounded GRNN at its leave-one-out sigma 0.019 px worst, 0.0036 px RMS).
 #[test]
 fn lattice_gp_calibrates_the_paper_shape() {
     let detector = Detector::default();

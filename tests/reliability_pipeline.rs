@@ -1,4 +1,4 @@
-//! The daemon's whole path in process under hostile input (issue 8, "A reliability suite"): a
+//! The daemon's whole path in process under hostile input (docs/running.md, "What it survives"): a
 //! recorded UART stream of 10^6 mutated frames (bit flips, truncations, splices of two valid
 //! frames, random bytes) with valid exposures of real catalogue stars spliced in between them,
 //! replayed through `daemon::run` (decoder, pipeline with learning from its own solution, CSV

@@ -1,6 +1,6 @@
-//! A simulated day (issue 8, "A reliability suite"): 24 h of 10 Hz exposures (864 000) recorded
-//! by `stu-sim --out-file`, replayed as fast as it goes through a `stu-hil run` child process
-//! learning from its own solution.
+//! A simulated day (docs/running.md, "What it survives"): 24 h of 10 Hz exposures (864 000)
+//! recorded by `stu-sim --out-file`, replayed as fast as it goes through a `stu-hil run` child
+//! process learning from its own solution.
 //!
 //! Held: the daemon process's resident set (`VmRSS` of `/proc/<child pid>/status`) at the end
 //! is at most 10% above what it was after the first simulated hour; every exposure comes out; the

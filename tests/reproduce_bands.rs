@@ -1,4 +1,4 @@
-//! The paper's section 5 behaviour, checked against the bands the README states.
+//! The paper's section 5 behaviour, checked against the bands docs/reproduce.md states.
 
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, Shape, ShapeField};
@@ -50,9 +50,9 @@ fn reproduction_falls_inside_the_readme_bands() {
         );
         assert_eq!(rms(name).len(), config.seeds.len(), "{name}: RMS scores");
     }
-    // README band: no correction is the 0.1 px pattern itself.
+    // Band: no correction is the 0.1 px pattern itself.
     assert!((mean(worst(names::NONE)) - 0.1).abs() < 1e-9);
-    // README bands for the paper's sigmas with the pinned pattern.
+    // Bands for the paper's sigmas with the pinned pattern.
     let w042 = mean(worst(names::GRNN_042));
     let w021 = mean(worst(names::GRNN_021));
     assert!((0.07..=0.08).contains(&w042), "sigma 0.042: {w042}");

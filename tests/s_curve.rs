@@ -1,4 +1,4 @@
-//! The pixel-phase (S-curve) term of issue 11 (`model.s_curve`, `calibrate --s-curve`), scored
+//! The pixel-phase (S-curve) term (`model.s_curve`, `calibrate --s-curve`), scored
 //! against the emulator's truth: the S-curve harmonic left in the residual is fitted here by an
 //! independent least-squares fit on the truth CSV (the first harmonic of the true position's
 //! pixel phase, `sim/truth.rs`), not by the module under test.
@@ -32,7 +32,7 @@ use stu_hil::pipeline::{LearningSource, NoiseModel, Pipeline, PipelineSettings};
 use stu_hil::rng::SimRng;
 use stu_protocols::{Exposure, Star};
 
-/// Injected S-curve amplitude, px (the issue's figure).
+/// Injected S-curve amplitude, px (docs/estimators.md, "Pixel phase").
 const S_CURVE_PX: f64 = 0.03;
 
 /// The emulator's pixel phase, restated from `sim/truth.rs` (zero at pixel centres).
@@ -233,7 +233,7 @@ fn the_daemon_learns_the_s_curve_that_the_smooth_map_cannot_see() {
     for a in smooth.harmonic_px {
         assert!(a > 0.7 * S_CURVE_PX, "smooth map alone: {a} px left");
     }
-    // The issue's bar: at most 0.2 of the injected amplitude left, on each axis.
+    // The bar: at most 0.2 of the injected amplitude left, on each axis.
     for a in with_phase.harmonic_px {
         assert!(a <= 0.2 * S_CURVE_PX, "with model.s_curve: {a} px left");
     }
@@ -367,7 +367,7 @@ fn the_phase_term_is_harmless_without_an_s_curve() {
     }
 }
 
-/// The phase term learned jointly with the live lattice GP (issue 11): it still removes the
+/// The phase term learned jointly with the live lattice GP: it still removes the
 /// S-curve, and the smooth map it leaves is no worse than the GRNN's.
 #[test]
 fn the_phase_term_works_with_the_live_lattice_gp() {

@@ -1,10 +1,10 @@
-//! Shrinkage of the live correction where the samples are few (issue 11, "Uncertainty that a user
-//! can see"): an emulator run whose corner is obscured (`stu-sim --obscured-corner-px`, 3-4
-//! stars left there), learned through the daemon's pipeline (`stu-hil calibrate-record`,
+//! Shrinkage of the live correction where the samples are few (docs/estimators.md, "Shrinkage where
+//! the samples are few"): an emulator run whose corner is obscured (`stu-sim --obscured-corner-px`,
+//! 3-4 stars left there), learned through the daemon's pipeline (`stu-hil calibrate-record`,
 //! external references from the truth CSV) into the bounded model, then scored in that corner
-//! against the truth CSV of another emulator run that sees the corner fully, with and without
-//! the empirical-Bayes shrinkage (`model.shrink_auto`); and a run that sees everything, scored
-//! over the whole detector, for what it costs where data are dense.
+//! against the truth CSV of another emulator run that sees the corner fully, with and without the
+//! empirical-Bayes shrinkage (`model.shrink_auto`); and a run that sees everything, scored over the
+//! whole detector, for what it costs where data are dense.
 
 mod sim_support;
 
@@ -192,8 +192,9 @@ fn empirical_bayes_shrinkage_toward_a_prior_fixes_a_corner_seen_by_three_stars_a
                     dense_prior / dense_off,
                     dense_zero / dense_off,
                 );
-                // Bars from the measured runs (README "Uncertainty"): toward the prior the
-                // corner's error measured 0.10-0.24x unshrunk; the dense runs 0.997-1.000x.
+                // Bars from the measured runs (docs/estimators.md, "Shrinkage where the samples
+                // are few"): toward the prior the corner's error measured 0.10-0.24x unshrunk;
+                // the dense runs 0.997-1.000x.
                 // Toward zero (no prior) it measured 0.41-0.90x here but 1.03-1.28x on seed 4,
                 // so it is shown, not held, and not the default.
                 assert!(on < 0.5 * off, "{distortion} {seed} {name}: {on} vs {off}");

@@ -17,7 +17,7 @@ const CATALOG_EPOCH: f64 = 1991.25;
 /// attitude `q_stu_icrs` and epoch `epoch`, found by testing each star in turn (no index): its
 /// position carried linearly by its proper motion (pmRA is pmRA cos dec, as the data README
 /// states), its angular separation from the boresight within the field's corner radius, then the
-/// pinhole projection `x = f X / Z` with `f = 256 / tan 4 deg` (README conventions).
+/// pinhole projection `x = f X / Z` with `f = 256 / tan 4 deg` (docs/design.md conventions).
 /// Returns (hip, x_px, y_px, shift of the position by proper motion in px).
 fn brute_force_view(
     catalog: &Catalog,

@@ -1,4 +1,4 @@
-//! The uncertainty of a learned map (issue 11, `src/uncertainty.rs`) against independent
+//! The uncertainty of a learned map (`src/uncertainty.rs`) against independent
 //! oracles: `n_eff` and the standard errors against a brute-force computation written out here
 //! from the definitions (eq 20-21 weights, the weighted plane solved by nalgebra, the GP
 //! posterior variance from nalgebra's own Cholesky), and the standard errors' calibration on

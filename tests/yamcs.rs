@@ -264,7 +264,7 @@ fn yamcs_decodes_and_commands_the_daemon() {
     );
     let attitude = if v2.is_empty() { v1 } else { v2 };
     // The session waits for 100 packets, then 15 after FREEZE, 15 after UNFREEZE and 3 after
-    // RESET_MODEL: at least 133 arrive, and the issue asks for 100 compared.
+    // RESET_MODEL: at least 133 arrive, and at least 100 are compared.
     assert!(attitude.len() >= 100, "{} attitude packets", attitude.len());
     assert_eq!(session["acks"].as_array().unwrap().len(), 3);
     for a in v1.iter().chain(v2) {

@@ -525,10 +525,10 @@ fn telecommand_arguments_sit_where_the_encoder_puts_them() {
     }
 }
 
-/// APID 0x102 (SPEC-attitude-v2) is decoded by `stu_protocols::ccsds` once the attitude-v2
-/// work is merged. Until then `decode_packet` answers `unknown_apid` and this test says so;
-/// afterwards every numeric field the definition places must come out of the decoder with the
-/// value written at the definition's offset, and the receiver checks of the spec must hold.
+/// APID 0x102 (icd-output.md §3.4) is decoded by `stu_protocols::ccsds`: where `decode_packet`
+/// answers `unknown_apid` this test says so; otherwise every numeric field the definition places
+/// must come out of the decoder with the value written at the definition's offset, and the
+/// receiver checks of the ICD must hold.
 #[test]
 fn attitude_v2_fields_decode_from_the_definitions_offsets() {
     let def = definition();

@@ -1,8 +1,8 @@
-//! Robustness of every decoder under hostile input (issue 8, "A reliability suite"): for each of
-//! the UART decoder (ICD-UART §4), the slcan host decoder with CAN reassembly (ICD-CAN §5), the
+//! Robustness of every decoder under hostile input (docs/running.md, "What it survives"): for each
+//! of the UART decoder (ICD-UART §4), the slcan host decoder with CAN reassembly (ICD-CAN §5), the
 //! CAN reassembler (ICD-CAN §4) and the CCSDS packet decoder that reads reference attitudes
-//! (ICD-OUT §3.3), at least 10^6 random and mutated inputs (bit flips, truncations, splices of
-//! two valid encodings, random bytes or frames) with valid encodings spliced in between them.
+//! (ICD-OUT §3.3), at least 10^6 random and mutated inputs (bit flips, truncations, splices of two
+//! valid encodings, random bytes or frames) with valid encodings spliced in between them.
 //!
 //! Held: no panic; no buffer past its bound; every valid encoding spliced in at a frame boundary
 //! comes out, in order, equal to the value it was made from. The oracle is that list of values:

@@ -20,7 +20,7 @@
 //! variance `sigma^2 / k` (the test `binned_model_equals_the_exact_gp_on_samples_at_the_nodes`).
 //! Off the nodes the binning moves each share of a sample by up to one step (8 px); the error
 //! this leaves is second order in the step for a smooth map (bilinear weights), and is measured
-//! against the truth in the module's accuracy figures (README).
+//! against the truth in the module's accuracy figures (docs/estimators.md, "The lattice GP").
 //!
 //! # The solve
 //! With `K` the kernel matrix of all `N = side^2` nodes, `C = diag(c)`, the posterior mean at the
@@ -102,7 +102,7 @@ pub const SPREAD_MIN_NODES: usize = 50;
 /// `E[w^2] / E[w]` of a bilinear weight with the position uniform within the cell.
 const BILINEAR_SQUARE_RATIO: f64 = 4.0 / 9.0;
 
-/// Kernel hyperparameters of the lattice GP (contract 4): one length scale, per-axis signal and
+/// Kernel hyperparameters of the lattice GP: one length scale, per-axis signal and
 /// noise variances (the noise is per sample, before binning).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LatticeGpHyper {
@@ -531,7 +531,7 @@ fn check_inputs(
     Ok((mu, rhs, occupied))
 }
 
-/// The GP posterior mean at every lattice node from the binned statistics (contract 4).
+/// The GP posterior mean at every lattice node from the binned statistics.
 ///
 /// `counts[n]` and `sums[n]` are the node's `sum w` and `sum w e` (index `iy * side + ix`, nodes
 /// `step_px` apart), `hyper` the kernel, `tolerance` the relative residual CG stops at, and

@@ -47,7 +47,7 @@
 //! reads, [`RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
 //!
 //! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
-//! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
+//! point, and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
 //! first is small.
 //!
 //! The estimate reflects the samples learned up to the last refresh; the daemon refreshes on a
@@ -251,7 +251,7 @@ pub enum LearnOutcome {
     Rejected,
 }
 
-/// The statistics one centre keeps of the samples assigned to it (SPEC contract 2), each sample
+/// The statistics one centre keeps of the samples assigned to it, each sample
 /// entering with its bilinear weight `w` and its offset `d = x - x_node` from the centre (px).
 /// Everything an estimate needs is a kernel sum of these, so they are the model's state.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -303,7 +303,7 @@ impl NodeStats {
     }
 
     /// The statistics a format-1 checkpoint's `[A1, A2, B]` stand for when every sample sat at
-    /// its centre and the outputs had no spread within a centre (contract 1): first and second
+    /// its centre and the outputs had no spread within a centre: first and second
     /// moments zero, `Q = A^2 / B`.
     pub fn from_grnn_accumulators(a: [f64; 3]) -> Self {
         let q = |v: f64| if a[2] > 0.0 { v * v / a[2] } else { 0.0 };
@@ -748,7 +748,7 @@ impl OnlineGrnn {
         (self.side, self.origin_px, self.step_px, self.bins)
     }
 
-    /// The statistics of every centre (contract 2), indexed as [`Self::lattice_geometry`] says.
+    /// The statistics of every centre ([`NodeStats`]), indexed as [`Self::lattice_geometry`] says.
     pub fn node_stats(&self) -> &[NodeStats] {
         &self.stats
     }
@@ -828,7 +828,7 @@ impl OnlineGrnn {
     /// the GRNN is a weighted mean that never leaves the range of its samples, and shrinking it
     /// toward zero with a fixed scale measured worse than not on corners holding 7 stars, so it
     /// is left alone by default (with 3-5 stars it carries a lone star's noisy value across the
-    /// corner: [`Self::set_shrink_auto`], README "The live model beyond the GRNN"). A prior seeded with
+    /// corner: [`Self::set_shrink_auto`], docs/estimators.md "Shrinkage"). A prior seeded with
     /// [`Self::learn_prior`] counts toward `n` with its weight (it is part of what the estimate
     /// rests on): a prior of a few samples' weight per node keeps the factor near 1 and is
     /// itself the shrinkage, while a light prior leaves the factor small where no stars were
@@ -1350,7 +1350,7 @@ impl OnlineGrnn {
         }
     }
 
-    /// Effective sample count and standard error per axis at a query (contract 3), from the
+    /// Effective sample count and standard error per axis at a query, from the
     /// current lattices. With the kernel weights `K_i` of eq 21 the estimate is a weighted mean
     /// whose effective count is `n_eff = (sum K_i)^2 / sum K_i^2` (each centre's samples taken
     /// at its position, so `sum K_i^2 = sum_c K(c)^2 S0_c`); the local residual variance per

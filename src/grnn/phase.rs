@@ -17,7 +17,7 @@
 //! ```
 //!
 //! No constant term: an offset is the smooth map's, and leaving it out keeps the two parts of
-//! the model identifiable. The full correction is (contract 5 of the wave-3 spec)
+//! the model identifiable. The full correction is
 //!
 //! ```text
 //! x_s   = x' - E[Y1 | X]            (eq 27, the smooth map: eq 20-21 offline, 27-28 live)
@@ -36,7 +36,7 @@
 //! a star measured with noise `sigma` has its phase blurred, and a correction at that phase
 //! removes only `exp(-(2 pi sigma)^2)` of the harmonic (measured in the daemon at the emulator's
 //! magnitude-dependent noise: half of a 0.03 px S-curve was left at the centroid's phase, see
-//! tests/s_curve.rs and the README).
+//! tests/s_curve.rs and docs/estimators.md).
 //!
 //! # Learning (O(1) per sample, closed-form fit)
 //! The phase term learns the smooth map's residual `r = e - E[Y | X]` (eq 25-26 minus the
@@ -50,7 +50,7 @@
 //!
 //! Each harmonic is then shrunk by its significance (`Axis::fit`): the empirical Wiener factor
 //! `max(0, 1 - 2 / z^2)`, so that a harmonic that is only noise costs little (measured: with no
-//! S-curve the term cost 3% of the residual without it, 0.2% with it; README "Pixel phase").
+//! S-curve the term cost 3% of the residual without it, 0.2% with it; docs/estimators.md).
 //!
 //! # Harmonics
 //! A centre-of-mass centroid of a Gaussian PSF is dominated by the first harmonic when the
@@ -58,7 +58,7 @@
 //! `1/k` (the unit test `a_truncated_window_s_curve_is_fitted_by_its_quadrature_coefficients`:
 //! one harmonic leaves 0.66 of it, three 0.44). Each harmonic costs two coefficients per axis,
 //! whose noise is `sigma sqrt(2 / n)` (0.0004 px at 0.06 px noise and 40 000 samples):
-//! [`DEFAULT_HARMONICS`] = 3, chosen by measurement (README "Beyond the GRNN: pixel phase":
+//! [`DEFAULT_HARMONICS`] = 3, chosen by measurement (docs/estimators.md, "Pixel phase":
 //! with no S-curve 1, 3 and 8 harmonics cost 0.04%, 0.18% and 1.1% of the residual).
 //!
 //! The smooth part cites the paper: eq 20-21 (exact GRNN, offline), eq 27-28 (correction with
