@@ -9,6 +9,8 @@
 //!   documented example and then differs from the default.
 //! - Every relative link in `README.md`, `CHANGELOG.md` and `docs/*.md` names a file that
 //!   exists, and a `#fragment` into a Markdown file names one of its headings.
+//! - Every page of `docs/` that a source file, test, benchmark or spec cites exists, and a
+//!   section quoted after it (`docs/design.md "Data flow"`) is a heading of that page.
 
 use serde::de::{
     self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,
@@ -547,4 +549,101 @@ fn every_relative_link_in_the_documentation_resolves() {
         }
     }
     assert!(checked >= 10, "only {checked} links found");
+}
+
+/// Files under `dir` (recursively) whose names end in one of `exts`, skipping build output.
+fn source_files(dir: &Path, exts: &[&str], out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if path.is_dir() {
+            if name != "target" && !name.starts_with('.') {
+                source_files(&path, exts, out);
+            }
+        } else if exts.iter().any(|x| name.ends_with(x)) {
+            out.push(path);
+        }
+    }
+}
+
+/// The headings of a Markdown file as text: `#` marks and backticks dropped.
+fn heading_texts(text: &str) -> Vec<String> {
+    text.lines()
+        .filter(|l| l.starts_with('#'))
+        .map(|l| {
+            l.trim_start_matches('#')
+                .replace('`', "")
+                .trim()
+                .to_string()
+        })
+        .collect()
+}
+
+#[test]
+fn every_docs_page_the_code_cites_exists_with_the_section_it_names() {
+    let root = Path::new(ROOT);
+    let mut files = Vec::new();
+    for dir in [
+        "src",
+        "sim",
+        "tests",
+        "benches",
+        "examples",
+        "scripts",
+        "protocols",
+    ] {
+        source_files(&root.join(dir), &[".rs", ".md", ".py", ".json"], &mut files);
+    }
+    let mut checked = 0;
+    for file in &files {
+        let Ok(text) = std::fs::read_to_string(file) else {
+            continue;
+        };
+        let name = file
+            .strip_prefix(root)
+            .unwrap_or(file)
+            .display()
+            .to_string();
+        for (n, line) in text.lines().enumerate() {
+            let mut rest = line;
+            while let Some(at) = rest.find("docs/") {
+                let after = &rest[at + "docs/".len()..];
+                rest = after;
+                let page: String = after
+                    .chars()
+                    .take_while(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+                    .collect();
+                let page = page.trim_end_matches('.');
+                if !page.ends_with(".md") || page.contains('/') {
+                    continue;
+                }
+                let path = root.join("docs").join(page);
+                let doc = std::fs::read_to_string(&path).unwrap_or_else(|_| {
+                    panic!("{name}:{}: cites docs/{page}, which does not exist", n + 1)
+                });
+                checked += 1;
+                // A quoted section after the page (`, "Section"`, ` "Section"` or ` ("Section")`):
+                // some heading of the page starts with its text.
+                let tail = after[page.len()..].trim_start_matches('`');
+                let spaced = tail.trim_start_matches([',', ' ', '(']);
+                // A quote right after the name closes a string literal: no section.
+                let quoted = (spaced.len() < tail.len())
+                    .then(|| spaced.strip_prefix('"'))
+                    .flatten();
+                if let Some(quoted) = quoted {
+                    if let Some((section, _)) = quoted.split_once('"') {
+                        assert!(
+                            heading_texts(&doc).iter().any(|h| h.starts_with(section)),
+                            "{name}:{}: docs/{page} has no section \"{section}\"",
+                            n + 1
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked >= 10, "only {checked} citations of docs/ found");
 }
