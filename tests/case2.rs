@@ -1,4 +1,4 @@
-//! Calibration without a reference attitude (issue 9, paper section 3.2), end to end.
+//! Calibration without a reference attitude (paper section 3.2, docs/case2.md), end to end.
 //!
 //! - The honest emulator: the tracker's own attitude is a Wahba solution on its distorted
 //!   centroids, so a known rigid shift of the whole field shows up in it exactly.
@@ -315,8 +315,8 @@ fn compare_modes(distortion: &str) -> HashMap<&'static str, Scored> {
     out
 }
 
-/// `self_bar`: the largest ratio of `self`'s residual to `external`'s the run must meet (the
-/// issue's bar, 1.2; the call sites say what is measured).
+/// `self_bar`: the largest ratio of `self`'s residual to `external`'s the run must meet (1.2;
+/// the call sites say what is measured).
 fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, Scored> {
     let s = compare_modes(distortion);
     let (off, ext, boot, own) = (s["off"], s["external"], s["bootstrap"], s["self"]);
@@ -336,7 +336,7 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
         own.residual_px,
         ext.residual_px
     );
-    // The issue's bar as written: cross-boresight and roll no worse than learning off on the
+    // Required: cross-boresight and roll no worse than learning off on the
     // same run (roll measured 8-9% below off with the `self` defaults).
     for (mode, m) in [("bootstrap", boot), ("self", own)] {
         assert!(

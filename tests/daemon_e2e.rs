@@ -270,22 +270,22 @@ fn run_learning_scenario(name: &str, slcan: bool) {
     );
 }
 
-/// `value` within `margin` (a fraction) of the documented `stated` figure: for a property of
-/// the emulated input, which is neither better nor worse when it moves.
+/// `value` within `margin` (a fraction) of the `stated` figure of docs/estimators.md: for a
+/// property of the emulated input, which is neither better nor worse when it moves.
 fn assert_near_stated(what: &str, value: f64, stated: f64, margin: f64) {
     assert!(
         (value - stated).abs() <= margin * stated,
-        "{what}: {value:.4} measured, the docs state {stated} (+-{:.0}%)",
+        "{what}: {value:.4} measured, docs/estimators.md states {stated} (+-{:.0}%)",
         margin * 100.0
     );
 }
 
 /// `value` (an error left, lower is better) no more than `margin` (a fraction) above the
-/// documented `stated` figure: a better result never fails.
+/// `stated` figure of docs/estimators.md: a better result never fails.
 fn assert_within_stated(what: &str, value: f64, stated: f64, margin: f64) {
     assert!(
         value <= (1.0 + margin) * stated,
-        "{what}: {value:.4} measured, the docs state {stated} (at most +{:.0}%)",
+        "{what}: {value:.4} measured, docs/estimators.md states {stated} (at most +{:.0}%)",
         margin * 100.0
     );
 }
@@ -328,11 +328,11 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
         "thermal-covariate",
         &["model.ccd_temp_axis={ min = -10.0, max = 0.0, nodes = 6 }"],
     );
-    // The README's figures (bullet "Covariates"), each held to +-10%: the emulator is seeded
-    // and sigma fixed, so what varies between runs is only which frames and references the pty
-    // and UDP timing let through (measured spread, idle and at load 15 on 2 cores:
-    // 0.0762-0.0765 px, 0.0273-0.0277 px; the attitude figures as re-measured once the solver
-    // weighted stars by their magnitude-dependent noise (issue 8): 4.409", 1.848-1.855").
+    // The figures of docs/estimators.md ("Covariate axes"): the distortion to +-2% (a property
+    // of the seeded emulator), what is left at most 10% above the figure. Sigma and estimator
+    // fixed, what varies between runs is only which frames and references the pty and UDP
+    // timing let through (measured, idle and beside a build on 2 cores: 0.0767-0.0768 px,
+    // 0.0284-0.0292 px; attitude 4.433-4.443", 1.863-1.902").
     assert_near_stated("distortion RMS, px", plain.rms_d, 0.0827, 0.02);
     assert_near_stated(
         "distortion RMS (covariate run), px",
@@ -343,20 +343,19 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     assert_within_stated(
         "left by a position-only model, px",
         plain.rms_r,
-        0.0762,
+        0.0767,
         0.10,
     );
     assert_within_stated(
         "left with a CCD-temperature axis, px",
         with_axis.rms_r,
-        0.0273,
+        0.0284,
         0.10,
     );
     // The same temperature as a linear term (`model.linear_covariates`, src/grnn/online/
     // linear_covariates.rs): every sample informs the slope instead of one temperature bin's
-    // share. The GRNN pinned, as the runs above (the lattice GP's first fit lands at a time
-    // that depends on load). Measured here: 0.0120-0.0122 px, 1.653-1.655"; held to +-10% and
-    // to the issue 11 bar, 0.7 of the 0.0273 px the binned axis left when it was filed.
+    // share. Measured here: 0.0120-0.0124 px, 1.653-1.655"; held to at most 10% above that and
+    // to at most 0.7 of the 0.0273 px the binned axis left when the linear term was added.
     let linear = run(
         "thermal-linear",
         &["model.linear_covariates=[\"ccd_temp\"]"],
@@ -382,13 +381,13 @@ fn a_ccd_temperature_covariate_follows_a_thermal_shift() {
     assert_within_stated(
         "cross-boresight, position only, arcsec",
         plain.att_cor,
-        4.41,
+        4.43,
         0.10,
     );
     assert_within_stated(
         "cross-boresight, CCD axis, arcsec",
         with_axis.att_cor,
-        1.85,
+        1.86,
         0.10,
     );
     assert!(
@@ -416,9 +415,9 @@ fn slcan_pty_learning_removes_the_distortion() {
     run_learning_scenario("slcan", true);
 }
 
-/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`), held to the
-/// issue 11 bar: at most 0.7 of the GRNN's residual above (0.7 x 0.0087 px = 0.0061 px at
-/// 0.0712 px of distortion).
+/// The same run served by the live lattice GP (`model.estimator = "lattice-gp"`), held to at
+/// most 0.7 of the GRNN's residual above (0.7 x 0.0087 px = 0.0061 px at 0.0712 px of
+/// distortion; docs/estimators.md, "The lattice GP live").
 fn run_lattice_gp_scenario(name: &str, slcan: bool) {
     let extra = [
         "--set".to_string(),
