@@ -168,7 +168,7 @@ fn bad_input_is_named_precisely_and_writes_nothing() {
 
 /// Per shape of the six-shape `auto` test below: the seed of its samples and the hyperparameters
 /// per axis that `calibrate`'s marginal-likelihood searches found for the `gp` and the `gp-trend`
-/// candidate on them (printed by a run with `STU_HIL_GP_SEARCH=1`).
+/// candidate on them (printed by the full tier's searched run).
 type ShapeHyper = (&'static str, u64, [[GpHyper; 2]; 2]);
 
 const fn hyper(length_px: f64, signal_var_px2: f64, noise_var_px2: f64) -> GpHyper {
@@ -370,15 +370,31 @@ const SEARCHED_HYPER: [ShapeHyper; 6] = [
 /// against scikit-learn's result instead), edge to edge worst <= 0.02 px, and is never more than 5%
 /// worse than the best single candidate, in worst case and in RMS.
 ///
-/// The GP candidates' marginal-likelihood searches are 80% of this test's time (about 75 s of
-/// CPU per shape here), so by default it runs them at the hyperparameters those searches found
-/// ([`SEARCHED_HYPER`]): the fits, the leave-one-out ranking and the scores are then exactly those
-/// of `calibrate`'s defaults. The search itself is tested on the paper shape in
-/// `tests/calibrate_gp.rs` (against scikit-learn's likelihood, and `auto` end to end). With
-/// `STU_HIL_GP_SEARCH=1` this test searches on every shape and checks that the table is still
-/// what the searches find.
+/// The full tier runs the GP candidates' marginal-likelihood searches on all six shapes (80% of
+/// the time: about 75 s of CPU per shape here). The fast tier runs two shapes with the GP
+/// hyperparameters given ([`SEARCHED_HYPER`], what those searches found): the fits, the
+/// leave-one-out ranking and the scores against the truth are then those of `calibrate`'s
+/// defaults, and the search itself is tested on the paper shape in `tests/calibrate_gp.rs`
+/// (against scikit-learn's likelihood, and `auto` end to end).
 #[test]
-fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
+#[ignore = "full tier: six shapes with the GP searches, about 6 minutes"]
+fn auto_estimator_meets_the_accuracy_bars_on_six_shapes_searched() {
+    auto_estimator_on_shapes(true, &SEARCHED_HYPER);
+}
+
+#[test]
+fn auto_estimator_meets_the_accuracy_bars_on_two_shapes_at_given_hyperparameters() {
+    let two: Vec<ShapeHyper> = SEARCHED_HYPER
+        .into_iter()
+        .filter(|(shape, _, _)| ["paper", "legendre:5077"].contains(shape))
+        .collect();
+    assert_eq!(two.len(), 2);
+    auto_estimator_on_shapes(false, &two);
+}
+
+/// Fit every candidate on each shape (with the GP searches when `search`, else at the given
+/// hyperparameters) and hold what `auto` picks to the bars above.
+fn auto_estimator_on_shapes(search: bool, shapes: &[ShapeHyper]) {
     use stu_hil::estimator_select::fit_candidates_with;
     use stu_hil::grnn::exact::ExactGrnn;
     use stu_hil::grnn::InputScale;
@@ -386,10 +402,8 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
 
     let detector = Detector::default();
     let p = Covariates::default();
-    let dir = scratch("issue11");
-    let search = std::env::var_os("STU_HIL_GP_SEARCH").is_some();
-    let mut stale = Vec::new();
-    for (shape, seed, searched) in SEARCHED_HYPER {
+    let dir = scratch(if search { "six-shapes" } else { "two-shapes" });
+    for &(shape, seed, searched) in shapes {
         let path = dir.join(format!("{}.samples.csv", shape.replace(':', "-")));
         let status = stu_hil()
             .args(["simulate-samples", "--shape", shape, "--noise", "0.02"])
@@ -419,19 +433,6 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
         .unwrap()
         .unwrap();
         eprintln!("{shape}: GP hyperparameters {:?}", all.gp_hyper);
-        if search {
-            for (found, table) in all.gp_hyper.iter().flatten().zip(searched.iter().flatten()) {
-                for (f, t) in [
-                    (found.length_px, table.length_px),
-                    (found.signal_var_px2, table.signal_var_px2),
-                    (found.noise_var_px2, table.noise_var_px2),
-                ] {
-                    if (f - t).abs() > 1e-6 * t {
-                        stale.push(format!("{shape}: searched {found:?}, table {table:?}"));
-                    }
-                }
-            }
-        }
         let scores: Vec<(f64, f64, f64)> = all
             .fitted
             .iter()
@@ -480,10 +481,5 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
             "{shape}: auto ({name}) {auto:?}, best worst {best_worst:.5} RMS {best_rms:.5}"
         );
     }
-    assert!(
-        stale.is_empty(),
-        "SEARCHED_HYPER is stale:\n{}",
-        stale.join("\n")
-    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -351,6 +351,7 @@ fn assert_case2_bars(distortion: &str, self_bar: f64) -> HashMap<&'static str, S
 }
 
 #[test]
+#[ignore = "full tier: five daemon and emulator pairs over ptys, about 45 s"]
 fn case2_over_a_pty_paper_distortion() {
     // The bar: `self` within 1.2x of `external`. With each star's reference solved from the
     // stars outside 120 px of it, weighted by the map's sample count there (the `self`
@@ -371,6 +372,7 @@ fn case2_over_a_pty_paper_distortion() {
 }
 
 #[test]
+#[ignore = "full tier: five daemon and emulator pairs over ptys, about 45 s"]
 fn case2_over_a_pty_radial_distortion() {
     // The same bar: `self` measured 1.071-1.089x external over the pty (self 0.164-0.166,
     // external 0.151-0.154 of the distortion; 1.085x idle with the pinned refresh cadence);
@@ -399,9 +401,25 @@ fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::grnn::online::OnlineGrn
 }
 
 #[test]
+#[ignore = "full tier: two 100 000-exposure replays, about 1.5 minutes"]
 fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
+    reference_free_replay(100_000);
+}
+
+#[test]
+fn reference_free_replay_of_15k_exposures_keeps_the_map_rigid_free() {
+    reference_free_replay(15_000);
+}
+
+/// `exposures` at 100 Hz (`legendre:5`, a misalignment of 20", -10", 60") replayed with `self`
+/// and `bootstrap` learning, the checkpoints read as they are written: the served map's rigid
+/// component stays below 0.005 px at every one; the data `self` learned carry a rigid component
+/// below 0.0075 px from 50 000 samples on and, after a full 10^5 exposures (1.2 x 10^6 samples),
+/// below 0.002 px at the end.
+fn reference_free_replay(exposures: u64) {
     let _alone = CPU_HEAVY.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("case2-replay");
+    let dir = scratch(&format!("case2-replay-{exposures}"));
+    let count = exposures.to_string();
     let raw = dir.join("raw.bin");
     let sim = Sim::spawn(&[
         "--out-file",
@@ -411,7 +429,7 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
         "--exposure-interval",
         "0.01",
         "--exposures",
-        "100000",
+        &count,
         "--no-tracker-attitude",
         "--distortion",
         "legendre:5",
@@ -513,7 +531,7 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
             seen.len()
         );
         assert!(
-            *seen.last().unwrap() > 500_000,
+            *seen.last().unwrap() > 5 * exposures,
             "{mode}: {} samples learned",
             seen.last().unwrap()
         );
@@ -526,7 +544,7 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
                 "self: the learned data carry a rigid component up to {worst_data:.5} px"
             );
             assert!(
-                last_data < 0.002,
+                exposures < 100_000 || last_data < 0.002,
                 "self: the learned data end with a rigid component of {last_data:.5} px"
             );
         }

@@ -1,6 +1,6 @@
 //! A simulated day (docs/running.md, "What it survives"): 24 h of 10 Hz exposures (864 000)
 //! recorded by `stu-sim --out-file`, replayed as fast as it goes through a `stu-hil run` child
-//! process learning from its own solution.
+//! process learning from its own solution (the full tier); the fast tier replays 3 h.
 //!
 //! Held: the daemon process's resident set (`VmRSS` of `/proc/<child pid>/status`) at the end
 //! is at most 10% above what it was after the first simulated hour; every exposure comes out; the
@@ -19,7 +19,7 @@ use std::net::{TcpListener, TcpStream};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const EXPOSURES: u64 = 864_000;
+/// Exposures in a simulated hour at 10 Hz.
 const FIRST_HOUR: u64 = 36_000;
 
 /// `VmRSS` (or another `Vm*` line) of a process, in kB.
@@ -68,8 +68,23 @@ struct Reading {
 }
 
 #[test]
+#[ignore = "full tier: 864 000 exposures, about 2 minutes"]
 fn a_simulated_day_at_10_hz_keeps_memory_flat() {
-    let dir = std::env::temp_dir().join(format!("stu-hil-reliab-soak-{}", std::process::id()));
+    soak(24);
+}
+
+#[test]
+fn three_simulated_hours_at_10_hz_keep_memory_flat() {
+    soak(3);
+}
+
+/// Replay `hours` of 10 Hz exposures and hold the resident set flat after the first hour.
+fn soak(hours: u64) {
+    let exposures = hours * FIRST_HOUR;
+    let dir = std::env::temp_dir().join(format!(
+        "stu-hil-reliab-soak-{hours}h-{}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("day.bin");
@@ -79,7 +94,7 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
             "--exposure-interval",
             "0.1",
             "--exposures",
-            &EXPOSURES.to_string(),
+            &exposures.to_string(),
         ])
         .args(["--seed", "24"])
         .stdout(Stdio::piped())
@@ -87,7 +102,7 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         .output()
         .unwrap();
     assert!(sim.status.success());
-    let done = format!("stu-sim: done exposures={EXPOSURES}");
+    let done = format!("stu-sim: done exposures={exposures}");
     assert!(String::from_utf8_lossy(&sim.stdout).contains(&done));
     let file_kb = std::fs::metadata(&file).unwrap().len() / 1024;
 
@@ -154,10 +169,10 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    let status = exited.expect("the replay of a simulated day finished within 300 s");
+    let status = exited.expect("the replay finished within 300 s");
     let log_text = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "daemon failed: {log_text}");
-    let stopped = format!("stopped after {EXPOSURES} exposures");
+    let stopped = format!("stopped after {exposures} exposures");
     assert!(
         log_text.contains(&stopped),
         "not every exposure decoded:\n{log_text}"
@@ -179,12 +194,12 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         "the first-hour reading came late: {first_hour:?}"
     );
     assert!(
-        end.exposures * 100 >= EXPOSURES * 98,
+        end.exposures * 100 >= exposures * 98,
         "the last reading came early: {end:?}"
     );
     let ratio = end.rss_kb as f64 / first_hour.rss_kb as f64;
     println!(
-        "24 h at 10 Hz ({EXPOSURES} exposures, {file_kb} kB recording), {} readings: RSS after \
+        "{hours} h at 10 Hz ({exposures} exposures, {file_kb} kB recording), {} readings: RSS after \
          hour 1 ({} exposures in) {} kB, at the end ({} in) {} kB, ratio {ratio:.3}; RSS / \
          file size {:.2} then {:.2}, peak (VmHWM) {:.2}; samples learned {}, sigma {:.1} px",
         readings.len(),
@@ -198,8 +213,8 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
         end.samples,
         end.sigma_px,
     );
-    // The path over the day, every two simulated hours, for the report.
-    let path: Vec<String> = (1..=12)
+    // The path over the replay, every two simulated hours, for the report.
+    let path: Vec<String> = (1..=hours / 2)
         .filter_map(|h| {
             let at = h * 2 * FIRST_HOUR;
             readings
@@ -208,7 +223,7 @@ fn a_simulated_day_at_10_hz_keeps_memory_flat() {
                 .map(|r| format!("{}h {} kB", 2 * h, r.rss_kb))
         })
         .collect();
-    println!("RSS over the day: {}", path.join(", "));
+    println!("RSS over the replay: {}", path.join(", "));
     // Growth is what a leak shows. A fall is not one: a replay that reads its whole file frees
     // it when the read ends, before the last exposures leave the channel.
     assert!(
