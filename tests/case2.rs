@@ -26,8 +26,9 @@ use stu_hil::case2::{attitude_stats, gauge_free_rms, AttitudeStats, StarVector};
 use stu_hil::detector::Detector;
 use stu_hil::distortion::Covariates;
 use stu_hil::geometry::quat_from_wxyz;
-use stu_hil::grnn::gauge::{rigid_component, Gauge};
+use stu_hil::grnn::gauge::Gauge;
 use stu_hil::grnn::online::OnlineGrnnConfig;
+use stu_hil::grnn::ErrorEstimator;
 use stu_protocols::uart::UartDecoder;
 use stu_protocols::{TelemetryDecoder, TelemetryEvent};
 
@@ -389,6 +390,49 @@ fn case2_over_a_pty_radial_distortion() {
     );
 }
 
+/// The rigid part of a map, fitted here independently of the daemon's own gauge code: the
+/// map's correction sampled on a 65 x 65 grid, 8 px apart, symmetric about the detector centre,
+/// and the least-squares shift `(t_x, t_y)` and small roll `w` of `d = t + w (-y, x)` (on a grid
+/// symmetric about the origin the normal equations are diagonal: `t` is the mean displacement,
+/// `w = sum(x d_y - y d_x) / sum(x^2 + y^2)`); `rms_px` is that motion's RMS over the grid.
+struct Rigid {
+    shift_px: [f64; 2],
+    roll_rad: f64,
+    rms_px: f64,
+}
+
+fn least_squares_rigid(m: &stu_hil::grnn::online::OnlineGrnn, p: &Covariates) -> Rigid {
+    let points: Vec<(f64, f64, [f64; 2])> = (-32..=32)
+        .flat_map(|j| (-32..=32).map(move |i| (8.0 * f64::from(i), 8.0 * f64::from(j))))
+        .map(|(x, y)| {
+            let d = m
+                .estimate(x, y, p)
+                .expect("the map answers on the whole detector");
+            (x, y, d)
+        })
+        .collect();
+    let n = points.len() as f64;
+    let t = [
+        points.iter().map(|q| q.2[0]).sum::<f64>() / n,
+        points.iter().map(|q| q.2[1]).sum::<f64>() / n,
+    ];
+    let w = points
+        .iter()
+        .map(|(x, y, d)| x * d[1] - y * d[0])
+        .sum::<f64>()
+        / points.iter().map(|(x, y, _)| x * x + y * y).sum::<f64>();
+    let ms = points
+        .iter()
+        .map(|(x, y, _)| (t[0] - w * y).powi(2) + (t[1] + w * x).powi(2))
+        .sum::<f64>()
+        / n;
+    Rigid {
+        shift_px: t,
+        roll_rad: w,
+        rms_px: ms.sqrt(),
+    }
+}
+
 /// Copy the newest checkpoint (written atomically by rename) and load it.
 fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::grnn::online::OnlineGrnn> {
     std::fs::copy(path, copy).ok()?;
@@ -481,8 +525,8 @@ fn reference_free_replay(exposures: u64) {
                 let mut m = model.clone();
                 m.set_gauge(gauge);
                 m.refresh();
-                let rigid = rigid_component(&m, &p, 8.0).unwrap();
-                let rms = rigid.rms_over_square_px(256.0);
+                let rigid = least_squares_rigid(&m, &p);
+                let rms = rigid.rms_px;
                 match gauge {
                     Gauge::RigidFree => worst = worst.max(rms),
                     // Held once the map has settled (the first few thousand samples are noisy).
