@@ -157,11 +157,15 @@ fn auto_scales_match_or_beat_the_hand_set_scales_on_a_thermal_run() {
         "auto: sigma {:.2} px, RMS vs truth {auto_rms:.5} px",
         auto.sigma_px
     );
-    // The chosen scales' leave-one-out error is no worse than the start's (the search keeps
-    // only improvements) and the map they give is at least as close to the truth.
-    assert!(chosen.loo_rms_px <= chosen.start_loo_rms_px);
+    // Against the truth: the map the chosen scales give is at most 10% above the documented
+    // 0.00640 px (docs/estimators.md, "Covariate scales") and at least 10% closer to the truth
+    // than the hand-set scales' map (measured 16%: 0.00640 vs 0.00762 px).
     assert!(
-        auto_rms <= 1.02 * fixed_rms,
+        auto_rms <= 1.1 * 0.00640,
+        "auto {auto_rms} px vs the documented 0.00640 px"
+    );
+    assert!(
+        auto_rms <= 0.9 * fixed_rms,
         "auto {auto_rms} vs hand-set {fixed_rms}"
     );
     // Star colour does nothing here and the temperatures do: in pixels, colour's spread (2.3 mag
