@@ -140,6 +140,7 @@ fn fitted_hyperparameters_reach_scikit_learns_marginal_likelihood() {
 /// with RMS <= 0.0022 px, and no more than 5% worse than the best single candidate, each of which
 /// is re-scored here at the parameters the ranking file states.
 #[test]
+#[ignore = "full tier: calibrate's default end to end with its GP searches, about 1.5 minutes"]
 fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
     use stu_hil::detector::Detector;
     use stu_hil::distortion::{DistortionField, Shape, ShapeField};

@@ -354,12 +354,12 @@ fn calibrate_scored(
     (err, rms)
 }
 
-/// Two files of the thermal run (10 000 rows each) and the query with its truth.
-fn thermal_run(dir: &Path) -> (Vec<PathBuf>, PathBuf, Vec<[f64; 2]>) {
+/// Two files of the thermal run (`rows` each) and the query with its truth.
+fn thermal_run(dir: &Path, rows: usize) -> (Vec<PathBuf>, PathBuf, Vec<[f64; 2]>) {
     let thermal = Thermal::new();
     let files: Vec<PathBuf> = (0..2).map(|k| dir.join(format!("orbit{k}.csv"))).collect();
     for (k, f) in files.iter().enumerate() {
-        thermal.write_samples(f, 10_000, 70 + k as u64);
+        thermal.write_samples(f, rows, 70 + k as u64);
     }
     let query = dir.join("query.csv");
     let truth = thermal.write_query(&query);
@@ -367,16 +367,26 @@ fn thermal_run(dir: &Path) -> (Vec<PathBuf>, PathBuf, Vec<[f64; 2]>) {
 }
 
 /// Covariates on the streaming path (eq 22), fixed scales (the documented 10 px/C): a thermal
-/// run of 20 000 rows streamed with the default `auto` (the bounded model with CCD and optics
+/// run of 2 x `rows` rows (20 000 in the full tier, 10 000 in the fast) streamed with the default `auto` (the bounded model with CCD and optics
 /// temperature bins among the candidates), scored against the truth field over the detector
 /// and the orbit; the same data in memory (the exact GRNN of eq 20-21 on every row, the
 /// reference); and the stream without the covariates (scales 0; the bounded model alone, as
 /// every position-only candidate leaves the same thermal part). The oracle is the simulated
 /// truth.
 #[test]
+#[ignore = "full tier: 20 000 rows, the exact GRNN in memory, about 2 minutes"]
 fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() {
-    let dir = scratch("thermal");
-    let (files, query, truth) = thermal_run(&dir);
+    streamed_thermal_covariates(10_000);
+}
+
+#[test]
+fn streamed_thermal_covariates_on_10_000_rows() {
+    streamed_thermal_covariates(5_000);
+}
+
+fn streamed_thermal_covariates(rows: usize) {
+    let dir = scratch(&format!("thermal-{rows}"));
+    let (files, query, truth) = thermal_run(&dir, rows);
     let saved = dir.join("stream.ckpt");
     let save = saved.display().to_string();
     let (err, stream_rms) = calibrate_scored(
@@ -387,7 +397,10 @@ fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() 
         &query,
         &truth,
     );
-    assert!(err.contains("streamed 20000 rows"), "{err}");
+    assert!(
+        err.contains(&format!("streamed {} rows", 2 * rows)),
+        "{err}"
+    );
     // `--save-model` keeps the covariate bins (the checkpoint carries the axes): the bounded
     // model alone, read back, corrects at any temperature of the orbit.
     let model = load(&saved);
@@ -444,7 +457,7 @@ fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() 
         &truth,
     );
     eprintln!(
-        "thermal, 20 000 rows: streamed {stream_rms:.5} px, in memory (exact) {memory_rms:.5} px, streamed position only {plain_rms:.5} px"
+        "thermal, 2 x {rows} rows: streamed {stream_rms:.5} px, in memory (exact) {memory_rms:.5} px, streamed position only {plain_rms:.5} px"
     );
     // The stream is within 20% of the in-memory fit (or better: its candidates include the
     // GP), and the covariates take out the thermal part that position alone cannot
@@ -468,9 +481,19 @@ fn streamed_thermal_covariates_match_the_in_memory_fit_and_beat_position_only() 
 /// the in-memory path reports them, against the in-memory choice on the same data (both with
 /// the exact GRNN's own sigma, scored against the truth).
 #[test]
+#[ignore = "full tier: 20 000 rows, two scale searches, about 2 minutes"]
 fn streamed_auto_covariate_scales_are_chosen_on_the_reservoir_and_match_in_memory() {
-    let dir = scratch("thermal-auto");
-    let (files, query, truth) = thermal_run(&dir);
+    streamed_auto_covariate_scales(10_000);
+}
+
+#[test]
+fn streamed_auto_covariate_scales_on_10_000_rows() {
+    streamed_auto_covariate_scales(5_000);
+}
+
+fn streamed_auto_covariate_scales(rows: usize) {
+    let dir = scratch(&format!("thermal-auto-{rows}"));
+    let (files, query, truth) = thermal_run(&dir, rows);
     let auto = ["--covariate-scales", "auto", "--estimator", "exact"];
     let streamed: Vec<&str> = ["--stream-above", "0"]
         .iter()
