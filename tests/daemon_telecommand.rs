@@ -127,6 +127,19 @@ fn scrape(port: u16) -> String {
     text
 }
 
+/// Scrape until `done` holds of the text (the endpoint renders every 100 ms), at most `within`;
+/// the last text either way, for the assertion that follows to show.
+fn scrape_until(port: u16, within: Duration, done: impl Fn(&str) -> bool) -> String {
+    let deadline = Instant::now() + within;
+    loop {
+        let text = scrape(port);
+        if done(&text) || Instant::now() > deadline {
+            return text;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn metric(text: &str, name: &str) -> Option<f64> {
     text.lines()
         .find_map(|l| l.strip_prefix(name)?.trim().parse().ok())
@@ -240,12 +253,14 @@ fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
     send("set_sigma_fixed");
     assert!(g.until(&ground, wait, |g| g.ack_for(4).is_some()));
     assert_eq!(g.ack_for(4).unwrap().rejected, None);
-    std::thread::sleep(Duration::from_millis(400));
-    let text = scrape(metrics_port);
+    let text = scrape_until(metrics_port, wait, |t| {
+        metric(t, "stu_hil_sigma_px") == Some(12.5)
+    });
     assert_eq!(metric(&text, "stu_hil_sigma_px"), Some(12.5), "{text}");
 
     // RESET_MODEL (seq 3): the old model survives as a backup, the new one starts from zero.
-    std::thread::sleep(Duration::from_millis(400)); // let the rate limit refill
+    // The rate limit is a token bucket: waiting for it to refill is waiting for time itself.
+    std::thread::sleep(Duration::from_millis(400));
     let before = g.samples();
     send("reset_model");
     assert!(g.until(&ground, wait, |g| g.ack_for(3).is_some()));
@@ -261,7 +276,8 @@ fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
         .path();
     assert!(samples_in(&backup) >= before);
 
-    // A bad PEC (seq 9) is acknowledged as rejected with its reason.
+    // A bad PEC (seq 9) is acknowledged as rejected with its reason (after the rate limit's
+    // bucket refills: time itself).
     std::thread::sleep(Duration::from_millis(700));
     send("bad_crc");
     assert!(g.until(&ground, wait, |g| g.ack_for(9).is_some()));
@@ -276,7 +292,8 @@ fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
         .ack_for(16383)
         .is_some()));
 
-    // A burst above 3/s: at least three of eight are rate_limited.
+    // A burst above 3/s from a full bucket (a second's refill): at least three of eight are
+    // rate_limited.
     std::thread::sleep(Duration::from_millis(1100));
     for _ in 0..8 {
         send("set_sigma_auto");
@@ -288,23 +305,17 @@ fn telecommands_freeze_checkpoint_set_sigma_reset_and_are_acknowledged() {
             .count()
     };
     assert!(g.until(&ground, wait, |g| g.acks.len() >= 12 && limited(g) >= 3));
-    std::thread::sleep(Duration::from_millis(300));
-    let text = scrape(metrics_port);
-    assert_eq!(
-        metric(
-            &text,
-            "stu_hil_telecommands_total{outcome=\"dropped_not_allowed\"}"
-        ),
-        Some(1.0),
-        "{text}"
-    );
-    assert!(
-        metric(
-            &text,
-            "stu_hil_telecommands_total{outcome=\"rate_limited\"}"
-        ) >= Some(3.0)
-    );
-    assert!(metric(&text, "stu_hil_telecommands_total{outcome=\"accepted\"}") >= Some(6.0));
+    let dropped = "stu_hil_telecommands_total{outcome=\"dropped_not_allowed\"}";
+    let rate_limited = "stu_hil_telecommands_total{outcome=\"rate_limited\"}";
+    let accepted = "stu_hil_telecommands_total{outcome=\"accepted\"}";
+    let text = scrape_until(metrics_port, wait, |t| {
+        metric(t, dropped) == Some(1.0)
+            && metric(t, rate_limited) >= Some(3.0)
+            && metric(t, accepted) >= Some(6.0)
+    });
+    assert_eq!(metric(&text, dropped), Some(1.0), "{text}");
+    assert!(metric(&text, rate_limited) >= Some(3.0), "{text}");
+    assert!(metric(&text, accepted) >= Some(6.0), "{text}");
 
     daemon.signal(libc::SIGTERM);
     assert!(daemon.wait(Duration::from_secs(10)));
@@ -485,8 +496,9 @@ fn set_sigma_outside_the_configured_range_is_rejected_and_sigma_kept() {
         let want = (!ok).then_some(TcReason::InvalidArgument);
         assert_eq!(ack.rejected, want, "sigma {sigma:e} px");
     }
-    std::thread::sleep(Duration::from_millis(300));
-    let text = scrape(bench.metrics_port);
+    let text = scrape_until(bench.metrics_port, wait, |t| {
+        metric(t, "stu_hil_sigma_px") == Some(0.1)
+    });
     assert_eq!(metric(&text, "stu_hil_sigma_px"), Some(0.1), "{text}");
     bench.stop();
 }
@@ -540,9 +552,11 @@ fn a_flood_of_bad_telecommands_starves_no_real_one_and_floods_neither_acks_nor_l
     // Rejections are acknowledged a few per second, not one per datagram.
     let rejections = g.acks.iter().filter(|a| a.rejected.is_some()).count();
     assert!(rejections <= 200, "{rejections} rejection acknowledgements");
-    std::thread::sleep(Duration::from_millis(300));
-    let text = scrape(bench.metrics_port);
-    let bad_crc = metric(&text, "stu_hil_telecommands_total{outcome=\"bad_crc\"}");
+    let bad_crc_name = "stu_hil_telecommands_total{outcome=\"bad_crc\"}";
+    let text = scrape_until(bench.metrics_port, wait, |t| {
+        metric(t, bad_crc_name) > Some(5_000.0)
+    });
+    let bad_crc = metric(&text, bad_crc_name);
     assert!(bad_crc > Some(5_000.0), "junk not counted: {text}");
     let log = std::fs::read_to_string(bench.dir.join("daemon.log")).unwrap();
     let lines = log.lines().filter(|l| l.contains("telecommand")).count();

@@ -246,9 +246,19 @@ fn yamcs_decodes_and_commands_the_daemon() {
     assert!(daemon.wait(Duration::from_secs(10)));
     let ran_s = started.elapsed().as_secs() as usize;
     drop(sim);
-    std::thread::sleep(Duration::from_millis(300));
+    // The daemon has stopped sending: read the link's counters until two reads agree (Yamcs has
+    // taken in every datagram it will), at most 20 reads.
     let links = dir.join("links.json");
-    assert!(python(&[&url, "links", links.to_str().unwrap()]));
+    let mut last_count = None;
+    for _ in 0..20 {
+        assert!(python(&[&url, "links", links.to_str().unwrap()]));
+        let count = json(&links)["in_count"].as_u64();
+        if count.is_some() && count == last_count {
+            break;
+        }
+        last_count = count;
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let (session, links) = (json(&session), json(&links));
     assert_eq!(session["enough_packets"], true);
 
