@@ -3,9 +3,10 @@
 //! distortion figures agree with a re-scoring of the demo's own logs against the emulator's
 //! truth CSV by the test support (an independent join of `corrected.csv` and `truth.csv`).
 //!
-//! Margins (the README's 600-exposure run measures 7x, 19%, 18% and 4%; 300 exposures learn
-//! less): distortion left cut at least 3x; centroid RMS and cross-boresight attitude at least
-//! 8% lower; worst centroid lower; roll "barely moves", so at most 2% worse.
+//! Margins (the README's 600-exposure run measures 6.7x, 19%, 32% and 21%; 300 exposures learn
+//! less: 30% and 16% measured on the attitude): distortion left cut at least 3x; centroid RMS
+//! and cross-boresight attitude at least 8% lower; worst centroid lower; roll, which the
+//! README says falls by a fifth, at least 8% lower.
 
 mod daemon_support;
 mod sim_support;
@@ -58,7 +59,7 @@ fn the_demo_table_shows_the_correction_working() {
     assert!(centroid.1 <= 0.92 * centroid.0, "centroid RMS {centroid:?}");
     assert!(worst.1 < worst.0, "worst centroid {worst:?}");
     assert!(cross.1 <= 0.92 * cross.0, "cross-boresight {cross:?}");
-    assert!(roll.1 <= 1.02 * roll.0, "roll {roll:?}");
+    assert!(roll.1 <= 0.92 * roll.0, "roll {roll:?}");
 
     // Re-score the last third from the logs: the distortion the tracker added (truth) and what
     // is left of it after the daemon's correction.
