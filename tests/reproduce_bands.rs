@@ -1,4 +1,7 @@
-//! The paper's section 5 behaviour, checked against the bands docs/reproduce.md states.
+//! The paper's section 5 behaviour (docs/reproduce.md): the reproduction's GRNN at the paper's
+//! two sigmas against the GRNN of eq 14 evaluated here by brute force on the same samples, and
+//! the paper's claims about them (smoothing bias that more data does not remove, the smaller
+//! sigma better, the leave-one-out sigma better than the paper's best).
 
 use stu_hil::detector::Detector;
 use stu_hil::distortion::{Covariates, Shape, ShapeField};
@@ -52,11 +55,24 @@ fn reproduction_falls_inside_the_readme_bands() {
     }
     // Band: no correction is the 0.1 px pattern itself.
     assert!((mean(worst(names::NONE)) - 0.1).abs() < 1e-9);
-    // Bands for the paper's sigmas with the pinned pattern.
+    // The paper's sigmas: every seed's worst case equals eq 14 evaluated by brute force, and
+    // the smaller sigma is the better one (the paper's 0.051 / 0.034 px are about two thirds of
+    // these: it fitted a pattern about two thirds as strong as the pinned one).
+    for (k, (name, sigma_rad)) in [(names::GRNN_042, 0.042), (names::GRNN_021, 0.021)]
+        .into_iter()
+        .enumerate()
+    {
+        for (seed, got) in config.seeds.iter().zip(worst(name)) {
+            let want = brute_force_worst(&config, *seed, sigma_rad);
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "{name}, seed {seed}: {got} vs eq 14 by brute force {want} (sigma #{k})"
+            );
+        }
+    }
     let w042 = mean(worst(names::GRNN_042));
     let w021 = mean(worst(names::GRNN_021));
-    assert!((0.07..=0.08).contains(&w042), "sigma 0.042: {w042}");
-    assert!((0.05..=0.055).contains(&w021), "sigma 0.021: {w021}");
+    assert!(w021 < w042, "sigma 0.021: {w021} vs 0.042: {w042}");
     // Cross-validated sigma beats the paper's best 0.034 px worst case, on every seed.
     for w in worst(names::GRNN_CV) {
         assert!(w < 0.034, "CV worst {w}");
@@ -76,6 +92,40 @@ fn reproduction_falls_inside_the_readme_bands() {
         2 * config.seeds.len(),
         "bounded-model scores compared"
     );
+}
+
+/// Worst case over the edge-to-edge grid of eq 14's estimate, `Y_hat(x') = sum_i Y_i K_i /
+/// sum_i K_i` with `K_i = exp(-|x' - x'_i|^2 / (2 sigma^2))`, written out here: at each grid
+/// point's true position `x` the tracker measures `x' = x + F(x)`, and what is left is
+/// `F(x) - Y_hat(x')`. The samples are the reproduction's own (its generator, same seed).
+fn brute_force_worst(config: &ReproduceConfig, seed: u64, sigma_rad: f64) -> f64 {
+    use stu_hil::distortion::DistortionField;
+    let detector = config.detector;
+    let field = ShapeField::new(config.shape.clone(), &detector, config.amplitude_px);
+    let n = config.exposures * config.stars_per_exposure;
+    let samples = reproduce::generate_samples(&field, &detector, n, 0.02, seed);
+    let sigma = detector.length_to_px(sigma_rad);
+    let p = Covariates::default();
+    let axis = ScoreGrid::EDGE_TO_EDGE.axis(&detector);
+    let mut worst: f64 = 0.0;
+    for &y in &axis {
+        for &x in &axis {
+            let f = field.offset_px(x, y, &p);
+            let (qx, qy) = (x + f[0], y + f[1]);
+            let (mut den, mut num) = (0.0, [0.0, 0.0]);
+            for s in &samples {
+                let d2 = (s.x_meas_px - qx).powi(2) + (s.y_meas_px - qy).powi(2);
+                let k = (-d2 / (2.0 * sigma * sigma)).exp();
+                den += k;
+                num[0] += k * s.error_px[0];
+                num[1] += k * s.error_px[1];
+            }
+            worst = worst
+                .max((f[0] - num[0] / den).abs())
+                .max((f[1] - num[1] / den).abs());
+        }
+    }
+    worst
 }
 
 /// "Heavy smoothing bias that more data does not remove": at sigma = 0.042 the worst case with
