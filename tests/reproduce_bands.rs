@@ -11,7 +11,7 @@ use stu_hil::reproduce::{self, names, ReproduceConfig};
 use stu_hil::scoring::{score, ScoreGrid};
 
 #[test]
-fn reproduction_falls_inside_the_readme_bands() {
+fn reproduction_matches_eq_14_and_the_papers_claims() {
     let config = ReproduceConfig {
         noise_levels_px: vec![0.02],
         seeds: vec![1, 2, 3],
