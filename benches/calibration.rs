@@ -8,14 +8,20 @@
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use std::hint::black_box;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig, DEFAULT_SHRINK_N_EFF};
-use stu_hil::grnn::sigma::cross_validate;
-use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
-use stu_hil::reproduce::generate_samples;
-use stu_hil::rng::SimRng;
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::grnn::online::{
+    LiveEstimator, OnlineGrnn, OnlineGrnnConfig, DEFAULT_SHRINK_N_EFF,
+};
+use stu_hil::estimators::grnn::sigma::cross_validate;
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::reproduce::generate_samples;
+use stu_hil::support::rng::SimRng;
 
 /// The reproduction's cross-validated sigma at 0.02 px noise (`stu-hil reproduce`: 14.4 px).
 const CV_SIGMA_PX: f64 = 14.43;

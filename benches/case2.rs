@@ -1,7 +1,7 @@
 //! The cost of the Case 2 learning sources (issue 9): learning from one 15-star exposure with
 //! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone; and the references `self` learns against (`stu_hil::loo_reference`: each
+//! reference alone; and the references `self` learns against (`stu_hil::pipeline::loo_reference`: each
 //! star without itself and its neighbours) alone. The difference of the first two is what the
 //! bootstrap adds per exposure.
 //!
@@ -10,18 +10,20 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::sync::Arc;
-use stu_hil::attitude::Gate;
-use stu_hil::bench::fifteen_star_exposures;
-use stu_hil::bootstrap::{Bootstrap, BootstrapSettings};
-use stu_hil::catalog::Catalog;
-use stu_hil::detector::Detector;
-use stu_hil::geometry::unproject;
-use stu_hil::grnn::gauge::Gauge;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::loo_reference::{leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX};
+use stu_hil::estimators::grnn::gauge::Gauge;
+use stu_hil::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::measurement::attitude::Gate;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::unproject;
+use stu_hil::pipeline::bootstrap::{Bootstrap, BootstrapSettings};
+use stu_hil::pipeline::loo_reference::{
+    leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX,
+};
 use stu_hil::pipeline::{
     CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
 };
+use stu_hil::studies::bench::fifteen_star_exposures;
 
 fn pipeline(catalog: &Arc<Catalog>, source: LearningSource) -> Pipeline {
     let detector = Detector::default();

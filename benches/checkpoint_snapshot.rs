@@ -8,10 +8,10 @@
 //! ```
 
 use std::time::{Duration, Instant};
-use stu_hil::checkpoint::{self, Snapshot};
-use stu_hil::distortion::Covariates;
-use stu_hil::grnn::online::OnlineGrnn;
-use stu_hil::grnn::Sample;
+use stu_hil::estimators::checkpoint::{self, Snapshot};
+use stu_hil::estimators::grnn::online::OnlineGrnn;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
 
 /// The median of `runs` timings of `f`.
 fn median(runs: usize, mut f: impl FnMut()) -> Duration {

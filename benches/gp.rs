@@ -7,11 +7,11 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Shape, ShapeField};
-use stu_hil::grnn::gp::{GaussianProcess, GpHyper, GpOptions};
-use stu_hil::grnn::InputScale;
-use stu_hil::reproduce::generate_samples;
+use stu_hil::estimators::gp::{GaussianProcess, GpHyper, GpOptions};
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::{Shape, ShapeField};
+use stu_hil::studies::reproduce::generate_samples;
 
 const N: usize = 2000;
 

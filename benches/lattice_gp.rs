@@ -1,4 +1,4 @@
-//! One lattice-GP refresh (`stu_hil::grnn::lattice_gp::posterior_mean_on_lattice`, both axes)
+//! One lattice-GP refresh (`stu_hil::estimators::lattice_gp::posterior_mean_on_lattice`, both axes)
 //! on the full 129 x 129 lattice of a 1024 px detector (8 px step, 16 641 nodes) after 10^5,
 //! 10^6 and 10^8 samples learned: cold, and warm-started from the refresh 1% of the samples
 //! earlier. Data: the paper shape (0.1 px) plus 0.02 px noise, stars uniform over the
@@ -11,13 +11,16 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::lattice_gp::{
+use stu_hil::estimators::interface::Sample;
+use stu_hil::estimators::lattice_gp::{
     posterior_mean_on_lattice, LatticeGpHyper, LatticeGpSolution, LatticeStats, DEFAULT_TOLERANCE,
 };
-use stu_hil::grnn::Sample;
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::support::rng::SimRng;
 
 const HYPER: LatticeGpHyper = LatticeGpHyper {
     length_px: 340.0,

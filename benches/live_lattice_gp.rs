@@ -10,12 +10,15 @@
 //! Run: `cargo bench --bench live_lattice_gp`. The budget (issue 11) is 50 ms per refresh.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::lattice_gp::LatticeGpHyper;
-use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig, RefreshJob};
-use stu_hil::grnn::Sample;
-use stu_hil::rng::SimRng;
+use stu_hil::estimators::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig, RefreshJob};
+use stu_hil::estimators::interface::Sample;
+use stu_hil::estimators::lattice_gp::LatticeGpHyper;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::support::rng::SimRng;
 
 const HYPER: LatticeGpHyper = LatticeGpHyper {
     length_px: 340.0,

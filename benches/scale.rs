@@ -25,9 +25,12 @@ use nix::sys::resource::{getrusage, UsageWho};
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
 use std::time::Instant;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::scoring::ScoreGrid;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::scoring::ScoreGrid;
 
 /// Set in the environment of the wrapper process that runs one measured command.
 const CHILD_ENV: &str = "STU_HIL_BENCH_MEASURE";
@@ -166,7 +169,7 @@ impl Thermal {
     /// `n` rows at random positions and orbital phases, streamed to `path`.
     fn write_samples(&self, path: &Path, n: usize) -> std::io::Result<()> {
         use std::io::Write as _;
-        let mut rng = stu_hil::rng::SimRng::new(23);
+        let mut rng = stu_hil::support::rng::SimRng::new(23);
         let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
         writeln!(
             out,

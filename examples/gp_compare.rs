@@ -1,7 +1,7 @@
 //! Measurements of the README section "Beyond the GRNN: a Gaussian process": every
 //! `calibrate` candidate (GRNN at its leave-one-out sigma, local-linear at its own, the exact
 //! GP) and `auto` on n = 4 500 samples with 0.02 px noise, scored on the 101 x 101 grid inset
-//! 6 px and edge to edge (`stu_hil::scoring`). Also writes, per shape, the samples, the query
+//! 6 px and edge to edge (`stu_hil::studies::scoring`). Also writes, per shape, the samples, the query
 //! points of both grids and the truth there, for `scripts/sklearn_gp_compare.py`, and the
 //! edge-to-edge residual maps of what `auto` picks (`OUT_DIR/figures/*.svg`).
 //!
@@ -10,15 +10,20 @@
 //! (default: the six shapes and sample seeds of `tests/calibrate_cli.rs`).
 
 use std::io::Write;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::estimator_select::fit_candidates;
-use stu_hil::figures::Map;
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::gp::{GaussianProcess, GpOptions};
-use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
-use stu_hil::reproduce::generate_samples;
-use stu_hil::scoring::{residual_field, summarize, ScoreGrid};
+use stu_hil::estimators::gp::{GaussianProcess, GpOptions};
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::estimators::select::fit_candidates;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::reproduce::generate_samples;
+use stu_hil::studies::scoring::{residual_field, summarize, ScoreGrid};
+use stu_hil::support::figures::Map;
 
 /// The shapes and sample seeds of `tests/calibrate_cli.rs` (the last two are the random shapes
 /// whose seeds were fixed before any tuning).

@@ -1,4 +1,4 @@
-//! Accuracy of the lattice GP (`stu_hil::grnn::lattice_gp`) on the paper shape, 0.02 px noise,
+//! Accuracy of the lattice GP (`stu_hil::estimators::lattice_gp`) on the paper shape, 0.02 px noise,
 //! against the truth on the 101 x 101 grid inset 6 px (as tests/calibrate_cli.rs scores), next
 //! to the exact GP (marginal likelihood, `grnn::gp`) and the bounded GRNN (the daemon's model at
 //! the leave-one-out sigma of a 4 500-sample subsample, scaled by `(n / 4500)^(-1/6)` and
@@ -9,16 +9,19 @@
 //! `cargo run --release --example lattice_gp_accuracy [-- N ...]`
 
 use std::time::Instant;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::gp::{GaussianProcess, GpOptions};
-use stu_hil::grnn::lattice_gp::{fit_hyper, noise_from_spread, LatticeGp, LatticeStats};
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::sigma::cross_validate;
-use stu_hil::grnn::{ErrorEstimator, InputScale};
-use stu_hil::reproduce::generate_samples;
-use stu_hil::scoring::{score, ScoreGrid};
+use stu_hil::estimators::gp::{GaussianProcess, GpOptions};
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::grnn::sigma::cross_validate;
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::lattice_gp::{fit_hyper, noise_from_spread, LatticeGp, LatticeStats};
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::reproduce::generate_samples;
+use stu_hil::studies::scoring::{score, ScoreGrid};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let counts: Vec<usize> = std::env::args()

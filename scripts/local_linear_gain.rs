@@ -6,7 +6,7 @@
 //! another noise level). Prints, per method, the mean worst case and RMS over the seeds, then
 //! the local-linear variant's change against the GRNN with its leave-one-out sigma.
 
-use stu_hil::reproduce::{self, names, ReproduceConfig};
+use stu_hil::studies::reproduce::{self, names, ReproduceConfig};
 
 fn main() -> Result<(), String> {
     let noise: f64 = match std::env::args().nth(1) {

@@ -8,8 +8,8 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use nalgebra::Vector3;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Shape;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
 
 use crate::error::SimError;
 

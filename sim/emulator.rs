@@ -6,12 +6,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
-use stu_hil::attitude::{solve_validated, Gate, Observation};
-use stu_hil::catalog::Catalog;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Covariates;
-use stu_hil::geometry::{quat_to_wxyz, unproject};
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::attitude::{solve_validated, Gate, Observation};
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::{quat_to_wxyz, unproject};
+use stu_hil::support::rng::SimRng;
 use stu_protocols::can::{self, CanFrame};
 use stu_protocols::telemetry::{Exposure, Star, TrackerAttitude};
 use stu_protocols::uart;

@@ -21,10 +21,10 @@ pub enum SimError {
     },
     /// The catalogue would not load.
     #[error("catalogue: {0}")]
-    Catalog(#[from] stu_hil::catalog::CatalogError),
+    Catalog(#[from] stu_hil::measurement::catalog::CatalogError),
     /// A CSV input (distortion grid) would not read.
     #[error("{0}")]
-    Csv(#[from] stu_hil::csvio::CsvError),
+    Csv(#[from] stu_hil::support::csvio::CsvError),
     /// The attitude script would not read.
     #[error("attitude script {path}: line {line}: {reason}")]
     Script {

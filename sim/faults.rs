@@ -6,7 +6,7 @@
 //! Each kind of decision draws from its own seeded substream, so enabling one fault does not
 //! change which exposures another fault hits.
 
-use stu_hil::rng::SimRng;
+use stu_hil::support::rng::SimRng;
 use stu_protocols::can::CanFrame;
 use stu_protocols::Star;
 

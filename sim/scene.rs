@@ -11,10 +11,10 @@
 use std::path::Path;
 
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
-use stu_hil::catalog::{Catalog, StarInView};
-use stu_hil::csvio::CsvTable;
-use stu_hil::geometry::{attitude_from_boresight, euler123, quat_from_wxyz};
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::catalog::{Catalog, StarInView};
+use stu_hil::measurement::geometry::{attitude_from_boresight, euler123, quat_from_wxyz};
+use stu_hil::support::csvio::CsvTable;
+use stu_hil::support::rng::SimRng;
 
 use crate::cli::{ProfileKind, SceneConfig};
 use crate::error::SimError;

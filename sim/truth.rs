@@ -1,7 +1,7 @@
 //! The truth measurement model: eq 12-13, `x' = x + F(x, y, p) + eta`.
 //!
 //! `F` is the sum of
-//! - a base field: a built-in [`Shape`](stu_hil::distortion::Shape) or a distortion grid CSV
+//! - a base field: a built-in [`Shape`](stu_hil::measurement::distortion::Shape) or a distortion grid CSV
 //!   (the library's [`ShapeField`] / [`DistortionGrid`]),
 //! - a plate-scale term in the optics temperature, `k (T_opt - mean) (x, y)`,
 //! - a shift with the CCD temperature, `s (T_ccd - mean)`,
@@ -14,9 +14,12 @@
 
 use std::f64::consts::TAU;
 
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, DistortionGrid, ShapeField};
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::DistortionGrid;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::support::rng::SimRng;
 
 use crate::cli::{DistortionSource, TrackerAttitudeModel, TruthConfig};
 use crate::error::SimError;

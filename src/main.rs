@@ -4,13 +4,13 @@
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use stu_hil::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Shape;
-use stu_hil::distortion::ShapeField;
-use stu_hil::grnn::gp::GpOptions;
-use stu_hil::grnn::InputScale;
-use stu_hil::reproduce::{self, ReproduceConfig};
+use stu_hil::estimators::gp::GpOptions;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::offline::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
+use stu_hil::studies::reproduce::{self, ReproduceConfig};
 
 #[derive(Parser)]
 #[command(
@@ -38,15 +38,15 @@ enum Command {
     Model(ModelCommand),
     /// No hardware, no config: the emulator on a real pty and the daemon learning from it,
     /// then a before/after table and the true and learned maps.
-    Demo(stu_hil::demo::DemoArgs),
+    Demo(stu_hil::studies::demo::DemoArgs),
     /// Measure the daemon: latency at 100 Hz over a pty, and replay throughput.
-    Bench(stu_hil::bench::BenchArgs),
+    Bench(stu_hil::studies::bench::BenchArgs),
     /// Learn a map from a recorded raw telemetry stream (no truth needed): external (with a
     /// reference CSV), bootstrap or self; export it as a grid or a checkpoint.
-    CalibrateRecord(stu_hil::calibrate_record::CalibrateRecordArgs),
+    CalibrateRecord(stu_hil::offline::calibrate_record::CalibrateRecordArgs),
     /// Calibration without a reference attitude: Case 1 (external) vs Case 2 (bootstrap, self)
     /// on the same emulator recordings; tables and residual maps.
-    Case2(stu_hil::case2_study::Case2Args),
+    Case2(stu_hil::studies::case2_study::Case2Args),
 }
 
 /// `stu-hil run`: every config key is also a flag. The named flags below cover the common
@@ -202,7 +202,7 @@ struct CalibrateArgs {
     /// Stream the inputs (two passes, bounded memory) above this many rows; covariates (with
     /// fixed or auto scales), --s-curve and every estimator work there too, the lattice GP
     /// and the bounded model (with covariate bins) on all the rows.
-    #[arg(long, default_value_t = stu_hil::calibrate_scale::STREAM_ABOVE_ROWS)]
+    #[arg(long, default_value_t = stu_hil::offline::calibrate_scale::STREAM_ABOVE_ROWS)]
     stream_above: usize,
     /// Kernel width in px (0.1 to 10000), or `auto`: leave-one-out over 23 values from 200 px
     /// down to 3.6 px.
@@ -430,8 +430,8 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             ("--save-model", args.save_model.as_deref()),
         ],
     )?;
-    let progress =
-        stu_hil::calibrate_scale::ProgressMode::parse(&args.progress).ok_or_else(|| {
+    let progress = stu_hil::offline::calibrate_scale::ProgressMode::parse(&args.progress)
+        .ok_or_else(|| {
             format!(
                 "--progress `{}`: expected auto, always or never",
                 args.progress
@@ -457,7 +457,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             args.grid_step
         ));
     }
-    use stu_hil::covariate_scales::{parse_scale, resolve};
+    use stu_hil::estimators::covariate_scales::{parse_scale, resolve};
     let parsed = [&args.b_v_scale, &args.ccd_scale, &args.optics_scale].map(|t| parse_scale(t));
     let mut values = [None; 3];
     for ((slot, p), flag) in values.iter_mut().zip(parsed).zip(["b-v", "ccd", "optics"]) {
@@ -493,13 +493,13 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         s_curve_harmonics: args
             .s_curve
             .map(|h| {
-                stu_hil::grnn::phase::check_harmonics(
-                    h.unwrap_or(stu_hil::grnn::phase::DEFAULT_HARMONICS),
+                stu_hil::estimators::phase::check_harmonics(
+                    h.unwrap_or(stu_hil::estimators::phase::DEFAULT_HARMONICS),
                 )
             })
             .transpose()
             .map_err(|e| format!("--s-curve: {e}"))?,
-        large: stu_hil::calibrate_scale::ScaleOptions {
+        large: stu_hil::offline::calibrate_scale::ScaleOptions {
             extra_samples: samples.collect(),
             save_model: args.save_model.clone(),
             lattice_step_px: args.lattice_step,
@@ -546,10 +546,13 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         },
     );
     if let Some(c) = &report.covariate_scales {
-        eprintln!("calibrate: {}", stu_hil::covariate_scales::describe(c));
+        eprintln!(
+            "calibrate: {}",
+            stu_hil::estimators::covariate_scales::describe(c)
+        );
     }
     if let Some(fit) = &report.s_curve {
-        eprintln!("{}", stu_hil::grnn::phase::describe_backfit(fit));
+        eprintln!("{}", stu_hil::estimators::phase::describe_backfit(fit));
     }
     if let Some(s) = &report.stream {
         eprintln!(
@@ -633,7 +636,7 @@ fn run_simulate(args: SimulateArgs) -> Result<(), String> {
     let detector = args.detector.detector()?;
     let field = ShapeField::new(args.shape, &detector, args.amplitude);
     // Streamed: constant memory whatever the count.
-    let samples = stu_hil::calibrate_scale::SimulatedSamples::new(
+    let samples = stu_hil::offline::calibrate_scale::SimulatedSamples::new(
         &field, &detector, args.count, args.noise, args.seed,
     );
     // The S-curve is a function of the true position's phase, as stu-sim injects it.
@@ -642,14 +645,15 @@ fn run_simulate(args: SimulateArgs) -> Result<(), String> {
         if s_curve_px > 0.0 {
             let truth = [s.x_meas_px - s.error_px[0], s.y_meas_px - s.error_px[1]];
             let add = truth.map(|v| {
-                s_curve_px * (std::f64::consts::TAU * stu_hil::grnn::phase::pixel_phase(v)).sin()
+                s_curve_px
+                    * (std::f64::consts::TAU * stu_hil::estimators::phase::pixel_phase(v)).sin()
             });
             (s.x_meas_px, s.y_meas_px) = (s.x_meas_px + add[0], s.y_meas_px + add[1]);
             s.error_px = [s.error_px[0] + add[0], s.error_px[1] + add[1]];
         }
         s
     });
-    let rows = stu_hil::calibrate_scale::write_samples_csv(&args.out, samples)
+    let rows = stu_hil::offline::calibrate_scale::write_samples_csv(&args.out, samples)
         .map_err(|e| format!("{}: cannot write: {e}", args.out.display()))?;
     eprintln!(
         "simulate-samples: wrote {rows} samples to {}",
@@ -746,9 +750,10 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
     let settings = stu_hil::config::ConfigFile::parse_with_overrides(&origin, &text, &overrides)
         .and_then(|f| f.validate())
         .map_err(|e| format!("configuration: {e}"))?;
-    stu_hil::demo::init_logging();
-    let catalog =
-        std::sync::Arc::new(stu_hil::catalog::Catalog::hipparcos().map_err(|e| e.to_string())?);
+    stu_hil::studies::demo::init_logging();
+    let catalog = std::sync::Arc::new(
+        stu_hil::measurement::catalog::Catalog::hipparcos().map_err(|e| e.to_string())?,
+    );
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -794,14 +799,16 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
 }
 
 fn run_model(command: ModelCommand) -> Result<(), String> {
-    use stu_hil::checkpoint;
-    let read_versioned =
-        |path: &PathBuf| -> Result<(stu_hil::grnn::online::OnlineGrnn, Option<u32>), String> {
-            let bytes =
-                std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-            let model = checkpoint::decode(path, &bytes).map_err(|e| e.to_string())?;
-            Ok((model, checkpoint::header_version(&bytes)))
-        };
+    use stu_hil::estimators::checkpoint;
+    let read_versioned = |path: &PathBuf| -> Result<
+        (stu_hil::estimators::grnn::online::OnlineGrnn, Option<u32>),
+        String,
+    > {
+        let bytes =
+            std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        let model = checkpoint::decode(path, &bytes).map_err(|e| e.to_string())?;
+        Ok((model, checkpoint::header_version(&bytes)))
+    };
     match command {
         ModelCommand::Inspect {
             checkpoint: path,
@@ -844,12 +851,13 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             );
             println!("memory           {} bytes", m.memory_bytes());
             if let Some(dir) = figures {
-                let p = m.reference_covariates(stu_hil::distortion::Covariates::default());
+                let p =
+                    m.reference_covariates(stu_hil::measurement::covariates::Covariates::default());
                 // A format-1 checkpoint kept no squared outputs (its migrated ones carry no
                 // spread), so its map shows the coverage without standard errors.
                 let squares: Option<Vec<[f64; 2]>> =
                     (version >= Some(2)).then(|| m.node_stats().iter().map(|n| n.q).collect());
-                let drawn = stu_hil::uncertainty::draw_bounded_maps(
+                let drawn = stu_hil::estimators::uncertainty::draw_bounded_maps(
                     &dir,
                     "model_maps",
                     &m,
@@ -870,28 +878,29 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             out,
             grid_step,
         } => {
-            use stu_hil::grnn::ErrorEstimator;
+            use stu_hil::estimators::interface::ErrorEstimator;
             let (m, version) = read_versioned(&path)?;
             if !(grid_step.is_finite() && grid_step >= 0.5) {
                 return Err(format!("--grid-step {grid_step} px must be at least 0.5"));
             }
             // A linear covariate at its reference value: the grid is the position map.
-            let p = m.reference_covariates(stu_hil::distortion::Covariates::default());
-            let grid = stu_hil::distortion::DistortionGrid::sample(
+            let p = m.reference_covariates(stu_hil::measurement::covariates::Covariates::default());
+            let grid = stu_hil::measurement::distortion::DistortionGrid::sample(
                 &m.config().detector,
                 grid_step,
                 |x, y| m.estimate(x, y, &p).unwrap_or([0.0, 0.0]),
             );
             // n_eff and standard errors from the accumulators (format 2 keeps the squared
             // outputs they need; a format-1 checkpoint has none, so its grid goes without).
-            let with = stu_hil::uncertainty::attach_bounded(&grid, &m, &p, version >= Some(2));
+            let with =
+                stu_hil::estimators::uncertainty::attach_bounded(&grid, &m, &p, version >= Some(2));
             let columns = if with.is_some() {
                 " with n_eff,se_x_px,se_y_px"
             } else {
                 " (a format-1 checkpoint keeps no output spread: no uncertainty columns)"
             };
             let grid = with.unwrap_or(grid);
-            stu_hil::atomic_file::write_atomic(&out, grid.to_csv().as_bytes())
+            stu_hil::support::atomic_file::write_atomic(&out, grid.to_csv().as_bytes())
                 .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
             eprintln!(
                 "model: wrote {} nodes to {}{columns}",
@@ -901,7 +910,7 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
             Ok(())
         }
         ModelCommand::Merge { paths, out, sigma } => {
-            use stu_hil::calibrate_scale::{merge_models, MergeSigma};
+            use stu_hil::offline::calibrate_scale::{merge_models, MergeSigma};
             let (out, inputs) = match out {
                 Some(out) => (out, paths),
                 None => {
@@ -933,7 +942,7 @@ fn run_model(command: ModelCommand) -> Result<(), String> {
                 inputs.iter().map(|p| ("input", p.as_path())).collect();
             check_outputs_are_not_inputs(&input_refs, &[("--out", Some(out.as_path()))])?;
             let merged = merge_models(&inputs, sigma).map_err(|e| e.to_string())?;
-            stu_hil::atomic_file::write_atomic(&out, &checkpoint::encode(&merged))
+            stu_hil::support::atomic_file::write_atomic(&out, &checkpoint::encode(&merged))
                 .map_err(|e| format!("{}: cannot write: {e}", out.display()))?;
             eprintln!(
                 "model: merged {} models, {} samples, sigma {:.2} px, into {}",
@@ -963,10 +972,12 @@ fn main() -> ExitCode {
         Command::SimulateSamples(args) => run_simulate(args),
         Command::Run(args) => run_daemon(*args),
         Command::Model(command) => run_model(command),
-        Command::Demo(args) => stu_hil::demo::run_demo(args),
-        Command::Bench(args) => stu_hil::bench::run_bench(args),
-        Command::Case2(args) => stu_hil::case2_study::run_case2(args),
-        Command::CalibrateRecord(args) => stu_hil::calibrate_record::run_calibrate_record(args),
+        Command::Demo(args) => stu_hil::studies::demo::run_demo(args),
+        Command::Bench(args) => stu_hil::studies::bench::run_bench(args),
+        Command::Case2(args) => stu_hil::studies::case2_study::run_case2(args),
+        Command::CalibrateRecord(args) => {
+            stu_hil::offline::calibrate_record::run_calibrate_record(args)
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

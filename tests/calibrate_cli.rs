@@ -5,10 +5,12 @@ mod calibrate_support;
 
 use calibrate_support::{read_column, score_predictions, stu_hil, write_truth_query};
 use std::path::PathBuf;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::gp::{GpHyper, GpOptions};
-use stu_hil::scoring::ScoreGrid;
+use stu_hil::estimators::gp::{GpHyper, GpOptions};
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::scoring::ScoreGrid;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stu-hil-calibrate-{}-{name}", std::process::id()));
@@ -380,10 +382,10 @@ const SEARCHED_HYPER: [ShapeHyper; 6] = [
 /// what the searches find.
 #[test]
 fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
-    use stu_hil::estimator_select::fit_candidates_with;
-    use stu_hil::grnn::exact::ExactGrnn;
-    use stu_hil::grnn::InputScale;
-    use stu_hil::scoring::{residual_field, summarize};
+    use stu_hil::estimators::grnn::exact::ExactGrnn;
+    use stu_hil::estimators::interface::InputScale;
+    use stu_hil::estimators::select::fit_candidates_with;
+    use stu_hil::studies::scoring::{residual_field, summarize};
 
     let detector = Detector::default();
     let p = Covariates::default();
@@ -399,7 +401,7 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
             .status()
             .unwrap();
         assert!(status.success());
-        let samples = stu_hil::calibrate::read_samples(&path, &detector)
+        let samples = stu_hil::offline::calibrate::read_samples(&path, &detector)
             .unwrap()
             .samples;
         let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);

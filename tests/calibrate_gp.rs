@@ -7,9 +7,11 @@ mod calibrate_support;
 
 use calibrate_support::{read_column, stu_hil};
 use serde_json::Value;
-use stu_hil::distortion::Covariates;
-use stu_hil::grnn::gp::{GaussianProcess, GpHyper, GpOptions};
-use stu_hil::grnn::{ErrorEstimator, InputScale, Sample};
+use stu_hil::estimators::gp::{GaussianProcess, GpHyper, GpOptions};
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
 
 fn vectors() -> Value {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/vectors/gp_sklearn.json");
@@ -141,11 +143,11 @@ fn fitted_hyperparameters_reach_scikit_learns_marginal_likelihood() {
 /// which is re-scored here at the parameters the ranking file states.
 #[test]
 fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
-    use stu_hil::detector::Detector;
-    use stu_hil::distortion::{DistortionField, Shape, ShapeField};
-    use stu_hil::grnn::exact::ExactGrnn;
-    use stu_hil::grnn::local_linear::LocalLinearGrnn;
-    use stu_hil::scoring::ScoreGrid;
+    use stu_hil::estimators::grnn::exact::ExactGrnn;
+    use stu_hil::estimators::local_linear::LocalLinearGrnn;
+    use stu_hil::measurement::detector::Detector;
+    use stu_hil::measurement::distortion::{DistortionField, Shape, ShapeField};
+    use stu_hil::studies::scoring::ScoreGrid;
 
     let dir = std::env::temp_dir().join(format!("stu-hil-calibrate-gp-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -221,7 +223,7 @@ fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
         read_column(&predictions, "dy_px"),
     );
     let auto = score(&|k, _| [dx[k], dy[k]]);
-    let sample_rows = stu_hil::calibrate::read_samples(&samples, &detector).unwrap();
+    let sample_rows = stu_hil::offline::calibrate::read_samples(&samples, &detector).unwrap();
     let grnn = ExactGrnn::from_samples(
         &sample_rows.samples,
         InputScale::POSITION_ONLY,

@@ -8,10 +8,13 @@ mod calibrate_support;
 use calibrate_support::{stu_hil, write_truth_query};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::ErrorEstimator;
-use stu_hil::rng::SimRng;
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::support::rng::SimRng;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stu-hil-scale-{}-{name}", std::process::id()));
@@ -41,8 +44,8 @@ fn run(cmd: &mut Command) -> (Output, String) {
     (out, err)
 }
 
-fn load(path: &Path) -> stu_hil::grnn::online::OnlineGrnn {
-    stu_hil::checkpoint::decode(path, &std::fs::read(path).unwrap()).unwrap()
+fn load(path: &Path) -> stu_hil::estimators::grnn::online::OnlineGrnn {
+    stu_hil::estimators::checkpoint::decode(path, &std::fs::read(path).unwrap()).unwrap()
 }
 
 /// Per-file models merged equal the model fitted on all the files at once: the oracle is the

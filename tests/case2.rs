@@ -7,7 +7,7 @@
 //!   noise, `--no-tracker-attitude`. Learning off, `external`, `bootstrap` and `self` each run
 //!   against their own emulator with the same seed (the emulator is deterministic, so the four
 //!   see the same exposures), concurrently. Scored on the emulator's truth CSV with the
-//!   gauge-free residual of `stu_hil::case2`.
+//!   gauge-free residual of `stu_hil::studies::case2`.
 //! - A reference-free replay of 10^5 exposures: the map's global rigid component stays below
 //!   0.005 px at every checkpoint the daemon writes.
 
@@ -21,13 +21,13 @@ use std::collections::HashMap;
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use stu_hil::attitude::error_vector;
-use stu_hil::case2::{attitude_stats, gauge_free_rms, AttitudeStats, StarVector};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Covariates;
-use stu_hil::geometry::quat_from_wxyz;
-use stu_hil::grnn::gauge::{rigid_component, Gauge};
-use stu_hil::grnn::online::OnlineGrnnConfig;
+use stu_hil::estimators::grnn::gauge::{rigid_component, Gauge};
+use stu_hil::estimators::grnn::online::OnlineGrnnConfig;
+use stu_hil::measurement::attitude::error_vector;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::quat_from_wxyz;
+use stu_hil::studies::case2::{attitude_stats, gauge_free_rms, AttitudeStats, StarVector};
 use stu_protocols::uart::UartDecoder;
 use stu_protocols::{TelemetryDecoder, TelemetryEvent};
 
@@ -378,11 +378,11 @@ fn case2_over_a_pty_radial_distortion() {
 }
 
 /// Copy the newest checkpoint (written atomically by rename) and load it.
-fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::grnn::online::OnlineGrnn> {
+fn snapshot(path: &Path, copy: &Path) -> Option<stu_hil::estimators::grnn::online::OnlineGrnn> {
     std::fs::copy(path, copy).ok()?;
     let layout = OnlineGrnnConfig::new(Detector::default());
     let _ = std::fs::remove_file(copy.with_extension("ckpt.prev"));
-    stu_hil::checkpoint::load(copy, &layout)
+    stu_hil::estimators::checkpoint::load(copy, &layout)
         .ok()
         .flatten()
         .map(|l| l.model)
@@ -443,7 +443,8 @@ fn reference_free_replay_of_100k_exposures_keeps_the_map_rigid_free() {
         let mut worst: f64 = 0.0;
         let mut worst_data: f64 = 0.0;
         let mut last_data: f64 = 0.0;
-        let mut check = |model: stu_hil::grnn::online::OnlineGrnn, seen: &mut Vec<u64>| {
+        let mut check = |model: stu_hil::estimators::grnn::online::OnlineGrnn,
+                         seen: &mut Vec<u64>| {
             if seen.last() == Some(&model.samples_learned()) || model.samples_learned() == 0 {
                 return;
             }
@@ -529,8 +530,8 @@ fn calibrate_record_learns_from_a_truth_free_recording() {
     // The raw stream of a tracker (paper 0.1 px, thermal terms off so the truth is the shape),
     // learned offline by each source; the exported grid scored gauge-free on a grid of true
     // positions against the shape itself (eq 12-13 evaluated directly).
-    use stu_hil::case2::grid_gauge_free;
-    use stu_hil::distortion::{DistortionGrid, Shape, ShapeField};
+    use stu_hil::measurement::distortion::{DistortionGrid, Shape, ShapeField};
+    use stu_hil::studies::case2::grid_gauge_free;
     let dir = scratch("case2-record");
     let (raw, truth) = (dir.join("raw.bin"), dir.join("truth.csv"));
     let sim = Sim::spawn(&[
@@ -586,9 +587,9 @@ fn calibrate_record_learns_from_a_truth_free_recording() {
 }
 
 /// A distortion grid read back, as an estimator of what the tracker adds at a measured position.
-struct GridEstimator(stu_hil::distortion::DistortionGrid);
+struct GridEstimator(stu_hil::measurement::distortion::DistortionGrid);
 
-impl stu_hil::grnn::ErrorEstimator for GridEstimator {
+impl stu_hil::estimators::interface::ErrorEstimator for GridEstimator {
     fn estimate(&self, x: f64, y: f64, _: &Covariates) -> Option<[f64; 2]> {
         Some(self.0.interpolate(x, y))
     }

@@ -5,11 +5,12 @@
 //! linear covariate (the `LINC` section) loads it too.
 
 use std::path::Path;
-use stu_hil::checkpoint::{self, Section};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Covariates;
-use stu_hil::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::{ErrorEstimator, Sample};
+use stu_hil::estimators::checkpoint::{self, Section};
+use stu_hil::estimators::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")

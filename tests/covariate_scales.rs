@@ -6,12 +6,15 @@
 //! against the truth field at query points over the detector and the orbit.
 
 use std::path::Path;
-use stu_hil::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::gp::GpOptions;
-use stu_hil::grnn::InputScale;
-use stu_hil::rng::SimRng;
+use stu_hil::estimators::gp::GpOptions;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::offline::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
+use stu_hil::support::rng::SimRng;
 
 /// stu-sim's thermal terms at its default coefficients (`--ccd-shift-px-per-c 0.004,-0.003`,
 /// `--plate-scale-ppm-per-c 10`) over larger swings than its defaults (10 deg C on both), on top
@@ -152,7 +155,10 @@ fn auto_scales_match_or_beat_the_hand_set_scales_on_a_thermal_run() {
         "hand-set 50 px/mag, 10 px/C, 10 px/C: sigma {:.2} px, RMS vs truth {fixed_rms:.5} px",
         fixed.sigma_px
     );
-    eprintln!("{}", stu_hil::covariate_scales::describe(&chosen));
+    eprintln!(
+        "{}",
+        stu_hil::estimators::covariate_scales::describe(&chosen)
+    );
     eprintln!(
         "auto: sigma {:.2} px, RMS vs truth {auto_rms:.5} px",
         auto.sigma_px

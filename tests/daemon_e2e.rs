@@ -15,9 +15,9 @@ use std::net::UdpSocket;
 use std::path::Path;
 
 use std::time::{Duration, Instant};
-use stu_hil::attitude::{error_vector, solve_wahba, Observation};
-use stu_hil::catalog::Catalog;
-use stu_hil::geometry::{quat_from_wxyz, unproject};
+use stu_hil::measurement::attitude::{error_vector, solve_wahba, Observation};
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::geometry::{quat_from_wxyz, unproject};
 use stu_protocols::ccsds::AttitudePacket;
 use stu_protocols::{TelemetryDecoder, TelemetryEvent};
 
@@ -73,7 +73,7 @@ fn score(
     }
     assert!(n > 1000, "only {n} stars scored");
     let catalog = Catalog::hipparcos().unwrap();
-    let f = stu_hil::detector::Detector::default().focal_px();
+    let f = stu_hil::measurement::detector::Detector::default().focal_px();
     let cross = |q_est: &nalgebra::UnitQuaternion<f64>, t: &Row| {
         let q_true = quat_from_wxyz([
             t.f("q_stu_icrs_w"),
@@ -574,7 +574,8 @@ fn restart_after_sigkill_resumes_from_the_last_checkpoint() {
     first.signal(libc::SIGKILL);
     let _ = first.wait(Duration::from_secs(5));
     let saved =
-        stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap()).unwrap();
+        stu_hil::estimators::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap())
+            .unwrap();
     assert!(saved.samples_learned() > 0);
     // Drop what the first daemon sent before it died, so the next packet is the new one's.
     ground.set_nonblocking(true).unwrap();

@@ -21,7 +21,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::measurement::geometry::quat_from_wxyz;
 use stu_protocols::ccsds::{
     decode_packet, encode_packet, HousekeepingPacket, LearningMode, Packet,
 };

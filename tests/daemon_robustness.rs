@@ -77,7 +77,8 @@ fn faults_and_a_vanishing_port_are_survived_counted_and_nothing_learned_is_lost(
         .all(|w| w[1].samples_learned >= w[0].samples_learned));
     assert!(last.samples_learned > 4_000, "{}", last.samples_learned);
     let saved =
-        stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap()).unwrap();
+        stu_hil::estimators::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap())
+            .unwrap();
     assert!(saved.samples_learned() >= last.samples_learned);
     // Bad frames are counted by reason in the status line; the link going down is logged.
     let mut text = String::new();
@@ -205,9 +206,10 @@ fn replay_then_model_inspect_export_and_merge() {
         .unwrap();
     let text = String::from_utf8_lossy(&inspect.stdout).to_string();
     // The last packet reports what was learned before its own exposure; the checkpoint has all.
-    let learned = stu_hil::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap())
-        .unwrap()
-        .samples_learned();
+    let learned =
+        stu_hil::estimators::checkpoint::decode(&checkpoint, &std::fs::read(&checkpoint).unwrap())
+            .unwrap()
+            .samples_learned();
     assert!(learned >= packets.last().unwrap().samples_learned);
     assert!(
         inspect.status.success() && text.contains("samples learned"),
@@ -238,7 +240,8 @@ fn replay_then_model_inspect_export_and_merge() {
         .status()
         .unwrap();
     assert!(merge.success());
-    let m = stu_hil::checkpoint::decode(&merged, &std::fs::read(&merged).unwrap()).unwrap();
+    let m =
+        stu_hil::estimators::checkpoint::decode(&merged, &std::fs::read(&merged).unwrap()).unwrap();
     assert_eq!(m.samples_learned(), 2 * learned);
     // A corrupt checkpoint is refused with a clear message.
     let mut bytes = std::fs::read(&checkpoint).unwrap();
@@ -300,9 +303,13 @@ fn replay_at_the_recorded_pace_follows_the_time_tags() {
 /// corrects from the first exposure, with learning off.
 #[test]
 fn a_prior_map_corrects_from_the_first_exposure() {
-    use stu_hil::distortion::{Covariates, DistortionField, DistortionGrid, Shape, ShapeField};
+    use stu_hil::measurement::covariates::Covariates;
+    use stu_hil::measurement::distortion::DistortionField;
+    use stu_hil::measurement::distortion::DistortionGrid;
+    use stu_hil::measurement::distortion::Shape;
+    use stu_hil::measurement::distortion::ShapeField;
     let dir = scratch("robust-prior");
-    let detector = stu_hil::detector::Detector::default();
+    let detector = stu_hil::measurement::detector::Detector::default();
     let field = ShapeField::new(Shape::Paper, &detector, 0.1);
     let prior = dir.join("prior.csv");
     let grid = DistortionGrid::sample(&detector, 8.0, |x, y| {

@@ -772,7 +772,7 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
     );
     assert!(repo_file("README.md").contains(&format!("`{name}`")));
     // The calibrate --sigma auto range: what the search tries, --help and README.
-    let grid = stu_hil::grnn::sigma::cv_grid(4.0, 200.0);
+    let grid = stu_hil::estimators::grnn::sigma::cv_grid(4.0, 200.0);
     let (top, bottom) = (grid[0], *grid.last().unwrap());
     let phrase = format!(
         "{} values from {top:.0} px down to {bottom:.1} px",

@@ -148,7 +148,7 @@ fn latencies(log: &Path) -> Vec<(u64, u64)> {
 
 fn samples_in(checkpoint: &Path) -> u64 {
     let bytes = std::fs::read(checkpoint).unwrap();
-    stu_hil::checkpoint::decode(checkpoint, &bytes)
+    stu_hil::estimators::checkpoint::decode(checkpoint, &bytes)
         .unwrap()
         .samples_learned()
 }

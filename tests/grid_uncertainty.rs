@@ -8,9 +8,13 @@ mod sim_support;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, DistortionGrid, Shape, ShapeField};
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::DistortionGrid;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::support::rng::SimRng;
 
 const NOISE_PX: f64 = 0.02;
 
@@ -48,7 +52,12 @@ fn hil(args: &[&str], paths: &[&Path]) -> String {
 }
 
 /// The grid read back with its uncertainty (the reader checks the columns come together).
-fn read(path: &Path) -> (DistortionGrid, Vec<stu_hil::grnn::Uncertainty>) {
+fn read(
+    path: &Path,
+) -> (
+    DistortionGrid,
+    Vec<stu_hil::measurement::distortion::Uncertainty>,
+) {
     let text = std::fs::read_to_string(path).unwrap();
     assert!(
         text.starts_with("x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px\n"),
@@ -85,7 +94,7 @@ fn check_bounded(
     noise_band: (f64, f64),
 ) {
     let bytes = std::fs::read(model).unwrap();
-    let m = stu_hil::checkpoint::decode(model, &bytes).unwrap();
+    let m = stu_hil::estimators::checkpoint::decode(model, &bytes).unwrap();
     let sigma = m.lattice_sigma_px();
     let (g, u) = read(grid);
     let (mut worst_n, mut noise) = (0.0f64, Vec::new());
@@ -220,7 +229,7 @@ fn model_export_grid_and_calibrate_record_carry_uncertainty() {
         .map(|r| (r.f("x_meas_px"), r.f("y_meas_px")))
         .collect();
     let bytes = std::fs::read(&rec_ckpt).unwrap();
-    let m = stu_hil::checkpoint::decode(&rec_ckpt, &bytes).unwrap();
+    let m = stu_hil::estimators::checkpoint::decode(&rec_ckpt, &bytes).unwrap();
     let sigma = m.lattice_sigma_px();
     let (g, u) = read(&rec_grid);
     // The realised centroid noise of the learned stars (measured - distorted, truth CSV).
@@ -311,14 +320,15 @@ fn streaming_calibrate_carries_uncertainty_for_the_bounded_and_the_kernel_candid
 
 #[test]
 fn gp_trend_standard_errors_include_the_trend_and_cover_the_truth() {
-    use stu_hil::grnn::gp::{GaussianProcess, GpOptions};
-    use stu_hil::grnn::{InputScale, Sample};
+    use stu_hil::estimators::gp::{GaussianProcess, GpOptions};
+    use stu_hil::estimators::interface::InputScale;
+    use stu_hil::estimators::interface::Sample;
     let dir = scratch("grid-uncertainty-gp-trend");
     let (samples, grid) = (dir.join("s.csv"), dir.join("g.csv"));
     write_samples(&samples, 1200, 8);
     // The batched variances of the exported grid against the GP's own per-point posterior
     // variance (R&W eq 2.26 plus the trend's share, eq 2.42), on a GP with a trend.
-    let table = stu_hil::csvio::CsvTable::read(&samples).unwrap();
+    let table = stu_hil::support::csvio::CsvTable::read(&samples).unwrap();
     let col = |name: &str| table.require_column(name).unwrap();
     let (xm, ym, xr, yr) = (
         col("x_meas_px"),
@@ -348,9 +358,14 @@ fn gp_trend_standard_errors_include_the_trend_and_cover_the_truth() {
         .map(|i| (-250.0 + 17.0 * i as f64, 240.0 - 16.0 * i as f64))
         .collect();
     let p = Covariates::default();
-    let batched =
-        stu_hil::uncertainty::at_points(&gp, &data, InputScale::POSITION_ONLY, &points, &p)
-            .unwrap();
+    let batched = stu_hil::estimators::uncertainty::at_points(
+        &gp,
+        &data,
+        InputScale::POSITION_ONLY,
+        &points,
+        &p,
+    )
+    .unwrap();
     for (q, u) in points.iter().zip(&batched) {
         let v = gp.posterior_variance(q.0, q.1, &p).unwrap();
         for (se, var) in u.se_px.iter().zip(v) {

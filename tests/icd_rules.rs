@@ -6,9 +6,9 @@
 
 use nalgebra::Vector3;
 use serde_json::Value;
-use stu_hil::catalog::CatalogStar;
-use stu_hil::detector::Detector;
-use stu_hil::geometry::project;
+use stu_hil::measurement::catalog::CatalogStar;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::project;
 use stu_protocols::{EncodeError, Exposure, Star};
 
 fn vectors() -> Value {

@@ -6,8 +6,8 @@ mod calibrate_support;
 
 use calibrate_support::{score_predictions, stu_hil, write_truth_query};
 use std::path::PathBuf;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Shape, ShapeField};
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::{Shape, ShapeField};
 
 /// n = 4 500, 0.02 px noise, the paper shape: the lattice GP with its hyperparameters from the
 /// lattice likelihood meets the RMS bar (0.0022 px) and a worst case of 0.015 px (the

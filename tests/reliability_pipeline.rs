@@ -14,11 +14,11 @@ use std::collections::HashSet;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 use std::sync::Arc;
-use stu_hil::catalog::Catalog;
 use stu_hil::config::ConfigFile;
-use stu_hil::detector::Detector;
-use stu_hil::geometry::attitude_from_boresight;
-use stu_hil::rng::SimRng;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::attitude_from_boresight;
+use stu_hil::support::rng::SimRng;
 use stu_protocols::uart;
 use stu_protocols::{Exposure, Star};
 

@@ -1,11 +1,13 @@
 //! The paper's section 5 behaviour, checked against the bands the README states.
 
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::InputScale;
-use stu_hil::reproduce::{self, names, ReproduceConfig};
-use stu_hil::scoring::{score, ScoreGrid};
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::reproduce::{self, names, ReproduceConfig};
+use stu_hil::studies::scoring::{score, ScoreGrid};
 
 #[test]
 fn reproduction_falls_inside_the_readme_bands() {

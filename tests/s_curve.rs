@@ -21,15 +21,18 @@ use std::path::Path;
 use std::process::Command;
 use std::sync::Arc;
 use std::time::Duration;
-use stu_hil::attitude::Gate;
-use stu_hil::catalog::Catalog;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::geometry::attitude_from_boresight;
-use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::phase::PhaseModel;
+use stu_hil::estimators::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::phase::PhaseModel;
+use stu_hil::measurement::attitude::Gate;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::measurement::geometry::attitude_from_boresight;
 use stu_hil::pipeline::{LearningSource, NoiseModel, Pipeline, PipelineSettings};
-use stu_hil::rng::SimRng;
+use stu_hil::support::rng::SimRng;
 use stu_protocols::{Exposure, Star};
 
 /// Injected S-curve amplitude, px (the figure).
@@ -461,7 +464,7 @@ fn calibrate_recovers_the_injected_s_curve_offline() {
     for (axis, rows) in c.iter().enumerate() {
         assert_eq!(
             rows.len(),
-            stu_hil::grnn::phase::DEFAULT_HARMONICS,
+            stu_hil::estimators::phase::DEFAULT_HARMONICS,
             "{rows:?}"
         );
         let (k, sin, cos) = rows[0];

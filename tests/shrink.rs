@@ -11,10 +11,14 @@ mod sim_support;
 use sim_support::{read_truth, scratch};
 use std::path::Path;
 use std::process::Command;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::online::{LiveEstimator, OnlineGrnn};
-use stu_hil::grnn::{ErrorEstimator, Sample};
+use stu_hil::estimators::grnn::online::{LiveEstimator, OnlineGrnn};
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
 
 /// Run the emulator to a recording and its truth CSV.
 fn emulate(dir: &Path, name: &str, distortion: &str, seed: u64, exposures: u64, extra: &[&str]) {
@@ -68,7 +72,7 @@ fn learn(dir: &Path, name: &str, sigma: f64) -> OnlineGrnn {
         String::from_utf8_lossy(&out.stderr)
     );
     let bytes = std::fs::read(&ckpt).unwrap();
-    stu_hil::checkpoint::decode(&ckpt, &bytes).unwrap()
+    stu_hil::estimators::checkpoint::decode(&ckpt, &bytes).unwrap()
 }
 
 /// RMS over both axes of the correction's error at the stars of a truth CSV inside the corner

@@ -7,8 +7,8 @@ mod sim_support;
 use std::time::Duration;
 
 use sim_support::*;
-use stu_hil::catalog::Catalog;
-use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::geometry::quat_from_wxyz;
 
 /// Catalogue epoch of the positions, Julian year (/work/shared/data/README.md).
 const CATALOG_EPOCH: f64 = 1991.25;

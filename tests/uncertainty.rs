@@ -7,15 +7,21 @@
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use std::ops::AddAssign;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::gp::{GaussianProcess, GpHyper, GpOptions};
-use stu_hil::grnn::local_linear::LocalLinearGrnn;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::{ErrorEstimator, InputScale, Sample, Uncertainty};
-use stu_hil::rng::SimRng;
-use stu_hil::uncertainty;
+use stu_hil::estimators::gp::{GaussianProcess, GpHyper, GpOptions};
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::estimators::local_linear::LocalLinearGrnn;
+use stu_hil::estimators::uncertainty;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::measurement::distortion::Uncertainty;
+use stu_hil::support::rng::SimRng;
 
 const P: Covariates = Covariates {
     b_v: 0.0,
@@ -476,7 +482,7 @@ fn exported_grids_carry_uncertainty_and_are_read_everywhere() {
         let mid = n[32 * 65 + 32];
         assert!((10.0..60.0).contains(&mid), "{estimator}: n_eff {mid}");
         assert!(se.iter().all(|s| *s > 0.0 && *s < 0.05), "{estimator}");
-        let read = stu_hil::distortion::DistortionGrid::read_csv(&grid).unwrap();
+        let read = stu_hil::measurement::distortion::DistortionGrid::read_csv(&grid).unwrap();
         assert_eq!(read.uncertainty().unwrap().len(), 65 * 65);
     }
     let truth = dir.join("truth.csv");

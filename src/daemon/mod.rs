@@ -25,22 +25,23 @@ mod reference;
 pub mod signals;
 mod telecommand;
 
-use crate::budget::{self, Budget, Cancel, Stop};
-use crate::catalog::Catalog;
-use crate::checkpoint::{self, CheckpointError};
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
-use crate::covariate_scales::{ChosenScales, LiveScaleSearch};
-use crate::distortion::{Covariates, DistortionGrid};
-use crate::grnn::online::{
+use crate::estimators::checkpoint::{self, CheckpointError};
+use crate::estimators::covariate_scales::{ChosenScales, LiveScaleSearch};
+use crate::estimators::grnn::online::{
     EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn, RefreshLimit,
 };
-use crate::grnn::phase::{s_curve_path, PhaseModel};
-use crate::grnn::sigma::{scheduled_sigma, CvPoint};
-use crate::grnn::Sample;
+use crate::estimators::grnn::sigma::{scheduled_sigma, CvPoint};
+use crate::estimators::interface::Sample;
+use crate::estimators::phase::{s_curve_path, PhaseModel};
+use crate::measurement::catalog::Catalog;
+use crate::measurement::covariates::Covariates;
+use crate::measurement::distortion::DistortionGrid;
 use crate::pipeline::{
     CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
 };
-use crate::rng::SimRng;
+use crate::support::budget::{self, Budget, Cancel, Stop};
+use crate::support::rng::SimRng;
 use input::InputEvent;
 use nalgebra::UnitQuaternion;
 use output::{
@@ -64,7 +65,7 @@ pub enum DaemonError {
     #[error("model: {0}")]
     Model(#[from] OnlineConfigError),
     #[error("prior map: {0}")]
-    Prior(#[from] crate::csvio::CsvError),
+    Prior(#[from] crate::support::csvio::CsvError),
     #[error("prior map {path}: node ({x_px}, {y_px}) px has offset ({dx_px}, {dy_px}) px, beyond the bound of {bound_px} px (model.prior_max_offset_px); a distortion map of this tracker should not move a star that far")]
     PriorBound {
         path: std::path::PathBuf,
@@ -153,14 +154,14 @@ struct SigmaTuner {
     sigma0_px: f64,
     n0: f64,
     q: f64,
-    /// `auto` covariate scales, chosen on the reservoir ([`crate::covariate_scales`]).
-    scales: crate::covariate_scales::LiveScaleSearch,
+    /// `auto` covariate scales, chosen on the reservoir ([`crate::estimators::covariate_scales`]).
+    scales: crate::estimators::covariate_scales::LiveScaleSearch,
     /// A replay rebuilds the model's estimate in step when sigma or the estimator changes (its
     /// output does not depend on thread timing); a live link asks the background refresh for
     /// it, so the event loop never runs a refresh (a switch to the lattice GP fits its
     /// hyperparameters: one to three seconds).
     refresh_in_step: bool,
-    /// What bounds each search ([`crate::budget`]); the daemon's cancellation flag stops them.
+    /// What bounds each search ([`crate::support::budget`]); the daemon's cancellation flag stops them.
     jobs: RefreshLimit,
     /// Searches stopped by their budget or cancelled (their rankings were not used).
     cancelled_searches: u64,
@@ -199,7 +200,10 @@ impl SigmaTuner {
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
             q: m.schedule_q,
-            scales: LiveScaleSearch::new(crate::covariate_scales::auto_in(m), m.cv_every_samples),
+            scales: LiveScaleSearch::new(
+                crate::estimators::covariate_scales::auto_in(m),
+                m.cv_every_samples,
+            ),
             refresh_in_step: matches!(settings.input, InputSource::Replay { .. }),
             jobs: RefreshLimit::default(),
             cancelled_searches: 0,
@@ -536,7 +540,7 @@ fn initial_model(
     tuner: &SigmaTuner,
 ) -> Result<(OnlineGrnn, Vec<checkpoint::Section>), DaemonError> {
     if let Some(path) = &settings.checkpoint {
-        let free_scales = crate::covariate_scales::auto_in(&settings.model_file);
+        let free_scales = crate::estimators::covariate_scales::auto_in(&settings.model_file);
         if let Some(loaded) = checkpoint::load_compatible(path, &settings.model, free_scales)? {
             if let Some(why) = &loaded.skipped {
                 tracing::error!("passed over a checkpoint: {why}");
@@ -670,7 +674,7 @@ fn resume_sections(pipeline: &mut Pipeline, tuner: &mut SigmaTuner, kept: &[chec
             }
             SCALES_SECTION => match ChosenScales::from_bytes(&section.bytes) {
                 Some(chosen) => {
-                    tracing::info!("{} (from the checkpoint)", crate::covariate_scales::describe(&chosen));
+                    tracing::info!("{} (from the checkpoint)", crate::estimators::covariate_scales::describe(&chosen));
                     tuner.scales.chosen = Some(chosen);
                 }
                 None => tracing::error!(
@@ -781,7 +785,7 @@ fn check_prior_bound(
 
 /// Invalid attitudes so far by reason, for the status line: `too_few_stars 3, ...`.
 fn invalid_attitudes(c: &PipelineCounters) -> Vec<(&'static str, u64)> {
-    use crate::attitude::Reason;
+    use crate::measurement::attitude::Reason;
     [
         Reason::TooFewStars,
         Reason::ResidualTestFailed,
@@ -1537,7 +1541,7 @@ mod tests {
     /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
     /// per axis.
     fn field_samples(
-        field: &dyn crate::distortion::DistortionField,
+        field: &dyn crate::measurement::distortion::DistortionField,
         n: usize,
         noise_px: f64,
         seed: u64,
@@ -1573,9 +1577,9 @@ mod tests {
             DistortionGrid::new(-256.0, -256.0, 256.0, 3, 3, nodes).to_csv(),
         )
         .unwrap();
-        let field = crate::distortion::ShapeField::new(
-            crate::distortion::Shape::Paper,
-            &crate::detector::Detector::default(),
+        let field = crate::measurement::distortion::ShapeField::new(
+            crate::measurement::distortion::Shape::Paper,
+            &crate::measurement::detector::Detector::default(),
             0.1,
         );
         let samples = field_samples(&field, 20_000, 0.05, 2);
@@ -1609,9 +1613,9 @@ mod tests {
             .unwrap()
             .validate()
             .unwrap();
-        let field = crate::distortion::ShapeField::new(
-            crate::distortion::Shape::Paper,
-            &crate::detector::Detector::default(),
+        let field = crate::measurement::distortion::ShapeField::new(
+            crate::measurement::distortion::Shape::Paper,
+            &crate::measurement::detector::Detector::default(),
             0.1,
         );
         let samples = field_samples(&field, 4_000, 0.05, 7);
@@ -1678,9 +1682,12 @@ mod tests {
                 .validate()
                 .unwrap()
         };
-        let detector = crate::detector::Detector::default();
-        let field =
-            crate::distortion::ShapeField::new(crate::distortion::Shape::Radial, &detector, 0.1);
+        let detector = crate::measurement::detector::Detector::default();
+        let field = crate::measurement::distortion::ShapeField::new(
+            crate::measurement::distortion::Shape::Radial,
+            &detector,
+            0.1,
+        );
         let samples = field_samples(&field, 300, 0.02, 3);
         let served = |settings: &Settings, learn: bool| {
             let tuner = SigmaTuner::new(settings, 0.0);

@@ -9,9 +9,9 @@
 
 use super::metrics::Metrics;
 use super::reference::ReferenceCheck;
-use crate::attitude::Reason;
 use crate::config::SerialSettings;
-use crate::geometry::quat_to_wxyz;
+use crate::measurement::attitude::Reason;
+use crate::measurement::geometry::quat_to_wxyz;
 use crate::pipeline::{CorrectedExposure, LearningSource};
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -769,8 +769,8 @@ impl CorrectedLog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::attitude::{solve_wahba, Observation};
-    use crate::distortion::Covariates;
+    use crate::measurement::attitude::{solve_wahba, Observation};
+    use crate::measurement::covariates::Covariates;
     use crate::pipeline::CorrectedStar;
     use nalgebra::{UnitQuaternion, Vector3};
 
@@ -851,7 +851,10 @@ mod tests {
         let valid = attitude_v2_packet(&exposure(Reason::Valid, true), &STATE);
         assert!(valid.valid() && attitude_packet(&valid).valid);
         let identity = UnitQuaternion::<f64>::identity();
-        assert!(crate::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity) < 1e-9);
+        assert!(
+            crate::measurement::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity)
+                < 1e-9
+        );
     }
 
     #[test]

@@ -4,27 +4,32 @@
 //! Every candidate is scored by its cross-validated squared error at each reservoir sample: the
 //! GRNN (eq 20-21) and the local-linear variant by exact leave-one-out, each at its own best
 //! sigma, and the lattice GP by 10-fold cross-validation on the model's lattice
-//! ([`crate::grnn::lattice_gp::cross_validated_errors`]). The targets carry centroid noise far
+//! ([`crate::estimators::lattice_gp::cross_validated_errors`]). The targets carry centroid noise far
 //! larger than any estimator's own error (0.075 px against 0.005-0.009 px on the emulator's pty
 //! runs), so two scores differ by a fraction of a percent even where one estimator is 40% closer
 //! to the truth; but the noise is common to both scores of a sample, and the paired difference
 //! `|e_current|^2 - |e_candidate|^2` cancels its variance. A candidate replaces the current
 //! estimator when the mean of that difference is at least `model.estimator_switch_z` of its
-//! standard errors ([`crate::estimator_select::paired_gain`], clustered by the exposure a sample
+//! standard errors ([`crate::estimators::select::paired_gain`], clustered by the exposure a sample
 //! came from and by an 8 x 8 block of the detector) and its score is lower by
 //! `model.estimator_margin` (a fraction, default 0). A tie keeps the current estimator, and
 //! leaving again takes as strong evidence the other way: that is the hysteresis.
 
 use std::sync::Arc;
 
-use crate::detector::Detector;
-use crate::estimator_select::{paired_gain, PairedGain};
-use crate::grnn::exact::ExactGrnn;
-use crate::grnn::lattice_gp::{cross_validated_errors, LatticeGpError, LatticeGpHyper, CV_FOLDS};
-use crate::grnn::local_linear::{cross_validate_local_linear, loo_sample_errors_local_linear};
-use crate::grnn::online::LiveEstimator;
-use crate::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint, CvResult};
-use crate::grnn::{InputScale, Sample};
+use crate::estimators::grnn::exact::ExactGrnn;
+use crate::estimators::grnn::online::LiveEstimator;
+use crate::estimators::grnn::sigma::{cross_validate_on, loo_sample_errors, CvPoint, CvResult};
+use crate::estimators::interface::InputScale;
+use crate::estimators::interface::Sample;
+use crate::estimators::lattice_gp::{
+    cross_validated_errors, LatticeGpError, LatticeGpHyper, CV_FOLDS,
+};
+use crate::estimators::local_linear::{
+    cross_validate_local_linear, loo_sample_errors_local_linear,
+};
+use crate::estimators::select::{paired_gain, PairedGain};
+use crate::measurement::detector::Detector;
 
 /// Blocks per side of the detector for the spatial clustering of the paired standard error
 /// (64 blocks: enough clusters for the variance, each wider than a kernel).
@@ -256,16 +261,19 @@ impl Ranking {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::distortion::{Covariates, DistortionField, Shape, ShapeField};
-    use crate::grnn::lattice_gp::{LatticeGp, LatticeStats};
-    use crate::grnn::local_linear::LocalLinearGrnn;
-    use crate::grnn::ErrorEstimator;
-    use crate::rng::SimRng;
+    use crate::estimators::interface::ErrorEstimator;
+    use crate::estimators::lattice_gp::{LatticeGp, LatticeStats};
+    use crate::estimators::local_linear::LocalLinearGrnn;
+    use crate::measurement::covariates::Covariates;
+    use crate::measurement::distortion::DistortionField;
+    use crate::measurement::distortion::Shape;
+    use crate::measurement::distortion::ShapeField;
+    use crate::support::rng::SimRng;
     use LiveEstimator as E;
 
     const DEFAULT: SwitchRule = SwitchRule {
-        z: crate::grnn::online::DEFAULT_ESTIMATOR_SWITCH_Z,
-        margin: crate::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
+        z: crate::estimators::grnn::online::DEFAULT_ESTIMATOR_SWITCH_Z,
+        margin: crate::estimators::grnn::online::DEFAULT_ESTIMATOR_MARGIN,
     };
 
     /// The daemon's reservoir.
@@ -435,7 +443,7 @@ mod tests {
             base.clone(),
         ]);
         let g = r.gain(E::Grnn, E::LocalLinear).unwrap();
-        let independent = crate::estimator_select::paired_gain(
+        let independent = crate::estimators::select::paired_gain(
             &r.grnn.as_ref().unwrap().errors,
             &r.local_linear.as_ref().unwrap().errors,
             &[],

@@ -22,9 +22,11 @@
 //! part the map holds; counted `checked_corrected`); when neither is, nothing vouches for the
 //! reference and it is not learned (`unverified`).
 
-use crate::attitude::{chi_square_quantile, error_vector, solve_validated, Observation};
 use crate::config::{AllowedSource, ReferenceCheckSettings};
-use crate::geometry::{quat_from_wxyz, unproject};
+use crate::measurement::attitude::{
+    chi_square_quantile, error_vector, solve_validated, Observation,
+};
+use crate::measurement::geometry::{quat_from_wxyz, unproject};
 use crate::pipeline::{CorrectedExposure, Pipeline};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use std::time::{Duration, Instant};

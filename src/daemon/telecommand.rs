@@ -17,9 +17,9 @@ pub(super) use receiver::Received;
 pub(super) use writes::{WriteEvent, Writes};
 
 use super::{DaemonError, SigmaTuner};
-use crate::checkpoint;
 use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
-use crate::grnn::online::OnlineGrnn;
+use crate::estimators::checkpoint;
+use crate::estimators::grnn::online::OnlineGrnn;
 use crate::pipeline::Pipeline;
 use std::collections::BTreeMap;
 use std::net::{Ipv4Addr, SocketAddr};
@@ -443,7 +443,7 @@ fn command_name(command: &Telecommand) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::grnn::Sample;
+    use crate::estimators::interface::Sample;
 
     fn settings(input: &str) -> Settings {
         let text = format!("[input]\n{input}\n");

@@ -5,9 +5,10 @@
 
 use std::path::Path;
 use std::process::Command;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField};
-use stu_hil::scoring::ScoreGrid;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::studies::scoring::ScoreGrid;
 
 /// The `stu-hil` binary under test.
 pub fn stu_hil() -> Command {

@@ -6,8 +6,8 @@ use crate::sim_support::{read_truth, Row};
 use nalgebra::{Matrix3, Vector3};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-use stu_hil::attitude::error_vector;
-use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::measurement::attitude::error_vector;
+use stu_hil::measurement::geometry::quat_from_wxyz;
 
 pub const ARCSEC: f64 = std::f64::consts::PI / 180.0 / 3600.0;
 

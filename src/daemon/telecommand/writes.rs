@@ -15,10 +15,10 @@
 //! Backups are `<checkpoint.path>.before-reset-<unix seconds>-<n>`, created exclusively.
 
 use super::super::{fresh_model, phase_model, SigmaTuner};
-use crate::checkpoint::{self, CheckpointError, Snapshot};
 use crate::config::Settings;
-use crate::grnn::online::{OnlineGrnn, RefreshLimit};
-use crate::grnn::phase::PhaseModel;
+use crate::estimators::checkpoint::{self, CheckpointError, Snapshot};
+use crate::estimators::grnn::online::{OnlineGrnn, RefreshLimit};
+use crate::estimators::phase::PhaseModel;
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -304,8 +304,8 @@ fn fresh(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::catalog::Catalog;
-    use crate::grnn::Sample;
+    use crate::estimators::interface::Sample;
+    use crate::measurement::catalog::Catalog;
     use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
     use std::sync::Arc;
 

@@ -1,0 +1,277 @@
+//! `stu-hil calibrate-record`: offline calibration from a truth-free recording of a tracker.
+//!
+//! Input is what a real tracker gives: its raw telemetry stream as recorded (UART frames or
+//! slcan lines, e.g. `stu-sim --out-file` or a capture of the serial line), the shipped
+//! catalogue, and the epoch of tracker time 0 (for proper motion). The recording is replayed
+//! through the daemon's own [`Pipeline`] in one of the three learning sources:
+//! - `external`: the paper's Case 1, with reference attitudes from a CSV (`exposure` and
+//!   `q_stu_icrs_w,x,y,z` by name: an emulator truth CSV or a bench attitude log);
+//! - `bootstrap`: the paper's Case 2 (section 3.2, [`crate::pipeline::bootstrap`]), no reference at all;
+//! - `self`: the exposure's own solution, no reference at all.
+//!
+//! Case 2 sources use the rigid-free gauge ([`crate::estimators::grnn::gauge`]). The learned map is written
+//! as a distortion grid (a prior map for `stu-hil run`) and, optionally, as a checkpoint the
+//! daemon resumes from.
+
+use crate::estimators::grnn::gauge::Gauge;
+use crate::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use crate::estimators::interface::ErrorEstimator;
+use crate::measurement::catalog::Catalog;
+use crate::measurement::covariates::Covariates;
+use crate::measurement::detector::Detector;
+use crate::measurement::distortion::DistortionGrid;
+use crate::measurement::geometry::quat_from_wxyz;
+use crate::pipeline::bootstrap::{BootstrapSettings, Positions, PriorSource};
+use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
+use crate::support::csvio::CsvTable;
+use nalgebra::UnitQuaternion;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use stu_protocols::slcan::SlcanCanDecoder;
+use stu_protocols::uart::UartDecoder;
+use stu_protocols::{TelemetryDecoder, TelemetryEvent};
+
+/// Options of `stu-hil calibrate-record`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateRecordArgs {
+    /// The recorded raw telemetry stream (as `stu-sim --out-file` writes it).
+    #[arg(long)]
+    pub record: PathBuf,
+    /// Byte format of the recording: `uart` (ICD-UART frames) or `slcan` (slcan lines of ICD-CAN
+    /// frames).
+    #[arg(long, default_value = "uart")]
+    pub protocol: String,
+    /// Learning source: `external` (needs --references), `bootstrap` or `self`.
+    #[arg(long, default_value = "bootstrap")]
+    pub learning: String,
+    /// Reference attitudes for `external`: a CSV with `exposure` and `q_stu_icrs_w,x,y,z`
+    /// columns (other columns ignored; repeated exposures take the first row).
+    #[arg(long)]
+    pub references: Option<PathBuf>,
+    /// Julian year at tracker time tag 0 (proper motion epoch).
+    #[arg(long, default_value_t = 2026.0)]
+    pub epoch: f64,
+    /// Kernel width of the bounded model, px.
+    #[arg(long, default_value_t = 15.0)]
+    pub sigma: f64,
+    /// `bootstrap`: radius gamma of N0, px.
+    #[arg(long, default_value_t = crate::pipeline::bootstrap::DEFAULT_N0_RADIUS_PX)]
+    pub n0_radius_px: f64,
+    /// `bootstrap`: prior attitude, `solution`, `tracker` or `propagated`.
+    #[arg(long, default_value = "solution")]
+    pub bootstrap_prior: String,
+    /// `bootstrap`: centroids the updates fit, `corrected` or `raw` (as the paper writes it).
+    #[arg(long, default_value = "corrected")]
+    pub bootstrap_positions: String,
+    /// Write the learned map as a distortion grid CSV (x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px).
+    #[arg(long)]
+    pub export_grid: Option<PathBuf>,
+    /// Largest spacing of the exported grid, px.
+    #[arg(long, default_value_t = 8.0)]
+    pub grid_step: f64,
+    /// Also save the model as a checkpoint (`stu-hil run --checkpoint` resumes from it).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// Reference attitudes by exposure counter from a CSV.
+fn read_references(path: &Path) -> Result<HashMap<u32, UnitQuaternion<f64>>, String> {
+    let table = CsvTable::read(path).map_err(|e| e.to_string())?;
+    table.require_rows().map_err(|e| e.to_string())?;
+    let mut cols = [0usize; 5];
+    for (slot, name) in cols.iter_mut().zip([
+        "exposure",
+        "q_stu_icrs_w",
+        "q_stu_icrs_x",
+        "q_stu_icrs_y",
+        "q_stu_icrs_z",
+    ]) {
+        *slot = table.require_column(name).map_err(|e| e.to_string())?;
+    }
+    let mut out = HashMap::new();
+    for row in 0..table.len() {
+        let v = |k: usize| table.number(row, cols[k]).map_err(|e| e.to_string());
+        let exposure = v(0)?;
+        if !(exposure >= 0.0 && exposure <= f64::from(u32::MAX) && exposure.fract() == 0.0) {
+            return Err(table
+                .invalid(row, format!("exposure {exposure} is not a counter"))
+                .to_string());
+        }
+        let q = [v(1)?, v(2)?, v(3)?, v(4)?];
+        let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+        if !(0.5..1.5).contains(&norm) {
+            return Err(table
+                .invalid(row, format!("quaternion norm {norm:.6} is not close to 1"))
+                .to_string());
+        }
+        out.entry(exposure as u32)
+            .or_insert_with(|| quat_from_wxyz(q));
+    }
+    Ok(out)
+}
+
+/// Run `calibrate-record`: replay, learn, report, export.
+pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
+    let source = match LearningSource::parse(&args.learning) {
+        Some(
+            s @ (LearningSource::External
+            | LearningSource::Bootstrap
+            | LearningSource::SelfSolution),
+        ) => s,
+        _ => {
+            return Err(format!(
+                "--learning {}: expected external, bootstrap or self",
+                args.learning
+            ))
+        }
+    };
+    let references = match (source, &args.references) {
+        (LearningSource::External, Some(path)) => Some(read_references(path)?),
+        (LearningSource::External, None) => {
+            return Err("--learning external needs --references CSV".into())
+        }
+        _ => None,
+    };
+    if !(args.sigma.is_finite() && args.sigma > 0.0) {
+        return Err(format!(
+            "--sigma {}: must be a positive number of px",
+            args.sigma
+        ));
+    }
+    if !(args.n0_radius_px.is_finite() && args.n0_radius_px > 0.0) {
+        return Err(format!(
+            "--n0-radius-px {}: must be positive",
+            args.n0_radius_px
+        ));
+    }
+    if !(args.epoch.is_finite() && (1900.0..2200.0).contains(&args.epoch)) {
+        return Err(format!(
+            "--epoch {}: not a plausible Julian year",
+            args.epoch
+        ));
+    }
+    let bootstrap = BootstrapSettings {
+        n0_radius_px: args.n0_radius_px,
+        prior: PriorSource::parse(&args.bootstrap_prior).ok_or_else(|| {
+            format!(
+                "--bootstrap-prior {}: expected solution, tracker or propagated",
+                args.bootstrap_prior
+            )
+        })?,
+        positions: Positions::parse(&args.bootstrap_positions).ok_or_else(|| {
+            format!(
+                "--bootstrap-positions {}: expected corrected or raw",
+                args.bootstrap_positions
+            )
+        })?,
+    };
+    let mut decoder: Box<dyn TelemetryDecoder> = match args.protocol.as_str() {
+        "uart" => Box::new(UartDecoder::new()),
+        "slcan" => Box::new(SlcanCanDecoder::default()),
+        other => return Err(format!("--protocol {other}: expected uart or slcan")),
+    };
+    let bytes =
+        std::fs::read(&args.record).map_err(|e| format!("{}: {e}", args.record.display()))?;
+    let mut events = Vec::new();
+    decoder.push(&bytes, 0, &mut events);
+    decoder.poll_timeouts(u64::MAX, &mut events);
+    let detector = Detector::default();
+    let mut model =
+        OnlineGrnn::new(OnlineGrnnConfig::new(detector), args.sigma).map_err(|e| e.to_string())?;
+    model.set_gauge(match source {
+        LearningSource::External => Gauge::Free,
+        _ => Gauge::RigidFree,
+    });
+    let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
+    let settings = PipelineSettings {
+        detector,
+        q_stu_body: UnitQuaternion::identity(),
+        epoch_jyear: args.epoch,
+        noise: crate::pipeline::NoiseModel::default(),
+        gate: crate::measurement::attitude::Gate::default(),
+        max_learn_error_px: 2.0,
+        refresh_every_samples: 300,
+    };
+    let mut pipeline = Pipeline::new(catalog, settings, model, source).with_bootstrap(bootstrap);
+    let (mut exposures, mut bad, mut unmatched) = (0u64, 0u64, 0u64);
+    let mut learned = Vec::new();
+    for event in &events {
+        match event {
+            TelemetryEvent::Exposure(e) => {
+                exposures += 1;
+                let out = pipeline.correct(e);
+                learned.clear();
+                match &references {
+                    Some(refs) => match refs.get(&e.counter) {
+                        Some(q) => {
+                            pipeline.learn(&out, q, &mut learned);
+                        }
+                        None => unmatched += 1,
+                    },
+                    None => {
+                        pipeline.learn_autonomous(&out, &mut learned);
+                    }
+                }
+            }
+            TelemetryEvent::BadFrame(_) => bad += 1,
+            _ => {}
+        }
+    }
+    if exposures == 0 {
+        return Err(format!(
+            "{}: no exposure decoded ({bad} bad frames): is --protocol right?",
+            args.record.display()
+        ));
+    }
+    pipeline.model_mut().refresh();
+    let c = *pipeline.counters();
+    let b = *pipeline.bootstrap_counters();
+    println!(
+        "calibrate-record: {exposures} exposures ({bad} bad frames), {} samples learned with {}, {} outliers, {} attitude failures",
+        c.samples_learned,
+        source.name(),
+        c.samples_outlier,
+        c.attitude_failures
+    );
+    if source == LearningSource::Bootstrap {
+        println!(
+            "  bootstrap: {} references, {} exposures with no N0 star, {} without a prior (gamma {} px, prior {}, {} centroids)",
+            b.references,
+            b.no_n0_star,
+            b.no_prior,
+            args.n0_radius_px,
+            bootstrap.prior.name(),
+            bootstrap.positions.name()
+        );
+    }
+    if references.is_some() {
+        println!("  external: {unmatched} exposures without a reference");
+    }
+    let model = pipeline.model();
+    let removed = model.gauge_removed();
+    if model.gauge() == Gauge::RigidFree {
+        println!(
+            "  rigid component projected out: shift {:.4}, {:.4} px, roll {:.2}\" (absorbed by the attitude)",
+            removed.shift_px[0],
+            removed.shift_px[1],
+            removed.roll_rad.to_degrees() * 3600.0
+        );
+    }
+    if let Some(path) = &args.export_grid {
+        let p = Covariates::default();
+        let grid = DistortionGrid::sample(&detector, args.grid_step, |x, y| {
+            model.estimate(x, y, &p).unwrap_or([0.0, 0.0])
+        });
+        let grid =
+            crate::estimators::uncertainty::attach_bounded(&grid, model, &p, true).unwrap_or(grid);
+        crate::support::atomic_file::write_atomic(path, grid.to_csv().as_bytes())
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        println!("  learned map: {}", path.display());
+    }
+    if let Some(path) = &args.checkpoint {
+        crate::estimators::checkpoint::save(path, model).map_err(|e| e.to_string())?;
+        println!("  checkpoint: {}", path.display());
+    }
+    Ok(())
+}
