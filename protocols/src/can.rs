@@ -6,7 +6,8 @@
 //! [`CanReassembler`] knows exactly which frames to expect and completes an exposure on its
 //! last frame (§4).
 
-use crate::decoder::{BadFrame, BadFrameReason, DecoderStats, TelemetryEvent};
+use crate::bad_frame::BadFrameReason;
+use crate::decoder::{BadFrame, DecoderStats, TelemetryEvent};
 use crate::telemetry::{
     put_be, sign_extend, EncodeError, Exposure, RawExposure, RawStar, Reader, ATT_PRESENT,
     MAX_STARS, VERSION,

@@ -17,11 +17,13 @@
 //! - [`ccsds`]: the daemon's output and reference-attitude input as CCSDS Space Packets (ICD-OUT).
 //! - [`telecommand`]: telecommands to the daemon and their acknowledgements (ICD-OUT §5).
 //! - [`decoder`]: the [`decoder::TelemetryDecoder`] / [`decoder::TelemetryEncoder`] traits through
-//!   which the daemon meets any tracker protocol, and the shared bad-frame vocabulary.
+//!   which the daemon meets any tracker protocol.
+//! - [`bad_frame`]: why a frame was discarded, the vocabulary every decoder shares.
 
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
+pub mod bad_frame;
 pub mod can;
 pub mod ccsds;
 pub mod decoder;
@@ -30,7 +32,6 @@ pub mod telecommand;
 pub mod telemetry;
 pub mod uart;
 
-pub use decoder::{
-    BadFrame, BadFrameReason, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent,
-};
+pub use bad_frame::BadFrameReason;
+pub use decoder::{BadFrame, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent};
 pub use telemetry::{EncodeError, Exposure, Star, TrackerAttitude};

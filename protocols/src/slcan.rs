@@ -7,9 +7,8 @@
 //! [`LineSplitter`]; a line that does not parse is reported, never fatal.
 
 use crate::can::{CanFrame, CanReassembler, DEFAULT_TIMEOUT_US};
-use crate::decoder::{
-    BadFrame, BadFrameReason, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent,
-};
+use crate::bad_frame::BadFrameReason;
+use crate::decoder::{BadFrame, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent};
 use crate::telemetry::{EncodeError, Exposure};
 
 /// Line terminator and OK reply (ICD-CAN §5.1).

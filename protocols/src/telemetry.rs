@@ -5,7 +5,7 @@
 //! frames); both use the fixed-point quantisation of ICD-TM §3, so a value decoded from either
 //! link is identical.
 
-use crate::decoder::BadFrameReason;
+use crate::bad_frame::BadFrameReason;
 
 /// Message identifier of the exposure message (ICD-TM §2).
 pub const MSG_EXPOSURE: u8 = 0x01;

@@ -7,9 +7,8 @@
 
 use crc::{Crc, Table, CRC_32_ISCSI};
 
-use crate::decoder::{
-    BadFrame, BadFrameReason, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent,
-};
+use crate::bad_frame::BadFrameReason;
+use crate::decoder::{BadFrame, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent};
 use crate::telemetry::{EncodeError, Exposure, MSG_EXPOSURE};
 
 /// Frame delimiter (ICD-UART §2).

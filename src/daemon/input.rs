@@ -15,7 +15,7 @@
 
 use crate::config::{slcan_bitrate, InputSource, SerialSettings};
 use std::time::{Duration, Instant};
-use stu_protocols::decoder::BadFrameReason;
+use stu_protocols::bad_frame::BadFrameReason;
 use stu_protocols::slcan::SlcanCanDecoder;
 use stu_protocols::uart::UartDecoder;
 use stu_protocols::{Exposure, TelemetryDecoder, TelemetryEvent};
