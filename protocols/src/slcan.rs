@@ -6,8 +6,8 @@
 //! (the emulator pretending to be an adapter: [`SlcanAdapter`]). Lines are split by a bounded
 //! [`LineSplitter`]; a line that does not parse is reported, never fatal.
 
-use crate::can::{CanFrame, CanReassembler, DEFAULT_TIMEOUT_US};
 use crate::bad_frame::BadFrameReason;
+use crate::can::{CanFrame, CanReassembler, DEFAULT_TIMEOUT_US};
 use crate::decoder::{BadFrame, DecoderStats, TelemetryDecoder, TelemetryEncoder, TelemetryEvent};
 use crate::telemetry::{EncodeError, Exposure};
 

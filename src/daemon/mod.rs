@@ -37,9 +37,11 @@ use crate::estimators::phase::{s_curve_path, PhaseModel};
 use crate::measurement::catalog::Catalog;
 use crate::measurement::covariates::Covariates;
 use crate::measurement::distortion::DistortionGrid;
-use crate::pipeline::{
-    CorrectedExposure, LearningSource, Pipeline, PipelineCounters, PipelineSettings,
-};
+use crate::pipeline::corrected_exposure::CorrectedExposure;
+use crate::pipeline::LearningSource;
+use crate::pipeline::Pipeline;
+use crate::pipeline::PipelineCounters;
+use crate::pipeline::PipelineSettings;
 use crate::support::budget::{self, Budget, Cancel, Stop};
 use crate::support::rng::SimRng;
 use input::InputEvent;

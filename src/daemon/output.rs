@@ -12,7 +12,8 @@ use super::reference::ReferenceCheck;
 use crate::config::SerialSettings;
 use crate::measurement::attitude::Reason;
 use crate::measurement::geometry::quat_to_wxyz;
-use crate::pipeline::{CorrectedExposure, LearningSource};
+use crate::pipeline::corrected_exposure::CorrectedExposure;
+use crate::pipeline::LearningSource;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::net::{IpAddr, SocketAddr};
@@ -771,7 +772,7 @@ mod tests {
     use super::*;
     use crate::measurement::attitude::{solve_wahba, Observation};
     use crate::measurement::covariates::Covariates;
-    use crate::pipeline::CorrectedStar;
+    use crate::pipeline::corrected_exposure::CorrectedStar;
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn exposure(reason: Reason, solved: bool) -> CorrectedExposure {

@@ -27,7 +27,8 @@ use crate::measurement::attitude::{
     chi_square_quantile, error_vector, solve_validated, Observation,
 };
 use crate::measurement::geometry::{quat_from_wxyz, unproject};
-use crate::pipeline::{CorrectedExposure, Pipeline};
+use crate::pipeline::corrected_exposure::CorrectedExposure;
+use crate::pipeline::Pipeline;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use std::time::{Duration, Instant};
 use stu_protocols::ccsds::{decode_packet, Packet};

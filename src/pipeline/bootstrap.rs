@@ -25,7 +25,7 @@
 //! three axes of the prior, so the prior only decides which stars are predicted inside `N0`.
 
 use crate::measurement::geometry::{project, unproject};
-use crate::pipeline::CorrectedExposure;
+use crate::pipeline::corrected_exposure::CorrectedExposure;
 use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
 
 /// Where the prior attitude `A_bar_k` comes from (`learning.bootstrap_prior`).

@@ -8,6 +8,7 @@
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.
 
 pub mod bootstrap;
+pub mod corrected_exposure;
 pub mod loo_reference;
 
 use crate::estimators::grnn::online::{LearnOutcome, OnlineGrnn};
@@ -22,6 +23,7 @@ use crate::measurement::covariates::Covariates;
 use crate::measurement::detector::Detector;
 use crate::measurement::geometry::{project, unproject};
 use crate::pipeline::bootstrap::{Bootstrap, BootstrapCounters, BootstrapSettings};
+use crate::pipeline::corrected_exposure::{CorrectedExposure, CorrectedStar};
 use crate::pipeline::loo_reference::{
     leave_out_predictions, ReferenceWeights, SelfReferenceSettings, SolvedStar,
 };
@@ -163,50 +165,6 @@ pub struct PipelineCounters {
     /// Solutions with a non-finite attitude, covariance or residual, sent as no solution
     /// (reason 4).
     pub attitudes_non_finite: u64,
-}
-
-/// One star after correction.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CorrectedStar {
-    pub hip: u32,
-    pub x_meas_px: f64,
-    pub y_meas_px: f64,
-    pub x_corr_px: f64,
-    pub y_corr_px: f64,
-    pub mag: f64,
-    pub covariates: Covariates,
-    /// ICRS direction at the exposure epoch.
-    pub icrs: Vector3<f64>,
-    /// Whether the attitude solution kept this star (false: gated out as an outlier).
-    pub used: bool,
-}
-
-/// An exposure after correction and attitude determination.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CorrectedExposure {
-    pub counter: u32,
-    pub time_us: u64,
-    pub ccd_temp_c: f64,
-    pub optics_temp_c: f64,
-    /// The stars kept (known id, finite, on the detector), in input order.
-    pub stars: Vec<CorrectedStar>,
-    /// The attitude solution, when one could be computed: valid or not (see `reason`).
-    pub attitude: Option<AttitudeSolution>,
-    /// [`Reason::Valid`], or why the solution is not valid.
-    pub reason: Reason,
-    /// Stars offered to the solver (known id, finite, on the detector).
-    pub stars_offered: usize,
-    /// `q_body_icrs` through the configured mounting.
-    pub q_body_icrs: Option<UnitQuaternion<f64>>,
-    /// The tracker's own attitude from the telemetry, when it carries one flagged valid.
-    pub tracker_attitude: Option<UnitQuaternion<f64>>,
-}
-
-impl CorrectedExposure {
-    /// Whether the attitude is valid: a solution that passed every test of `solve_validated`.
-    pub fn is_valid(&self) -> bool {
-        self.attitude.is_some() && self.reason == Reason::Valid
-    }
 }
 
 /// The pipeline: catalogue, model and counters.
