@@ -15,7 +15,7 @@
 //! stale) is not held back: the lattices serving are then for other settings. On a steady link
 //! the lattice GP's job (20-50 ms) would otherwise run on every turn of the loop.
 //!
-//! Every job runs under the model's [`RefreshLimit`](crate::estimators::grnn::online::RefreshLimit): its
+//! Every job runs under the model's [`RefreshLimit`](crate::estimators::grnn::online::refresh_status::RefreshLimit): its
 //! lattice GP stops at the time budget (`model.job_budget_s`) or when the daemon cancels it.
 //! A stopped job is counted ([`BackgroundRefresh::cancelled`]) and logged, its GRNN part is
 //! installed and the last good GP lattice keeps serving; the throttle then holds the next job
@@ -23,7 +23,9 @@
 //! tenth of a core. At shutdown [`BackgroundRefresh::finish`] waits a bounded time for the
 //! cancelled job and leaves it behind if it has not ended.
 
-use crate::estimators::grnn::online::{Lattices, OnlineGrnn};
+use crate::estimators::grnn::online::refresh::Lattices;
+
+use crate::estimators::grnn::online::OnlineGrnn;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -314,7 +316,8 @@ mod tests {
     /// GRNN part installed and the last good GP lattice still serving.
     #[test]
     fn a_job_over_its_budget_is_cancelled_counted_and_the_last_gp_lattice_serves() {
-        use crate::estimators::grnn::online::{LiveEstimator, RefreshLimit};
+        use crate::estimators::grnn::online::refresh_status::RefreshLimit;
+        use crate::estimators::grnn::online::LiveEstimator;
         use crate::estimators::interface::ErrorEstimator;
         use crate::estimators::lattice_gp::LatticeGpHyper;
         use crate::support::budget::Cancel;

@@ -28,9 +28,11 @@ mod telecommand;
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
 use crate::estimators::checkpoint::{self, CheckpointError};
 use crate::estimators::covariate_scales::{ChosenScales, LiveScaleSearch};
-use crate::estimators::grnn::online::{
-    EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnn, RefreshLimit,
-};
+use crate::estimators::grnn::online::refresh_status::RefreshLimit;
+use crate::estimators::grnn::online::EstimatorMode;
+use crate::estimators::grnn::online::LiveEstimator;
+use crate::estimators::grnn::online::OnlineConfigError;
+use crate::estimators::grnn::online::OnlineGrnn;
 use crate::estimators::grnn::sigma::{scheduled_sigma, CvPoint};
 use crate::estimators::interface::Sample;
 use crate::estimators::phase::{s_curve_path, PhaseModel};

@@ -49,9 +49,11 @@
 use crate::estimators::grnn::online::linear_covariates::{
     CovariateMoments, CovariateRange, MOMENT_VALUES,
 };
-use crate::estimators::grnn::online::{
-    CovariateAxis, NodeStats, OnlineConfigError, OnlineGrnn, OnlineGrnnConfig,
-};
+use crate::estimators::grnn::online::node_stats::NodeStats;
+use crate::estimators::grnn::online::CovariateAxis;
+use crate::estimators::grnn::online::OnlineConfigError;
+use crate::estimators::grnn::online::OnlineGrnn;
+use crate::estimators::grnn::online::OnlineGrnnConfig;
 use crate::estimators::interface::InputScale;
 use crate::measurement::detector::Detector;
 use crate::support::atomic_file::{self, write_atomic};

@@ -26,7 +26,8 @@
 //! changes nothing and is counted.
 
 use crate::estimators::grnn::exact::ExactGrnn;
-use crate::estimators::grnn::online::{OnlineGrnn, RefreshLimit};
+use crate::estimators::grnn::online::refresh_status::RefreshLimit;
+use crate::estimators::grnn::online::OnlineGrnn;
 use crate::estimators::grnn::sigma::cross_validate_on;
 use crate::estimators::interface::InputScale;
 use crate::estimators::interface::Sample;

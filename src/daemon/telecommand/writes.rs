@@ -17,7 +17,8 @@
 use super::super::{fresh_model, phase_model, SigmaTuner};
 use crate::config::Settings;
 use crate::estimators::checkpoint::{self, CheckpointError, Snapshot};
-use crate::estimators::grnn::online::{OnlineGrnn, RefreshLimit};
+use crate::estimators::grnn::online::refresh_status::RefreshLimit;
+use crate::estimators::grnn::online::OnlineGrnn;
 use crate::estimators::phase::PhaseModel;
 use std::collections::VecDeque;
 use std::net::SocketAddr;

@@ -11,9 +11,6 @@
 //! forwarded attitude takes it up instead (Shuster and Lopes' "absorbed into the attitude
 //! estimation error").
 
-use crate::estimators::grnn::online::OnlineGrnn;
-use crate::estimators::interface::ErrorEstimator;
-use crate::measurement::covariates::Covariates;
 use nalgebra::{Matrix3, Vector3};
 
 /// Which rigid component the bounded model keeps.
@@ -146,23 +143,6 @@ pub(crate) fn project_lattice(
         n[1] -= n[2] * g[1];
     }
     Some(motion)
-}
-
-/// The rigid component of a model's estimate at covariates `p`, fitted with equal weight at
-/// points `step` px apart over the detector, edge to edge, through the public estimate (the
-/// measure the Case 2 acceptance holds below 0.005 px). `None` before anything is learned.
-pub fn rigid_component(model: &OnlineGrnn, p: &Covariates, step_px: f64) -> Option<RigidMotion> {
-    let half = model.config().detector.half_extent_px();
-    let n = (2.0 * half / step_px.max(1.0)).round().max(1.0) as usize;
-    let mut fit = RigidFit::new();
-    for iy in 0..=n {
-        for ix in 0..=n {
-            let x = -half + 2.0 * half * ix as f64 / n as f64;
-            let y = -half + 2.0 * half * iy as f64 / n as f64;
-            fit.add(x, y, model.estimate(x, y, p)?, 1.0);
-        }
-    }
-    fit.solve()
 }
 
 #[cfg(test)]

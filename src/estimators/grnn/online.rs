@@ -44,7 +44,7 @@
 //! outputs with it taken out, and an estimate adds it back.
 //!
 //! A refresh can run off the caller's thread: [`OnlineGrnn::refresh_job`] snapshots what it
-//! reads, [`RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
+//! reads, [`refresh::RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
 //!
 //! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
 //! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
@@ -67,12 +67,12 @@ use crate::measurement::distortion::Uncertainty;
 use thiserror::Error;
 
 pub mod linear_covariates;
+pub mod node_stats;
 pub mod refresh;
+pub mod refresh_status;
 use linear_covariates::{CovariateMoments, CovariateRange, LinearTerm, EMPTY_RANGE};
-pub use refresh::{
-    Lattices, RefreshCounters, RefreshJob, RefreshLimit, StaleRefresh, GP_MIN_FIT_SAMPLES,
-    GP_REFIT_FACTOR,
-};
+use node_stats::NodeStats;
+use refresh_status::{RefreshCounters, RefreshLimit};
 
 /// The default fixed shrinkage scale in effective samples (`model.shrink_n_eff`; see
 /// [`OnlineGrnn::set_shrink_n_eff`]): off. Once the local-linear plane is guarded where the
@@ -252,103 +252,6 @@ pub enum LearnOutcome {
     Frozen,
     /// A non-finite field; the sample was counted and dropped.
     Rejected,
-}
-
-/// The statistics one centre keeps of the samples assigned to it (SPEC contract 2), each sample
-/// entering with its bilinear weight `w` and its offset `d = x - x_node` from the centre (px).
-/// Everything an estimate needs is a kernel sum of these, so they are the model's state.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct NodeStats {
-    /// `S0 = sum w` (the GRNN's `B`).
-    pub s0: f64,
-    /// `S1 = sum w d`, `[x, y]`.
-    pub s1: [f64; 2],
-    /// `S2 = sum w d d^T` as `[xx, xy, yy]`.
-    pub s2: [f64; 3],
-    /// `E = sum w e`, one per output axis (the GRNN's `A1, A2`).
-    pub e: [f64; 2],
-    /// `EX[a][k] = sum w e_a d_k`: output axis `a` times offset component `k`.
-    pub ex: [[f64; 2]; 2],
-    /// `Q = sum w e^2`, one per output axis.
-    pub q: [f64; 2],
-}
-
-impl NodeStats {
-    /// Add one (piece of a) sample.
-    fn add(&mut self, w: f64, d: [f64; 2], e: [f64; 2]) {
-        self.s0 += w;
-        self.s1[0] += w * d[0];
-        self.s1[1] += w * d[1];
-        self.s2[0] += w * d[0] * d[0];
-        self.s2[1] += w * d[0] * d[1];
-        self.s2[2] += w * d[1] * d[1];
-        for (a, &ea) in e.iter().enumerate() {
-            self.e[a] += w * ea;
-            self.ex[a][0] += w * ea * d[0];
-            self.ex[a][1] += w * ea * d[1];
-            self.q[a] += w * ea * ea;
-        }
-    }
-
-    /// Add another node's statistics (a merge).
-    fn absorb(&mut self, o: &NodeStats) {
-        self.s0 += o.s0;
-        for k in 0..2 {
-            self.s1[k] += o.s1[k];
-            self.e[k] += o.e[k];
-            self.q[k] += o.q[k];
-            self.ex[k][0] += o.ex[k][0];
-            self.ex[k][1] += o.ex[k][1];
-        }
-        for k in 0..3 {
-            self.s2[k] += o.s2[k];
-        }
-    }
-
-    /// The statistics a format-1 checkpoint's `[A1, A2, B]` stand for when every sample sat at
-    /// its centre and the outputs had no spread within a centre (contract 1): first and second
-    /// moments zero, `Q = A^2 / B`.
-    pub fn from_grnn_accumulators(a: [f64; 3]) -> Self {
-        let q = |v: f64| if a[2] > 0.0 { v * v / a[2] } else { 0.0 };
-        Self {
-            s0: a[2],
-            e: [a[0], a[1]],
-            q: [q(a[0]), q(a[1])],
-            ..Self::default()
-        }
-    }
-
-    /// The values in a fixed order (checkpoints): `s0, s1, s2, e, ex[0], ex[1], q`.
-    pub fn to_array(&self) -> [f64; 14] {
-        [
-            self.s0,
-            self.s1[0],
-            self.s1[1],
-            self.s2[0],
-            self.s2[1],
-            self.s2[2],
-            self.e[0],
-            self.e[1],
-            self.ex[0][0],
-            self.ex[0][1],
-            self.ex[1][0],
-            self.ex[1][1],
-            self.q[0],
-            self.q[1],
-        ]
-    }
-
-    /// The inverse of [`Self::to_array`].
-    pub fn from_array(v: [f64; 14]) -> Self {
-        Self {
-            s0: v[0],
-            s1: [v[1], v[2]],
-            s2: [v[3], v[4], v[5]],
-            e: [v[6], v[7]],
-            ex: [[v[8], v[9]], [v[10], v[11]]],
-            q: [v[12], v[13]],
-        }
-    }
 }
 
 /// Which estimate the bounded model serves from its lattices.
@@ -1543,6 +1446,23 @@ impl OnlineGrnn {
     }
 }
 
+/// The rigid component of a model's estimate at covariates `p`, fitted with equal weight at
+/// points `step` px apart over the detector, edge to edge, through the public estimate (the
+/// measure the Case 2 acceptance holds below 0.005 px). `None` before anything is learned.
+pub fn rigid_component(model: &OnlineGrnn, p: &Covariates, step_px: f64) -> Option<RigidMotion> {
+    let half = model.config().detector.half_extent_px();
+    let n = (2.0 * half / step_px.max(1.0)).round().max(1.0) as usize;
+    let mut fit = RigidFit::new();
+    for iy in 0..=n {
+        for ix in 0..=n {
+            let x = -half + 2.0 * half * ix as f64 / n as f64;
+            let y = -half + 2.0 * half * iy as f64 / n as f64;
+            fit.add(x, y, model.estimate(x, y, p)?, 1.0);
+        }
+    }
+    fit.solve()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1852,7 +1772,8 @@ mod tests {
         // the two estimates agree and carry no rigid component; in the free gauge they differ by
         // that motion. Compared away from the edges, where a kernel average of a linear field is
         // biased inward (the GRNN's first-order edge bias, not a rigid motion).
-        use crate::estimators::grnn::gauge::{rigid_component, RigidMotion};
+        use crate::estimators::grnn::gauge::RigidMotion;
+        use crate::estimators::grnn::online::rigid_component;
         let motion = RigidMotion {
             shift_px: [0.04, -0.03],
             roll_rad: 2e-4,

@@ -13,10 +13,10 @@
 //! field, so a linear term pools every sample into `3 x 2` numbers per covariate while `m`
 //! keeps the full resolution of the lattice.
 //!
-//! State: beside each node's [`crate::estimators::grnn::online::NodeStats`] a [`CovariateMoments`] of the samples that
+//! State: beside each node's [`crate::estimators::grnn::online::node_stats::NodeStats`] a [`CovariateMoments`] of the samples that
 //! carry covariates (`M0 = sum w`, `S1m = sum w d`, `Em = sum w e`, `C = sum w c`,
 //! `CC = sum w c c^T`, `EC = sum w e c^T`, `CD = sum w c d^T`; `w` the splat weight, `d` the
-//! offset from the node, as in [`crate::estimators::grnn::online::NodeStats`]). A prior sample (or one learned by a
+//! offset from the node, as in [`crate::estimators::grnn::online::node_stats::NodeStats`]). A prior sample (or one learned by a
 //! checkpoint written before this term existed) has none and counts as taken at `c_ref`:
 //! it informs `m` and not the slopes. Moments add exactly, so models merge.
 //!
@@ -35,7 +35,7 @@
 //! A query's covariate is clamped into the range the learned samples spanned, so a missing or
 //! wild temperature does not extrapolate the line.
 
-use crate::estimators::grnn::online::NodeStats;
+use crate::estimators::grnn::online::node_stats::NodeStats;
 use nalgebra::{DMatrix, DVector};
 
 /// Backfitting passes per refresh (the coupling between `m` and the slopes is weak when the

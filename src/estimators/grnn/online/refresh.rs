@@ -39,17 +39,18 @@ use crate::estimators::grnn::gauge::{project_lattice, Gauge, RigidFit, RigidMoti
 use crate::estimators::grnn::online::linear_covariates::{
     self, CovariateMoments, CovariateRange, Geometry, LinearTerm,
 };
+use crate::estimators::grnn::online::node_stats::NodeStats;
+use crate::estimators::grnn::online::refresh_status::{RefreshCounters, RefreshLimit};
 use crate::estimators::grnn::online::{
     convolve, moment_inputs, node_position, plane_fit, rigid_part_of_planes, LiveEstimator,
-    NodeStats, OnlineGrnn, Taps, KERNEL_CUTOFF_EXPONENT, LL_CHANNELS, LL_TERMS, MOMENT_CHANNELS,
-    MOMENT_TERMS, TINY_DENOMINATOR,
+    OnlineGrnn, Taps, KERNEL_CUTOFF_EXPONENT, LL_CHANNELS, LL_TERMS, MOMENT_CHANNELS, MOMENT_TERMS,
+    TINY_DENOMINATOR,
 };
 use crate::estimators::lattice_gp::{
     fit_hyper, noise_from_spread, posterior_mean_on_lattice, LatticeGpError, LatticeGpHyper,
     DEFAULT_TOLERANCE,
 };
-use crate::support::budget::{Budget, Cancel, Stop};
-use std::time::Duration;
+use crate::support::budget::{Budget, Stop};
 
 /// The model refits its own GP hyperparameters when the samples learned have grown by this
 /// factor since the last fit (and at the first GP solve).
@@ -62,22 +63,6 @@ pub const GP_MIN_FIT_SAMPLES: u64 = 1_000;
 
 /// Most nodes per side of the lattice the model fits its own GP hyperparameters on.
 pub const FIT_SIDE: usize = 17;
-
-/// What bounds a refresh: the flag that cancels it and its time budget (none by default).
-#[derive(Debug, Clone)]
-pub struct RefreshLimit {
-    pub cancel: Cancel,
-    pub time: Duration,
-}
-
-impl Default for RefreshLimit {
-    fn default() -> Self {
-        Self {
-            cancel: Cancel::new(),
-            time: Duration::MAX,
-        }
-    }
-}
 
 /// Why a refresh has no GP lattice to install.
 #[derive(Debug, Clone, PartialEq)]
@@ -212,30 +197,6 @@ impl RefreshKey {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("the refresh was built for another geometry, estimator or gauge: discarded")]
 pub struct StaleRefresh;
-
-/// How the model's refreshes went (status line, metrics).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct RefreshCounters {
-    /// Refreshes installed.
-    pub installed: u64,
-    /// Results discarded as stale ([`StaleRefresh`]).
-    pub discarded: u64,
-    /// Results installed although built for an earlier sigma (a refresh at the current one
-    /// was then still requested).
-    pub installed_for_old_sigma: u64,
-    /// GP lattices solved and installed.
-    pub gp_solves: u64,
-    /// GP solves that failed or did not converge (the last good lattice kept serving).
-    pub gp_failures: u64,
-    /// GP solves or fits the refresh's budget stopped (the last good lattice kept serving).
-    pub gp_stopped: u64,
-    /// GP hyperparameter fits by the model itself.
-    pub gp_refits: u64,
-    /// CG iterations of the last installed GP solve (most over the bins), per axis.
-    pub gp_last_iterations: [usize; 2],
-    /// The hyperparameters of the GP lattice now served.
-    pub gp_hyper: Option<LatticeGpHyper>,
-}
 
 impl RefreshJob {
     /// Build the lattices (the expensive part of a refresh): the GRNN and uncertainty sums of
