@@ -9,7 +9,10 @@ use stu_hil::estimators::interface::InputScale;
 use stu_hil::measurement::detector::Detector;
 use stu_hil::measurement::distortion::Shape;
 use stu_hil::measurement::distortion::ShapeField;
-use stu_hil::offline::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
+use stu_hil::offline::calibrate;
+use stu_hil::offline::calibrate_options::CalibrateOptions;
+use stu_hil::offline::calibrate_options::EstimatorKind;
+use stu_hil::offline::calibrate_options::SigmaChoice;
 use stu_hil::studies::reproduce::{self, ReproduceConfig};
 
 #[derive(Parser)]
@@ -202,7 +205,7 @@ struct CalibrateArgs {
     /// Stream the inputs (two passes, bounded memory) above this many rows; covariates (with
     /// fixed or auto scales), --s-curve and every estimator work there too, the lattice GP
     /// and the bounded model (with covariate bins) on all the rows.
-    #[arg(long, default_value_t = stu_hil::offline::calibrate_scale::STREAM_ABOVE_ROWS)]
+    #[arg(long, default_value_t = stu_hil::offline::calibrate_options::STREAM_ABOVE_ROWS)]
     stream_above: usize,
     /// Kernel width in px (0.1 to 10000), or `auto`: leave-one-out over 23 values from 200 px
     /// down to 3.6 px.
@@ -430,7 +433,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             ("--save-model", args.save_model.as_deref()),
         ],
     )?;
-    let progress = stu_hil::offline::calibrate_scale::ProgressMode::parse(&args.progress)
+    let progress = stu_hil::offline::calibrate_options::ProgressMode::parse(&args.progress)
         .ok_or_else(|| {
             format!(
                 "--progress `{}`: expected auto, always or never",
@@ -499,7 +502,7 @@ fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             })
             .transpose()
             .map_err(|e| format!("--s-curve: {e}"))?,
-        large: stu_hil::offline::calibrate_scale::ScaleOptions {
+        large: stu_hil::offline::calibrate_options::ScaleOptions {
             extra_samples: samples.collect(),
             save_model: args.save_model.clone(),
             lattice_step_px: args.lattice_step,

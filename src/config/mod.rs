@@ -2,7 +2,7 @@
 //! also a command-line flag that overrides it, validated into [`Settings`] before anything runs.
 //! Errors name the key (`input.baud: ...`).
 
-use crate::estimators::covariate_scales::ScaleValue;
+use crate::estimators::covariate_scales::{AutoScales, ScaleValue};
 use crate::estimators::grnn::gauge::Gauge;
 use crate::estimators::grnn::online::{EstimatorMode, LiveEstimator, OnlineGrnnConfig};
 use crate::measurement::attitude::Gate;
@@ -195,6 +195,16 @@ pub struct ModelFile {
 }
 
 impl ModelFile {
+    /// Which of `model.b_v_px_per_mag`, `model.ccd_px_per_c`, `model.optics_px_per_c` are `auto`.
+    pub fn auto_scales(&self) -> AutoScales {
+        [
+            &self.b_v_px_per_mag,
+            &self.ccd_px_per_c,
+            &self.optics_px_per_c,
+        ]
+        .map(ScaleValue::is_auto)
+    }
+
     /// The lattice GP hyperparameters `gp_length_px`, `gp_signal_var_px2` and
     /// `gp_noise_var_px2` give (`None` unless all three are set; validation refuses one or two).
     pub fn gp_hyper(&self) -> Option<crate::estimators::lattice_gp::LatticeGpHyper> {

@@ -204,10 +204,7 @@ impl SigmaTuner {
             sigma0_px: m.sigma_initial_px,
             n0: m.schedule_n0,
             q: m.schedule_q,
-            scales: LiveScaleSearch::new(
-                crate::estimators::covariate_scales::auto_in(m),
-                m.cv_every_samples,
-            ),
+            scales: LiveScaleSearch::new(m.auto_scales(), m.cv_every_samples),
             refresh_in_step: matches!(settings.input, InputSource::Replay { .. }),
             jobs: RefreshLimit::default(),
             cancelled_searches: 0,
@@ -544,7 +541,7 @@ fn initial_model(
     tuner: &SigmaTuner,
 ) -> Result<(OnlineGrnn, Vec<checkpoint::Section>), DaemonError> {
     if let Some(path) = &settings.checkpoint {
-        let free_scales = crate::estimators::covariate_scales::auto_in(&settings.model_file);
+        let free_scales = settings.model_file.auto_scales();
         if let Some(loaded) = checkpoint::load_compatible(path, &settings.model, free_scales)? {
             if let Some(why) = &loaded.skipped {
                 tracing::error!("passed over a checkpoint: {why}");

@@ -147,11 +147,6 @@ impl ScaleValue {
     }
 }
 
-/// Which of `model.b_v_px_per_mag`, `model.ccd_px_per_c`, `model.optics_px_per_c` are `auto`.
-pub fn auto_in(m: &crate::config::ModelFile) -> AutoScales {
-    [&m.b_v_px_per_mag, &m.ccd_px_per_c, &m.optics_px_per_c].map(ScaleValue::is_auto)
-}
-
 /// Parse a covariate scale flag or key: a number of px per unit, or `auto` (`None`).
 pub fn parse_scale(text: &str) -> Result<Option<f64>, String> {
     let text = text.trim();
@@ -268,21 +263,6 @@ pub fn choose(
         samples_used: search.len(),
         evaluations,
     })
-}
-
-/// [`choose`] for `calibrate`: the sigma range is its `--sigma` (a fixed sigma is kept).
-pub fn choose_for_calibrate(
-    samples: &[Sample],
-    start: InputScale,
-    auto: AutoScales,
-    sigma: crate::offline::calibrate::SigmaChoice,
-) -> Option<ChosenScales> {
-    let (min_px, max_px) = match sigma {
-        crate::offline::calibrate::SigmaChoice::Fixed(s) => (s, s),
-        crate::offline::calibrate::SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
-    };
-    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
-    choose(samples, start, auto, (min_px, max_px), threads)
 }
 
 /// The bounded model with another covariate scale in its layout, rebuilt from its
@@ -469,7 +449,7 @@ mod tests {
         let text = "[model]\nccd_px_per_c = \"auto\"\nb_v_px_per_mag = 0.0\n";
         let parsed =
             ConfigFile::parse_with_overrides(std::path::Path::new("t.toml"), text, &[]).unwrap();
-        assert_eq!(auto_in(&parsed.model), [false, true, false]);
+        assert_eq!(parsed.model.auto_scales(), [false, true, false]);
         let bad = "[input]\ndevice = \"/dev/null\"\n[model]\nccd_px_per_c = \"fast\"\n";
         let e = ConfigFile::parse_with_overrides(std::path::Path::new("t.toml"), bad, &[])
             .and_then(|f| f.validate())

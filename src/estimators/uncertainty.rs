@@ -42,7 +42,6 @@ use crate::estimators::local_linear::LocalLinearGrnn;
 use crate::measurement::covariates::Covariates;
 use crate::measurement::distortion::DistortionGrid;
 use crate::measurement::distortion::Uncertainty;
-use crate::offline::calibrate::CalibrateOptions;
 use crate::support::rng::SimRng;
 use nalgebra::{DMatrix, DMatrixView, Matrix3, Vector3};
 use std::any::Any;
@@ -51,14 +50,6 @@ use std::any::Any;
 pub const MAX_RESIDUAL_PROBES: usize = 5000;
 /// Kernel weights below `exp(-REACH_EXPONENT)` of the nearest sample's are left out.
 const REACH_EXPONENT: f64 = 40.0;
-
-/// The options with the GP's variance factor kept whenever a grid is exported (the grid's
-/// standard errors need it).
-pub fn keep_gp_variance(options: &CalibrateOptions) -> CalibrateOptions {
-    let mut options = options.clone();
-    options.gp.keep_variance |= options.export_grid.is_some();
-    options
-}
 
 /// The grid with each node's uncertainty attached, for the estimators this module knows (the
 /// exact GRNN, local-linear, the GP fitted with its variance kept, the bounded model); other

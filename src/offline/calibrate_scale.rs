@@ -1,6 +1,6 @@
 //! `calibrate` at scale: a year of flight data, many files, more rows than memory.
 //!
-//! Above [`ScaleOptions::stream_above`] rows (default [`STREAM_ABOVE_ROWS`]) the samples are
+//! Above [`ScaleOptions::stream_above`](crate::offline::calibrate_options::ScaleOptions::stream_above) rows (default [`STREAM_ABOVE_ROWS`](crate::offline::calibrate_options::STREAM_ABOVE_ROWS)) the samples are
 //! never held in memory; they are read twice as a stream:
 //! 1. **Pass 1** validates every row (errors name `file:line`, as the in-memory reader does),
 //!    counts them and keeps a uniform random reservoir of [`RESERVOIR`] samples. The reservoir
@@ -91,10 +91,13 @@ use crate::measurement::covariates::Covariates;
 use crate::measurement::detector::Detector;
 use crate::measurement::distortion::DistortionField;
 use crate::measurement::distortion::DistortionGrid;
-use crate::offline::calibrate::{
+use crate::offline::calibrate_options::{
+    CalibrateError, CalibrateOptions, CalibrateReport, EstimatorKind, ProgressMode, ScaleError,
+    SigmaChoice, StreamSummary, OUTLIER_MADS,
+};
+use crate::offline::samples::{
     gate_coarse, gate_once, loo_residuals, predict_query, read_query, read_samples, robust_spread,
-    selection_path, CalibrateError, CalibrateOptions, CalibrateReport, EstimatorKind, SamplesFile,
-    SigmaChoice, OUTLIER_MADS,
+    selection_path, SamplesFile,
 };
 use crate::support::atomic_file::write_atomic;
 use crate::support::csvio::{CsvError, CsvStream};
@@ -104,9 +107,6 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
-/// Rows above which `calibrate` streams (the in-memory leave-one-out search is O(n^2): 50 000
-/// rows took 16 s on the 2-core reference machine).
-pub const STREAM_ABOVE_ROWS: usize = 50_000;
 /// Samples of the pass-1 reservoir (the kernel candidates and the gate's reference).
 pub const RESERVOIR: usize = 6_000;
 /// Samples of the gated reservoir the kernel candidates are fitted on (a random subset: the
@@ -129,81 +129,6 @@ pub const VALIDATION_ROWS: usize = 20_000;
 const KERNEL_CUTOFF_EXPONENT: f64 = 45.0;
 /// Lattice denominators below this count as "no data within reach".
 const TINY_DENOMINATOR: f64 = 1e-250;
-
-/// When the progress bar is drawn on stderr.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum ProgressMode {
-    /// Only when stderr is a terminal.
-    #[default]
-    Auto,
-    Always,
-    Never,
-}
-
-impl ProgressMode {
-    /// Parse `auto`, `always` or `never`.
-    pub fn parse(text: &str) -> Option<Self> {
-        match text {
-            "auto" => Some(Self::Auto),
-            "always" => Some(Self::Always),
-            "never" => Some(Self::Never),
-            _ => None,
-        }
-    }
-}
-
-/// What `calibrate` adds for scale: more inputs, the saved model, the streaming threshold.
-#[derive(Debug, Clone)]
-pub struct ScaleOptions {
-    /// Further sample files or directories (of `*.csv`), merged with `CalibrateOptions::samples`.
-    pub extra_samples: Vec<PathBuf>,
-    /// Write the bounded model here (checkpoint format).
-    pub save_model: Option<PathBuf>,
-    /// Lattice step of the bounded model, px; `None`: [`lattice_step_for`] the row count when
-    /// streaming, 8 px (the daemon's default) otherwise. Models to be merged need the same.
-    pub lattice_step_px: Option<f64>,
-    pub progress: ProgressMode,
-    /// Stream above this many rows.
-    pub stream_above: usize,
-}
-
-impl Default for ScaleOptions {
-    fn default() -> Self {
-        Self {
-            extra_samples: Vec::new(),
-            save_model: None,
-            lattice_step_px: None,
-            progress: ProgressMode::Auto,
-            stream_above: STREAM_ABOVE_ROWS,
-        }
-    }
-}
-
-/// What went wrong at scale.
-#[derive(Debug, Error)]
-pub enum ScaleError {
-    #[error("{0}: the directory holds no *.csv files")]
-    EmptyDirectory(PathBuf),
-    #[error("{path}: cannot list: {source}")]
-    List {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{first} and {other} carry different covariate columns ({first_cols} vs {other_cols}); merge files of one kind")]
-    CovariateMismatch {
-        first: PathBuf,
-        other: PathBuf,
-        first_cols: String,
-        other_cols: String,
-    },
-    #[error("--lattice-step {0} px must be between 0.5 px and the detector size")]
-    LatticeStep(f64),
-    #[error("every sample was dropped by the outlier gate")]
-    NothingKept,
-    #[error("the candidate fitting thread failed")]
-    CandidateThread,
-}
 
 /// The sample files named by `--samples` (files, or directories of `*.csv` in name order).
 pub fn sample_inputs(options: &CalibrateOptions) -> Result<Vec<PathBuf>, CalibrateError> {
@@ -448,7 +373,7 @@ fn for_each_sample(
             let reference = (stream.number(xr)?, stream.number(yr)?);
             if meas.0.abs() > limit || meas.1.abs() > limit {
                 return Err(stream
-                    .invalid(crate::offline::calibrate::off_detector_message(
+                    .invalid(crate::offline::samples::off_detector_message(
                         detector, meas.0, meas.1,
                     ))
                     .into());
@@ -831,23 +756,6 @@ fn checked_step(options: &CalibrateOptions, default_px: f64) -> Result<f64, Cali
     Ok(step)
 }
 
-/// What the streaming path reports beyond [`CalibrateReport`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct StreamSummary {
-    /// Rows read (before the gate).
-    pub rows: u64,
-    /// Rows the gate of pass 2 dropped.
-    pub dropped: u64,
-    /// Reservoir size and the rows its in-memory gate dropped.
-    pub reservoir: usize,
-    pub reservoir_dropped: usize,
-    /// The bounded model's lattice step, px, and the rows its leave-one-out averaged over.
-    pub lattice_step_px: f64,
-    pub loo_rows: usize,
-    /// Nodes of the bounded model along each covariate `[b_v, ccd, optics]` (1: not used).
-    pub covariate_nodes: [usize; 3],
-}
-
 /// Most bytes of the bounded model's storage when it carries covariate bins (the memory bound
 /// of [`streaming_layout`]).
 pub const COVARIATE_MODEL_BYTES: usize = 128 << 20;
@@ -960,7 +868,7 @@ pub fn run_streaming(
         ccd_px_per_c: if present[1] { full[1] } else { 0.0 },
         optics_px_per_c: if present[2] { full[2] } else { 0.0 },
     };
-    let covariate_scales = crate::estimators::covariate_scales::choose_for_calibrate(
+    let covariate_scales = crate::offline::samples::choose_for_calibrate(
         &reservoir_samples,
         scale,
         options.scale_auto,
@@ -1179,7 +1087,7 @@ pub fn run_streaming(
     };
     // Every output built first, then written. A grid is a 2-D map: with covariates it is
     // drawn at their medians over the (gated) reservoir, a uniform sample of the rows.
-    let grid_covariates = crate::offline::calibrate::median_covariates(&gated, &present);
+    let grid_covariates = crate::offline::samples::median_covariates(&gated, &present);
     let grid = options.export_grid.as_ref().map(|path| {
         let p = grid_covariates;
         let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
