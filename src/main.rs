@@ -764,7 +764,7 @@ fn run_daemon(args: RunArgs) -> Result<(), String> {
     let summary = runtime
         .block_on(async {
             let signals = stu_hil::daemon::signals::Events::take().map_err(|e| {
-                stu_hil::daemon::DaemonError::Io {
+                stu_hil::daemon::error::DaemonError::Io {
                     what: "signal handlers".into(),
                     source: e,
                 }

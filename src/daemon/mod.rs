@@ -4,6 +4,9 @@
 //! - [`input`]: serial (UART or slcan), SocketCAN and replay adapters, reopened with backoff.
 //! - [`output`]: CCSDS over UDP, inline re-emission, corrected CSV log.
 //! - `telecommand`: CCSDS telecommands from the ground and their acknowledgements.
+//! - `sigma_tuner`: sigma and, with `model.estimator = auto`, the served estimator, chosen live.
+//! - `model`: the live model at start (fresh, prior, resumed) and the daemon's checkpoint sections.
+//! - [`error`]: why the daemon could not start.
 //! - this module: the event loop that owns the [`Pipeline`] and the model.
 //!
 //! The loop never waits for a reference before forwarding: an exposure is corrected and sent at
@@ -17,80 +20,44 @@
 //! failed final checkpoint is reported in the [`RunSummary`] for a non-zero exit.
 
 mod background_refresh;
+pub mod error;
 pub mod input;
 pub mod metrics;
+mod model;
 pub mod output;
 pub(crate) mod ranking;
 mod reference;
+mod sigma_tuner;
 pub mod signals;
 mod telecommand;
 
 use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
+use crate::daemon::error::{io_error, DaemonError};
+use crate::daemon::model::{initial_model, phase_model, resume_sections, sections_to_save};
+use crate::daemon::sigma_tuner::SigmaTuner;
 use crate::estimators::checkpoint::{self, CheckpointError};
-use crate::estimators::covariate_scales::{ChosenScales, LiveScaleSearch};
 use crate::estimators::grnn::online::refresh_status::RefreshLimit;
-use crate::estimators::grnn::online::EstimatorMode;
-use crate::estimators::grnn::online::LiveEstimator;
-use crate::estimators::grnn::online::OnlineConfigError;
 use crate::estimators::grnn::online::OnlineGrnn;
-use crate::estimators::grnn::sigma::{scheduled_sigma, CvPoint};
 use crate::estimators::interface::Sample;
-use crate::estimators::phase::{s_curve_path, PhaseModel};
 use crate::measurement::catalog::Catalog;
-use crate::measurement::covariates::Covariates;
-use crate::measurement::distortion::DistortionGrid;
 use crate::pipeline::corrected_exposure::CorrectedExposure;
 use crate::pipeline::LearningSource;
 use crate::pipeline::Pipeline;
 use crate::pipeline::PipelineCounters;
 use crate::pipeline::PipelineSettings;
-use crate::support::budget::{self, Budget, Cancel, Stop};
-use crate::support::rng::SimRng;
+use crate::support::budget::Cancel;
 use input::InputEvent;
 use nalgebra::UnitQuaternion;
 use output::{
     attitude_packet, attitude_v2_packet, centroids_packet, corrected_exposure_message,
     CorrectedLog, InlineItem, LearningState, RelayCounters, UdpForwarder,
 };
-use ranking::{Ranking, SwitchRule, CANDIDATES};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use stu_protocols::ccsds::Packet;
-use thiserror::Error;
 use tokio::sync::{mpsc, watch};
-
-/// Why the daemon could not start (fatal; runtime faults are counted, not returned).
-#[derive(Debug, Error)]
-pub enum DaemonError {
-    #[error("checkpoint: {0}")]
-    Checkpoint(#[from] CheckpointError),
-    #[error("model: {0}")]
-    Model(#[from] OnlineConfigError),
-    #[error("prior map: {0}")]
-    Prior(#[from] crate::support::csvio::CsvError),
-    #[error("prior map {path}: node ({x_px}, {y_px}) px has offset ({dx_px}, {dy_px}) px, beyond the bound of {bound_px} px (model.prior_max_offset_px); a distortion map of this tracker should not move a star that far")]
-    PriorBound {
-        path: std::path::PathBuf,
-        x_px: f64,
-        y_px: f64,
-        dx_px: f64,
-        dy_px: f64,
-        bound_px: f64,
-    },
-    #[error("{what}: {source}")]
-    Io {
-        what: String,
-        #[source]
-        source: std::io::Error,
-    },
-}
-
-fn io_error(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> DaemonError {
-    let what = what.into();
-    move |source| DaemonError::Io { what, source }
-}
 
 /// Live progress, for the demo's progress bar and for tests.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -130,375 +97,6 @@ pub struct RunSummary {
     pub model: OnlineGrnn,
 }
 
-/// Chooses sigma as samples accumulate: fixed, the eq 19 schedule, or leave-one-out on a
-/// reservoir of learned samples, scaled to the number learned; and, with `model.estimator =
-/// auto`, the estimator the live model serves, ranked on the same reservoir ([`ranking`]).
-struct SigmaTuner {
-    mode: SigmaMode,
-    estimator_mode: EstimatorMode,
-    /// When `auto` switches estimator (`model.estimator_switch_z`, `model.estimator_margin`).
-    rule: SwitchRule,
-    reservoir: Vec<Sample>,
-    /// The exposure each reservoir sample came from (counted by [`SigmaTuner::observe`]).
-    reservoir_exposures: Vec<u64>,
-    seen: u64,
-    exposures_seen: u64,
-    rng: SimRng,
-    next_search_at: u64,
-    every: u64,
-    search: Option<std::thread::JoinHandle<(Ranking, Option<Stop>)>>,
-    /// The running search's ranking so far, sent after each candidate is scored: the served
-    /// estimator's sigma source first, so the sigma follows as soon as with a fixed estimator,
-    /// then the cheapest (the lattice GP), so a switch does not wait for the dearest (the
-    /// local-linear search).
-    partial: Option<std::sync::mpsc::Receiver<Ranking>>,
-    /// The reservoir point the sigma last followed from the running search's partial rankings.
-    followed: Option<CvPoint>,
-    floor_px: f64,
-    sigma0_px: f64,
-    n0: f64,
-    q: f64,
-    /// `auto` covariate scales, chosen on the reservoir ([`crate::estimators::covariate_scales`]).
-    scales: crate::estimators::covariate_scales::LiveScaleSearch,
-    /// A replay rebuilds the model's estimate in step when sigma or the estimator changes (its
-    /// output does not depend on thread timing); a live link asks the background refresh for
-    /// it, so the event loop never runs a refresh (a switch to the lattice GP fits its
-    /// hyperparameters: one to three seconds).
-    refresh_in_step: bool,
-    /// What bounds each search ([`crate::support::budget`]); the daemon's cancellation flag stops them.
-    jobs: RefreshLimit,
-    /// Searches stopped by their budget or cancelled (their rankings were not used).
-    cancelled_searches: u64,
-}
-
-/// What the tuner wants changed on the model.
-#[derive(Debug, Clone, Copy, Default)]
-struct Change {
-    sigma_px: Option<f64>,
-    estimator: Option<LiveEstimator>,
-}
-
-const RESERVOIR: usize = 4_000;
-
-impl SigmaTuner {
-    fn new(settings: &Settings, grid_step_px: f64) -> Self {
-        let m = &settings.model_file;
-        Self {
-            mode: settings.sigma,
-            estimator_mode: settings.estimator,
-            rule: SwitchRule {
-                z: m.estimator_switch_z,
-                margin: m.estimator_margin,
-            },
-            reservoir: Vec::with_capacity(RESERVOIR),
-            reservoir_exposures: Vec::with_capacity(RESERVOIR),
-            seen: 0,
-            exposures_seen: 0,
-            rng: SimRng::new(0x5167),
-            next_search_at: m.cv_every_samples.min(1_500),
-            every: m.cv_every_samples,
-            search: None,
-            partial: None,
-            followed: None,
-            floor_px: m.sigma_floor_steps * grid_step_px,
-            sigma0_px: m.sigma_initial_px,
-            n0: m.schedule_n0,
-            q: m.schedule_q,
-            scales: LiveScaleSearch::new(m.auto_scales(), m.cv_every_samples),
-            refresh_in_step: matches!(settings.input, InputSource::Replay { .. }),
-            jobs: RefreshLimit::default(),
-            cancelled_searches: 0,
-        }
-    }
-
-    /// After resuming a model that has learned `samples_learned` samples: its sigma, estimator
-    /// and scales were chosen on far more samples than a reservoir just started holds, so the
-    /// next searches wait for `model.cv_every_samples` new ones (not the first 200).
-    fn resumed(&mut self, samples_learned: u64) {
-        if samples_learned > 0 {
-            self.next_search_at = samples_learned.saturating_add(self.every);
-            self.scales.resumed(samples_learned);
-        }
-    }
-
-    /// Bound every search from now on (the sigma and estimator search, the covariate scales).
-    fn set_limit(&mut self, limit: RefreshLimit) {
-        self.scales.limit = limit.clone();
-        self.jobs = limit;
-    }
-
-    fn initial(&self, samples_learned: u64, dimension: usize) -> f64 {
-        match self.mode {
-            SigmaMode::Fixed(s) => s,
-            SigmaMode::Schedule => {
-                scheduled_sigma(self.sigma0_px, self.n0, self.q, dimension, samples_learned)
-                    .max(self.floor_px)
-            }
-            SigmaMode::Auto => self.sigma0_px,
-        }
-    }
-
-    /// Reservoir sampling (Vitter's algorithm R) of every learned sample; `samples` are one
-    /// exposure's.
-    fn observe(&mut self, samples: &[Sample]) {
-        if samples.is_empty() {
-            return;
-        }
-        let exposure = self.exposures_seen;
-        self.exposures_seen += 1;
-        for s in samples {
-            self.seen += 1;
-            if self.reservoir.len() < RESERVOIR {
-                self.reservoir.push(*s);
-                self.reservoir_exposures.push(exposure);
-            } else {
-                let j = self.rng.below(self.seen) as usize;
-                if let (Some(slot), Some(e)) = (
-                    self.reservoir.get_mut(j),
-                    self.reservoir_exposures.get_mut(j),
-                ) {
-                    *slot = *s;
-                    *e = exposure;
-                }
-            }
-        }
-    }
-
-    /// Move the model to the sigma and estimator the rules want now, if they changed, and
-    /// rebuild its estimate (in step in a replay, else by the background refresh).
-    fn apply(&mut self, model: &mut OnlineGrnn) {
-        self.scales.poll(model, &self.reservoir, self.floor_px);
-        let change = self.update(model);
-        if let Some(sigma) = change.sigma_px {
-            match self.mode {
-                SigmaMode::Auto => tracing::info!(
-                    "sigma {:.2} -> {sigma:.2} px (leave-one-out on {} reservoir samples)",
-                    model.sigma_px(),
-                    self.reservoir.len()
-                ),
-                _ => tracing::debug!(
-                    "sigma {:.2} -> {sigma:.2} px (eq 19 schedule)",
-                    model.sigma_px()
-                ),
-            }
-            model.set_sigma_px(sigma);
-        }
-        if let Some(estimator) = change.estimator {
-            model.set_estimator(estimator);
-        }
-        if change.sigma_px.is_some() || change.estimator.is_some() {
-            if self.refresh_in_step {
-                model.refresh();
-            } else {
-                model.request_refresh();
-            }
-        }
-    }
-
-    /// Whether a background leave-one-out search is wanted at all.
-    fn searches(&self) -> bool {
-        self.mode == SigmaMode::Auto || self.estimator_mode == EstimatorMode::Auto
-    }
-
-    /// Take a ranking (partial while the search runs, `finished` at its end) into `change`:
-    /// under `auto` the estimator it chooses (logged when it switches, and at the end of every
-    /// search), and the sigma of the estimator then served (from a partial ranking only when
-    /// its point is new).
-    fn consider(
-        &mut self,
-        ranking: &Ranking,
-        finished: bool,
-        model: &OnlineGrnn,
-        change: &mut Change,
-    ) {
-        let current = change.estimator.unwrap_or(model.estimator());
-        let chosen = match self.estimator_mode {
-            EstimatorMode::Fixed(e) => e,
-            // A partial ranking decides only once the current estimator is scored in it.
-            EstimatorMode::Auto if finished || ranking.of(current).is_some() => {
-                ranking.choose(current, self.rule)
-            }
-            EstimatorMode::Auto => current,
-        };
-        if self.estimator_mode == EstimatorMode::Auto && (finished || chosen != current) {
-            let verdict = if chosen == current {
-                "keeps"
-            } else {
-                "switches to"
-            };
-            tracing::info!(
-                "estimator: cross-validated on {} reservoir samples: {}; {verdict} {} (switch at z >= {:.1}, margin {:.0}%)",
-                ranking.samples,
-                ranking.describe(current),
-                chosen.name(),
-                self.rule.z,
-                100.0 * self.rule.margin
-            );
-        }
-        if chosen != model.estimator() {
-            change.estimator = Some(chosen);
-        } else {
-            change.estimator = None;
-        }
-        let point = ranking.sigma_point(chosen);
-        if finished || point != self.followed {
-            self.followed = if finished { None } else { point };
-            if let Some(s) = point.and_then(|best| self.sigma_for(best, model)) {
-                change.sigma_px = Some(s);
-            }
-        }
-    }
-
-    /// The sigma and estimator to use now, where they changed.
-    fn update(&mut self, model: &OnlineGrnn) -> Change {
-        let n = model.samples_learned();
-        let dimension = model.config().scale.dimension();
-        let mut change = Change::default();
-        if self.mode == SigmaMode::Schedule {
-            let s = self.initial(n, dimension);
-            change.sigma_px = ((s - model.sigma_px()).abs() > 1e-9).then_some(s);
-        }
-        if !self.searches() {
-            return change;
-        }
-        let partial: Vec<Ranking> = self
-            .partial
-            .as_ref()
-            .map(|rx| rx.try_iter().collect())
-            .unwrap_or_default();
-        for ranking in &partial {
-            self.consider(ranking, false, model, &mut change);
-        }
-        if let Some(handle) = &self.search {
-            if !handle.is_finished() {
-                return change;
-            }
-        }
-        if let Some(handle) = self.search.take() {
-            self.partial = None;
-            self.followed = None;
-            // Finished: joining does not block.
-            match handle.join() {
-                Ok((_, Some(stop))) => {
-                    self.cancelled_searches += 1;
-                    tracing::warn!(
-                        "sigma and estimator search {stop}: the served sigma and estimator are kept ({} searches stopped)",
-                        self.cancelled_searches
-                    );
-                    return change;
-                }
-                Ok((ranking, None)) => {
-                    self.consider(&ranking, true, model, &mut change);
-                    return change;
-                }
-                Err(_) => tracing::error!("sigma and estimator search: the thread panicked"),
-            }
-        }
-        if n >= self.next_search_at && self.reservoir.len() >= 200 {
-            self.next_search_at = n + self.every;
-            // Ranked on what the position map has to explain: the linear covariate term (if
-            // any) taken out.
-            let reservoir = ranking::Reservoir {
-                samples: self
-                    .reservoir
-                    .iter()
-                    .map(|s| model.without_linear_term(s))
-                    .collect(),
-                exposures: self.reservoir_exposures.clone(),
-            };
-            let scale = model.config().scale;
-            let floor = self.floor_px.max(2.0);
-            // Which candidates need a search: every one under `auto`, else the configured one
-            // (the GRNN for the lattice GP's sigma).
-            let wanted = |e: LiveEstimator| match self.estimator_mode {
-                EstimatorMode::Auto => true,
-                EstimatorMode::Fixed(LiveEstimator::LatticeGp) => e == LiveEstimator::Grnn,
-                EstimatorMode::Fixed(fixed) => e == fixed,
-            };
-            // The one the served estimator's sigma follows first, then the lattice GP (cheap),
-            // then the rest.
-            let sigma_source = match model.estimator() {
-                LiveEstimator::LatticeGp => LiveEstimator::Grnn,
-                e => e,
-            };
-            let mut order = vec![sigma_source];
-            for e in [LiveEstimator::LatticeGp].into_iter().chain(CANDIDATES) {
-                if !order.contains(&e) {
-                    order.push(e);
-                }
-            }
-            order.retain(|e| wanted(*e));
-            let geometry = (model.config().detector, model.grid_step_px());
-            let gp_hyper = model.gp_hyper();
-            let (tx, rx) = std::sync::mpsc::channel();
-            let budget = Budget::new(&self.jobs.cancel, self.jobs.time);
-            let spawned = std::thread::Builder::new()
-                .name("sigma-search".into())
-                .spawn(move || {
-                    lower_thread_priority();
-                    budget.run(|| {
-                        let mut ranking = Ranking::of_reservoir(&reservoir, &geometry.0);
-                        for (k, e) in order.iter().enumerate() {
-                            ranking.score(
-                                *e,
-                                &reservoir.samples,
-                                scale,
-                                floor,
-                                1,
-                                geometry,
-                                gp_hyper,
-                            );
-                            // A stopped search is not ranked (a candidate it cut short would
-                            // lose unfairly).
-                            if let Err(stop) = budget::check() {
-                                return (ranking, Some(stop));
-                            }
-                            if k + 1 < order.len() {
-                                // The receiver is gone only if the daemon stopped.
-                                let _ = tx.send(ranking.clone());
-                            }
-                        }
-                        (ranking, None)
-                    })
-                });
-            match spawned {
-                Ok(handle) => {
-                    self.search = Some(handle);
-                    self.partial = Some(rx);
-                }
-                Err(e) => tracing::warn!("sigma search not started: {e}"),
-            }
-        }
-        change
-    }
-}
-
-impl SigmaTuner {
-    /// Under `sigma = auto`, the model's sigma for a candidate's best reservoir point, scaled
-    /// to the number learned; `None` when it is the sigma already in use (or not `auto`).
-    fn sigma_for(&self, best: CvPoint, model: &OnlineGrnn) -> Option<f64> {
-        if self.mode != SigmaMode::Auto {
-            return None;
-        }
-        let dimension = model.config().scale.dimension();
-        // Asymptotically optimal kernel width shrinks as n^(-1/(d+4)).
-        let ratio = (model.samples_learned() as f64 / self.reservoir.len().max(1) as f64).max(1.0);
-        let s = (best.sigma_px * ratio.powf(-1.0 / (dimension as f64 + 4.0))).max(self.floor_px);
-        ((s - model.sigma_px()).abs() > 1e-9).then_some(s)
-    }
-}
-
-/// Give the calling thread the lowest CPU priority (nice 19), so a background sigma search
-/// never delays an exposure on a machine with few cores. Best effort.
-fn lower_thread_priority() {
-    // SAFETY: gettid has no preconditions; setpriority on our own thread id only changes its
-    // nice value (Linux keeps one per thread).
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, 19);
-    }
-}
-
 /// Claim the checkpoint path (directory created, `PATH.lock` held) and clear the temporary
 /// files a killed writer left.
 fn claim_checkpoint(path: &std::path::Path) -> Result<checkpoint::CheckpointLock, DaemonError> {
@@ -530,257 +128,6 @@ async fn checkpoint_done(job: &mut Option<CheckpointJob>) -> Result<(), String> 
             Err(e) => Err(format!("checkpoint task failed: {e}")),
         },
         None => std::future::pending().await,
-    }
-}
-
-/// Load the model: the last good checkpoint, else a fresh model (seeded by the prior map).
-/// Also returns the checkpoint's sections other than `ESEL` (kept and written back at every
-/// save; the estimator choice in `ESEL` is applied here).
-fn initial_model(
-    settings: &Settings,
-    tuner: &SigmaTuner,
-) -> Result<(OnlineGrnn, Vec<checkpoint::Section>), DaemonError> {
-    if let Some(path) = &settings.checkpoint {
-        let free_scales = settings.model_file.auto_scales();
-        if let Some(loaded) = checkpoint::load_compatible(path, &settings.model, free_scales)? {
-            if let Some(why) = &loaded.skipped {
-                tracing::error!("passed over a checkpoint: {why}");
-            }
-            tracing::info!(
-                "resumed from {} ({} samples learned, sigma {:.1} px)",
-                loaded.from.display(),
-                loaded.model.samples_learned(),
-                loaded.model.sigma_px()
-            );
-            let mut model = loaded.model;
-            model.set_refresh_limit(tuner.jobs.clone());
-            configure_live_model(settings, &mut model)?;
-            let (choice, kept): (Vec<_>, Vec<_>) = loaded
-                .sections
-                .into_iter()
-                .partition(|s| s.tag == ESTIMATOR_SECTION);
-            if settings.estimator == EstimatorMode::Auto {
-                match choice.first().map(|s| LiveEstimator::from_bytes(&s.bytes)) {
-                    Some(Some(e)) => {
-                        tracing::info!("estimator {} (chosen before, from the checkpoint)", e.name());
-                        model.set_estimator(e);
-                    }
-                    Some(None) => tracing::warn!(
-                        "the checkpoint's estimator choice is not one this build knows; starting with grnn"
-                    ),
-                    None => {}
-                }
-            }
-            return Ok((model, kept));
-        }
-    }
-    Ok((fresh_model(settings, tuner)?, Vec::new()))
-}
-
-/// The section that persists the live estimator choice.
-const ESTIMATOR_SECTION: [u8; 4] = *b"ESEL";
-
-/// The estimator and shrinkage the configuration asks for (`model.estimator`: a fixed choice,
-/// or the GRNN until the reservoir ranks the candidates; `model.gp_length_px` etc.: the lattice
-/// GP's hyperparameters, if known; with a prior map `model.prior_grid`, the empirical-Bayes
-/// shrinkage toward it (`model.shrink_auto`, the default), else `model.shrink_n_eff` toward the
-/// prior map or zero).
-fn configure_live_model(settings: &Settings, model: &mut OnlineGrnn) -> Result<(), DaemonError> {
-    model.set_estimator(match settings.estimator {
-        EstimatorMode::Fixed(e) => e,
-        EstimatorMode::Auto => LiveEstimator::Grnn,
-    });
-    let m = &settings.model_file;
-    model.set_gp_hyper(m.gp_hyper());
-    model.set_shrink_n_eff(m.shrink_n_eff);
-    model.set_shrink_grnn(m.shrink_grnn);
-    match &m.prior_grid {
-        Some(path) if m.shrink_n_eff > 0.0 || m.shrink_auto => {
-            let grid = DistortionGrid::read_csv(path)?;
-            model.set_shrink_target(Some(&|x, y| grid.interpolate(x, y)));
-        }
-        _ => model.set_shrink_target(None),
-    }
-    model.set_shrink_auto(m.shrink_auto && m.prior_grid.is_some());
-    Ok(())
-}
-
-/// The sections that persist state beside the model: the S-curve term (`model.s_curve`) and
-/// the covariate scales chosen on the reservoir (`auto`).
-const PHASE_SECTION: [u8; 4] = *b"PHAS";
-const SCALES_SECTION: [u8; 4] = *b"CSCL";
-
-/// The sections a checkpoint carries: the estimator choice, the S-curve term and the chosen
-/// scales as they are now, and whatever else was kept from the checkpoint the run resumed from
-/// (a kept `PHAS` or `CSCL` only while this run has none of its own, so switching a feature off
-/// does not throw its learned state away).
-fn sections_to_save(
-    pipeline: &Pipeline,
-    tuner: &SigmaTuner,
-    kept: &[checkpoint::Section],
-) -> Vec<checkpoint::Section> {
-    let mut sections = vec![checkpoint::Section {
-        tag: ESTIMATOR_SECTION,
-        bytes: pipeline.model().estimator().to_bytes(),
-    }];
-    if let Some(phase) = pipeline.phase() {
-        sections.push(checkpoint::Section {
-            tag: PHASE_SECTION,
-            bytes: phase.to_bytes(),
-        });
-    }
-    if let Some(chosen) = &tuner.scales.chosen {
-        sections.push(checkpoint::Section {
-            tag: SCALES_SECTION,
-            bytes: chosen.to_bytes(),
-        });
-    }
-    sections.extend(
-        kept.iter()
-            .filter(|k| !sections.iter().any(|s| s.tag == k.tag))
-            .cloned()
-            .collect::<Vec<_>>(),
-    );
-    sections
-}
-
-/// Resume the S-curve term and the chosen scales from the checkpoint's sections. A section
-/// that does not fit this run (unreadable, or another number of harmonics) is logged and the
-/// run starts that part afresh; the section itself is kept (see [`sections_to_save`]).
-fn resume_sections(pipeline: &mut Pipeline, tuner: &mut SigmaTuner, kept: &[checkpoint::Section]) {
-    for section in kept {
-        match section.tag {
-            PHASE_SECTION => {
-                let Some(configured) = pipeline.phase().map(PhaseModel::harmonics) else {
-                    tracing::info!("the checkpoint holds an S-curve term; model.s_curve is off, so it is kept but not used");
-                    continue;
-                };
-                match PhaseModel::from_bytes(&section.bytes) {
-                    Some(phase) if phase.harmonics() == configured => {
-                        tracing::info!(
-                            "S-curve term resumed from the checkpoint (first harmonic {:.4}, {:.4} px)",
-                            phase.amplitude_px(1)[0],
-                            phase.amplitude_px(1)[1]
-                        );
-                        pipeline.set_phase(Some(phase));
-                    }
-                    Some(phase) => tracing::warn!(
-                        "the checkpoint's S-curve term has {} harmonics, model.s_curve_harmonics is {configured}: starting a fresh term",
-                        phase.harmonics()
-                    ),
-                    None => tracing::error!(
-                        "the checkpoint's S-curve section is unreadable: starting a fresh term"
-                    ),
-                }
-            }
-            SCALES_SECTION => match ChosenScales::from_bytes(&section.bytes) {
-                Some(chosen) => {
-                    tracing::info!("{} (from the checkpoint)", crate::estimators::covariate_scales::describe(&chosen));
-                    tuner.scales.chosen = Some(chosen);
-                }
-                None => tracing::error!(
-                    "the checkpoint's covariate-scale section is unreadable; the model keeps the scales it was saved with"
-                ),
-            },
-            _ => {}
-        }
-    }
-}
-
-/// A model that has learned nothing (seeded by the prior map, if one is configured).
-fn fresh_model(settings: &Settings, tuner: &SigmaTuner) -> Result<OnlineGrnn, DaemonError> {
-    let dimension = settings.model.scale.dimension();
-    let mut model = OnlineGrnn::new(settings.model, tuner.initial(0, dimension))?;
-    // Bounded like the tuner's jobs from its first refresh (the prior map's).
-    model.set_refresh_limit(tuner.jobs.clone());
-    configure_live_model(settings, &mut model)?;
-    if let Some(prior) = &settings.model_file.prior_grid {
-        let grid = DistortionGrid::read_csv(prior)?;
-        check_prior_bound(&grid, prior, settings.model_file.prior_max_offset_px)?;
-        let weight = settings.model_file.prior_weight;
-        let limit = settings.detector.half_extent_px() + 1.0;
-        let off = grid
-            .nodes()
-            .filter(|(x, y, _)| x.abs() > limit || y.abs() > limit)
-            .count();
-        if off > 0 {
-            tracing::warn!(
-                "prior map {}: {off} nodes lie off the detector and are left out",
-                prior.display()
-            );
-        }
-        for (x, y, d) in grid
-            .nodes()
-            .filter(|(x, y, _)| x.abs() <= limit && y.abs() <= limit)
-        {
-            model.learn_prior(
-                &Sample {
-                    x_meas_px: x,
-                    y_meas_px: y,
-                    covariates: Covariates::default(),
-                    error_px: d,
-                },
-                weight,
-            );
-        }
-        model.refresh();
-        tracing::info!(
-            "seeded the model with the prior map {} ({} nodes)",
-            prior.display(),
-            grid.nodes().count()
-        );
-    }
-    Ok(model)
-}
-
-/// The S-curve term (`model.s_curve`), seeded by the coefficients `calibrate --s-curve` wrote
-/// beside the prior map when there are some (as much weight as the whole prior map).
-fn phase_model(settings: &Settings) -> Result<Option<PhaseModel>, DaemonError> {
-    let Some(harmonics) = settings.s_curve_harmonics else {
-        return Ok(None);
-    };
-    let beside = settings.model_file.prior_grid.as_deref().map(s_curve_path);
-    if let Some(path) = beside.filter(|p| p.exists()) {
-        let grid = settings
-            .model_file
-            .prior_grid
-            .as_deref()
-            .map(DistortionGrid::read_csv);
-        let nodes = grid.transpose()?.map_or(1, |g| g.nodes().count());
-        let weight = settings.model_file.prior_weight * nodes as f64;
-        let model = PhaseModel::seeded_from_csv(harmonics, &path, weight)?;
-        tracing::info!(
-            "S-curve term seeded from {} (first harmonic {:.4}, {:.4} px)",
-            path.display(),
-            model.amplitude_px(1)[0],
-            model.amplitude_px(1)[1]
-        );
-        return Ok(Some(model));
-    }
-    Ok(PhaseModel::new(harmonics).ok())
-}
-
-/// Refuse a prior map with an offset (either axis, or not finite) beyond `bound_px`: taken at
-/// face value it would move corrected centroids off the detector while the attitude still
-/// looked fine. The error names the file and the first such node.
-fn check_prior_bound(
-    grid: &DistortionGrid,
-    path: &std::path::Path,
-    bound_px: f64,
-) -> Result<(), DaemonError> {
-    match grid
-        .nodes()
-        .find(|(_, _, d)| d.iter().any(|v| v.is_nan() || v.abs() > bound_px))
-    {
-        Some((x_px, y_px, [dx_px, dy_px])) => Err(DaemonError::PriorBound {
-            path: path.to_path_buf(),
-            x_px,
-            y_px,
-            dx_px,
-            dy_px,
-            bound_px,
-        }),
-        None => Ok(()),
     }
 }
 
@@ -1538,6 +885,11 @@ pub async fn run_with_signals(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::daemon::model::{check_prior_bound, configure_live_model};
+    use crate::estimators::grnn::online::LiveEstimator;
+    use crate::measurement::covariates::Covariates;
+    use crate::measurement::distortion::DistortionGrid;
+    use crate::support::rng::SimRng;
 
     /// `n` samples of `field` (px) uniform over the detector with Gaussian noise of `noise_px`
     /// per axis.

@@ -16,8 +16,9 @@ mod writes;
 pub(super) use receiver::Received;
 pub(super) use writes::{WriteEvent, Writes};
 
-use super::{DaemonError, SigmaTuner};
 use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
+use crate::daemon::error::DaemonError;
+use crate::daemon::sigma_tuner::SigmaTuner;
 use crate::estimators::checkpoint;
 use crate::estimators::grnn::online::OnlineGrnn;
 use crate::pipeline::Pipeline;
@@ -221,8 +222,11 @@ impl Telecommands {
     pub(super) async fn on_write(&mut self, event: WriteEvent, target: &mut Target<'_>) {
         let done = match event {
             WriteEvent::Start => {
-                let sections =
-                    super::sections_to_save(target.pipeline, target.tuner, target.kept_sections);
+                let sections = crate::daemon::model::sections_to_save(
+                    target.pipeline,
+                    target.tuner,
+                    target.kept_sections,
+                );
                 let mode = target.tuner.mode;
                 let model = target.pipeline.model_mut();
                 match target.writes.start(model, sections, target.settings, mode) {

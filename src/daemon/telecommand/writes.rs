@@ -14,8 +14,9 @@
 //! anyway the backup is taken again first.
 //! Backups are `<checkpoint.path>.before-reset-<unix seconds>-<n>`, created exclusively.
 
-use super::super::{fresh_model, phase_model, SigmaTuner};
 use crate::config::Settings;
+use crate::daemon::model::{fresh_model, phase_model};
+use crate::daemon::sigma_tuner::SigmaTuner;
 use crate::estimators::checkpoint::{self, CheckpointError, Snapshot};
 use crate::estimators::grnn::online::refresh_status::RefreshLimit;
 use crate::estimators::grnn::online::OnlineGrnn;
