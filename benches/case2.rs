@@ -17,12 +17,14 @@ use stu_hil::measurement::catalog::Catalog;
 use stu_hil::measurement::detector::Detector;
 use stu_hil::measurement::geometry::unproject;
 use stu_hil::pipeline::bootstrap::{Bootstrap, BootstrapSettings};
+use stu_hil::pipeline::corrected_exposure::CorrectedExposure;
 use stu_hil::pipeline::loo_reference::{
     leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX,
 };
-use stu_hil::pipeline::{
-    CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
-};
+use stu_hil::pipeline::LearningSource;
+use stu_hil::pipeline::NoiseModel;
+use stu_hil::pipeline::Pipeline;
+use stu_hil::pipeline::PipelineSettings;
 use stu_hil::studies::bench::fifteen_star_exposures;
 
 fn pipeline(catalog: &Arc<Catalog>, source: LearningSource) -> Pipeline {

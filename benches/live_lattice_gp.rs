@@ -10,7 +10,10 @@
 //! Run: `cargo bench --bench live_lattice_gp`. The budget (issue 11) is 50 ms per refresh.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use stu_hil::estimators::grnn::online::{LiveEstimator, OnlineGrnn, OnlineGrnnConfig, RefreshJob};
+use stu_hil::estimators::grnn::online::refresh::RefreshJob;
+use stu_hil::estimators::grnn::online::LiveEstimator;
+use stu_hil::estimators::grnn::online::OnlineGrnn;
+use stu_hil::estimators::grnn::online::OnlineGrnnConfig;
 use stu_hil::estimators::interface::Sample;
 use stu_hil::estimators::lattice_gp::LatticeGpHyper;
 use stu_hil::measurement::covariates::Covariates;

@@ -401,7 +401,7 @@ fn auto_estimator_meets_the_issue_11_bars_on_six_shapes() {
             .status()
             .unwrap();
         assert!(status.success());
-        let samples = stu_hil::offline::calibrate::read_samples(&path, &detector)
+        let samples = stu_hil::offline::samples::read_samples(&path, &detector)
             .unwrap()
             .samples;
         let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);

@@ -223,7 +223,7 @@ fn auto_picks_the_gp_on_the_paper_shape_and_meets_the_targets() {
         read_column(&predictions, "dy_px"),
     );
     let auto = score(&|k, _| [dx[k], dy[k]]);
-    let sample_rows = stu_hil::offline::calibrate::read_samples(&samples, &detector).unwrap();
+    let sample_rows = stu_hil::offline::samples::read_samples(&samples, &detector).unwrap();
     let grnn = ExactGrnn::from_samples(
         &sample_rows.samples,
         InputScale::POSITION_ONLY,

@@ -6,7 +6,10 @@
 
 use std::path::Path;
 use stu_hil::estimators::checkpoint::{self, Section};
-use stu_hil::estimators::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::grnn::online::node_stats::NodeStats;
+use stu_hil::estimators::grnn::online::LiveEstimator;
+use stu_hil::estimators::grnn::online::OnlineGrnn;
+use stu_hil::estimators::grnn::online::OnlineGrnnConfig;
 use stu_hil::estimators::interface::ErrorEstimator;
 use stu_hil::estimators::interface::Sample;
 use stu_hil::measurement::covariates::Covariates;

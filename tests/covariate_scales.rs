@@ -13,7 +13,10 @@ use stu_hil::measurement::detector::Detector;
 use stu_hil::measurement::distortion::DistortionField;
 use stu_hil::measurement::distortion::Shape;
 use stu_hil::measurement::distortion::ShapeField;
-use stu_hil::offline::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
+use stu_hil::offline::calibrate;
+use stu_hil::offline::calibrate_options::CalibrateOptions;
+use stu_hil::offline::calibrate_options::EstimatorKind;
+use stu_hil::offline::calibrate_options::SigmaChoice;
 use stu_hil::support::rng::SimRng;
 
 /// stu-sim's thermal terms at its default coefficients (`--ccd-shift-px-per-c 0.004,-0.003`,

@@ -7,6 +7,7 @@
 //!   attitude packet on a 127.0.0.1 UDP listener.
 //! - Throughput: a recorded stream of 15-star exposures replayed as fast as possible.
 
+use crate::cli::bench::BenchArgs;
 use crate::config::ConfigFile;
 use crate::daemon;
 use crate::measurement::catalog::Catalog;
@@ -26,20 +27,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use stu_protocols::ccsds::{decode_packet, Packet};
 use stu_protocols::{Exposure, Star};
-
-/// Options of `stu-hil bench`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct BenchArgs {
-    /// Exposures for the latency run.
-    #[arg(long, default_value_t = 1_000)]
-    pub latency_exposures: u32,
-    /// Exposure rate of the latency run, Hz.
-    #[arg(long, default_value_t = 100.0)]
-    pub rate: f64,
-    /// Exposures in the replayed file of the throughput run.
-    #[arg(long, default_value_t = 50_000)]
-    pub replay_exposures: u32,
-}
 
 /// Exposures of real catalogue stars (15 each, the paper's count) at boresights uniform on the
 /// sky, with the paper distortion and `noise_px` of white centroid noise per axis: the scenes of

@@ -3,6 +3,7 @@
 //! learning from that feed, then scores the run against the emulator's truth CSV: centroid and
 //! attitude error, uncorrected vs corrected, and maps of the true and learned distortion.
 
+use crate::cli::demo::DemoArgs;
 use crate::config::ConfigFile;
 use crate::daemon::{self, Progress};
 use crate::estimators::interface::ErrorEstimator;
@@ -23,46 +24,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// Options of the demo (all have defaults: `stu-hil demo` alone is the intended use).
-#[derive(Debug, Clone, clap::Args)]
-pub struct DemoArgs {
-    /// Exposures to simulate (at 10 Hz simulated time: 600 = one minute).
-    #[arg(long, default_value_t = 600)]
-    pub exposures: u64,
-    /// Wall-clock exposure rate of the emulator, Hz (faster than real time is fine).
-    #[arg(long, default_value_t = 100.0)]
-    pub rate: f64,
-    /// Truth distortion of the emulator: `paper`, `radial` or `legendre[:SEED]`.
-    #[arg(long, default_value = "paper")]
-    pub shape: String,
-    /// Worst-case truth distortion, px.
-    #[arg(long, default_value_t = 0.1)]
-    pub amplitude: f64,
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Directory for the logs, truth, checkpoint and maps.
-    #[arg(long, default_value = "out/demo")]
-    pub out: PathBuf,
-}
-
-/// Set up `tracing` output on stderr at the level given by `STU_HIL_LOG` (default `info`),
-/// coloured only when stderr (where the log goes) is a terminal and `NO_COLOR` is not set, so
-/// a log redirected to a file or a pipe carries no escape codes.
-pub fn init_logging() {
-    use std::io::IsTerminal;
-    let level = std::env::var("STU_HIL_LOG")
-        .ok()
-        .and_then(|l| l.parse::<tracing::Level>().ok())
-        .unwrap_or(tracing::Level::INFO);
-    let colour = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
-    let _ = tracing_subscriber::fmt()
-        .with_max_level(level)
-        .with_writer(std::io::stderr)
-        .with_ansi(colour)
-        .with_target(false)
-        .try_init();
-}
 
 /// The `stu-sim` binary beside this one; built with cargo first when running under `cargo run`
 /// (which builds only the binary it runs).
