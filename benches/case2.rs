@@ -7,6 +7,8 @@
 //!
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::sync::Arc;

@@ -5,6 +5,8 @@
 //!
 //! Run: `cargo bench --bench gp`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use stu_hil::estimators::gp::{GaussianProcess, GpHyper, GpOptions};

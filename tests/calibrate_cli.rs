@@ -1,6 +1,8 @@
 //! `stu-hil calibrate` end to end, as a user runs it: samples CSV in, corrected queries and a
 //! distortion grid out, scored against the truth field that made the samples.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod calibrate_support;
 
 use calibrate_support::{read_column, score_predictions, stu_hil, write_truth_query};

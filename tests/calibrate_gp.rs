@@ -3,6 +3,8 @@
 //! `scripts/gen_gp_vectors.py`, committed, so this test needs no Python), and the truth field
 //! that made the samples.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod calibrate_support;
 
 use calibrate_support::{read_column, stu_hil};

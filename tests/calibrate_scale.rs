@@ -3,6 +3,8 @@
 //! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and
 //! `model merge` of N models against the all-at-once fit.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod calibrate_support;
 
 use calibrate_support::{stu_hil, write_truth_query};

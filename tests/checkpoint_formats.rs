@@ -4,6 +4,8 @@
 //! statistics of the samples it was made from, sections included; a configuration that adds a
 //! linear covariate (the `LINC` section) loads it too.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 use std::path::Path;
 use stu_hil::estimators::checkpoint::{self, Section};
 use stu_hil::estimators::grnn::online::node_stats::NodeStats;

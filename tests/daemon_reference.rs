@@ -9,6 +9,8 @@
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod daemon_support;
 mod sim_support;
 

@@ -10,6 +10,8 @@
 //! recorded with `stu-sim --out-file` and replayed through `stu-hil run --replay ... fast`
 //! (replay has no reference feed, so those learn nothing: no attitude may be valid anyway).
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod daemon_support;
 mod sim_support;
 

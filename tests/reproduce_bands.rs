@@ -1,5 +1,7 @@
 //! The paper's section 5 behaviour, checked against the bands the README states.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 use stu_hil::estimators::grnn::exact::ExactGrnn;
 use stu_hil::estimators::interface::InputScale;
 use stu_hil::measurement::covariates::Covariates;

@@ -3,6 +3,8 @@
 //! is open, and the frames decode with the protocol crate's slcan/CAN decoder and agree with
 //! the truth CSV.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod sim_support;
 
 use std::io::Write;

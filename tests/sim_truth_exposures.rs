@@ -1,6 +1,8 @@
 //! The per-exposure truth file (`sim/README.md`): one row per exposure, including exposures with
 //! no star on the detector, whose `fault` and `delivered` the per-star truth CSV cannot hold.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod sim_support;
 
 use sim_support::{read_truth, scratch, Sim};

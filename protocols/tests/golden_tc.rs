@@ -3,6 +3,8 @@
 //! reason and header, every good one re-encodes byte for byte; every acknowledgement encodes and
 //! decodes to its fields, every malformed one is rejected.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod common;
 
 use common::{f, hex, load, u};

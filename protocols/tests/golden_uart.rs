@@ -2,6 +2,8 @@
 //! generator): the decoder must produce exactly the listed events, whatever the chunking, and
 //! the encoder must reproduce every single-frame vector byte for byte.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod common;
 
 use common::{expected_events, hex, load};

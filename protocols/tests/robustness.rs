@@ -16,6 +16,8 @@
 //! exposures, since ICD-CAN §4 drops an exposure that foreign frames interleave. Every stream
 //! is seeded, so a failure reproduces exactly.
 
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+
 mod common;
 
 use common::{expected_events, hex, load, quat, u};

@@ -6,6 +6,11 @@
 //!
 //! Pure and synchronous: the daemon's tasks feed it decoded exposures and reference attitudes
 //! and forward what it returns; tests drive it in-process. Nothing here does I/O.
+//!
+//! - this module: [`Pipeline`] (correct, solve, learn) and its settings and counters.
+//! - [`corrected_exposure`]: an exposure after correction and attitude determination.
+//! - [`bootstrap`]: the paper's Case 2 learning reference (section 3.2, the N0 bootstrap).
+//! - [`loo_reference`]: the `self` learning reference, each star predicted from the others.
 
 pub mod bootstrap;
 pub mod corrected_exposure;
