@@ -1,4 +1,4 @@
-//! Checkpoint formats written by older builds keep loading (src/checkpoint.rs module docs):
+//! Checkpoint formats written by older builds keep loading (src/estimators/checkpoint.rs module docs):
 //! format 1 is migrated to node statistics exactly as contract 1 of the wave-3 spec says, and
 //! the format-2 fixture (written by the build that defined format 2) reads back to the
 //! statistics of the samples it was made from, sections included; a configuration that adds a
@@ -22,7 +22,7 @@ fn fixtures() -> std::path::PathBuf {
 }
 
 /// Reads the `[A1, A2, B]` accumulators of a format-1 file straight from its bytes (the layout
-/// in the module docs of src/checkpoint.rs), independently of the build's own parser.
+/// in the module docs of src/estimators/checkpoint.rs), independently of the build's own parser.
 fn v1_accumulators(bytes: &[u8]) -> Vec<[f64; 3]> {
     assert_eq!(&bytes[..8], b"STUHILCK");
     assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 1);

@@ -1,4 +1,4 @@
-//! Covariate scales `auto` (issue 11, `src/covariate_scales.rs`) on a thermal run: the
+//! Covariate scales `auto` (issue 11, `src/estimators/covariate_scales.rs`) on a thermal run: the
 //! emulator's thermal model (stu-sim: focal-plane shift with CCD temperature, plate scale with
 //! optics temperature, both on an orbital cycle with the optics lagging) simulated in-process
 //! with star colours that do not matter, learned by `calibrate` once with the hand-set scales

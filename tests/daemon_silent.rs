@@ -744,9 +744,12 @@ fn repo_file(name: &str) -> String {
 #[test]
 fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
     // Baud: one default everywhere (ICD-UART section 1).
-    let code = stu_hil::config::InputFile::default().baud;
+    let code = stu_hil::config::input::InputFile::default().baud;
     assert_eq!(code, 115_200);
-    assert_eq!(stu_hil::config::OutputFile::default().inline_baud, code);
+    assert_eq!(
+        stu_hil::config::output::OutputFile::default().inline_baud,
+        code
+    );
     let icd = repo_file("protocols/icd-uart.md");
     let physical = icd.split("## 2.").next().unwrap();
     assert!(
@@ -766,7 +769,9 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
         "{sim_help}"
     );
     // The default checkpoint path: code, --help and README.
-    let default_ckpt = stu_hil::config::CheckpointFile::default().path.unwrap();
+    let default_ckpt = stu_hil::config::checkpoint::CheckpointFile::default()
+        .path
+        .unwrap();
     let name = default_ckpt.display().to_string();
     assert!(
         run_help.contains(&format!("[default: {name}")),

@@ -252,7 +252,7 @@ fn model_export_grid_and_calibrate_record_carry_uncertainty() {
         // The slew lays the stars along lines of constant y. The oracle of n_eff is the Kish
         // count of the weights each sample has in the bounded estimate (its centres' kernel
         // values mixed by its bilinear weights), which n_eff bounds from below
-        // (src/uncertainty.rs); on such lines the bound is loose.
+        // (src/estimators/uncertainty.rs); on such lines the bound is loose.
         let want = splat_kish(&stars, (x, y), sigma, m.grid_step_px());
         assert!(u.n_eff <= want * 1.001, "({x}, {y}): {} vs {want}", u.n_eff);
         lowest = lowest.min(u.n_eff / want);

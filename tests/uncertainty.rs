@@ -1,4 +1,4 @@
-//! The uncertainty of a learned map (issue 11, `src/uncertainty.rs`) against independent
+//! The uncertainty of a learned map (issue 11, `src/estimators/uncertainty.rs`) against independent
 //! oracles: `n_eff` and the standard errors against a brute-force computation written out here
 //! from the definitions (eq 20-21 weights, the weighted plane solved by nalgebra, the GP
 //! posterior variance from nalgebra's own Cholesky), and the standard errors' calibration on
@@ -93,7 +93,7 @@ fn weights(
     for (s, wi) in samples.iter().zip(&w) {
         m += *wi * u(s) * u(s).transpose();
     }
-    // The estimator's guards (src/grnn/local_linear.rs module doc), written out: the ridge
+    // The estimator's guards (src/estimators/local_linear.rs module doc), written out: the ridge
     // 0.01^2 M00 C^-1 on the slopes (C the weighted covariance of the offsets), and the blend
     // toward the weighted mean with weight 8 / h where the leverage h = M00 (M^-1)_00 exceeds 8.
     let m00 = m[(0, 0)];

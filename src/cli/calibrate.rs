@@ -104,7 +104,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             )
         })?;
         SigmaChoice::Fixed(
-            crate::config::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
+            crate::config::model::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
         )
     };
     let mut inputs: Vec<(&str, &std::path::Path)> = args

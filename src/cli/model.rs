@@ -176,7 +176,8 @@ pub fn run_model(command: ModelCommand) -> Result<(), String> {
                     format!("--sigma `{sigma}` is neither a number of pixels nor `rate`")
                 })?;
                 MergeSigma::Fixed(
-                    crate::config::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
+                    crate::config::model::check_sigma_px(value)
+                        .map_err(|m| format!("--sigma: {m}"))?,
                 )
             };
             let input_refs: Vec<(&str, &std::path::Path)> =

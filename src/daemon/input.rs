@@ -13,7 +13,11 @@
 //! endless one such as `/dev/zero`); at `recorded` pace a time-tag jump re-anchors the pace clock
 //! instead of sleeping for it.
 
-use crate::config::{slcan_bitrate, InputSource, SerialSettings};
+use crate::config::slcan_bitrate;
+
+use crate::config::settings::InputSource;
+
+use crate::config::settings::SerialSettings;
 use std::time::{Duration, Instant};
 use stu_protocols::bad_frame::BadFrameReason;
 use stu_protocols::slcan::SlcanCanDecoder;

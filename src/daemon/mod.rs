@@ -31,7 +31,13 @@ mod sigma_tuner;
 pub mod signals;
 mod telecommand;
 
-use crate::config::{InlineOutput, InputSource, Settings, SigmaMode};
+use crate::config::settings::InlineOutput;
+
+use crate::config::settings::InputSource;
+
+use crate::config::settings::Settings;
+
+use crate::config::settings::SigmaMode;
 use crate::daemon::error::{io_error, DaemonError};
 use crate::daemon::model::{initial_model, phase_model, resume_sections, sections_to_save};
 use crate::daemon::sigma_tuner::SigmaTuner;

@@ -2,7 +2,7 @@
 //! from the settings, and the daemon's own checkpoint sections (estimator, S-curve, covariate
 //! scales).
 
-use crate::config::Settings;
+use crate::config::settings::Settings;
 use crate::daemon::error::DaemonError;
 use crate::daemon::sigma_tuner::SigmaTuner;
 use crate::estimators::checkpoint::{self};

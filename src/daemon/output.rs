@@ -9,7 +9,7 @@
 
 use super::metrics::Metrics;
 use super::reference::ReferenceCheck;
-use crate::config::SerialSettings;
+use crate::config::settings::SerialSettings;
 use crate::measurement::attitude::Reason;
 use crate::measurement::geometry::quat_to_wxyz;
 use crate::pipeline::corrected_exposure::CorrectedExposure;
@@ -860,7 +860,7 @@ mod tests {
 
     #[test]
     fn housekeeping_sums_the_counts_and_zeroes_an_inactive_reference_check() {
-        let settings = crate::config::ReferenceCheckSettings {
+        let settings = crate::config::learning::ReferenceCheckSettings {
             allow: Vec::new(),
             sigma_arcsec: 1.0,
             max_rigid_arcsec: 60.0,

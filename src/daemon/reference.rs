@@ -22,7 +22,9 @@
 //! part the map holds; counted `checked_corrected`); when neither is, nothing vouches for the
 //! reference and it is not learned (`unverified`).
 
-use crate::config::{AllowedSource, ReferenceCheckSettings};
+use crate::config::learning::AllowedSource;
+
+use crate::config::learning::ReferenceCheckSettings;
 use crate::measurement::attitude::{
     chi_square_quantile, error_vector, solve_validated, Observation,
 };

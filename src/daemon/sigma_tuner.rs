@@ -1,7 +1,11 @@
 //! The sigma tuner: sigma (fixed, the eq 19 schedule or leave-one-out) and, with
 //! `model.estimator = auto`, the served estimator, chosen on a reservoir of learned samples.
 
-use crate::config::{InputSource, Settings, SigmaMode};
+use crate::config::settings::InputSource;
+
+use crate::config::settings::Settings;
+
+use crate::config::settings::SigmaMode;
 use crate::daemon::ranking::{Ranking, SwitchRule, CANDIDATES};
 use crate::estimators::covariate_scales::LiveScaleSearch;
 use crate::estimators::grnn::online::refresh_status::RefreshLimit;

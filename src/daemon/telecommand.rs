@@ -16,7 +16,15 @@ mod writes;
 pub(super) use receiver::Received;
 pub(super) use writes::{WriteEvent, Writes};
 
-use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
+use crate::config::model::check_sigma_px;
+
+use crate::config::settings::Settings;
+
+use crate::config::settings::SigmaMode;
+
+use crate::config::telecommand::TelecommandSettings;
+
+use crate::config::model::SIGMA_RANGE_PX;
 use crate::daemon::error::DaemonError;
 use crate::daemon::sigma_tuner::SigmaTuner;
 use crate::estimators::checkpoint;

@@ -29,7 +29,7 @@ pub enum EstimatorKind {
     GpTrend,
     /// Every candidate ranked by leave-one-out error, the best used ([`crate::estimators::select`]).
     Auto,
-    /// The GP on the bounded model's lattice (`grnn::lattice_gp`), any n.
+    /// The GP on the bounded model's lattice (`estimators::lattice_gp`), any n.
     LatticeGp,
 }
 

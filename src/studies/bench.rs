@@ -77,7 +77,7 @@ pub fn fifteen_star_exposures(
     out
 }
 
-fn settings(overrides: &[(&str, String)]) -> Result<crate::config::Settings, String> {
+fn settings(overrides: &[(&str, String)]) -> Result<crate::config::settings::Settings, String> {
     let overrides: Vec<(String, String)> = overrides
         .iter()
         .map(|(k, v)| (k.to_string(), v.clone()))
