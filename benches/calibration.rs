@@ -6,7 +6,8 @@
 //! Run: `cargo bench --bench calibration` (one core is used except by the CV benchmark, which
 //! uses every core, as `calibrate` does).
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use std::hint::black_box;

@@ -1,13 +1,15 @@
 //! The cost of the Case 2 learning sources (issue 9): learning from one 15-star exposure with
 //! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone; and the references `self` learns against (`stu_hil::pipeline::loo_reference`: each
+//! reference alone; and the references `self` learns against (`stu_hil::pipeline::loo_reference`:
+//! each
 //! star without itself and its neighbours) alone. The difference of the first two is what the
 //! bootstrap adds per exposure.
 //!
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;

@@ -7,7 +7,8 @@
 //! cargo bench --bench checkpoint_snapshot
 //! ```
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::{Duration, Instant};
 use stu_hil::estimators::checkpoint::{self, Snapshot};

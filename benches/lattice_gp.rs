@@ -9,7 +9,8 @@
 //!
 //! Run: `cargo bench --bench lattice_gp`. The budget (issue 11) is 50 ms per refresh at 10^8.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;

@@ -9,7 +9,8 @@
 //!
 //! Run: `cargo bench --bench live_lattice_gp`. The budget (issue 11) is 50 ms per refresh.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use stu_hil::estimators::grnn::online::refresh::RefreshJob;

@@ -21,7 +21,8 @@
 //! 10 px/C) and scored against the truth on a 41 x 41 grid (inset 6 px) at 8 orbital phases.
 //! Not run in CI (minutes); tests/calibrate_scale.rs exercises the same path at a small size.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use nix::sys::resource::{getrusage, UsageWho};
 use std::path::{Path, PathBuf};

@@ -1,8 +1,8 @@
 //! Measurements of the README section "Beyond the GRNN: a Gaussian process": every
 //! `calibrate` candidate (GRNN at its leave-one-out sigma, local-linear at its own, the exact
 //! GP) and `auto` on n = 4 500 samples with 0.02 px noise, scored on the 101 x 101 grid inset
-//! 6 px and edge to edge (`stu_hil::studies::scoring`). Also writes, per shape, the samples, the query
-//! points of both grids and the truth there, for `scripts/sklearn_gp_compare.py`, and the
+//! 6 px and edge to edge (`stu_hil::studies::scoring`). Also writes, per shape, the samples, the
+//! query points of both grids and the truth there, for `scripts/sklearn_gp_compare.py`, and the
 //! edge-to-edge residual maps of what `auto` picks (`OUT_DIR/figures/*.svg`).
 //!
 //! `cargo run --release --example gp_compare -- OUT_DIR [--files-only | --maps-of gp|gp-trend]

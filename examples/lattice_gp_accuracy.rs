@@ -1,10 +1,10 @@
-//! Accuracy of the lattice GP (`stu_hil::estimators::lattice_gp`) on the paper shape, 0.02 px noise,
-//! against the truth on the 101 x 101 grid inset 6 px (as tests/calibrate_cli.rs scores), next
-//! to the exact GP (marginal likelihood, `estimators::gp`) and the bounded GRNN (the daemon's model at
-//! the leave-one-out sigma of a 4 500-sample subsample, scaled by `(n / 4500)^(-1/6)` and
-//! floored at 1.5 lattice steps, as the daemon's reservoir rule does), at n = 4 500 and 10^6.
-//! The lattice GP is run on the 8 px lattice and on finer ones (4 px, at 10^5 samples and more) to show the part of
-//! its error that is binning.
+//! Accuracy of the lattice GP (`stu_hil::estimators::lattice_gp`) on the paper shape, 0.02 px
+//! noise, against the truth on the 101 x 101 grid inset 6 px (as tests/calibrate_cli.rs scores),
+//! next to the exact GP (marginal likelihood, `estimators::gp`) and the bounded GRNN (the daemon's
+//! model at the leave-one-out sigma of a 4 500-sample subsample, scaled by `(n / 4500)^(-1/6)` and
+//! floored at 1.5 lattice steps, as the daemon's reservoir rule does), at n = 4 500 and 10^6. The
+//! lattice GP is run on the 8 px lattice and on finer ones (4 px, at 10^5 samples and more) to show
+//! the part of its error that is binning.
 //!
 //! `cargo run --release --example lattice_gp_accuracy [-- N ...]`
 

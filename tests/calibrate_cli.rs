@@ -1,7 +1,8 @@
 //! `stu-hil calibrate` end to end, as a user runs it: samples CSV in, corrected queries and a
 //! distortion grid out, scored against the truth field that made the samples.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod calibrate_support;
 

@@ -3,7 +3,8 @@
 //! `scripts/gen_gp_vectors.py`, committed, so this test needs no Python), and the truth field
 //! that made the samples.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod calibrate_support;
 

@@ -3,7 +3,8 @@
 //! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and
 //! `model merge` of N models against the all-at-once fit.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod calibrate_support;
 

@@ -11,7 +11,8 @@
 //! - A reference-free replay of 10^5 exposures: the map's global rigid component stays below
 //!   0.005 px at every checkpoint the daemon writes.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -1,10 +1,12 @@
-//! Checkpoint formats written by older builds keep loading (src/estimators/checkpoint.rs module docs):
+//! Checkpoint formats written by older builds keep loading (src/estimators/checkpoint.rs module
+//! docs):
 //! format 1 is migrated to node statistics exactly as contract 1 of the wave-3 spec says, and
 //! the format-2 fixture (written by the build that defined format 2) reads back to the
 //! statistics of the samples it was made from, sections included; a configuration that adds a
 //! linear covariate (the `LINC` section) loads it too.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use std::path::Path;
 use stu_hil::estimators::checkpoint::{self, Section};

@@ -5,7 +5,8 @@
 //! (the documented defaults, 50 px/mag, 10 px/C, 10 px/C) and once with `auto`, both scored
 //! against the truth field at query points over the detector and the orbit.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use std::path::Path;
 use stu_hil::estimators::gp::GpOptions;

@@ -2,7 +2,8 @@
 //! frames, or an slcan adapter), the daemon learning from the reference feed and forwarding
 //! CCSDS packets to a UDP listener on 127.0.0.1. Scored against the emulator's truth CSV.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -9,7 +9,8 @@
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

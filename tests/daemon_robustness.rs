@@ -3,7 +3,8 @@
 //! stars, a port that vanishes and comes back as a new pty; freeze/unfreeze by signal; replay
 //! of a recorded stream; a prior map; `stu-hil model inspect|export-grid|merge`.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

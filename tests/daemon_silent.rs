@@ -5,7 +5,8 @@
 //! refusing to overwrite its input, log colour, the demo passing stu-sim's error through, and
 //! the defaults the docs, `--help` and the code state.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

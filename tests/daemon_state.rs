@@ -5,7 +5,8 @@
 //! daemon saves back to back, a format-1 checkpoint written by an older build, and the S-curve
 //! term that a restart resumes from its checkpoint section.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -6,7 +6,8 @@
 //! sigma on the metrics endpoint. A source off the allowlist gets no acknowledgement; a burst
 //! above `telecommand.max_per_s` is rejected `rate_limited`; signals keep working.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -10,7 +10,8 @@
 //! recorded with `stu-sim --out-file` and replayed through `stu-hil run --replay ... fast`
 //! (replay has no reference feed, so those learn nothing: no attitude may be valid anyway).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -7,7 +7,8 @@
 //! less): distortion left cut at least 3x; centroid RMS and cross-boresight attitude at least
 //! 8% lower; worst centroid lower; roll "barely moves", so at most 2% worse.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

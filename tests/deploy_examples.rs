@@ -4,7 +4,8 @@
 //! `examples/grafana-dashboard.json` queries only metrics the endpoint serves, and README.md
 //! documents every one of them.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};

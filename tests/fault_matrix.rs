@@ -14,7 +14,8 @@
 //! at a time, about 10 minutes) is the full tier:
 //! `cargo test --release --test fault_matrix -- --ignored`.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

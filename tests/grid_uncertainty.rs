@@ -4,7 +4,8 @@
 //! brute force from the samples, the known noise of the samples (`se^2 n_eff` is the local
 //! noise variance), and the truth (posterior standard errors that cover it).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -4,7 +4,8 @@
 //! including cos(dec), and quantisation (the binary value is rounded, the raw integer is
 //! range-checked).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use nalgebra::Vector3;
 use serde_json::Value;

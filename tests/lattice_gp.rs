@@ -2,7 +2,8 @@
 //! scored against the truth field that made the samples (as tests/calibrate_cli.rs scores:
 //! 101 x 101 grid inset 6 px, `r = F(x) - E[Y | x + F(x)]`).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod calibrate_support;
 

@@ -10,7 +10,8 @@
 //! stars off the detector that the test planted); every logged attitude is a finite unit
 //! quaternion; the model learned and its sigma is finite and positive.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use std::collections::HashSet;
 use std::io::{BufWriter, Write};

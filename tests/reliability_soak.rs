@@ -10,7 +10,8 @@
 //! reported against the size of the recording: a replay that holds the whole file in memory
 //! shows a ratio above 1 after the first hour and at the peak.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

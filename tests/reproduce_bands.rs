@@ -1,6 +1,7 @@
 //! The paper's section 5 behaviour, checked against the bands the README states.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use stu_hil::estimators::grnn::exact::ExactGrnn;
 use stu_hil::estimators::interface::InputScale;

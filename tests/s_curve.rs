@@ -9,7 +9,8 @@
 //!   deterministic: the same exposures for both models);
 //! - offline: `simulate-samples --s-curve-px` then `calibrate --s-curve` recovers the amplitude.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -6,7 +6,8 @@
 //! the empirical-Bayes shrinkage (`model.shrink_auto`); and a run that sees everything, scored
 //! over the whole detector, for what it costs where data are dense.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -2,7 +2,8 @@
 //! whether a vcan interface can be opened and prints why it skips when it cannot; where one
 //! exists, the frames read back from the bus reassemble into exposures that agree with the truth.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -1,7 +1,8 @@
 //! stu-sim's command line: `--help` documents every option, bad values are refused with a
 //! message naming the option, and the default `stu-sim --uart pty` runs as a 10 Hz tracker.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -2,7 +2,8 @@
 //! (square 8x8 deg field, V <= 6.5: mean 13.7 over random boresights), the scene against a
 //! brute-force scan of the whole catalogue at the truth attitude, and the paper's mode.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -1,7 +1,8 @@
 //! stu-sim's out-file (the raw byte stream for replay) with faults on demand, and the UDP
 //! reference-attitude feed: checked with the protocol crate's decoders against the truth CSV.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -3,7 +3,8 @@
 //! is open, and the frames decode with the protocol crate's slcan/CAN decoder and agree with
 //! the truth CSV.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -1,7 +1,8 @@
 //! The per-exposure truth file (`sim/README.md`): one row per exposure, including exposures with
 //! no star on the detector, whose `fault` and `delivered` the per-star truth CSV cannot hold.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -2,7 +2,8 @@
 //! CSV's own columns: the temperature terms, the S-curve, the magnitude-dependent NEA (paper
 //! eq 12-13), and the misalignment seen by the nominal reference feed (eq 5-6).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

@@ -2,7 +2,8 @@
 //! the protocol crate's UART decoder and agrees with the emulator's truth CSV; the port
 //! survives its peer closing and reopening, and the reopen fault re-points the link.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod sim_support;
 

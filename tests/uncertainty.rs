@@ -5,7 +5,8 @@
 //! simulated samples with known (heteroscedastic) noise: the fraction of nodes whose estimate is
 //! within 2 se of the truth is near 95% where the bias is small.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use std::ops::AddAssign;

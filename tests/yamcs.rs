@@ -15,7 +15,8 @@
 //! Where `java`, the bundle or yamcs-client is missing the test prints why and passes, except
 //! under `CI=true` (`.ci/run` installs them), where it fails.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -1,7 +1,8 @@
 //! Decode throughput (README.md §6): UART frames in MB/s and exposures/s on one core, CAN
 //! reassembly in frames/s. Run with `cargo bench -p stu-protocols`.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // measurement code, not the product: unwrap and expect allowed
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::hint::black_box;

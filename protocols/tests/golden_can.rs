@@ -1,6 +1,7 @@
 //! Golden vectors of ICD-CAN frames and reassembly (`protocols/vectors/can.json`).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

@@ -1,7 +1,8 @@
 //! Golden vectors of ICD-OUT (`protocols/vectors/ccsds.json`): decode every packet to its JSON,
 //! reject every malformed one with the listed error, re-encode every good one byte for byte.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

@@ -1,6 +1,7 @@
 //! Golden vectors of slcan, ICD-CAN §5 (`protocols/vectors/slcan.json`).
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

@@ -3,7 +3,8 @@
 //! reason and header, every good one re-encodes byte for byte; every acknowledgement encodes and
 //! decodes to its fields, every malformed one is rejected.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

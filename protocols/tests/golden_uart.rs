@@ -2,7 +2,8 @@
 //! generator): the decoder must produce exactly the listed events, whatever the chunking, and
 //! the encoder must reproduce every single-frame vector byte for byte.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

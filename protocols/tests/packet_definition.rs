@@ -4,7 +4,8 @@
 //! assembled from the definition's offsets decodes to those values. A field moved, resized or
 //! added in one and not the other fails here.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use serde_json::Value;
 use std::collections::BTreeMap;

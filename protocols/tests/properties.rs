@@ -1,7 +1,8 @@
 //! Property tests: round trips of random valid messages over every link, arbitrary input never
 //! panics and never grows a buffer past its bound, and chunking never changes what is decoded.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use proptest::prelude::*;
 use stu_protocols::can::{self, CanFrame, CanReassembler};

@@ -16,7 +16,8 @@
 //! exposures, since ICD-CAN §4 drops an exposure that foreign frames interleave. Every stream
 //! is seeded, so a failure reproduces exactly.
 
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))] // test code: unwrap and expect allowed
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod common;
 

@@ -34,7 +34,8 @@ pub struct CalibrateRecordArgs {
     /// `bootstrap`: centroids the updates fit, `corrected` or `raw` (as the paper writes it).
     #[arg(long, default_value = "corrected")]
     pub bootstrap_positions: String,
-    /// Write the learned map as a distortion grid CSV (x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px).
+    /// Write the learned map as a distortion grid CSV
+    /// (x_px,y_px,dx_px,dy_px,n_eff,se_x_px,se_y_px).
     #[arg(long)]
     pub export_grid: Option<PathBuf>,
     /// Largest spacing of the exported grid, px.

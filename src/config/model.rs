@@ -77,15 +77,16 @@ pub struct ModelFile {
     pub estimator_margin: f64,
     /// A fixed shrinkage scale: the live local-linear correction is shrunk toward the prior map
     /// (or zero) where the effective sample count falls below about this many samples; 0
-    /// switches it off ([`crate::estimators::grnn::online::OnlineGrnn::set_shrink_n_eff`]). Not used while
-    /// `shrink_auto` acts (a prior map configured).
+    /// switches it off ([`crate::estimators::grnn::online::OnlineGrnn::set_shrink_n_eff`]). Not
+    /// used while `shrink_auto` acts (a prior map configured).
     pub shrink_n_eff: f64,
     /// Apply the fixed scale `shrink_n_eff` to the GRNN's correction too (off: toward zero it
     /// is not a robust gain, README "The live model beyond the GRNN").
     pub shrink_grnn: bool,
     /// The empirical-Bayes shrinkage toward the prior map `model.prior_grid`
-    /// ([`crate::estimators::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting only when a
-    /// prior map is configured, and then in place of `shrink_n_eff`): README "The live model beyond the GRNN".
+    /// ([`crate::estimators::grnn::online::OnlineGrnn::set_shrink_auto`]; on by default, acting
+    /// only when a prior map is configured, and then in place of `shrink_n_eff`): README "The live
+    /// model beyond the GRNN".
     pub shrink_auto: bool,
     /// The lattice GP's hyperparameters, known from a ground run (the daemon's log line
     /// `lattice GP: hyperparameters fitted ...`): the RBF length scale (px), and per axis the

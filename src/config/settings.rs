@@ -1,4 +1,5 @@
-//! The validated settings `stu-hil run` works from (what [`ConfigFile::validate`](crate::config::ConfigFile::validate) returns).
+//! The validated settings `stu-hil run` works from (what
+//! [`ConfigFile::validate`](crate::config::ConfigFile::validate) returns).
 
 use crate::config::learning::ReferenceCheckSettings;
 use crate::config::model::ModelFile;

@@ -15,13 +15,14 @@
 //! stale) is not held back: the lattices serving are then for other settings. On a steady link
 //! the lattice GP's job (20-50 ms) would otherwise run on every turn of the loop.
 //!
-//! Every job runs under the model's [`RefreshLimit`](crate::estimators::grnn::online::refresh_status::RefreshLimit): its
-//! lattice GP stops at the time budget (`model.job_budget_s`) or when the daemon cancels it.
-//! A stopped job is counted ([`BackgroundRefresh::cancelled`]) and logged, its GRNN part is
-//! installed and the last good GP lattice keeps serving; the throttle then holds the next job
-//! back for the full duty cycle, so a job that keeps running over budget still takes at most a
-//! tenth of a core. At shutdown [`BackgroundRefresh::finish`] waits a bounded time for the
-//! cancelled job and leaves it behind if it has not ended.
+//! Every job runs under the model's
+//! [`RefreshLimit`](crate::estimators::grnn::online::refresh_status::RefreshLimit): its lattice GP
+//! stops at the time budget (`model.job_budget_s`) or when the daemon cancels it. A stopped job is
+//! counted ([`BackgroundRefresh::cancelled`]) and logged, its GRNN part is installed and the last
+//! good GP lattice keeps serving; the throttle then holds the next job back for the full duty
+//! cycle, so a job that keeps running over budget still takes at most a tenth of a core. At
+//! shutdown [`BackgroundRefresh::finish`] waits a bounded time for the cancelled job and leaves it
+//! behind if it has not ended.
 
 use crate::estimators::grnn::online::refresh::Lattices;
 

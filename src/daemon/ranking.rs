@@ -4,16 +4,16 @@
 //! Every candidate is scored by its cross-validated squared error at each reservoir sample: the
 //! GRNN (eq 20-21) and the local-linear variant by exact leave-one-out, each at its own best
 //! sigma, and the lattice GP by 10-fold cross-validation on the model's lattice
-//! ([`crate::estimators::lattice_gp::cross_validated_errors`]). The targets carry centroid noise far
-//! larger than any estimator's own error (0.075 px against 0.005-0.009 px on the emulator's pty
-//! runs), so two scores differ by a fraction of a percent even where one estimator is 40% closer
-//! to the truth; but the noise is common to both scores of a sample, and the paired difference
+//! ([`crate::estimators::lattice_gp::cross_validated_errors`]). The targets carry centroid noise
+//! far larger than any estimator's own error (0.075 px against 0.005-0.009 px on the emulator's pty
+//! runs), so two scores differ by a fraction of a percent even where one estimator is 40% closer to
+//! the truth; but the noise is common to both scores of a sample, and the paired difference
 //! `|e_current|^2 - |e_candidate|^2` cancels its variance. A candidate replaces the current
 //! estimator when the mean of that difference is at least `model.estimator_switch_z` of its
 //! standard errors ([`crate::estimators::select::paired_gain`], clustered by the exposure a sample
 //! came from and by an 8 x 8 block of the detector) and its score is lower by
-//! `model.estimator_margin` (a fraction, default 0). A tie keeps the current estimator, and
-//! leaving again takes as strong evidence the other way: that is the hysteresis.
+//! `model.estimator_margin` (a fraction, default 0). A tie keeps the current estimator, and leaving
+//! again takes as strong evidence the other way: that is the hysteresis.
 
 use std::sync::Arc;
 

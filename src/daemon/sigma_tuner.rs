@@ -52,7 +52,8 @@ pub(super) struct SigmaTuner {
     /// it, so the event loop never runs a refresh (a switch to the lattice GP fits its
     /// hyperparameters: one to three seconds).
     pub(super) refresh_in_step: bool,
-    /// What bounds each search ([`crate::support::budget`]); the daemon's cancellation flag stops them.
+    /// What bounds each search ([`crate::support::budget`]); the daemon's cancellation flag stops
+    /// them.
     pub(super) jobs: RefreshLimit,
     /// Searches stopped by their budget or cancelled (their rankings were not used).
     pub(super) cancelled_searches: u64,

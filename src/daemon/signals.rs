@@ -8,11 +8,11 @@
 //! one handler writes the signal's number as one byte to a non-blocking pipe, so a signal that
 //! comes while the daemon is still starting waits there, in order, and the event loop acts on it
 //! as soon as it runs ([`Events`]). A stop request is also kept in a flag, so it survives even a
-//! full pipe, and is noted in [`crate::support::budget`], so a long computation running when it comes
-//! (on the event loop or in a background job) stops at its next iteration. The handled signals are unblocked too, so one a parent blocked (and sent while the
-//! process was still loading) is delivered then. (A signal that is not blocked and arrives before
-//! the process reaches `main`, in the dynamic loader, takes its default action: no program can
-//! catch it there.)
+//! full pipe, and is noted in [`crate::support::budget`], so a long computation running when it
+//! comes (on the event loop or in a background job) stops at its next iteration. The handled
+//! signals are unblocked too, so one a parent blocked (and sent while the process was still
+//! loading) is delivered then. (A signal that is not blocked and arrives before the process reaches
+//! `main`, in the dynamic loader, takes its default action: no program can catch it there.)
 
 use std::io;
 use std::os::fd::{FromRawFd, OwnedFd};

@@ -18,14 +18,13 @@
 //! Sections ([`Section`]) let other parts of the daemon persist state without another version
 //! bump. Known tags: `PHAS` (S-curve state), `CSCL` (chosen covariate scales), `ESEL` (the live
 //! estimator choice), `LINC` (the linear covariates of the model's layout and their moments,
-//! [`crate::estimators::grnn::online::linear_covariates`]: which covariates 3 x u8, their learned range
-//! 3 x (min f64, max f64), moment count u64, moments count x 26 x f64 in
-//! `CovariateMoments::to_array` order; written by [`encode_with`] whenever the model has one,
-//! read by [`decode_with`] into the model and not returned with the other sections). A file
-//! without `LINC` (any older one) has no linear covariates; [`load_compatible`] lets a
-//! configuration add them to it (what it learned counts as taken at the reference covariates).
-//! A section with a tag this build does not know is kept in [`Loaded::sections`] and logged,
-//! never dropped silently.
+//! [`crate::estimators::grnn::online::linear_covariates`]: which covariates 3 x u8, their learned
+//! range 3 x (min f64, max f64), moment count u64, moments count x 26 x f64 in
+//! `CovariateMoments::to_array` order; written by [`encode_with`] whenever the model has one, read
+//! by [`decode_with`] into the model and not returned with the other sections). A file without
+//! `LINC` (any older one) has no linear covariates; [`load_compatible`] lets a configuration add
+//! them to it (what it learned counts as taken at the reference covariates). A section with a tag
+//! this build does not know is kept in [`Loaded::sections`] and logged, never dropped silently.
 //!
 //! Versions: [`FORMAT_VERSION`] is written; every version from 1 up to it is read, each by its
 //! own payload parser ([`decode`]), so a checkpoint written by an older build always loads. A

@@ -3,15 +3,15 @@
 //! `auto`.
 //!
 //! The criterion is the exact GRNN's leave-one-out RMS (eq 20-21 without the sample's own term),
-//! with sigma re-chosen jointly at every trial scale ([`crate::estimators::grnn::sigma::cross_validate`] over
-//! the same sigma range as the fit). The search is coordinate descent: for each `auto`
-//! covariate in turn, every value of a log grid is tried with the others held, the best kept;
-//! sweeps repeat until one changes nothing (at most [`MAX_SWEEPS`]). The grid is set by the
-//! data: 0 (the covariate left out) and the scales at which the covariate's standard deviation
-//! spans [`SPREAD_GRID_PX`] pixels, plus the starting value. It runs on a seeded random
-//! subsample of at most [`MAX_SEARCH_SAMPLES`] samples: a smaller sample widens the best
-//! bandwidth in every input dimension alike, so the scales (ratios of covariate to position
-//! units) carry over to the full set, whose own sigma the fit then chooses as usual.
+//! with sigma re-chosen jointly at every trial scale
+//! ([`crate::estimators::grnn::sigma::cross_validate`] over the same sigma range as the fit). The
+//! search is coordinate descent: for each `auto` covariate in turn, every value of a log grid is
+//! tried with the others held, the best kept; sweeps repeat until one changes nothing (at most
+//! [`MAX_SWEEPS`]). The grid is set by the data: 0 (the covariate left out) and the scales at which
+//! the covariate's standard deviation spans [`SPREAD_GRID_PX`] pixels, plus the starting value. It
+//! runs on a seeded random subsample of at most [`MAX_SEARCH_SAMPLES`] samples: a smaller sample
+//! widens the best bandwidth in every input dimension alike, so the scales (ratios of covariate to
+//! position units) carry over to the full set, whose own sigma the fit then chooses as usual.
 //!
 //! The chosen values persist in checkpoint section `CSCL` ([`ChosenScales::to_bytes`]).
 //!
@@ -20,10 +20,10 @@
 //! effect at once and loses nothing: the bounded model's accumulators are binned by covariate
 //! *value* (its covariate axes are in degrees C and magnitudes), so they do not depend on the
 //! scale, which enters only the kernel distance along the covariate axes when the lattice is
-//! read ([`crate::estimators::grnn::online`]); the model is rebuilt from its accumulators with the new
-//! scale in its layout and its estimate refreshed. Each search runs under
-//! [`LiveScaleSearch::limit`] ([`crate::support::budget`]), checked before every trial: a stopped search
-//! changes nothing and is counted.
+//! read ([`crate::estimators::grnn::online`]); the model is rebuilt from its accumulators with the
+//! new scale in its layout and its estimate refreshed. Each search runs under
+//! [`LiveScaleSearch::limit`] ([`crate::support::budget`]), checked before every trial: a stopped
+//! search changes nothing and is counted.
 
 use crate::estimators::grnn::exact::ExactGrnn;
 use crate::estimators::grnn::online::refresh_status::RefreshLimit;

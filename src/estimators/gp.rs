@@ -365,9 +365,9 @@ impl GaussianProcess {
         [self.axes[0].evaluations, self.axes[1].evaluations]
     }
 
-    /// For batched posterior variances ([`crate::estimators::uncertainty`]): the training inputs (row-major,
-    /// `dims` values each), `dims`, and axis `axis`'s `L^-1` (column-major `n x n`, lower) when
-    /// the model was fitted with [`GpOptions::keep_variance`].
+    /// For batched posterior variances ([`crate::estimators::uncertainty`]): the training inputs
+    /// (row-major, `dims` values each), `dims`, and axis `axis`'s `L^-1` (column-major `n x n`,
+    /// lower) when the model was fitted with [`GpOptions::keep_variance`].
     pub fn variance_parts(&self, axis: usize) -> (&[f64], usize, Option<&[f64]>) {
         let factor = self.axes[axis].inverse_factor.as_deref();
         (&self.inputs, self.dims, factor)
@@ -761,10 +761,10 @@ fn universal_kriging(
 
 /// The mean function of universal kriging (Rasmussen and Williams section 2.7): 2-D Legendre
 /// polynomials `P_i(u) P_j(v)`, `i + j <= degree`, of the measured position scaled by the
-/// largest coordinate of the samples (`u = x' / half`), as `crate::estimators::legendre` fits them alone.
-/// The posterior mean is `phi(x)^T beta + k(x)^T K^-1 (y - Phi beta)` with `beta` the
-/// generalised least-squares coefficients: the GP models what the polynomial leaves, which
-/// matters where the distortion grows steeply into the corners and past the last samples.
+/// largest coordinate of the samples (`u = x' / half`), as `crate::estimators::legendre` fits them
+/// alone. The posterior mean is `phi(x)^T beta + k(x)^T K^-1 (y - Phi beta)` with `beta` the
+/// generalised least-squares coefficients: the GP models what the polynomial leaves, which matters
+/// where the distortion grows steeply into the corners and past the last samples.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trend {
     degree: usize,

@@ -93,7 +93,8 @@ impl Sample {
 }
 
 /// Anything that estimates the error profile `E[Y | X]` at a measured centroid. `Any` is a
-/// supertrait so that a boxed estimator can be recognised again ([`crate::estimators::uncertainty`]).
+/// supertrait so that a boxed estimator can be recognised again
+/// ([`crate::estimators::uncertainty`]).
 pub trait ErrorEstimator: std::any::Any {
     /// `E[Y | X]` (px) at a measured position with covariates; `None` before any sample.
     fn estimate(&self, x_meas_px: f64, y_meas_px: f64, p: &Covariates) -> Option<[f64; 2]>;

@@ -3,24 +3,24 @@
 //! that does not depend on how many samples were learned.
 //!
 //! # The binned model
-//! Each output axis is modelled on its own (as in [`crate::estimators::gp`]): `e = mu + f(x) + eps`, `f` a
-//! zero-mean GP with the RBF kernel `k(a, b) = s exp(-|a - b|^2 / 2 l^2)` (signal variance `s`,
-//! length scale `l`, px), `eps ~ N(0, sigma^2)` white noise, `mu` a constant (the weighted mean
-//! of the outputs, as [`crate::estimators::gp`] takes the sample mean). A sample at `x_i` is shared between
-//! its four neighbouring nodes `z_n` with the bilinear weights `w_in` of the bounded model
-//! ([`crate::estimators::grnn::online`]; `sum_n w_in = 1`), and its likelihood is approximated by the weighted
-//! product `prod_n N(e_i; mu + f(z_n), sigma^2)^(w_in)`: each share of a sample is taken to be
-//! an observation at its node. The log likelihood is then, up to a term without `f`,
-//! `-1/(2 sigma^2) sum_n (c_n f_n^2 - 2 (s_n - mu c_n) f_n)` with the node statistics
-//! `c_n = sum_i w_in` (count) and `s_n = sum_i w_in e_i` (sum), so `(c_n, s_n)` are sufficient:
-//! the model is a GP observed at the non-empty nodes by pseudo-observations
-//! `ybar_n = s_n / c_n` with noise variance `sigma^2 / c_n` (an empty node carries no
-//! observation: infinite noise). When every sample sits exactly on a node (`w_in` = 0 or 1) this
-//! is exact: `k` samples at one point are, for the posterior, one observation of their mean with
-//! variance `sigma^2 / k` (the test `binned_model_equals_the_exact_gp_on_samples_at_the_nodes`).
-//! Off the nodes the binning moves each share of a sample by up to one step (8 px); the error
-//! this leaves is second order in the step for a smooth map (bilinear weights), and is measured
-//! against the truth in the module's accuracy figures (README).
+//! Each output axis is modelled on its own (as in [`crate::estimators::gp`]): `e = mu + f(x) +
+//! eps`, `f` a zero-mean GP with the RBF kernel `k(a, b) = s exp(-|a - b|^2 / 2 l^2)` (signal
+//! variance `s`, length scale `l`, px), `eps ~ N(0, sigma^2)` white noise, `mu` a constant (the
+//! weighted mean of the outputs, as [`crate::estimators::gp`] takes the sample mean). A sample at
+//! `x_i` is shared between its four neighbouring nodes `z_n` with the bilinear weights `w_in` of
+//! the bounded model ([`crate::estimators::grnn::online`]; `sum_n w_in = 1`), and its likelihood is
+//! approximated by the weighted product `prod_n N(e_i; mu + f(z_n), sigma^2)^(w_in)`: each share of
+//! a sample is taken to be an observation at its node. The log likelihood is then, up to a term
+//! without `f`, `-1/(2 sigma^2) sum_n (c_n f_n^2 - 2 (s_n - mu c_n) f_n)` with the node statistics
+//! `c_n = sum_i w_in` (count) and `s_n = sum_i w_in e_i` (sum), so `(c_n, s_n)` are sufficient: the
+//! model is a GP observed at the non-empty nodes by pseudo-observations `ybar_n = s_n / c_n` with
+//! noise variance `sigma^2 / c_n` (an empty node carries no observation: infinite noise). When
+//! every sample sits exactly on a node (`w_in` = 0 or 1) this is exact: `k` samples at one point
+//! are, for the posterior, one observation of their mean with variance `sigma^2 / k` (the test
+//! `binned_model_equals_the_exact_gp_on_samples_at_the_nodes`). Off the nodes the binning moves
+//! each share of a sample by up to one step (8 px); the error this leaves is second order in the
+//! step for a smooth map (bilinear weights), and is measured against the truth in the module's
+//! accuracy figures (README).
 //!
 //! # The solve
 //! With `K` the kernel matrix of all `N = side^2` nodes, `C = diag(c)`, the posterior mean at the
@@ -57,8 +57,8 @@
 //! residual `rhs - A b` (recomputed, not the recursion's), restarting from it if the two drifted
 //! apart, and gives up after [`MAX_ITERATIONS`] (restarts count) or at a breakdown (an
 //! indefinite or degenerate system); the outcome is returned per axis, never hidden. Every
-//! iteration checks the thread's [`crate::support::budget`]: a cancelled or spent budget ends the solve
-//! and the hyperparameter search with [`LatticeGpError::Stopped`].
+//! iteration checks the thread's [`crate::support::budget`]: a cancelled or spent budget ends the
+//! solve and the hyperparameter search with [`LatticeGpError::Stopped`].
 //!
 //! # Hyperparameters
 //! [`noise_from_spread`] estimates `sigma^2` from the within-node spread
@@ -80,7 +80,8 @@
 //! takes the first term from the separable preconditioner's eigenvalues, which is exact for
 //! separable counts and an approximation otherwise (sparse data: a few samples per node). The
 //! likelihood also ignores that one sample's shares at four nodes carry the same noise. For a
-//! few thousand samples the exact GP's hyperparameters ([`crate::estimators::gp`]) are the better choice.
+//! few thousand samples the exact GP's hyperparameters ([`crate::estimators::gp`]) are the better
+//! choice.
 
 use crate::estimators::interface::ErrorEstimator;
 
@@ -777,7 +778,8 @@ pub fn fit_hyper(
 }
 
 /// Node statistics of samples binned onto the bounded model's lattice (the same geometry and
-/// bilinear weights as [`crate::estimators::grnn::online::OnlineGrnn`]): counts, sums and sums of squares.
+/// bilinear weights as [`crate::estimators::grnn::online::OnlineGrnn`]): counts, sums and sums of
+/// squares.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LatticeStats {
     pub side: usize,
@@ -1303,8 +1305,8 @@ mod tests {
     }
 
     /// Oracle: with every sample on a node (binning exact), each fold of
-    /// [`cross_validated_rms`] is the exact GP ([`crate::estimators::gp`]) fitted on the other folds
-    /// with the same hyperparameters, so the score equals that computed by brute force.
+    /// [`cross_validated_rms`] is the exact GP ([`crate::estimators::gp`]) fitted on the other
+    /// folds with the same hyperparameters, so the score equals that computed by brute force.
     #[test]
     fn cross_validated_rms_equals_k_fold_of_the_exact_gp() {
         let detector = Detector::new(128, 8.0).unwrap();

@@ -257,9 +257,9 @@ mod tests {
 }
 
 /// Leave-one-out search of the local-linear variant's own sigma, over the same grid as the
-/// GRNN's ([`crate::estimators::grnn::sigma::cv_grid`]) and with the same one-`exp`-per-pair power chain: a plane
-/// needs a wider kernel than a constant, so reusing the GRNN's sigma would not be fair to it.
-/// Runs on up to `threads` threads.
+/// GRNN's ([`crate::estimators::grnn::sigma::cv_grid`]) and with the same one-`exp`-per-pair power
+/// chain: a plane needs a wider kernel than a constant, so reusing the GRNN's sigma would not be
+/// fair to it. Runs on up to `threads` threads.
 pub fn cross_validate_local_linear(
     model: &ExactGrnn,
     min_px: f64,

@@ -4,8 +4,8 @@
 //! - the exact GRNN (eq 20-21) at the sigma its own leave-one-out search picks (the `j = i`
 //!   term left out of eq 20-21's sums: exact),
 //! - the local-linear variant at its own leave-one-out sigma (the same, for the weighted plane),
-//! - the exact Gaussian process ([`crate::estimators::gp`]) with marginal-likelihood hyperparameters,
-//!   its leave-one-out residuals in closed form (Rasmussen and Williams eq 5.12),
+//! - the exact Gaussian process ([`crate::estimators::gp`]) with marginal-likelihood
+//!   hyperparameters, its leave-one-out residuals in closed form (Rasmussen and Williams eq 5.12),
 //! - the same GP with a Legendre trend as its mean function (universal kriging, `gp-trend`),
 //!   the trend's degree by PRESS, its leave-one-out residuals in closed form (Dubrule 1983).
 //!

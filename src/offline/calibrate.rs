@@ -9,10 +9,12 @@
 //!
 //! Gross outliers (a misidentified star, a bad reference) are removed before the fit, robustly
 //! and on residuals, never on raw offsets (that would remove real large distortion at the
-//! edges): first against a coarse leave-one-out fit (eq 20-21 at [`COARSE_SIGMA_PX`](crate::offline::calibrate_options::COARSE_SIGMA_PX) without the
-//! sample itself), worst first in rounds, then once more on the leave-one-out residuals at the
-//! sigma chosen; a residual beyond [`OUTLIER_MADS`](crate::offline::calibrate_options::OUTLIER_MADS) robust sigmas (1.4826 times the median
-//! absolute deviation, per axis) is dropped. The report says how many rows went.
+//! edges): first against a coarse leave-one-out fit (eq 20-21 at
+//! [`COARSE_SIGMA_PX`](crate::offline::calibrate_options::COARSE_SIGMA_PX) without the sample
+//! itself), worst first in rounds, then once more on the leave-one-out residuals at the sigma
+//! chosen; a residual beyond [`OUTLIER_MADS`](crate::offline::calibrate_options::OUTLIER_MADS)
+//! robust sigmas (1.4826 times the median absolute deviation, per axis) is dropped. The report says
+//! how many rows went.
 
 use crate::estimators::gp::GaussianProcess;
 use crate::estimators::grnn::exact::ExactGrnn;

@@ -27,7 +27,8 @@ pub enum EstimatorKind {
     Gp,
     /// The same GP with a Legendre trend as its mean function (universal kriging).
     GpTrend,
-    /// Every candidate ranked by leave-one-out error, the best used ([`crate::estimators::select`]).
+    /// Every candidate ranked by leave-one-out error, the best used
+    /// ([`crate::estimators::select`]).
     Auto,
     /// The GP on the bounded model's lattice (`estimators::lattice_gp`), any n.
     LatticeGp,
@@ -68,7 +69,8 @@ pub struct CalibrateOptions {
     pub estimator: EstimatorKind,
     pub detector: Detector,
     pub scale: InputScale,
-    /// Which covariate scales are chosen by leave-one-out ([`crate::estimators::covariate_scales`]).
+    /// Which covariate scales are chosen by leave-one-out
+    /// ([`crate::estimators::covariate_scales`]).
     pub scale_auto: [bool; 3],
     pub export_grid: Option<PathBuf>,
     pub grid_step_px: f64,
@@ -107,7 +109,8 @@ pub struct CalibrateReport {
     pub predictions_written: Option<usize>,
     /// The candidates and their leave-one-out errors (`auto`; `gp` alone for `gp`).
     pub selection: Option<Selection>,
-    /// Where the selection was written (beside the grid, [`selection_path`](crate::offline::samples::selection_path)).
+    /// Where the selection was written (beside the grid,
+    /// [`selection_path`](crate::offline::samples::selection_path)).
     pub selection_file: Option<PathBuf>,
     /// The S-curve backfit (`--s-curve`), written beside the grid as
     /// [`crate::estimators::phase::s_curve_path`].
@@ -186,8 +189,9 @@ pub struct ScaleOptions {
     pub extra_samples: Vec<PathBuf>,
     /// Write the bounded model here (checkpoint format).
     pub save_model: Option<PathBuf>,
-    /// Lattice step of the bounded model, px; `None`: [`crate::offline::calibrate_scale::lattice_step_for`] the row count when
-    /// streaming, 8 px (the daemon's default) otherwise. Models to be merged need the same.
+    /// Lattice step of the bounded model, px; `None`:
+    /// [`crate::offline::calibrate_scale::lattice_step_for`] the row count when streaming, 8 px
+    /// (the daemon's default) otherwise. Models to be merged need the same.
     pub lattice_step_px: Option<f64>,
     pub progress: ProgressMode,
     /// Stream above this many rows.

@@ -6,12 +6,13 @@
 //! through the daemon's own [`Pipeline`] in one of the three learning sources:
 //! - `external`: the paper's Case 1, with reference attitudes from a CSV (`exposure` and
 //!   `q_stu_icrs_w,x,y,z` by name: an emulator truth CSV or a bench attitude log);
-//! - `bootstrap`: the paper's Case 2 (section 3.2, [`crate::pipeline::bootstrap`]), no reference at all;
+//! - `bootstrap`: the paper's Case 2 (section 3.2, [`crate::pipeline::bootstrap`]), no reference at
+//!   all;
 //! - `self`: the exposure's own solution, no reference at all.
 //!
-//! Case 2 sources use the rigid-free gauge ([`crate::estimators::grnn::gauge`]). The learned map is written
-//! as a distortion grid (a prior map for `stu-hil run`) and, optionally, as a checkpoint the
-//! daemon resumes from.
+//! Case 2 sources use the rigid-free gauge ([`crate::estimators::grnn::gauge`]). The learned map is
+//! written as a distortion grid (a prior map for `stu-hil run`) and, optionally, as a checkpoint
+//! the daemon resumes from.
 
 use crate::cli::calibrate_record::CalibrateRecordArgs;
 use crate::estimators::grnn::gauge::Gauge;

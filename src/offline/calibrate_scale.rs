@@ -1,11 +1,13 @@
 //! `calibrate` at scale: a year of flight data, many files, more rows than memory.
 //!
-//! Above [`ScaleOptions::stream_above`](crate::offline::calibrate_options::ScaleOptions::stream_above) rows (default [`STREAM_ABOVE_ROWS`](crate::offline::calibrate_options::STREAM_ABOVE_ROWS)) the samples are
-//! never held in memory; they are read twice as a stream:
+//! Above
+//! [`ScaleOptions::stream_above`](crate::offline::calibrate_options::ScaleOptions::stream_above)
+//! rows (default [`STREAM_ABOVE_ROWS`](crate::offline::calibrate_options::STREAM_ABOVE_ROWS)) the
+//! samples are never held in memory; they are read twice as a stream:
 //! 1. **Pass 1** validates every row (errors name `file:line`, as the in-memory reader does),
 //!    counts them and keeps a uniform random reservoir of [`RESERVOIR`] samples. The reservoir
-//!    is gated by the in-memory rules ([`crate::offline::calibrate`]: coarse rounds at 40 px, then the
-//!    leave-one-out cut at the chosen sigma), and the kernel candidates of `--estimator auto`
+//!    is gated by the in-memory rules ([`crate::offline::calibrate`]: coarse rounds at 40 px, then
+//!    the leave-one-out cut at the chosen sigma), and the kernel candidates of `--estimator auto`
 //!    (exact GRNN, local-linear, GP, [`crate::estimators::select`]) are fitted on a random
 //!    [`KERNEL_SUBSAMPLE`] of it, the GP's exact solve on at most [`GP_EXACT_AT_SCALE`] with
 //!    hyperparameters from [`GP_HYPERFIT_AT_SCALE`].
@@ -39,27 +41,27 @@
 //! pass 2 reads.
 //!
 //! **Lattice GP** (`lattice-gp`, with `auto` and `--estimator lattice-gp`; beyond the paper,
-//! [`crate::estimators::lattice_gp`]): the GP posterior mean on the bounded model's own lattice from
-//! its node statistics (count, sums, squares, summed over any covariate bins: position only),
+//! [`crate::estimators::lattice_gp`]): the GP posterior mean on the bounded model's own lattice
+//! from its node statistics (count, sums, squares, summed over any covariate bins: position only),
 //! with hyperparameters from the marginal likelihood on the kept rows binned at 8 px
-//! ([`GP_HYPER_STEP_PX`]). The statistics are sums, so the held-out rows are subtracted from
-//! both exactly and the GP is scored on them as the kernel candidates are; the one delivered is
-//! solved on all the rows. Its cost is a few solves on a fixed lattice, whatever `n`.
+//! ([`GP_HYPER_STEP_PX`]). The statistics are sums, so the held-out rows are subtracted from both
+//! exactly and the GP is scored on them as the kernel candidates are; the one delivered is solved
+//! on all the rows. Its cost is a few solves on a fixed lattice, whatever `n`.
 //!
 //! **Covariates** (eq 22: B-V, CCD and optics temperature as further inputs, scaled to px by
 //! eq 16): the files' covariate columns are read on both passes (all files must carry the
-//! same). A scale set to `auto` is chosen on the reservoir ([`crate::estimators::covariate_scales`], as the
-//! in-memory path chooses it on its samples); the kernel candidates use the scales; the
-//! bounded model carries covariate bins as the daemon's live model does: nodes over the
-//! reservoir's range of each covariate with a positive scale, spaced by the lattice step in
-//! scaled units (the kernel of eq 16 is isotropic there; [`streaming_layout`]). The step
-//! follows the bandwidth rate in `d = 2 + covariates` dimensions,
-//! `4 px (10^5 / n)^(1/(d+4))` ([`lattice_step_for_dimension`]); where the bins would take more
-//! than [`COVARIATE_MODEL_BYTES`], step and spacing grow together until they fit, so memory
-//! stays bounded (the sigma floor of 1.5 steps then rises). The exact leave-one-out above
-//! extends to the bins ([`LatticeLoo`]). The exported grid is drawn at the covariates' medians
-//! over the gated reservoir (a uniform sample of the rows; the in-memory path takes the
-//! medians of all its samples).
+//! same). A scale set to `auto` is chosen on the reservoir
+//! ([`crate::estimators::covariate_scales`], as the in-memory path chooses it on its samples); the
+//! kernel candidates use the scales; the bounded model carries covariate bins as the daemon's live
+//! model does: nodes over the reservoir's range of each covariate with a positive scale, spaced by
+//! the lattice step in scaled units (the kernel of eq 16 is isotropic there; [`streaming_layout`]).
+//! The step follows the bandwidth rate in `d = 2 + covariates` dimensions, `4 px (10^5 /
+//! n)^(1/(d+4))` ([`lattice_step_for_dimension`]); where the bins would take more than
+//! [`COVARIATE_MODEL_BYTES`], step and spacing grow together until they fit, so memory stays
+//! bounded (the sigma floor of 1.5 steps then rises). The exact leave-one-out above extends to the
+//! bins ([`LatticeLoo`]). The exported grid is drawn at the covariates' medians over the gated
+//! reservoir (a uniform sample of the rows; the in-memory path takes the medians of all its
+//! samples).
 //!
 //! **S-curve** (`--s-curve`, [`crate::estimators::phase`]): the gated reservoir is backfitted as in
 //! memory (phase term and smooth map alternated to convergence). Pass 2 then takes that phase

@@ -284,7 +284,8 @@ pub(crate) fn predict_query(
     (text, table.len())
 }
 
-/// [`covariate_scales::choose`] for `calibrate`: the sigma range is its `--sigma` (a fixed sigma is kept).
+/// [`covariate_scales::choose`] for `calibrate`: the sigma range is its `--sigma` (a fixed sigma is
+/// kept).
 pub fn choose_for_calibrate(
     samples: &[Sample],
     start: InputScale,

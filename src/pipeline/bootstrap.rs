@@ -73,8 +73,8 @@ pub enum Positions {
     Raw,
     /// `corrected`: the centroids corrected by the map learned so far: the bootstrap iterated,
     /// the assumption `F = 0` in `N0` replaced by the current estimate of `F` there. The shifts
-    /// and the roll are then fixed by the map's gauge ([`crate::estimators::grnn::gauge`]) instead. The
-    /// first pass (nothing learned yet) is the paper's as written. The default.
+    /// and the roll are then fixed by the map's gauge ([`crate::estimators::grnn::gauge`]) instead.
+    /// The first pass (nothing learned yet) is the paper's as written. The default.
     #[default]
     Corrected,
 }

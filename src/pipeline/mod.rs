@@ -478,9 +478,9 @@ impl Pipeline {
     /// Learn from the exposure's own corrected solution (the `self` source): only a valid
     /// solution, and only the stars it kept, since a star it rejected would otherwise teach its
     /// own error. Each star's reference is the solution of the *other* stars outside its
-    /// neighbourhood (`learning.self_exclusion_px`; [`crate::pipeline::loo_reference`], paper section
-    /// 3.2): eq 8 with that attitude, eq 23-26 as for an external reference. The weights are the
-    /// solution's (the noise model at the current sample count), times the map's effective
+    /// neighbourhood (`learning.self_exclusion_px`; [`crate::pipeline::loo_reference`], paper
+    /// section 3.2): eq 8 with that attitude, eq 23-26 as for an external reference. The weights
+    /// are the solution's (the noise model at the current sample count), times the map's effective
     /// sample count at each star with `learning.self_reference_weights = map-count`.
     pub fn learn_from_own_solution(
         &mut self,
@@ -532,8 +532,8 @@ impl Pipeline {
     }
 
     /// Learn from the N0 bootstrap (the `bootstrap` source, paper section 3.2): the exposure's
-    /// reference is the bootstrapped attitude of [`crate::pipeline::bootstrap`]; only exposures with a
-    /// valid solution are considered, and only the stars it kept are learned.
+    /// reference is the bootstrapped attitude of [`crate::pipeline::bootstrap`]; only exposures
+    /// with a valid solution are considered, and only the stars it kept are learned.
     pub fn learn_bootstrapped(
         &mut self,
         exposure: &CorrectedExposure,

@@ -5,8 +5,8 @@
 //! tracker, `--no-tracker-attitude` unless the tracker prior is measured), then every learning
 //! mode replays the same recording through the pure [`Pipeline`] in process (no pty: the
 //! acceptance tests in `tests/case2.rs` confirm a subset over a pty). Scoring is
-//! [`crate::studies::case2`]: the gauge-free residual of the map on a 101 x 101 grid of true positions
-//! (positions not learned from, so a hold profile is scored where it did not look), the
+//! [`crate::studies::case2`]: the gauge-free residual of the map on a 101 x 101 grid of true
+//! positions (positions not learned from, so a hold profile is scored where it did not look), the
 //! gauge-free residual per exposure on the stars of the last third (slew), and the forwarded
 //! attitude against truth with and without one constant rotation removed.
 

@@ -5,10 +5,10 @@
 //! A [`Budget`] is installed for the calling thread with [`Budget::run`]; inside it, any loop
 //! calls [`check`] once per iteration (an atomic load and a clock read) and ends early with the
 //! [`Stop`] it returns. The loops that do: the lattice GP's conjugate gradients and its
-//! hyperparameter search ([`crate::estimators::lattice_gp`]), the daemon's estimator ranking between
-//! candidates and the covariate-scale search between trials (each leave-one-out sweep inside
-//! them is a fixed, bounded pass over the reservoir). Without a budget installed [`check`] never
-//! stops a loop (offline calibration runs each loop to its own iteration limit).
+//! hyperparameter search ([`crate::estimators::lattice_gp`]), the daemon's estimator ranking
+//! between candidates and the covariate-scale search between trials (each leave-one-out sweep
+//! inside them is a fixed, bounded pass over the reservoir). Without a budget installed [`check`]
+//! never stops a loop (offline calibration runs each loop to its own iteration limit).
 //!
 //! A stop signal (SIGTERM, SIGINT, SIGHUP to `stu-hil run`) calls [`note_stop_signal`] from the
 //! signal handler: every budget made before it stops at its next check, even while the event

@@ -11,16 +11,15 @@
 //! between its neighbouring centres with linear (bilinear) weights, which keeps the binning
 //! error second order in the grid step instead of first.
 //!
-//! Local-linear (beyond the paper; [`crate::estimators::local_linear`] is the exact version): at a node `q`
-//! fit `e ~ a + b . (x - q)` by least squares with the weights `K(c - q) w` of eq 21 (the
-//! kernel taken at each sample's centre, as the clustered GRNN does). The normal equations
-//! need `M = sum K w [1, v, v v^T]` and `R = sum K w e [1, v]` with `v = x - q = u + d`,
-//! `u = c - q`. Expanding, e.g.
-//! `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x + S2_xy)`, every entry is a
-//! sum over centres of a statistic times `u^k K(u)` (k <= 2), and since the Gaussian
+//! Local-linear (beyond the paper; [`crate::estimators::local_linear`] is the exact version): at a
+//! node `q` fit `e ~ a + b . (x - q)` by least squares with the weights `K(c - q) w` of eq 21 (the
+//! kernel taken at each sample's centre, as the clustered GRNN does). The normal equations need `M
+//! = sum K w [1, v, v v^T]` and `R = sum K w e [1, v]` with `v = x - q = u + d`, `u = c - q`.
+//! Expanding, e.g. `sum K w v_x v_y = sum_c K(u) (S0 u_x u_y + S1_x u_y + S1_y u_x + S2_xy)`, every
+//! entry is a sum over centres of a statistic times `u^k K(u)` (k <= 2), and since the Gaussian
 //! factorises, `u_x^i u_y^j K(u) = (u_x^i k(u_x)) (u_y^j k(u_y))`: each entry is a separable
-//! convolution of the lattice of statistics (`LL_TERMS` in the source lists all 25 terms).
-//! At refresh the 3x3 system is solved at every node (`plane_fit`); an estimate between nodes
+//! convolution of the lattice of statistics (`LL_TERMS` in the source lists all 25 terms). At
+//! refresh the 3x3 system is solved at every node (`plane_fit`); an estimate between nodes
 //! evaluates the four surrounding nodes' planes at the query and blends them with the bilinear
 //! weights times each node's kernel mass, so at a node it is that node's fit exactly.
 //!
@@ -35,8 +34,9 @@
 //!
 //! The lattice GP ([`LiveEstimator::LatticeGp`], beyond the paper): the Gaussian-process
 //! posterior mean at every node from the same statistics (count `S0`, sum `E`, squares `Q`),
-//! solved by conjugate gradients on the Kronecker-structured kernel ([`crate::estimators::lattice_gp`];
-//! the live solve in [`refresh`]); an estimate interpolates the node means bilinearly.
+//! solved by conjugate gradients on the Kronecker-structured kernel
+//! ([`crate::estimators::lattice_gp`]; the live solve in [`refresh`]); an estimate interpolates the
+//! node means bilinearly.
 //!
 //! Covariates listed in `OnlineGrnnConfig::linear_covariates` enter instead as a term linear in
 //! the covariate with a sensitivity affine across the detector ([`linear_covariates`]): the
@@ -44,7 +44,8 @@
 //! outputs with it taken out, and an estimate adds it back.
 //!
 //! A refresh can run off the caller's thread: [`OnlineGrnn::refresh_job`] snapshots what it
-//! reads, [`refresh::RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in place.
+//! reads, [`refresh::RefreshJob::run`] builds the lattices, [`OnlineGrnn::install`] puts them in
+//! place.
 //!
 //! [`OnlineGrnn::uncertainty`] gives the effective sample count and a standard error at any
 //! point (contract 3), and [`OnlineGrnn::set_shrink_n_eff`] shrinks the correction where the
@@ -76,9 +77,10 @@ use refresh_status::{RefreshCounters, RefreshLimit};
 
 /// The default fixed shrinkage scale in effective samples (`model.shrink_n_eff`; see
 /// [`OnlineGrnn::set_shrink_n_eff`]): off. Once the local-linear plane is guarded where the
-/// data do not span it ([`crate::estimators::local_linear`]), a fixed scale toward zero cost 6-62% on three
-/// of four nearly-empty-corner runs of `tests/shrink.rs` (0.93x on the fourth). The daemon's
-/// default with a prior map is the empirical-Bayes scale of [`OnlineGrnn::set_shrink_auto`].
+/// data do not span it ([`crate::estimators::local_linear`]), a fixed scale toward zero cost 6-62%
+/// on three of four nearly-empty-corner runs of `tests/shrink.rs` (0.93x on the fourth). The
+/// daemon's default with a prior map is the empirical-Bayes scale of
+/// [`OnlineGrnn::set_shrink_auto`].
 pub const DEFAULT_SHRINK_N_EFF: f64 = 0.0;
 
 /// Nodes holding at least this many samples (weight) estimate the noise and the signal of the
@@ -544,9 +546,10 @@ fn convolve<const I: usize, const O: usize>(
 /// least-squares plane `e ~ a + b . v` over the samples in reach, whose normal equations are
 /// `[[M00, M0x, M0y], [M0x, Mxx, Mxy], [M0y, Mxy, Myy]] [a, b] = [R0, Rx, Ry]` per output axis
 /// (eq 21's weights; offsets in units of sigma, with the ridge and the leverage guard of
-/// [`crate::estimators::local_linear`]), solved by the cofactor inverse. Returns `[a1, b1x, b1y, a2, b2x, b2y]` (slopes
-/// per px). Where the plane is not determined (determinant below `1e-12 M00^3`: fewer than three
-/// well-spread centres in reach) the slopes are 0 and `a = R0 / M00`, the GRNN's value.
+/// [`crate::estimators::local_linear`]), solved by the cofactor inverse. Returns `[a1, b1x, b1y,
+/// a2, b2x, b2y]` (slopes per px). Where the plane is not determined (determinant below `1e-12
+/// M00^3`: fewer than three well-spread centres in reach) the slopes are 0 and `a = R0 / M00`, the
+/// GRNN's value.
 fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
     let s = 1.0 / sigma;
     let (m00, m01, m02) = (m[0], m[1] * s, m[2] * s);
@@ -574,7 +577,8 @@ fn plane_fit(m: &[f64; 12], sigma: f64) -> [f64; 6] {
                 out[3 * a..3 * a + 3].copy_from_slice(&fit);
             }
         }
-        // The guards of [`crate::estimators::local_linear`]: an extrapolated intercept leans on the GRNN.
+        // The guards of [`crate::estimators::local_linear`]: an extrapolated intercept leans on the
+        // GRNN.
         let t = crate::estimators::local_linear::plane_trust(m00 * c00 / det);
         for a in 0..2 {
             out[3 * a] = t * out[3 * a] + (1.0 - t) * m[6 + 3 * a] / m00;
@@ -871,9 +875,9 @@ impl OnlineGrnn {
     }
 
     /// Hyperparameters the lattice GP uses from now on (`None`: the model chooses its own with
-    /// [`crate::estimators::lattice_gp::fit_hyper`] on its node statistics). Takes effect at the next GP
-    /// solve; hyperparameters that are not positive and finite are refused (`None` kept). The
-    /// daemon sets them from `model.gp_length_px`, `model.gp_signal_var_px2` and
+    /// [`crate::estimators::lattice_gp::fit_hyper`] on its node statistics). Takes effect at the
+    /// next GP solve; hyperparameters that are not positive and finite are refused (`None` kept).
+    /// The daemon sets them from `model.gp_length_px`, `model.gp_signal_var_px2` and
     /// `model.gp_noise_var_px2`: known from a ground run, they let the GP serve from the first
     /// refresh and spare the live model its refits.
     pub fn set_gp_hyper(&mut self, hyper: Option<LatticeGpHyper>) {

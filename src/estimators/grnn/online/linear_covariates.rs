@@ -5,20 +5,21 @@
 //! `B_k(x) = t_k + J_k (x - x_0) / h` (`x_0` the detector centre, `h` half its width).
 //!
 //! Why: eq 22 lets a covariate into the GRNN's kernel distance, which the bounded model
-//! realises as coarse covariate bins ([`crate::estimators::grnn::online::CovariateAxis`]). Each bin then estimates the
-//! map from its own share of the samples, and a Nadaraya-Watson mean along the covariate is
-//! biased wherever the data stop (at the extremes of an orbit's temperature swing, where a
-//! sinusoid spends most of its time). The thermal terms of a star tracker (a focal-plane
-//! shift, a plate-scale change, a roll) are linear in temperature and affine across the
-//! field, so a linear term pools every sample into `3 x 2` numbers per covariate while `m`
-//! keeps the full resolution of the lattice.
+//! realises as coarse covariate bins ([`crate::estimators::grnn::online::CovariateAxis`]). Each bin
+//! then estimates the map from its own share of the samples, and a Nadaraya-Watson mean along the
+//! covariate is biased wherever the data stop (at the extremes of an orbit's temperature swing,
+//! where a sinusoid spends most of its time). The thermal terms of a star tracker (a focal-plane
+//! shift, a plate-scale change, a roll) are linear in temperature and affine across the field, so a
+//! linear term pools every sample into `3 x 2` numbers per covariate while `m` keeps the full
+//! resolution of the lattice.
 //!
-//! State: beside each node's [`crate::estimators::grnn::online::node_stats::NodeStats`] a [`CovariateMoments`] of the samples that
-//! carry covariates (`M0 = sum w`, `S1m = sum w d`, `Em = sum w e`, `C = sum w c`,
-//! `CC = sum w c c^T`, `EC = sum w e c^T`, `CD = sum w c d^T`; `w` the splat weight, `d` the
-//! offset from the node, as in [`crate::estimators::grnn::online::node_stats::NodeStats`]). A prior sample (or one learned by a
-//! checkpoint written before this term existed) has none and counts as taken at `c_ref`:
-//! it informs `m` and not the slopes. Moments add exactly, so models merge.
+//! State: beside each node's [`crate::estimators::grnn::online::node_stats::NodeStats`] a
+//! [`CovariateMoments`] of the samples that carry covariates (`M0 = sum w`, `S1m = sum w d`, `Em =
+//! sum w e`, `C = sum w c`, `CC = sum w c c^T`, `EC = sum w e c^T`, `CD = sum w c d^T`; `w` the
+//! splat weight, `d` the offset from the node, as in
+//! [`crate::estimators::grnn::online::node_stats::NodeStats`]). A prior sample (or one learned by a
+//! checkpoint written before this term existed) has none and counts as taken at `c_ref`: it informs
+//! `m` and not the slopes. Moments add exactly, so models merge.
 //!
 //! Fit (every refresh, [`fit`]): `c_ref` is the mean covariate of the samples with moments;
 //! then backfitting of the additive model (Hastie and Tibshirani 1990, ch. 4): `m` is the GRNN

@@ -22,11 +22,12 @@
 //! refresh). CG starts from the previous
 //! solution's representer weights (warm start). In the rigid-free gauge (section 3.2 of the
 //! paper) the rigid motion of the node means, fitted with equal weight over the nodes with data
-//! in reach, is subtracted from them, as [`crate::estimators::grnn::gauge`] does for the GRNN lattice.
+//! in reach, is subtracted from them, as [`crate::estimators::grnn::gauge`] does for the GRNN
+//! lattice.
 //!
 //! Every refresh runs under the model's [`RefreshLimit`] (a cancellation flag and a time
-//! budget, [`crate::support::budget`]): the lattice GP's solves and hyperparameter fit check it at every
-//! iteration, and a stopped GP part is reported ([`Lattices::stopped`], counted in
+//! budget, [`crate::support::budget`]): the lattice GP's solves and hyperparameter fit check it at
+//! every iteration, and a stopped GP part is reported ([`Lattices::stopped`], counted in
 //! [`RefreshCounters::gp_stopped`]), never taken for a solution.
 //!
 //! A solve that fails or does not converge is counted and logged ([`RefreshCounters`]); the
@@ -124,7 +125,8 @@ pub struct RefreshJob {
     limit: RefreshLimit,
 }
 
-/// What the linear covariate term's fit reads ([`crate::estimators::grnn::online::linear_covariates`]).
+/// What the linear covariate term's fit reads
+/// ([`crate::estimators::grnn::online::linear_covariates`]).
 #[derive(Debug, Clone, PartialEq)]
 struct LinearInputs {
     active: [bool; 3],
@@ -207,7 +209,8 @@ impl RefreshJob {
     }
 
     /// With linear covariates: fit their term, then build the position map's lattices from
-    /// the statistics with the term taken out ([`crate::estimators::grnn::online::linear_covariates`]).
+    /// the statistics with the term taken out
+    /// ([`crate::estimators::grnn::online::linear_covariates`]).
     fn build(&self) -> Lattices {
         let Some(linear) = &self.linear else {
             return self.build_position_map();

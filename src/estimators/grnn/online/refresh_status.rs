@@ -26,7 +26,8 @@ impl Default for RefreshLimit {
 pub struct RefreshCounters {
     /// Refreshes installed.
     pub installed: u64,
-    /// Results discarded as stale ([`StaleRefresh`](crate::estimators::grnn::online::refresh::StaleRefresh)).
+    /// Results discarded as stale
+    /// ([`StaleRefresh`](crate::estimators::grnn::online::refresh::StaleRefresh)).
     pub discarded: u64,
     /// Results installed although built for an earlier sigma (a refresh at the current one
     /// was then still requested).
