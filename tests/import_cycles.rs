@@ -1,14 +1,16 @@
 //! Zero import cycles between source files, held by a test.
 //!
-//! The test reads every `.rs` file under `src/` and `protocols/src/`, finds each crate's module
-//! tree from its root (`src/lib.rs`, `src/main.rs`, `protocols/src/lib.rs`) through the `mod x;`
-//! declarations, and maps every path that names an item of the same crate (`crate::a::b::C`,
-//! `super::C`, `self::a::C`, a child module `a::C`, a name brought in by `use`, and every leaf of
-//! a `use` group) to the file module that defines it: the longest prefix of the path that is a
-//! file, followed through that file's `use` bindings when the rest names a re-export. That gives
-//! one edge per (file, file) pair; a `mod x;` declaration is not an edge, a `pub use x::Y` is.
-//! Comments (and so intra-doc links) and string literals are not read. The test fails naming
-//! every cycle, one per strongly connected component.
+//! The test reads every `.rs` file under `src/`, `protocols/src/` and `sim/`, finds each crate's
+//! module tree from its root (`src/lib.rs`, `src/main.rs`, `sim/main.rs`, `protocols/src/lib.rs`)
+//! through the `mod x;` declarations, and maps every path that names an item of the same crate
+//! (`crate::a::b::C`, `super::C`, `self::a::C`, a child module `a::C`, a name brought in by `use`,
+//! and every leaf of a `use` group) to the file module that defines it: the longest prefix of the
+//! path that is a file, followed through that file's `use` bindings when the rest names a
+//! re-export. That gives one edge per (file, file) pair; a `mod x;` declaration is not an edge, a
+//! `pub use x::Y` is, so a child importing from its parent whose file imports from the child is a
+//! cycle. Comments (and so intra-doc links), string literals and `#[cfg(test)]` items (unit tests
+//! may import across the layers they test) are not read. The test fails naming every cycle, one
+//! per strongly connected component, with all the files of each.
 
 // Test code: unwrap and expect allowed.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
@@ -494,7 +496,12 @@ fn defining_file(krate: &Crate, abs: &[String], hops: usize) -> Option<Vec<Strin
 /// File -> files it imports from, within each crate (file paths relative to `root`).
 fn file_graph(root: &Path) -> BTreeMap<String, BTreeSet<String>> {
     let mut graph = BTreeMap::new();
-    for crate_root in ["src/lib.rs", "src/main.rs", "protocols/src/lib.rs"] {
+    for crate_root in [
+        "src/lib.rs",
+        "src/main.rs",
+        "sim/main.rs",
+        "protocols/src/lib.rs",
+    ] {
         let krate = load_crate(&root.join(crate_root));
         let name = |m: &Vec<String>| {
             krate.files[m]
@@ -650,10 +657,11 @@ fn every_rs_file(dir: &Path, out: &mut Vec<PathBuf>) {
 fn no_import_cycles_between_files() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let graph = file_graph(root);
-    // Every file under src/ and protocols/src/ is in a crate's module tree (so none is skipped).
+    // Every file under src/, protocols/src/ and sim/ is in a crate's module tree (none skipped).
     let mut files = Vec::new();
     every_rs_file(&root.join("src"), &mut files);
     every_rs_file(&root.join("protocols/src"), &mut files);
+    every_rs_file(&root.join("sim"), &mut files);
     for file in files {
         let rel = file.strip_prefix(root).unwrap().display().to_string();
         assert!(
@@ -725,6 +733,7 @@ fn file_graph_maps_references_to_defining_files() {
     );
     write("src/b/c.rs", "pub struct C(crate::b::B);\n");
     write("src/main.rs", "fn main() {}\n");
+    write("sim/main.rs", "fn main() {}\n");
     write("protocols/src/lib.rs", "pub mod x;\npub mod y;\n");
     write("protocols/src/x.rs", "pub struct X(crate::y::Y);\n");
     write(
