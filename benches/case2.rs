@@ -1,27 +1,35 @@
-//! The cost of the Case 2 learning sources (docs/benchmarks.md): learning from one 15-star exposure
-//! with `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
+//! The cost of the Case 2 learning sources (docs/benchmarks.md): learning from one 15-star exposure with
+//! `self` (its own solution as the reference) and with `bootstrap` (the N0 two-axis update and
 //! roll fit of paper section 3.2 first), on the same corrected exposures; and the bootstrap's
-//! reference alone; and the references `self` learns against (`stu_hil::loo_reference`: each star
-//! without itself and its neighbours) alone. The difference of the first two is what the bootstrap
-//! adds per exposure.
+//! reference alone; and the references `self` learns against (`stu_hil::pipeline::loo_reference`:
+//! each
+//! star without itself and its neighbours) alone. The difference of the first two is what the
+//! bootstrap adds per exposure.
 //!
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
+
+// Measurement code, not the product: unwrap and expect allowed.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::sync::Arc;
-use stu_hil::attitude::Gate;
-use stu_hil::bench::fifteen_star_exposures;
-use stu_hil::bootstrap::{Bootstrap, BootstrapSettings};
-use stu_hil::catalog::Catalog;
-use stu_hil::detector::Detector;
-use stu_hil::geometry::unproject;
-use stu_hil::grnn::gauge::Gauge;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::loo_reference::{leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX};
-use stu_hil::pipeline::{
-    CorrectedExposure, LearningSource, NoiseModel, Pipeline, PipelineSettings,
+use stu_hil::estimators::grnn::gauge::Gauge;
+use stu_hil::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::measurement::attitude::Gate;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::unproject;
+use stu_hil::pipeline::bootstrap::{Bootstrap, BootstrapSettings};
+use stu_hil::pipeline::corrected_exposure::CorrectedExposure;
+use stu_hil::pipeline::loo_reference::{
+    leave_out_predictions, SolvedStar, DEFAULT_SELF_EXCLUSION_PX,
 };
+use stu_hil::pipeline::LearningSource;
+use stu_hil::pipeline::NoiseModel;
+use stu_hil::pipeline::Pipeline;
+use stu_hil::pipeline::PipelineSettings;
+use stu_hil::studies::bench::fifteen_star_exposures;
 
 fn pipeline(catalog: &Arc<Catalog>, source: LearningSource) -> Pipeline {
     let detector = Detector::default();

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Golden vectors for the exact GP estimator (src/grnn/gp.rs), from scikit-learn.
+"""Golden vectors for the exact GP estimator (src/estimators/gp.rs), from scikit-learn.
 
 Draws a few hundred samples of a smooth 0.1 px-class distortion with 0.02 px noise on a
 512 px detector, then with scikit-learn's GaussianProcessRegressor (kernel

@@ -3,7 +3,7 @@
 the same grids: the reference of docs/estimators.md, "Against scikit-learn".
 
 Per shape and output axis: GaussianProcessRegressor with ConstantKernel * RBF + WhiteKernel on
-the centred outputs (the model of src/grnn/gp.rs), hyperparameters by maximising the marginal
+the centred outputs (the model of src/estimators/gp.rs), hyperparameters by maximising the marginal
 likelihood (sklearn's L-BFGS-B, from s = 1e-3 px^2, l = 100 px, w = 1e-3 px^2, no restarts),
 fitted on all 4 500 samples. Prints CSV: shape, worst and RMS of the residual
 `truth - prediction` on the 101 x 101 grid inset 6 px and edge to edge, fitted hyperparameters

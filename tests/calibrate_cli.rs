@@ -1,14 +1,19 @@
 //! `stu-hil calibrate` end to end, as a user runs it: samples CSV in, corrected queries and a
 //! distortion grid out, scored against the truth field that made the samples.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod calibrate_support;
 
 use calibrate_support::{read_column, score_predictions, stu_hil, write_truth_query};
 use std::path::PathBuf;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::gp::{GpHyper, GpOptions};
-use stu_hil::scoring::ScoreGrid;
+use stu_hil::estimators::gp::{GpHyper, GpOptions};
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::scoring::ScoreGrid;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stu-hil-calibrate-{}-{name}", std::process::id()));
@@ -395,10 +400,10 @@ fn auto_estimator_meets_the_accuracy_bars_on_two_shapes_at_given_hyperparameters
 /// Fit every candidate on each shape (with the GP searches when `search`, else at the given
 /// hyperparameters) and hold what `auto` picks to the bars above.
 fn auto_estimator_on_shapes(search: bool, shapes: &[ShapeHyper]) {
-    use stu_hil::estimator_select::fit_candidates_with;
-    use stu_hil::grnn::exact::ExactGrnn;
-    use stu_hil::grnn::InputScale;
-    use stu_hil::scoring::{residual_field, summarize};
+    use stu_hil::estimators::grnn::exact::ExactGrnn;
+    use stu_hil::estimators::interface::InputScale;
+    use stu_hil::estimators::select::fit_candidates_with;
+    use stu_hil::studies::scoring::{residual_field, summarize};
 
     let detector = Detector::default();
     let p = Covariates::default();
@@ -412,7 +417,7 @@ fn auto_estimator_on_shapes(search: bool, shapes: &[ShapeHyper]) {
             .status()
             .unwrap();
         assert!(status.success());
-        let samples = stu_hil::calibrate::read_samples(&path, &detector)
+        let samples = stu_hil::offline::samples::read_samples(&path, &detector)
             .unwrap()
             .samples;
         let field = ShapeField::new(Shape::parse(shape).unwrap(), &detector, 0.1);

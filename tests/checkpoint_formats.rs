@@ -1,22 +1,29 @@
-//! Checkpoint formats written by older builds keep loading (src/checkpoint.rs module docs):
-//! format 1 is migrated to node statistics exactly as the module docs say, and
+//! Checkpoint formats written by older builds keep loading (src/estimators/checkpoint.rs module
+//! docs): format 1 is migrated to node statistics exactly as the module docs say, and
 //! the format-2 fixture (written by the build that defined format 2) reads back to the
 //! statistics of the samples it was made from, sections included; a configuration that adds a
 //! linear covariate (the `LINC` section) loads it too.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use std::path::Path;
-use stu_hil::checkpoint::{self, Section};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::Covariates;
-use stu_hil::grnn::online::{LiveEstimator, NodeStats, OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::{ErrorEstimator, Sample};
+use stu_hil::estimators::checkpoint::{self, Section};
+use stu_hil::estimators::grnn::online::node_stats::NodeStats;
+use stu_hil::estimators::grnn::online::LiveEstimator;
+use stu_hil::estimators::grnn::online::OnlineGrnn;
+use stu_hil::estimators::grnn::online::OnlineGrnnConfig;
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
 
 fn fixtures() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
 /// Reads the `[A1, A2, B]` accumulators of a format-1 file straight from its bytes (the layout
-/// in the module docs of src/checkpoint.rs), independently of the build's own parser.
+/// in the module docs of src/estimators/checkpoint.rs), independently of the build's own parser.
 fn v1_accumulators(bytes: &[u8]) -> Vec<[f64; 3]> {
     assert_eq!(&bytes[..8], b"STUHILCK");
     assert_eq!(u32::from_le_bytes(bytes[8..12].try_into().unwrap()), 1);

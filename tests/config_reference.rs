@@ -12,6 +12,9 @@
 //! - Every page of `docs/` that a source file, test, benchmark or spec cites exists, and a
 //!   section quoted after it (`docs/design.md "Data flow"`) is a heading of that page.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use serde::de::{
     self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,
 };

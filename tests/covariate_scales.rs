@@ -1,17 +1,26 @@
-//! Covariate scales `auto` (`src/covariate_scales.rs`) on a thermal run: the
+//! Covariate scales `auto` (`src/estimators/covariate_scales.rs`) on a thermal run: the
 //! emulator's thermal model (stu-sim: focal-plane shift with CCD temperature, plate scale with
 //! optics temperature, both on an orbital cycle with the optics lagging) simulated in-process
 //! with star colours that do not matter, learned by `calibrate` once with the hand-set scales
 //! (the documented defaults, 50 px/mag, 10 px/C, 10 px/C) and once with `auto`, both scored
 //! against the truth field at query points over the detector and the orbit.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use std::path::Path;
-use stu_hil::calibrate::{self, CalibrateOptions, EstimatorKind, SigmaChoice};
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::gp::GpOptions;
-use stu_hil::grnn::InputScale;
-use stu_hil::rng::SimRng;
+use stu_hil::estimators::gp::GpOptions;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::offline::calibrate;
+use stu_hil::offline::calibrate_options::CalibrateOptions;
+use stu_hil::offline::calibrate_options::EstimatorKind;
+use stu_hil::offline::calibrate_options::SigmaChoice;
+use stu_hil::support::rng::SimRng;
 
 /// stu-sim's thermal terms at its default coefficients (`--ccd-shift-px-per-c 0.004,-0.003`,
 /// `--plate-scale-ppm-per-c 10`) over larger swings than its defaults (10 deg C on both), on top
@@ -152,7 +161,10 @@ fn auto_scales_match_or_beat_the_hand_set_scales_on_a_thermal_run() {
         "hand-set 50 px/mag, 10 px/C, 10 px/C: sigma {:.2} px, RMS vs truth {fixed_rms:.5} px",
         fixed.sigma_px
     );
-    eprintln!("{}", stu_hil::covariate_scales::describe(&chosen));
+    eprintln!(
+        "{}",
+        stu_hil::estimators::covariate_scales::describe(&chosen)
+    );
     eprintln!(
         "auto: sigma {:.2} px, RMS vs truth {auto_rms:.5} px",
         auto.sigma_px

@@ -9,6 +9,9 @@
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod daemon_support;
 mod sim_support;
 
@@ -21,7 +24,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::measurement::geometry::quat_from_wxyz;
 use stu_protocols::ccsds::{
     decode_packet, encode_packet, HousekeepingPacket, LearningMode, Packet,
 };

@@ -5,6 +5,9 @@
 //! over ptys, calibrate refusing to overwrite its input, log colour, the demo passing stu-sim's
 //! error through, and the defaults the docs, `--help` and the code state.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod daemon_support;
 mod sim_support;
 
@@ -742,9 +745,12 @@ fn repo_file(name: &str) -> String {
 #[test]
 fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
     // Baud: one default everywhere (ICD-UART section 1).
-    let code = stu_hil::config::InputFile::default().baud;
+    let code = stu_hil::config::input::InputFile::default().baud;
     assert_eq!(code, 115_200);
-    assert_eq!(stu_hil::config::OutputFile::default().inline_baud, code);
+    assert_eq!(
+        stu_hil::config::output::OutputFile::default().inline_baud,
+        code
+    );
     let icd = repo_file("protocols/icd-uart.md");
     let physical = icd.split("## 2.").next().unwrap();
     assert!(
@@ -764,7 +770,9 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
         "{sim_help}"
     );
     // The default checkpoint path: code, --help and docs/running.md.
-    let default_ckpt = stu_hil::config::CheckpointFile::default().path.unwrap();
+    let default_ckpt = stu_hil::config::checkpoint::CheckpointFile::default()
+        .path
+        .unwrap();
     let name = default_ckpt.display().to_string();
     assert!(
         run_help.contains(&format!("[default: {name}")),
@@ -772,7 +780,7 @@ fn docs_help_and_code_agree_on_baud_checkpoint_path_and_sigma_range() {
     );
     assert!(repo_file("docs/running.md").contains(&format!("`{name}`")));
     // The calibrate --sigma auto range: what the search tries, --help and docs/calibrate.md.
-    let grid = stu_hil::grnn::sigma::cv_grid(4.0, 200.0);
+    let grid = stu_hil::estimators::grnn::sigma::cv_grid(4.0, 200.0);
     let (top, bottom) = (grid[0], *grid.last().unwrap());
     let phrase = format!(
         "{} values from {top:.0} px down to {bottom:.1} px",

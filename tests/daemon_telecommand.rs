@@ -6,6 +6,9 @@
 //! sigma on the metrics endpoint. A source off the allowlist gets no acknowledgement; a burst
 //! above `telecommand.max_per_s` is rejected `rate_limited`; signals keep working.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod daemon_support;
 mod sim_support;
 
@@ -161,7 +164,7 @@ fn latencies(log: &Path) -> Vec<(u64, u64)> {
 
 fn samples_in(checkpoint: &Path) -> u64 {
     let bytes = std::fs::read(checkpoint).unwrap();
-    stu_hil::checkpoint::decode(checkpoint, &bytes)
+    stu_hil::estimators::checkpoint::decode(checkpoint, &bytes)
         .unwrap()
         .samples_learned()
 }

@@ -1,4 +1,4 @@
-//! `stu-hil demo`'s before/after table (README "What the demo does"), run with 300 exposures:
+//! `stu-hil demo`'s before/after table (README, "What the demo does"), run with 300 exposures:
 //! the corrected column beats the uncorrected one by stated margins, and the table's
 //! distortion figures agree with a re-scoring of the demo's own logs against the emulator's
 //! truth CSV by the test support (an independent join of `corrected.csv` and `truth.csv`).
@@ -7,6 +7,9 @@
 //! less: 30% and 16% measured on the attitude): distortion left cut at least 3x; centroid RMS
 //! and cross-boresight attitude at least 8% lower; worst centroid lower; roll, which the
 //! README says falls by a fifth, at least 8% lower.
+
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 mod daemon_support;
 mod sim_support;

@@ -4,6 +4,9 @@
 //! fails under CI); `examples/grafana-dashboard.json` queries only metrics the endpoint serves,
 //! and the metrics table of docs/running.md documents every one of them.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod skip_support;
 
 use std::collections::BTreeSet;

@@ -14,6 +14,9 @@
 //! at a time, about 10 minutes) is the full tier:
 //! `cargo test --release --test fault_matrix -- --ignored`.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod daemon_support;
 mod sim_support;
 

@@ -4,11 +4,14 @@
 //! including cos(dec), and quantisation (the binary value is rounded, the raw integer is
 //! range-checked).
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use nalgebra::Vector3;
 use serde_json::Value;
-use stu_hil::catalog::CatalogStar;
-use stu_hil::detector::Detector;
-use stu_hil::geometry::project;
+use stu_hil::measurement::catalog::CatalogStar;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::geometry::project;
 use stu_protocols::{EncodeError, Exposure, Star};
 
 fn vectors() -> Value {

@@ -2,12 +2,15 @@
 //! scored against the truth field that made the samples (as tests/calibrate_cli.rs scores:
 //! 101 x 101 grid inset 6 px, `r = F(x) - E[Y | x + F(x)]`).
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod calibrate_support;
 
 use calibrate_support::{score_predictions, stu_hil, write_truth_query};
 use std::path::PathBuf;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Shape, ShapeField};
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::{Shape, ShapeField};
 
 /// n = 4 500, 0.02 px noise, the paper shape: the lattice GP with its hyperparameters from the
 /// lattice likelihood meets the offline estimators' RMS bar (0.0022 px) and a worst case of

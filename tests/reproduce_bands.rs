@@ -3,12 +3,17 @@
 //! the paper's claims about them (smoothing bias that more data does not remove, the smaller
 //! sigma better, the leave-one-out sigma better than the paper's best).
 
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::InputScale;
-use stu_hil::reproduce::{self, names, ReproduceConfig};
-use stu_hil::scoring::{score, ScoreGrid};
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::studies::reproduce::{self, names, ReproduceConfig};
+use stu_hil::studies::scoring::{score, ScoreGrid};
 
 #[test]
 fn reproduction_matches_eq_14_and_the_papers_claims() {
@@ -99,7 +104,7 @@ fn reproduction_matches_eq_14_and_the_papers_claims() {
 /// point's true position `x` the tracker measures `x' = x + F(x)`, and what is left is
 /// `F(x) - Y_hat(x')`. The samples are the reproduction's own (its generator, same seed).
 fn brute_force_worst(config: &ReproduceConfig, seed: u64, sigma_rad: f64) -> f64 {
-    use stu_hil::distortion::DistortionField;
+    use stu_hil::measurement::distortion::DistortionField;
     let detector = config.detector;
     let field = ShapeField::new(config.shape.clone(), &detector, config.amplitude_px);
     let n = config.exposures * config.stars_per_exposure;

@@ -2,6 +2,9 @@
 //! whether a vcan interface can be opened and prints why it skips when it cannot; where one
 //! exists, the frames read back from the bus reassemble into exposures that agree with the truth.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod sim_support;
 mod skip_support;
 

@@ -1,6 +1,9 @@
 //! stu-sim's command line: `--help` documents every option, bad values are refused with a
 //! message naming the option, and the default `stu-sim --uart pty` runs as a 10 Hz tracker.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod sim_support;
 
 use std::process::Command;

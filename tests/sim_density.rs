@@ -2,13 +2,16 @@
 //! (square 8x8 deg field, V <= 6.5: mean 13.7 over random boresights), the scene against a
 //! brute-force scan of the whole catalogue at the truth attitude, and the paper's mode.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod sim_support;
 
 use std::time::Duration;
 
 use sim_support::*;
-use stu_hil::catalog::Catalog;
-use stu_hil::geometry::quat_from_wxyz;
+use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::geometry::quat_from_wxyz;
 
 /// Catalogue epoch of the positions, Julian year (/work/shared/data/README.md).
 const CATALOG_EPOCH: f64 = 1991.25;

@@ -3,6 +3,9 @@
 //! is open, and the frames decode with the protocol crate's slcan/CAN decoder and agree with
 //! the truth CSV.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod sim_support;
 
 use std::io::Write;

@@ -1,21 +1,30 @@
-//! The uncertainty of a learned map (`src/uncertainty.rs`) against independent
+//! The uncertainty of a learned map (`src/estimators/uncertainty.rs`) against independent
 //! oracles: `n_eff` and the standard errors against a brute-force computation written out here
 //! from the definitions (eq 20-21 weights, the weighted plane solved by nalgebra, the GP
 //! posterior variance from nalgebra's own Cholesky), and the standard errors' calibration on
 //! simulated samples with known (heteroscedastic) noise: the fraction of nodes whose estimate is
 //! within 2 se of the truth is near 95% where the bias is small.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use std::ops::AddAssign;
-use stu_hil::detector::Detector;
-use stu_hil::distortion::{Covariates, DistortionField, Shape, ShapeField};
-use stu_hil::grnn::exact::ExactGrnn;
-use stu_hil::grnn::gp::{GaussianProcess, GpHyper, GpOptions};
-use stu_hil::grnn::local_linear::LocalLinearGrnn;
-use stu_hil::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
-use stu_hil::grnn::{ErrorEstimator, InputScale, Sample, Uncertainty};
-use stu_hil::rng::SimRng;
-use stu_hil::uncertainty;
+use stu_hil::estimators::gp::{GaussianProcess, GpHyper, GpOptions};
+use stu_hil::estimators::grnn::exact::ExactGrnn;
+use stu_hil::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
+use stu_hil::estimators::interface::ErrorEstimator;
+use stu_hil::estimators::interface::InputScale;
+use stu_hil::estimators::interface::Sample;
+use stu_hil::estimators::local_linear::LocalLinearGrnn;
+use stu_hil::estimators::uncertainty;
+use stu_hil::measurement::covariates::Covariates;
+use stu_hil::measurement::detector::Detector;
+use stu_hil::measurement::distortion::DistortionField;
+use stu_hil::measurement::distortion::Shape;
+use stu_hil::measurement::distortion::ShapeField;
+use stu_hil::measurement::distortion::Uncertainty;
+use stu_hil::support::rng::SimRng;
 
 const P: Covariates = Covariates {
     b_v: 0.0,
@@ -85,7 +94,7 @@ fn weights(
     for (s, wi) in samples.iter().zip(&w) {
         m += *wi * u(s) * u(s).transpose();
     }
-    // The estimator's guards (src/grnn/local_linear.rs module doc), written out: the ridge
+    // The estimator's guards (src/estimators/local_linear.rs module doc), written out: the ridge
     // 0.01^2 M00 C^-1 on the slopes (C the weighted covariance of the offsets), and the blend
     // toward the weighted mean with weight 8 / h where the leverage h = M00 (M^-1)_00 exceeds 8.
     let m00 = m[(0, 0)];
@@ -476,7 +485,7 @@ fn exported_grids_carry_uncertainty_and_are_read_everywhere() {
         let mid = n[32 * 65 + 32];
         assert!((10.0..60.0).contains(&mid), "{estimator}: n_eff {mid}");
         assert!(se.iter().all(|s| *s > 0.0 && *s < 0.05), "{estimator}");
-        let read = stu_hil::distortion::DistortionGrid::read_csv(&grid).unwrap();
+        let read = stu_hil::measurement::distortion::DistortionGrid::read_csv(&grid).unwrap();
         assert_eq!(read.uncertainty().unwrap().len(), 65 * 65);
     }
     let truth = dir.join("truth.csv");

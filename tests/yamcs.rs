@@ -15,6 +15,9 @@
 //! Where `java`, the bundle or yamcs-client is missing the test prints why and passes, except
 //! under `CI=true` (`.ci/run` installs them), where it fails.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod daemon_support;
 mod sim_support;
 mod skip_support;

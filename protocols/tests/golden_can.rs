@@ -1,5 +1,8 @@
 //! Golden vectors of ICD-CAN frames and reassembly (`protocols/vectors/can.json`).
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod common;
 
 use common::{expected_events, hex, load, u};

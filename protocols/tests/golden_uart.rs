@@ -2,6 +2,9 @@
 //! generator): the decoder must produce exactly the listed events, whatever the chunking, and
 //! the encoder must reproduce every single-frame vector byte for byte.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 mod common;
 
 use common::{expected_events, hex, load};

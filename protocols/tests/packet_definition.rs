@@ -4,6 +4,9 @@
 //! assembled from the definition's offsets decodes to those values. A field moved, resized or
 //! added in one and not the other fails here.
 
+// Test code: unwrap and expect allowed.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
 use serde_json::Value;
 use std::collections::BTreeMap;
 use stu_protocols::ccsds::{

@@ -9,10 +9,11 @@
 
 use super::metrics::Metrics;
 use super::reference::ReferenceCheck;
-use crate::attitude::Reason;
-use crate::config::SerialSettings;
-use crate::geometry::quat_to_wxyz;
-use crate::pipeline::{CorrectedExposure, LearningSource};
+use crate::config::settings::SerialSettings;
+use crate::measurement::attitude::Reason;
+use crate::measurement::geometry::quat_to_wxyz;
+use crate::pipeline::corrected_exposure::CorrectedExposure;
+use crate::pipeline::LearningSource;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::net::{IpAddr, SocketAddr};
@@ -769,9 +770,9 @@ impl CorrectedLog {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::attitude::{solve_wahba, Observation};
-    use crate::distortion::Covariates;
-    use crate::pipeline::CorrectedStar;
+    use crate::measurement::attitude::{solve_wahba, Observation};
+    use crate::measurement::covariates::Covariates;
+    use crate::pipeline::corrected_exposure::CorrectedStar;
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn exposure(reason: Reason, solved: bool) -> CorrectedExposure {
@@ -851,12 +852,15 @@ mod tests {
         let valid = attitude_v2_packet(&exposure(Reason::Valid, true), &STATE);
         assert!(valid.valid() && attitude_packet(&valid).valid);
         let identity = UnitQuaternion::<f64>::identity();
-        assert!(crate::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity) < 1e-9);
+        assert!(
+            crate::measurement::geometry::quat_from_wxyz(valid.q_stu_icrs).angle_to(&identity)
+                < 1e-9
+        );
     }
 
     #[test]
     fn housekeeping_sums_the_counts_and_zeroes_an_inactive_reference_check() {
-        let settings = crate::config::ReferenceCheckSettings {
+        let settings = crate::config::learning::ReferenceCheckSettings {
             allow: Vec::new(),
             sigma_arcsec: 1.0,
             max_rigid_arcsec: 60.0,

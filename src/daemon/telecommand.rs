@@ -16,10 +16,19 @@ mod writes;
 pub(super) use receiver::Received;
 pub(super) use writes::{WriteEvent, Writes};
 
-use super::{DaemonError, SigmaTuner};
-use crate::checkpoint;
-use crate::config::{check_sigma_px, Settings, SigmaMode, TelecommandSettings, SIGMA_RANGE_PX};
-use crate::grnn::online::OnlineGrnn;
+use crate::config::model::check_sigma_px;
+
+use crate::config::settings::Settings;
+
+use crate::config::settings::SigmaMode;
+
+use crate::config::telecommand::TelecommandSettings;
+
+use crate::config::model::SIGMA_RANGE_PX;
+use crate::daemon::error::DaemonError;
+use crate::daemon::sigma_tuner::SigmaTuner;
+use crate::estimators::checkpoint;
+use crate::estimators::grnn::online::OnlineGrnn;
 use crate::pipeline::Pipeline;
 use std::collections::BTreeMap;
 use std::net::{Ipv4Addr, SocketAddr};
@@ -221,8 +230,11 @@ impl Telecommands {
     pub(super) async fn on_write(&mut self, event: WriteEvent, target: &mut Target<'_>) {
         let done = match event {
             WriteEvent::Start => {
-                let sections =
-                    super::sections_to_save(target.pipeline, target.tuner, target.kept_sections);
+                let sections = crate::daemon::model::sections_to_save(
+                    target.pipeline,
+                    target.tuner,
+                    target.kept_sections,
+                );
                 let mode = target.tuner.mode;
                 let model = target.pipeline.model_mut();
                 match target.writes.start(model, sections, target.settings, mode) {
@@ -443,7 +455,7 @@ fn command_name(command: &Telecommand) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::grnn::Sample;
+    use crate::estimators::interface::Sample;
 
     fn settings(input: &str) -> Settings {
         let text = format!("[input]\n{input}\n");

@@ -14,11 +14,13 @@
 //! anyway the backup is taken again first.
 //! Backups are `<checkpoint.path>.before-reset-<unix seconds>-<n>`, created exclusively.
 
-use super::super::{fresh_model, phase_model, SigmaTuner};
-use crate::checkpoint::{self, CheckpointError, Snapshot};
-use crate::config::Settings;
-use crate::grnn::online::{OnlineGrnn, RefreshLimit};
-use crate::grnn::phase::PhaseModel;
+use crate::config::settings::Settings;
+use crate::daemon::model::{fresh_model, phase_model};
+use crate::daemon::sigma_tuner::SigmaTuner;
+use crate::estimators::checkpoint::{self, CheckpointError, Snapshot};
+use crate::estimators::grnn::online::refresh_status::RefreshLimit;
+use crate::estimators::grnn::online::OnlineGrnn;
+use crate::estimators::phase::PhaseModel;
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -151,7 +153,7 @@ impl Writes {
         model: &mut OnlineGrnn,
         sections: Vec<checkpoint::Section>,
         settings: &Settings,
-        sigma_mode: crate::config::SigmaMode,
+        sigma_mode: crate::config::settings::SigmaMode,
     ) -> Result<(), Done> {
         let Some((kind, waiters)) = self.queue.pop_front() else {
             return Ok(());
@@ -282,7 +284,7 @@ fn backup_base(path: &Path) -> PathBuf {
 /// a reset), bounded by the daemon's `limit` (its cancellation flag and job budget).
 fn fresh(
     settings: &Settings,
-    sigma_mode: crate::config::SigmaMode,
+    sigma_mode: crate::config::settings::SigmaMode,
     limit: RefreshLimit,
 ) -> Result<Fresh, String> {
     let mut tuner = SigmaTuner::new(settings, 0.0);
@@ -304,8 +306,8 @@ fn fresh(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::catalog::Catalog;
-    use crate::grnn::Sample;
+    use crate::estimators::interface::Sample;
+    use crate::measurement::catalog::Catalog;
     use crate::pipeline::{LearningSource, Pipeline, PipelineSettings};
     use std::sync::Arc;
 
