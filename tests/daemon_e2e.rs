@@ -243,20 +243,22 @@ fn learn_over_pty(
 const LEARNING_RATE: &str = "40";
 
 fn run_learning_scenario(name: &str, slcan: bool) {
-    // Under the default `model.estimator = auto`: the GRNN until the reservoir ranking switches
-    // to the lattice GP (paired gain z 3.0-4.4 on the first ranking, ~1 530 samples). When in
-    // the run it switches depends on when the nice-19 ranking gets its CPU, so the run waits
-    // for the switch itself, and the residual is held to what holds wherever in the scored half
-    // it lands: no worse than the GRNN alone (0.0087-0.0088 px of 0.0712 px measured; the
-    // lattice GP alone leaves 0.0049-0.0053 px, held to 0.7 of the GRNN by the pinned runs
-    // below), with a 10% margin.
+    // Under the default `model.estimator = auto`: the GRNN until a reservoir ranking finds the
+    // lattice GP better by the paired-gain rule (z >= 3.0). On this run z sits near the rule's
+    // threshold (2.1 on the first ranking, ~1 500 samples; 3.0-3.1 on the later ones), so
+    // whether and when in the run it switches depends on the data and on when the nice-19
+    // ranking gets its CPU. The run waits for a ranking to have finished (the event auto
+    // decides on), and the residual is held to what holds whichever estimator serves the scored
+    // half: no worse than the GRNN alone (0.0087-0.0088 px of 0.0712 px measured; the lattice GP
+    // alone leaves 0.0049-0.0053 px, held to 0.7 of the GRNN by the pinned runs below), with a
+    // 10% margin.
     let r = learn_over_pty(
         name,
         slcan,
         900,
         &["--rate", LEARNING_RATE],
         &[],
-        Some("switches to lattice-gp"),
+        Some("estimator: cross-validated on"),
     );
     assert!(
         r.rms_r <= 1.1 * (0.0088 / 0.0712) * r.rms_d,
