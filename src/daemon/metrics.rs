@@ -218,200 +218,245 @@ fn short(v: f64) -> String {
 /// A labelled counter family: name (after `stu_hil_`), help text, label name, values by label.
 type LabelledFamily<'a> = (&'a str, &'a str, &'a str, &'a [(&'a str, u64)]);
 
+/// One metric: its `HELP` and `TYPE` lines and its value.
+fn metric(s: &mut String, name: &str, help: &str, kind: &str, value: impl std::fmt::Display) {
+    let _ = writeln!(
+        s,
+        "# HELP stu_hil_{name} {help}\n# TYPE stu_hil_{name} {kind}\nstu_hil_{name} {value}"
+    );
+}
+
+/// Counters without labels: name (after `stu_hil_`), help text, value.
+fn counters(s: &mut String, list: &[(&str, &str, u64)]) {
+    for (name, help, value) in list {
+        metric(s, name, help, "counter", value);
+    }
+}
+
 /// Render in the Prometheus text exposition format.
 pub fn render(m: &Metrics<'_>) -> String {
     let mut s = String::new();
-    let mut gauge = |name: &str, help: &str, kind: &str, value: String| {
-        let _ = writeln!(
-            s,
-            "# HELP stu_hil_{name} {help}\n# TYPE stu_hil_{name} {kind}\nstu_hil_{name} {value}"
-        );
-    };
-    gauge(
-        "link_up",
-        "1 while the input link is open",
-        "gauge",
-        u8::from(m.link_up).to_string(),
-    );
-    gauge(
-        "exposures_in_total",
-        "exposures decoded",
-        "counter",
-        m.exposures_in.to_string(),
-    );
-    gauge(
-        "exposures_out_total",
-        "exposures delivered to at least one output",
-        "counter",
-        m.exposures_out.to_string(),
-    );
-    gauge(
-        "encode_failures_total",
-        "exposures whose CCSDS packets could not be encoded (sent nowhere over UDP)",
-        "counter",
-        m.encode_failures.to_string(),
-    );
-    gauge(
-        "udp_send_errors_total",
-        "datagrams a UDP destination refused",
-        "counter",
-        m.udp_send_errors.to_string(),
-    );
-    gauge(
-        "inline_dropped_total",
-        "exposures and messages the inline port could not take or lost",
-        "counter",
-        m.inline_dropped.to_string(),
-    );
-    gauge(
-        "garbage_bytes_total",
-        "bytes in runs longer than any frame with no frame in them",
-        "counter",
-        m.garbage_bytes.to_string(),
-    );
+    render_link(&mut s, m);
     for (name, help, kind, value) in &m.reference_metrics {
-        gauge(name, help, kind, value.clone());
+        metric(&mut s, name, help, kind, value);
     }
-    let r = &m.relay;
-    for (name, help, v) in [
-        (
-            "relay_tracker_messages_total",
-            "non-exposure messages from the tracker",
-            r.messages_in,
-        ),
-        (
-            "relay_to_fc_total",
-            "tracker messages written to the flight computer",
-            r.to_fc_written,
-        ),
-        (
-            "relay_tracker_messages_dropped_total",
-            "tracker messages not relayed",
-            r.messages_dropped,
-        ),
-        (
-            "relay_fc_commands_total",
-            "host commands read from the flight computer",
-            r.commands_from_fc,
-        ),
-        (
-            "relay_to_tracker_total",
-            "host commands written to the tracker",
-            r.commands_to_tracker,
-        ),
-        (
-            "relay_fc_commands_dropped_total",
-            "host commands not relayed",
-            r.commands_dropped,
-        ),
-        (
-            "relay_fc_rejected_total",
-            "bad frames and exposures from the flight computer",
-            r.from_fc_rejected,
-        ),
-        (
-            "inline_adapter_errors_total",
-            "error replies of an slcan inline adapter",
-            r.adapter_errors,
-        ),
-    ] {
-        gauge(name, help, "counter", v.to_string());
-    }
+    render_relay(&mut s, &m.relay);
     if let Some(b) = m.replay_bytes {
-        gauge(
+        metric(
+            &mut s,
             "replay_bytes_total",
             "bytes of the replayed file read",
             "counter",
-            b.to_string(),
+            b,
         );
     }
-    gauge(
+    render_learning(&mut s, m);
+    render_lattice(&mut s, m);
+    render_by_reason(&mut s, m);
+    s
+}
+
+/// The input link and the delivery of exposures to the outputs.
+fn render_link(s: &mut String, m: &Metrics<'_>) {
+    metric(
+        s,
+        "link_up",
+        "1 while the input link is open",
+        "gauge",
+        u8::from(m.link_up),
+    );
+    counters(
+        s,
+        &[
+            ("exposures_in_total", "exposures decoded", m.exposures_in),
+            (
+                "exposures_out_total",
+                "exposures delivered to at least one output",
+                m.exposures_out,
+            ),
+            (
+                "encode_failures_total",
+                "exposures whose CCSDS packets could not be encoded (sent nowhere over UDP)",
+                m.encode_failures,
+            ),
+            (
+                "udp_send_errors_total",
+                "datagrams a UDP destination refused",
+                m.udp_send_errors,
+            ),
+            (
+                "inline_dropped_total",
+                "exposures and messages the inline port could not take or lost",
+                m.inline_dropped,
+            ),
+            (
+                "garbage_bytes_total",
+                "bytes in runs longer than any frame with no frame in them",
+                m.garbage_bytes,
+            ),
+        ],
+    );
+}
+
+/// The inline relay's counters (ICD-UART section 5).
+fn render_relay(s: &mut String, r: &Relay) {
+    counters(
+        s,
+        &[
+            (
+                "relay_tracker_messages_total",
+                "non-exposure messages from the tracker",
+                r.messages_in,
+            ),
+            (
+                "relay_to_fc_total",
+                "tracker messages written to the flight computer",
+                r.to_fc_written,
+            ),
+            (
+                "relay_tracker_messages_dropped_total",
+                "tracker messages not relayed",
+                r.messages_dropped,
+            ),
+            (
+                "relay_fc_commands_total",
+                "host commands read from the flight computer",
+                r.commands_from_fc,
+            ),
+            (
+                "relay_to_tracker_total",
+                "host commands written to the tracker",
+                r.commands_to_tracker,
+            ),
+            (
+                "relay_fc_commands_dropped_total",
+                "host commands not relayed",
+                r.commands_dropped,
+            ),
+            (
+                "relay_fc_rejected_total",
+                "bad frames and exposures from the flight computer",
+                r.from_fc_rejected,
+            ),
+            (
+                "inline_adapter_errors_total",
+                "error replies of an slcan inline adapter",
+                r.adapter_errors,
+            ),
+        ],
+    );
+}
+
+/// The model's learning state and the references it learns from.
+fn render_learning(s: &mut String, m: &Metrics<'_>) {
+    metric(
+        s,
         "samples_learned",
         "samples learned by the model",
         "gauge",
-        m.samples_learned.to_string(),
+        m.samples_learned,
     );
-    gauge(
+    metric(
+        s,
         "learning_frozen",
         "1 while learning is frozen",
         "gauge",
-        u8::from(m.frozen).to_string(),
+        u8::from(m.frozen),
     );
-    gauge(
+    metric(
+        s,
         "sigma_px",
         "kernel width of the current estimate, px",
         "gauge",
-        format!("{}", m.sigma_px),
+        m.sigma_px,
     );
-    gauge(
-        "references_total",
-        "reference attitudes received",
-        "counter",
-        m.references.to_string(),
+    counters(
+        s,
+        &[
+            (
+                "references_total",
+                "reference attitudes received",
+                m.references,
+            ),
+            (
+                "unmatched_exposures_total",
+                "exposures whose reference never came",
+                m.unmatched,
+            ),
+        ],
     );
-    gauge(
-        "unmatched_exposures_total",
-        "exposures whose reference never came",
-        "counter",
-        m.unmatched.to_string(),
-    );
-    gauge(
-        "lattice_gp_failures_total",
-        "lattice GP solves that failed or did not converge (the last good lattice kept serving)",
-        "counter",
-        m.gp_failures.to_string(),
-    );
-    gauge(
-        "lattice_installs_total",
-        "lattices installed (refreshes on the event loop and background jobs)",
-        "counter",
-        m.lattice_installs.to_string(),
+}
+
+/// The served lattice, the background jobs that refresh it, and the checkpoints.
+fn render_lattice(s: &mut String, m: &Metrics<'_>) {
+    counters(
+        s,
+        &[
+            (
+                "lattice_gp_failures_total",
+                "lattice GP solves that failed or did not converge (the last good lattice kept serving)",
+                m.gp_failures,
+            ),
+            (
+                "lattice_installs_total",
+                "lattices installed (refreshes on the event loop and background jobs)",
+                m.lattice_installs,
+            ),
+        ],
     );
     if let Some(age) = m.lattice_age_s {
-        gauge(
+        metric(
+            s,
             "lattice_age_seconds",
             "seconds since the served lattice was installed",
             "gauge",
             format!("{age:.3}"),
         );
     }
-    gauge(
-        "background_jobs_abandoned_total",
-        "background jobs still running when shutdown stopped waiting for them",
-        "counter",
-        m.jobs_abandoned.to_string(),
+    counters(
+        s,
+        &[
+            (
+                "background_jobs_abandoned_total",
+                "background jobs still running when shutdown stopped waiting for them",
+                m.jobs_abandoned,
+            ),
+            (
+                "refresh_jobs_total",
+                "background lattice refresh jobs run",
+                m.refresh_jobs,
+            ),
+        ],
     );
-    gauge(
-        "refresh_jobs_total",
-        "background lattice refresh jobs run",
-        "counter",
-        m.refresh_jobs.to_string(),
-    );
-    gauge(
+    metric(
+        s,
         "refresh_busy_seconds_total",
         "time the background refresh jobs ran (its rate is their share of one core)",
         "counter",
-        m.refresh_busy_s.to_string(),
+        m.refresh_busy_s,
     );
-    gauge(
-        "refresh_throttled_total",
-        "refresh jobs held back by the duty-cycle throttle",
-        "counter",
-        m.refresh_throttled.to_string(),
+    counters(
+        s,
+        &[
+            (
+                "refresh_throttled_total",
+                "refresh jobs held back by the duty-cycle throttle",
+                m.refresh_throttled,
+            ),
+            ("checkpoints_total", "checkpoints written", m.checkpoints),
+            (
+                "checkpoint_failures_total",
+                "checkpoints that failed",
+                m.checkpoint_failures,
+            ),
+        ],
     );
-    gauge(
-        "checkpoints_total",
-        "checkpoints written",
-        "counter",
-        m.checkpoints.to_string(),
-    );
-    gauge(
-        "checkpoint_failures_total",
-        "checkpoints that failed",
-        "counter",
-        m.checkpoint_failures.to_string(),
-    );
-    let families: [LabelledFamily<'_>; 7] = [
+}
+
+/// The labelled counter families (counts by reason, kind or outcome), then the estimator in
+/// use.
+fn render_by_reason(s: &mut String, m: &Metrics<'_>) {
+    let families: [LabelledFamily<'_>; 8] = [
         (
             "background_jobs_cancelled_total",
             "background work stopped by its time budget or cancelled, by kind",
@@ -454,6 +499,12 @@ pub fn render(m: &Metrics<'_>) -> String {
             "reason",
             &m.stars_dropped,
         ),
+        (
+            "non_finite_estimates_total",
+            "estimates not emitted because they were not finite, by kind",
+            "kind",
+            &m.non_finite_estimates,
+        ),
     ];
     for (name, help, label, values) in families {
         let _ = writeln!(
@@ -466,20 +517,9 @@ pub fn render(m: &Metrics<'_>) -> String {
     }
     let _ = writeln!(
         s,
-        "# HELP stu_hil_non_finite_estimates_total estimates not emitted because they were not finite, by kind\n# TYPE stu_hil_non_finite_estimates_total counter"
-    );
-    for (kind, n) in &m.non_finite_estimates {
-        let _ = writeln!(
-            s,
-            "stu_hil_non_finite_estimates_total{{kind=\"{kind}\"}} {n}"
-        );
-    }
-    let _ = writeln!(
-        s,
         "# HELP stu_hil_estimator the estimator the live correction comes from (1 for the one in use)\n# TYPE stu_hil_estimator gauge\nstu_hil_estimator{{estimator=\"{}\"}} 1",
         m.estimator
     );
-    s
 }
 
 /// Serve the snapshot over HTTP/1.0 on `addr` until the task is aborted.
