@@ -9,34 +9,35 @@
 //! Checkpoints and the writes telecommands ask for run off the loop, which only starts them and
 //! collects their outcome. [`EventLoop::finish`] is the way out: background jobs cancelled, the
 //! writes in flight waited for, a last bounded refresh, the final checkpoint.
+//!
+//! - `live_model`: the model's part (learning, refreshes, checkpoints).
+//! - `matching`: exposures and their reference attitudes paired for external learning.
+//! - this module: the loop, its event sources, outputs, counters and status.
 
-use super::background_refresh::BackgroundRefresh;
+mod live_model;
+mod matching;
+
 use super::error::{io_error, DaemonError};
 use super::input::{self, InputEvent};
 use super::metrics;
-use super::model::{initial_model, phase_model, resume_sections, sections_to_save};
 use super::output::{
     self, attitude_packet, attitude_v2_packet, centroids_packet, corrected_exposure_message,
     CorrectedLog, EverySecond, InlineItem, LearningState, RelayCounters, UdpForwarder,
 };
-use super::reference::{self, Reference, ReferenceCheck};
-use super::sigma_tuner::SigmaTuner;
+use super::reference;
 use super::signals;
-use super::telecommand::{self, Received, Telecommands, WriteEvent, Writes};
+use super::telecommand::{Received, Telecommands, WriteEvent};
 use super::{Progress, RunSummary};
-use crate::config::settings::{AttitudePackets, InlineOutput, InputSource, Settings, SigmaMode};
-use crate::estimators::checkpoint::{self, CheckpointError};
-use crate::estimators::grnn::online::refresh_status::RefreshLimit;
-use crate::estimators::interface::Sample;
+use crate::config::settings::{AttitudePackets, InlineOutput, InputSource, Settings};
 use crate::measurement::catalog::Catalog;
 use crate::pipeline::corrected_exposure::CorrectedExposure;
-use crate::pipeline::{LearningSource, Pipeline, PipelineCounters, PipelineSettings};
+use crate::pipeline::{LearningSource, PipelineCounters};
 use crate::support::budget::Cancel;
-use nalgebra::UnitQuaternion;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use live_model::{checkpoint_done, LiveModel};
+use matching::{ReferenceOutcome, References};
+use std::collections::BTreeMap;
 use std::future::Future;
 use std::ops::ControlFlow;
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -45,32 +46,9 @@ use stu_protocols::Exposure;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 
-/// Most exposures kept waiting for their reference.
-const MAX_PENDING: usize = 4096;
-/// Most references kept waiting for their exposure.
-const MAX_EARLY_REFERENCES: usize = 1024;
-
-/// How long shutdown waits for a cancelled background job to end (its loops check the flag
-/// at every iteration; one still running then is left behind).
-const SHUTDOWN_JOB_WAIT: Duration = Duration::from_millis(500);
-
-/// The bound of the refresh on the way out (after it the GP part keeps its last lattice).
-const FINAL_REFRESH_BUDGET: Duration = Duration::from_secs(1);
-
 /// Latencies and residuals kept for one status interval at the most (a real-time link at 10 Hz
 /// fills 100 per 10 s status line; a fast replay would fill megabytes).
 const INTERVAL_STATS_CAP: usize = 10_000;
-
-/// A checkpoint being written off the event loop.
-type CheckpointJob = JoinHandle<Result<(), CheckpointError>>;
-
-/// What the reference task hands the loop: a usable reference, or why a datagram was not one.
-type ReferenceOutcome = Result<Reference, &'static str>;
-
-/// Whether a reference's time tag belongs to an exposure's (within 1 ms).
-fn same_time(reference_us: u64, exposure_us: u64) -> bool {
-    reference_us.abs_diff(exposure_us) <= 1_000
-}
 
 /// The `p` quantile (0 to 1) of sorted durations, zero for none.
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -78,11 +56,6 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
         return Duration::ZERO;
     }
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
-
-/// `model.job_budget_s` as a duration (one too long to represent: no limit).
-fn job_budget(settings: &Settings) -> Duration {
-    Duration::try_from_secs_f64(settings.model_file.job_budget_s).unwrap_or(Duration::MAX)
 }
 
 /// Invalid attitudes so far by reason, for the status line: `too_few_stars 3, ...`.
@@ -130,17 +103,6 @@ async fn next_reference(
     }
 }
 
-/// The outcome of the checkpoint being written, or never when none is.
-async fn checkpoint_done(job: &mut Option<CheckpointJob>) -> Result<(), String> {
-    match job {
-        Some(job) => match job.await {
-            Ok(result) => result.map_err(|e| e.to_string()),
-            Err(e) => Err(format!("checkpoint task failed: {e}")),
-        },
-        None => std::future::pending().await,
-    }
-}
-
 /// The daemon between start and stop: every event source and the state the events change.
 pub(super) struct EventLoop {
     settings: Settings,
@@ -154,56 +116,6 @@ pub(super) struct EventLoop {
     telecommands: Option<Telecommands>,
     /// Raised at shutdown: every refresh and background job stops at its next check.
     jobs_cancel: Cancel,
-}
-
-/// The live model and what keeps it: the pipeline that serves and learns it, the sigma tuner,
-/// the lattice refreshes, the checkpoints and the writes telecommands ask for.
-struct LiveModel {
-    pipeline: Pipeline,
-    tuner: SigmaTuner,
-    /// Checkpoint sections kept from the file the run resumed from (written back at a save).
-    kept_sections: Vec<checkpoint::Section>,
-    /// Where learning comes from (`learning.source`).
-    source: LearningSource,
-    refresh: Refresh,
-    checkpoints: Checkpoints,
-    /// The writes telecommands ask for (started and collected in their own arm).
-    writes: Writes,
-    /// The samples the last exposure learned from (the buffer is reused).
-    learned_now: Vec<Sample>,
-    /// Time tag of the last exposure corrected.
-    last_time_us: u64,
-}
-
-/// Lattice refreshes: in step on a replay (its output must not depend on thread timing), in a
-/// background thread on a live link (the loop keeps serving the last lattices meanwhile).
-struct Refresh {
-    refresher: BackgroundRefresh,
-    /// When the run started, for the background refresher's summary.
-    since: Instant,
-    is_replay: bool,
-    /// `model.refresh_every_samples`.
-    every: u64,
-    /// When a refresh last left no sample pending.
-    last: Instant,
-    /// The model's installs counter when last looked at, and when the served lattices were
-    /// installed (on the loop or by a job).
-    installs_seen: u64,
-    installed_at: Instant,
-}
-
-/// The periodic checkpoint, written off the loop from a snapshot, and the checkpoint counts
-/// (telecommand writes included).
-struct Checkpoints {
-    job: Option<CheckpointJob>,
-    /// Samples learned in the model the running job writes.
-    job_samples: u64,
-    /// `checkpoint.every_s` (a period beyond ten years means never again in this run; capped so
-    /// no deadline overflows), and when the next save is due.
-    every: Duration,
-    next: tokio::time::Instant,
-    written: u64,
-    failures: u64,
 }
 
 /// Where the loop's events come from, and the tasks that feed them.
@@ -251,25 +163,6 @@ struct Counters {
     commands_dropped: u64,
     /// Why the input stopped, when it failed.
     input_error: Option<String>,
-}
-
-/// Exposures and reference attitudes matched by counter and time tag (external learning), the
-/// check a reference passes before it is learned from, and the reference counts.
-struct References {
-    check: ReferenceCheck,
-    /// `learning.reference_wait_ms`.
-    wait: Duration,
-    /// Exposures waiting for their reference, with the deadline of each.
-    pending: VecDeque<(CorrectedExposure, Instant)>,
-    /// References that came before their exposure: counter -> (time tag, attitude, arrival),
-    /// and the counters in arrival order.
-    early: HashMap<u32, (u64, UnitQuaternion<f64>, Instant)>,
-    early_order: VecDeque<u32>,
-    received: u64,
-    /// Reference datagrams not used, by reason.
-    rejected: BTreeMap<&'static str, u64>,
-    /// Exposures whose reference never came.
-    unmatched: u64,
 }
 
 /// The status line, the metrics endpoint and the housekeeping packet, and the statistics of
@@ -714,265 +607,6 @@ impl EventLoop {
     }
 }
 
-impl LiveModel {
-    /// The model at start (resumed, seeded by the prior map, or fresh) in its pipeline, with
-    /// the configured gauge, freeze and fixed sigma applied; every refresh and search is
-    /// bounded by the job budget and stopped by `jobs_cancel`.
-    fn start(
-        settings: &Settings,
-        catalog: Arc<Catalog>,
-        jobs_cancel: &Cancel,
-    ) -> Result<Self, DaemonError> {
-        let mut tuner = SigmaTuner::new(settings, 0.0);
-        tuner.set_limit(RefreshLimit {
-            cancel: jobs_cancel.clone(),
-            time: job_budget(settings),
-        });
-        let (mut model, kept_sections) = initial_model(settings, &tuner)?;
-        tuner.floor_px = settings.model_file.sigma_floor_steps * model.grid_step_px();
-        tuner.resumed(model.samples_learned());
-        model.set_gauge(settings.gauge);
-        model.refresh();
-        if settings.start_frozen {
-            model.set_frozen(true);
-        } else if model.is_frozen() {
-            tracing::info!(
-                "the checkpoint was saved with learning frozen: it stays frozen (SIGUSR2 unfreezes)"
-            );
-        }
-        if let SigmaMode::Fixed(sigma) = settings.sigma {
-            // A fixed sigma in the configuration wins over the one a checkpoint carries.
-            if (model.sigma_px() - sigma).abs() > 1e-12 {
-                tracing::info!(
-                    "sigma {:.2} px from the checkpoint -> {sigma:.2} px (model.sigma)",
-                    model.sigma_px()
-                );
-                model.set_sigma_px(sigma);
-                model.refresh();
-            }
-        }
-        let source = settings.learning;
-        let mut pipeline = Pipeline::new(catalog, PipelineSettings::from(settings), model, source)
-            .with_bootstrap(settings.bootstrap)
-            .with_self_reference(settings.self_reference)
-            .with_phase(phase_model(settings)?);
-        resume_sections(&mut pipeline, &mut tuner, &kept_sections);
-        let is_replay = matches!(settings.input, InputSource::Replay { .. });
-        pipeline.set_defer_refresh(!is_replay);
-        let now = Instant::now();
-        let refresh = Refresh {
-            refresher: BackgroundRefresh::default(),
-            since: now,
-            is_replay,
-            every: settings.model_file.refresh_every_samples,
-            last: now,
-            installs_seen: pipeline.model().refresh_counters().installed,
-            installed_at: now,
-        };
-        Ok(Self {
-            pipeline,
-            tuner,
-            kept_sections,
-            source,
-            refresh,
-            checkpoints: Checkpoints::new(settings),
-            writes: Writes::default(),
-            learned_now: Vec::new(),
-            last_time_us: 0,
-        })
-    }
-
-    /// What a telecommand may touch.
-    fn target<'a>(&'a mut self, settings: &'a Settings) -> telecommand::Target<'a> {
-        telecommand::Target {
-            pipeline: &mut self.pipeline,
-            tuner: &mut self.tuner,
-            settings,
-            writes: &mut self.writes,
-            checkpoints_written: &mut self.checkpoints.written,
-            checkpoint_failures: &mut self.checkpoints.failures,
-            kept_sections: &self.kept_sections,
-            last_time_us: self.last_time_us,
-        }
-    }
-
-    /// Learn from `exposure` with the reference `q` (or from its own solution without one),
-    /// show the tuner what was learned, apply its choice, and start a due background refresh.
-    fn learn(&mut self, exposure: &CorrectedExposure, q: Option<&UnitQuaternion<f64>>) {
-        self.learned_now.clear();
-        match q {
-            Some(q) => self.pipeline.learn(exposure, q, &mut self.learned_now),
-            None => self
-                .pipeline
-                .learn_autonomous(exposure, &mut self.learned_now),
-        };
-        self.tuner.observe(&self.learned_now);
-        self.tuner.apply(self.pipeline.model_mut());
-        let refresh = &mut self.refresh;
-        if !refresh.is_replay {
-            let model = self.pipeline.model_mut();
-            refresh.refresher.step(model, refresh.every, Instant::now());
-        }
-    }
-
-    /// The tick's upkeep at `now`: the tuner's choice applied, a finished background refresh
-    /// installed and a due one started, samples that waited a second folded in.
-    fn upkeep(&mut self, now: Instant) {
-        self.tuner.apply(self.pipeline.model_mut());
-        let refresh = &mut self.refresh;
-        if !refresh.is_replay {
-            refresh
-                .refresher
-                .step(self.pipeline.model_mut(), refresh.every, now);
-        }
-        // Samples that have waited a second since the last refresh are folded in on a quiet
-        // link too (the clock restarts at each refresh installed, so on a steady link this asks
-        // for at most one job a second, not one every tick).
-        let since = refresh
-            .refresher
-            .installed_at()
-            .map_or(refresh.last, |at| at.max(refresh.last));
-        if self.pipeline.model().pending_samples() > 0
-            && now.duration_since(since) >= Duration::from_secs(1)
-        {
-            if refresh.is_replay {
-                self.pipeline.model_mut().refresh();
-            } else {
-                refresh.refresher.start(self.pipeline.model_mut(), now);
-            }
-        }
-        if self.pipeline.model().pending_samples() == 0 {
-            refresh.last = now;
-        }
-        let installs = self.pipeline.model().refresh_counters().installed;
-        if installs != refresh.installs_seen {
-            refresh.installs_seen = installs;
-            refresh.installed_at = refresh
-                .refresher
-                .installed_at()
-                .filter(|_| !refresh.is_replay)
-                .unwrap_or(now);
-        }
-    }
-
-    /// Start the periodic checkpoint to `path`: a snapshot (a copy of the node statistics)
-    /// written off the loop.
-    fn start_checkpoint(&mut self, path: &Path) {
-        let checkpoints = &mut self.checkpoints;
-        checkpoints.next = tokio::time::Instant::now() + checkpoints.every;
-        let path = path.to_path_buf();
-        let sections = sections_to_save(&self.pipeline, &self.tuner, &self.kept_sections);
-        let snapshot = checkpoint::Snapshot::of(self.pipeline.model(), sections);
-        checkpoints.job_samples = snapshot.samples_learned();
-        checkpoints.job = Some(tokio::task::spawn_blocking(move || {
-            checkpoint::save_snapshot(&path, &snapshot)
-        }));
-    }
-
-    /// At shutdown: a job still running (already cancelled) is waited for a bounded time, then
-    /// a last refresh folds in every sample learned within its own bound (the checkpoint holds
-    /// the statistics, not the lattices, so nothing learned depends on it).
-    fn final_refresh(&mut self) {
-        let refresh = &mut self.refresh;
-        refresh
-            .refresher
-            .finish(self.pipeline.model_mut(), SHUTDOWN_JOB_WAIT);
-        if !refresh.is_replay {
-            tracing::info!("{}", refresh.refresher.summary(refresh.since.elapsed()));
-        }
-        let model = self.pipeline.model_mut();
-        model.set_refresh_limit(RefreshLimit {
-            cancel: Cancel::new(),
-            time: FINAL_REFRESH_BUDGET,
-        });
-        model.refresh();
-        let c = model.refresh_counters();
-        let refresher = &refresh.refresher;
-        if c.discarded + c.gp_failures + c.gp_stopped + refresher.failures + refresher.abandoned > 0
-        {
-            tracing::info!(
-                "refreshes: {} installed, {} discarded as stale, {} lattice GP solves failed, {} stopped by their budget or cancelled, {} background jobs failed, {} left behind at shutdown",
-                c.installed,
-                c.discarded,
-                c.gp_failures,
-                c.gp_stopped,
-                refresher.failures,
-                refresher.abandoned
-            );
-        }
-    }
-
-    /// The checkpoint on the way out, to `path`; why it failed, if it did.
-    fn final_checkpoint(&mut self, path: &Path) -> Result<(), String> {
-        let sections = sections_to_save(&self.pipeline, &self.tuner, &self.kept_sections);
-        match checkpoint::save_with(path, self.pipeline.model(), &sections) {
-            Ok(()) => {
-                self.checkpoints.written += 1;
-                tracing::info!(
-                    "checkpoint written to {} ({} samples learned)",
-                    path.display(),
-                    self.pipeline.model().samples_learned()
-                );
-                Ok(())
-            }
-            Err(e) => {
-                self.checkpoints.failures += 1;
-                tracing::error!("final checkpoint failed: {e}");
-                Err(e.to_string())
-            }
-        }
-    }
-}
-
-impl Checkpoints {
-    /// No checkpoint yet; the first is due one period from now.
-    fn new(settings: &Settings) -> Self {
-        let every = Duration::try_from_secs_f64(settings.checkpoint_every_s)
-            .unwrap_or(Duration::MAX)
-            .min(Duration::from_secs(10 * 365 * 86_400));
-        Self {
-            job: None,
-            job_samples: 0,
-            every,
-            next: tokio::time::Instant::now() + every,
-            written: 0,
-            failures: 0,
-        }
-    }
-
-    /// The periodic checkpoint's outcome, counted and logged.
-    fn finished(&mut self, outcome: Result<(), String>) {
-        self.job = None;
-        match outcome {
-            Ok(()) => {
-                self.written += 1;
-                tracing::debug!(
-                    "checkpoint {} written ({} samples learned)",
-                    self.written,
-                    self.job_samples
-                );
-            }
-            Err(e) => {
-                self.failures += 1;
-                tracing::error!("checkpoint failed ({} so far): {e}", self.failures);
-            }
-        }
-    }
-
-    /// At shutdown: let a checkpoint in flight finish before the final one replaces it.
-    async fn wait_in_flight(&mut self) {
-        if self.job.is_some() {
-            match checkpoint_done(&mut self.job).await {
-                Ok(()) => self.written += 1,
-                Err(e) => {
-                    self.failures += 1;
-                    tracing::error!("checkpoint failed: {e}");
-                }
-            }
-        }
-    }
-}
-
 impl Links {
     /// Spawn the input adapter (with the host commands `commands` for a UART tracker), bind
     /// `learning.reference_listen` and spawn its task, and start the tick.
@@ -1145,126 +779,6 @@ fn spawn_inline(
         }
     });
     (inline, relays_messages)
-}
-
-impl References {
-    /// Nothing matched yet; the check judges references only when learning is external.
-    fn new(settings: &Settings) -> Self {
-        Self {
-            check: ReferenceCheck::new(
-                settings.reference_check.clone(),
-                settings.learning == LearningSource::External,
-            ),
-            wait: Duration::from_millis(settings.reference_wait_ms),
-            pending: VecDeque::new(),
-            early: HashMap::new(),
-            early_order: VecDeque::new(),
-            received: 0,
-            rejected: BTreeMap::new(),
-            unmatched: 0,
-        }
-    }
-
-    /// A reference rejected for `reason`, counted.
-    fn reject(&mut self, reason: &'static str) {
-        *self.rejected.entry(reason).or_default() += 1;
-    }
-
-    /// An exposure corrected: with its reference, when that came first, agrees in time and is
-    /// admitted by the check, to learn from; else left waiting for its reference (bounded: a
-    /// reference feed that stopped must not grow memory).
-    fn exposure_in(
-        &mut self,
-        pipeline: &Pipeline,
-        corrected: CorrectedExposure,
-    ) -> Option<(CorrectedExposure, UnitQuaternion<f64>)> {
-        match self.early.remove(&corrected.counter) {
-            Some((time_us, q, _)) if same_time(time_us, corrected.time_us) => self
-                .check
-                .admit(pipeline, &corrected, &q, &mut self.rejected)
-                .then_some((corrected, q)),
-            Some(_) => {
-                self.reject("time_mismatch");
-                None
-            }
-            None => {
-                self.pending
-                    .push_back((corrected, Instant::now() + self.wait));
-                while self.pending.len() > MAX_PENDING {
-                    self.pending.pop_front();
-                    self.unmatched += 1;
-                }
-                None
-            }
-        }
-    }
-
-    /// A reference datagram: with the exposure it belongs to, when that is waiting, agrees in
-    /// time and the check admits it, to learn from; kept (bounded, aged) until its exposure
-    /// arrives when it came first.
-    fn reference_in(
-        &mut self,
-        pipeline: &Pipeline,
-        reference: ReferenceOutcome,
-    ) -> Option<(CorrectedExposure, UnitQuaternion<f64>)> {
-        let (counter, time_us, q) = match reference {
-            Ok(r) => r,
-            Err(reason) => {
-                self.reject(reason);
-                return None;
-            }
-        };
-        self.received += 1;
-        let Some(index) = self.pending.iter().position(|(e, _)| e.counter == counter) else {
-            if self
-                .early
-                .insert(counter, (time_us, q, Instant::now()))
-                .is_none()
-            {
-                self.early_order.push_back(counter);
-            }
-            while self.early_order.len() > MAX_EARLY_REFERENCES {
-                if let Some(old) = self.early_order.pop_front() {
-                    if self.early.remove(&old).is_some() {
-                        self.reject("expired");
-                    }
-                }
-            }
-            return None;
-        };
-        let (exposure, _) = self.pending.remove(index)?;
-        // Counter and time tag must both agree (a tracker reboot reuses counters).
-        if !same_time(time_us, exposure.time_us) {
-            self.reject("time_mismatch");
-            return None;
-        }
-        self.check
-            .admit(pipeline, &exposure, &q, &mut self.rejected)
-            .then_some((exposure, q))
-    }
-
-    /// At `now`: exposures past their deadline counted unmatched, references older than twice
-    /// the wait and a second (their exposure never came, or came and was given up on) counted
-    /// expired.
-    fn expire(&mut self, now: Instant) {
-        while self
-            .pending
-            .front()
-            .is_some_and(|(_, deadline)| *deadline <= now)
-        {
-            self.pending.pop_front();
-            self.unmatched += 1;
-        }
-        let max_age = self.wait * 2 + Duration::from_secs(1);
-        let before = self.early.len();
-        self.early
-            .retain(|_, (_, _, arrived)| now.duration_since(*arrived) <= max_age);
-        if self.early.len() < before {
-            *self.rejected.entry("expired").or_default() += (before - self.early.len()) as u64;
-        }
-        let early = &self.early;
-        self.early_order.retain(|c| early.contains_key(c));
-    }
 }
 
 impl Status {
