@@ -1,6 +1,11 @@
 //! `[learning]`: what the model learns from, and the checks on references.
 
-use crate::config::error::{key_error, positive, ConfigError};
+use crate::config::error::{address, key_error, positive, ConfigError};
+use crate::estimators::grnn::gauge::Gauge;
+use crate::measurement::attitude::Gate;
+use crate::pipeline::bootstrap::{BootstrapSettings, Positions, PriorSource};
+use crate::pipeline::loo_reference::{ReferenceWeights, SelfReferenceSettings};
+use crate::pipeline::{LearningSource, NoiseModel};
 use serde::Deserialize;
 use std::net::SocketAddr;
 
@@ -128,7 +133,179 @@ pub struct ReferenceCheckSettings {
     pub max_rigid_step_arcsec: f64,
 }
 
+/// The validated `[learning]` section, apart from what passes through unchanged.
+pub(crate) struct LearningSettings {
+    pub learning: LearningSource,
+    pub gauge: Gauge,
+    pub bootstrap: BootstrapSettings,
+    pub self_reference: SelfReferenceSettings,
+    pub reference_listen: Option<SocketAddr>,
+    pub reference_check: ReferenceCheckSettings,
+    pub noise: NoiseModel,
+    pub gate: Gate,
+}
+
 impl LearningFile {
+    /// Check `[learning]` and resolve what the model learns from and how it is gated.
+    pub(crate) fn validate(&self) -> Result<LearningSettings, ConfigError> {
+        let (learning, gauge) = self.source_and_gauge()?;
+        let bootstrap = self.bootstrap()?;
+        let self_reference = self.self_reference()?;
+        let reference_listen = match learning {
+            LearningSource::External => Some(address(
+                "learning.reference_listen",
+                &self.reference_listen,
+            )?),
+            _ => None,
+        };
+        let reference_check = self.reference_check()?;
+        let noise = self.noise()?;
+        let gate = self.gate()?;
+        positive("learning.max_learn_error_px", self.max_learn_error_px)?;
+        if !self.epoch_jyear.is_finite() || !(1900.0..2200.0).contains(&self.epoch_jyear) {
+            return Err(key_error(
+                "learning.epoch_jyear",
+                format!("{} is not a plausible Julian year", self.epoch_jyear),
+            ));
+        }
+        Ok(LearningSettings {
+            learning,
+            gauge,
+            bootstrap,
+            self_reference,
+            reference_listen,
+            reference_check,
+            noise,
+            gate,
+        })
+    }
+
+    /// `learning.mode`, and the gauge (`auto`: rigid-free when learning from the tracker's own
+    /// solutions).
+    fn source_and_gauge(&self) -> Result<(LearningSource, Gauge), ConfigError> {
+        let learning = LearningSource::parse(&self.mode).ok_or_else(|| {
+            key_error(
+                "learning.mode",
+                format!("`{}`: expected external, self, bootstrap or off", self.mode),
+            )
+        })?;
+        let gauge = match self.gauge.as_str() {
+            "auto" => match learning {
+                LearningSource::SelfSolution | LearningSource::Bootstrap => Gauge::RigidFree,
+                LearningSource::External | LearningSource::Off => Gauge::Free,
+            },
+            other => Gauge::parse(other).ok_or_else(|| {
+                key_error(
+                    "learning.gauge",
+                    format!("`{other}`: expected auto, free or rigid-free"),
+                )
+            })?,
+        };
+        Ok((learning, gauge))
+    }
+
+    /// The `bootstrap` keys: the radius of N0, the prior and the positions fitted.
+    fn bootstrap(&self) -> Result<BootstrapSettings, ConfigError> {
+        positive("learning.n0_radius_px", self.n0_radius_px)?;
+        Ok(BootstrapSettings {
+            n0_radius_px: self.n0_radius_px,
+            prior: PriorSource::parse(&self.bootstrap_prior).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_prior",
+                    format!(
+                        "`{}`: expected solution, tracker or propagated",
+                        self.bootstrap_prior
+                    ),
+                )
+            })?,
+            positions: Positions::parse(&self.bootstrap_positions).ok_or_else(|| {
+                key_error(
+                    "learning.bootstrap_positions",
+                    format!("`{}`: expected raw or corrected", self.bootstrap_positions),
+                )
+            })?,
+        })
+    }
+
+    /// The `self` keys: the exclusion radius and the reference's weights.
+    fn self_reference(&self) -> Result<SelfReferenceSettings, ConfigError> {
+        if !(self.self_exclusion_px.is_finite() && self.self_exclusion_px >= 0.0) {
+            return Err(key_error(
+                "learning.self_exclusion_px",
+                format!("{}: expected a length >= 0 px", self.self_exclusion_px),
+            ));
+        }
+        Ok(SelfReferenceSettings {
+            exclusion_px: self.self_exclusion_px,
+            weights: ReferenceWeights::parse(&self.self_reference_weights).ok_or_else(|| {
+                key_error(
+                    "learning.self_reference_weights",
+                    format!(
+                        "`{}`: expected map-count or noise",
+                        self.self_reference_weights
+                    ),
+                )
+            })?,
+        })
+    }
+
+    /// The centroid noise model (with the gate's sigma multiple checked in the keys' order).
+    fn noise(&self) -> Result<NoiseModel, ConfigError> {
+        positive("learning.centroid_sigma_px", self.centroid_sigma_px)?;
+        positive("learning.gate_sigma", self.gate_sigma)?;
+        if !(self.model_sigma_px.is_finite() && self.model_sigma_px >= 0.0) {
+            return Err(key_error(
+                "learning.model_sigma_px",
+                "must be a non-negative number",
+            ));
+        }
+        positive("learning.model_sigma_samples", self.model_sigma_samples)?;
+        if !self.centroid_sigma_ref_mag.is_finite() {
+            return Err(key_error(
+                "learning.centroid_sigma_ref_mag",
+                "must be finite",
+            ));
+        }
+        Ok(NoiseModel {
+            nea_px: self.centroid_sigma_px,
+            ref_mag: self.centroid_sigma_ref_mag,
+            model_px: self.model_sigma_px,
+            model_samples: self.model_sigma_samples,
+            ..NoiseModel::default()
+        })
+    }
+
+    /// The attitude gate: stars, residual test, sigma bound and kept fraction.
+    fn gate(&self) -> Result<Gate, ConfigError> {
+        if self.min_stars < 2 {
+            return Err(key_error(
+                "learning.min_stars",
+                format!("{}: an attitude needs at least 2 stars", self.min_stars),
+            ));
+        }
+        if !(self.residual_alpha > 0.0 && self.residual_alpha < 0.5) {
+            return Err(key_error(
+                "learning.residual_alpha",
+                format!("{} must lie in (0, 0.5)", self.residual_alpha),
+            ));
+        }
+        positive("learning.max_sigma_arcsec", self.max_sigma_arcsec)?;
+        if !(0.0..=1.0).contains(&self.min_kept_fraction) {
+            return Err(key_error(
+                "learning.min_kept_fraction",
+                format!("{} must lie in [0, 1]", self.min_kept_fraction),
+            ));
+        }
+        Ok(Gate {
+            sigma_multiple: self.gate_sigma,
+            min_stars: self.min_stars,
+            alpha: self.residual_alpha,
+            max_sigma_rad: (self.max_sigma_arcsec / 3600.0).to_radians(),
+            min_kept_fraction: self.min_kept_fraction,
+        })
+    }
+
+    /// The reference keys: who may send reference datagrams and how far one is believed.
     pub(crate) fn reference_check(&self) -> Result<ReferenceCheckSettings, ConfigError> {
         let allow = self
             .reference_allow

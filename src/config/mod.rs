@@ -2,9 +2,12 @@
 //! also a command-line flag that overrides it, validated into [`Settings`] before anything runs.
 //! Errors name the key (`input.baud: ...`).
 //!
-//! - this module: the whole file ([`ConfigFile`]), its parsing and its validation.
-//! - one file per section: [`input`], [`detector`] (with `[mounting]`), [`model`], [`learning`],
-//!   [`output`], [`checkpoint`], [`status`], [`telecommand`].
+//! - this module: the whole file ([`ConfigFile`]), its parsing, and its validation, which checks
+//!   the sections in the file's order; the serial port checks the input and the inline output
+//!   share.
+//! - one file per section, each with the checks of its own keys: [`input`], [`detector`] (with
+//!   `[mounting]`), [`model`], [`learning`], [`output`], [`checkpoint`], [`status`],
+//!   [`telecommand`].
 //! - [`settings`]: the validated [`settings::Settings`] the daemon runs from.
 //! - [`error`]: [`error::ConfigError`] and the checks that name the key.
 
@@ -21,25 +24,14 @@ pub mod telecommand;
 
 use crate::config::checkpoint::CheckpointFile;
 use crate::config::detector::{DetectorFile, MountingFile};
-use crate::config::error::{address, key_error, positive, ConfigError};
+use crate::config::error::{key_error, ConfigError};
 use crate::config::input::InputFile;
 use crate::config::learning::LearningFile;
-use crate::config::model::{check_sigma_px, ModelFile, SigmaValue};
+use crate::config::model::ModelFile;
 use crate::config::output::OutputFile;
-use crate::config::settings::{
-    AttitudePackets, InlineOutput, InputSource, SerialSettings, Settings, SigmaMode,
-};
+use crate::config::settings::{SerialSettings, Settings};
 use crate::config::status::StatusFile;
 use crate::config::telecommand::TelecommandFile;
-use crate::estimators::grnn::gauge::Gauge;
-use crate::estimators::grnn::online::{EstimatorMode, LiveEstimator, OnlineGrnnConfig};
-use crate::measurement::attitude::Gate;
-use crate::measurement::detector::Detector;
-use crate::measurement::geometry::euler123;
-use crate::pipeline::bootstrap::{BootstrapSettings, Positions, PriorSource};
-use crate::pipeline::loo_reference::{ReferenceWeights, SelfReferenceSettings};
-use crate::pipeline::{LearningSource, NoiseModel};
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 /// The whole file.
@@ -126,20 +118,7 @@ struct SerialKeys {
     stop_bits: &'static str,
 }
 
-const INPUT_KEYS: SerialKeys = SerialKeys {
-    device: "input.device",
-    baud: "input.baud",
-    parity: "input.parity",
-    stop_bits: "input.stop_bits",
-};
-
-const INLINE_KEYS: SerialKeys = SerialKeys {
-    device: "output.inline_device",
-    baud: "output.inline_baud",
-    parity: "output.inline_parity",
-    stop_bits: "output.inline_stop_bits",
-};
-
+/// Check one serial port's settings, naming its `keys` in errors.
 fn serial(
     keys: &SerialKeys,
     device: &Option<String>,
@@ -193,496 +172,48 @@ pub fn slcan_bitrate(bits_per_second: u32) -> Option<stu_protocols::slcan::Bitra
         .find(|b| b.bits_per_second() == bits_per_second)
 }
 
-/// The inline kind: as configured, or inferred when only the device or interface is given (the
-/// input's own protocol on a serial device, `can` on an interface). A device with a SocketCAN
-/// input cannot be inferred and is refused rather than ignored.
-fn inline_kind<'a>(o: &'a OutputFile, input: &InputSource) -> Result<Option<&'a str>, ConfigError> {
-    let device = o.inline_device.as_deref().is_some_and(|d| !d.is_empty());
-    let interface = o.inline_interface.as_deref().is_some_and(|d| !d.is_empty());
-    if let Some(kind) = o.inline_kind.as_deref() {
-        return Ok(Some(kind));
-    }
-    match (device, interface) {
-        (false, false) => Ok(None),
-        (true, true) => Err(key_error(
-            "output.inline_kind",
-            "both output.inline_device and output.inline_interface are set: name the kind (uart, slcan or can)",
-        )),
-        (false, true) => Ok(Some("can")),
-        (true, false) => match input {
-            InputSource::Uart(_) | InputSource::Replay { slcan: false, .. } => Ok(Some("uart")),
-            InputSource::Slcan { .. } | InputSource::Replay { slcan: true, .. } => {
-                Ok(Some("slcan"))
-            }
-            InputSource::Can { .. } => Err(key_error(
-                "output.inline_kind",
-                "output.inline_device is set but the input is SocketCAN, so the serial protocol cannot be inferred: set --inline-kind uart or slcan",
-            )),
-        },
-    }
-}
-
 impl ConfigFile {
-    /// Check every value and resolve it into [`Settings`].
+    /// Check every value and resolve it into [`Settings`]: each section in the file's order,
+    /// so the first bad key named is the first in the file.
     pub fn validate(&self) -> Result<Settings, ConfigError> {
-        let i = &self.input;
-        let input = match i.kind.as_str() {
-            "uart" => InputSource::Uart(serial(
-                &INPUT_KEYS,
-                &i.device,
-                i.baud,
-                &i.parity,
-                i.stop_bits,
-            )?),
-            "slcan" => {
-                if slcan_bitrate(i.can_bitrate).is_none() {
-                    return Err(key_error(
-                        "input.can_bitrate",
-                        format!(
-                            "{} bit/s is not one of the slcan rates S0..S8",
-                            i.can_bitrate
-                        ),
-                    ));
-                }
-                InputSource::Slcan {
-                    serial: serial(&INPUT_KEYS, &i.device, i.baud, &i.parity, i.stop_bits)?,
-                    bitrate: i.can_bitrate,
-                }
-            }
-            "can" => InputSource::Can {
-                interface: i
-                    .interface
-                    .clone()
-                    .filter(|s| !s.is_empty())
-                    .ok_or_else(|| {
-                        key_error(
-                            "input.interface",
-                            "a CAN interface name is required (e.g. can0)",
-                        )
-                    })?,
-            },
-            "replay" => InputSource::Replay {
-                file: i
-                    .file
-                    .clone()
-                    .ok_or_else(|| key_error("input.file", "a recorded stream file is required"))?,
-                slcan: match i.replay_protocol.as_str() {
-                    "uart" => false,
-                    "slcan" => true,
-                    other => {
-                        return Err(key_error(
-                            "input.replay_protocol",
-                            format!("`{other}`: expected uart or slcan"),
-                        ))
-                    }
-                },
-                paced: match i.replay_pace.as_str() {
-                    "recorded" => true,
-                    "fast" => false,
-                    other => {
-                        return Err(key_error(
-                            "input.replay_pace",
-                            format!("`{other}`: expected recorded or fast"),
-                        ))
-                    }
-                },
-                max_gap_us: (positive("input.replay_max_gap_s", i.replay_max_gap_s)?.min(1e9) * 1e6)
-                    as u64,
-            },
-            other => {
-                return Err(key_error(
-                    "input.kind",
-                    format!("`{other}`: expected uart, slcan, can or replay"),
-                ))
-            }
-        };
-        let detector = Detector::new(self.detector.pixels, self.detector.fov_deg)
-            .map_err(|e| key_error("detector", e.to_string()))?;
-        let angles = self.mounting.euler123_deg;
-        if angles.iter().any(|a| !a.is_finite()) {
-            return Err(key_error("mounting.euler123_deg", "angles must be finite"));
-        }
-        let t_bar = euler123(&Vector3::new(angles[0], angles[1], angles[2]).map(f64::to_radians));
-        let q_stu_body =
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(t_bar));
-        let m = &self.model;
-        let sigma_px = |key: &'static str, v: f64| check_sigma_px(v).map_err(|m| key_error(key, m));
-        let sigma = match &m.sigma {
-            SigmaValue::Text(t) if t == "auto" => SigmaMode::Auto,
-            SigmaValue::Text(t) if t == "schedule" => SigmaMode::Schedule,
-            SigmaValue::Px(v) => SigmaMode::Fixed(sigma_px("model.sigma", *v)?),
-            SigmaValue::Text(text) => SigmaMode::Fixed(sigma_px(
-                "model.sigma",
-                text.trim().parse().map_err(|_| {
-                    key_error(
-                        "model.sigma",
-                        format!("`{text}`: expected a number of px, `auto` or `schedule`"),
-                    )
-                })?,
-            )?),
-        };
-        sigma_px("model.sigma_initial_px", m.sigma_initial_px)?;
-        positive("model.schedule_n0", m.schedule_n0)?;
-        positive("model.schedule_q", m.schedule_q)?;
-        positive("model.prior_weight", m.prior_weight)?;
-        positive("model.prior_max_offset_px", m.prior_max_offset_px)?;
-        positive("model.job_budget_s", m.job_budget_s)?;
-        if !(m.sigma_floor_steps.is_finite() && m.sigma_floor_steps >= 0.0) {
-            return Err(key_error(
-                "model.sigma_floor_steps",
-                "must be a non-negative number",
-            ));
-        }
-        if m.refresh_every_samples == 0 || m.cv_every_samples == 0 {
-            return Err(key_error(
-                "model.refresh_every_samples",
-                "sample counts must be positive",
-            ));
-        }
-        let s_curve_harmonics = crate::estimators::phase::check_harmonics(m.s_curve_harmonics)
-            .map_err(|e| key_error("model.s_curve_harmonics", e.to_string()))?;
-        let estimator = match m.estimator.as_str() {
-            "auto" => EstimatorMode::Auto,
-            other => EstimatorMode::Fixed(LiveEstimator::parse(other).ok_or_else(|| {
-                key_error(
-                    "model.estimator",
-                    format!("`{other}`: expected auto, grnn, local-linear or lattice-gp"),
-                )
-            })?),
-        };
-        if !(m.estimator_margin.is_finite() && (0.0..1.0).contains(&m.estimator_margin)) {
-            return Err(key_error(
-                "model.estimator_margin",
-                format!(
-                    "{} must be a fraction at least 0 and below 1",
-                    m.estimator_margin
-                ),
-            ));
-        }
-        if !(m.estimator_switch_z.is_finite() && m.estimator_switch_z >= 0.0) {
-            return Err(key_error(
-                "model.estimator_switch_z",
-                format!(
-                    "{} must be a non-negative number of standard errors",
-                    m.estimator_switch_z
-                ),
-            ));
-        }
-        let gp_keys = [
-            m.gp_length_px.is_some(),
-            m.gp_signal_var_px2.is_some(),
-            m.gp_noise_var_px2.is_some(),
-        ];
-        if gp_keys.contains(&true) {
-            match m.gp_hyper() {
-                None => {
-                    return Err(key_error(
-                        "model.gp_length_px",
-                        "gp_length_px, gp_signal_var_px2 and gp_noise_var_px2 go together",
-                    ))
-                }
-                Some(h) if !h.is_valid() => {
-                    return Err(key_error(
-                        "model.gp_length_px",
-                        "the lattice GP hyperparameters must be positive finite numbers",
-                    ))
-                }
-                Some(_) => {}
-            }
-        }
-        if !(m.shrink_n_eff.is_finite() && m.shrink_n_eff >= 0.0) {
-            return Err(key_error(
-                "model.shrink_n_eff",
-                format!(
-                    "{} must be a non-negative number of samples (0 = off)",
-                    m.shrink_n_eff
-                ),
-            ));
-        }
-        let mut model = OnlineGrnnConfig::new(detector);
-        model.max_grid_step_px = m.grid_step_px;
-        // A covariate takes part where it has at least two nodes and a positive scale.
-        let axes = [m.b_v_axis, m.ccd_temp_axis, m.optics_temp_axis];
-        let names = [
-            "model.b_v_px_per_mag",
-            "model.ccd_px_per_c",
-            "model.optics_px_per_c",
-        ];
-        // `auto` starts from the documented default.
-        let written = [&m.b_v_px_per_mag, &m.ccd_px_per_c, &m.optics_px_per_c];
-        let mut scales = crate::estimators::interface::InputScale::DEFAULT.as_array();
-        for ((slot, value), name) in scales.iter_mut().zip(written).zip(names) {
-            if let Some(v) = value.value().map_err(|msg| key_error(name, msg))? {
-                *slot = v;
-            }
-        }
-        let active = |k: usize| axes[k].nodes > 1 && scales[k] > 0.0;
-        model.scale = crate::estimators::interface::InputScale {
-            b_v_px_per_mag: if active(0) { scales[0] } else { 0.0 },
-            ccd_px_per_c: if active(1) { scales[1] } else { 0.0 },
-            optics_px_per_c: if active(2) { scales[2] } else { 0.0 },
-        };
-        for (k, (slot, a)) in model.covariate_axes.iter_mut().zip(axes).enumerate() {
-            *slot = if active(k) {
-                crate::estimators::grnn::online::CovariateAxis {
-                    min: a.min,
-                    max: a.max,
-                    nodes: a.nodes,
-                }
-            } else {
-                crate::estimators::grnn::online::CovariateAxis::OFF
-            };
-        }
-        for name in &m.linear_covariates {
-            let k = ["b_v", "ccd_temp", "optics_temp"]
-                .iter()
-                .position(|n| n == name)
-                .ok_or_else(|| {
-                    key_error(
-                        "model.linear_covariates",
-                        format!("`{name}`: expected b_v, ccd_temp or optics_temp"),
-                    )
-                })?;
-            model.linear_covariates[k] = true;
-        }
-        model.validate().map_err(|e| {
-            use crate::estimators::grnn::online::OnlineConfigError as E;
-            let key = match &e {
-                E::LinearAndBinned(_) => "model.linear_covariates",
-                E::Axis("b_v") => "model.b_v_axis",
-                E::Axis("ccd_temp") => "model.ccd_temp_axis",
-                E::Axis(_) => "model.optics_temp_axis",
-                E::TooLarge(_) => "model (covariate axes x grid)",
-                _ => "model.grid_step_px",
-            };
-            key_error(key, e.to_string())
-        })?;
+        let input = self.input.validate()?;
+        let detector = self.detector.validate()?;
+        let q_stu_body = self.mounting.validate()?;
+        let model = self.model.validate(detector)?;
         let l = &self.learning;
-        let learning = LearningSource::parse(&l.mode).ok_or_else(|| {
-            key_error(
-                "learning.mode",
-                format!("`{}`: expected external, self, bootstrap or off", l.mode),
-            )
-        })?;
-        let gauge = match l.gauge.as_str() {
-            "auto" => match learning {
-                LearningSource::SelfSolution | LearningSource::Bootstrap => Gauge::RigidFree,
-                LearningSource::External | LearningSource::Off => Gauge::Free,
-            },
-            other => Gauge::parse(other).ok_or_else(|| {
-                key_error(
-                    "learning.gauge",
-                    format!("`{other}`: expected auto, free or rigid-free"),
-                )
-            })?,
-        };
-        positive("learning.n0_radius_px", l.n0_radius_px)?;
-        let bootstrap = BootstrapSettings {
-            n0_radius_px: l.n0_radius_px,
-            prior: PriorSource::parse(&l.bootstrap_prior).ok_or_else(|| {
-                key_error(
-                    "learning.bootstrap_prior",
-                    format!(
-                        "`{}`: expected solution, tracker or propagated",
-                        l.bootstrap_prior
-                    ),
-                )
-            })?,
-            positions: Positions::parse(&l.bootstrap_positions).ok_or_else(|| {
-                key_error(
-                    "learning.bootstrap_positions",
-                    format!("`{}`: expected raw or corrected", l.bootstrap_positions),
-                )
-            })?,
-        };
-        if !(l.self_exclusion_px.is_finite() && l.self_exclusion_px >= 0.0) {
-            return Err(key_error(
-                "learning.self_exclusion_px",
-                format!("{}: expected a length >= 0 px", l.self_exclusion_px),
-            ));
-        }
-        let self_reference = SelfReferenceSettings {
-            exclusion_px: l.self_exclusion_px,
-            weights: ReferenceWeights::parse(&l.self_reference_weights).ok_or_else(|| {
-                key_error(
-                    "learning.self_reference_weights",
-                    format!(
-                        "`{}`: expected map-count or noise",
-                        l.self_reference_weights
-                    ),
-                )
-            })?,
-        };
-        let reference_listen = match learning {
-            LearningSource::External => {
-                Some(address("learning.reference_listen", &l.reference_listen)?)
-            }
-            _ => None,
-        };
-        let reference_check = l.reference_check()?;
-        positive("learning.centroid_sigma_px", l.centroid_sigma_px)?;
-        positive("learning.gate_sigma", l.gate_sigma)?;
-        if !(l.model_sigma_px.is_finite() && l.model_sigma_px >= 0.0) {
-            return Err(key_error(
-                "learning.model_sigma_px",
-                "must be a non-negative number",
-            ));
-        }
-        positive("learning.model_sigma_samples", l.model_sigma_samples)?;
-        if !l.centroid_sigma_ref_mag.is_finite() {
-            return Err(key_error(
-                "learning.centroid_sigma_ref_mag",
-                "must be finite",
-            ));
-        }
-        if l.min_stars < 2 {
-            return Err(key_error(
-                "learning.min_stars",
-                format!("{}: an attitude needs at least 2 stars", l.min_stars),
-            ));
-        }
-        if !(l.residual_alpha > 0.0 && l.residual_alpha < 0.5) {
-            return Err(key_error(
-                "learning.residual_alpha",
-                format!("{} must lie in (0, 0.5)", l.residual_alpha),
-            ));
-        }
-        positive("learning.max_sigma_arcsec", l.max_sigma_arcsec)?;
-        if !(0.0..=1.0).contains(&l.min_kept_fraction) {
-            return Err(key_error(
-                "learning.min_kept_fraction",
-                format!("{} must lie in [0, 1]", l.min_kept_fraction),
-            ));
-        }
-        positive("learning.max_learn_error_px", l.max_learn_error_px)?;
-        if !l.epoch_jyear.is_finite() || !(1900.0..2200.0).contains(&l.epoch_jyear) {
-            return Err(key_error(
-                "learning.epoch_jyear",
-                format!("{} is not a plausible Julian year", l.epoch_jyear),
-            ));
-        }
-        let o = &self.output;
-        let udp = o
-            .udp
-            .iter()
-            .map(|a| address("output.udp", a))
-            .collect::<Result<Vec<_>, _>>()?;
-        let inline_kind = inline_kind(o, &input)?;
-        let inline = match inline_kind {
-            None => None,
-            Some("can") => Some(InlineOutput::Can {
-                interface: o
-                    .inline_interface
-                    .clone()
-                    .filter(|i| !i.is_empty())
-                    .ok_or_else(|| {
-                        key_error(
-                            "output.inline_interface",
-                            "a CAN interface name is required (e.g. can1)",
-                        )
-                    })?,
-            }),
-            Some(kind @ ("uart" | "slcan")) => Some(InlineOutput::Serial {
-                slcan: if kind == "slcan" {
-                    Some(slcan_bitrate(o.inline_can_bitrate).ok_or_else(|| {
-                        key_error(
-                            "output.inline_can_bitrate",
-                            format!(
-                                "{} bit/s is not one of the slcan rates S0..S8",
-                                o.inline_can_bitrate
-                            ),
-                        )
-                    })?)
-                } else {
-                    None
-                },
-                serial: serial(
-                    &INLINE_KEYS,
-                    &o.inline_device,
-                    o.inline_baud,
-                    &o.inline_parity,
-                    o.inline_stop_bits,
-                )?,
-            }),
-            Some(other) => {
-                return Err(key_error(
-                    "output.inline_kind",
-                    format!("`{other}`: expected uart, slcan or can"),
-                ))
-            }
-        };
-        let attitude_packets = match o.attitude_packet.as_str() {
-            "v2" => AttitudePackets {
-                v1: false,
-                v2: true,
-            },
-            "v1" => AttitudePackets {
-                v1: true,
-                v2: false,
-            },
-            "both" => AttitudePackets { v1: true, v2: true },
-            other => {
-                return Err(key_error(
-                    "output.attitude_packet",
-                    format!("`{other}`: expected v2, v1 or both"),
-                ))
-            }
-        };
-        let c = &self.checkpoint;
-        if c.path.is_some() {
-            positive("checkpoint.every_s", c.every_s)?;
-        }
-        if !(self.status.every_s.is_finite() && self.status.every_s >= 0.0) {
-            return Err(key_error("status.every_s", "must be a non-negative number"));
-        }
-        let metrics_listen = self
-            .status
-            .metrics_listen
-            .as_deref()
-            .map(|a| address("status.metrics_listen", a))
-            .transpose()?;
+        let learning = l.validate()?;
+        let output = self.output.validate(&input)?;
+        let checkpoint = self.checkpoint.validate()?;
+        let metrics_listen = self.status.validate()?;
         Ok(Settings {
             input,
-            reopen_max_backoff_ms: i.reopen_max_backoff_ms.max(10),
+            reopen_max_backoff_ms: self.input.reopen_max_backoff_ms.max(10),
             detector,
             q_stu_body,
-            model,
-            model_file: m.clone(),
-            sigma,
-            s_curve_harmonics: m.s_curve.then_some(s_curve_harmonics),
-            estimator,
-            learning,
-            gauge,
-            bootstrap,
-            self_reference,
-            reference_listen,
+            model: model.model,
+            model_file: self.model.clone(),
+            sigma: model.sigma,
+            s_curve_harmonics: model.s_curve_harmonics,
+            estimator: model.estimator,
+            learning: learning.learning,
+            gauge: learning.gauge,
+            bootstrap: learning.bootstrap,
+            self_reference: learning.self_reference,
+            reference_listen: learning.reference_listen,
             reference_wait_ms: l.reference_wait_ms,
-            reference_check,
+            reference_check: learning.reference_check,
             start_frozen: l.frozen,
-            noise: NoiseModel {
-                nea_px: l.centroid_sigma_px,
-                ref_mag: l.centroid_sigma_ref_mag,
-                model_px: l.model_sigma_px,
-                model_samples: l.model_sigma_samples,
-                ..NoiseModel::default()
-            },
-            gate: Gate {
-                sigma_multiple: l.gate_sigma,
-                min_stars: l.min_stars,
-                alpha: l.residual_alpha,
-                max_sigma_rad: (l.max_sigma_arcsec / 3600.0).to_radians(),
-                min_kept_fraction: l.min_kept_fraction,
-            },
+            noise: learning.noise,
+            gate: learning.gate,
             max_learn_error_px: l.max_learn_error_px,
             epoch_jyear: l.epoch_jyear,
-            udp,
-            udp_broadcast: o.udp_broadcast,
-            inline,
-            log_dir: o.log_dir.clone(),
-            attitude_packets,
-            // An empty path switches checkpoints off.
-            checkpoint: c.path.clone().filter(|p| !p.as_os_str().is_empty()),
-            checkpoint_every_s: c.every_s,
+            udp: output.udp,
+            udp_broadcast: self.output.udp_broadcast,
+            inline: output.inline,
+            log_dir: self.output.log_dir.clone(),
+            attitude_packets: output.attitude_packets,
+            checkpoint,
+            checkpoint_every_s: self.checkpoint.every_s,
             status_every_s: self.status.every_s,
             metrics_listen,
             telecommand: self.telecommand.validate()?,
@@ -693,6 +224,11 @@ impl ConfigFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::settings::{InputSource, SigmaMode};
+    use crate::estimators::grnn::gauge::Gauge;
+    use crate::pipeline::bootstrap::{Positions, PriorSource};
+    use crate::pipeline::loo_reference::{ReferenceWeights, SelfReferenceSettings};
+    use crate::pipeline::LearningSource;
     use std::net::SocketAddr;
     use std::path::Path;
 
@@ -889,6 +425,8 @@ mod tests {
 mod silent_failure_tests {
     //! Values that used to be ignored or misread and are now taken or refused by name.
     use super::*;
+    use crate::config::settings::{InlineOutput, InputSource, SigmaMode};
+    use crate::estimators::grnn::online::{EstimatorMode, LiveEstimator};
     use std::path::Path;
 
     fn settings(text: &str) -> Result<Settings, String> {
@@ -1117,6 +655,7 @@ mod silent_failure_tests {
 #[cfg(test)]
 mod example_tests {
     use super::*;
+    use crate::config::model::check_sigma_px;
     use crate::config::model::SIGMA_RANGE_PX;
 
     #[test]

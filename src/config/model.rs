@@ -1,6 +1,13 @@
 //! `[model]`: the bounded GRNN and what it serves.
 
+use crate::config::error::{key_error, positive, ConfigError};
+use crate::config::settings::SigmaMode;
 use crate::estimators::covariate_scales::{AutoScales, ScaleValue};
+use crate::estimators::grnn::online::{
+    CovariateAxis, EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnnConfig,
+};
+use crate::estimators::interface::InputScale;
+use crate::measurement::detector::Detector;
 use serde::Deserialize;
 use std::path::PathBuf;
 
@@ -124,6 +131,219 @@ impl ModelFile {
             }
             _ => None,
         }
+    }
+}
+
+/// The validated `[model]` section, apart from what passes through unchanged.
+pub(crate) struct ModelSettings {
+    pub model: OnlineGrnnConfig,
+    pub sigma: SigmaMode,
+    pub s_curve_harmonics: Option<usize>,
+    pub estimator: EstimatorMode,
+}
+
+/// Check a sigma against [`SIGMA_RANGE_PX`], naming `key` in the error.
+fn sigma_px(key: &'static str, v: f64) -> Result<f64, ConfigError> {
+    check_sigma_px(v).map_err(|m| key_error(key, m))
+}
+
+impl ModelFile {
+    /// Check `[model]` and resolve it into the live model's layout on `detector`.
+    pub(crate) fn validate(&self, detector: Detector) -> Result<ModelSettings, ConfigError> {
+        let sigma = self.sigma_mode()?;
+        self.check_sigma_and_schedule()?;
+        let s_curve_harmonics = crate::estimators::phase::check_harmonics(self.s_curve_harmonics)
+            .map_err(|e| key_error("model.s_curve_harmonics", e.to_string()))?;
+        let estimator = self.estimator_mode()?;
+        self.check_gp_and_shrinkage()?;
+        Ok(ModelSettings {
+            model: self.online_config(detector)?,
+            sigma,
+            s_curve_harmonics: self.s_curve.then_some(s_curve_harmonics),
+            estimator,
+        })
+    }
+
+    /// `model.sigma`: `auto`, `schedule` or a fixed width.
+    fn sigma_mode(&self) -> Result<SigmaMode, ConfigError> {
+        Ok(match &self.sigma {
+            SigmaValue::Text(t) if t == "auto" => SigmaMode::Auto,
+            SigmaValue::Text(t) if t == "schedule" => SigmaMode::Schedule,
+            SigmaValue::Px(v) => SigmaMode::Fixed(sigma_px("model.sigma", *v)?),
+            SigmaValue::Text(text) => SigmaMode::Fixed(sigma_px(
+                "model.sigma",
+                text.trim().parse().map_err(|_| {
+                    key_error(
+                        "model.sigma",
+                        format!("`{text}`: expected a number of px, `auto` or `schedule`"),
+                    )
+                })?,
+            )?),
+        })
+    }
+
+    /// The initial sigma, the schedule, the prior map's weight and bound, the job budget, the
+    /// sigma floor and the sample counts between refreshes and searches.
+    fn check_sigma_and_schedule(&self) -> Result<(), ConfigError> {
+        sigma_px("model.sigma_initial_px", self.sigma_initial_px)?;
+        positive("model.schedule_n0", self.schedule_n0)?;
+        positive("model.schedule_q", self.schedule_q)?;
+        positive("model.prior_weight", self.prior_weight)?;
+        positive("model.prior_max_offset_px", self.prior_max_offset_px)?;
+        positive("model.job_budget_s", self.job_budget_s)?;
+        if !(self.sigma_floor_steps.is_finite() && self.sigma_floor_steps >= 0.0) {
+            return Err(key_error(
+                "model.sigma_floor_steps",
+                "must be a non-negative number",
+            ));
+        }
+        if self.refresh_every_samples == 0 || self.cv_every_samples == 0 {
+            return Err(key_error(
+                "model.refresh_every_samples",
+                "sample counts must be positive",
+            ));
+        }
+        Ok(())
+    }
+
+    /// `model.estimator`, and the margin and evidence `auto` switches on.
+    fn estimator_mode(&self) -> Result<EstimatorMode, ConfigError> {
+        let estimator = match self.estimator.as_str() {
+            "auto" => EstimatorMode::Auto,
+            other => EstimatorMode::Fixed(LiveEstimator::parse(other).ok_or_else(|| {
+                key_error(
+                    "model.estimator",
+                    format!("`{other}`: expected auto, grnn, local-linear or lattice-gp"),
+                )
+            })?),
+        };
+        if !(self.estimator_margin.is_finite() && (0.0..1.0).contains(&self.estimator_margin)) {
+            return Err(key_error(
+                "model.estimator_margin",
+                format!(
+                    "{} must be a fraction at least 0 and below 1",
+                    self.estimator_margin
+                ),
+            ));
+        }
+        if !(self.estimator_switch_z.is_finite() && self.estimator_switch_z >= 0.0) {
+            return Err(key_error(
+                "model.estimator_switch_z",
+                format!(
+                    "{} must be a non-negative number of standard errors",
+                    self.estimator_switch_z
+                ),
+            ));
+        }
+        Ok(estimator)
+    }
+
+    /// The lattice GP hyperparameters (all three or none) and the fixed shrinkage scale.
+    fn check_gp_and_shrinkage(&self) -> Result<(), ConfigError> {
+        let gp_keys = [
+            self.gp_length_px.is_some(),
+            self.gp_signal_var_px2.is_some(),
+            self.gp_noise_var_px2.is_some(),
+        ];
+        if gp_keys.contains(&true) {
+            match self.gp_hyper() {
+                None => {
+                    return Err(key_error(
+                        "model.gp_length_px",
+                        "gp_length_px, gp_signal_var_px2 and gp_noise_var_px2 go together",
+                    ))
+                }
+                Some(h) if !h.is_valid() => {
+                    return Err(key_error(
+                        "model.gp_length_px",
+                        "the lattice GP hyperparameters must be positive finite numbers",
+                    ))
+                }
+                Some(_) => {}
+            }
+        }
+        if !(self.shrink_n_eff.is_finite() && self.shrink_n_eff >= 0.0) {
+            return Err(key_error(
+                "model.shrink_n_eff",
+                format!(
+                    "{} must be a non-negative number of samples (0 = off)",
+                    self.shrink_n_eff
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The live model's layout: grid step, covariate scales and axes, linear covariates.
+    fn online_config(&self, detector: Detector) -> Result<OnlineGrnnConfig, ConfigError> {
+        let mut model = OnlineGrnnConfig::new(detector);
+        model.max_grid_step_px = self.grid_step_px;
+        // A covariate takes part where it has at least two nodes and a positive scale.
+        let axes = [self.b_v_axis, self.ccd_temp_axis, self.optics_temp_axis];
+        let scales = self.covariate_scales()?;
+        let active = |k: usize| axes[k].nodes > 1 && scales[k] > 0.0;
+        model.scale = InputScale {
+            b_v_px_per_mag: if active(0) { scales[0] } else { 0.0 },
+            ccd_px_per_c: if active(1) { scales[1] } else { 0.0 },
+            optics_px_per_c: if active(2) { scales[2] } else { 0.0 },
+        };
+        for (k, (slot, a)) in model.covariate_axes.iter_mut().zip(axes).enumerate() {
+            *slot = if active(k) {
+                CovariateAxis {
+                    min: a.min,
+                    max: a.max,
+                    nodes: a.nodes,
+                }
+            } else {
+                CovariateAxis::OFF
+            };
+        }
+        for name in &self.linear_covariates {
+            let k = ["b_v", "ccd_temp", "optics_temp"]
+                .iter()
+                .position(|n| n == name)
+                .ok_or_else(|| {
+                    key_error(
+                        "model.linear_covariates",
+                        format!("`{name}`: expected b_v, ccd_temp or optics_temp"),
+                    )
+                })?;
+            model.linear_covariates[k] = true;
+        }
+        model.validate().map_err(|e| {
+            let key = match &e {
+                OnlineConfigError::LinearAndBinned(_) => "model.linear_covariates",
+                OnlineConfigError::Axis("b_v") => "model.b_v_axis",
+                OnlineConfigError::Axis("ccd_temp") => "model.ccd_temp_axis",
+                OnlineConfigError::Axis(_) => "model.optics_temp_axis",
+                OnlineConfigError::TooLarge(_) => "model (covariate axes x grid)",
+                _ => "model.grid_step_px",
+            };
+            key_error(key, e.to_string())
+        })?;
+        Ok(model)
+    }
+
+    /// The covariate scales as written (B-V, CCD, optics); `auto` starts from the documented
+    /// default.
+    fn covariate_scales(&self) -> Result<[f64; 3], ConfigError> {
+        let names = [
+            "model.b_v_px_per_mag",
+            "model.ccd_px_per_c",
+            "model.optics_px_per_c",
+        ];
+        let written = [
+            &self.b_v_px_per_mag,
+            &self.ccd_px_per_c,
+            &self.optics_px_per_c,
+        ];
+        let mut scales = InputScale::DEFAULT.as_array();
+        for ((slot, value), name) in scales.iter_mut().zip(written).zip(names) {
+            if let Some(v) = value.value().map_err(|msg| key_error(name, msg))? {
+                *slot = v;
+            }
+        }
+        Ok(scales)
     }
 }
 
