@@ -221,113 +221,187 @@ pub fn score_run(
     let t = CsvTable::read(truth).map_err(|e| e.to_string())?;
     let c = CsvTable::read(corrected).map_err(|e| e.to_string())?;
     let a = CsvTable::read(attitude).map_err(|e| e.to_string())?;
-    let num = |table: &CsvTable, row: usize, col: usize| {
-        table.number(row, col).map_err(|e| e.to_string())
+    let truth = TruthLog::read(&t)?;
+    let from = truth.last_exposure * 2 / 3;
+    let centroids = CentroidScore::read(&c, &truth, from)?;
+    let unc_att = uncorrected_attitudes(&centroids, &truth, catalog, detector, epoch_jyear);
+    let cor_att = corrected_attitudes(&a, &centroids, &truth, from)?;
+    let rms = |v: &[(f64, f64)]| {
+        let n = v.len().max(1) as f64;
+        (
+            (v.iter().map(|x| x.0 * x.0).sum::<f64>() / n).sqrt(),
+            (v.iter().map(|x| x.1 * x.1).sum::<f64>() / n).sqrt(),
+        )
     };
-    // Truth rows keyed by (exposure, id as reported on the wire).
-    let hip_col = t
-        .column("hip_reported")
-        .map_or_else(|| column(&t, "hip"), Ok)?;
-    let cols: Vec<usize> = [
-        "exposure",
-        "x_true_px",
-        "y_true_px",
-        "x_dist_px",
-        "y_dist_px",
-        "time_us",
-    ]
-    .iter()
-    .map(|n| column(&t, n))
-    .collect::<Result<_, _>>()?;
-    let qcols: Vec<usize> = [
-        "q_stu_icrs_w",
-        "q_stu_icrs_x",
-        "q_stu_icrs_y",
-        "q_stu_icrs_z",
-    ]
-    .iter()
-    .map(|n| column(&t, n))
-    .collect::<Result<_, _>>()?;
-    let misid = t
-        .column("hip")
-        .filter(|_| t.column("hip_reported").is_some());
-    let mut truth_rows: HashMap<(u64, u64), ([f64; 4], bool)> = HashMap::new();
-    let mut truth_q: HashMap<u64, ([f64; 4], u64)> = HashMap::new();
-    let mut last_exposure = 0u64;
-    for row in 0..t.len() {
-        let exposure = num(&t, row, cols[0])? as u64;
-        let hip = num(&t, row, hip_col)? as u64;
-        let wrong_id = misid.is_some_and(|m| t.text(row, m) != t.text(row, hip_col));
-        let v = [
-            num(&t, row, cols[1])?,
-            num(&t, row, cols[2])?,
-            num(&t, row, cols[3])?,
-            num(&t, row, cols[4])?,
-        ];
-        truth_rows.insert((exposure, hip), (v, wrong_id));
-        let q = [
-            num(&t, row, qcols[0])?,
-            num(&t, row, qcols[1])?,
-            num(&t, row, qcols[2])?,
-            num(&t, row, qcols[3])?,
-        ];
-        truth_q.insert(exposure, (q, num(&t, row, cols[5])? as u64));
-        last_exposure = last_exposure.max(exposure);
-    }
-    let from = last_exposure * 2 / 3;
-    let cc: Vec<usize> = [
-        "exposure",
-        "hip",
-        "x_meas_px",
-        "y_meas_px",
-        "x_corr_px",
-        "y_corr_px",
-    ]
-    .iter()
-    .map(|n| column(&c, n))
-    .collect::<Result<_, _>>()?;
-    let (mut unc, mut cor, mut dist, mut resid) = (
-        ErrorStats::default(),
-        ErrorStats::default(),
-        ErrorStats::default(),
-        ErrorStats::default(),
-    );
-    let mut per_exposure: HashMap<u64, Vec<(u32, f64, f64)>> = HashMap::new();
-    let mut stars = 0;
-    for row in 0..c.len() {
-        let exposure = num(&c, row, cc[0])? as u64;
-        if exposure < from {
-            continue;
-        }
-        let hip = num(&c, row, cc[1])? as u64;
-        let Some(&(tv, wrong_id)) = truth_rows.get(&(exposure, hip)) else {
-            continue;
+    Ok(DemoScore {
+        exposures_scored: centroids.per_exposure.len(),
+        stars_scored: centroids.stars,
+        centroid_uncorrected: (centroids.unc.worst, centroids.unc.rms()),
+        centroid_corrected: (centroids.cor.worst, centroids.cor.rms()),
+        distortion_rms: centroids.dist.rms(),
+        residual_rms: centroids.resid.rms(),
+        attitude_uncorrected_arcsec: rms(&unc_att),
+        attitude_corrected_arcsec: rms(&cor_att),
+    })
+}
+
+/// A number of a CSV table, the error as text.
+fn number(table: &CsvTable, row: usize, col: usize) -> Result<f64, String> {
+    table.number(row, col).map_err(|e| e.to_string())
+}
+
+/// The truth log, keyed for scoring.
+struct TruthLog {
+    /// True and distorted position `[x_true, y_true, x_dist, y_dist]` per (exposure, id as
+    /// reported on the wire), and whether the star was misidentified.
+    rows: HashMap<(u64, u64), ([f64; 4], bool)>,
+    /// True attitude (w, x, y, z) and time tag per exposure.
+    q: HashMap<u64, ([f64; 4], u64)>,
+    last_exposure: u64,
+}
+
+impl TruthLog {
+    /// Read the emulator's truth table.
+    fn read(t: &CsvTable) -> Result<Self, String> {
+        let hip_col = t
+            .column("hip_reported")
+            .map_or_else(|| column(t, "hip"), Ok)?;
+        let cols: Vec<usize> = [
+            "exposure",
+            "x_true_px",
+            "y_true_px",
+            "x_dist_px",
+            "y_dist_px",
+            "time_us",
+        ]
+        .iter()
+        .map(|n| column(t, n))
+        .collect::<Result<_, _>>()?;
+        let qcols: Vec<usize> = [
+            "q_stu_icrs_w",
+            "q_stu_icrs_x",
+            "q_stu_icrs_y",
+            "q_stu_icrs_z",
+        ]
+        .iter()
+        .map(|n| column(t, n))
+        .collect::<Result<_, _>>()?;
+        let misid = t
+            .column("hip")
+            .filter(|_| t.column("hip_reported").is_some());
+        let mut log = Self {
+            rows: HashMap::new(),
+            q: HashMap::new(),
+            last_exposure: 0,
         };
-        if wrong_id {
-            continue;
+        for row in 0..t.len() {
+            let exposure = number(t, row, cols[0])? as u64;
+            let hip = number(t, row, hip_col)? as u64;
+            let wrong_id = misid.is_some_and(|m| t.text(row, m) != t.text(row, hip_col));
+            let v = [
+                number(t, row, cols[1])?,
+                number(t, row, cols[2])?,
+                number(t, row, cols[3])?,
+                number(t, row, cols[4])?,
+            ];
+            log.rows.insert((exposure, hip), (v, wrong_id));
+            let q = [
+                number(t, row, qcols[0])?,
+                number(t, row, qcols[1])?,
+                number(t, row, qcols[2])?,
+                number(t, row, qcols[3])?,
+            ];
+            log.q.insert(exposure, (q, number(t, row, cols[5])? as u64));
+            log.last_exposure = log.last_exposure.max(exposure);
         }
-        let (xm, ym, xc, yc) = (
-            num(&c, row, cc[2])?,
-            num(&c, row, cc[3])?,
-            num(&c, row, cc[4])?,
-            num(&c, row, cc[5])?,
-        );
-        unc.add([xm - tv[0], ym - tv[1]]);
-        cor.add([xc - tv[0], yc - tv[1]]);
-        let d = [tv[2] - tv[0], tv[3] - tv[1]];
-        dist.add(d);
-        resid.add([d[0] - (xm - xc), d[1] - (ym - yc)]);
-        per_exposure
-            .entry(exposure)
-            .or_default()
-            .push((hip as u32, xm, ym));
-        stars += 1;
+        Ok(log)
     }
-    // Uncorrected attitude: Wahba from the measured centroids of the same stars.
+}
+
+/// The centroid errors of the correctly identified stars from exposure `from` on.
+struct CentroidScore {
+    /// Measured minus true.
+    unc: ErrorStats,
+    /// Corrected minus true.
+    cor: ErrorStats,
+    /// The distortion itself.
+    dist: ErrorStats,
+    /// The distortion minus the correction applied.
+    resid: ErrorStats,
+    /// The measured stars `(hip, x, y)` per exposure.
+    per_exposure: HashMap<u64, Vec<(u32, f64, f64)>>,
+    stars: usize,
+}
+
+impl CentroidScore {
+    /// Score the daemon's `corrected.csv` against the truth.
+    fn read(c: &CsvTable, truth: &TruthLog, from: u64) -> Result<Self, String> {
+        let cc: Vec<usize> = [
+            "exposure",
+            "hip",
+            "x_meas_px",
+            "y_meas_px",
+            "x_corr_px",
+            "y_corr_px",
+        ]
+        .iter()
+        .map(|n| column(c, n))
+        .collect::<Result<_, _>>()?;
+        let mut score = Self {
+            unc: ErrorStats::default(),
+            cor: ErrorStats::default(),
+            dist: ErrorStats::default(),
+            resid: ErrorStats::default(),
+            per_exposure: HashMap::new(),
+            stars: 0,
+        };
+        for row in 0..c.len() {
+            let exposure = number(c, row, cc[0])? as u64;
+            if exposure < from {
+                continue;
+            }
+            let hip = number(c, row, cc[1])? as u64;
+            let Some(&(tv, wrong_id)) = truth.rows.get(&(exposure, hip)) else {
+                continue;
+            };
+            if wrong_id {
+                continue;
+            }
+            let (xm, ym, xc, yc) = (
+                number(c, row, cc[2])?,
+                number(c, row, cc[3])?,
+                number(c, row, cc[4])?,
+                number(c, row, cc[5])?,
+            );
+            score.unc.add([xm - tv[0], ym - tv[1]]);
+            score.cor.add([xc - tv[0], yc - tv[1]]);
+            let d = [tv[2] - tv[0], tv[3] - tv[1]];
+            score.dist.add(d);
+            score.resid.add([d[0] - (xm - xc), d[1] - (ym - yc)]);
+            score
+                .per_exposure
+                .entry(exposure)
+                .or_default()
+                .push((hip as u32, xm, ym));
+            score.stars += 1;
+        }
+        Ok(score)
+    }
+}
+
+/// Uncorrected attitude errors (cross-boresight, roll; arcsec): Wahba from the measured
+/// centroids of the scored stars.
+fn uncorrected_attitudes(
+    centroids: &CentroidScore,
+    truth: &TruthLog,
+    catalog: &Catalog,
+    detector: &Detector,
+    epoch_jyear: f64,
+) -> Vec<(f64, f64)> {
     let f = detector.focal_px();
     let mut unc_att = Vec::new();
-    for (exposure, stars) in &per_exposure {
-        let Some((q, time_us)) = truth_q.get(exposure) else {
+    for (exposure, stars) in &centroids.per_exposure {
+        let Some((q, time_us)) = truth.q.get(exposure) else {
             continue;
         };
         let epoch = epoch_jyear + *time_us as f64 * 1e-6 / (365.25 * 86_400.0);
@@ -350,6 +424,17 @@ pub fn score_run(
             unc_att.push(error_parts(&sol.q_stu_icrs, &quat_from_wxyz(*q)));
         }
     }
+    unc_att
+}
+
+/// Corrected attitude errors (cross-boresight, roll; arcsec): the daemon's valid attitudes of
+/// the scored exposures, from `corrected_attitude.csv`.
+fn corrected_attitudes(
+    a: &CsvTable,
+    centroids: &CentroidScore,
+    truth: &TruthLog,
+    from: u64,
+) -> Result<Vec<(f64, f64)>, String> {
     let ac: Vec<usize> = [
         "exposure",
         "valid",
@@ -359,42 +444,29 @@ pub fn score_run(
         "q_stu_icrs_z",
     ]
     .iter()
-    .map(|n| column(&a, n))
+    .map(|n| column(a, n))
     .collect::<Result<_, _>>()?;
     let mut cor_att = Vec::new();
     for row in 0..a.len() {
-        let exposure = num(&a, row, ac[0])? as u64;
-        if exposure < from || num(&a, row, ac[1])? < 0.5 || !per_exposure.contains_key(&exposure) {
+        let exposure = number(a, row, ac[0])? as u64;
+        if exposure < from
+            || number(a, row, ac[1])? < 0.5
+            || !centroids.per_exposure.contains_key(&exposure)
+        {
             continue;
         }
-        let Some((q, _)) = truth_q.get(&exposure) else {
+        let Some((q, _)) = truth.q.get(&exposure) else {
             continue;
         };
         let est = quat_from_wxyz([
-            num(&a, row, ac[2])?,
-            num(&a, row, ac[3])?,
-            num(&a, row, ac[4])?,
-            num(&a, row, ac[5])?,
+            number(a, row, ac[2])?,
+            number(a, row, ac[3])?,
+            number(a, row, ac[4])?,
+            number(a, row, ac[5])?,
         ]);
         cor_att.push(error_parts(&est, &quat_from_wxyz(*q)));
     }
-    let rms = |v: &[(f64, f64)]| {
-        let n = v.len().max(1) as f64;
-        (
-            (v.iter().map(|x| x.0 * x.0).sum::<f64>() / n).sqrt(),
-            (v.iter().map(|x| x.1 * x.1).sum::<f64>() / n).sqrt(),
-        )
-    };
-    Ok(DemoScore {
-        exposures_scored: per_exposure.len(),
-        stars_scored: stars,
-        centroid_uncorrected: (unc.worst, unc.rms()),
-        centroid_corrected: (cor.worst, cor.rms()),
-        distortion_rms: dist.rms(),
-        residual_rms: resid.rms(),
-        attitude_uncorrected_arcsec: rms(&unc_att),
-        attitude_corrected_arcsec: rms(&cor_att),
-    })
+    Ok(cor_att)
 }
 
 fn write_maps(
@@ -511,30 +583,9 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
         let _ = std::fs::remove_file(stale);
     }
     let ref_port = free_udp_port()?;
-    // The ground segment: a listener that counts the CCSDS packets that arrive.
-    let ground_socket = std::net::UdpSocket::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
-    let ground = ground_socket.local_addr().map_err(|e| e.to_string())?;
-    ground_socket
-        .set_read_timeout(Some(Duration::from_millis(200)))
-        .map_err(|e| e.to_string())?;
-    let ground_counter = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let ground_done = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    {
-        let (counter, done) = (ground_counter.clone(), ground_done.clone());
-        std::thread::spawn(move || {
-            let mut buf = [0u8; 2048];
-            while !done.load(std::sync::atomic::Ordering::Relaxed) {
-                if let Ok(n) = ground_socket.recv(&mut buf) {
-                    if stu_protocols::ccsds::decode_packet(&buf[..n]).is_ok() {
-                        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    }
-                }
-            }
-        });
-    }
+    let ground = Ground::listen()?;
     eprintln!("demo: stu-sim on a pty at {} ({} exposures at {} Hz, {} distortion {} px), daemon learning from its reference feed", link.display(), args.exposures, args.rate, args.shape, args.amplitude);
     let emulator = start_emulator(&args, &link, &truth, ref_port)?;
-
     let overrides: Vec<(String, String)> = vec![
         (
             "input.device".into(),
@@ -544,7 +595,7 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
             "learning.reference_listen".into(),
             format!("\"127.0.0.1:{ref_port}\""),
         ),
-        ("output.udp".into(), format!("[\"{ground}\"]")),
+        ("output.udp".into(), format!("[\"{}\"]", ground.address)),
         (
             "output.log_dir".into(),
             format!("{:?}", args.out.display().to_string()),
@@ -561,14 +612,102 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
     let detector = settings.detector;
     let epoch = settings.epoch_jyear;
     let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
+    let started = Instant::now();
+    let summary = run_daemon(settings, catalog.clone(), emulator, args.exposures)?;
+    std::thread::sleep(Duration::from_millis(100));
+    let packets = ground.stop();
+    let elapsed = started.elapsed().as_secs_f64();
+    let score = score_run(
+        &truth,
+        &args.out.join("corrected.csv"),
+        &args.out.join("corrected_attitude.csv"),
+        &catalog,
+        &detector,
+        epoch,
+    )?;
+    let field = ShapeField::new(shape, &detector, args.amplitude);
+    write_maps(&args.out, &detector, &field, &summary.model)?;
+    let squares: Vec<[f64; 2]> = summary.model.node_stats().iter().map(|n| n.q).collect();
+    crate::estimators::uncertainty::draw_bounded_maps(
+        &args.out,
+        "coverage",
+        &summary.model,
+        &Covariates::default(),
+        Some(&squares),
+    )
+    .map_err(|e| e.to_string())?;
+    println!("stu-hil demo: {} exposures in {:.1} s over a real pty, {} samples learned (sigma {:.1} px), {} CCSDS packets received on {}",
+        summary.exposures_out, elapsed, summary.model.samples_learned(), summary.model.lattice_sigma_px(), packets, ground.address);
+    println!(
+        "scored on the last third of the run: {} exposures, {} stars (truth: {})",
+        score.exposures_scored,
+        score.stars_scored,
+        truth.display()
+    );
+    print_score_table(&score);
+    println!(
+        "maps (SVG + PNG) of the true, learned and residual distortion, the learned map beside its coverage (coverage.svg), logs and checkpoint: {}",
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// The ground segment: a listener on a thread of its own that counts the CCSDS packets that
+/// arrive.
+struct Ground {
+    address: std::net::SocketAddr,
+    counter: Arc<std::sync::atomic::AtomicU64>,
+    done: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Ground {
+    /// Bind a loopback port and start counting.
+    fn listen() -> Result<Self, String> {
+        let socket = std::net::UdpSocket::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+        let address = socket.local_addr().map_err(|e| e.to_string())?;
+        socket
+            .set_read_timeout(Some(Duration::from_millis(200)))
+            .map_err(|e| e.to_string())?;
+        let ground = Self {
+            address,
+            counter: Arc::new(std::sync::atomic::AtomicU64::new(0)),
+            done: Arc::new(std::sync::atomic::AtomicBool::new(false)),
+        };
+        let (counter, done) = (ground.counter.clone(), ground.done.clone());
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 2048];
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                if let Ok(n) = socket.recv(&mut buf) {
+                    if stu_protocols::ccsds::decode_packet(&buf[..n]).is_ok() {
+                        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            }
+        });
+        Ok(ground)
+    }
+
+    /// Stop the listener; the packets counted.
+    fn stop(&self) -> u64 {
+        self.done.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.counter.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+/// Run the daemon on its own runtime until every one of `total` exposures is through (or the
+/// emulator has finished and the link gone quiet), showing progress; the emulator is stopped
+/// after.
+fn run_daemon(
+    settings: crate::config::settings::Settings,
+    catalog: Arc<Catalog>,
+    mut emulator: Emulator,
+    total: u64,
+) -> Result<daemon::RunSummary, String> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
-    let total = args.exposures;
     let (progress_tx, mut progress_rx) = tokio::sync::watch::channel(Progress::default());
-    let mut emulator = emulator;
-    let started = Instant::now();
     let summary = runtime.block_on(async {
         let stop = async {
             let mut quiet_since = Instant::now();
@@ -597,42 +736,16 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
                 }
             }
         };
-        daemon::run(settings, catalog.clone(), stop, Some(progress_tx)).await
+        daemon::run(settings, catalog, stop, Some(progress_tx)).await
     });
     eprintln!();
     let summary = summary.map_err(|e| e.to_string())?;
     drop(emulator);
-    std::thread::sleep(Duration::from_millis(100));
-    ground_done.store(true, std::sync::atomic::Ordering::Relaxed);
-    let elapsed = started.elapsed().as_secs_f64();
-    let packets = ground_counter.load(std::sync::atomic::Ordering::Relaxed);
-    let score = score_run(
-        &truth,
-        &args.out.join("corrected.csv"),
-        &args.out.join("corrected_attitude.csv"),
-        &catalog,
-        &detector,
-        epoch,
-    )?;
-    let field = ShapeField::new(shape, &detector, args.amplitude);
-    write_maps(&args.out, &detector, &field, &summary.model)?;
-    let squares: Vec<[f64; 2]> = summary.model.node_stats().iter().map(|n| n.q).collect();
-    crate::estimators::uncertainty::draw_bounded_maps(
-        &args.out,
-        "coverage",
-        &summary.model,
-        &Covariates::default(),
-        Some(&squares),
-    )
-    .map_err(|e| e.to_string())?;
-    println!("stu-hil demo: {} exposures in {:.1} s over a real pty, {} samples learned (sigma {:.1} px), {} CCSDS packets received on {ground}",
-        summary.exposures_out, elapsed, summary.model.samples_learned(), summary.model.lattice_sigma_px(), packets);
-    println!(
-        "scored on the last third of the run: {} exposures, {} stars (truth: {})",
-        score.exposures_scored,
-        score.stars_scored,
-        truth.display()
-    );
+    Ok(summary)
+}
+
+/// The demo's table: centroid, distortion and attitude errors, uncorrected and corrected.
+fn print_score_table(score: &DemoScore) {
     println!();
     println!("  {:<44} {:>12} {:>12}", "", "uncorrected", "corrected");
     println!(
@@ -664,9 +777,4 @@ pub fn run_demo(args: DemoArgs) -> Result<(), String> {
         score.attitude_corrected_arcsec.1
     );
     println!();
-    println!(
-        "maps (SVG + PNG) of the true, learned and residual distortion, the learned map beside its coverage (coverage.svg), logs and checkpoint: {}",
-        args.out.display()
-    );
-    Ok(())
 }
