@@ -72,19 +72,7 @@ fn read_references(path: &Path) -> Result<HashMap<u32, UnitQuaternion<f64>>, Str
 
 /// Run `calibrate-record`: replay, learn, report, export.
 pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
-    let source = match LearningSource::parse(&args.learning) {
-        Some(
-            s @ (LearningSource::External
-            | LearningSource::Bootstrap
-            | LearningSource::SelfSolution),
-        ) => s,
-        _ => {
-            return Err(format!(
-                "--learning {}: expected external, bootstrap or self",
-                args.learning
-            ))
-        }
-    };
+    let source = learning_source(&args)?;
     let references = match (source, &args.references) {
         (LearningSource::External, Some(path)) => Some(read_references(path)?),
         (LearningSource::External, None) => {
@@ -92,49 +80,9 @@ pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
         }
         _ => None,
     };
-    if !(args.sigma.is_finite() && args.sigma > 0.0) {
-        return Err(format!(
-            "--sigma {}: must be a positive number of px",
-            args.sigma
-        ));
-    }
-    if !(args.n0_radius_px.is_finite() && args.n0_radius_px > 0.0) {
-        return Err(format!(
-            "--n0-radius-px {}: must be positive",
-            args.n0_radius_px
-        ));
-    }
-    if !(args.epoch.is_finite() && (1900.0..2200.0).contains(&args.epoch)) {
-        return Err(format!(
-            "--epoch {}: not a plausible Julian year",
-            args.epoch
-        ));
-    }
-    let bootstrap = BootstrapSettings {
-        n0_radius_px: args.n0_radius_px,
-        prior: PriorSource::parse(&args.bootstrap_prior).ok_or_else(|| {
-            format!(
-                "--bootstrap-prior {}: expected solution, tracker or propagated",
-                args.bootstrap_prior
-            )
-        })?,
-        positions: Positions::parse(&args.bootstrap_positions).ok_or_else(|| {
-            format!(
-                "--bootstrap-positions {}: expected corrected or raw",
-                args.bootstrap_positions
-            )
-        })?,
-    };
-    let mut decoder: Box<dyn TelemetryDecoder> = match args.protocol.as_str() {
-        "uart" => Box::new(UartDecoder::new()),
-        "slcan" => Box::new(SlcanCanDecoder::default()),
-        other => return Err(format!("--protocol {other}: expected uart or slcan")),
-    };
-    let bytes =
-        std::fs::read(&args.record).map_err(|e| format!("{}: {e}", args.record.display()))?;
-    let mut events = Vec::new();
-    decoder.push(&bytes, 0, &mut events);
-    decoder.poll_timeouts(u64::MAX, &mut events);
+    check_numbers(&args)?;
+    let bootstrap = bootstrap_settings(&args)?;
+    let events = decode_record(&args)?;
     let detector = Detector::default();
     let mut model =
         OnlineGrnn::new(OnlineGrnnConfig::new(detector), args.sigma).map_err(|e| e.to_string())?;
@@ -153,41 +101,159 @@ pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
         refresh_every_samples: 300,
     };
     let mut pipeline = Pipeline::new(catalog, settings, model, source).with_bootstrap(bootstrap);
-    let (mut exposures, mut bad, mut unmatched) = (0u64, 0u64, 0u64);
+    let counts = replay(&mut pipeline, &events, references.as_ref());
+    if counts.exposures == 0 {
+        return Err(format!(
+            "{}: no exposure decoded ({} bad frames): is --protocol right?",
+            args.record.display(),
+            counts.bad
+        ));
+    }
+    pipeline.model_mut().refresh();
+    report(
+        &args,
+        &pipeline,
+        source,
+        &counts,
+        &bootstrap,
+        references.is_some(),
+    );
+    export(&args, pipeline.model(), &detector)
+}
+
+/// `--learning`: one of the sources that learn (`off` is refused).
+fn learning_source(args: &CalibrateRecordArgs) -> Result<LearningSource, String> {
+    match LearningSource::parse(&args.learning) {
+        Some(
+            s @ (LearningSource::External
+            | LearningSource::Bootstrap
+            | LearningSource::SelfSolution),
+        ) => Ok(s),
+        _ => Err(format!(
+            "--learning {}: expected external, bootstrap or self",
+            args.learning
+        )),
+    }
+}
+
+/// `--sigma`, `--n0-radius-px` and `--epoch`, each in its range.
+fn check_numbers(args: &CalibrateRecordArgs) -> Result<(), String> {
+    if !(args.sigma.is_finite() && args.sigma > 0.0) {
+        return Err(format!(
+            "--sigma {}: must be a positive number of px",
+            args.sigma
+        ));
+    }
+    if !(args.n0_radius_px.is_finite() && args.n0_radius_px > 0.0) {
+        return Err(format!(
+            "--n0-radius-px {}: must be positive",
+            args.n0_radius_px
+        ));
+    }
+    if !(args.epoch.is_finite() && (1900.0..2200.0).contains(&args.epoch)) {
+        return Err(format!(
+            "--epoch {}: not a plausible Julian year",
+            args.epoch
+        ));
+    }
+    Ok(())
+}
+
+/// The bootstrap's radius, prior and positions from the command line.
+fn bootstrap_settings(args: &CalibrateRecordArgs) -> Result<BootstrapSettings, String> {
+    Ok(BootstrapSettings {
+        n0_radius_px: args.n0_radius_px,
+        prior: PriorSource::parse(&args.bootstrap_prior).ok_or_else(|| {
+            format!(
+                "--bootstrap-prior {}: expected solution, tracker or propagated",
+                args.bootstrap_prior
+            )
+        })?,
+        positions: Positions::parse(&args.bootstrap_positions).ok_or_else(|| {
+            format!(
+                "--bootstrap-positions {}: expected corrected or raw",
+                args.bootstrap_positions
+            )
+        })?,
+    })
+}
+
+/// Read the recording and decode it whole with the decoder `--protocol` names.
+fn decode_record(args: &CalibrateRecordArgs) -> Result<Vec<TelemetryEvent>, String> {
+    let mut decoder: Box<dyn TelemetryDecoder> = match args.protocol.as_str() {
+        "uart" => Box::new(UartDecoder::new()),
+        "slcan" => Box::new(SlcanCanDecoder::default()),
+        other => return Err(format!("--protocol {other}: expected uart or slcan")),
+    };
+    let bytes =
+        std::fs::read(&args.record).map_err(|e| format!("{}: {e}", args.record.display()))?;
+    let mut events = Vec::new();
+    decoder.push(&bytes, 0, &mut events);
+    decoder.poll_timeouts(u64::MAX, &mut events);
+    Ok(events)
+}
+
+/// What a replay went through: exposures, bad frames, and exposures without a reference.
+struct ReplayCounts {
+    exposures: u64,
+    bad: u64,
+    unmatched: u64,
+}
+
+/// Replay the events through the pipeline: every exposure corrected, then learned from its
+/// reference (`references` given) or from itself.
+fn replay(
+    pipeline: &mut Pipeline,
+    events: &[TelemetryEvent],
+    references: Option<&HashMap<u32, UnitQuaternion<f64>>>,
+) -> ReplayCounts {
+    let mut counts = ReplayCounts {
+        exposures: 0,
+        bad: 0,
+        unmatched: 0,
+    };
     let mut learned = Vec::new();
-    for event in &events {
+    for event in events {
         match event {
             TelemetryEvent::Exposure(e) => {
-                exposures += 1;
+                counts.exposures += 1;
                 let out = pipeline.correct(e);
                 learned.clear();
-                match &references {
+                match references {
                     Some(refs) => match refs.get(&e.counter) {
                         Some(q) => {
                             pipeline.learn(&out, q, &mut learned);
                         }
-                        None => unmatched += 1,
+                        None => counts.unmatched += 1,
                     },
                     None => {
                         pipeline.learn_autonomous(&out, &mut learned);
                     }
                 }
             }
-            TelemetryEvent::BadFrame(_) => bad += 1,
+            TelemetryEvent::BadFrame(_) => counts.bad += 1,
             _ => {}
         }
     }
-    if exposures == 0 {
-        return Err(format!(
-            "{}: no exposure decoded ({bad} bad frames): is --protocol right?",
-            args.record.display()
-        ));
-    }
-    pipeline.model_mut().refresh();
+    counts
+}
+
+/// Print what was learned: the counts, the bootstrap's and the references' own, and the rigid
+/// component the gauge projected out.
+fn report(
+    args: &CalibrateRecordArgs,
+    pipeline: &Pipeline,
+    source: LearningSource,
+    counts: &ReplayCounts,
+    bootstrap: &BootstrapSettings,
+    external: bool,
+) {
     let c = *pipeline.counters();
     let b = *pipeline.bootstrap_counters();
     println!(
-        "calibrate-record: {exposures} exposures ({bad} bad frames), {} samples learned with {}, {} outliers, {} attitude failures",
+        "calibrate-record: {} exposures ({} bad frames), {} samples learned with {}, {} outliers, {} attitude failures",
+        counts.exposures,
+        counts.bad,
         c.samples_learned,
         source.name(),
         c.samples_outlier,
@@ -204,8 +270,11 @@ pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
             bootstrap.positions.name()
         );
     }
-    if references.is_some() {
-        println!("  external: {unmatched} exposures without a reference");
+    if external {
+        println!(
+            "  external: {} exposures without a reference",
+            counts.unmatched
+        );
     }
     let model = pipeline.model();
     let removed = model.gauge_removed();
@@ -217,9 +286,17 @@ pub fn run_calibrate_record(args: CalibrateRecordArgs) -> Result<(), String> {
             removed.roll_rad.to_degrees() * 3600.0
         );
     }
+}
+
+/// Write the learned map (`--export-grid`) and the checkpoint (`--checkpoint`) asked for.
+fn export(
+    args: &CalibrateRecordArgs,
+    model: &OnlineGrnn,
+    detector: &Detector,
+) -> Result<(), String> {
     if let Some(path) = &args.export_grid {
         let p = Covariates::default();
-        let grid = DistortionGrid::sample(&detector, args.grid_step, |x, y| {
+        let grid = DistortionGrid::sample(detector, args.grid_step, |x, y| {
             model.estimate(x, y, &p).unwrap_or([0.0, 0.0])
         });
         let grid =
