@@ -16,6 +16,7 @@
 //! robust sigmas (1.4826 times the median absolute deviation, per axis) is dropped. The report says
 //! how many rows went.
 
+use crate::estimators::covariate_scales::ChosenScales;
 use crate::estimators::gp::GaussianProcess;
 use crate::estimators::grnn::exact::ExactGrnn;
 use crate::estimators::grnn::online::{OnlineGrnn, OnlineGrnnConfig};
@@ -32,11 +33,9 @@ use crate::offline::calibrate_options::{
 };
 use crate::offline::calibrate_scale;
 use crate::offline::samples::{
-    gate_coarse, gate_once, median_covariates, predict_query, read_query, selection_path,
-    SamplesFile, COVARIATE_COLUMNS,
+    gate_coarse, gate_once, median_covariates, read_query, Query, SamplesFile, COVARIATE_COLUMNS,
 };
-use crate::support::atomic_file::write_atomic;
-use std::path::Path;
+use std::path::PathBuf;
 
 /// Run a calibration: fit, then write the requested outputs.
 pub fn run(
@@ -51,11 +50,108 @@ pub fn run(
     if calibrate_scale::streams(options, &files) {
         return calibrate_scale::run_streaming(options, &files, warn);
     }
+    let inputs = read_inputs(options, &files, &mut warn)?;
+    if let SigmaChoice::Fixed(s) = options.sigma {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(CalibrateError::Sigma(s));
+        }
+    }
+    let scale = inputs.scale;
+    let gated = gate_and_choose_sigma(options, inputs.samples, scale)?;
+    // `--s-curve`: the phase term by backfitting at this sigma; the smooth fit below then sees
+    // the samples with it taken out.
+    let (s_curve, samples) = match options.s_curve_harmonics {
+        Some(h) => {
+            let (fit, adjusted) = crate::estimators::phase::backfit_samples(
+                &gated.samples,
+                scale,
+                gated.sigma_px,
+                h,
+                &options.detector,
+            )
+            .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
+            (Some(fit), adjusted)
+        }
+        None => (None, gated.samples),
+    };
+    let fit = fit_estimator(
+        options,
+        &samples,
+        scale,
+        (gated.sigma_px, gated.cv),
+        !inputs.covariates_used.is_empty(),
+        &mut warn,
+    )?;
+    let estimator = fit.estimator;
+    let model_file = calibrate_scale::small_model_bytes(options, &samples, fit.sigma_px)?;
+    // Build every output in memory first: nothing is written unless all of it succeeds.
+    // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
+    let grid_covariates = median_covariates(&samples, &inputs.present);
+    let grid = options.export_grid.as_ref().map(|path| {
+        let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
+            estimator
+                .estimate(x, y, &grid_covariates)
+                .unwrap_or([0.0, 0.0])
+        });
+        let attach = crate::estimators::uncertainty::attach;
+        (
+            path,
+            attach(grid, estimator.as_ref(), &samples, scale, &grid_covariates),
+        )
+    });
+    let predictions = match (&inputs.query, &options.predictions) {
+        (Some(query), Some(out)) => Some((
+            out,
+            calibrate_scale::query_predictions(query, estimator.as_ref(), s_curve.as_ref()),
+        )),
+        _ => None,
+    };
+    let mut report = CalibrateReport {
+        samples: samples.len(),
+        rows_dropped: gated.rows_dropped,
+        sigma_px: fit.sigma_px,
+        cv: fit.cv,
+        covariates_used: inputs.covariates_used,
+        covariate_scales: inputs.covariate_scales,
+        ignored_columns: inputs.ignored_columns,
+        grid_nodes: None,
+        grid_covariates,
+        predictions_written: None,
+        selection: fit.selection,
+        selection_file: None,
+        s_curve,
+        stream: None,
+    };
+    calibrate_scale::write_outputs(options, &mut report, grid, predictions, model_file)?;
+    Ok(report)
+}
+
+/// The inputs of an in-memory calibration, all read and checked before the fit.
+struct Inputs {
+    samples: Vec<Sample>,
+    /// Which of the covariate columns the samples carry.
+    present: [bool; 3],
+    ignored_columns: Vec<String>,
+    /// The covariate scales: only covariates the samples carry take part.
+    scale: InputScale,
+    /// The `auto` covariate scales chosen, if any.
+    covariate_scales: Option<ChosenScales>,
+    query: Option<Query>,
+    covariates_used: Vec<&'static str>,
+}
+
+/// Read every sample and the query file, and choose the covariate scales. Every input is
+/// checked before the fit: a bad query file fails in seconds, not after it.
+fn read_inputs(
+    options: &CalibrateOptions,
+    files: &[PathBuf],
+    warn: &mut impl FnMut(&str),
+) -> Result<Inputs, CalibrateError> {
     let SamplesFile {
         samples,
         covariates_present: present,
         ignored_columns,
-    } = calibrate_scale::read_all(&files, &options.detector)?;
+    } = calibrate_scale::read_all(files, &options.detector)?;
     if !ignored_columns.is_empty() {
         warn(&format!(
             "{}: ignoring columns {}",
@@ -73,7 +169,6 @@ pub fn run(
     let choose_scales = crate::offline::samples::choose_for_calibrate;
     let covariate_scales = choose_scales(&samples, scale, options.scale_auto, options.sigma);
     let scale = covariate_scales.map_or(scale, |c| c.scale);
-    // Every input is checked before the fit: a bad query file fails in seconds, not after it.
     let query = match &options.query {
         Some(path) => Some(read_query(path, &options.detector, &present)?),
         None => None,
@@ -84,11 +179,33 @@ pub fn run(
         .filter(|(_, p)| *p)
         .map(|(c, _)| *c)
         .collect();
-    if let SigmaChoice::Fixed(s) = options.sigma {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(CalibrateError::Sigma(s));
-        }
-    }
+    Ok(Inputs {
+        samples,
+        present,
+        ignored_columns,
+        scale,
+        covariate_scales,
+        query,
+        covariates_used,
+    })
+}
+
+/// The samples the outlier gate keeps, with the sigma (and its search) chosen on them.
+struct Gated {
+    samples: Vec<Sample>,
+    /// Rows dropped by the coarse rounds and by the cut at the chosen sigma.
+    rows_dropped: (usize, usize),
+    sigma_px: f64,
+    cv: Option<CvResult>,
+}
+
+/// The outlier gate (module docs): coarse rounds, sigma chosen, one cut at that sigma, and
+/// sigma chosen again only when the cut changed the samples.
+fn gate_and_choose_sigma(
+    options: &CalibrateOptions,
+    samples: Vec<Sample>,
+    scale: InputScale,
+) -> Result<Gated, CalibrateError> {
     let choose = |samples: &[Sample]| -> Result<(f64, Option<CvResult>), CalibrateError> {
         match options.sigma {
             SigmaChoice::Fixed(s) => Ok((s, None)),
@@ -106,30 +223,41 @@ pub fn run(
     let (first_sigma_px, first_cv) = choose(&samples)?;
     let samples = gate_once(samples, scale, first_sigma_px);
     let rows_dropped = (total - after_coarse, after_coarse - samples.len());
-    // Sigma is chosen again only when the second pass changed the samples.
-    // (`auto` below replaces both by what its own candidates chose.)
-    let (mut sigma_px, mut cv) = if rows_dropped.1 > 0 {
+    // (`auto` in `fit_estimator` replaces both by what its own candidates chose.)
+    let (sigma_px, cv) = if rows_dropped.1 > 0 {
         choose(&samples)?
     } else {
         (first_sigma_px, first_cv)
     };
-    // `--s-curve`: the phase term by backfitting at this sigma; the smooth fit below then sees
-    // the samples with it taken out.
-    let (s_curve, samples) = match options.s_curve_harmonics {
-        Some(h) => {
-            let (fit, adjusted) = crate::estimators::phase::backfit_samples(
-                &samples,
-                scale,
-                sigma_px,
-                h,
-                &options.detector,
-            )
-            .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
-            (Some(fit), adjusted)
-        }
-        None => (None, samples),
-    };
-    let mut exact = ExactGrnn::from_samples(&samples, scale, 1.0);
+    Ok(Gated {
+        samples,
+        rows_dropped,
+        sigma_px,
+        cv,
+    })
+}
+
+/// The estimator fitted, with the candidates' table where there is one, and the sigma and its
+/// search as reported.
+struct Fit {
+    estimator: Box<dyn ErrorEstimator>,
+    selection: Option<Selection>,
+    sigma_px: f64,
+    cv: Option<CvResult>,
+}
+
+/// Fit the estimator `--estimator` names at the chosen sigma (`auto`: every candidate, the
+/// best kept, its GRNN sigma reported). `with_covariates`: the samples carry covariate columns,
+/// which the position-only estimators warn they do not use.
+fn fit_estimator(
+    options: &CalibrateOptions,
+    samples: &[Sample],
+    scale: InputScale,
+    (mut sigma_px, mut cv): (f64, Option<CvResult>),
+    with_covariates: bool,
+    warn: &mut impl FnMut(&str),
+) -> Result<Fit, CalibrateError> {
+    let mut exact = ExactGrnn::from_samples(samples, scale, 1.0);
     exact.set_sigma_px(sigma_px);
     let mut selection = None;
     let estimator: Box<dyn ErrorEstimator> = match options.estimator {
@@ -140,7 +268,7 @@ pub fn run(
                 EstimatorKind::GpTrend => ("gp-trend", options.gp.with_trend()),
                 _ => ("gp", options.gp.clone()),
             };
-            let gp = GaussianProcess::fit(&samples, scale, &gp_options)?;
+            let gp = GaussianProcess::fit(samples, scale, &gp_options)?;
             selection = Some(Selection {
                 candidates: vec![Candidate {
                     name,
@@ -156,7 +284,7 @@ pub fn run(
                 SigmaChoice::Fixed(s) => (s, s),
                 SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
             };
-            let outcome = select::select(&exact, &samples, min_px, max_px, &options.gp)?
+            let outcome = select::select(&exact, samples, min_px, max_px, &options.gp)?
                 .ok_or(CalibrateError::TooFewSamples(samples.len()))?;
             sigma_px = outcome.grnn_cv.best.sigma_px;
             if matches!(options.sigma, SigmaChoice::Auto { .. }) {
@@ -166,104 +294,32 @@ pub fn run(
             outcome.fitted
         }
         EstimatorKind::LatticeGp => {
-            if !covariates_used.is_empty() {
+            if with_covariates {
                 warn("--estimator lattice-gp models position only; the covariate columns are not used");
             }
             let step = options.grid_step_px.min(8.0);
-            Box::new(LatticeGp::from_samples(&samples, &options.detector, step)?)
+            Box::new(LatticeGp::from_samples(samples, &options.detector, step)?)
         }
         EstimatorKind::Online => {
-            if !covariates_used.is_empty() {
+            if with_covariates {
                 warn("--estimator online builds the bounded model on position only here (its covariate axes are daemon settings); the covariate columns are not used");
             }
             let mut config = OnlineGrnnConfig::new(options.detector);
             config.max_grid_step_px = options.grid_step_px.min(8.0);
             let mut model = OnlineGrnn::new(config, sigma_px)?;
-            for s in &samples {
+            for s in samples {
                 model.learn(s);
             }
             model.refresh();
             Box::new(model)
         }
     };
-    let model_file = calibrate_scale::small_model_bytes(options, &samples, sigma_px)?;
-    // Build every output in memory first: nothing is written unless all of it succeeds.
-    // A grid is a 2-D map: with covariates it is drawn at their medians over the samples.
-    let grid_covariates = median_covariates(&samples, &present);
-    let grid = options.export_grid.as_ref().map(|path| {
-        let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
-            estimator
-                .estimate(x, y, &grid_covariates)
-                .unwrap_or([0.0, 0.0])
-        });
-        let attach = crate::estimators::uncertainty::attach;
-        (
-            path,
-            attach(grid, estimator.as_ref(), &samples, scale, &grid_covariates),
-        )
-    });
-    let predictions = match (&query, &options.predictions) {
-        (Some(query), Some(out)) => Some((
-            out,
-            match &s_curve {
-                Some(fit) => predict_query(query, |x, y, p| {
-                    crate::estimators::phase::estimate_with_smooth(
-                        estimator.as_ref(),
-                        &fit.model,
-                        x,
-                        y,
-                        p,
-                    )
-                }),
-                None => predict_query(query, |x, y, p| estimator.estimate(x, y, p)),
-            },
-        )),
-        _ => None,
-    };
-    let write = |path: &Path, text: &str| {
-        write_atomic(path, text.as_bytes()).map_err(|source| CalibrateError::Write {
-            path: path.to_path_buf(),
-            source,
-        })
-    };
-    let mut report = CalibrateReport {
-        samples: samples.len(),
-        rows_dropped,
+    Ok(Fit {
+        estimator,
+        selection,
         sigma_px,
         cv,
-        covariates_used,
-        covariate_scales,
-        ignored_columns,
-        grid_nodes: None,
-        grid_covariates,
-        predictions_written: None,
-        selection,
-        selection_file: None,
-        s_curve,
-        stream: None,
-    };
-    if let Some((path, grid)) = grid {
-        write(path, &grid.to_csv())?;
-        if let Some(selection) = &report.selection {
-            let side = selection_path(path);
-            write(&side, &selection.to_csv())?;
-            report.selection_file = Some(side);
-        }
-        if let Some(fit) = &report.s_curve {
-            write(
-                &crate::estimators::phase::s_curve_path(path),
-                &fit.model.to_csv(),
-            )?;
-        }
-        let (nx, ny) = grid.dimensions();
-        report.grid_nodes = Some(nx * ny);
-    }
-    if let Some((path, (text, rows))) = predictions {
-        write(path, &text)?;
-        report.predictions_written = Some(rows);
-    }
-    calibrate_scale::write_model(options, model_file)?;
-    Ok(report)
+    })
 }
 
 #[cfg(test)]
@@ -275,6 +331,7 @@ mod tests {
     use crate::measurement::distortion::{DistortionField, Shape, ShapeField};
     use crate::offline::calibrate_options::ScaleOptions;
     use crate::support::rng::SimRng;
+    use std::path::Path;
 
     /// A samples CSV of `n` stars at random positions measured through the radial pattern
     /// (1 px at the edge: large real offsets a raw-offset cut would remove), 0.02 px noise.

@@ -76,6 +76,7 @@
 //! models of the same layout merge exactly ([`merge_models`]): the accumulators are sums over
 //! samples.
 
+use crate::estimators::covariate_scales::ChosenScales;
 use crate::estimators::gp::{GaussianProcess, GpOptions};
 use crate::estimators::grnn::exact::ExactGrnn;
 use crate::estimators::grnn::online::{CovariateAxis, OnlineGrnn, OnlineGrnnConfig};
@@ -833,37 +834,408 @@ pub fn run_streaming(
     files: &[PathBuf],
     mut warn: impl FnMut(&str),
 ) -> Result<CalibrateReport, CalibrateError> {
-    let mut progress = Progress::new(options.large.progress);
+    let mut stream = Stream {
+        options,
+        files,
+        progress: Progress::new(options.large.progress),
+        sigma_range: match options.sigma {
+            SigmaChoice::Fixed(s) => (s, s),
+            SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
+        },
+    };
     if let SigmaChoice::Fixed(s) = options.sigma {
         if !(s.is_finite() && s > 0.0) {
             return Err(CalibrateError::Sigma(s));
         }
     }
-    // Pass 1: validate, count, reservoir.
-    let mut reservoir = Reservoir::new(RESERVOIR, 0x5CA1E);
-    let columns = for_each_sample(
-        files,
-        &options.detector,
-        &mut progress,
-        "pass 1/2: read, check",
-        |s, _| reservoir.offer((reservoir.seen, s)),
-    )?;
-    let present = columns.covariates;
-    // Every input is checked before the fit: a bad query file fails in seconds.
-    let query = match &options.query {
-        Some(path) => Some(read_query(path, &options.detector, &present)?),
-        None => None,
-    };
-    let rows = reservoir.seen;
-    let mut in_reservoir: Vec<u64> = reservoir.items.iter().map(|(i, _)| *i).collect();
-    in_reservoir.sort_unstable();
-    let reservoir_samples: Vec<Sample> = reservoir.items.into_iter().map(|(_, s)| s).collect();
-    if !columns.unused.is_empty() {
-        warn(&format!("ignoring columns {}", columns.unused.join(",")));
+    let pass_one = stream.pass_one()?;
+    if !pass_one.columns.unused.is_empty() {
+        warn(&format!(
+            "ignoring columns {}",
+            pass_one.columns.unused.join(",")
+        ));
     }
+    let present = pass_one.columns.covariates;
     let covariates_used = covariate_names(&present);
-    // Covariates take part only where the samples carry them; `auto` scales are chosen on
-    // the reservoir, as the in-memory path chooses them on all its samples.
+    let (scale, covariate_scales) = reservoir_scales(options, &present, &pass_one.reservoir);
+    if options.estimator == EstimatorKind::LatticeGp && scale.uses_covariates() {
+        warn(
+            "--estimator lattice-gp models position only; the covariate columns are not used by it",
+        );
+    }
+    let sample_count = pass_one.reservoir.len();
+    let reference = stream.reference(pass_one.reservoir, scale, &present, pass_one.rows)?;
+    let config = reference.config;
+    let step = config.max_grid_step_px;
+    let subset = kernel_subset(&reference.gated);
+    let setup = pass_two_setup(options, &reference, &pass_one.in_reservoir);
+    let (pass, online, candidates, fitted) =
+        stream.pass_two_and_kernels(&setup, &subset, scale, reference.best)?;
+    let rows = pass_one.rows;
+    if pass.dropped > 0 {
+        let places: Vec<String> = pass
+            .first_dropped
+            .iter()
+            .map(|p| format!("{}:{}", files[p.file].display(), p.line))
+            .collect();
+        warn(&format!(
+            "the outlier gate dropped {} of {rows} rows (residual beyond {OUTLIER_MADS} robust sigmas of the reference fit; first: {})",
+            pass.dropped,
+            places.join(", ")
+        ));
+    }
+    stream.progress.finish();
+    let dropped = pass.dropped;
+    let eval_rows = pass.eval.len();
+    let covariate_nodes = config.covariate_axes.map(|a| a.nodes);
+    let ranked = stream.rank(
+        pass.model,
+        &pass.validation,
+        eval_rows,
+        pass.gp_hyper_stats,
+        &online,
+        (candidates, fitted),
+    )?;
+    let s_curve = full_backfit(pass.phase, reference.phase);
+    let sigma_px = if ranked.selection.chosen().name == "online" {
+        online.best.sigma_px
+    } else {
+        reference.sigma_px
+    };
+    // Every output built first, then written. A grid is a 2-D map: with covariates it is
+    // drawn at their medians over the (gated) reservoir, a uniform sample of the rows.
+    let grid_covariates = crate::offline::samples::median_covariates(&reference.gated, &present);
+    let grid = options.export_grid.as_ref().map(|path| {
+        (
+            path,
+            export_grid(
+                options,
+                ranked.estimator.as_ref(),
+                &subset,
+                scale,
+                &grid_covariates,
+            ),
+        )
+    });
+    let predictions = match (&pass_one.query, &options.predictions) {
+        (Some(query), Some(out)) => Some((
+            out,
+            query_predictions(query, ranked.estimator.as_ref(), s_curve.as_ref()),
+        )),
+        _ => None,
+    };
+    let mut report = CalibrateReport {
+        samples: rows as usize - dropped as usize,
+        rows_dropped: (dropped as usize, 0),
+        sigma_px,
+        cv: matches!(options.sigma, SigmaChoice::Auto { .. }).then_some(online),
+        covariates_used,
+        ignored_columns: pass_one.columns.unused,
+        grid_nodes: None,
+        grid_covariates,
+        predictions_written: None,
+        selection: Some(ranked.selection),
+        selection_file: None,
+        covariate_scales,
+        s_curve,
+        stream: Some(StreamSummary {
+            rows,
+            dropped,
+            reservoir: sample_count,
+            reservoir_dropped: reference.reservoir_dropped,
+            lattice_step_px: step,
+            loo_rows: eval_rows,
+            covariate_nodes,
+        }),
+    };
+    write_outputs(options, &mut report, grid, predictions, ranked.model_file)?;
+    Ok(report)
+}
+
+/// What every step of the streaming calibration reads: the options, the files, the progress
+/// line, and the sigma range searched.
+struct Stream<'a> {
+    options: &'a CalibrateOptions,
+    files: &'a [PathBuf],
+    progress: Progress,
+    /// Least and most sigma of the leave-one-out search (one value for a fixed sigma), px.
+    sigma_range: (f64, f64),
+}
+
+/// What pass 1 keeps: the row count, a uniform reservoir of the samples with their row
+/// indices (sorted), the columns the files carry, and the query file read up front.
+struct PassOne {
+    rows: u64,
+    in_reservoir: Vec<u64>,
+    reservoir: Vec<Sample>,
+    columns: Columns,
+    query: Option<crate::offline::samples::Query>,
+}
+
+/// The gated reservoir and what pass 2 is gated against and laid out by.
+struct Reference {
+    /// The gated reservoir (its phase term taken out with `--s-curve`).
+    gated: Vec<Sample>,
+    /// Reservoir samples the gate dropped.
+    reservoir_dropped: usize,
+    /// The exact GRNN's leave-one-out optimum on the gated reservoir.
+    best: CvPoint,
+    /// Its sigma, px.
+    sigma_px: f64,
+    /// The reservoir's backfitted phase term (`--s-curve`).
+    phase: Option<crate::estimators::phase::Backfit>,
+    /// Residual median and robust sigma per axis of the reservoir's leave-one-out residuals.
+    spread: [(f64, f64); 2],
+    /// The bounded model's layout.
+    config: OnlineGrnnConfig,
+    /// The gate's reference model, learned on the gated reservoir.
+    model: OnlineGrnn,
+}
+
+/// The ranked candidates: the table, the estimator chosen, and the bounded model's bytes when
+/// `--save-model` asks for them.
+struct Ranked {
+    selection: Selection,
+    estimator: Fitted,
+    model_file: Option<Vec<u8>>,
+}
+
+impl Stream<'_> {
+    /// Pass 1 (module docs): every row checked and counted, a uniform reservoir kept. Every
+    /// input is checked before the fit: a bad query file fails in seconds.
+    fn pass_one(&mut self) -> Result<PassOne, CalibrateError> {
+        let mut reservoir = Reservoir::new(RESERVOIR, 0x5CA1E);
+        let columns = for_each_sample(
+            self.files,
+            &self.options.detector,
+            &mut self.progress,
+            "pass 1/2: read, check",
+            |s, _| reservoir.offer((reservoir.seen, s)),
+        )?;
+        let query = match &self.options.query {
+            Some(path) => Some(read_query(
+                path,
+                &self.options.detector,
+                &columns.covariates,
+            )?),
+            None => None,
+        };
+        let rows = reservoir.seen;
+        let mut in_reservoir: Vec<u64> = reservoir.items.iter().map(|(i, _)| *i).collect();
+        in_reservoir.sort_unstable();
+        let reservoir = reservoir.items.into_iter().map(|(_, s)| s).collect();
+        Ok(PassOne {
+            rows,
+            in_reservoir,
+            reservoir,
+            columns,
+            query,
+        })
+    }
+
+    /// The reservoir gated as the in-memory path gates, its `--s-curve` backfit, the bounded
+    /// model's layout for `rows` rows, and the gate's reference model.
+    fn reference(
+        &self,
+        reservoir: Vec<Sample>,
+        scale: InputScale,
+        present: &[bool; 3],
+        rows: u64,
+    ) -> Result<Reference, CalibrateError> {
+        let options = self.options;
+        let (min_px, max_px) = self.sigma_range;
+        let sample_count = reservoir.len();
+        let gated = gate_coarse(reservoir, scale);
+        let first = ExactGrnn::from_samples(&gated, scale, 1.0);
+        let reference_cv = cross_validate(&first, min_px, max_px)
+            .ok_or(CalibrateError::TooFewSamples(gated.len()))?;
+        let gated = gate_once(gated, scale, reference_cv.best.sigma_px);
+        let reservoir_dropped = sample_count - gated.len();
+        let reference_sigma = reference_cv.best.sigma_px;
+        // `--s-curve`: backfit on the reservoir first (as in memory); pass 2 then takes the
+        // reservoir's phase term out of every row for the smooth map and learns the phase term
+        // anew from every row's smooth residual (module docs).
+        let (phase, gated) = match options.s_curve_harmonics {
+            Some(h) => {
+                let (fit, adjusted) = crate::estimators::phase::backfit_samples(
+                    &gated,
+                    scale,
+                    reference_sigma,
+                    h,
+                    &options.detector,
+                )
+                .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
+                (Some(fit), adjusted)
+            }
+            None => (None, gated),
+        };
+        let spread = robust_spread(&loo_residuals(&gated, scale, reference_sigma));
+        let ranges = covariate_ranges(&gated, present);
+        let step = checked_step(
+            options,
+            lattice_step_for_dimension(rows as usize, scale.dimension()),
+        )?;
+        let config = streaming_layout(options.detector, step, scale, ranges);
+        let step = config.max_grid_step_px;
+        // The gate's reference: the same layout, or with covariate bins one whose step is its
+        // own sigma's floor (it only gates, at the reservoir's sigma; fewer bins to read per
+        // row).
+        let reference_config = if scale.uses_covariates() {
+            let coarse = step.max(8.0).max(reference_sigma / 1.5);
+            streaming_layout(options.detector, coarse, scale, ranges)
+        } else {
+            config
+        };
+        let mut model = OnlineGrnn::new(
+            reference_config,
+            reference_sigma.max(1.5 * reference_config.max_grid_step_px),
+        )?;
+        for s in &gated {
+            model.learn(s);
+        }
+        model.refresh();
+        Ok(Reference {
+            gated,
+            reservoir_dropped,
+            best: reference_cv.best,
+            sigma_px: reference_sigma,
+            phase,
+            spread,
+            config,
+            model,
+        })
+    }
+
+    /// Pass 2 (every row gated against the reference, the kept ones learned, then the bounded
+    /// model's sigma by exact leave-one-out), while a second thread fits the kernel candidates
+    /// on `subset` of the gated reservoir.
+    fn pass_two_and_kernels(
+        &mut self,
+        setup: &PassTwoSetup,
+        subset: &[Sample],
+        scale: InputScale,
+        reference_best: CvPoint,
+    ) -> Result<(PassTwo, CvResult, Vec<Candidate>, Vec<Fitted>), CalibrateError> {
+        let Self {
+            options,
+            files,
+            progress,
+            sigma_range: (min_px, max_px),
+        } = self;
+        let (min_px, max_px) = (*min_px, *max_px);
+        let (kernel, pass2) = std::thread::scope(|scope| {
+            let kernel = scope.spawn(|| {
+                kernel_candidates(
+                    options.estimator,
+                    subset,
+                    scale,
+                    (min_px, max_px),
+                    reference_best,
+                    &options.gp,
+                )
+            });
+            let pass2 = pass_two(files, options, progress, setup).and_then(|mut pass| {
+                // The bounded model's sigma by exact leave-one-out on all the kept rows (or a
+                // uniform subsample of them).
+                progress.update("sigma: bounded model", 0, 1, "");
+                let grid = cv_grid(min_px, max_px);
+                let online = online_cv(&pass.model, &grid, &pass.eval)
+                    .ok_or(CalibrateError::TooFewSamples(pass.eval.len()))?;
+                pass.model.set_sigma_px(online.best.sigma_px);
+                pass.model.refresh();
+                progress.update("candidates on the reservoir", 0, 1, "");
+                Ok((pass, online))
+            });
+            (kernel.join(), pass2)
+        });
+        let (pass, online) = pass2?;
+        let (candidates, fitted) = kernel.map_err(|_| ScaleError::CandidateThread)??;
+        if pass.model.samples_learned() == 0 {
+            return Err(ScaleError::NothingKept.into());
+        }
+        Ok((pass, online, candidates, fitted))
+    }
+
+    /// The ranking: every candidate scored on the same rows, which the kernel candidates never
+    /// saw (held out of the reservoir) and from which the bounded model leaves each row out;
+    /// the lattice GP on the bounded model's node statistics joins them, and the best is
+    /// chosen.
+    fn rank(
+        &mut self,
+        model: OnlineGrnn,
+        held_out: &[Sample],
+        eval_rows: usize,
+        gp_hyper_stats: Option<LatticeStats>,
+        online: &CvResult,
+        (mut candidates, mut fitted): (Vec<Candidate>, Vec<Fitted>),
+    ) -> Result<Ranked, CalibrateError> {
+        for (c, f) in candidates.iter_mut().zip(&fitted) {
+            let own = c.loo_rms_px;
+            c.loo_rms_px = held_out_rms(f.as_ref(), held_out).unwrap_or(f64::INFINITY);
+            c.parameters = format!(
+                "{};loo_on_subsample_px={own:.6};scored_on={}",
+                c.parameters,
+                held_out.len()
+            );
+        }
+        let online_scored = LatticeLoo::new(&model)
+            .and_then(|l| l.loo_rms(online.best.sigma_px, held_out))
+            .unwrap_or(f64::INFINITY);
+        let covariate_nodes = model.config().covariate_axes.map(|a| a.nodes);
+        let online_candidate = Candidate {
+            name: "online",
+            loo_rms_px: online_scored,
+            parameters: format!(
+                "sigma_px={:.3};step_px={:.3};n={};n_loo={};covariate_nodes={}x{}x{};loo_on_all_px={:.6};scored_on={}",
+                online.best.sigma_px,
+                model.grid_step_px(),
+                model.samples_learned(),
+                eval_rows,
+                covariate_nodes[0],
+                covariate_nodes[1],
+                covariate_nodes[2],
+                online.best.loo_rms_px,
+                held_out.len()
+            ),
+        };
+        // The lattice GP on the bounded model's node statistics (all kept rows), scored on the
+        // same rows held out of its statistics (subtracted exactly: they are sums).
+        if let Some(coarse) = &gp_hyper_stats {
+            self.progress.update("lattice GP", 0, 1, "");
+            let (candidate, gp) =
+                lattice_gp_candidate(&model, coarse, held_out, &self.options.detector)?;
+            candidates.push(candidate);
+            fitted.push(Box::new(gp));
+        }
+        candidates.push(online_candidate);
+        let model_file = self
+            .options
+            .large
+            .save_model
+            .as_ref()
+            .map(|_| model_bytes(&model));
+        fitted.push(Box::new(model));
+        let chosen = candidates
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.loo_rms_px.total_cmp(&b.1.loo_rms_px))
+            .map_or(0, |(k, _)| k);
+        let estimator = fitted.swap_remove(chosen);
+        Ok(Ranked {
+            selection: Selection { candidates, chosen },
+            estimator,
+            model_file,
+        })
+    }
+}
+
+/// The covariate scales: only covariates the samples carry take part, and `auto` scales are
+/// chosen on the reservoir, as the in-memory path chooses them on all its samples.
+fn reservoir_scales(
+    options: &CalibrateOptions,
+    present: &[bool; 3],
+    reservoir: &[Sample],
+) -> (InputScale, Option<ChosenScales>) {
     let full = options.scale.as_array();
     let scale = InputScale {
         b_v_px_per_mag: if present[0] { full[0] } else { 0.0 },
@@ -871,211 +1243,64 @@ pub fn run_streaming(
         optics_px_per_c: if present[2] { full[2] } else { 0.0 },
     };
     let covariate_scales = crate::offline::samples::choose_for_calibrate(
-        &reservoir_samples,
+        reservoir,
         scale,
         options.scale_auto,
         options.sigma,
     );
-    let scale = covariate_scales.map_or(scale, |c| c.scale);
-    if options.estimator == EstimatorKind::LatticeGp && scale.uses_covariates() {
-        warn(
-            "--estimator lattice-gp models position only; the covariate columns are not used by it",
-        );
-    }
-    let (min_px, max_px) = match options.sigma {
-        SigmaChoice::Fixed(s) => (s, s),
-        SigmaChoice::Auto { min_px, max_px } => (min_px, max_px),
-    };
-    // The reservoir, gated as the in-memory path gates.
-    let sample_count = reservoir_samples.len();
-    let gated = gate_coarse(reservoir_samples, scale);
-    let first = ExactGrnn::from_samples(&gated, scale, 1.0);
-    let reference_cv =
-        cross_validate(&first, min_px, max_px).ok_or(CalibrateError::TooFewSamples(gated.len()))?;
-    let gated = gate_once(gated, scale, reference_cv.best.sigma_px);
-    let reservoir_dropped = sample_count - gated.len();
-    let reference_sigma = reference_cv.best.sigma_px;
-    // `--s-curve`: backfit on the reservoir first (as in memory); pass 2 then takes the
-    // reservoir's phase term out of every row for the smooth map and learns the phase term
-    // anew from every row's smooth residual (module docs).
-    let (reservoir_phase, gated) = match options.s_curve_harmonics {
-        Some(h) => {
-            let (fit, adjusted) = crate::estimators::phase::backfit_samples(
-                &gated,
-                scale,
-                reference_sigma,
-                h,
-                &options.detector,
-            )
-            .map_err(|e| CalibrateError::SCurve(e.to_string()))?;
-            (Some(fit), adjusted)
-        }
-        None => (None, gated),
-    };
-    let spread = robust_spread(&loo_residuals(&gated, scale, reference_sigma));
-    let ranges = covariate_ranges(&gated, &present);
-    let step = checked_step(
-        options,
-        lattice_step_for_dimension(rows as usize, scale.dimension()),
-    )?;
-    let config = streaming_layout(options.detector, step, scale, ranges);
-    let step = config.max_grid_step_px;
-    // The gate's reference: the same layout, or with covariate bins one whose step is its
-    // own sigma's floor (it only gates, at the reservoir's sigma; fewer bins to read per row).
-    let reference_config = if scale.uses_covariates() {
-        let coarse = step.max(8.0).max(reference_sigma / 1.5);
-        streaming_layout(options.detector, coarse, scale, ranges)
-    } else {
-        config
-    };
-    let mut reference = OnlineGrnn::new(
-        reference_config,
-        reference_sigma.max(1.5 * reference_config.max_grid_step_px),
-    )?;
-    for s in &gated {
-        reference.learn(s);
-    }
-    reference.refresh();
-    // Pass 2: gate every row against the reference, learn the kept ones, while a second
-    // thread fits the kernel candidates on the gated reservoir.
-    let mut subset = gated.clone();
+    (
+        covariate_scales.map_or(scale, |c| c.scale),
+        covariate_scales,
+    )
+}
+
+/// A uniform random subset of at most [`KERNEL_SUBSAMPLE`] of the gated reservoir, for the
+/// kernel candidates.
+fn kernel_subset(gated: &[Sample]) -> Vec<Sample> {
+    let mut subset = gated.to_vec();
     let mut shuffle = SimRng::new(0x5B5E7);
     for i in (1..subset.len()).rev() {
         subset.swap(i, shuffle.below(i as u64 + 1) as usize);
     }
     subset.truncate(KERNEL_SUBSAMPLE);
-    let with_lattice_gp = matches!(
-        options.estimator,
-        EstimatorKind::Auto | EstimatorKind::LatticeGp
-    );
-    let setup = PassTwoSetup {
+    subset
+}
+
+/// What pass 2 reads by: the bounded model's layout and sigma, the reference and its residual
+/// spread, the reservoir's rows and phase term, and what to collect on the way.
+fn pass_two_setup<'a>(
+    options: &CalibrateOptions,
+    reference: &'a Reference,
+    in_reservoir: &'a [u64],
+) -> PassTwoSetup<'a> {
+    let config = reference.config;
+    PassTwoSetup {
         config,
-        sigma_px: reference_sigma.max(1.5 * step),
-        reference: &reference,
-        spread,
-        in_reservoir: &in_reservoir,
-        reservoir_phase: reservoir_phase.as_ref().map(|f| &f.model),
+        sigma_px: reference.sigma_px.max(1.5 * config.max_grid_step_px),
+        reference: &reference.model,
+        spread: reference.spread,
+        in_reservoir,
+        reservoir_phase: reference.phase.as_ref().map(|f| &f.model),
         harmonics: options.s_curve_harmonics,
-        gp_hyper_stats: with_lattice_gp,
+        gp_hyper_stats: matches!(
+            options.estimator,
+            EstimatorKind::Auto | EstimatorKind::LatticeGp
+        ),
         eval_max: if config.covariate_axes.iter().any(|a| a.nodes > 1) {
             LOO_EVAL_MAX_COVARIATES
         } else {
             LOO_EVAL_MAX
         },
-    };
-    let (kernel, pass2) = std::thread::scope(|scope| {
-        let kernel = scope.spawn(|| {
-            kernel_candidates(
-                options.estimator,
-                &subset,
-                scale,
-                (min_px, max_px),
-                reference_cv.best,
-                &options.gp,
-            )
-        });
-        let pass2 = pass_two(files, options, &mut progress, &setup).and_then(|mut pass| {
-            // The bounded model's sigma by exact leave-one-out on all the kept rows (or a
-            // uniform subsample of them).
-            progress.update("sigma: bounded model", 0, 1, "");
-            let grid = cv_grid(min_px, max_px);
-            let online = online_cv(&pass.model, &grid, &pass.eval)
-                .ok_or(CalibrateError::TooFewSamples(pass.eval.len()))?;
-            pass.model.set_sigma_px(online.best.sigma_px);
-            pass.model.refresh();
-            progress.update("candidates on the reservoir", 0, 1, "");
-            Ok((pass, online))
-        });
-        (kernel.join(), pass2)
-    });
-    let (
-        PassTwo {
-            model,
-            eval,
-            validation,
-            dropped,
-            first_dropped,
-            phase,
-            gp_hyper_stats,
-        },
-        online,
-    ) = pass2?;
-    let (mut candidates, mut fitted) = kernel.map_err(|_| ScaleError::CandidateThread)??;
-    if model.samples_learned() == 0 {
-        return Err(ScaleError::NothingKept.into());
     }
-    if dropped > 0 {
-        let places: Vec<String> = first_dropped
-            .iter()
-            .map(|p| format!("{}:{}", files[p.file].display(), p.line))
-            .collect();
-        warn(&format!(
-            "the outlier gate dropped {dropped} of {rows} rows (residual beyond {OUTLIER_MADS} robust sigmas of the reference fit; first: {})",
-            places.join(", ")
-        ));
-    }
-    progress.finish();
-    // The ranking: every candidate scored on the same rows, which the kernel candidates never
-    // saw (held out of the reservoir) and from which the bounded model leaves each row out.
-    let held_out = &validation;
-    for (c, f) in candidates.iter_mut().zip(&fitted) {
-        let own = c.loo_rms_px;
-        c.loo_rms_px = held_out_rms(f.as_ref(), held_out).unwrap_or(f64::INFINITY);
-        c.parameters = format!(
-            "{};loo_on_subsample_px={own:.6};scored_on={}",
-            c.parameters,
-            held_out.len()
-        );
-    }
-    let online_scored = LatticeLoo::new(&model)
-        .and_then(|l| l.loo_rms(online.best.sigma_px, held_out))
-        .unwrap_or(f64::INFINITY);
-    let covariate_nodes = config.covariate_axes.map(|a| a.nodes);
-    let online_candidate = Candidate {
-        name: "online",
-        loo_rms_px: online_scored,
-        parameters: format!(
-            "sigma_px={:.3};step_px={:.3};n={};n_loo={};covariate_nodes={}x{}x{};loo_on_all_px={:.6};scored_on={}",
-            online.best.sigma_px,
-            model.grid_step_px(),
-            model.samples_learned(),
-            eval.len(),
-            covariate_nodes[0],
-            covariate_nodes[1],
-            covariate_nodes[2],
-            online.best.loo_rms_px,
-            held_out.len()
-        ),
-    };
-    // The lattice GP on the bounded model's node statistics (all kept rows), scored on the
-    // same rows held out of its statistics (subtracted exactly: they are sums).
-    if let Some(coarse) = &gp_hyper_stats {
-        progress.update("lattice GP", 0, 1, "");
-        let (candidate, gp) = lattice_gp_candidate(&model, coarse, held_out, &options.detector)?;
-        candidates.push(candidate);
-        fitted.push(Box::new(gp));
-    }
-    candidates.push(online_candidate);
-    let model_file = options
-        .large
-        .save_model
-        .as_ref()
-        .map(|_| model_bytes(&model));
-    fitted.push(Box::new(model));
-    let chosen = candidates
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.loo_rms_px.total_cmp(&b.1.loo_rms_px))
-        .map_or(0, |(k, _)| k);
-    let selection = Selection { candidates, chosen };
-    let estimator = fitted.swap_remove(chosen);
-    let sigma_px = if selection.chosen().name == "online" {
-        online.best.sigma_px
-    } else {
-        reference_sigma
-    };
-    // The phase term from every kept row, reported as the in-memory backfit is.
-    let s_curve = match (phase, reservoir_phase) {
+}
+
+/// The phase term from every kept row, reported as the in-memory backfit is (one sweep more
+/// than the reservoir's).
+fn full_backfit(
+    phase: Option<PhaseModel>,
+    reservoir_phase: Option<crate::estimators::phase::Backfit>,
+) -> Option<crate::estimators::phase::Backfit> {
+    match (phase, reservoir_phase) {
         (Some(mut model), Some(first)) => {
             model.refit();
             Some(crate::estimators::phase::Backfit {
@@ -1086,75 +1311,59 @@ pub fn run_streaming(
             })
         }
         _ => None,
-    };
-    // Every output built first, then written. A grid is a 2-D map: with covariates it is
-    // drawn at their medians over the (gated) reservoir, a uniform sample of the rows.
-    let grid_covariates = crate::offline::samples::median_covariates(&gated, &present);
-    let grid = options.export_grid.as_ref().map(|path| {
-        let p = grid_covariates;
-        let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
-            estimator.estimate(x, y, &p).unwrap_or([0.0, 0.0])
-        });
-        // Each node's uncertainty: the bounded model's from its own sums (all the rows), a
-        // kernel candidate's from the reservoir subsample it was fitted on.
-        let grid = match (estimator.as_ref() as &dyn std::any::Any).downcast_ref::<OnlineGrnn>() {
-            Some(bounded) => {
-                crate::estimators::uncertainty::attach_bounded(&grid, bounded, &p, true)
-                    .unwrap_or(grid)
-            }
-            None => {
-                crate::estimators::uncertainty::attach(grid, estimator.as_ref(), &subset, scale, &p)
-            }
-        };
-        (path, grid)
+    }
+}
+
+/// The exported grid of `estimator` at the covariates `p`, with each node's uncertainty: the
+/// bounded model's from its own sums (all the rows), a kernel candidate's from the reservoir
+/// `subset` it was fitted on.
+fn export_grid(
+    options: &CalibrateOptions,
+    estimator: &(dyn ErrorEstimator + Send + Sync),
+    subset: &[Sample],
+    scale: InputScale,
+    p: &Covariates,
+) -> DistortionGrid {
+    let grid = DistortionGrid::sample(&options.detector, options.grid_step_px, |x, y| {
+        estimator.estimate(x, y, p).unwrap_or([0.0, 0.0])
     });
-    let predictions = match (&query, &options.predictions) {
-        (Some(query), Some(out)) => Some((
-            out,
-            match &s_curve {
-                Some(fit) => predict_query(query, |x, y, p| {
-                    crate::estimators::phase::estimate_with_smooth(
-                        estimator.as_ref(),
-                        &fit.model,
-                        x,
-                        y,
-                        p,
-                    )
-                }),
-                None => predict_query(query, |x, y, p| estimator.estimate(x, y, p)),
-            },
-        )),
-        _ => None,
-    };
+    match (estimator as &dyn std::any::Any).downcast_ref::<OnlineGrnn>() {
+        Some(bounded) => {
+            crate::estimators::uncertainty::attach_bounded(&grid, bounded, p, true).unwrap_or(grid)
+        }
+        None => crate::estimators::uncertainty::attach(grid, estimator, subset, scale, p),
+    }
+}
+
+/// The query file's predictions (text and rows written), with the phase term added when one
+/// was learned.
+pub(crate) fn query_predictions(
+    query: &crate::offline::samples::Query,
+    estimator: &dyn ErrorEstimator,
+    s_curve: Option<&crate::estimators::phase::Backfit>,
+) -> (String, usize) {
+    match s_curve {
+        Some(fit) => predict_query(query, |x, y, p| {
+            crate::estimators::phase::estimate_with_smooth(estimator, &fit.model, x, y, p)
+        }),
+        None => predict_query(query, |x, y, p| estimator.estimate(x, y, p)),
+    }
+}
+
+/// Write the outputs asked for (grid with its selection table and S-curve, predictions, the
+/// bounded model) and note in `report` what was written.
+pub(crate) fn write_outputs(
+    options: &CalibrateOptions,
+    report: &mut CalibrateReport,
+    grid: Option<(&PathBuf, DistortionGrid)>,
+    predictions: Option<(&PathBuf, (String, usize))>,
+    model_file: Option<Vec<u8>>,
+) -> Result<(), CalibrateError> {
     let write = |path: &Path, bytes: &[u8]| {
         write_atomic(path, bytes).map_err(|source| CalibrateError::Write {
             path: path.to_path_buf(),
             source,
         })
-    };
-    let mut report = CalibrateReport {
-        samples: rows as usize - dropped as usize,
-        rows_dropped: (dropped as usize, 0),
-        sigma_px,
-        cv: matches!(options.sigma, SigmaChoice::Auto { .. }).then_some(online),
-        covariates_used,
-        ignored_columns: columns.unused,
-        grid_nodes: None,
-        grid_covariates,
-        predictions_written: None,
-        selection: Some(selection),
-        selection_file: None,
-        covariate_scales,
-        s_curve,
-        stream: Some(StreamSummary {
-            rows,
-            dropped,
-            reservoir: sample_count,
-            reservoir_dropped,
-            lattice_step_px: step,
-            loo_rows: eval.len(),
-            covariate_nodes,
-        }),
     };
     if let Some((path, grid)) = grid {
         write(path, grid.to_csv().as_bytes())?;
@@ -1176,10 +1385,7 @@ pub fn run_streaming(
         write(path, text.as_bytes())?;
         report.predictions_written = Some(written);
     }
-    if let (Some(path), Some(bytes)) = (&options.large.save_model, model_file) {
-        write(path, &bytes)?;
-    }
-    Ok(report)
+    write_model(options, model_file)
 }
 
 /// The lattice GP candidate ([`LatticeGp`], beyond the paper): hyperparameters from the
