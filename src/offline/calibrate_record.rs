@@ -238,7 +238,7 @@ fn replay(
     counts
 }
 
-/// Print what was learned: the counts, the bootstrap's and the references' own, and the rigid
+/// Print what it learned: the counts, the bootstrap's and the references' own, and the rigid
 /// component the gauge projected out.
 fn report(
     args: &CalibrateRecordArgs,

@@ -1316,7 +1316,7 @@ fn full_backfit(
 
 /// The exported grid of `estimator` at the covariates `p`, with each node's uncertainty: the
 /// bounded model's from its own sums (all the rows), a kernel candidate's from the reservoir
-/// `subset` it was fitted on.
+/// `subset` it is fitted on.
 fn export_grid(
     options: &CalibrateOptions,
     estimator: &(dyn ErrorEstimator + Send + Sync),
@@ -1336,7 +1336,7 @@ fn export_grid(
 }
 
 /// The query file's predictions (text and rows written), with the phase term added when one
-/// was learned.
+/// is learned.
 pub(crate) fn query_predictions(
     query: &crate::offline::samples::Query,
     estimator: &dyn ErrorEstimator,
@@ -1351,7 +1351,7 @@ pub(crate) fn query_predictions(
 }
 
 /// Write the outputs asked for (grid with its selection table and S-curve, predictions, the
-/// bounded model) and note in `report` what was written.
+/// bounded model) and note in `report` what is written.
 pub(crate) fn write_outputs(
     options: &CalibrateOptions,
     report: &mut CalibrateReport,

@@ -253,7 +253,7 @@ fn number(table: &CsvTable, row: usize, col: usize) -> Result<f64, String> {
 /// The truth log, keyed for scoring.
 struct TruthLog {
     /// True and distorted position `[x_true, y_true, x_dist, y_dist]` per (exposure, id as
-    /// reported on the wire), and whether the star was misidentified.
+    /// reported on the wire), and whether the star is misidentified.
     rows: HashMap<(u64, u64), ([f64; 4], bool)>,
     /// True attitude (w, x, y, z) and time tag per exposure.
     q: HashMap<u64, ([f64; 4], u64)>,
