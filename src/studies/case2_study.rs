@@ -427,6 +427,47 @@ fn mode_name(spec: &ModeSpec) -> &'static str {
 /// Run the study and write `out/case2/tables.md` and the residual maps.
 pub fn run_case2(args: Case2Args) -> Result<(), String> {
     let sim = emulator_binary()?;
+    let study = study_settings(&args)?;
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let detector = Detector::default();
+    let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
+    let grid_path = write_grid_truth(&args.out, &detector)?;
+    let n = args.exposures.max(10);
+    let checkpoints: Vec<u64> = [300, 1_000, 3_000, n]
+        .into_iter()
+        .filter(|&c| c <= n)
+        .collect();
+    let heads: Vec<String> = checkpoints.iter().map(|c| c.to_string()).collect();
+    let run = Case2Run {
+        args: &args,
+        sim,
+        study,
+        catalog,
+        detector,
+        n,
+        checkpoints,
+        heads: heads.join(" / "),
+    };
+    let (residual_table, attitude_table) = run.mode_tables(truths(args.quick, &grid_path))?;
+    // Sensitivity to gamma, on a centre-zero shape and on the grid (not zero at the centre),
+    // and to the prior source (with the tracker's own attitude in the telemetry).
+    let gamma_table = run.gamma_table(truths(args.quick, &grid_path))?;
+    let text = format!(
+        "## Case 1 vs Case 2: residual distortion\n\n{residual_table}\n## Attitude error against truth\n\n{attitude_table}\n## Bootstrap: gamma and prior\n\n{gamma_table}"
+    );
+    let path = args.out.join("tables.md");
+    crate::support::atomic_file::write_atomic(&path, text.as_bytes())
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    println!("{text}");
+    eprintln!(
+        "case2: tables in {}, maps residual-*.svg/png",
+        path.display()
+    );
+    Ok(())
+}
+
+/// The replay settings the command line gives, checked.
+fn study_settings(args: &Case2Args) -> Result<Study, String> {
     let study = Study {
         sigma_px: args.sigma_px,
         case2_gauge: Gauge::parse(&args.case2_gauge).ok_or_else(|| {
@@ -451,192 +492,242 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
             args.self_exclusion_px
         ));
     }
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
-    let detector = Detector::default();
-    let catalog = Arc::new(Catalog::hipparcos().map_err(|e| e.to_string())?);
-    // The grid truth: a Legendre field sampled on an 8 px grid (not zero at the centre).
-    let grid_path = args.out.join("truth-grid-legendre5.csv");
-    let legendre = ShapeField::new(Shape::Legendre(5), &detector, AMPLITUDE_PX);
-    let grid = DistortionGrid::sample(&detector, 8.0, |x, y| {
+    Ok(study)
+}
+
+/// Write the grid truth into `out`: a Legendre field sampled on an 8 px grid (not zero at the
+/// centre). Returns its path.
+fn write_grid_truth(out: &Path, detector: &Detector) -> Result<PathBuf, String> {
+    let grid_path = out.join("truth-grid-legendre5.csv");
+    let legendre = ShapeField::new(Shape::Legendre(5), detector, AMPLITUDE_PX);
+    let grid = DistortionGrid::sample(detector, 8.0, |x, y| {
         legendre.offset_px(x, y, &Covariates::default())
     });
     crate::support::atomic_file::write_atomic(&grid_path, grid.to_csv().as_bytes())
         .map_err(|e| format!("{}: {e}", grid_path.display()))?;
-    let truths = if args.quick {
+    Ok(grid_path)
+}
+
+/// The truths a table covers, with their labels: the paper's shape alone with `--quick`, else
+/// also the radial shape and the grid at `grid_path`.
+fn truths(quick: bool, grid_path: &Path) -> Vec<(Truth, String)> {
+    if quick {
         vec![(Truth::Shape(Shape::Paper), "paper".to_string())]
     } else {
         vec![
             (Truth::Shape(Shape::Paper), "paper".to_string()),
             (Truth::Shape(Shape::Radial), "radial".to_string()),
             (
-                Truth::Grid(grid_path.clone()),
+                Truth::Grid(grid_path.to_path_buf()),
                 "grid (legendre:5)".to_string(),
             ),
         ]
-    };
-    let noises: &[f64] = if args.quick { &[0.05] } else { &[0.02, 0.05] };
-    let holds: &[bool] = if args.quick { &[false] } else { &[false, true] };
-    let n = args.exposures.max(10);
-    let checkpoints: Vec<u64> = [300, 1_000, 3_000, n]
-        .into_iter()
-        .filter(|&c| c <= n)
-        .collect();
-    let modes = [
-        ModeSpec::plain(LearningSource::Off),
-        ModeSpec::plain(LearningSource::External),
-        ModeSpec::plain(LearningSource::Bootstrap),
-        ModeSpec {
-            source: LearningSource::Bootstrap,
-            bootstrap: BootstrapSettings {
-                positions: Positions::Raw,
-                ..BootstrapSettings::default()
+    }
+}
+
+/// What every table of the study shares: the emulator, the catalogue, the replay settings, and
+/// the exposures recorded with the checkpoints they are scored at.
+struct Case2Run<'a> {
+    args: &'a Case2Args,
+    /// The `stu-sim` binary.
+    sim: PathBuf,
+    study: Study,
+    catalog: Arc<Catalog>,
+    detector: Detector,
+    /// Exposures per recording.
+    n: u64,
+    checkpoints: Vec<u64>,
+    /// The checkpoints as a table heading, `300 / 1000 / ...`.
+    heads: String,
+}
+
+impl Case2Run<'_> {
+    /// The residual and attitude tables: every learning mode replayed on every scenario
+    /// (truth, noise, slew or hold), and the residual maps of the paper's slew at 0.05 px.
+    fn mode_tables(&self, truths: Vec<(Truth, String)>) -> Result<(String, String), String> {
+        let quick = self.args.quick;
+        let noises: &[f64] = if quick { &[0.05] } else { &[0.02, 0.05] };
+        let holds: &[bool] = if quick { &[false] } else { &[false, true] };
+        let modes = [
+            ModeSpec::plain(LearningSource::Off),
+            ModeSpec::plain(LearningSource::External),
+            ModeSpec::plain(LearningSource::Bootstrap),
+            ModeSpec {
+                source: LearningSource::Bootstrap,
+                bootstrap: BootstrapSettings {
+                    positions: Positions::Raw,
+                    ..BootstrapSettings::default()
+                },
             },
-        },
-        ModeSpec::plain(LearningSource::SelfSolution),
-    ];
-    let mut residual_table = String::new();
-    let mut attitude_table = String::new();
-    let heads: Vec<String> = checkpoints.iter().map(|c| c.to_string()).collect();
-    let _ = writeln!(
-        residual_table,
-        "| scenario | distortion d(0) px / gauge-free RMS px | mode | residual at {} (px, grid, gauge-free) | stars, last third | within 1.2x of external from |",
-        heads.join(" / ")
-    );
-    let _ = writeln!(residual_table, "| --- | --- | --- | --- | --- | --- |");
-    let _ = writeln!(
-        attitude_table,
-        "| scenario | mode | cross / roll RMS (\") in windows ending {} | same, one constant rotation removed |",
-        heads.join(" / ")
-    );
-    let _ = writeln!(attitude_table, "| --- | --- | --- | --- |");
-    let p0 = Covariates::default();
-    for (truth, label) in &truths {
-        for &nea in noises {
-            for &hold in holds {
-                let s = Scenario {
-                    truth: truth.clone(),
-                    label: label.clone(),
-                    nea_px: nea,
-                    hold,
-                    tracker_attitude: false,
-                };
-                eprintln!("case2: {}", s.name());
-                let rec = record(&sim, &args.out, &s, n, args.seed, &detector)?;
-                let d0 = rec.field.offset_px(0.0, 0.0, &p0);
-                let (_, d_rms) = grid_gauge_free(
-                    rec.field.as_ref(),
-                    &NoCorrection,
-                    &detector,
-                    GRID_POINTS,
-                    &p0,
-                );
-                let results: Vec<ModeResult> = modes
-                    .iter()
-                    .map(|m| replay(&rec, &catalog, *m, &study, &checkpoints))
-                    .collect::<Result<_, _>>()?;
-                let external = &results[1];
-                for (spec, r) in modes.iter().zip(&results) {
-                    let res: Vec<String> = checkpoints
-                        .iter()
-                        .map(|&c| format!("{:.4}", r.at(c)))
-                        .collect();
-                    let reach = match spec.source {
-                        LearningSource::Bootstrap | LearningSource::SelfSolution => {
-                            match within(r, external) {
-                                Some(k) => k.to_string(),
-                                None => format!("not reached by {n}"),
-                            }
-                        }
-                        _ => "-".into(),
+            ModeSpec::plain(LearningSource::SelfSolution),
+        ];
+        let mut residual_table = String::new();
+        let mut attitude_table = String::new();
+        let _ = writeln!(
+            residual_table,
+            "| scenario | distortion d(0) px / gauge-free RMS px | mode | residual at {} (px, grid, gauge-free) | stars, last third | within 1.2x of external from |",
+            self.heads
+        );
+        let _ = writeln!(residual_table, "| --- | --- | --- | --- | --- | --- |");
+        let _ = writeln!(
+            attitude_table,
+            "| scenario | mode | cross / roll RMS (\") in windows ending {} | same, one constant rotation removed |",
+            self.heads
+        );
+        let _ = writeln!(attitude_table, "| --- | --- | --- | --- |");
+        for (truth, label) in &truths {
+            for &nea in noises {
+                for &hold in holds {
+                    let s = Scenario {
+                        truth: truth.clone(),
+                        label: label.clone(),
+                        nea_px: nea,
+                        hold,
+                        tracker_attitude: false,
                     };
-                    let stars = if hold {
-                        "-".to_string()
-                    } else {
-                        format!("{:.4}", r.stars_last_third_px)
-                    };
-                    let _ = writeln!(
-                        residual_table,
-                        "| {} | {:.3} / {:.4} | {} | {} | {} | {} |",
-                        s.name(),
-                        d0[0].hypot(d0[1]),
-                        d_rms,
-                        mode_name(spec),
-                        res.join(" / "),
-                        stars,
-                        reach
-                    );
-                    let raw: Vec<String> = r
-                        .windows
+                    eprintln!("case2: {}", s.name());
+                    let rec = record(
+                        &self.sim,
+                        &self.args.out,
+                        &s,
+                        self.n,
+                        self.args.seed,
+                        &self.detector,
+                    )?;
+                    let results: Vec<ModeResult> = modes
                         .iter()
-                        .map(|w| format!("{:.2} / {:.1}", w.cross_rms_arcsec, w.roll_rms_arcsec))
-                        .collect();
-                    let aligned: Vec<String> = r
-                        .windows
-                        .iter()
-                        .map(|w| {
-                            format!(
-                                "{:.2} / {:.1}",
-                                w.cross_rms_aligned_arcsec, w.roll_rms_aligned_arcsec
-                            )
-                        })
-                        .collect();
-                    let _ = writeln!(
-                        attitude_table,
-                        "| {} | {} | {} | {} |",
-                        s.name(),
-                        mode_name(spec),
-                        raw.join(" ; "),
-                        aligned.join(" ; ")
+                        .map(|m| replay(&rec, &self.catalog, *m, &self.study, &self.checkpoints))
+                        .collect::<Result<_, _>>()?;
+                    self.scenario_rows(
+                        &s,
+                        &rec,
+                        &modes,
+                        &results,
+                        &mut residual_table,
+                        &mut attitude_table,
                     );
-                }
-                if matches!(truth, Truth::Shape(Shape::Paper)) && nea == 0.05 && !hold {
-                    for (spec, r) in modes.iter().zip(&results).skip(1) {
-                        let map = residual_map(
-                            rec.field.as_ref(),
-                            &r.model,
-                            format!(
-                                "residual |d - d_hat| after {n} exposures, {} (paper 0.1 px, slew, NEA 0.05 px; one rigid motion removed)",
-                                mode_name(spec)
-                            ),
-                        );
-                        map.write(&args.out, &format!("residual-{}", mode_name(spec)))
-                            .map_err(|e| e.to_string())?;
+                    if matches!(truth, Truth::Shape(Shape::Paper)) && nea == 0.05 && !hold {
+                        self.write_residual_maps(&rec, &modes, &results)?;
                     }
                 }
             }
         }
+        Ok((residual_table, attitude_table))
     }
-    // Sensitivity to gamma, on a centre-zero shape and on the grid (not zero at the centre),
-    // and to the prior source (with the tracker's own attitude in the telemetry).
-    let mut gamma_table = String::new();
-    let _ = writeln!(
-        gamma_table,
-        "| distortion (slew, NEA 0.05 px) | prior | positions | gamma px | exposures with an N0 star | residual at {} (px, grid) | stars, last third | cross / roll RMS (\"), last window |",
-        heads.join(" / ")
-    );
-    let _ = writeln!(
-        gamma_table,
-        "| --- | --- | --- | --- | --- | --- | --- | --- |"
-    );
-    let gamma_truths = if args.quick {
-        vec![(Truth::Shape(Shape::Paper), "paper".to_string())]
-    } else {
-        vec![
-            (Truth::Shape(Shape::Paper), "paper".to_string()),
-            (Truth::Shape(Shape::Radial), "radial".to_string()),
-            (Truth::Grid(grid_path), "grid (legendre:5)".to_string()),
-        ]
-    };
-    for (truth, label) in gamma_truths {
-        let s = Scenario {
-            truth,
-            label,
-            nea_px: 0.05,
-            hold: false,
-            tracker_attitude: true,
-        };
-        eprintln!("case2: gamma and prior, {}", s.name());
-        let rec = record(&sim, &args.out, &s, n, args.seed, &detector)?;
+
+    /// One scenario's rows of the residual and attitude tables, a row per mode.
+    fn scenario_rows(
+        &self,
+        s: &Scenario,
+        rec: &Recording,
+        modes: &[ModeSpec],
+        results: &[ModeResult],
+        residual_table: &mut String,
+        attitude_table: &mut String,
+    ) {
+        let p0 = Covariates::default();
+        let d0 = rec.field.offset_px(0.0, 0.0, &p0);
+        let (_, d_rms) = grid_gauge_free(
+            rec.field.as_ref(),
+            &NoCorrection,
+            &self.detector,
+            GRID_POINTS,
+            &p0,
+        );
+        let external = &results[1];
+        for (spec, r) in modes.iter().zip(results) {
+            let res: Vec<String> = self
+                .checkpoints
+                .iter()
+                .map(|&c| format!("{:.4}", r.at(c)))
+                .collect();
+            let reach = match spec.source {
+                LearningSource::Bootstrap | LearningSource::SelfSolution => {
+                    match within(r, external) {
+                        Some(k) => k.to_string(),
+                        None => format!("not reached by {}", self.n),
+                    }
+                }
+                _ => "-".into(),
+            };
+            let stars = if s.hold {
+                "-".to_string()
+            } else {
+                format!("{:.4}", r.stars_last_third_px)
+            };
+            let _ = writeln!(
+                residual_table,
+                "| {} | {:.3} / {:.4} | {} | {} | {} | {} |",
+                s.name(),
+                d0[0].hypot(d0[1]),
+                d_rms,
+                mode_name(spec),
+                res.join(" / "),
+                stars,
+                reach
+            );
+            let raw: Vec<String> = r
+                .windows
+                .iter()
+                .map(|w| format!("{:.2} / {:.1}", w.cross_rms_arcsec, w.roll_rms_arcsec))
+                .collect();
+            let aligned: Vec<String> = r
+                .windows
+                .iter()
+                .map(|w| {
+                    format!(
+                        "{:.2} / {:.1}",
+                        w.cross_rms_aligned_arcsec, w.roll_rms_aligned_arcsec
+                    )
+                })
+                .collect();
+            let _ = writeln!(
+                attitude_table,
+                "| {} | {} | {} | {} |",
+                s.name(),
+                mode_name(spec),
+                raw.join(" ; "),
+                aligned.join(" ; ")
+            );
+        }
+    }
+
+    /// The residual maps of every learning mode (all but `off`) on one recording.
+    fn write_residual_maps(
+        &self,
+        rec: &Recording,
+        modes: &[ModeSpec],
+        results: &[ModeResult],
+    ) -> Result<(), String> {
+        for (spec, r) in modes.iter().zip(results).skip(1) {
+            let map = residual_map(
+                rec.field.as_ref(),
+                &r.model,
+                format!(
+                    "residual |d - d_hat| after {} exposures, {} (paper 0.1 px, slew, NEA 0.05 px; one rigid motion removed)",
+                    self.n,
+                    mode_name(spec)
+                ),
+            );
+            map.write(&self.args.out, &format!("residual-{}", mode_name(spec)))
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+
+    /// The bootstrap's sensitivity table: gamma and the prior source, raw and corrected
+    /// positions, on slews with the tracker's own attitude in the telemetry.
+    fn gamma_table(&self, truths: Vec<(Truth, String)>) -> Result<String, String> {
+        let mut gamma_table = String::new();
+        let _ = writeln!(
+            gamma_table,
+            "| distortion (slew, NEA 0.05 px) | prior | positions | gamma px | exposures with an N0 star | residual at {} (px, grid) | stars, last third | cross / roll RMS (\"), last window |",
+            self.heads
+        );
+        let _ = writeln!(
+            gamma_table,
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"
+        );
         let mut specs = Vec::new();
         for positions in [Positions::Raw, Positions::Corrected] {
             for gamma in [25.0, 50.0, 100.0, 150.0, 256.0] {
@@ -647,45 +738,53 @@ pub fn run_case2(args: Case2Args) -> Result<(), String> {
             specs.push((PriorSource::Tracker, DEFAULT_N0_RADIUS_PX, positions));
             specs.push((PriorSource::Propagated, DEFAULT_N0_RADIUS_PX, positions));
         }
-        for (prior, gamma, positions) in specs {
-            let spec = ModeSpec {
-                source: LearningSource::Bootstrap,
-                bootstrap: BootstrapSettings {
-                    n0_radius_px: gamma,
-                    prior,
-                    positions,
-                },
+        for (truth, label) in truths {
+            let s = Scenario {
+                truth,
+                label,
+                nea_px: 0.05,
+                hold: false,
+                tracker_attitude: true,
             };
-            let r = replay(&rec, &catalog, spec, &study, &checkpoints)?;
-            let res: Vec<String> = checkpoints
-                .iter()
-                .map(|&c| format!("{:.4}", r.at(c)))
-                .collect();
-            let last = r.windows.last().copied().unwrap_or_default();
-            let _ = writeln!(
-                gamma_table,
-                "| {} | {} | {} | {gamma} | {:.1}% | {} | {:.4} | {:.2} / {:.1} |",
-                s.label,
-                prior.name(),
-                positions.name(),
-                100.0 * r.bootstrap_refs as f64 / (r.bootstrap_refs + r.no_n0).max(1) as f64,
-                res.join(" / "),
-                r.stars_last_third_px,
-                last.cross_rms_arcsec,
-                last.roll_rms_arcsec
-            );
+            eprintln!("case2: gamma and prior, {}", s.name());
+            let rec = record(
+                &self.sim,
+                &self.args.out,
+                &s,
+                self.n,
+                self.args.seed,
+                &self.detector,
+            )?;
+            for &(prior, gamma, positions) in &specs {
+                let spec = ModeSpec {
+                    source: LearningSource::Bootstrap,
+                    bootstrap: BootstrapSettings {
+                        n0_radius_px: gamma,
+                        prior,
+                        positions,
+                    },
+                };
+                let r = replay(&rec, &self.catalog, spec, &self.study, &self.checkpoints)?;
+                let res: Vec<String> = self
+                    .checkpoints
+                    .iter()
+                    .map(|&c| format!("{:.4}", r.at(c)))
+                    .collect();
+                let last = r.windows.last().copied().unwrap_or_default();
+                let _ = writeln!(
+                    gamma_table,
+                    "| {} | {} | {} | {gamma} | {:.1}% | {} | {:.4} | {:.2} / {:.1} |",
+                    s.label,
+                    prior.name(),
+                    positions.name(),
+                    100.0 * r.bootstrap_refs as f64 / (r.bootstrap_refs + r.no_n0).max(1) as f64,
+                    res.join(" / "),
+                    r.stars_last_third_px,
+                    last.cross_rms_arcsec,
+                    last.roll_rms_arcsec
+                );
+            }
         }
+        Ok(gamma_table)
     }
-    let text = format!(
-        "## Case 1 vs Case 2: residual distortion\n\n{residual_table}\n## Attitude error against truth\n\n{attitude_table}\n## Bootstrap: gamma and prior\n\n{gamma_table}"
-    );
-    let path = args.out.join("tables.md");
-    crate::support::atomic_file::write_atomic(&path, text.as_bytes())
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    println!("{text}");
-    eprintln!(
-        "case2: tables in {}, maps residual-*.svg/png",
-        path.display()
-    );
-    Ok(())
 }
