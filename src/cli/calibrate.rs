@@ -2,10 +2,12 @@
 
 use crate::cli::detector::DetectorArgs;
 use crate::cli::outputs::{check_outputs_are_not_inputs, resolved};
+use crate::estimators::covariate_scales::AutoScales;
 use crate::estimators::gp::GpOptions;
 use crate::estimators::interface::InputScale;
 use crate::offline::calibrate;
 use crate::offline::calibrate_options::CalibrateOptions;
+use crate::offline::calibrate_options::CalibrateReport;
 use crate::offline::calibrate_options::EstimatorKind;
 use crate::offline::calibrate_options::SigmaChoice;
 use std::path::PathBuf;
@@ -90,23 +92,35 @@ pub struct CalibrateArgs {
     detector: DetectorArgs,
 }
 
+/// `stu-hil calibrate`: check the arguments, run the calibration, report what it did.
 pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
-    let sigma = if args.sigma == "auto" {
-        SigmaChoice::Auto {
+    let options = calibrate_options(args)?;
+    let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
+        .map_err(|e| e.to_string())?;
+    print_fit(&options, &report);
+    print_written(&options, &report);
+    Ok(())
+}
+
+/// `--sigma`: `auto` (the leave-one-out search) or a number of px in range.
+fn sigma_choice(text: &str) -> Result<SigmaChoice, String> {
+    if text == "auto" {
+        return Ok(SigmaChoice::Auto {
             min_px: CALIBRATE_SIGMA_AUTO_PX.0,
             max_px: CALIBRATE_SIGMA_AUTO_PX.1,
-        }
-    } else {
-        let value: f64 = args.sigma.trim().parse().map_err(|_| {
-            format!(
-                "--sigma `{}` is neither a number of pixels nor `auto`",
-                args.sigma
-            )
-        })?;
-        SigmaChoice::Fixed(
-            crate::config::model::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
-        )
-    };
+        });
+    }
+    let value: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("--sigma `{text}` is neither a number of pixels nor `auto`"))?;
+    Ok(SigmaChoice::Fixed(
+        crate::config::model::check_sigma_px(value).map_err(|m| format!("--sigma: {m}"))?,
+    ))
+}
+
+/// No output may overwrite an input, and the grid and the predictions are different files.
+fn check_paths(args: &CalibrateArgs) -> Result<(), String> {
     let mut inputs: Vec<(&str, &std::path::Path)> = args
         .samples
         .iter()
@@ -122,7 +136,35 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             ("--predictions", args.predictions.as_deref()),
             ("--save-model", args.save_model.as_deref()),
         ],
-    )?;
+    )
+}
+
+/// The covariate scales of `--b-v-scale`, `--ccd-scale`, `--optics-scale` and which are
+/// searched (`auto`, or all with `--covariate-scales auto`).
+fn covariate_scales(args: &CalibrateArgs) -> Result<(InputScale, AutoScales), String> {
+    use crate::estimators::covariate_scales::{parse_scale, resolve};
+    let parsed = [&args.b_v_scale, &args.ccd_scale, &args.optics_scale].map(|t| parse_scale(t));
+    let mut values = [None; 3];
+    for ((slot, p), flag) in values.iter_mut().zip(parsed).zip(["b-v", "ccd", "optics"]) {
+        *slot = p.map_err(|m| format!("--{flag}-scale {m}"))?;
+    }
+    let (scale, mut scale_auto) = resolve(values, InputScale::DEFAULT);
+    match args.covariate_scales.as_str() {
+        "auto" => scale_auto = [true; 3],
+        "fixed" => {}
+        other => {
+            return Err(format!(
+                "--covariate-scales `{other}`: expected auto or fixed"
+            ))
+        }
+    }
+    Ok((scale, scale_auto))
+}
+
+/// Check every argument and gather them into the calibration's options.
+fn calibrate_options(args: CalibrateArgs) -> Result<CalibrateOptions, String> {
+    let sigma = sigma_choice(&args.sigma)?;
+    check_paths(&args)?;
     let progress = crate::offline::calibrate_options::ProgressMode::parse(&args.progress)
         .ok_or_else(|| {
             format!(
@@ -150,22 +192,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             args.grid_step
         ));
     }
-    use crate::estimators::covariate_scales::{parse_scale, resolve};
-    let parsed = [&args.b_v_scale, &args.ccd_scale, &args.optics_scale].map(|t| parse_scale(t));
-    let mut values = [None; 3];
-    for ((slot, p), flag) in values.iter_mut().zip(parsed).zip(["b-v", "ccd", "optics"]) {
-        *slot = p.map_err(|m| format!("--{flag}-scale {m}"))?;
-    }
-    let (scale, mut scale_auto) = resolve(values, InputScale::DEFAULT);
-    match args.covariate_scales.as_str() {
-        "auto" => scale_auto = [true; 3],
-        "fixed" => {}
-        other => {
-            return Err(format!(
-                "--covariate-scales `{other}`: expected auto or fixed"
-            ))
-        }
-    }
+    let (scale, scale_auto) = covariate_scales(&args)?;
     let mut samples = args.samples.into_iter();
     let options = CalibrateOptions {
         samples: samples.next().ok_or("--samples: give at least one file")?,
@@ -174,10 +201,10 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
         detector: args.detector.detector()?,
         scale,
         scale_auto,
-        export_grid: args.export_grid.clone(),
+        export_grid: args.export_grid,
         grid_step_px: args.grid_step,
         query: args.query,
-        predictions: args.predictions.clone(),
+        predictions: args.predictions,
         gp: GpOptions {
             fit_subsample: args.gp_hyperfit_samples,
             max_exact: args.gp_max_exact,
@@ -194,7 +221,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             .map_err(|e| format!("--s-curve: {e}"))?,
         large: crate::offline::calibrate_options::ScaleOptions {
             extra_samples: samples.collect(),
-            save_model: args.save_model.clone(),
+            save_model: args.save_model,
             lattice_step_px: args.lattice_step,
             progress,
             stream_above: args.stream_above,
@@ -203,8 +230,12 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
     if !options.scale.is_valid() {
         return Err("covariate scales must be finite and non-negative".into());
     }
-    let report = calibrate::run(&options, |w| eprintln!("stu-hil: warning: {w}"))
-        .map_err(|e| e.to_string())?;
+    Ok(options)
+}
+
+/// The fit's summary lines: rows, outliers, covariates, sigma and estimator, the covariate
+/// scales, the S-curve and the streaming passes.
+fn print_fit(options: &CalibrateOptions, report: &CalibrateReport) {
     let sigma = if report.sigma_px > 0.0 {
         format!(
             ", GRNN sigma = {:.2} px ({:.5} at unit focal length){}",
@@ -271,7 +302,12 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             }
         );
     }
-    if let Some(path) = &args.save_model {
+}
+
+/// The lines naming what it wrote: the model, the estimator table, the grid, the
+/// predictions.
+fn print_written(options: &CalibrateOptions, report: &CalibrateReport) {
+    if let Some(path) = &options.large.save_model {
         eprintln!("calibrate: wrote the bounded model to {}", path.display());
     }
     if let Some(selection) = &report.selection {
@@ -295,7 +331,7 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             );
         }
     }
-    if let (Some(nodes), Some(path)) = (report.grid_nodes, &args.export_grid) {
+    if let (Some(nodes), Some(path)) = (report.grid_nodes, &options.export_grid) {
         let c = report.grid_covariates;
         let at = if report.covariates_used.is_empty() {
             String::new()
@@ -310,11 +346,10 @@ pub fn run_calibrate(args: CalibrateArgs) -> Result<(), String> {
             path.display()
         );
     }
-    if let (Some(rows), Some(path)) = (report.predictions_written, &args.predictions) {
+    if let (Some(rows), Some(path)) = (report.predictions_written, &options.predictions) {
         eprintln!(
             "calibrate: wrote {rows} corrected rows to {}",
             path.display()
         );
     }
-    Ok(())
 }
