@@ -610,6 +610,62 @@ impl Args {
                 "at most 2040 (the wire holds +-1024 px)",
             ));
         }
+        let protocol = self.wire_protocol()?;
+        let uart = self.uart.as_deref().map(parse_target);
+        let slcan = self.slcan.as_deref().map(parse_target);
+        if self.link.is_some()
+            && uart != Some(SerialTarget::Pty)
+            && slcan != Some(SerialTarget::Pty)
+        {
+            return Err(invalid(
+                "--link",
+                "given",
+                "--link needs --uart pty or --slcan pty",
+            ));
+        }
+        if self.baud == 0 {
+            return Err(invalid("--baud", self.baud, "must be positive"));
+        }
+        let ref_udp = self.ref_udp.as_deref().map(parse_udp_addr).transpose()?;
+        let ref_nominal = match self.ref_attitude.as_str() {
+            "true" => false,
+            "nominal" => true,
+            other => return Err(invalid("--ref-attitude", other, "expected true or nominal")),
+        };
+        let pace = self.pace()?;
+        let profile = self.profile()?;
+        if let Some(n) = self.paper_stars {
+            if n == 0 || n > stu_protocols::telemetry::MAX_STARS {
+                return Err(invalid("--paper-stars", n, "must lie in 1..=64"));
+            }
+        }
+        let truth = self.truth_config(tracker_attitude)?;
+        let scene = self.scene_config(detector, profile)?;
+        let faults = self.fault_config()?;
+        Ok(Config {
+            uart,
+            slcan,
+            can: self.can,
+            out_file: self.out_file,
+            protocol,
+            link: self.link,
+            baud: self.baud,
+            ref_udp,
+            ref_nominal,
+            wall_period_s: pace.wall_period_s,
+            exposure_interval_s: pace.exposure_interval_s,
+            max_exposures: pace.max_exposures,
+            seed: self.seed,
+            scene,
+            truth,
+            truth_csv: self.truth,
+            faults,
+        })
+    }
+
+    /// The protocol on the wire: at most one live transport, something to send to, and
+    /// `--out-protocol` agreeing with the live transport's (UART when neither says).
+    fn wire_protocol(&self) -> Result<WireProtocol, SimError> {
         let live_count = [
             self.uart.is_some(),
             self.slcan.is_some(),
@@ -654,28 +710,12 @@ impl Args {
                 ));
             }
         }
-        let protocol = live_protocol.or(out_protocol).unwrap_or(WireProtocol::Uart);
-        let uart = self.uart.as_deref().map(parse_target);
-        let slcan = self.slcan.as_deref().map(parse_target);
-        if self.link.is_some()
-            && uart != Some(SerialTarget::Pty)
-            && slcan != Some(SerialTarget::Pty)
-        {
-            return Err(invalid(
-                "--link",
-                "given",
-                "--link needs --uart pty or --slcan pty",
-            ));
-        }
-        if self.baud == 0 {
-            return Err(invalid("--baud", self.baud, "must be positive"));
-        }
-        let ref_udp = self.ref_udp.as_deref().map(parse_udp_addr).transpose()?;
-        let ref_nominal = match self.ref_attitude.as_str() {
-            "true" => false,
-            "nominal" => true,
-            other => return Err(invalid("--ref-attitude", other, "expected true or nominal")),
-        };
+        Ok(live_protocol.or(out_protocol).unwrap_or(WireProtocol::Uart))
+    }
+
+    /// The wall-clock pace, the exposure interval and how many exposures to send, from
+    /// `--rate`, `--exposure-interval`, `--exposures` and `--duration`.
+    fn pace(&self) -> Result<Pace, SimError> {
         let rate = check_nonneg("--rate", self.rate)?;
         let wall_period_s = if rate > 0.0 { 1.0 / rate } else { 0.0 };
         let exposure_interval_s = match self.exposure_interval {
@@ -695,7 +735,16 @@ impl Args {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };
-        let profile = match self.profile.as_str() {
+        Ok(Pace {
+            wall_period_s,
+            exposure_interval_s,
+            max_exposures,
+        })
+    }
+
+    /// The attitude profile `--profile` names, with its own options.
+    fn profile(&self) -> Result<ProfileKind, SimError> {
+        Ok(match self.profile.as_str() {
             "hold" => ProfileKind::Hold {
                 jitter_rad: check_nonneg("--jitter-arcsec", self.jitter_arcsec)?.to_radians()
                     / 3600.0,
@@ -714,8 +763,8 @@ impl Args {
                     rate_stu: axis.normalize() * rate,
                 }
             }
-            "script" => match self.script {
-                Some(p) => ProfileKind::Script(p),
+            "script" => match &self.script {
+                Some(p) => ProfileKind::Script(p.clone()),
                 None => return Err(invalid("--profile", "script", "needs --script PATH")),
             },
             "random" => ProfileKind::Random,
@@ -726,14 +775,17 @@ impl Args {
                     "expected slew, hold, script or random",
                 ))
             }
-        };
-        if let Some(n) = self.paper_stars {
-            if n == 0 || n > stu_protocols::telemetry::MAX_STARS {
-                return Err(invalid("--paper-stars", n, "must lie in 1..=64"));
-            }
-        }
-        let distortion = match self.distortion_grid {
-            Some(p) => DistortionSource::Grid(p),
+        })
+    }
+
+    /// The truth model: the distortion, its thermal terms, the noise, and the tracker's own
+    /// attitude.
+    fn truth_config(
+        &self,
+        tracker_attitude: Option<TrackerAttitudeModel>,
+    ) -> Result<TruthConfig, SimError> {
+        let distortion = match &self.distortion_grid {
+            Some(p) => DistortionSource::Grid(p.clone()),
             None if self.distortion == "none" => DistortionSource::None,
             None => match Shape::parse(&self.distortion) {
                 Some(s) => {
@@ -763,7 +815,7 @@ impl Args {
         if period == 0.0 {
             return Err(invalid("--orbit-period-s", period, "must be > 0"));
         }
-        let truth = TruthConfig {
+        Ok(TruthConfig {
             distortion,
             plate_scale_per_c: check_finite("--plate-scale-ppm-per-c", self.plate_scale_ppm_per_c)?
                 * 1e-6,
@@ -779,8 +831,17 @@ impl Args {
             s_curve_px: check_nonneg("--s-curve-px", self.s_curve_px)?,
             mag_noise: check_nonneg("--mag-noise", self.mag_noise)?,
             tracker_attitude,
-        };
-        let scene = SceneConfig {
+        })
+    }
+
+    /// The scene: the detector, the attitude profile and pointing, the mounting, the stars
+    /// shown and the obscured corner.
+    fn scene_config(
+        &self,
+        detector: Detector,
+        profile: ProfileKind,
+    ) -> Result<SceneConfig, SimError> {
+        Ok(SceneConfig {
             detector,
             profile,
             ra_rad: check_finite("--ra", self.ra)?.to_radians(),
@@ -797,8 +858,12 @@ impl Args {
                 let keep = check_rate("--obscured-keep", self.obscured_keep)?;
                 (size > 0.0).then_some((size, keep))
             },
-        };
-        let faults = FaultConfig {
+        })
+    }
+
+    /// The faults injected into the stream.
+    fn fault_config(&self) -> Result<FaultConfig, SimError> {
+        Ok(FaultConfig {
             corrupt_rate: check_rate("--corrupt-rate", self.corrupt_rate)?,
             drop_rate: check_rate("--drop-rate", self.drop_rate)?,
             garbage_rate: check_rate("--garbage-rate", self.garbage_rate)?,
@@ -813,25 +878,14 @@ impl Args {
                 None => None,
             },
             reopen_gap_s: check_nonneg("--reopen-gap", self.reopen_gap)?,
-        };
-        Ok(Config {
-            uart,
-            slcan,
-            can: self.can,
-            out_file: self.out_file,
-            protocol,
-            link: self.link,
-            baud: self.baud,
-            ref_udp,
-            ref_nominal,
-            wall_period_s,
-            exposure_interval_s,
-            max_exposures,
-            seed: self.seed,
-            scene,
-            truth,
-            truth_csv: self.truth,
-            faults,
         })
     }
+}
+
+/// The pace of a run: wall-clock period between exposures (0: as fast as possible), the
+/// exposure interval in tracker time, and the exposures to send (`None`: until stopped).
+struct Pace {
+    wall_period_s: f64,
+    exposure_interval_s: f64,
+    max_exposures: Option<u64>,
 }
