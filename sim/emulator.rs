@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{UnitQuaternion, Vector3};
 use stu_hil::measurement::attitude::{solve_validated, Gate, Observation};
-use stu_hil::measurement::catalog::Catalog;
+use stu_hil::measurement::catalog::{Catalog, StarInView};
 use stu_hil::measurement::covariates::Covariates;
 use stu_hil::measurement::detector::Detector;
 use stu_hil::measurement::geometry::{quat_to_wxyz, unproject};
@@ -20,10 +20,10 @@ use crate::cli::{Config, SerialTarget, TrackerAttitudeModel, WireProtocol};
 use crate::error::SimError;
 use crate::faults::{Faults, FrameFaults};
 use crate::reference::ReferenceFeed;
-use crate::scene::Scene;
+use crate::scene::{Pointing, Scene};
 use crate::slcan_adapter::{encode_lines, AdapterEmulation};
 use crate::transport::{ByteLink, CanLink, DeviceLink, OutFile, PtyLink};
-use crate::truth::TruthField;
+use crate::truth::{Temperatures, TruthField};
 use crate::truth_csv::{TruthCsv, TruthExposure, TruthRow};
 
 /// Fewest stars for which the tracker flags its own attitude solution valid.
@@ -193,88 +193,189 @@ fn own_solution(
 
 /// Run until the configured number of exposures, or until `stop` is raised.
 pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
-    let catalog = Catalog::hipparcos()?;
-    let detector = config.scene.detector;
-    let mut scene = Scene::new(catalog, config.scene.clone(), config.seed)?;
-    let truth = TruthField::new(&config.truth, &detector)?;
-    let mut faults = Faults::new(config.faults.clone(), config.seed);
-    let mut noise = SimRng::substream(config.seed, 0x401E);
-    let mut att_noise = SimRng::substream(config.seed, 0xA7A7);
-
-    let serial = match (&config.uart, &config.slcan) {
-        (Some(t), _) => Some(Serial::open(t, "uart", &config)?),
-        (None, Some(t)) => Some(Serial::open(t, "slcan", &config)?),
-        (None, None) => None,
-    };
-    let mut links = Links {
-        serial,
-        can: config.can.as_deref().map(CanLink::open).transpose()?,
-        out: config
-            .out_file
-            .as_deref()
-            .map(OutFile::create)
-            .transpose()?,
-        reference: config.ref_udp.map(ReferenceFeed::new).transpose()?,
-        truth: config
-            .truth_csv
-            .as_deref()
-            .map(TruthCsv::create)
-            .transpose()?,
-    };
-    let live = links.serial.is_some() || links.can.is_some();
-
+    let mut emulator = Emulator::new(&config)?;
     let start = Instant::now();
-    let mut last_open = start;
-    let mut reopen_at: Option<Instant> = None;
+    emulator.last_open = start;
     let mut summary = Summary::default();
-    let mut frame = Vec::new();
-    let mut wire = Vec::new();
-    let mut can_wire: Vec<CanFrame> = Vec::new();
     let mut k: u64 = 0;
-
     while config.max_exposures.is_none_or(|n| k < n) && !stop.load(Ordering::SeqCst) {
         if config.wall_period_s > 0.0 {
             let due = start + Duration::from_secs_f64(k as f64 * config.wall_period_s);
-            links.service_until(due, stop);
-        } else if let Some(s) = &mut links.serial {
+            emulator.links.service_until(due, stop);
+        } else if let Some(s) = &mut emulator.links.serial {
             s.service(Duration::ZERO);
         }
         if stop.load(Ordering::SeqCst) {
             break;
         }
-        // The port-closed fault.
+        emulator.port_closed_fault()?;
+        let delivered = emulator.exposure(k)?;
+        summary.exposures += 1;
+        summary.delivered += u64::from(delivered);
+        k += 1;
+    }
+    emulator.finish();
+    Ok(summary)
+}
+
+/// The emulator's state between exposures: the scene, the truth model, the faults and their
+/// random streams, the links, and the buffers every exposure is encoded into.
+struct Emulator<'a> {
+    config: &'a Config,
+    detector: Detector,
+    scene: Scene,
+    truth: TruthField,
+    faults: Faults,
+    /// Centroid and magnitude noise.
+    noise: SimRng,
+    /// The tracker's own attitude noise.
+    att_noise: SimRng,
+    links: Links,
+    /// Whether a live transport (serial or CAN) is open, beside any out-file.
+    live: bool,
+    /// When the links were last (re)opened, for the port-closed fault.
+    last_open: Instant,
+    /// When the links closed by the port-closed fault reopen.
+    reopen_at: Option<Instant>,
+    frame: Vec<u8>,
+    wire: Vec<u8>,
+    can_wire: Vec<CanFrame>,
+}
+
+impl<'a> Emulator<'a> {
+    /// Load the catalogue, build the scene, truth and faults, and open every link configured.
+    fn new(config: &'a Config) -> Result<Self, SimError> {
+        let catalog = Catalog::hipparcos()?;
+        let detector = config.scene.detector;
+        let scene = Scene::new(catalog, config.scene.clone(), config.seed)?;
+        let truth = TruthField::new(&config.truth, &detector)?;
+        let faults = Faults::new(config.faults.clone(), config.seed);
+        let noise = SimRng::substream(config.seed, 0x401E);
+        let att_noise = SimRng::substream(config.seed, 0xA7A7);
+        let serial = match (&config.uart, &config.slcan) {
+            (Some(t), _) => Some(Serial::open(t, "uart", config)?),
+            (None, Some(t)) => Some(Serial::open(t, "slcan", config)?),
+            (None, None) => None,
+        };
+        let links = Links {
+            serial,
+            can: config.can.as_deref().map(CanLink::open).transpose()?,
+            out: config
+                .out_file
+                .as_deref()
+                .map(OutFile::create)
+                .transpose()?,
+            reference: config.ref_udp.map(ReferenceFeed::new).transpose()?,
+            truth: config
+                .truth_csv
+                .as_deref()
+                .map(TruthCsv::create)
+                .transpose()?,
+        };
+        let live = links.serial.is_some() || links.can.is_some();
+        Ok(Self {
+            config,
+            detector,
+            scene,
+            truth,
+            faults,
+            noise,
+            att_noise,
+            links,
+            live,
+            last_open: Instant::now(),
+            reopen_at: None,
+            frame: Vec::new(),
+            wire: Vec::new(),
+            can_wire: Vec::new(),
+        })
+    }
+
+    /// The port-closed fault: close the links every `reopen_every_s`, reopen them
+    /// `reopen_gap_s` later.
+    fn port_closed_fault(&mut self) -> Result<(), SimError> {
         let now = Instant::now();
-        if let Some(at) = reopen_at {
+        if let Some(at) = self.reopen_at {
             if now >= at {
-                links.reopen_after_fault()?;
-                reopen_at = None;
-                last_open = now;
+                self.links.reopen_after_fault()?;
+                self.reopen_at = None;
+                self.last_open = now;
             }
-        } else if let Some(every) = config.faults.reopen_every_s {
-            if now.duration_since(last_open).as_secs_f64() >= every {
-                links.close_for_fault();
-                reopen_at = Some(now + Duration::from_secs_f64(config.faults.reopen_gap_s));
+        } else if let Some(every) = self.config.faults.reopen_every_s {
+            if now.duration_since(self.last_open).as_secs_f64() >= every {
+                self.links.close_for_fault();
+                self.reopen_at =
+                    Some(now + Duration::from_secs_f64(self.config.faults.reopen_gap_s));
             }
         }
+        Ok(())
+    }
 
-        // Scene and truth.
-        let t_s = k as f64 * config.exposure_interval_s;
+    /// Exposure `k`: scene and truth, telemetry encoded and sent through the faults, then the
+    /// reference feed and the truth CSV. Returns whether it is delivered.
+    fn exposure(&mut self, k: u64) -> Result<bool, SimError> {
+        let t_s = k as f64 * self.config.exposure_interval_s;
         let counter = k as u32; // the wire counter wraps (ICD-TM §3)
         let time_us = (t_s * 1e6).round() as u64;
-        let (pointing, in_view) = scene.exposure(t_s);
-        let temps = truth.temperatures(t_s);
+        let (pointing, in_view) = self.scene.exposure(t_s);
+        let temps = self.truth.temperatures(t_s);
+        let (stars, rows) = self.measure(&in_view, &temps);
+        let attitude = self.tracker_attitude(&pointing, &stars, t_s);
+        let exposure = Exposure {
+            counter,
+            time_us,
+            ccd_temp_c: temps.ccd_c,
+            optics_temp_c: temps.optics_c,
+            attitude,
+            stars,
+        };
+        let (ff, delivered) = self.send(&exposure)?;
+        if let Some(r) = &mut self.links.reference {
+            let q = if self.config.ref_nominal {
+                pointing.q_stu_nominal
+            } else {
+                pointing.q_stu_icrs
+            };
+            r.send(counter, time_us, quat_to_wxyz(&q));
+        }
+        if let Some(t) = &mut self.links.truth {
+            let e = TruthExposure {
+                counter,
+                time_us,
+                ccd_temp_c: temps.ccd_c,
+                optics_temp_c: temps.optics_c,
+                q_stu_icrs: quat_to_wxyz(&pointing.q_stu_icrs),
+                q_body_icrs: quat_to_wxyz(&pointing.q_body_icrs),
+                fault: ff.label(),
+                delivered,
+            };
+            t.write(&e, &rows);
+        }
+        Ok(delivered)
+    }
+
+    /// The stars in view measured through the truth model (distortion, noise, a misidentified
+    /// id now and then, the field faults): the stars reported, and the truth rows with them.
+    fn measure(
+        &mut self,
+        in_view: &[StarInView],
+        temps: &Temperatures,
+    ) -> (Vec<Star>, Vec<TruthRow>) {
         let mut rows = Vec::with_capacity(in_view.len());
         let mut stars = Vec::with_capacity(in_view.len());
-        for s in &in_view {
+        for s in in_view {
             let p = Covariates {
                 b_v: s.star.b_v,
                 ccd_temp_c: temps.ccd_c,
                 optics_temp_c: temps.optics_c,
             };
-            let (dist, meas) = truth.measure(s.x_px, s.y_px, s.star.vmag, &p, &mut noise);
-            let mag = s.star.vmag + truth.mag_noise() * noise.normal();
-            let catalog = scene.catalog();
-            let hip_reported = faults
+            let (dist, meas) = self
+                .truth
+                .measure(s.x_px, s.y_px, s.star.vmag, &p, &mut self.noise);
+            let mag = s.star.vmag + self.truth.mag_noise() * self.noise.normal();
+            let catalog = self.scene.catalog();
+            let hip_reported = self
+                .faults
                 .misidentify(catalog.len())
                 .and_then(|i| catalog.stars().get(i))
                 .map(|c| c.hip)
@@ -297,25 +398,42 @@ pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
                 mag_reported: mag,
             });
         }
-        faults.apply_field(&mut stars);
+        self.faults.apply_field(&mut stars);
         for (row, star) in rows.iter_mut().zip(&stars) {
             row.hip_reported = star.hip;
         }
-        let attitude = match truth.tracker_attitude() {
+        (stars, rows)
+    }
+
+    /// The tracker's own attitude, as the truth model has it: none, the truth plus noise, or
+    /// solved from the stars reported.
+    fn tracker_attitude(
+        &mut self,
+        pointing: &Pointing,
+        stars: &[Star],
+        t_s: f64,
+    ) -> Option<TrackerAttitude> {
+        match self.truth.tracker_attitude() {
             None => None,
             Some(TrackerAttitudeModel::TruthPlusNoise { noise_rad }) => Some(TrackerAttitude {
                 q_stu_icrs: quat_to_wxyz(
-                    &(attitude_error(&mut att_noise, noise_rad) * pointing.q_stu_icrs),
+                    &(attitude_error(&mut self.att_noise, noise_rad) * pointing.q_stu_icrs),
                 ),
                 valid: stars.len() >= MIN_STARS_VALID,
             }),
             Some(TrackerAttitudeModel::Solve { extra_noise_rad }) => {
-                let epoch = scene.epoch_at(t_s);
-                let own = own_solution(scene.catalog(), &stars, epoch, &detector, &truth);
+                let epoch = self.scene.epoch_at(t_s);
+                let own = own_solution(
+                    self.scene.catalog(),
+                    stars,
+                    epoch,
+                    &self.detector,
+                    &self.truth,
+                );
                 Some(match own {
                     Some(q) => TrackerAttitude {
                         q_stu_icrs: quat_to_wxyz(
-                            &(attitude_error(&mut att_noise, extra_noise_rad) * q),
+                            &(attitude_error(&mut self.att_noise, extra_noise_rad) * q),
                         ),
                         valid: true,
                     },
@@ -326,96 +444,69 @@ pub fn run(config: Config, stop: &AtomicBool) -> Result<Summary, SimError> {
                     },
                 })
             }
-        };
-        let exposure = Exposure {
-            counter,
-            time_us,
-            ccd_temp_c: temps.ccd_c,
-            optics_temp_c: temps.optics_c,
-            attitude,
-            stars,
-        };
+        }
+    }
 
-        // Encode, apply faults, send.
-        wire.clear();
-        can_wire.clear();
+    /// Encode the exposure, apply the frame faults and send it on the links (CAN, or the
+    /// serial link and the out-file). Returns the faults applied and whether it is delivered.
+    fn send(&mut self, exposure: &Exposure) -> Result<(FrameFaults, bool), SimError> {
+        self.wire.clear();
+        self.can_wire.clear();
+        let counter = exposure.counter;
         let encode_err = |source| SimError::Encode { counter, source };
-        let time_ms = time_us / 1000;
-        let (ff, delivered): (FrameFaults, bool) = if let Some(c) = &mut links.can {
-            let frames = can::encode_exposure(&exposure).map_err(encode_err)?;
-            let ff = faults.apply_can(&frames, &mut can_wire);
-            let sent = c.send(&can_wire);
-            if let Some(o) = &mut links.out {
-                encode_lines(&can_wire, None, &mut wire);
-                o.write(&wire);
+        let time_ms = exposure.time_us / 1000;
+        if let Some(c) = &mut self.links.can {
+            let frames = can::encode_exposure(exposure).map_err(encode_err)?;
+            let ff = self.faults.apply_can(&frames, &mut self.can_wire);
+            let sent = c.send(&self.can_wire);
+            if let Some(o) = &mut self.links.out {
+                encode_lines(&self.can_wire, None, &mut self.wire);
+                o.write(&self.wire);
             }
-            (ff, sent && !ff.dropped)
-        } else {
-            frame.clear();
-            let mut adapter_open = true;
-            match config.protocol {
-                WireProtocol::Uart => {
-                    uart::encode_exposure(&exposure, &mut frame).map_err(encode_err)?
-                }
-                WireProtocol::Slcan => {
-                    let frames = can::encode_exposure(&exposure).map_err(encode_err)?;
-                    match links.serial.as_ref().and_then(|s| s.adapter.as_ref()) {
-                        Some(a) => {
-                            adapter_open = a.is_open();
-                            a.encode_frames(&frames, time_ms, &mut frame);
-                        }
-                        None => encode_lines(&frames, None, &mut frame),
+            return Ok((ff, sent && !ff.dropped));
+        }
+        self.frame.clear();
+        let mut adapter_open = true;
+        match self.config.protocol {
+            WireProtocol::Uart => {
+                uart::encode_exposure(exposure, &mut self.frame).map_err(encode_err)?
+            }
+            WireProtocol::Slcan => {
+                let frames = can::encode_exposure(exposure).map_err(encode_err)?;
+                match self.links.serial.as_ref().and_then(|s| s.adapter.as_ref()) {
+                    Some(a) => {
+                        adapter_open = a.is_open();
+                        a.encode_frames(&frames, time_ms, &mut self.frame);
                     }
+                    None => encode_lines(&frames, None, &mut self.frame),
                 }
             }
-            let ff = faults.apply_bytes(&frame, &mut wire);
-            let mut sent = false;
-            if let Some(s) = &mut links.serial {
-                sent = adapter_open && !wire.is_empty() && s.link.send(&wire);
+        }
+        let ff = self.faults.apply_bytes(&self.frame, &mut self.wire);
+        let mut sent = false;
+        if let Some(s) = &mut self.links.serial {
+            sent = adapter_open && !self.wire.is_empty() && s.link.send(&self.wire);
+        }
+        if let Some(o) = &mut self.links.out {
+            let ok = self.wire.is_empty() || o.write(&self.wire);
+            if !self.live {
+                sent = ok;
             }
-            if let Some(o) = &mut links.out {
-                let ok = wire.is_empty() || o.write(&wire);
-                if !live {
-                    sent = ok;
-                }
-            }
-            (ff, sent && !ff.dropped)
-        };
+        }
+        Ok((ff, sent && !ff.dropped))
+    }
 
-        if let Some(r) = &mut links.reference {
-            let q = if config.ref_nominal {
-                pointing.q_stu_nominal
-            } else {
-                pointing.q_stu_icrs
-            };
-            r.send(counter, time_us, quat_to_wxyz(&q));
+    /// End the run: a pty master that closes takes unread bytes with it, so a connected reader
+    /// gets a moment to drain the last frames (it ends early when the reader closes); then
+    /// every link is closed.
+    fn finish(mut self) {
+        if let Some(s) = &mut self.links.serial {
+            let until = Instant::now() + END_LINGER;
+            while s.pty && Instant::now() < until && s.link.peer_present() {
+                s.service(Duration::from_millis(20));
+            }
+            s.link.finish();
         }
-        if let Some(t) = &mut links.truth {
-            let e = TruthExposure {
-                counter,
-                time_us,
-                ccd_temp_c: temps.ccd_c,
-                optics_temp_c: temps.optics_c,
-                q_stu_icrs: quat_to_wxyz(&pointing.q_stu_icrs),
-                q_body_icrs: quat_to_wxyz(&pointing.q_body_icrs),
-                fault: ff.label(),
-                delivered,
-            };
-            t.write(&e, &rows);
-        }
-        summary.exposures += 1;
-        summary.delivered += u64::from(delivered);
-        k += 1;
+        drop(self.links);
     }
-    if let Some(s) = &mut links.serial {
-        // A pty master that closes takes unread bytes with it: give a connected reader a
-        // moment to drain the last frames (it ends early when the reader closes).
-        let until = Instant::now() + END_LINGER;
-        while s.pty && Instant::now() < until && s.link.peer_present() {
-            s.service(Duration::from_millis(20));
-        }
-        s.link.finish();
-    }
-    drop(links);
-    Ok(summary)
 }
