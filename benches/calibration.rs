@@ -7,7 +7,7 @@
 //! uses every core, as `calibrate` does).
 
 // Measurement code, not the product: unwrap and expect allowed.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)]
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use std::hint::black_box;

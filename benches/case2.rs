@@ -9,7 +9,7 @@
 //! Run: `cargo bench --bench case2 -- --warm-up-time 1 --measurement-time 3`.
 
 // Measurement code, not the product: unwrap and expect allowed.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)]
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;

@@ -8,7 +8,7 @@
 //! ```
 
 // Measurement code, not the product: unwrap and expect allowed.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)]
 
 use std::time::{Duration, Instant};
 use stu_hil::estimators::checkpoint::{self, Snapshot};

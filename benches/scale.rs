@@ -23,7 +23,7 @@
 //! Not run in CI (minutes); tests/calibrate_scale.rs exercises the same path at a small size.
 
 // Measurement code, not the product: unwrap and expect allowed.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)]
 
 use nix::sys::resource::{getrusage, UsageWho};
 use std::path::{Path, PathBuf};

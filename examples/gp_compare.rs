@@ -66,44 +66,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let seed: u64 = seed.parse()?;
         let shape = Shape::parse(name).ok_or("unknown shape")?;
         let field = ShapeField::new(shape, &detector, 0.1);
-        // As `stu-hil simulate-samples` writes them (6 decimals), so that these are the samples
-        // `calibrate` reads in the test.
-        let round = |v: f64| (v * 1e6).round() / 1e6;
-        let samples: Vec<Sample> = generate_samples(&field, &detector, 4500, 0.02, seed)
-            .iter()
-            .map(|s| {
-                let (xm, ym) = (round(s.x_meas_px), round(s.y_meas_px));
-                let (xr, yr) = (
-                    round(s.x_meas_px - s.error_px[0]),
-                    round(s.y_meas_px - s.error_px[1]),
-                );
-                Sample::from_positions((xm, ym), (xr, yr), s.covariates)
-            })
-            .collect();
         let tag = name.replace(':', "-");
-        let mut f = std::fs::File::create(out.join(format!("{tag}.samples.csv")))?;
-        writeln!(f, "x_meas_px,y_meas_px,dx_px,dy_px")?;
-        for s in &samples {
-            writeln!(
-                f,
-                "{:.9},{:.9},{:.9},{:.9}",
-                s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]
-            )?;
-        }
-        for (grid, label) in [
-            (ScoreGrid::INSET_6, "inset6"),
-            (ScoreGrid::EDGE_TO_EDGE, "edge"),
-        ] {
-            let mut f = std::fs::File::create(out.join(format!("{tag}.{label}.query.csv")))?;
-            writeln!(f, "x_meas_px,y_meas_px,truth_dx_px,truth_dy_px")?;
-            let axis = grid.axis(&detector);
-            for &y in &axis {
-                for &x in &axis {
-                    let t = field.offset_px(x, y, &p);
-                    writeln!(f, "{:.9},{:.9},{:.9},{:.9}", x + t[0], y + t[1], t[0], t[1])?;
-                }
-            }
-        }
+        let samples = write_inputs(&out, &tag, &field, &detector, seed)?;
         if files_only {
             continue;
         }
@@ -204,6 +168,57 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     Ok(())
+}
+
+/// The shape's 4 500 samples (seed `seed`) rounded as `stu-hil simulate-samples` writes them,
+/// written to `OUT/TAG.samples.csv` with the query points of both scoring grids and the truth
+/// there (`OUT/TAG.{inset6,edge}.query.csv`).
+fn write_inputs(
+    out: &std::path::Path,
+    tag: &str,
+    field: &ShapeField,
+    detector: &Detector,
+    seed: u64,
+) -> Result<Vec<Sample>, Box<dyn std::error::Error>> {
+    let p = Covariates::default();
+    // As `stu-hil simulate-samples` writes them (6 decimals), so that these are the samples
+    // `calibrate` reads in the test.
+    let round = |v: f64| (v * 1e6).round() / 1e6;
+    let samples: Vec<Sample> = generate_samples(field, detector, 4500, 0.02, seed)
+        .iter()
+        .map(|s| {
+            let (xm, ym) = (round(s.x_meas_px), round(s.y_meas_px));
+            let (xr, yr) = (
+                round(s.x_meas_px - s.error_px[0]),
+                round(s.y_meas_px - s.error_px[1]),
+            );
+            Sample::from_positions((xm, ym), (xr, yr), s.covariates)
+        })
+        .collect();
+    let mut f = std::fs::File::create(out.join(format!("{tag}.samples.csv")))?;
+    writeln!(f, "x_meas_px,y_meas_px,dx_px,dy_px")?;
+    for s in &samples {
+        writeln!(
+            f,
+            "{:.9},{:.9},{:.9},{:.9}",
+            s.x_meas_px, s.y_meas_px, s.error_px[0], s.error_px[1]
+        )?;
+    }
+    for (grid, label) in [
+        (ScoreGrid::INSET_6, "inset6"),
+        (ScoreGrid::EDGE_TO_EDGE, "edge"),
+    ] {
+        let mut f = std::fs::File::create(out.join(format!("{tag}.{label}.query.csv")))?;
+        writeln!(f, "x_meas_px,y_meas_px,truth_dx_px,truth_dy_px")?;
+        let axis = grid.axis(detector);
+        for &y in &axis {
+            for &x in &axis {
+                let t = field.offset_px(x, y, &p);
+                writeln!(f, "{:.9},{:.9},{:.9},{:.9}", x + t[0], y + t[1], t[0], t[1])?;
+            }
+        }
+    }
+    Ok(samples)
 }
 
 /// The full-detector (edge-to-edge) residual maps of `estimator`, one per axis, colour limit the

@@ -1,8 +1,11 @@
 //! `stu-hil calibrate` end to end, as a user runs it: samples CSV in, corrected queries and a
 //! distortion grid out, scored against the truth field that made the samples.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod calibrate_support;
 

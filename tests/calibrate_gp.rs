@@ -3,8 +3,11 @@
 //! `scripts/gen_gp_vectors.py`, committed, so this test needs no Python), and the truth field
 //! that made the samples.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod calibrate_support;
 

@@ -3,8 +3,11 @@
 //! gating on the stream, errors naming `file:line`, the progress bar, `--save-model` and `model
 //! merge` of N models against the all-at-once fit.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod calibrate_support;
 

@@ -11,8 +11,11 @@
 //! - A reference-free replay of 10^5 exposures: the map's global rigid component stays below
 //!   0.005 px at every checkpoint the daemon writes.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

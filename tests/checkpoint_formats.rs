@@ -4,8 +4,11 @@
 //! statistics of the samples it was made from, sections included; a configuration that adds a
 //! linear covariate (the `LINC` section) loads it too.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use std::path::Path;
 use stu_hil::estimators::checkpoint::{self, Section};

@@ -12,8 +12,11 @@
 //! - Every page of `docs/` that a source file, test, benchmark or spec cites exists, and a
 //!   section quoted after it (`docs/design.md "Data flow"`) is a heading of that page.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use serde::de::{
     self, DeserializeSeed, Deserializer, IntoDeserializer, MapAccess, SeqAccess, Visitor,

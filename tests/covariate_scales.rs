@@ -5,8 +5,11 @@
 //! (the documented defaults, 50 px/mag, 10 px/C, 10 px/C) and once with `auto`, both scored
 //! against the truth field at query points over the detector and the orbit.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use std::path::Path;
 use stu_hil::estimators::gp::GpOptions;

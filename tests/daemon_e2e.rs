@@ -2,8 +2,11 @@
 //! frames, or an slcan adapter), the daemon learning from the reference feed and forwarding
 //! CCSDS packets to a UDP listener on 127.0.0.1. Scored against the emulator's truth CSV.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

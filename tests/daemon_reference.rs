@@ -9,8 +9,11 @@
 //! The short runs (600 exposures) are in the default test run; the 1500-exposure runs are
 //! `#[ignore = "full tier: ..."]`.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

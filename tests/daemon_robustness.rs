@@ -3,8 +3,11 @@
 //! stars, a port that vanishes and comes back as a new pty; freeze/unfreeze by signal; replay
 //! of a recorded stream; a prior map; `stu-hil model inspect|export-grid|merge`.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

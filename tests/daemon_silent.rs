@@ -5,8 +5,11 @@
 //! over ptys, calibrate refusing to overwrite its input, log colour, the demo passing stu-sim's
 //! error through, and the defaults the docs, `--help` and the code state.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

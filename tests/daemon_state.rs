@@ -5,8 +5,11 @@
 //! daemon saves back to back, a format-1 checkpoint written by an older build, and the S-curve
 //! term that a restart resumes from its checkpoint section.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

@@ -6,8 +6,11 @@
 //! sigma on the metrics endpoint. A source off the allowlist gets no acknowledgement; a burst
 //! above `telecommand.max_per_s` is rejected `rate_limited`; signals keep working.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

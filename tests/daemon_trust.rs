@@ -10,8 +10,11 @@
 //! recorded with `stu-sim --out-file` and replayed through `stu-hil run --replay ... fast`
 //! (replay has no reference feed, so those learn nothing: no attitude may be valid anyway).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

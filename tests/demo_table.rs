@@ -8,8 +8,11 @@
 //! and cross-boresight attitude at least 8% lower; worst centroid lower; roll, which the
 //! README says falls by a fifth, at least 8% lower.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

@@ -4,8 +4,11 @@
 //! fails under CI); `examples/grafana-dashboard.json` queries only metrics the endpoint serves,
 //! and the metrics table of docs/running.md documents every one of them.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod skip_support;
 

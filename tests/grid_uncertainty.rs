@@ -4,8 +4,11 @@
 //! brute force from the samples, the known noise of the samples (`se^2 n_eff` is the local
 //! noise variance), and the truth (posterior standard errors that cover it).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -4,8 +4,11 @@
 //! including cos(dec), and quantisation (the binary value is rounded, the raw integer is
 //! range-checked).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use nalgebra::Vector3;
 use serde_json::Value;

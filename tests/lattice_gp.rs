@@ -2,8 +2,11 @@
 //! scored against the truth field that made the samples (as tests/calibrate_cli.rs scores:
 //! 101 x 101 grid inset 6 px, `r = F(x) - E[Y | x + F(x)]`).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod calibrate_support;
 

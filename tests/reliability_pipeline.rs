@@ -10,8 +10,11 @@
 //! stars off the detector that the test planted); every logged attitude is a finite unit
 //! quaternion; the model learned and its sigma is finite and positive.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use std::collections::HashSet;
 use std::io::{BufWriter, Write};

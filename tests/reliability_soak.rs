@@ -10,8 +10,11 @@
 //! reported against the size of the recording: a replay that holds the whole file in memory
 //! shows a ratio above 1 after the first hour and at the peak.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

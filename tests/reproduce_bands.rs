@@ -3,8 +3,11 @@
 //! the paper's claims about them (smoothing bias that more data does not remove, the smaller
 //! sigma better, the leave-one-out sigma better than the paper's best).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use stu_hil::estimators::grnn::exact::ExactGrnn;
 use stu_hil::estimators::interface::InputScale;

@@ -9,8 +9,11 @@
 //!   deterministic: the same exposures for both models);
 //! - offline: `simulate-samples --s-curve-px` then `calibrate --s-curve` recovers the amplitude.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

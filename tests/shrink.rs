@@ -6,8 +6,11 @@
 //! empirical-Bayes shrinkage (`model.shrink_auto`); and a run that sees everything, scored over the
 //! whole detector, for what it costs where data are dense.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -2,8 +2,11 @@
 //! whether a vcan interface can be opened and prints why it skips when it cannot; where one
 //! exists, the frames read back from the bus reassemble into exposures that agree with the truth.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 mod skip_support;

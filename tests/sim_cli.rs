@@ -1,8 +1,11 @@
 //! stu-sim's command line: `--help` documents every option, bad values are refused with a
 //! message naming the option, and the default `stu-sim --uart pty` runs as a 10 Hz tracker.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -2,8 +2,11 @@
 //! (square 8x8 deg field, V <= 6.5: mean 13.7 over random boresights), the scene against a
 //! brute-force scan of the whole catalogue at the truth attitude, and the paper's mode.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -1,8 +1,11 @@
 //! stu-sim's out-file (the raw byte stream for replay) with faults on demand, and the UDP
 //! reference-attitude feed: checked with the protocol crate's decoders against the truth CSV.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -3,8 +3,11 @@
 //! is open, and the frames decode with the protocol crate's slcan/CAN decoder and agree with
 //! the truth CSV.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

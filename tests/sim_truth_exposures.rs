@@ -1,8 +1,11 @@
 //! The per-exposure truth file (`sim/README.md`): one row per exposure, including exposures with
 //! no star on the detector, whose `fault` and `delivered` the per-star truth CSV cannot hold.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -2,8 +2,11 @@
 //! CSV's own columns: the temperature terms, the S-curve, the magnitude-dependent NEA (paper
 //! eq 12-13), and the misalignment seen by the nominal reference feed (eq 5-6).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

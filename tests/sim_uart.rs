@@ -2,8 +2,11 @@
 //! the protocol crate's UART decoder and agrees with the emulator's truth CSV; the port
 //! survives its peer closing and reopening, and the reopen fault re-points the link.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod sim_support;
 

@@ -5,8 +5,11 @@
 //! simulated samples with known (heteroscedastic) noise: the fraction of nodes whose estimate is
 //! within 2 se of the truth is near 95% where the bias is small.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use std::ops::AddAssign;

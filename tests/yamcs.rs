@@ -15,8 +15,11 @@
 //! Where `java`, the bundle or yamcs-client is missing the test prints why and passes, except
 //! under `CI=true` (`.ci/run` installs them), where it fails.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod daemon_support;
 mod sim_support;

@@ -2,7 +2,7 @@
 //! reassembly in frames/s. Run with `cargo bench -p stu-protocols`.
 
 // Measurement code, not the product: unwrap and expect allowed.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)]
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use std::hint::black_box;

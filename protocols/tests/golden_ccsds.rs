@@ -1,8 +1,11 @@
 //! Golden vectors of ICD-OUT (`protocols/vectors/ccsds.json`): decode every packet to its JSON,
 //! reject every malformed one with the listed error, re-encode every good one byte for byte.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod common;
 

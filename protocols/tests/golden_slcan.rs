@@ -1,7 +1,10 @@
 //! Golden vectors of slcan, ICD-CAN §5 (`protocols/vectors/slcan.json`).
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod common;
 

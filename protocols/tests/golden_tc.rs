@@ -3,8 +3,11 @@
 //! reason and header, every good one re-encodes byte for byte; every acknowledgement encodes and
 //! decodes to its fields, every malformed one is rejected.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod common;
 

@@ -2,8 +2,11 @@
 //! generator): the decoder must produce exactly the listed events, whatever the chunking, and
 //! the encoder must reproduce every single-frame vector byte for byte.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod common;
 

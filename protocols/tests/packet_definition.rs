@@ -4,8 +4,11 @@
 //! assembled from the definition's offsets decodes to those values. A field moved, resized or
 //! added in one and not the other fails here.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use serde_json::Value;
 use std::collections::BTreeMap;

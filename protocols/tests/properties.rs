@@ -1,8 +1,11 @@
 //! Property tests: round trips of random valid messages over every link, arbitrary input never
 //! panics and never grows a buffer past its bound, and chunking never changes what is decoded.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 use proptest::prelude::*;
 use stu_protocols::can::{self, CanFrame, CanReassembler};

@@ -16,8 +16,11 @@
 //! exposures, since ICD-CAN §4 drops an exposure that foreign frames interleave. Every stream
 //! is seeded, so a failure reproduces exactly.
 
-// Test code: unwrap and expect allowed.
-#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+// Test code: unwrap, expect and long test functions allowed.
+#![cfg_attr(
+    test,
+    allow(clippy::unwrap_used, clippy::expect_used, clippy::too_many_lines)
+)]
 
 mod common;
 
