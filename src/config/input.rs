@@ -1,8 +1,8 @@
 //! `[input]`: where telemetry comes from.
 
 use crate::config::error::{key_error, positive, ConfigError};
+use crate::config::serial::{serial, slcan_bitrate, SerialKeys};
 use crate::config::settings::InputSource;
-use crate::config::{serial, slcan_bitrate, SerialKeys};
 use serde::Deserialize;
 use std::path::PathBuf;
 

@@ -18,18 +18,19 @@ pub mod input;
 pub mod learning;
 pub mod model;
 pub mod output;
+pub mod serial;
 pub mod settings;
 pub mod status;
 pub mod telecommand;
 
 use crate::config::checkpoint::CheckpointFile;
 use crate::config::detector::{DetectorFile, MountingFile};
-use crate::config::error::{key_error, ConfigError};
+use crate::config::error::ConfigError;
 use crate::config::input::InputFile;
 use crate::config::learning::LearningFile;
 use crate::config::model::ModelFile;
 use crate::config::output::OutputFile;
-use crate::config::settings::{SerialSettings, Settings};
+use crate::config::settings::Settings;
 use crate::config::status::StatusFile;
 use crate::config::telecommand::TelecommandFile;
 use serde::Deserialize;
@@ -110,68 +111,6 @@ impl ConfigFile {
     }
 }
 
-/// The config keys of one serial port's settings, for error messages.
-struct SerialKeys {
-    device: &'static str,
-    baud: &'static str,
-    parity: &'static str,
-    stop_bits: &'static str,
-}
-
-/// Check one serial port's settings, naming its `keys` in errors.
-fn serial(
-    keys: &SerialKeys,
-    device: &Option<String>,
-    baud: u32,
-    parity: &str,
-    stop_bits: u8,
-) -> Result<SerialSettings, ConfigError> {
-    let device = device
-        .clone()
-        .filter(|d| !d.is_empty())
-        .ok_or_else(|| key_error(keys.device, "a serial device path is required"))?;
-    if !(50..=20_000_000).contains(&baud) {
-        return Err(key_error(
-            keys.baud,
-            format!("{baud} is out of range (50..=20000000)"),
-        ));
-    }
-    let parity = match parity {
-        "none" => tokio_serial::Parity::None,
-        "even" => tokio_serial::Parity::Even,
-        "odd" => tokio_serial::Parity::Odd,
-        other => {
-            return Err(key_error(
-                keys.parity,
-                format!("`{other}`: expected none, even or odd"),
-            ))
-        }
-    };
-    let stop_bits = match stop_bits {
-        1 => tokio_serial::StopBits::One,
-        2 => tokio_serial::StopBits::Two,
-        other => {
-            return Err(key_error(
-                keys.stop_bits,
-                format!("{other}: expected 1 or 2"),
-            ))
-        }
-    };
-    Ok(SerialSettings {
-        device,
-        baud,
-        parity,
-        stop_bits,
-    })
-}
-
-/// The slcan `S<n>` setting for a bit rate, if it is one of S0..S8.
-pub fn slcan_bitrate(bits_per_second: u32) -> Option<stu_protocols::slcan::Bitrate> {
-    (0..=8)
-        .filter_map(stu_protocols::slcan::Bitrate::from_code)
-        .find(|b| b.bits_per_second() == bits_per_second)
-}
-
 impl ConfigFile {
     /// Check every value and resolve it into [`Settings`]: each section in the file's order,
     /// so the first bad key named is the first in the file.
@@ -224,7 +163,8 @@ impl ConfigFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::settings::{InputSource, SigmaMode};
+    use crate::config::model::SigmaMode;
+    use crate::config::settings::InputSource;
     use crate::estimators::grnn::gauge::Gauge;
     use crate::pipeline::bootstrap::{Positions, PriorSource};
     use crate::pipeline::loo_reference::{ReferenceWeights, SelfReferenceSettings};
@@ -425,7 +365,8 @@ mod tests {
 mod silent_failure_tests {
     //! Values that used to be ignored or misread and are now taken or refused by name.
     use super::*;
-    use crate::config::settings::{InlineOutput, InputSource, SigmaMode};
+    use crate::config::model::SigmaMode;
+    use crate::config::settings::{InlineOutput, InputSource};
     use crate::estimators::grnn::online::{EstimatorMode, LiveEstimator};
     use std::path::Path;
 

@@ -1,7 +1,6 @@
 //! `[model]`: the bounded GRNN and what it serves.
 
 use crate::config::error::{key_error, positive, ConfigError};
-use crate::config::settings::SigmaMode;
 use crate::estimators::covariate_scales::{AutoScales, ScaleValue};
 use crate::estimators::grnn::online::{
     CovariateAxis, EstimatorMode, LiveEstimator, OnlineConfigError, OnlineGrnnConfig,
@@ -10,6 +9,14 @@ use crate::estimators::interface::InputScale;
 use crate::measurement::detector::Detector;
 use serde::Deserialize;
 use std::path::PathBuf;
+
+/// How sigma evolves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SigmaMode {
+    Fixed(f64),
+    Schedule,
+    Auto,
+}
 
 /// The kernel widths (px) any sigma setting may take: below 0.1 px the kernel resolves nothing a
 /// centroid can, above 10 000 px (20 detector widths at 512 px) it is one global mean, and far

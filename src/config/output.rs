@@ -1,8 +1,8 @@
 //! `[output]`: where corrected attitude and centroids go.
 
 use crate::config::error::{address, key_error, ConfigError};
+use crate::config::serial::{serial, slcan_bitrate, SerialKeys};
 use crate::config::settings::{AttitudePackets, InlineOutput, InputSource};
-use crate::config::{serial, slcan_bitrate, SerialKeys};
 use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::PathBuf;

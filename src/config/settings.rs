@@ -2,7 +2,7 @@
 //! [`ConfigFile::validate`](crate::config::ConfigFile::validate) returns).
 
 use crate::config::learning::ReferenceCheckSettings;
-use crate::config::model::ModelFile;
+use crate::config::model::{ModelFile, SigmaMode};
 use crate::config::telecommand::TelecommandSettings;
 use crate::estimators::grnn::gauge::Gauge;
 use crate::estimators::grnn::online::{EstimatorMode, OnlineGrnnConfig};
@@ -64,14 +64,6 @@ pub struct AttitudePackets {
     pub v1: bool,
     /// APID 0x102, 148 bytes, with the reason code and covariance.
     pub v2: bool,
-}
-
-/// How sigma evolves.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum SigmaMode {
-    Fixed(f64),
-    Schedule,
-    Auto,
 }
 
 /// A validated configuration.

@@ -26,8 +26,8 @@ use super::output::{
 };
 use super::reference;
 use super::signals;
+use super::summary::{Progress, RunSummary};
 use super::telecommand::{Received, Telecommands, WriteEvent};
-use super::{Progress, RunSummary};
 use crate::config::settings::{AttitudePackets, InlineOutput, InputSource, Settings};
 use crate::measurement::catalog::Catalog;
 use crate::pipeline::corrected_exposure::CorrectedExposure;

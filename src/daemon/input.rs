@@ -13,7 +13,7 @@
 //! endless one such as `/dev/zero`); at `recorded` pace a time-tag jump re-anchors the pace clock
 //! instead of sleeping for it.
 
-use crate::config::slcan_bitrate;
+use crate::config::serial::slcan_bitrate;
 
 use crate::config::settings::InputSource;
 

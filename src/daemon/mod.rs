@@ -7,6 +7,7 @@
 //! - `sigma_tuner`: sigma and, with `model.estimator = auto`, the served estimator, chosen live.
 //! - `model`: the live model at start (fresh, prior, resumed) and the daemon's checkpoint sections.
 //! - [`error`]: why the daemon could not start.
+//! - `summary`: the live [`Progress`] and the [`RunSummary`] a run returns.
 //! - `event_loop`: the event loop that owns the [`Pipeline`](crate::pipeline::Pipeline) and the
 //!   model, one method per event.
 //! - this module: a run from start to stop, and what it did ([`RunSummary`]).
@@ -32,58 +33,20 @@ pub(crate) mod ranking;
 mod reference;
 mod sigma_tuner;
 pub mod signals;
+pub mod summary;
 mod telecommand;
 
 use crate::config::settings::Settings;
 use crate::daemon::error::DaemonError;
 use crate::estimators::checkpoint;
-use crate::estimators::grnn::online::OnlineGrnn;
 use crate::measurement::catalog::Catalog;
-use crate::pipeline::PipelineCounters;
 use crate::pipeline::PipelineSettings;
 use event_loop::EventLoop;
-use std::collections::BTreeMap;
 use std::future::Future;
 use std::sync::Arc;
 use tokio::sync::watch;
 
-/// Live progress, for the demo's progress bar and for tests.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Progress {
-    pub exposures_out: u64,
-    pub samples_learned: u64,
-}
-
-/// What a run did, returned when it stops.
-#[derive(Debug, Clone)]
-pub struct RunSummary {
-    pub pipeline: PipelineCounters,
-    pub exposures_out: u64,
-    pub bad_frames: BTreeMap<&'static str, u64>,
-    pub references_received: u64,
-    /// Reference datagrams that were not usable references, by reason (`undecodable`,
-    /// `not_reference`, `flagged_invalid`, `bad_quaternion`, `time_mismatch`, `expired`).
-    pub references_rejected: BTreeMap<&'static str, u64>,
-    pub unmatched_exposures: u64,
-    pub inline_dropped: u64,
-    pub udp_send_errors: u64,
-    /// Exposures whose CCSDS packets could not be encoded (sent nowhere over UDP).
-    pub encode_failures: u64,
-    /// Non-exposure messages from the tracker (relayed inline on a UART link).
-    pub messages_in: u64,
-    /// Host commands written to the tracker / dropped (link down, or no UART tracker).
-    pub commands_to_tracker: u64,
-    pub commands_dropped: u64,
-    /// Why the input stopped, when it failed (a replay that could not be read): the run is a
-    /// failure.
-    pub input_error: Option<String>,
-    pub checkpoints_written: u64,
-    pub checkpoint_failures: u64,
-    /// Why the checkpoint on the way out failed, if it did (the learned state since the last
-    /// good checkpoint is lost: the caller exits non-zero).
-    pub final_checkpoint_error: Option<String>,
-    pub model: OnlineGrnn,
-}
+pub use summary::{Progress, RunSummary};
 
 /// Claim the checkpoint path (directory created, `PATH.lock` held) and clear the temporary
 /// files a killed writer left.
@@ -149,7 +112,7 @@ mod tests {
     use super::*;
     use crate::daemon::model::{check_prior_bound, configure_live_model, initial_model};
     use crate::daemon::sigma_tuner::SigmaTuner;
-    use crate::estimators::grnn::online::LiveEstimator;
+    use crate::estimators::grnn::online::{LiveEstimator, OnlineGrnn};
     use crate::estimators::interface::Sample;
     use crate::measurement::covariates::Covariates;
     use crate::measurement::distortion::DistortionGrid;

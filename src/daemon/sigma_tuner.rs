@@ -5,7 +5,7 @@ use crate::config::settings::InputSource;
 
 use crate::config::settings::Settings;
 
-use crate::config::settings::SigmaMode;
+use crate::config::model::SigmaMode;
 use crate::daemon::ranking::{Ranking, SwitchRule, CANDIDATES};
 use crate::estimators::covariate_scales::LiveScaleSearch;
 use crate::estimators::grnn::online::refresh_status::RefreshLimit;

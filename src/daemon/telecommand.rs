@@ -20,7 +20,7 @@ use crate::config::model::check_sigma_px;
 
 use crate::config::settings::Settings;
 
-use crate::config::settings::SigmaMode;
+use crate::config::model::SigmaMode;
 
 use crate::config::telecommand::TelecommandSettings;
 

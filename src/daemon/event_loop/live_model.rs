@@ -2,7 +2,8 @@
 //! on a replay, in a background thread on a live link), the periodic checkpoint written off the
 //! loop, and the model's part of the way out (a last bounded refresh, the final checkpoint).
 
-use crate::config::settings::{InputSource, Settings, SigmaMode};
+use crate::config::model::SigmaMode;
+use crate::config::settings::{InputSource, Settings};
 use crate::daemon::background_refresh::BackgroundRefresh;
 use crate::daemon::error::DaemonError;
 use crate::daemon::model::{initial_model, phase_model, resume_sections, sections_to_save};

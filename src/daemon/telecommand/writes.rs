@@ -153,7 +153,7 @@ impl Writes {
         model: &mut OnlineGrnn,
         sections: Vec<checkpoint::Section>,
         settings: &Settings,
-        sigma_mode: crate::config::settings::SigmaMode,
+        sigma_mode: crate::config::model::SigmaMode,
     ) -> Result<(), Done> {
         let Some((kind, waiters)) = self.queue.pop_front() else {
             return Ok(());
@@ -284,7 +284,7 @@ fn backup_base(path: &Path) -> PathBuf {
 /// a reset), bounded by the daemon's `limit` (its cancellation flag and job budget).
 fn fresh(
     settings: &Settings,
-    sigma_mode: crate::config::settings::SigmaMode,
+    sigma_mode: crate::config::model::SigmaMode,
     limit: RefreshLimit,
 ) -> Result<Fresh, String> {
     let mut tuner = SigmaTuner::new(settings, 0.0);
