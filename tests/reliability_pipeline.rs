@@ -28,7 +28,6 @@ use stu_hil::support::rng::SimRng;
 use stu_protocols::uart;
 use stu_protocols::{Exposure, Star};
 
-const INPUTS: usize = 1_000_000;
 /// One valid exposure is spliced in after this many mutated frames on average.
 const VALID_EVERY: u64 = 10;
 /// An id the shipped catalogue (V <= 7) does not hold.
@@ -135,7 +134,18 @@ fn column(header: &str, name: &str) -> usize {
 }
 
 #[test]
+#[ignore = "full tier: 10^6 mutated frames, about 30 s"]
 fn a_million_mutated_frames_through_the_daemon_in_process() {
+    mutated_frames_through_the_daemon(1_000_000);
+}
+
+#[test]
+fn two_hundred_thousand_mutated_frames_through_the_daemon_in_process() {
+    mutated_frames_through_the_daemon(200_000);
+}
+
+/// `inputs` mutated frames with valid exposures spliced in, replayed through `daemon::run`.
+fn mutated_frames_through_the_daemon(inputs: usize) {
     let catalog = Arc::new(Catalog::hipparcos().expect("shipped catalogue"));
     let mut rng = SimRng::new(0xD1E5_0008);
     let exposures = pool(&catalog, &mut rng);
@@ -148,7 +158,10 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
         })
         .collect();
 
-    let dir = std::env::temp_dir().join(format!("stu-hil-reliab-pipe-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "stu-hil-reliab-pipe-{inputs}-{}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("hostile.bin");
@@ -157,7 +170,7 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
     {
         let mut w = BufWriter::new(std::fs::File::create(&file).unwrap());
         let mut buf = Vec::new();
-        for _ in 0..INPUTS {
+        for _ in 0..inputs {
             buf.clear();
             if rng.below(VALID_EVERY) == 0 {
                 let k = rng.below(exposures.len() as u64) as usize;
@@ -174,7 +187,11 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
         w.write_all(&[uart::FEND]).unwrap();
         w.flush().unwrap();
     }
-    assert!(oracle.len() > 90_000 && unknown > 5_000 && off > 5_000);
+    assert!(
+        oracle.len() > inputs * 9 / 100
+            && unknown > inputs as u64 / 200
+            && off > inputs as u64 / 200
+    );
 
     let log_dir = dir.join("log");
     // A loopback sink that never reads: datagrams beyond its buffer are dropped by the kernel,
@@ -215,7 +232,7 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
 
     let bad: u64 = summary.bad_frames.values().sum();
     println!(
-        "pipeline: {INPUTS} mutated frames, {} valid exposures spliced in, {} out, bad frames {bad} \
+        "pipeline: {inputs} mutated frames, {} valid exposures spliced in, {} out, bad frames {bad} \
          {:?}, samples learned {}, sigma {:.1} px",
         oracle.len(),
         summary.exposures_out,
@@ -228,7 +245,7 @@ fn a_million_mutated_frames_through_the_daemon_in_process() {
     assert_eq!(summary.pipeline.stars_in, stars_in);
     assert_eq!(summary.pipeline.stars_unknown_id, unknown);
     assert_eq!(summary.pipeline.stars_off_detector, off);
-    assert!(bad >= INPUTS as u64 / 2, "bad frames {bad}");
+    assert!(bad >= inputs as u64 / 2, "bad frames {bad}");
     assert!(summary.model.samples_learned() > oracle.len() as u64);
     let sigma = summary.model.sigma_px();
     assert!(sigma.is_finite() && sigma > 0.0, "sigma {sigma}");
